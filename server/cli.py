@@ -1,0 +1,236 @@
+"""`assistlab`: the command line.
+
+assistlab simulate [options]     the offline DAgger experiment (docs/results.md)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from server.engine.assist import CONDITIONS, HEURISTICS
+from server.engine.features import FeatureSet
+from server.engine.maps import MapError, bundled_maps, load_map
+from server.engine.users import POPULATIONS, resolve_population
+from server.engine.world import WorldConfig
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """Errors end with one line that says what was wrong and what is valid (exit 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class ProgressBar:
+    """A text bar on stderr: redrawn in place on a terminal, a line per step otherwise."""
+
+    def __init__(self, stream: Any = None, width: int = 30) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.width = width
+        self.start = time.monotonic()
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def __call__(self, done: int, total: int, label: str) -> None:
+        filled = int(self.width * done / max(total, 1))
+        bar = "#" * filled + "." * (self.width - filled)
+        text = f"[{bar}] {done}/{total} {label:<20} {time.monotonic() - self.start:6.1f}s"
+        if self.tty:
+            self.stream.write("\r" + text + ("\n" if done >= total else ""))
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+
+def _positive(name: str) -> Any:
+    def conv(v: str) -> int:
+        try:
+            n = int(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {v!r}") from None
+        if n < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {v}")
+        return n
+
+    return conv
+
+
+def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
+    p = _Parser(prog="assistlab", description="Shared-autonomy studies with learned user models.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sim = sub.add_parser(
+        "simulate",
+        help="run the offline DAgger experiment with simulated users",
+        description="Run the DAgger experiment offline with a population of simulated "
+        "users on a map and print a results table (docs/results.md).",
+    )
+    sim.add_argument(
+        "--population",
+        default="stubborn",
+        help=f"simulated users: {', '.join(POPULATIONS)}, or module:Class (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--user-param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a keyword argument for the user class, e.g. rho=0.5 (repeatable)",
+    )
+    sim.add_argument(
+        "--map",
+        default="maze",
+        help=f"a bundled map ({', '.join(bundled_maps())}) or a path to a map "
+        "file (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--rounds",
+        type=_positive("--rounds"),
+        default=5,
+        help="DAgger rounds (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--episodes",
+        type=_positive("--episodes"),
+        default=40,
+        help="episodes per round and condition (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--trials-per-participant",
+        type=_positive("--trials-per-participant"),
+        default=1,
+        help="trials each simulated participant plays in a row, "
+        "carrying its experience (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--practice-episodes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="direct-teleoperation episodes that fit p_me before round 0 "
+        "(default: as many as --episodes)",
+    )
+    sim.add_argument(
+        "--horizon",
+        type=int,
+        choices=range(0, 4),
+        default=2,
+        metavar="H",
+        help="QMDP rollout horizon, 0..3 (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--heuristic",
+        choices=HEURISTICS,
+        default="takeover",
+        help="cost-to-go after the rollout (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--memory",
+        type=int,
+        choices=(1, 2, 3),
+        default=2,
+        metavar="K",
+        help="feature memory k in steps, 1..3 (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--conditions",
+        default=",".join(CONDITIONS),
+        help=f"comma-separated subset of {','.join(CONDITIONS)} (default: all)",
+    )
+    sim.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    sim.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
+    sim.add_argument(
+        "--plot", type=Path, metavar="PATH", help="write a PNG of user cost per round per condition"
+    )
+    sim.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    return p, {"simulate": sim}
+
+
+def _parse_params(items: Sequence[str], parser: _Parser) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.isidentifier():
+            parser.error(f"--user-param must be KEY=VALUE with KEY a name, got {item!r}")
+        value: Any
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out[key] = value
+    return out
+
+
+def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.engine.simulate import SimulationConfig, run_simulation
+    from server.report import format_table, plot_costs
+
+    try:
+        cls = resolve_population(args.population)
+    except ValueError as exc:
+        parser.error(str(exc))
+    params = _parse_params(args.user_param, parser)
+    try:
+        cls(**params)
+    except (TypeError, ValueError) as exc:
+        parser.error(f"bad --user-param for {args.population}: {exc}")
+    try:
+        load_map(args.map)
+    except MapError as exc:
+        parser.error(str(exc))
+    conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    bad = [c for c in conditions if c not in CONDITIONS]
+    if bad or not conditions:
+        parser.error(
+            f"unknown condition(s) {', '.join(bad) or '(none)'}; valid: {', '.join(CONDITIONS)}"
+        )
+    for path, what in ((args.json, "--json"), (args.plot, "--plot")):
+        if path is not None and not path.parent.exists():
+            parser.error(f"{what}: directory {str(path.parent)!r} does not exist")
+    practice = args.episodes if args.practice_episodes is None else args.practice_episodes
+    if practice < 0:
+        parser.error(f"--practice-episodes must be >= 0, got {practice}")
+    cfg = SimulationConfig(
+        population=args.population,
+        user_params=params,
+        map=args.map,
+        rounds=args.rounds,
+        episodes=args.episodes,
+        trials_per_participant=args.trials_per_participant,
+        horizon=args.horizon,
+        heuristic=args.heuristic,
+        seed=args.seed,
+        conditions=conditions,
+        practice_episodes=practice,
+        features=FeatureSet(memory=args.memory),
+        world=WorldConfig(),
+    )
+    progress = None if args.no_progress else ProgressBar()
+    result = run_simulation(cfg, progress)
+    sys.stdout.write(format_table(result))
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+        sys.stdout.write(f"wrote {args.json}\n")
+    if args.plot is not None:
+        plot_costs(result, args.plot)
+        sys.stdout.write(f"wrote {args.plot}\n")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser, commands = _build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    return _simulate(args, commands["simulate"])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,169 @@
+"""Assistance by user-robot cost minimisation under goal uncertainty (QMDP, section 4).
+
+``Q^0_g(xi, a) = C_r(a) + W_g(s_a)`` where ``W`` is the heuristic cost to go when the next
+event is a user input; for h >= 1
+
+    Q^h_g(xi, a) = C_r(a) + sum_u p(u | xi.a, g) [C(s_a, u) + min_a' Q^{h-1}_g(xi.a.u, a')]
+
+with ``min_a' Q = 0`` once u reaches g. The chosen action minimises ``sum_g b(g) Q^H_g``.
+Within one goal the rollout does not depend on the belief (the belief's confidence is
+frozen at the root), so per-node goal vectors are cached.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .features import encode_step, push_context
+from .predictor import UserModel
+from .values import Takeover, takeover_values
+from .world import KEEP, N_INPUTS, SWITCH, World
+
+__all__ = ["CONDITIONS", "HEURISTICS", "Assistant", "Decision"]
+
+CONDITIONS = ("direct", "timeopt", "prior", "learned")
+HEURISTICS = ("takeover", "soft")
+Condition = Literal["direct", "timeopt", "prior", "learned"]
+_CACHE_LIMIT = 500_000
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """The chosen action and the belief-weighted expected cost of KEEP and SWITCH that
+    the assistant compared (``q[a]``; zeros for ``direct``)."""
+
+    action: int
+    q: tuple[float, float]
+
+
+class Assistant:
+    """Chooses KEEP or SWITCH after each user input.
+
+    condition: ``direct`` (always KEEP), ``timeopt`` (H = 0 with the takeover heuristic,
+    i.e. time-optimal automatic switching), ``prior`` / ``learned`` (QMDP rolling out
+    ``model`` for ``horizon`` inputs; prior is learned with theta = 0).
+    heuristic: leaf value ``takeover`` (user moves optimally, robot switches) or
+    ``soft`` (the user's own soft value under p_me).
+    """
+
+    def __init__(
+        self,
+        world: World,
+        condition: str,
+        *,
+        model: UserModel | None = None,
+        horizon: int = 2,
+        heuristic: str = "takeover",
+        confidence: float | None = None,
+        takeover: Takeover | None = None,
+    ) -> None:
+        if condition not in CONDITIONS:
+            raise ValueError(f"unknown condition {condition!r}; valid: {', '.join(CONDITIONS)}")
+        if heuristic not in HEURISTICS:
+            raise ValueError(f"unknown heuristic {heuristic!r}; valid: {', '.join(HEURISTICS)}")
+        if not 0 <= horizon <= 3:
+            raise ValueError(f"horizon must be 0..3, got {horizon}")
+        if condition in ("prior", "learned") and model is None:
+            raise ValueError(f"condition {condition!r} needs a user model")
+        self.world = world
+        self.condition = condition
+        self.model = model
+        self.horizon = 0 if condition == "timeopt" else horizon
+        self.heuristic = "takeover" if condition == "timeopt" else heuristic
+        tk = takeover if takeover is not None else takeover_values(world)
+        self.takeover = tk
+        if self.heuristic == "takeover":
+            leaf = tk.W
+        else:
+            if model is None:
+                raise ValueError("the soft heuristic needs a user model")
+            # the soft value after a robot action; the next event is a user input
+            leaf = np.asarray(model.prior.V)
+        self._leaf = np.where(world.goal_mask, 0.0, leaf)
+        self.memory = model.memory if model is not None else 2
+        if confidence is None:
+            confidence = model.features.confidence if model is not None else 0.6
+        self.confidence = confidence
+        self._c_sw = world.config.switch_cost
+        self._cache: dict[tuple[int, int, int, bool], NDArray[np.float64]] = {}
+        # p_me ignores the history: one cache entry per state instead of per context.
+        self._history_free = model is None or model.is_prior
+        self._keep_sw_steps = [
+            [encode_step(u, e, a) for a in (KEEP, SWITCH)]
+            for u in range(N_INPUTS)
+            for e in range(4)
+        ]
+
+    # -- public -----------------------------------------------------------------------
+    def decide(
+        self, s: int, ctx: int, u: int, effect: int, belief: NDArray[np.float64]
+    ) -> Decision:
+        """Choose the action after input ``u`` (with ``effect``) moved the robot to ``s``.
+
+        ``ctx`` is the history context before ``u`` (the user model's memory); ``belief``
+        the goal posterior after ``u``.
+        """
+        if self.condition == "direct":
+            return Decision(KEEP, (0.0, 0.0))
+        world = self.world
+        confident = bool(np.max(belief) >= self.confidence) and not self._history_free
+        steps = self._keep_sw_steps[u * 4 + effect]
+        if self.horizon == 0:
+            qk = self._leaf[:, s]
+            qs = self._c_sw + self._leaf[:, world.switched[s]]
+        else:
+            ck = push_context(ctx, steps[KEEP], self.memory)
+            cs = push_context(ctx, steps[SWITCH], self.memory)
+            qk = self._value(self.horizon, s, ck, confident)
+            qs = self._c_sw + self._value(self.horizon, int(world.switched[s]), cs, confident)
+        q_keep = float(belief @ qk)
+        q_switch = float(belief @ qs)
+        action = SWITCH if q_switch < q_keep - 1e-9 else KEEP
+        return Decision(action, (q_keep, q_switch))
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+
+    # -- rollout ----------------------------------------------------------------------
+    def _value(self, h: int, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
+        """Per-goal expected cost from the moment after a robot action left the robot in
+        ``s`` with history ``ctx``, rolling out ``h`` more user inputs."""
+        if self._history_free:
+            ctx = 0
+        key = (h, s, ctx, confident)
+        cached = self._cache.get(key)
+        if cached is not None:
+            return cached
+        world = self.world
+        assert self.model is not None
+        p = np.exp(self.model.log_probs(s, ctx, confident))  # (G, U)
+        nxt = world.next_state[s]  # (U,)
+        cost = world.cost[s]  # (U,)
+        if h == 1:
+            keep = self._leaf[:, nxt]  # (G, U)
+            sw = self._c_sw + self._leaf[:, world.switched[nxt]]
+            after = np.minimum(keep, sw)
+        else:
+            after = np.empty((world.n_goals, N_INPUTS))
+            eff = world.effect[s]
+            for u in range(N_INPUTS):
+                su = int(nxt[u])
+                steps = self._keep_sw_steps[u * 4 + int(eff[u])]
+                vk = self._value(h - 1, su, push_context(ctx, steps[KEEP], self.memory), confident)
+                vs = self._value(
+                    h - 1,
+                    int(world.switched[su]),
+                    push_context(ctx, steps[SWITCH], self.memory),
+                    confident,
+                )
+                after[:, u] = np.minimum(vk, self._c_sw + vs)
+        after = np.where(world.goal_mask[:, nxt], 0.0, after)
+        out: NDArray[np.float64] = (p * (cost[None, :] + after)).sum(axis=1)
+        if len(self._cache) >= _CACHE_LIMIT:
+            self._cache.clear()
+        self._cache[key] = out
+        return out

@@ -1,0 +1,215 @@
+"""User models and goal inference (ALGORITHMS.md sections 2, 3 and 5).
+
+``p_me``: MaxEnt IOC prior of direct teleoperation, fit by maximum likelihood.
+``p_kl``: the exponential tilt of p_me by learned feature weights theta.
+Index order: ``log_probs(...)[g, u]``; beliefs are ``b[g]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import minimize
+
+from .features import BoundFeatures, FeatureSet
+from .values import SoftValueError, SoftValues, Takeover, soft_values, takeover_values
+from .world import World
+
+__all__ = [
+    "MAX_BELIEF",
+    "MaxEntPrior",
+    "UserModel",
+    "clip_belief",
+    "uniform_belief",
+    "update_belief",
+]
+
+MAX_BELIEF = 0.99
+_CACHE_LIMIT = 200_000
+
+
+class MaxEntPrior:
+    """Fit beta and the user's time weight of p_me by maximum likelihood (MaxEnt IOC).
+
+    p_me depends on beta only through ``beta * w_time`` and ``beta * w_input``, so the
+    input weight is pinned to the world's ``w_input`` and ``beta_``, ``w_time_`` are
+    fit. ``fit(world, states, inputs, goals)`` takes direct-teleoperation steps with
+    known goals; with no data the defaults stand (beta = 1, the world's weights).
+    """
+
+    def __init__(self, *, beta: float = 1.0, bounds: tuple[float, float] = (0.05, 50.0)) -> None:
+        self.beta = beta
+        self.bounds = bounds
+
+    def fit(
+        self, world: World, states: ArrayLike, inputs: ArrayLike, goals: ArrayLike
+    ) -> MaxEntPrior:
+        s = np.asarray(states, dtype=np.intp)
+        u = np.asarray(inputs, dtype=np.intp)
+        g = np.asarray(goals, dtype=np.intp)
+        if not (s.shape == u.shape == g.shape and s.ndim == 1):
+            raise ValueError("states, inputs and goals must be 1-D arrays of one length")
+        wi = world.config.w_input
+        self.n_steps_ = int(s.size)
+        if s.size == 0:
+            self.beta_, self.w_time_, self.w_input_ = self.beta, world.config.w_time, wi
+            self.nll_ = float("nan")
+            self.values_ = soft_values(world, beta=self.beta_, w_time=self.w_time_, w_input=wi)
+            return self
+        keys, counts = np.unique(np.stack([g, s, u]), axis=1, return_counts=True)
+        lo, hi = np.log(self.bounds[0]), np.log(self.bounds[1])
+
+        def nll(x: NDArray[np.float64]) -> float:
+            if np.any(x < lo) or np.any(x > hi):
+                return 1e6
+            try:
+                sv = soft_values(
+                    world, beta=float(np.exp(x[0])), w_time=float(np.exp(x[1])), w_input=wi
+                )
+            except SoftValueError:  # no soft values there: outside the model's domain
+                return 1e6
+            return -float(np.dot(counts, sv.log_policy[keys[0], keys[1], keys[2]])) / s.size
+
+        # Nelder-Mead: two parameters, each evaluation an exact solve, and a domain
+        # boundary (where soft values cease to exist) that gradients cannot see.
+        x0 = np.array([np.log(self.beta), np.log(max(world.config.w_time, 1e-3))])
+        simplex = np.stack([x0, x0 + [0.7, 0.0], x0 + [0.0, 0.7]])
+        res = minimize(
+            nll,
+            x0,
+            method="Nelder-Mead",
+            options={"xatol": 1e-4, "fatol": 1e-9, "maxiter": 400, "initial_simplex": simplex},
+        )
+        self.beta_ = float(np.exp(res.x[0]))
+        self.w_time_ = float(np.exp(res.x[1]))
+        self.w_input_ = wi
+        self.nll_ = float(res.fun)
+        self.values_ = soft_values(world, beta=self.beta_, w_time=self.w_time_, w_input=wi)
+        return self
+
+
+class UserModel:
+    """p(u | xi, g) for every goal: p_me tilted by ``theta`` over ``features``.
+
+    ``log_probs(s, ctx, confident)`` returns a read-only ``(G, 5)`` array of
+    log-probabilities; with ``theta`` None (or all zero) it is exactly p_me. Results are
+    cached per (s, ctx, confident), which is what makes rollouts cheap.
+    """
+
+    def __init__(
+        self,
+        world: World,
+        prior: SoftValues,
+        *,
+        features: FeatureSet | None = None,
+        theta: ArrayLike | None = None,
+        version: int = 0,
+        takeover: Takeover | None = None,
+    ) -> None:
+        self.world = world
+        self.prior = prior
+        self.features = features if features is not None else FeatureSet()
+        self.memory = self.features.memory
+        self.version = version
+        th = np.zeros(self.features.size) if theta is None else np.asarray(theta, float)
+        if th.shape != (self.features.size,):
+            raise ValueError(f"theta must have shape ({self.features.size},), got {th.shape}")
+        if not np.all(np.isfinite(th)):
+            raise ValueError("theta must be finite")
+        self.theta = th
+        self.theta.flags.writeable = False
+        self.is_prior = not np.any(th)
+        self._bound: BoundFeatures | None = None
+        self._takeover = takeover
+        self._cache: dict[tuple[int, int, bool], NDArray[np.float64]] = {}
+
+    @property
+    def bound_features(self) -> BoundFeatures:
+        if self._bound is None:
+            tk = self._takeover if self._takeover is not None else takeover_values(self.world)
+            self._bound = self.features.bind(self.world, self.prior, tk)
+        return self._bound
+
+    def log_probs(self, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
+        if self.is_prior:
+            return self.prior.log_policy[:, s, :]
+        key = (s, ctx, confident)
+        out = self._cache.get(key)
+        if out is None:
+            F = self.bound_features.compute(s, ctx, confident)  # (G, U, K)
+            z = self.prior.log_policy[:, s, :] + F @ self.theta
+            m = z.max(axis=1, keepdims=True)
+            out = z - (m + np.log(np.exp(z - m).sum(axis=1, keepdims=True)))
+            out.flags.writeable = False
+            if len(self._cache) >= _CACHE_LIMIT:
+                self._cache.clear()
+            self._cache[key] = out
+        return out
+
+    def with_theta(self, theta: ArrayLike, *, version: int) -> UserModel:
+        """The same prior and features with new weights (a new cache)."""
+        return UserModel(
+            self.world,
+            self.prior,
+            features=self.features,
+            theta=theta,
+            version=version,
+            takeover=self._takeover,
+        )
+
+
+def uniform_belief(n_goals: int) -> NDArray[np.float64]:
+    return np.full(n_goals, 1.0 / n_goals)
+
+
+def clip_belief(belief: NDArray[np.float64], max_prob: float = MAX_BELIEF) -> NDArray[np.float64]:
+    """No goal above ``max_prob``; the excess is spread over the other goals in
+    proportion to their mass (evenly over the non-excluded ones if they have none)."""
+    b = np.asarray(belief, dtype=np.float64)
+    G = b.size
+    top = int(np.argmax(b))
+    if G < 2 or b[top] <= max_prob:
+        return b.copy()
+    out = b.copy()
+    out[top] = max_prob
+    rest = np.delete(b, top)
+    total = rest.sum()
+    if total > 0:
+        share = rest / total * (1.0 - max_prob)
+    else:
+        share = np.full(G - 1, (1.0 - max_prob) / (G - 1))
+    out[np.arange(G) != top] = share
+    return out
+
+
+def update_belief(
+    belief: NDArray[np.float64],
+    loglik: NDArray[np.float64],
+    *,
+    excluded: NDArray[np.bool_] | None = None,
+    max_prob: float = MAX_BELIEF,
+) -> NDArray[np.float64]:
+    """``log b' = log b + log p(u | xi, g)``, normalised, then clipped and stored clipped.
+
+    ``excluded[g]``: goals ruled out (the user stood on g's cell and the episode went
+    on); they get probability 0 and are never revived by the clip.
+    """
+    with np.errstate(divide="ignore"):
+        logb = np.log(belief) + loglik
+    if excluded is not None:
+        logb = np.where(excluded, -np.inf, logb)
+    m = np.max(logb)
+    if not np.isfinite(m):  # every goal ruled out: fall back to the live ones, uniformly
+        live = ~excluded if excluded is not None else np.ones(belief.size, bool)
+        if not live.any():
+            live = np.ones(belief.size, bool)
+        flat: NDArray[np.float64] = live / live.sum()
+        return flat
+    b = np.exp(logb - m)
+    b /= b.sum()
+    if excluded is not None and excluded.any():
+        live = ~excluded
+        out = np.zeros_like(b)
+        out[live] = clip_belief(b[live], max_prob) if live.sum() > 1 else 1.0
+        return out
+    return clip_belief(b, max_prob)

@@ -1,0 +1,215 @@
+"""The offline DAgger experiment with a population of simulated users.
+
+Pure: returns a JSON-ready dict; the CLI prints, writes and plots it. Every condition
+plays the same participants with the same random streams (common random numbers), so
+differences between conditions are the assistance's, not the dice's. Same seed, same
+numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import stats as sps
+
+from .assist import CONDITIONS, Assistant
+from .dagger import Dagger
+from .episode import EpisodeLog, run_episode
+from .features import FeatureSet
+from .maps import GridMap, load_map
+from .predictor import MaxEntPrior, UserModel
+from .users import resolve_population
+from .values import soft_values
+from .world import ROTATE, World, WorldConfig
+
+__all__ = ["SimulationConfig", "run_simulation", "summarise"]
+
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """One experiment. ``episodes`` is per round and per condition; participants play
+    ``trials_per_participant`` trials in a row; ``practice_episodes`` direct-teleoperation
+    trials (other participants) fit p_me before round 0."""
+
+    population: str = "stubborn"
+    user_params: dict[str, float] = field(default_factory=dict)
+    map: str = "maze"
+    rounds: int = 5
+    episodes: int = 40
+    trials_per_participant: int = 1
+    horizon: int = 2
+    heuristic: str = "takeover"
+    seed: int = 0
+    conditions: tuple[str, ...] = CONDITIONS
+    practice_episodes: int = 40
+    features: FeatureSet = field(default_factory=FeatureSet)
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+    def __post_init__(self) -> None:
+        for n in ("rounds", "episodes", "trials_per_participant"):
+            if getattr(self, n) < 1:
+                raise ValueError(f"{n} must be >= 1, got {getattr(self, n)}")
+        if self.practice_episodes < 0:
+            raise ValueError(f"practice_episodes must be >= 0, got {self.practice_episodes}")
+        if not 0 <= self.horizon <= 3:
+            raise ValueError(f"horizon must be 0..3, got {self.horizon}")
+        bad = [c for c in self.conditions if c not in CONDITIONS]
+        if bad or not self.conditions:
+            raise ValueError(f"unknown conditions {bad}; valid: {', '.join(CONDITIONS)}")
+        resolve_population(self.population)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["conditions"] = list(self.conditions)
+        d["features"] = {
+            "names": list(self.features.names),
+            "memory": self.features.memory,
+            "confidence": self.features.confidence,
+        }
+        return d
+
+
+def _ci95(x: np.ndarray) -> list[float]:
+    m = float(np.mean(x))
+    if x.size < 2 or float(np.std(x)) == 0.0:
+        return [m, m]
+    half = float(sps.t.ppf(0.975, x.size - 1) * np.std(x, ddof=1) / math.sqrt(x.size))
+    return [m - half, m + half]
+
+
+def summarise(episodes: list[EpisodeLog]) -> dict[str, Any]:
+    """Per-round figures of one condition."""
+    st = [e.stats() for e in episodes]
+    cost = np.array([s.user_cost for s in st])
+    rot_time = sum(float(e.time[e.inputs == ROTATE].sum()) for e in episodes)
+    total_time = sum(s.time for s in st)
+    return {
+        "episodes": len(st),
+        "user_cost_mean": float(cost.mean()),
+        "user_cost_ci95": _ci95(cost),
+        "inputs_mean": float(np.mean([s.inputs for s in st])),
+        "time_mean": float(np.mean([s.time for s in st])),
+        "fights_mean": float(np.mean([s.fights for s in st])),
+        "rotations_mean": float(np.mean([s.rotations for s in st])),
+        "switches_mean": float(np.mean([s.switches for s in st])),
+        "rotation_time_share": rot_time / total_time if total_time else 0.0,
+        "success_rate": float(np.mean([s.reached for s in st])),
+    }
+
+
+def _rng(seed: int, *path: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, *path]))
+
+
+def _play(
+    world: World,
+    cfg: SimulationConfig,
+    assistant: Assistant,
+    predictor: UserModel,
+    stream: int,
+    round_: int,
+    n_episodes: int,
+    first_id: int,
+) -> list[EpisodeLog]:
+    """Participants play their trials in a row. Streams depend on (seed, stream, round,
+    participant) only, never on the condition."""
+    cls = resolve_population(cfg.population)
+    tpp = cfg.trials_per_participant
+    logs: list[EpisodeLog] = []
+    for p in range(math.ceil(n_episodes / tpp)):
+        user = cls(**cfg.user_params)
+        goals_rng = _rng(cfg.seed, stream, round_, p, 0)
+        act_rng = _rng(cfg.seed, stream, round_, p, 1)
+        for trial in range(min(tpp, n_episodes - p * tpp)):
+            goal = int(goals_rng.integers(world.n_goals))
+            log = run_episode(world, user, goal, assistant, predictor, act_rng)
+            log.episode_id = first_id + len(logs)
+            log.participant, log.trial = p, trial
+            logs.append(log)
+    return logs
+
+
+def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> dict[str, Any]:
+    grid: GridMap = load_map(cfg.map)
+    world = World(grid, cfg.world)
+    total = cfg.rounds * len(cfg.conditions) + (1 if cfg.practice_episodes else 0)
+    done = 0
+
+    def tick(label: str) -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total, label)
+
+    # Practice in direct teleoperation fits p_me (its beta and time weight).
+    fitter = MaxEntPrior()
+    default_model = UserModel(world, soft_values(world), features=cfg.features)
+    if cfg.practice_episodes:
+        practice = _play(
+            world, cfg, Assistant(world, "direct"), default_model, 1, 0, cfg.practice_episodes, 0
+        )
+        fitter.fit(
+            world,
+            np.concatenate([e.states for e in practice]),
+            np.concatenate([e.inputs for e in practice]),
+            np.concatenate([np.full(e.n_steps, e.goal) for e in practice]),
+        )
+        tick("practice")
+    else:
+        fitter.fit(world, [], [], [])
+    prior_model = UserModel(world, fitter.values_, features=cfg.features)
+    dagger = Dagger(prior_model)
+    results: dict[str, list[dict[str, Any]]] = {c: [] for c in cfg.conditions}
+    next_id = 1_000_000
+    for r in range(cfg.rounds):
+        for cond in cfg.conditions:
+            model = dagger.model if cond == "learned" else prior_model
+            assistant = Assistant(
+                world, cond, model=model, horizon=cfg.horizon, heuristic=cfg.heuristic
+            )
+            logs = _play(world, cfg, assistant, model, 2, r, cfg.episodes, next_id)
+            next_id += len(logs)
+            row: dict[str, Any] = {"round": r, **summarise(logs), "model_version": model.version}
+            if cond == "learned":
+                row["heldout_nll"] = dagger.heldout_nll(logs)
+                row["heldout_nll_prior"] = Dagger(prior_model).heldout_nll(logs)
+                dagger.add(logs)
+                fit_model = dagger.refit()
+                fit = dagger.history[-1]
+                row["fit"] = {
+                    "version": fit_model.version,
+                    "lambda": fit.lam,
+                    "train_nll": fit.train_nll,
+                    "steps": fit.n_steps,
+                    "rows": fit.n_rows,
+                    "theta": dict(zip(cfg.features.names, fit.theta, strict=True)),
+                }
+            results[cond].append(row)
+            tick(f"round {r} {cond}")
+    out: dict[str, Any] = {
+        "meta": {
+            "config": cfg.to_dict(),
+            "map": {
+                "name": grid.name,
+                "width": grid.width,
+                "height": grid.height,
+                "goals": grid.n_goals,
+                "digest": grid.digest(),
+            },
+            "prior": {
+                "beta": fitter.beta_,
+                "w_time": fitter.w_time_,
+                "w_input": fitter.w_input_,
+                "practice_steps": fitter.n_steps_,
+                "nll": fitter.nll_,
+            },
+        },
+    }
+    out.update(results)
+    return out

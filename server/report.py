@@ -1,0 +1,118 @@
+"""Presenting a simulation: the results table and the learning-curve plot.
+
+Outside the engine because it draws (matplotlib) and formats for people.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from server.engine.assist import CONDITIONS
+
+__all__ = ["conditions_in", "format_table", "plot_costs"]
+
+
+def conditions_in(result: dict[str, Any]) -> list[str]:
+    return [c for c in CONDITIONS if c in result]
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """One row per (condition, round): user cost with its 95% interval and the rest."""
+    meta = result["meta"]
+    cfg = meta["config"]
+    prior = meta["prior"]
+    head = (
+        f"population {cfg['population']} on map {meta['map']['name']} "
+        f"({meta['map']['width']}x{meta['map']['height']}, {meta['map']['goals']} goals); "
+        f"{cfg['rounds']} rounds x {cfg['episodes']} episodes per condition, "
+        f"{cfg['trials_per_participant']} trial(s) per participant, horizon {cfg['horizon']}, "
+        f"seed {cfg['seed']}\n"
+        f"p_me fit on {prior['practice_steps']} practice steps: beta {prior['beta']:.3f}, "
+        f"w_time {prior['w_time']:.3f}, w_input {prior['w_input']:.3f}\n"
+    )
+    cols = (
+        "condition",
+        "round",
+        "n",
+        "user cost",
+        "95% CI",
+        "inputs",
+        "time",
+        "fights",
+        "switches",
+        "success",
+        "heldout NLL",
+    )
+    rows: list[tuple[str, ...]] = []
+    for cond in conditions_in(result):
+        for r in result[cond]:
+            lo, hi = r["user_cost_ci95"]
+            nll = r.get("heldout_nll")
+            rows.append(
+                (
+                    cond,
+                    str(r["round"]),
+                    str(r["episodes"]),
+                    f"{r['user_cost_mean']:.2f}",
+                    f"[{lo:.2f}, {hi:.2f}]",
+                    f"{r['inputs_mean']:.1f}",
+                    f"{r['time_mean']:.1f}",
+                    f"{r['fights_mean']:.2f}",
+                    f"{r['switches_mean']:.2f}",
+                    f"{r['success_rate']:.2f}",
+                    "" if nll is None else f"{nll:.4f}",
+                )
+            )
+    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(cols)]
+    left = {0}
+
+    def fmt(row: tuple[str, ...]) -> str:
+        return "  ".join(
+            v.ljust(w) if i in left else v.rjust(w)
+            for i, (v, w) in enumerate(zip(row, widths, strict=True))
+        )
+
+    lines = [fmt(cols), "  ".join("-" * w for w in widths)]
+    prev = None
+    for row in rows:
+        if prev is not None and row[0] != prev:
+            lines.append("")
+        lines.append(fmt(row))
+        prev = row[0]
+    last = {c: result[c][-1] for c in conditions_in(result)}
+    summary = "last round: " + ", ".join(f"{c} {v['user_cost_mean']:.2f}" for c, v in last.items())
+    return head + "\n" + "\n".join(lines) + "\n\n" + summary + "\n"
+
+
+def plot_costs(result: dict[str, Any], path: str | Path) -> None:
+    """PNG: mean user cost per round per condition with 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meta = result["meta"]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    conds = conditions_in(result)
+    n = len(conds)
+    for i, cond in enumerate(conds):
+        rows = result[cond]
+        x = [r["round"] + (i - (n - 1) / 2) * 0.06 for r in rows]
+        y = [r["user_cost_mean"] for r in rows]
+        lo = [r["user_cost_mean"] - r["user_cost_ci95"][0] for r in rows]
+        hi = [r["user_cost_ci95"][1] - r["user_cost_mean"] for r in rows]
+        ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=cond)
+    ax.set_xlabel("DAgger round")
+    ax.set_ylabel("mean user cost per episode")
+    ax.set_title(
+        f"{meta['config']['population']} users on {meta['map']['name']} "
+        f"(95% intervals, n={meta['config']['episodes']} per point)",
+        fontsize=9,
+    )
+    ax.set_xticks(sorted({r["round"] for c in conds for r in result[c]}))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
