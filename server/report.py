@@ -42,6 +42,7 @@ def format_table(result: dict[str, Any]) -> str:
         "fights",
         "switches",
         "success",
+        "vs direct (paired)",
         "heldout NLL",
     )
     rows: list[tuple[str, ...]] = []
@@ -49,6 +50,12 @@ def format_table(result: dict[str, Any]) -> str:
         for r in result[cond]:
             lo, hi = r["user_cost_ci95"]
             nll = r.get("heldout_nll")
+            pd = r.get("paired_vs_direct")
+            paired = (
+                ""
+                if pd is None
+                else f"{pd['mean']:+.2f} [{pd['ci95'][0]:+.2f}, {pd['ci95'][1]:+.2f}]"
+            )
             rows.append(
                 (
                     cond,
@@ -61,6 +68,7 @@ def format_table(result: dict[str, Any]) -> str:
                     f"{r['fights_mean']:.2f}",
                     f"{r['switches_mean']:.2f}",
                     f"{r['success_rate']:.2f}",
+                    paired,
                     "" if nll is None else f"{nll:.4f}",
                 )
             )

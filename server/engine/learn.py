@@ -83,17 +83,33 @@ def objective(
     theta: NDArray[np.float64], data: TiltData, lam: float
 ) -> tuple[float, NDArray[np.float64]]:
     """Negative penalised mean log-likelihood and its gradient (to minimise)."""
-    n = data.n_steps
-    logp = tilted_log_probs(theta, data.logp0, data.F)
-    tot = data.counts.sum(axis=1)  # (R,)
-    ll = float(np.sum(data.counts * logp)) / n
-    p = np.exp(logp)
-    emp = np.einsum("ru,ruk->k", data.counts, data.F)
-    expct = np.einsum("r,ru,ruk->k", tot, p, data.F)
-    grad_ll = (emp - expct) / n
-    f = -ll + 0.5 * lam * float(theta @ theta)
-    g = -grad_ll + lam * theta
-    return f, g
+    return _Prepared(data)(theta, lam)
+
+
+class _Prepared:
+    """The data laid out for BLAS: F as (R*U, K), the empirical feature sum computed once."""
+
+    def __init__(self, data: TiltData) -> None:
+        R, U, K = data.F.shape
+        self.shape = (R, U)
+        self.logp0 = data.logp0
+        self.F2 = np.ascontiguousarray(data.F.reshape(R * U, K))
+        self.counts = data.counts
+        self.tot = data.counts.sum(axis=1)
+        self.n = float(self.tot.sum())
+        self.emp = data.counts.reshape(-1) @ self.F2
+
+    def __call__(self, theta: NDArray[np.float64], lam: float) -> tuple[float, NDArray[np.float64]]:
+        z = self.logp0 + (self.F2 @ theta).reshape(self.shape)
+        m = z.max(axis=1, keepdims=True)
+        e = np.exp(z - m)
+        se = e.sum(axis=1, keepdims=True)
+        logp = z - m - np.log(se)
+        ll = float(np.sum(self.counts * logp)) / self.n
+        expct = ((self.tot[:, None] / se) * e).reshape(-1) @ self.F2
+        f = -ll + 0.5 * lam * float(theta @ theta)
+        g: NDArray[np.float64] = -(self.emp - expct) / self.n + lam * theta
+        return f, g
 
 
 def nll(theta: NDArray[np.float64], data: TiltData) -> float:
@@ -140,19 +156,24 @@ class MinCrossEntropy:
         return np.where(sd > 1e-12, sd, 1.0)
 
     def _solve(
-        self, data: TiltData, lam: float, scale: NDArray[np.float64]
+        self,
+        data: TiltData,
+        lam: float,
+        scale: NDArray[np.float64],
+        x0: NDArray[np.float64] | None = None,
     ) -> tuple[NDArray[np.float64], bool]:
+        """theta (raw units) at one lambda; ``x0`` warm-starts in standardised units."""
         K = data.n_features
         if data.n_steps == 0:
             return np.zeros(K), True
-        scaled = TiltData(data.logp0, data.F / scale, data.counts, data.group)
+        prepared = _Prepared(TiltData(data.logp0, data.F / scale, data.counts, data.group))
         res = minimize(
-            objective,
-            np.zeros(K),
-            args=(scaled, lam),
+            prepared,
+            np.zeros(K) if x0 is None else x0,
+            args=(lam,),
             jac=True,
             method="L-BFGS-B",
-            options={"maxiter": self.max_iter, "ftol": self.tol, "gtol": 1e-9},
+            options={"maxiter": self.max_iter, "ftol": self.tol, "gtol": 1e-8},
         )
         return np.asarray(res.x) / scale, bool(res.success)
 
@@ -168,16 +189,22 @@ class MinCrossEntropy:
         else:
             fold_of = {int(g): i % self.n_folds for i, g in enumerate(folds)}
             fid = np.array([fold_of[int(g)] for g in data.group], dtype=np.intp)
+            tot = dict.fromkeys(self.lambdas, 0.0)
+            cnt = dict.fromkeys(self.lambdas, 0.0)
+            for f in range(min(self.n_folds, folds.size)):
+                train, test = data.subset(fid != f), data.subset(fid == f)
+                if test.n_steps == 0 or train.n_steps == 0:
+                    continue
+                scale = self._scale(train)
+                x = None
+                # from the most to the least regularised, each warm-starting the next
+                for lam in sorted(self.lambdas, reverse=True):
+                    th, _ = self._solve(train, lam, scale, x)
+                    x = th * scale
+                    tot[lam] += nll(th, test) * test.n_steps
+                    cnt[lam] += test.n_steps
             for lam in self.lambdas:
-                tot, cnt = 0.0, 0.0
-                for f in range(min(self.n_folds, folds.size)):
-                    train, test = data.subset(fid != f), data.subset(fid == f)
-                    if test.n_steps == 0 or train.n_steps == 0:
-                        continue
-                    th = self._solve(train, lam, self._scale(train))[0]
-                    tot += nll(th, test) * test.n_steps
-                    cnt += test.n_steps
-                self.cv_nll_[lam] = tot / cnt if cnt else float("nan")
+                self.cv_nll_[lam] = tot[lam] / cnt[lam] if cnt[lam] else float("nan")
             best = min(self.lambdas, key=lambda k: self.cv_nll_[k])
         self.lambda_ = float(best)
         self.scale_ = self._scale(data)

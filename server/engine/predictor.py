@@ -12,7 +12,14 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
 from .features import BoundFeatures, FeatureSet
-from .values import SoftValueError, SoftValues, Takeover, soft_values, takeover_values
+from .values import (
+    SoftValueError,
+    SoftValues,
+    Takeover,
+    expected_to_go,
+    soft_values,
+    takeover_values,
+)
 from .world import World
 
 __all__ = [
@@ -31,13 +38,17 @@ _CACHE_LIMIT = 200_000
 class MaxEntPrior:
     """Fit beta and the user's time weight of p_me by maximum likelihood (MaxEnt IOC).
 
-    p_me depends on beta only through ``beta * w_time`` and ``beta * w_input``, so the
-    input weight is pinned to the world's ``w_input`` and ``beta_``, ``w_time_`` are
-    fit. ``fit(world, states, inputs, goals)`` takes direct-teleoperation steps with
-    known goals; with no data the defaults stand (beta = 1, the world's weights).
+    p_me depends on the parameters only through ``a = beta * w_time`` and
+    ``b = beta * w_input``, so the input weight is pinned to the world's ``w_input`` and
+    ``beta_ = b / w_input``, ``w_time_ = a / beta_`` are reported. The likelihood's
+    gradient is analytic: ``d log p(u|s)/da = T(s) - time(s, u) - T(s')`` with T the
+    expected time to go under p_me (likewise for b with the inputs to go), so L-BFGS
+    needs a dozen exact solves. On maps with few slow cells time and inputs are nearly
+    collinear and only ``a + b`` is well determined. With no data the defaults stand
+    (beta = 1, the world's weights).
     """
 
-    def __init__(self, *, beta: float = 1.0, bounds: tuple[float, float] = (0.05, 50.0)) -> None:
+    def __init__(self, *, beta: float = 1.0, bounds: tuple[float, float] = (0.01, 200.0)) -> None:
         self.beta = beta
         self.bounds = bounds
 
@@ -51,37 +62,48 @@ class MaxEntPrior:
             raise ValueError("states, inputs and goals must be 1-D arrays of one length")
         wi = world.config.w_input
         self.n_steps_ = int(s.size)
+        self.n_evals_ = 0
         if s.size == 0:
             self.beta_, self.w_time_, self.w_input_ = self.beta, world.config.w_time, wi
             self.nll_ = float("nan")
             self.values_ = soft_values(world, beta=self.beta_, w_time=self.w_time_, w_input=wi)
             return self
         keys, counts = np.unique(np.stack([g, s, u]), axis=1, return_counts=True)
-        lo, hi = np.log(self.bounds[0]), np.log(self.bounds[1])
+        kg, ks, ku = keys
+        w = counts / s.size
+        nxt = world.next_state[ks, ku]
+        reward = np.stack([world.time, np.ones_like(world.time)], axis=2)  # (S, U, 2)
 
-        def nll(x: NDArray[np.float64]) -> float:
-            if np.any(x < lo) or np.any(x > hi):
-                return 1e6
+        def split(x: NDArray[np.float64]) -> tuple[float, float]:
+            a, b = np.exp(x)
+            beta = b / wi
+            return float(beta), float(a / beta)
+
+        def nll(x: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+            self.n_evals_ += 1
+            beta, wt = split(x)
             try:
-                sv = soft_values(
-                    world, beta=float(np.exp(x[0])), w_time=float(np.exp(x[1])), w_input=wi
-                )
-            except SoftValueError:  # no soft values there: outside the model's domain
-                return 1e6
-            return -float(np.dot(counts, sv.log_policy[keys[0], keys[1], keys[2]])) / s.size
+                sv = soft_values(world, beta=beta, w_time=wt, w_input=wi)
+            except SoftValueError:  # outside the model's domain: push a and b up
+                return 1e3, np.array([-1e3, -1e3])
+            f = -float(np.dot(w, sv.log_policy[kg, ks, ku]))
+            X = expected_to_go(world, sv, reward)  # (G, S, 2)
+            d = reward[ks, ku] + X[kg, nxt] - X[kg, ks]  # (n, 2): -d log p / d(a, b)
+            grad = (w[:, None] * d).sum(axis=0) * np.exp(x)
+            return f, grad
 
-        # Nelder-Mead: two parameters, each evaluation an exact solve, and a domain
-        # boundary (where soft values cease to exist) that gradients cannot see.
-        x0 = np.array([np.log(self.beta), np.log(max(world.config.w_time, 1e-3))])
-        simplex = np.stack([x0, x0 + [0.7, 0.0], x0 + [0.0, 0.7]])
+        a0 = self.beta * max(world.config.w_time, 1e-3)
+        x0 = np.log([a0, self.beta * wi])
+        lo, hi = np.log(self.bounds[0]), np.log(self.bounds[1])
         res = minimize(
             nll,
             x0,
-            method="Nelder-Mead",
-            options={"xatol": 1e-4, "fatol": 1e-9, "maxiter": 400, "initial_simplex": simplex},
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[(lo, hi), (lo, hi)],
+            options={"ftol": 1e-12, "gtol": 1e-8},
         )
-        self.beta_ = float(np.exp(res.x[0]))
-        self.w_time_ = float(np.exp(res.x[1]))
+        self.beta_, self.w_time_ = split(np.asarray(res.x))
         self.w_input_ = wi
         self.nll_ = float(res.fun)
         self.values_ = soft_values(world, beta=self.beta_, w_time=self.w_time_, w_input=wi)

@@ -168,6 +168,7 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
     results: dict[str, list[dict[str, Any]]] = {c: [] for c in cfg.conditions}
     next_id = 1_000_000
     for r in range(cfg.rounds):
+        played: dict[str, list[EpisodeLog]] = {}
         for cond in cfg.conditions:
             model = dagger.model if cond == "learned" else prior_model
             assistant = Assistant(
@@ -191,7 +192,16 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
                     "theta": dict(zip(cfg.features.names, fit.theta, strict=True)),
                 }
             results[cond].append(row)
+            played[cond] = logs
             tick(f"round {r} {cond}")
+        if "direct" in played:
+            base = np.array([e.stats().user_cost for e in played["direct"]])
+            for cond, logs in played.items():
+                diff = np.array([e.stats().user_cost for e in logs]) - base
+                results[cond][-1]["paired_vs_direct"] = {
+                    "mean": float(diff.mean()),
+                    "ci95": _ci95(diff),
+                }
     out: dict[str, Any] = {
         "meta": {
             "config": cfg.to_dict(),

@@ -18,7 +18,14 @@ from scipy.sparse.linalg import spsolve
 
 from .world import MOVED, N_INPUTS, ROTATED, World
 
-__all__ = ["SoftValueError", "SoftValues", "Takeover", "soft_values", "takeover_values"]
+__all__ = [
+    "SoftValueError",
+    "SoftValues",
+    "Takeover",
+    "expected_to_go",
+    "soft_values",
+    "takeover_values",
+]
 
 _EPS = 1e-9
 
@@ -181,6 +188,40 @@ def _solve_goal(
             "entropy of wasted inputs outweighs their cost (raise beta or the input cost)"
         )
     out[idx] = D[idx] - np.log(y) / beta
+    return out
+
+
+def expected_to_go(
+    world: World, values: SoftValues, reward: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """``X[g, s, k]``: expected sum of ``reward[s, u, k]`` until goal g, following p_me.
+
+    With reward = (time, 1) these are the derivatives of ``beta * V`` with respect to
+    ``beta * w_time`` and ``beta * w_input``: what the MaxEnt fit's gradient needs.
+    """
+    nxt = world.next_state
+    S, U = nxt.shape
+    K = reward.shape[2]
+    G = world.n_goals
+    out = np.full((G, S, K), np.nan)
+    for g in range(G):
+        goal = world.goal_mask[g]
+        live = np.isfinite(values.V[g]) & ~goal
+        idx = np.flatnonzero(live)
+        pos = np.full(S, -1)
+        pos[idx] = np.arange(idx.size)
+        out[g, goal] = 0.0
+        if idx.size == 0:
+            continue
+        p = np.exp(values.log_policy[g, idx])  # (n, U)
+        tgt = pos[nxt[idx]]
+        inner = (tgt >= 0) & (p > 0)
+        rows = np.repeat(np.arange(idx.size), U).reshape(idx.size, U)
+        P = sp.csr_array((p[inner], (rows[inner], tgt[inner])), shape=(idx.size, idx.size))
+        A = (sp.identity(idx.size, format="csc") - P).tocsc()
+        rhs = np.einsum("nu,nuk->nk", p, reward[idx])
+        sol = spsolve(A, rhs)
+        out[g, idx] = sol.reshape(idx.size, K)
     return out
 
 

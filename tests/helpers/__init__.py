@@ -1,0 +1,1 @@
+"""Importable helpers for tests (plug-ins named as module:Class)."""

@@ -1,0 +1,34 @@
+"""A user class and a feature defined outside the engine, loaded by name in tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.engine.features import FeatureView
+from server.engine.users import Observation, SimulatedUser
+from server.engine.world import ROTATE
+
+
+class AlwaysRotateOnSwitch(SimulatedUser):
+    """Undoes every automatic switch, otherwise Boltzmann: a plug-in population."""
+
+    def __init__(self, *, beta: float = 3.0, label: str = "plugin") -> None:
+        super().__init__(beta=beta)
+        self.label = label
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> int:
+        if obs.auto_switched:
+            return ROTATE
+        return super().act(obs, rng)
+
+
+class NotAUser:
+    pass
+
+
+def rotate_on_fast(view: FeatureView) -> np.ndarray:
+    """u is ROTATE on a fast cell."""
+    out = np.zeros((1, 5))
+    if not view.tables.slow[view.s]:
+        out[0, ROTATE] = 1.0
+    return out

@@ -1,0 +1,134 @@
+"""`assistlab simulate`: arguments, errors, outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from server.cli import main
+
+SMALL = ["--map", "tiny", "--rounds", "2", "--episodes", "4", "--no-progress"]
+
+
+def _fail(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err  # one line: what was wrong and what is valid
+    return lines[0]
+
+
+def test_unknown_population_lists_the_valid_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    line = _fail(capsys, ["simulate", "--population", "grumpy"])
+    assert "grumpy" in line
+    for name in ("boltzmann", "stubborn", "adaptive", "confused", "contextual", "module:Class"):
+        assert name in line
+
+
+def test_unknown_map_lists_the_bundled_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    line = _fail(capsys, ["simulate", "--map", "atlantis"])
+    for name in ("open", "corridors", "swamps", "maze"):
+        assert name in line
+
+
+def test_malformed_map_file_names_line_and_column(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.txt"
+    bad.write_text("; name: bad\nS..1\n.x..\n")
+    line = _fail(capsys, ["simulate", "--map", str(bad)])
+    assert "3:2" in line
+    assert "x" in line
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--rounds", "0"], "--rounds"),
+        (["--episodes", "many"], "--episodes"),
+        (["--horizon", "5"], "--horizon"),
+        (["--conditions", "direct,magic"], "magic"),
+        (["--population", "tests.helpers.plugins:NotAUser"], "begin_trial"),
+        (["--population", "no.such.module:Thing"], "cannot load"),
+        (["--user-param", "rho"], "KEY=VALUE"),
+        (["--population", "stubborn", "--user-param", "rho=2"], "rho"),
+        (["--population", "stubborn", "--user-param", "colour=1"], "colour"),
+        (["--json", "/no/such/dir/out.json"], "does not exist"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(
+    argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert needle in _fail(capsys, ["simulate", *argv])
+
+
+def test_json_has_one_row_per_round_per_condition(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "r.json"
+    assert main(["simulate", *SMALL, "--json", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "learned" in table
+    assert "95% CI" in table
+    data = json.loads(out.read_text())
+    for cond in ("direct", "timeopt", "prior", "learned"):
+        rows = data[cond]
+        assert [r["round"] for r in rows] == [0, 1]
+        for r in rows:
+            for key in (
+                "episodes",
+                "user_cost_mean",
+                "inputs_mean",
+                "time_mean",
+                "fights_mean",
+                "success_rate",
+            ):
+                assert isinstance(r[key], int | float), key
+            lo, hi = r["user_cost_ci95"]
+            assert lo <= r["user_cost_mean"] <= hi
+            assert r["episodes"] == 4
+    assert all("heldout_nll" in r for r in data["learned"])
+    assert data["meta"]["config"]["map"] == "tiny"
+
+
+def test_same_seed_same_json(tmp_path: Path) -> None:
+    a, b, c = (tmp_path / f"{n}.json" for n in "abc")
+    argv = ["simulate", *SMALL, "--population", "confused", "--trials-per-participant", "2"]
+    main([*argv, "--seed", "3", "--json", str(a)])
+    main([*argv, "--seed", "3", "--json", str(b)])
+    main([*argv, "--seed", "4", "--json", str(c)])
+    assert a.read_bytes() == b.read_bytes()
+    assert a.read_bytes() != c.read_bytes()
+
+
+def test_plugin_population_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    png = tmp_path / "cost.png"
+    argv = [
+        "simulate",
+        *SMALL,
+        "--population",
+        "tests.helpers.plugins:AlwaysRotateOnSwitch",
+        "--user-param",
+        'label="x"',
+        "--plot",
+        str(png),
+        "--conditions",
+        "direct,timeopt",
+    ]
+    assert main(argv) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = capsys.readouterr().out
+    assert "timeopt" in out
+    assert "learned" not in out.split("last round")[0].split("\n", 3)[3]
+
+
+def test_progress_bar_goes_to_stderr(capsys: pytest.CaptureFixture[str]) -> None:
+    main(["simulate", "--map", "tiny", "--rounds", "1", "--episodes", "2"])
+    captured = capsys.readouterr()
+    assert "[" in captured.err
+    assert "round 0 learned" in captured.err
+    assert "round 0 learned" not in captured.out
