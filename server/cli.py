@@ -149,7 +149,14 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         "--plot", type=Path, metavar="PATH", help="write a PNG of user cost per round per condition"
     )
     sim.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    return p, {"simulate": sim}
+    rep = sub.add_parser(
+        "report",
+        help="summarise simulate --json files as Markdown tables",
+        description="Read JSON files written by `assistlab simulate --json` and print "
+        "Markdown: a summary of the last round per run, then each run's learning curve.",
+    )
+    rep.add_argument("files", nargs="+", type=Path, metavar="JSON")
+    return p, {"simulate": sim, "report": rep}
 
 
 def _parse_params(items: Sequence[str], parser: _Parser) -> dict[str, Any]:
@@ -229,7 +236,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if args.command == "report":
+        return _report(args, commands["report"])
     return _simulate(args, commands["simulate"])
+
+
+def _report(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.report import markdown_report
+
+    results = []
+    for path in args.files:
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            parser.error(f"cannot read {path}: {exc}")
+        if not isinstance(data, dict) or "meta" not in data:
+            parser.error(f"{path} is not a file written by `assistlab simulate --json`")
+        results.append((path, data))
+    sys.stdout.write(markdown_report(results))
+    return 0
 
 
 if __name__ == "__main__":

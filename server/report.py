@@ -5,12 +5,13 @@ Outside the engine because it draws (matplotlib) and formats for people.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from server.engine.assist import CONDITIONS
 
-__all__ = ["conditions_in", "format_table", "plot_costs"]
+__all__ = ["conditions_in", "format_table", "markdown_report", "plot_costs"]
 
 
 def conditions_in(result: dict[str, Any]) -> list[str]:
@@ -124,3 +125,53 @@ def plot_costs(result: dict[str, Any], path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path, format="png")
     plt.close(fig)
+
+
+def _cell(row: dict[str, Any]) -> str:
+    lo, hi = row["user_cost_ci95"]
+    return f"{row['user_cost_mean']:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def markdown_report(results: Sequence[tuple[Path, dict[str, Any]]]) -> str:
+    """Summary of the last round of each run, then each run's rounds, as Markdown."""
+    conds = list(CONDITIONS)
+    out = [
+        "| population | map | "
+        + " | ".join(conds)
+        + " | learned / direct | learned / timeopt | learned fights |",
+        "|---|---|" + "---|" * (len(conds) + 3),
+    ]
+    for _path, res in results:
+        cfg = res["meta"]["config"]
+        last = {c: res[c][-1] for c in conds if c in res}
+        cells = [(_cell(last[c]) if c in last else "") for c in conds]
+        ratio_d = ratio_t = fights = ""
+        if {"learned", "direct", "timeopt"} <= last.keys():
+            ratio_d = f"{last['learned']['user_cost_mean'] / last['direct']['user_cost_mean']:.3f}"
+            ratio_t = f"{last['learned']['user_cost_mean'] / last['timeopt']['user_cost_mean']:.3f}"
+            fights = f"{last['learned']['fights_mean']:.2f}"
+        out.append(
+            f"| {cfg['population']} | {res['meta']['map']['name']} | "
+            + " | ".join(cells)
+            + f" | {ratio_d} | {ratio_t} | {fights} |"
+        )
+    out.append("")
+    for path, res in results:
+        cfg = res["meta"]["config"]
+        rounds = range(cfg["rounds"])
+        out.append(f"#### {cfg['population']} on {res['meta']['map']['name']} (`{path.name}`)")
+        out.append("")
+        out.append(
+            "| round | "
+            + " | ".join(c for c in conds if c in res)
+            + " | learned held-out NLL | p_me held-out NLL |"
+        )
+        out.append("|---|" + "---|" * (sum(c in res for c in conds) + 2))
+        for r in rounds:
+            cells = [_cell(res[c][r]) for c in conds if c in res]
+            lr = res.get("learned", [{}] * (r + 1))[r]
+            nll = f"{lr['heldout_nll']:.4f}" if "heldout_nll" in lr else ""
+            pnll = f"{lr['heldout_nll_prior']:.4f}" if "heldout_nll_prior" in lr else ""
+            out.append(f"| {r} | " + " | ".join(cells) + f" | {nll} | {pnll} |")
+        out.append("")
+    return "\n".join(out) + "\n"

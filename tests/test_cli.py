@@ -132,3 +132,21 @@ def test_progress_bar_goes_to_stderr(capsys: pytest.CaptureFixture[str]) -> None
     assert "[" in captured.err
     assert "round 0 learned" in captured.err
     assert "round 0 learned" not in captured.out
+
+
+def test_report_prints_markdown_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "r.json"
+    main(["simulate", *SMALL, "--json", str(out)])
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 0
+    md = capsys.readouterr().out
+    assert md.startswith("| population | map | direct | timeopt | prior | learned |")
+    assert "| stubborn | tiny |" in md
+    assert "learned held-out NLL" in md
+
+
+def test_report_refuses_other_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "x.json"
+    bad.write_text("[1, 2]")
+    assert "not a file written by" in _fail(capsys, ["report", str(bad)])
+    assert "cannot read" in _fail(capsys, ["report", str(tmp_path / "missing.json")])

@@ -18,7 +18,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .features import encode_step, push_context
+from .features import ContextInfo, context_info, encode_step, push_context
 from .predictor import UserModel
 from .values import Takeover, takeover_values
 from .world import KEEP, N_INPUTS, SWITCH, World
@@ -47,7 +47,8 @@ class Assistant:
     i.e. time-optimal automatic switching), ``prior`` / ``learned`` (QMDP rolling out
     ``model`` for ``horizon`` inputs; prior is learned with theta = 0).
     heuristic: leaf value ``takeover`` (user moves optimally, robot switches) or
-    ``soft`` (the user's own soft value under p_me).
+    ``soft`` (the user's own soft value under p_me). ``warm`` builds the model's tables
+    up front, so that no keypress pays for them.
     """
 
     def __init__(
@@ -60,6 +61,7 @@ class Assistant:
         heuristic: str = "takeover",
         confidence: float | None = None,
         takeover: Takeover | None = None,
+        warm: bool = True,
     ) -> None:
         if condition not in CONDITIONS:
             raise ValueError(f"unknown condition {condition!r}; valid: {', '.join(CONDITIONS)}")
@@ -72,6 +74,8 @@ class Assistant:
         self.world = world
         self.condition = condition
         self.model = model
+        if warm and model is not None and condition in ("prior", "learned"):
+            model.warm()  # ~25 ms on the maze: every table before the first keypress
         self.horizon = 0 if condition == "timeopt" else horizon
         self.heuristic = "takeover" if condition == "timeopt" else heuristic
         tk = takeover if takeover is not None else takeover_values(world)
@@ -89,7 +93,7 @@ class Assistant:
             confidence = model.features.confidence if model is not None else 0.6
         self.confidence = confidence
         self._c_sw = world.config.switch_cost
-        self._cache: dict[tuple[int, int, int, bool], NDArray[np.float64]] = {}
+        self._cache: dict[tuple[int, int, ContextInfo | int, bool], NDArray[np.float64]] = {}
         # p_me ignores the history: one cache entry per state instead of per context.
         self._history_free = model is None or model.is_prior
         self._keep_sw_steps = [
@@ -132,9 +136,9 @@ class Assistant:
     def _value(self, h: int, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
         """Per-goal expected cost from the moment after a robot action left the robot in
         ``s`` with history ``ctx``, rolling out ``h`` more user inputs."""
-        if self._history_free:
-            ctx = 0
-        key = (h, s, ctx, confident)
+        # The next history's ContextInfo depends only on this one and the step pushed, so
+        # the value is a function of the info: key on it, not on the raw context.
+        key = (h, s, 0 if self._history_free else context_info(ctx), confident)
         cached = self._cache.get(key)
         if cached is not None:
             return cached

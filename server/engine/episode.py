@@ -127,6 +127,7 @@ def run_episode(
     costs: list[float] = []
     times: list[float] = []
     switched, last_u, reached = False, -1, False
+    ruled_out = np.zeros(world.n_goals, dtype=bool)  # goals the user stood on and left
     nxt, eff_t, time_t, cost_t = world.next_state, world.effect, world.time, world.cost
     c_sw, t_auto = world.config.switch_cost, world.config.t_auto
     goal_at = world.goal_at
@@ -139,11 +140,11 @@ def run_episode(
         loglik = predictor.log_probs(s, ctx, confident)[:, u]
         g_here = int(goal_at[s1])
         reached = g_here == goal
-        excluded = None
         if g_here >= 0 and not reached:
-            excluded = np.zeros(world.n_goals, dtype=bool)
-            excluded[g_here] = True
-        belief = update_belief(belief, loglik, excluded=excluded)
+            ruled_out[g_here] = True
+        # Every later update too: once one goal is left, the clip would otherwise spread
+        # 1 - MAX_BELIEF back onto the goals ruled out (they are the only "others").
+        belief = update_belief(belief, loglik, excluded=ruled_out if ruled_out.any() else None)
         if reached:
             a, q = KEEP, (0.0, 0.0)
         else:

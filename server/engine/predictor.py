@@ -11,7 +11,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
-from .features import BoundFeatures, FeatureSet
+from .features import (
+    BoundFeatures,
+    ContextInfo,
+    FeatureSet,
+    all_context_infos,
+    context_info,
+)
 from .values import (
     SoftValueError,
     SoftValues,
@@ -32,7 +38,7 @@ __all__ = [
 ]
 
 MAX_BELIEF = 0.99
-_CACHE_LIMIT = 200_000
+_TABLE_LIMIT = 2_000  # (history, confident) tables of S x G x 5 each
 
 
 class MaxEntPrior:
@@ -114,8 +120,9 @@ class UserModel:
     """p(u | xi, g) for every goal: p_me tilted by ``theta`` over ``features``.
 
     ``log_probs(s, ctx, confident)`` returns a read-only ``(G, 5)`` array of
-    log-probabilities; with ``theta`` None (or all zero) it is exactly p_me. Results are
-    cached per (s, ctx, confident), which is what makes rollouts cheap.
+    log-probabilities; with ``theta`` None (or all zero) it is exactly p_me. Features see
+    the history only through its :class:`ContextInfo`, so the model is a table over all
+    states per (ContextInfo, confident), built on first use: that makes rollouts cheap.
     """
 
     def __init__(
@@ -142,8 +149,9 @@ class UserModel:
         self.theta.flags.writeable = False
         self.is_prior = not np.any(th)
         self._bound: BoundFeatures | None = None
+        self._prior_t: NDArray[np.float64] | None = None
         self._takeover = takeover
-        self._cache: dict[tuple[int, int, bool], NDArray[np.float64]] = {}
+        self._tables: dict[tuple[object, ...], NDArray[np.float64]] = {}
 
     @property
     def bound_features(self) -> BoundFeatures:
@@ -155,18 +163,42 @@ class UserModel:
     def log_probs(self, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
         if self.is_prior:
             return self.prior.log_policy[:, s, :]
-        key = (s, ctx, confident)
-        out = self._cache.get(key)
+        row: NDArray[np.float64] = self.table(context_info(ctx), confident)[s]
+        return row
+
+    def table(self, info: ContextInfo, confident: bool) -> NDArray[np.float64]:
+        """``log p[s, g, u]`` over all states for one decoded history: features see the
+        history only through ``info``, so this is built once per (info, confident)."""
+        bound = self.bound_features
+        key = bound.history_key(info, confident)
+        out = self._tables.get(key)
         if out is None:
-            F = self.bound_features.compute(s, ctx, confident)  # (G, U, K)
-            z = self.prior.log_policy[:, s, :] + F @ self.theta
-            m = z.max(axis=1, keepdims=True)
-            out = z - (m + np.log(np.exp(z - m).sum(axis=1, keepdims=True)))
+            tilt = bound.tilt_states(np.arange(bound.n_states), info, confident, self.theta)
+            z = self._prior_sgu + tilt
+            m = z.max(axis=2, keepdims=True)
+            out = z - (m + np.log(np.exp(z - m).sum(axis=2, keepdims=True)))
             out.flags.writeable = False
-            if len(self._cache) >= _CACHE_LIMIT:
-                self._cache.clear()
-            self._cache[key] = out
+            if len(self._tables) >= _TABLE_LIMIT:
+                self._tables.clear()
+            self._tables[key] = out
         return out
+
+    def warm(self) -> int:
+        """Build every table now: all histories of up to k steps, both values of
+        ``confident`` (the trainer calls this before a hot swap, so that no
+        participant's keypress pays for it). Returns the number of tables."""
+        if self.is_prior:
+            return 0
+        for info in all_context_infos(self.memory):
+            for conf in (False, True):
+                self.table(info, conf)
+        return len(self._tables)
+
+    @property
+    def _prior_sgu(self) -> NDArray[np.float64]:
+        if self._prior_t is None:
+            self._prior_t = np.ascontiguousarray(self.prior.log_policy.transpose(1, 0, 2))
+        return self._prior_t
 
     def with_theta(self, theta: ArrayLike, *, version: int) -> UserModel:
         """The same prior and features with new weights (a new cache)."""
@@ -186,21 +218,18 @@ def uniform_belief(n_goals: int) -> NDArray[np.float64]:
 
 def clip_belief(belief: NDArray[np.float64], max_prob: float = MAX_BELIEF) -> NDArray[np.float64]:
     """No goal above ``max_prob``; the excess is spread over the other goals in
-    proportion to their mass (evenly over the non-excluded ones if they have none)."""
+    proportion to their mass (evenly if they have none)."""
     b = np.asarray(belief, dtype=np.float64)
     G = b.size
     top = int(np.argmax(b))
     if G < 2 or b[top] <= max_prob:
         return b.copy()
-    out = b.copy()
-    out[top] = max_prob
-    rest = np.delete(b, top)
-    total = rest.sum()
-    if total > 0:
-        share = rest / total * (1.0 - max_prob)
+    rest = float(b[:top].sum() + b[top + 1 :].sum())  # not 1 - b[top]: that loses digits
+    if rest > 0:
+        out = b * ((1.0 - max_prob) / rest)
     else:
-        share = np.full(G - 1, (1.0 - max_prob) / (G - 1))
-    out[np.arange(G) != top] = share
+        out = np.full(G, (1.0 - max_prob) / (G - 1))
+    out[top] = max_prob
     return out
 
 

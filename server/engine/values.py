@@ -28,6 +28,7 @@ __all__ = [
 ]
 
 _EPS = 1e-9
+_MAX_PASSES = 10  # refinement passes of the exact solve per goal
 
 
 @dataclass(frozen=True)
@@ -110,14 +111,24 @@ def _soft_values(world: World, beta: float, w_time: float, w_input: float) -> So
     for g in range(G):
         # Refine: re-solve with the last solution as the potential. Then y ~ 1 on every
         # state, so states near the goal keep their precision too.
+        # Far from the goal D - V can reach tens of nats (a big braided maze at beta ~ 1),
+        # so the first solve may lose the small entries of y to rounding (some even come
+        # out <= 0): only a pass whose solution is valid counts, earlier ones just improve
+        # the potential. A positive solution certifies existence (Perron-Frobenius).
         V[g] = D[g]
-        for _ in range(6):
-            Vn = _solve_goal(cost, nxt, beta, V[g], goal[g])
+        ok = False
+        for _ in range(_MAX_PASSES):
+            Vn, ok = _solve_goal(cost, nxt, beta, V[g], goal[g])
             fin = np.isfinite(Vn)
             change = float(np.max(np.abs(Vn[fin] - V[g][fin]))) if fin.any() else 0.0
             V[g] = Vn
-            if change < 1e-11 * max(1.0, float(np.max(Vn[fin], initial=1.0))):
+            if ok and change < 1e-11 * max(1.0, float(np.max(Vn[fin], initial=1.0))):
                 break
+        if not ok:
+            raise SoftValueError(
+                f"soft values do not exist at beta={beta:g} with these cost weights: the "
+                "entropy of wasted inputs outweighs their cost (raise beta or the input cost)"
+            )
     Q = cost[None, :, :] + V[:, nxt]
     m = V[:, :, None]
     with np.errstate(invalid="ignore"):
@@ -154,7 +165,9 @@ def _solve_goal(
     beta: float,
     D: NDArray[np.float64],
     goal: NDArray[np.bool_],
-) -> NDArray[np.float64]:
+) -> tuple[NDArray[np.float64], bool]:
+    """One pass: the soft values with ``D`` as the potential, and whether the solution
+    is valid (finite, positive, small residual)."""
     S, U = cost.shape
     live = np.isfinite(D) & ~goal
     idx = np.flatnonzero(live)
@@ -163,7 +176,7 @@ def _solve_goal(
     out = np.full(S, np.inf)
     out[goal] = 0.0
     if idx.size == 0:
-        return out
+        return out, True
     tgt_state = nxt[idx]  # (n, U)
     # coefficient exp(-beta (c + D(s') - D(s))), <= 1 along optimal edges
     coef = np.exp(
@@ -182,13 +195,12 @@ def _solve_goal(
     except RuntimeError as exc:  # singular: spectral radius 1
         raise SoftValueError(f"soft values do not exist at beta={beta:g}: {exc}") from exc
     resid = float(np.max(np.abs(A @ y - b))) if y.size else 0.0
-    if not np.all(np.isfinite(y)) or np.any(y <= 0) or resid > 1e-6 * max(1.0, float(y.max())):
-        raise SoftValueError(
-            f"soft values do not exist at beta={beta:g} with these cost weights: the "
-            "entropy of wasted inputs outweighs their cost (raise beta or the input cost)"
-        )
-    out[idx] = D[idx] - np.log(y) / beta
-    return out
+    good = np.isfinite(y) & (y > 0)
+    ok = bool(good.all()) and resid <= 1e-6 * max(1.0, float(np.max(y[good], initial=1.0)))
+    # where y is unusable keep the potential: the next pass starts from the rest
+    out[idx] = D[idx]
+    out[idx[good]] = D[idx[good]] - np.log(y[good]) / beta
+    return out, ok
 
 
 def expected_to_go(

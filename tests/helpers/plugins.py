@@ -27,8 +27,7 @@ class NotAUser:
 
 
 def rotate_on_fast(view: FeatureView) -> np.ndarray:
-    """u is ROTATE on a fast cell."""
-    out = np.zeros((1, 5))
-    if not view.tables.slow[view.s]:
-        out[0, ROTATE] = 1.0
+    """u is ROTATE on a fast cell (states x goals x inputs)."""
+    out = np.zeros((view.s.size, 1, 5))
+    out[:, 0, ROTATE] = ~view.tables.slow[view.s]
     return out

@@ -1,0 +1,233 @@
+"""Goal inference (ALGORITHMS.md section 3), the user model p_kl and the MaxEnt fit of p_me
+(section 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.engine.assist import Assistant
+from server.engine.episode import run_episode
+from server.engine.features import FeatureSet, encode_step, push_context
+from server.engine.maps import load_map, parse_map
+from server.engine.predictor import (
+    MAX_BELIEF,
+    MaxEntPrior,
+    UserModel,
+    clip_belief,
+    uniform_belief,
+    update_belief,
+)
+from server.engine.users import BoltzmannUser
+from server.engine.values import soft_values
+from server.engine.world import MOVED, RIGHT, ROTATE, ROTATED, SWITCH, World
+
+# 7x7 with slow patches on every route: time and input counts are not collinear, so beta
+# and the time weight are separately identified.
+SLOW_MAP = """\
+1..~..2
+.~~~~~.
+.~...~.
+~~.S.~~
+.~...~.
+.~~~~~.
+3..~..4
+"""
+
+
+def test_posterior_concentrates_on_the_true_goal() -> None:
+    """On ``corridors`` every goal has its own corridor. (Not on ``open``: goal 3 lies on
+    an optimal route to goal 2, so a user bound for 3 reaches it with the belief 50/50.)"""
+    world = World(load_map("corridors"))
+    beta = 3.0
+    model = UserModel(world, soft_values(world, beta=beta))
+    assistant = Assistant(world, "direct")
+    rng = np.random.default_rng(7)
+    hits, final = 0, []
+    n = 24
+    for i in range(n):
+        goal = i % world.n_goals
+        log = run_episode(world, BoltzmannUser(beta=beta), goal, assistant, model, rng)
+        assert log.reached
+        b = log.beliefs[-1]
+        hits += int(np.argmax(b) == goal)
+        final.append(b[goal])
+        # the belief is uniform before the first input and a distribution throughout
+        assert np.allclose(log.beliefs[0], 1.0 / world.n_goals)
+        assert np.allclose(log.beliefs.sum(axis=1), 1.0)
+    assert hits >= 0.9 * n  # 24 of 24 with this seed
+    assert float(np.mean(final)) > 0.8
+
+
+def test_clip_belief_caps_and_spreads_the_excess() -> None:
+    b = np.array([0.999, 0.0008, 0.0002])
+    c = clip_belief(b)
+    assert c[0] == pytest.approx(MAX_BELIEF)
+    assert c.sum() == pytest.approx(1.0)
+    # the excess goes to the others in proportion to their mass
+    assert c[1] / c[2] == pytest.approx(4.0)
+    # no mass at all elsewhere: spread evenly
+    c = clip_belief(np.array([1.0, 0.0, 0.0]))
+    assert np.allclose(c, [0.99, 0.005, 0.005])
+    # below the cap: unchanged, and a copy
+    b = np.array([0.5, 0.3, 0.2])
+    c = clip_belief(b)
+    assert np.array_equal(c, b)
+    assert c is not b
+    assert clip_belief(np.array([1.0]))[0] == 1.0  # a single goal cannot be spread
+    assert clip_belief(np.array([0.98, 0.02]), max_prob=0.9)[0] == pytest.approx(0.9)
+
+
+def test_stored_belief_stays_clipped_and_a_wrong_belief_recovers() -> None:
+    b = uniform_belief(3)
+    for _ in range(1000):
+        b = update_belief(b, np.array([0.0, -5.0, -5.0]))
+        assert b.max() <= MAX_BELIEF + 1e-12
+        assert b.sum() == pytest.approx(1.0)
+    assert int(np.argmax(b)) == 0
+    assert b[0] == pytest.approx(MAX_BELIEF)
+    # evidence now points at goal 1: with the clip it takes two steps to switch the
+    # argmax (without it, 1000 steps of -5 would need 1000 steps back)
+    b = update_belief(b, np.array([-5.0, 0.0, -5.0]))
+    assert b[1] > 0.4
+    b = update_belief(b, np.array([-5.0, 0.0, -5.0]))
+    assert int(np.argmax(b)) == 1
+    for _ in range(2):
+        b = update_belief(b, np.array([-5.0, 0.0, -5.0]))
+    assert b[1] == pytest.approx(MAX_BELIEF)
+
+
+def test_update_belief_is_bayes_below_the_cap() -> None:
+    b = np.array([0.5, 0.3, 0.2])
+    lik = np.array([0.2, 0.5, 0.3])
+    out = update_belief(b, np.log(lik))
+    want = b * lik / np.sum(b * lik)
+    assert np.allclose(out, want)
+
+
+def test_excluded_goals_get_zero_and_stay_zero() -> None:
+    b = uniform_belief(3)
+    excluded = np.array([False, False, True])
+    b = update_belief(b, np.array([0.0, -1.0, 3.0]), excluded=excluded)
+    assert b[2] == 0.0
+    assert b.sum() == pytest.approx(1.0)
+    assert b[0] > b[1]
+    for _ in range(200):  # later updates without the mask never revive it, even the clip
+        b = update_belief(b, np.array([0.0, -4.0, 10.0]))
+        assert b[2] == 0.0
+    assert b[0] == pytest.approx(MAX_BELIEF)
+    assert b[1] == pytest.approx(1 - MAX_BELIEF)
+    # one live goal left: it takes everything (the clip needs two goals to spread over)
+    b2 = update_belief(np.array([0.5, 0.5]), np.zeros(2), excluded=np.array([True, False]))
+    assert np.array_equal(b2, [0.0, 1.0])
+    # every goal ruled out: fall back to uniform over all
+    b3 = update_belief(np.array([0.5, 0.5]), np.zeros(2), excluded=np.array([True, True]))
+    assert np.allclose(b3, [0.5, 0.5])
+
+
+def test_user_model_with_zero_theta_is_exactly_the_prior() -> None:
+    world = World(load_map("open"))
+    prior = soft_values(world, beta=2.0)
+    features = FeatureSet()
+    for theta in (None, np.zeros(features.size)):
+        model = UserModel(world, prior, features=features, theta=theta)
+        assert model.is_prior
+        ctx = push_context(0, encode_step(RIGHT, MOVED, SWITCH), features.memory)
+        for s in (world.start_state, 0, 17, world.n_states - 1):
+            for c in (0, ctx):
+                for conf in (False, True):
+                    assert np.array_equal(model.log_probs(s, c, conf), prior.log_policy[:, s, :])
+
+
+def test_user_model_tilts_the_prior_and_normalises() -> None:
+    world = World(load_map("swamps"))
+    prior = soft_values(world, beta=2.0)
+    features = FeatureSet()
+    rng = np.random.default_rng(3)
+    theta = rng.normal(0.0, 1.5, size=features.size)
+    model = UserModel(world, prior, features=features, theta=theta)
+    assert not model.is_prior
+    bound = model.bound_features
+    ctxs = [
+        0,
+        push_context(0, encode_step(RIGHT, MOVED, SWITCH), 2),
+        push_context(0, encode_step(ROTATE, ROTATED, 0), 2),
+    ]
+    for s in rng.choice(np.flatnonzero(world.valid & (world.goal_at < 0)), size=20):
+        for ctx in ctxs:
+            for conf in (False, True):
+                lp = model.log_probs(int(s), ctx, conf)
+                assert lp.shape == (world.n_goals, 5)
+                assert np.allclose(np.exp(lp).sum(axis=1), 1.0, atol=1e-12)
+                # exactly the exponential tilt of section 5
+                z = prior.log_policy[:, s, :] + bound.compute(int(s), ctx, conf) @ theta
+                want = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+                assert np.allclose(lp, want, atol=1e-10)
+    s = world.start_state
+    assert not np.allclose(model.log_probs(s, 0, False), prior.log_policy[:, s, :])
+
+
+def test_user_model_rejects_bad_theta() -> None:
+    world = World(load_map("tiny"))
+    prior = soft_values(world)
+    with pytest.raises(ValueError, match="theta must have shape"):
+        UserModel(world, prior, theta=np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        UserModel(world, prior, theta=np.full(FeatureSet().size, np.nan))
+
+
+def direct_teleop_data(
+    world: World, beta: float, n_episodes: int, seed: int
+) -> tuple[list[int], list[int], list[int]]:
+    model = UserModel(world, soft_values(world, beta=beta))
+    assistant = Assistant(world, "direct")
+    rng = np.random.default_rng(seed)
+    states: list[int] = []
+    inputs: list[int] = []
+    goals: list[int] = []
+    user = BoltzmannUser(beta=beta)
+    for i in range(n_episodes):
+        log = run_episode(world, user, i % world.n_goals, assistant, model, rng)
+        assert log.reached
+        states += log.states.tolist()
+        inputs += log.inputs.tolist()
+        goals += [log.goal] * log.n_steps
+    return states, inputs, goals
+
+
+def test_maxent_fit_recovers_beta_on_a_map_with_slow_cells() -> None:
+    """Only beta * w_time and beta * w_input are identified; with w_input pinned to the
+    world's (1) the fit must report beta ~ 3 and w_time ~ 1 for a beta = 3 user."""
+    world = World(parse_map(SLOW_MAP))
+    s, u, g = direct_teleop_data(world, 3.0, n_episodes=400, seed=11)
+    assert len(s) > 2500
+    fit = MaxEntPrior().fit(world, s, u, g)
+    assert fit.beta_ == pytest.approx(3.0, rel=0.15)
+    assert fit.w_time_ == pytest.approx(1.0, rel=0.15)
+    assert fit.w_input_ == world.config.w_input
+    # the fitted values are the soft values at the fitted parameters
+    assert fit.values_.beta == pytest.approx(fit.beta_)
+    # and the fit is a maximum: the likelihood at beta = 1 (the default) is worse
+    keys = (np.asarray(g), np.asarray(s), np.asarray(u))
+    nll_fit = -float(np.mean(fit.values_.log_policy[keys]))
+    nll_default = -float(np.mean(soft_values(world, beta=1.0).log_policy[keys]))
+    assert nll_fit == pytest.approx(fit.nll_, rel=1e-6)
+    assert nll_fit < nll_default - 0.05
+
+
+def test_maxent_fit_with_no_data_keeps_the_defaults() -> None:
+    world = World(parse_map(SLOW_MAP))
+    fit = MaxEntPrior().fit(world, [], [], [])
+    assert fit.beta_ == 1.0
+    assert fit.w_time_ == world.config.w_time
+    assert fit.w_input_ == world.config.w_input
+    assert np.isnan(fit.nll_)
+    assert fit.n_steps_ == 0
+    assert np.array_equal(fit.values_.V, soft_values(world, beta=1.0).V)
+    assert MaxEntPrior(beta=2.5).fit(world, [], [], []).beta_ == 2.5
+
+
+def test_maxent_fit_rejects_ragged_data() -> None:
+    world = World(load_map("tiny"))
+    with pytest.raises(ValueError, match="one length"):
+        MaxEntPrior().fit(world, [0, 1], [0], [0, 0])
