@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .episode import EpisodeLog
-from .features import encode_step, push_context
+from .features import context_info
 from .learn import MinCrossEntropy, TiltData, nll
 from .predictor import UserModel
 
@@ -24,63 +24,90 @@ __all__ = ["Dagger", "RoundFit", "build_tilt_data", "step_contexts"]
 
 def step_contexts(log: EpisodeLog, memory: int) -> NDArray[np.int64]:
     """History context before each input of an episode (the last ``memory`` steps)."""
-    out = np.empty(log.n_steps, dtype=np.int64)
-    ctx = 0
-    for t in range(log.n_steps):
-        out[t] = ctx
-        ctx = push_context(
-            ctx, encode_step(int(log.inputs[t]), int(log.effects[t]), int(log.actions[t])), memory
-        )
-    return out
+    return _contexts(log.inputs, log.effects, log.actions, np.arange(log.n_steps), memory)
+
+
+def _contexts(
+    inputs: NDArray[np.intp],
+    effects: NDArray[np.intp],
+    actions: NDArray[np.intp],
+    t: NDArray[np.intp],
+    memory: int,
+) -> NDArray[np.int64]:
+    """Vectorised ``push_context`` over concatenated episodes; ``t`` is each step's index
+    in its episode (so no step sees the previous episode's)."""
+    code = inputs.astype(np.int64) * 8 + effects.astype(np.int64) * 2 + actions + 1
+    ctx = np.zeros(code.size, dtype=np.int64)
+    for j in range(1, memory + 1):  # step t - j sits in digit j - 1 (most recent lowest)
+        prev = np.zeros(code.size, dtype=np.int64)
+        prev[j:] = code[:-j]
+        ctx += np.where(t >= j, prev, 0) * (64 ** (j - 1))
+    return ctx
 
 
 def build_tilt_data(
     model: UserModel, episodes: Sequence[EpisodeLog], *, n_folds: int = 4
 ) -> TiltData:
-    """Rows of identical (fold, goal, state, context, confident) merged, with counts.
+    """The learner's rows: steps with the same (fold, goal, state, visible history) merged,
+    with counts per input. The visible history is what the model's features can see of
+    the context (:meth:`BoundFeatures.history_key`), so rows merge as far as they can.
 
     Episodes are assigned to folds by ``episode_id % n_folds``; the fold is the row's
     group, which is what the held-out lambda selection splits on.
     """
-    memory, thr = model.memory, model.features.confidence
-    cols = []
-    for ep in episodes:
-        if ep.n_steps == 0:
-            continue
-        T = ep.n_steps
-        cols.append(
-            np.stack(
-                [
-                    np.full(T, ep.episode_id % n_folds, dtype=np.int64),
-                    np.full(T, ep.goal, dtype=np.int64),
-                    ep.states.astype(np.int64),
-                    step_contexts(ep, memory),
-                    (ep.belief_max >= thr).astype(np.int64),
-                    ep.inputs.astype(np.int64),
-                ],
-                axis=1,
-            )
-        )
     K, U = model.features.size, 5
-    if not cols:
+    eps = [ep for ep in episodes if ep.n_steps]
+    if not eps:
         return TiltData(
             np.zeros((0, U)), np.zeros((0, U, K)), np.zeros((0, U)), np.zeros(0, np.intp)
         )
-    allrows = np.concatenate(cols)
-    keys, inv = np.unique(allrows[:, :5], axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    R = keys.shape[0]
-    counts = np.zeros((R, U))
-    np.add.at(counts, (inv, allrows[:, 5]), 1.0)
+    memory, thr = model.memory, model.features.confidence
+    lengths = np.array([ep.n_steps for ep in eps])
+    fold = np.repeat(np.array([ep.episode_id % n_folds for ep in eps], dtype=np.int64), lengths)
+    goal = np.repeat(np.array([ep.goal for ep in eps], dtype=np.int64), lengths)
+    state = np.concatenate([ep.states for ep in eps]).astype(np.int64)
+    inputs = np.concatenate([ep.inputs for ep in eps]).astype(np.intp)
+    effects = np.concatenate([ep.effects for ep in eps]).astype(np.intp)
+    actions = np.concatenate([ep.actions for ep in eps]).astype(np.intp)
+    conf = np.concatenate([ep.belief_max >= thr for ep in eps]).astype(np.int64)
+    t_in = np.arange(state.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    ctx = _contexts(inputs, effects, actions, t_in, memory)
+
+    # Map each distinct (context, confident) to the id of what the features can see of it.
     bound = model.bound_features
-    logp0 = model.prior.log_policy[keys[:, 1], keys[:, 2], :]
+    pair, pair_inv = np.unique(ctx * 2 + conf, return_inverse=True)
+    hist_ids: dict[tuple[object, ...], int] = {}
+    hist_of_pair = np.empty(pair.size, dtype=np.int64)
+    hist_rep: list[tuple[int, bool]] = []
+    for i, code in enumerate(pair.tolist()):
+        c, b = code // 2, bool(code % 2)
+        key = bound.history_key(context_info(c), b)
+        if key not in hist_ids:
+            hist_ids[key] = len(hist_rep)
+            hist_rep.append((c, b))
+        hist_of_pair[i] = hist_ids[key]
+    hist = hist_of_pair[pair_inv.reshape(-1)]
+
+    # One int64 key per row: fold, goal, state, history id.
+    S, G, H = model.world.n_states, model.world.n_goals, len(hist_rep)
+    packed = ((fold * G + goal) * S + state) * H + hist
+    keys, inv = np.unique(packed, return_inverse=True)
+    inv = inv.reshape(-1)
+    R = keys.size
+    counts = np.zeros((R, U))
+    np.add.at(counts, (inv, inputs), 1.0)
+    k_hist = keys % H
+    k_state = (keys // H) % S
+    k_goal = (keys // (H * S)) % G
+    k_fold = keys // (H * S * G)
+    logp0 = model.prior.log_policy[k_goal, k_state, :]
     F = np.empty((R, U, K))
-    # features depend on (state, context, confident), not on the fold: compute once each
-    node_keys, node_inv = np.unique(keys[:, 2:5], axis=0, return_inverse=True)
-    node_inv = node_inv.reshape(-1)
-    node_F = bound.compute_many(node_keys[:, 0], node_keys[:, 1], node_keys[:, 2] > 0)
-    F[:] = node_F[node_inv, keys[:, 1]]
-    return TiltData(logp0, F, counts, keys[:, 0].astype(np.intp))
+    for h in np.unique(k_hist).tolist():  # features are vectorised over states
+        rows = np.flatnonzero(k_hist == h)
+        c, b = hist_rep[h]
+        Fh = bound.compute_states(k_state[rows], context_info(c), b)  # (n, G, U, K)
+        F[rows] = Fh[np.arange(rows.size), k_goal[rows]]
+    return TiltData(logp0, F, counts, k_fold.astype(np.intp))
 
 
 @dataclass(frozen=True)
