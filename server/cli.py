@@ -49,17 +49,25 @@ class ProgressBar:
         self.stream.flush()
 
 
-def _positive(name: str) -> Any:
+def _integer(name: str, low: int) -> Any:
+    """An argparse type: an integer >= ``low``, with an error that says so."""
+
     def conv(v: str) -> int:
         try:
             n = int(v)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {v!r}") from None
-        if n < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {v}")
+            raise argparse.ArgumentTypeError(
+                f"{name} must be an integer >= {low}, got {v!r}"
+            ) from None
+        if n < low:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer >= {low}, got {v}")
         return n
 
     return conv
+
+
+def _positive(name: str) -> Any:
+    return _integer(name, 1)
 
 
 def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
@@ -110,7 +118,7 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
     )
     sim.add_argument(
         "--practice-episodes",
-        type=int,
+        type=_integer("--practice-episodes", 0),
         default=None,
         metavar="N",
         help="direct-teleoperation episodes that fit p_me before round 0 "
@@ -143,7 +151,12 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         default=",".join(CONDITIONS),
         help=f"comma-separated subset of {','.join(CONDITIONS)} (default: all)",
     )
-    sim.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    sim.add_argument(
+        "--seed",
+        type=_integer("--seed", 0),
+        default=0,
+        help="random seed, an integer >= 0 (default: %(default)s)",
+    )
     sim.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
     sim.add_argument(
         "--plot", type=Path, metavar="PATH", help="write a PNG of user cost per round per condition"
@@ -201,8 +214,6 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
         if path is not None and not path.parent.exists():
             parser.error(f"{what}: directory {str(path.parent)!r} does not exist")
     practice = args.episodes if args.practice_episodes is None else args.practice_episodes
-    if practice < 0:
-        parser.error(f"--practice-episodes must be >= 0, got {practice}")
     cfg = SimulationConfig(
         population=args.population,
         user_params=params,

@@ -1,0 +1,37 @@
+"""Documentation that must not fall behind the code (the datasette rule)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from server.cli import _build_parser
+from server.engine.features import DEFAULT_FEATURES
+from server.engine.maps import bundled_maps
+from server.engine.users import POPULATIONS
+
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+
+
+def test_every_cli_option_is_documented() -> None:
+    text = (DOCS / "cli.md").read_text()
+    _, commands = _build_parser()
+    for name, parser in commands.items():
+        assert f"`assistlab {name}" in text
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            for flag in action.option_strings:
+                assert f"`{flag}" in text, f"{name} {flag} is not in docs/cli.md"
+
+
+def test_every_population_feature_and_map_is_documented() -> None:
+    users = (DOCS / "users.md").read_text()
+    for name in POPULATIONS:
+        assert f"| `{name}` |" in users, name
+    engine = (DOCS / "engine.md").read_text()
+    for name in DEFAULT_FEATURES:
+        assert f"| `{name}` |" in engine, name
+    maps = (DOCS / "maps.md").read_text()
+    for name in bundled_maps():
+        assert f"`{name}`" in maps, name
