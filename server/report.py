@@ -136,22 +136,26 @@ def markdown_report(results: Sequence[tuple[Path, dict[str, Any]]]) -> str:
     """Summary of the last round of each run, then each run's rounds, as Markdown."""
     conds = list(CONDITIONS)
     out = [
-        "| population | map | "
+        "| population | map | setup | "
         + " | ".join(conds)
         + " | learned / direct | learned / timeopt | learned fights |",
-        "|---|---|" + "---|" * (len(conds) + 3),
+        "|---|---|---|" + "---|" * (len(conds) + 3),
     ]
     for _path, res in results:
         cfg = res["meta"]["config"]
         last = {c: res[c][-1] for c in conds if c in res}
         cells = [(_cell(last[c]) if c in last else "") for c in conds]
         ratio_d = ratio_t = fights = ""
-        if {"learned", "direct", "timeopt"} <= last.keys():
-            ratio_d = f"{last['learned']['user_cost_mean'] / last['direct']['user_cost_mean']:.3f}"
-            ratio_t = f"{last['learned']['user_cost_mean'] / last['timeopt']['user_cost_mean']:.3f}"
+        if "learned" in last:
+            lc = last["learned"]["user_cost_mean"]
             fights = f"{last['learned']['fights_mean']:.2f}"
+            if "direct" in last:
+                ratio_d = f"{lc / last['direct']['user_cost_mean']:.3f}"
+            if "timeopt" in last:
+                ratio_t = f"{lc / last['timeopt']['user_cost_mean']:.3f}"
+        setup = f"H={cfg['horizon']}, k={cfg['features']['memory']}, {cfg['heuristic']}"
         out.append(
-            f"| {cfg['population']} | {res['meta']['map']['name']} | "
+            f"| {cfg['population']} | {res['meta']['map']['name']} | {setup} | "
             + " | ".join(cells)
             + f" | {ratio_d} | {ratio_t} | {fights} |"
         )

@@ -144,8 +144,8 @@ def test_report_prints_markdown_summary(tmp_path: Path, capsys: pytest.CaptureFi
     capsys.readouterr()
     assert main(["report", str(out)]) == 0
     md = capsys.readouterr().out
-    assert md.startswith("| population | map | direct | timeopt | prior | learned |")
-    assert "| stubborn | tiny |" in md
+    assert md.startswith("| population | map | setup | direct | timeopt | prior | learned |")
+    assert "| stubborn | tiny | H=2, k=2, takeover |" in md
     assert "learned held-out NLL" in md
 
 
