@@ -9,7 +9,8 @@ The small public API the web app, the trainer and the bots build on (docs/engine
 - assistance: :class:`Assistant` with the conditions in :data:`CONDITIONS`
 - learning: :class:`FeatureSet`, :func:`register_feature`, :class:`MinCrossEntropy`,
   :class:`Dagger`, :func:`build_tilt_data`
-- episodes and users: :func:`run_episode`, :class:`EpisodeLog`, :class:`SimulatedUser`,
+- episodes and users: :class:`LiveEpisode` (one keypress at a time, as the server
+  drives it), :func:`run_episode`, :class:`EpisodeLog`, :class:`SimulatedUser`,
   :func:`resolve_population`
 - the offline experiment: :class:`SimulationConfig`, :func:`run_simulation`
 """
@@ -28,6 +29,7 @@ from .features import (
     register_feature,
 )
 from .learn import MinCrossEntropy, TiltData
+from .live import EpisodeOver, LiveEpisode, StepRecord
 from .maps import GridMap, MapError, bundled_maps, load_map, parse_map
 from .predictor import MaxEntPrior, UserModel, clip_belief, uniform_belief, update_belief
 from .simulate import SimulationConfig, run_simulation
@@ -59,10 +61,12 @@ __all__ = [
     "Dagger",
     "Decision",
     "EpisodeLog",
+    "EpisodeOver",
     "EpisodeStats",
     "FeatureSet",
     "FeatureView",
     "GridMap",
+    "LiveEpisode",
     "MapError",
     "MaxEntPrior",
     "MinCrossEntropy",
@@ -71,6 +75,7 @@ __all__ = [
     "SimulationConfig",
     "SoftValueError",
     "SoftValues",
+    "StepRecord",
     "StepResult",
     "Takeover",
     "TiltData",

@@ -14,9 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .assist import Assistant
-from .features import encode_step, push_context
-from .predictor import UserModel, uniform_belief, update_belief
-from .world import KEEP, ROTATE, SWITCH, World
+from .predictor import UserModel
+from .world import ROTATE, SWITCH, World
 
 __all__ = ["EpisodeLog", "EpisodeStats", "count_fights", "run_episode"]
 
@@ -110,75 +109,30 @@ def run_episode(
     *,
     max_steps: int | None = None,
 ) -> EpisodeLog:
-    """Play one trial. ``user`` follows the SimulatedUser interface; ``predictor`` is the
-    model used for the goal belief (the same as the assistant's for prior/learned)."""
-    from .users import Observation  # local: users imports values only
+    """Play one trial with a simulated user (the SimulatedUser interface); ``predictor``
+    is the model behind the goal belief (the assistant's own for prior/learned)."""
+    from .live import LiveEpisode  # live imports users, which imports values only
 
-    limit = world.config.max_steps if max_steps is None else max_steps
-    memory = predictor.memory
-    threshold = predictor.features.confidence
-    s = world.start_state
-    ctx = 0
-    belief = uniform_belief(world.n_goals)
+    live = LiveEpisode(world, goal, assistant, predictor, max_steps=max_steps)
     user.begin_trial(world, goal)  # type: ignore[attr-defined]
-    states, inputs, effects, actions = [], [], [], []
-    beliefs = [belief]
-    qs: list[tuple[float, float]] = []
-    costs: list[float] = []
-    times: list[float] = []
-    switched, last_u, reached = False, -1, False
-    ruled_out = np.zeros(world.n_goals, dtype=bool)  # goals the user stood on and left
-    nxt, eff_t, time_t, cost_t = world.next_state, world.effect, world.time, world.cost
-    c_sw, t_auto = world.config.switch_cost, world.config.t_auto
-    goal_at = world.goal_at
-    for t in range(limit):
-        x, y, m = world.coords(s)
-        obs = Observation(s, x, y, m, switched, last_u, t)
-        u = int(user.act(obs, rng))  # type: ignore[attr-defined]
-        s1, e = int(nxt[s, u]), int(eff_t[s, u])
-        confident = bool(belief.max() >= threshold)
-        loglik = predictor.log_probs(s, ctx, confident)[:, u]
-        g_here = int(goal_at[s1])
-        reached = g_here == goal
-        if g_here >= 0 and not reached:
-            ruled_out[g_here] = True
-        # Every later update too: once one goal is left, the clip would otherwise spread
-        # 1 - MAX_BELIEF back onto the goals ruled out (they are the only "others").
-        belief = update_belief(belief, loglik, excluded=ruled_out if ruled_out.any() else None)
-        if reached:
-            a, q = KEEP, (0.0, 0.0)
-        else:
-            d = assistant.decide(s1, ctx, u, e, belief)
-            a, q = d.action, d.q
-        step_cost, step_time = float(cost_t[s, u]), float(time_t[s, u])
-        if a == SWITCH:
-            step_cost += c_sw
-            step_time += t_auto
-            s1 = int(world.switched[s1])
-        states.append(s)
-        inputs.append(u)
-        effects.append(e)
-        actions.append(a)
-        beliefs.append(belief)
-        qs.append(q)
-        costs.append(step_cost)
-        times.append(step_time)
-        ctx = push_context(ctx, encode_step(u, e, a), memory)
-        s, switched, last_u = s1, a == SWITCH, u
-        if reached:
-            break
-    user.end_trial(reached=reached)  # type: ignore[attr-defined]
+    beliefs = [live.belief]
+    recs = []
+    while not live.done:
+        rec = live.step(int(user.act(live.observation(), rng)))  # type: ignore[attr-defined]
+        recs.append(rec)
+        beliefs.append(rec.belief)
+    user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
     return EpisodeLog(
         goal=goal,
         condition=assistant.condition,
         model_version=predictor.version,
-        states=np.asarray(states, dtype=np.intp),
-        inputs=np.asarray(inputs, dtype=np.intp),
-        effects=np.asarray(effects, dtype=np.intp),
-        actions=np.asarray(actions, dtype=np.intp),
+        states=np.asarray([r.state for r in recs], dtype=np.intp),
+        inputs=np.asarray([r.input for r in recs], dtype=np.intp),
+        effects=np.asarray([r.effect for r in recs], dtype=np.intp),
+        actions=np.asarray([r.action for r in recs], dtype=np.intp),
         beliefs=np.asarray(beliefs, dtype=np.float64),
-        q=np.asarray(qs, dtype=np.float64).reshape(-1, 2),
-        cost=np.asarray(costs, dtype=np.float64),
-        time=np.asarray(times, dtype=np.float64),
-        reached=reached,
+        q=np.asarray([r.q for r in recs], dtype=np.float64).reshape(-1, 2),
+        cost=np.asarray([r.cost for r in recs], dtype=np.float64),
+        time=np.asarray([r.time for r in recs], dtype=np.float64),
+        reached=live.reached,
     )

@@ -1,0 +1,141 @@
+"""One episode as a state machine: apply a key, get the step's full record.
+
+This is the per-keypress work of the study server and of the simulator alike
+(``run_episode`` drives it with a simulated user). It is deterministic given its inputs,
+so a live episode can be rebuilt anywhere by replaying the keys it has seen: that is how
+a reconnect that lands on another app process resumes at the same state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .assist import Assistant
+from .features import encode_step, push_context
+from .predictor import UserModel, uniform_belief, update_belief
+from .users import Observation
+from .world import KEEP, N_INPUTS, SWITCH, World
+
+__all__ = ["EpisodeOver", "LiveEpisode", "StepRecord"]
+
+
+class EpisodeOver(RuntimeError):
+    """A key arrived after the episode ended (at the goal or at the step limit)."""
+
+
+@dataclass(frozen=True, slots=True)
+class StepRecord:
+    """What one keypress did. ``state`` before the key, ``state_input`` after its direct
+    effect, ``state_after`` after the robot's ``action``; ``belief`` after the key;
+    ``q`` = (KEEP, SWITCH) expected costs the assistant compared; ``cost`` and ``time``
+    include an automatic switch."""
+
+    t: int
+    state: int
+    input: int
+    effect: int
+    state_input: int
+    action: int
+    state_after: int
+    belief: NDArray[np.float64]
+    belief_max_before: float
+    q: tuple[float, float]
+    cost: float
+    time: float
+    reached: bool
+    done: bool
+
+
+class LiveEpisode:
+    """An episode in progress. ``goal`` is the user's true goal (the study knows it, the
+    assistant does not); ``predictor`` is the model behind the goal belief."""
+
+    def __init__(
+        self,
+        world: World,
+        goal: int,
+        assistant: Assistant,
+        predictor: UserModel,
+        *,
+        max_steps: int | None = None,
+    ) -> None:
+        if not 0 <= goal < world.n_goals:
+            raise ValueError(f"goal must be 0..{world.n_goals - 1}, got {goal}")
+        self.world = world
+        self.goal = goal
+        self.assistant = assistant
+        self.predictor = predictor
+        self.max_steps = world.config.max_steps if max_steps is None else max_steps
+        self.state = world.start_state
+        self.ctx = 0
+        self.belief = uniform_belief(world.n_goals)
+        self.t = 0
+        self.reached = False
+        self.auto_switched = False
+        self.last_input = -1
+        self._ruled_out = np.zeros(world.n_goals, dtype=bool)
+
+    @property
+    def done(self) -> bool:
+        return self.reached or self.t >= self.max_steps
+
+    def observation(self) -> Observation:
+        x, y, m = self.world.coords(self.state)
+        return Observation(self.state, x, y, m, self.auto_switched, self.last_input, self.t)
+
+    def step(self, u: int) -> StepRecord:
+        """Apply user input ``u`` (0..4): direct effect, belief update, assistance."""
+        if self.done:
+            raise EpisodeOver(f"the episode ended after {self.t} inputs")
+        if not (isinstance(u, int | np.integer) and 0 <= u < N_INPUTS):
+            raise ValueError(f"unknown input {u!r}: valid are 0..{N_INPUTS - 1}")
+        u = int(u)
+        w = self.world
+        s = self.state
+        s1, e = int(w.next_state[s, u]), int(w.effect[s, u])
+        belief_max = float(self.belief.max())
+        confident = belief_max >= self.predictor.features.confidence
+        loglik = self.predictor.log_probs(s, self.ctx, confident)[:, u]
+        g_here = int(w.goal_at[s1])
+        reached = g_here == self.goal
+        if g_here >= 0 and not reached:
+            self._ruled_out[g_here] = True
+        # Every later update too: once one goal is left, the clip would otherwise spread
+        # 1 - MAX_BELIEF back onto the goals ruled out (they are the only "others").
+        excluded = self._ruled_out if self._ruled_out.any() else None
+        self.belief = update_belief(self.belief, loglik, excluded=excluded)
+        if reached:
+            a, q = KEEP, (0.0, 0.0)
+        else:
+            d = self.assistant.decide(s1, self.ctx, u, e, self.belief)
+            a, q = d.action, d.q
+        cost, time = float(w.cost[s, u]), float(w.time[s, u])
+        s2 = s1
+        if a == SWITCH:
+            cost += w.config.switch_cost
+            time += w.config.t_auto
+            s2 = int(w.switched[s1])
+        rec = StepRecord(
+            t=self.t,
+            state=s,
+            input=u,
+            effect=e,
+            state_input=s1,
+            action=a,
+            state_after=s2,
+            belief=self.belief,
+            belief_max_before=belief_max,
+            q=q,
+            cost=cost,
+            time=time,
+            reached=reached,
+            done=reached or self.t + 1 >= self.max_steps,
+        )
+        self.ctx = push_context(self.ctx, encode_step(u, e, a), self.predictor.memory)
+        self.state, self.auto_switched, self.last_input = s2, a == SWITCH, u
+        self.t += 1
+        self.reached = reached
+        return rec
