@@ -13,11 +13,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+import numpy as np
+
 from server.engine.assist import CONDITIONS, HEURISTICS
 from server.engine.features import FeatureSet
 from server.engine.maps import MapError, bundled_maps, load_map
-from server.engine.users import POPULATIONS, resolve_population
-from server.engine.world import WorldConfig
+from server.engine.users import POPULATIONS, Observation, resolve_population
+from server.engine.world import INPUT_NAMES, World, WorldConfig
 
 __all__ = ["main"]
 
@@ -187,6 +189,47 @@ def _parse_params(items: Sequence[str], parser: _Parser) -> dict[str, Any]:
     return out
 
 
+def _check_output(path: Path | None, what: str, parser: _Parser) -> None:
+    """Refuse an output path we could not write, before a long run, not after it."""
+    if path is None:
+        return
+    if path.is_dir():
+        parser.error(f"{what}: {str(path)!r} is a directory; give a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        parser.error(f"{what}: directory {str(parent)!r} does not exist")
+    existed = path.exists()
+    try:  # the only test that does not lie (root, /proc, read-only mounts): open it
+        with path.open("ab"):
+            pass
+        if not existed:
+            path.unlink()
+    except OSError as exc:
+        parser.error(f"{what}: cannot write {str(path)!r}: {exc.strerror or exc}")
+
+
+def _dry_run(cls: type, params: dict[str, Any], world: World, parser: _Parser, name: str) -> None:
+    """Build one user and let it press one key, so that a bad parameter or a broken
+    plug-in fails now with one line, not as a traceback in the middle of the run."""
+    try:
+        user = cls(**params)
+        user.begin_trial(world, 0)
+        x, y, m = world.coords(world.start_state)
+        u = user.act(
+            Observation(world.start_state, x, y, m, False, -1, 0), np.random.default_rng(0)
+        )
+    except Exception as exc:  # a plug-in may raise anything: report it, do not crash
+        parser.error(
+            f"population {name} with {params or 'no parameters'} failed to play: "
+            f"{type(exc).__name__}: {exc}"
+        )
+    if isinstance(u, bool) or not isinstance(u, int | np.integer) or not 0 <= u <= 4:
+        parser.error(
+            f"population {name}: act() must return an input 0..4 "
+            f"({', '.join(INPUT_NAMES)}), got {u!r}"
+        )
+
+
 def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
     from server.engine.simulate import SimulationConfig, run_simulation
     from server.report import format_table, plot_costs
@@ -197,22 +240,18 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
         parser.error(str(exc))
     params = _parse_params(args.user_param, parser)
     try:
-        cls(**params)
-    except (TypeError, ValueError) as exc:
-        parser.error(f"bad --user-param for {args.population}: {exc}")
-    try:
-        load_map(args.map)
+        grid = load_map(args.map)
     except MapError as exc:
         parser.error(str(exc))
+    _dry_run(cls, params, World(grid), parser, args.population)
     conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad or not conditions:
         parser.error(
             f"unknown condition(s) {', '.join(bad) or '(none)'}; valid: {', '.join(CONDITIONS)}"
         )
-    for path, what in ((args.json, "--json"), (args.plot, "--plot")):
-        if path is not None and not path.parent.exists():
-            parser.error(f"{what}: directory {str(path.parent)!r} does not exist")
+    _check_output(args.json, "--json", parser)
+    _check_output(args.plot, "--plot", parser)
     practice = args.episodes if args.practice_episodes is None else args.practice_episodes
     cfg = SimulationConfig(
         population=args.population,
@@ -232,12 +271,16 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
     progress = None if args.no_progress else ProgressBar()
     result = run_simulation(cfg, progress)
     sys.stdout.write(format_table(result))
-    if args.json is not None:
-        args.json.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
-        sys.stdout.write(f"wrote {args.json}\n")
-    if args.plot is not None:
-        plot_costs(result, args.plot)
-        sys.stdout.write(f"wrote {args.plot}\n")
+    try:
+        if args.json is not None:
+            text = json.dumps(result, indent=1, sort_keys=True, allow_nan=False)
+            args.json.write_text(text + "\n")
+            sys.stdout.write(f"wrote {args.json}\n")
+        if args.plot is not None:
+            plot_costs(result, args.plot)
+            sys.stdout.write(f"wrote {args.plot}\n")
+    except OSError as exc:  # checked before the run; the disk can still fill up
+        parser.error(f"cannot write the results: {exc}")
     return 0
 
 
@@ -253,7 +296,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _report(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.report import markdown_report
+    from server.report import markdown_report, validate_result
 
     results = []
     for path in args.files:
@@ -261,8 +304,9 @@ def _report(args: argparse.Namespace, parser: _Parser) -> int:
             data = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             parser.error(f"cannot read {path}: {exc}")
-        if not isinstance(data, dict) or "meta" not in data:
-            parser.error(f"{path} is not a file written by `assistlab simulate --json`")
+        problem = validate_result(data)
+        if problem:
+            parser.error(f"{path} is not a file written by `assistlab simulate --json`: {problem}")
         results.append((path, data))
     sys.stdout.write(markdown_report(results))
     return 0

@@ -11,7 +11,51 @@ from typing import Any
 
 from server.engine.assist import CONDITIONS
 
-__all__ = ["conditions_in", "format_table", "markdown_report", "plot_costs"]
+__all__ = ["conditions_in", "format_table", "markdown_report", "plot_costs", "validate_result"]
+
+
+_ROW_KEYS = (
+    "round",
+    "episodes",
+    "user_cost_mean",
+    "user_cost_ci95",
+    "inputs_mean",
+    "time_mean",
+    "fights_mean",
+    "switches_mean",
+    "success_rate",
+)
+
+
+def validate_result(data: object) -> str | None:
+    """What is missing from a simulate JSON for the report, or None if it is whole."""
+    if not isinstance(data, dict):
+        return "the top level is not an object"
+    meta = data.get("meta")
+    if not isinstance(meta, dict):
+        return "no 'meta' object"
+    cfg, mp = meta.get("config"), meta.get("map")
+    if not isinstance(cfg, dict) or not isinstance(mp, dict):
+        return "no 'meta.config' or 'meta.map'"
+    for key in ("population", "rounds", "horizon", "heuristic", "features"):
+        if key not in cfg:
+            return f"no 'meta.config.{key}'"
+    if not isinstance(cfg["features"], dict) or "memory" not in cfg["features"]:
+        return "no 'meta.config.features.memory'"
+    for key in ("name", "width", "height", "goals"):
+        if key not in mp:
+            return f"no 'meta.map.{key}'"
+    conds = [c for c in CONDITIONS if c in data]
+    if not conds:
+        return f"no condition ({', '.join(CONDITIONS)})"
+    for c in conds:
+        rows = data[c]
+        if not isinstance(rows, list) or len(rows) != cfg["rounds"]:
+            return f"'{c}' is not a list of {cfg['rounds']} rounds"
+        for r in rows:
+            if not isinstance(r, dict) or any(k not in r for k in _ROW_KEYS):
+                return f"a row of '{c}' lacks one of {', '.join(_ROW_KEYS)}"
+    return None
 
 
 def conditions_in(result: dict[str, Any]) -> list[str]:

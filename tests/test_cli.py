@@ -62,6 +62,13 @@ def test_malformed_map_file_names_line_and_column(
         (["--population", "stubborn", "--user-param", "rho=2"], "rho"),
         (["--population", "stubborn", "--user-param", "colour=1"], "colour"),
         (["--json", "/no/such/dir/out.json"], "does not exist"),
+        (["--json", "/tmp"], "is a directory"),
+        (["--plot", "/proc/no/x.png"], "--plot"),
+        (["--map", "/tmp"], "is a directory, not a map file"),
+        (["--population", "stubborn", "--user-param", "beta=0.5"], "soft values do not exist"),
+        (["--population", "stubborn", "--user-param", "beta=true"], "must be a number"),
+        (["--population", "tests.helpers.plugins:ReturnsText"], "act() must return an input"),
+        (["--population", "tests.helpers.plugins:Crashes"], "RuntimeError: broken plug-in"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(
@@ -154,3 +161,13 @@ def test_report_refuses_other_files(tmp_path: Path, capsys: pytest.CaptureFixtur
     bad.write_text("[1, 2]")
     assert "not a file written by" in _fail(capsys, ["report", str(bad)])
     assert "cannot read" in _fail(capsys, ["report", str(tmp_path / "missing.json")])
+
+
+def test_plugin_module_with_a_syntax_error_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "broken_users.py").write_text("def broken(:\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    line = _fail(capsys, ["simulate", "--population", "broken_users:Anything"])
+    assert "SyntaxError" in line
+    assert "boltzmann" in line

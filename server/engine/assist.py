@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from .features import ContextInfo, context_info, encode_step, push_context
 from .predictor import UserModel
-from .values import Takeover, takeover_values
+from .values import Takeover, expected_to_go, takeover_values
 from .world import KEEP, N_INPUTS, SWITCH, World
 
 __all__ = ["CONDITIONS", "HEURISTICS", "Assistant", "Decision"]
@@ -47,8 +47,8 @@ class Assistant:
     i.e. time-optimal automatic switching), ``prior`` / ``learned`` (QMDP rolling out
     ``model`` for ``horizon`` inputs; prior is learned with theta = 0).
     heuristic: leaf value ``takeover`` (user moves optimally, robot switches) or
-    ``soft`` (the user's own soft value under p_me). ``warm`` builds the model's tables
-    up front, so that no keypress pays for them.
+    ``soft`` (the user's expected cost to go under p_me, teleoperating alone).
+    ``warm`` builds the model's tables up front, so that no keypress pays for them.
     """
 
     def __init__(
@@ -85,8 +85,10 @@ class Assistant:
         else:
             if model is None:
                 raise ValueError("the soft heuristic needs a user model")
-            # the soft value after a robot action; the next event is a user input
-            leaf = np.asarray(model.prior.V)
+            # the user's expected task cost to go under p_me (no more assistance), in the
+            # same units as the rollout; p_me's own soft values are a softmin under the
+            # user's fitted weights, not a cost
+            leaf = expected_to_go(world, model.prior, world.cost[:, :, None])[:, :, 0]
         self._leaf = np.where(world.goal_mask, 0.0, leaf)
         self.memory = model.memory if model is not None else 2
         if confidence is None:

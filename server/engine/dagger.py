@@ -52,8 +52,10 @@ def build_tilt_data(
     with counts per input. The visible history is what the model's features can see of
     the context (:meth:`BoundFeatures.history_key`), so rows merge as far as they can.
 
-    Episodes are assigned to folds by ``episode_id % n_folds``; the fold is the row's
-    group, which is what the held-out lambda selection splits on.
+    Folds hold out people: an episode goes to fold ``participant % n_folds`` (or
+    ``episode_id % n_folds`` when every episode has the same participant, as in data
+    with no participants). The fold is the row's group, which the held-out lambda
+    selection splits on; all of a participant's trials land in one fold.
     """
     K, U = model.features.size, 5
     eps = [ep for ep in episodes if ep.n_steps]
@@ -63,7 +65,11 @@ def build_tilt_data(
         )
     memory, thr = model.memory, model.features.confidence
     lengths = np.array([ep.n_steps for ep in eps])
-    fold = np.repeat(np.array([ep.episode_id % n_folds for ep in eps], dtype=np.int64), lengths)
+    by_person = len({ep.participant for ep in eps}) > 1
+    unit = [ep.participant if by_person else ep.episode_id for ep in eps]
+    # consecutive participant numbers spread evenly; rank them so ids with gaps do too
+    rank = {u: i for i, u in enumerate(sorted(set(unit)))}
+    fold = np.repeat(np.array([rank[u] % n_folds for u in unit], dtype=np.int64), lengths)
     goal = np.repeat(np.array([ep.goal for ep in eps], dtype=np.int64), lengths)
     state = np.concatenate([ep.states for ep in eps]).astype(np.int64)
     inputs = np.concatenate([ep.inputs for ep in eps]).astype(np.intp)

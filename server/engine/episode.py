@@ -110,15 +110,22 @@ def run_episode(
     max_steps: int | None = None,
 ) -> EpisodeLog:
     """Play one trial with a simulated user (the SimulatedUser interface); ``predictor``
-    is the model behind the goal belief (the assistant's own for prior/learned)."""
+    is the model behind the goal belief (the assistant's own for prior/learned).
+
+    ``rng`` is drawn from once per episode; input t gets its own generator seeded by that
+    draw and t. So a user that draws extra numbers after a switch (stubborn, adaptive...)
+    does not shift the random numbers of its later inputs, and the same participant under
+    two conditions keeps the same dice step by step (common random numbers)."""
     from .live import LiveEpisode  # live imports users, which imports values only
 
     live = LiveEpisode(world, goal, assistant, predictor, max_steps=max_steps)
     user.begin_trial(world, goal)  # type: ignore[attr-defined]
     beliefs = [live.belief]
     recs = []
+    base = int(rng.integers(2**63))
     while not live.done:
-        rec = live.step(int(user.act(live.observation(), rng)))  # type: ignore[attr-defined]
+        step_rng = np.random.Generator(np.random.PCG64([base, live.t]))
+        rec = live.step(int(user.act(live.observation(), step_rng)))  # type: ignore[attr-defined]
         recs.append(rec)
         beliefs.append(rec.belief)
     user.end_trial(reached=live.reached)  # type: ignore[attr-defined]

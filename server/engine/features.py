@@ -306,8 +306,8 @@ def _resolve(name: str) -> Feature:
         module, _, attr = name.partition(":")
         try:
             obj = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as exc:
-            raise ValueError(f"cannot load feature {name!r}: {exc}") from exc
+        except Exception as exc:  # ImportError, AttributeError, or any error in the module
+            raise ValueError(f"cannot load feature {name!r} ({type(exc).__name__}: {exc})") from exc
         if isinstance(obj, Feature):
             return obj
         if callable(obj):

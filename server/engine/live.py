@@ -64,6 +64,11 @@ class LiveEpisode:
     ) -> None:
         if not 0 <= goal < world.n_goals:
             raise ValueError(f"goal must be 0..{world.n_goals - 1}, got {goal}")
+        if assistant.model is not None and assistant.memory != predictor.memory:
+            raise ValueError(
+                f"the assistant's model remembers {assistant.memory} steps and the "
+                f"predictor {predictor.memory}: they must agree (one history context)"
+            )
         self.world = world
         self.goal = goal
         self.assistant = assistant

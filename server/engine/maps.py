@@ -307,6 +307,12 @@ def load_map(name_or_path: str) -> GridMap:
         resource = resources.files(_PACKAGE).joinpath(_MAPDATA, f"{name_or_path}.txt")
         return parse_map(resource.read_text(encoding="utf-8"), source=f"{name_or_path}.txt")
     path = Path(name_or_path)
+    if path.is_dir():
+        raise MapError(
+            f"{name_or_path!r} is a directory, not a map file; the bundled maps are "
+            f"{', '.join(names)}",
+            source=name_or_path,
+        )
     if not path.is_file():
         raise MapError(
             f"unknown map {name_or_path!r}: the bundled maps are {', '.join(names)}; "

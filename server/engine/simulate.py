@@ -130,7 +130,8 @@ def _play(
             goal = int(goals_rng.integers(world.n_goals))
             log = run_episode(world, user, goal, assistant, predictor, act_rng)
             log.episode_id = first_id + len(logs)
-            log.participant, log.trial = p, trial
+            # unique per condition across rounds: the learner holds out by participant
+            log.participant, log.trial = round_ * 1_000_000 + p, trial
             logs.append(log)
     return logs
 
@@ -217,7 +218,7 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
                 "w_time": fitter.w_time_,
                 "w_input": fitter.w_input_,
                 "practice_steps": fitter.n_steps_,
-                "nll": fitter.nll_,
+                "nll": fitter.nll_ if math.isfinite(fitter.nll_) else None,
             },
         },
     }

@@ -54,15 +54,26 @@ class Observation:
     step: int
 
 
+def _real(name: str, value: object, low: float, high: float, *, open_low: bool = False) -> float:
+    """A parameter that must be a real number in [low, high] (or (low, high])."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    v = float(value)
+    ok = (low < v if open_low else low <= v) and v <= high
+    if not ok or v != v:
+        lo = "(" if open_low else "["
+        raise ValueError(f"{name} must be in {lo}{low:g}, {high:g}], got {value!r}")
+    return v
+
+
 class SimulatedUser:
     """Base class: a Boltzmann-rational teleoperator with its own ``beta``."""
 
     name: ClassVar[str] = "base"
 
     def __init__(self, *, beta: float = 3.0) -> None:
-        if not beta > 0:
-            raise ValueError(f"beta must be > 0, got {beta!r}")
-        self.beta = float(beta)
+        # soft values exist for beta > ln(5)/2 with the default costs; 1000 is deterministic
+        self.beta = _real("beta", beta, 0.0, 1000.0, open_low=True)
         self.trials_played = 0
         self._world: World | None = None
         self._goal = 0
@@ -130,9 +141,7 @@ class StubbornUser(SimulatedUser):
 
     def __init__(self, *, beta: float = 3.0, rho: float = 0.8) -> None:
         super().__init__(beta=beta)
-        if not 0 <= rho <= 1:
-            raise ValueError(f"rho must be in [0, 1], got {rho!r}")
-        self.rho = rho
+        self.rho = _real("rho", rho, 0.0, 1.0)
 
     def act(self, obs: Observation, rng: np.random.Generator) -> int:
         if obs.auto_switched and rng.random() < self.rho:
@@ -149,10 +158,8 @@ class AdaptiveUser(SimulatedUser):
 
     def __init__(self, *, beta: float = 3.0, rho: float = 0.8, decay: float = 0.75) -> None:
         super().__init__(beta=beta)
-        if not 0 <= rho <= 1 or not 0 < decay <= 1:
-            raise ValueError("rho must be in [0, 1] and decay in (0, 1]")
-        self.rho0 = rho
-        self.decay = decay
+        self.rho0 = _real("rho", rho, 0.0, 1.0)
+        self.decay = _real("decay", decay, 0.0, 1.0, open_low=True)
         self.good_switches = 0
 
     @property
@@ -182,9 +189,7 @@ class ConfusedUser(SimulatedUser):
 
     def __init__(self, *, beta: float = 3.0, q: float = 0.5) -> None:
         super().__init__(beta=beta)
-        if not 0 <= q <= 1:
-            raise ValueError(f"q must be in [0, 1], got {q!r}")
-        self.q = q
+        self.q = _real("q", q, 0.0, 1.0)
 
     def act(self, obs: Observation, rng: np.random.Generator) -> int:
         if obs.auto_switched and rng.random() < self.q:
@@ -213,10 +218,9 @@ class ContextualUser(SimulatedUser):
         rho_ok: float = 0.05,
     ) -> None:
         super().__init__(beta=beta)
-        for n, v in (("rho_slow", rho_slow), ("rho_early", rho_early), ("rho_ok", rho_ok)):
-            if not 0 <= v <= 1:
-                raise ValueError(f"{n} must be in [0, 1], got {v!r}")
-        self.rho_slow, self.rho_early, self.rho_ok = rho_slow, rho_early, rho_ok
+        self.rho_slow = _real("rho_slow", rho_slow, 0.0, 1.0)
+        self.rho_early = _real("rho_early", rho_early, 0.0, 1.0)
+        self.rho_ok = _real("rho_ok", rho_ok, 0.0, 1.0)
 
     def act(self, obs: Observation, rng: np.random.Generator) -> int:
         if obs.auto_switched:
@@ -246,9 +250,10 @@ def resolve_population(name: str) -> type[SimulatedUser]:
         module, _, attr = name.partition(":")
         try:
             obj = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as exc:
+        except Exception as exc:  # ImportError, AttributeError, or any error in the module
             raise ValueError(
-                f"cannot load population {name!r} ({exc}); valid: {valid}, or module:Class"
+                f"cannot load population {name!r} ({type(exc).__name__}: {exc}); "
+                f"valid: {valid}, or module:Class"
             ) from exc
         if not (
             isinstance(obj, type)

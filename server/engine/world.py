@@ -188,6 +188,14 @@ class World:
             arr.flags.writeable = False
         self.key = (grid.digest(), tuple(sorted(cfg.to_dict().items())))
 
+    # Equal maps and configs are equal worlds: the per-map caches (values.py) then hit for
+    # a World rebuilt elsewhere, e.g. per request in the server.
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, World) and other.key == self.key
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
     def state(self, x: int, y: int, mode: int) -> int:
         if not (0 <= x < self.width and 0 <= y < self.height) or mode not in (MODE_H, MODE_V):
             raise ValueError(

@@ -13,7 +13,7 @@ from server.engine.assist import Assistant, Decision
 from server.engine.features import FeatureSet, encode_step, push_context
 from server.engine.maps import MODE_H, MODE_V, load_map, parse_map
 from server.engine.predictor import UserModel
-from server.engine.values import soft_values, takeover_values
+from server.engine.values import expected_to_go, soft_values, takeover_values
 from server.engine.world import (
     DOWN,
     KEEP,
@@ -224,11 +224,13 @@ def test_decide_equals_brute_force_expectimax(horizon: int, kind: str) -> None:
         assert not np.allclose(q0, q1)
 
 
-def test_soft_heuristic_equals_brute_force_with_the_soft_leaf() -> None:
+def test_soft_heuristic_equals_brute_force_with_the_expected_cost_leaf() -> None:
     world = World(parse_map(ROLLOUT_MAP))
     prior = soft_values(world, beta=2.0)
     model = UserModel(world, prior)
-    brute = Expectimax(world, model, np.where(world.goal_mask, 0.0, prior.V))
+    # the soft leaf: the user's expected task cost to go under p_me, teleoperating alone
+    to_go = expected_to_go(world, prior, world.cost[:, :, None])[:, :, 0]
+    brute = Expectimax(world, model, np.where(world.goal_mask, 0.0, to_go))
     assistant = Assistant(world, "prior", model=model, horizon=2, heuristic="soft")
     rng = np.random.default_rng(5)
     for s, ctx, u, e, b in random_nodes(world, rng, 10, model.memory):

@@ -224,12 +224,16 @@ def test_resolve_population_rejects_unknown_names() -> None:
 
 
 def test_user_parameters_are_validated() -> None:
-    with pytest.raises(ValueError, match="beta must be > 0"):
+    with pytest.raises(ValueError, match=r"beta must be in \(0, 1000\]"):
         BoltzmannUser(beta=0.0)
     with pytest.raises(ValueError, match="rho must be in"):
         StubbornUser(rho=1.5)
-    with pytest.raises(ValueError, match="rho must be in"):
+    with pytest.raises(ValueError, match="decay must be in"):
         AdaptiveUser(decay=0.0)
+    with pytest.raises(ValueError, match="beta must be a number, got True"):
+        BoltzmannUser(beta=True)
+    with pytest.raises(ValueError, match="rho must be a number"):
+        StubbornUser(rho="0.5")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="q must be in"):
         ConfusedUser(q=-0.1)
     with pytest.raises(ValueError, match="rho_slow must be in"):

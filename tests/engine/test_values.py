@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from scipy.special import logsumexp
 
 from server.engine.maps import MODE_H, MODE_V, bundled_maps, load_map, parse_map
-from server.engine.values import SoftValueError, soft_values, takeover_values
+from server.engine.values import SoftValueError, expected_to_go, soft_values, takeover_values
 from server.engine.world import MOVED, N_INPUTS, ROTATE, StepResult, World, WorldConfig
 
 Table = dict[tuple[int, int], StepResult]
@@ -351,3 +351,29 @@ def test_takeover_turn_is_capped() -> None:
     assert tk.turn[0, world.state(0, 0, MODE_H)] == 5
     assert tk.turn[0, world.state(9, 0, MODE_H)] == 2
     assert tk.turn[0, world.state(11, 0, MODE_H)] == 0
+
+
+def test_expected_to_go_matches_monte_carlo_and_the_linear_equation() -> None:
+    """E[sum of cost until the goal] under p_me: it solves X = sum_u p (c + X[next]) with
+    X = 0 at the goal, and 4000 sampled walks agree with it within 4 standard errors."""
+    world = World(load_map("tiny"))
+    sv = soft_values(world, beta=2.0)
+    X = expected_to_go(world, sv, world.cost[:, :, None])[:, :, 0]
+    p = np.exp(sv.log_policy)
+    for g in range(world.n_goals):
+        live = ~world.goal_mask[g] & world.valid
+        rhs = (p[g] * (world.cost + X[g][world.next_state])).sum(axis=1)
+        assert np.allclose(X[g][live], rhs[live], atol=1e-9)
+        assert np.all(X[g][world.goal_mask[g]] == 0)
+    rng = np.random.default_rng(0)
+    g, s0 = 1, world.start_state
+    totals = []
+    for _ in range(4000):
+        s, total = s0, 0.0
+        while not world.goal_mask[g, s]:
+            u = int(rng.choice(5, p=p[g, s]))
+            total += world.cost[s, u]
+            s = int(world.next_state[s, u])
+        totals.append(total)
+    se = np.std(totals) / np.sqrt(len(totals))
+    assert abs(np.mean(totals) - X[g, s0]) < 4 * se

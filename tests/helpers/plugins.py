@@ -26,6 +26,20 @@ class NotAUser:
     pass
 
 
+class ReturnsText(SimulatedUser):
+    """A broken plug-in: answers with a key name instead of an input number."""
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> int:
+        return "left"  # type: ignore[return-value]
+
+
+class Crashes(SimulatedUser):
+    """A broken plug-in: fails as soon as it is asked to play."""
+
+    def begin_trial(self, world: object, goal: int) -> None:
+        raise RuntimeError("broken plug-in")
+
+
 def rotate_on_fast(view: FeatureView) -> np.ndarray:
     """u is ROTATE on a fast cell (states x goals x inputs)."""
     out = np.zeros((view.s.size, 1, 5))
