@@ -112,20 +112,21 @@ def timed_episode(
     actions: list[int] = []
     user.begin_trial(world, goal)
     reached = False
+    ruled_out = np.zeros(n_goals, dtype=bool)
+    base = int(rng.integers(2**63))  # as run_episode: one generator per input
     for t in range(limit):
         x, y, m = world.coords(s)
-        u = int(user.act(Observation(s, x, y, m, switched, last_u, t), rng))
+        step_rng = np.random.Generator(np.random.PCG64([base, t]))
+        u = int(user.act(Observation(s, x, y, m, switched, last_u, t), step_rng))
         t0 = clock()
         s1, e = int(nxt[s, u]), int(eff_t[s, u])
         confident = bool(belief.max() >= threshold)
         loglik = predictor.log_probs(s, ctx, confident)[:, u]
         g_here = int(goal_at[s1])
         reached = g_here == goal
-        excluded = None
         if g_here >= 0 and not reached:
-            excluded = np.zeros(n_goals, dtype=bool)
-            excluded[g_here] = True
-        belief = update_belief(belief, loglik, excluded=excluded)
+            ruled_out[g_here] = True
+        belief = update_belief(belief, loglik, excluded=ruled_out if ruled_out.any() else None)
         t1 = clock()
         if reached:
             a = KEEP

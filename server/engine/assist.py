@@ -18,7 +18,13 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .features import ContextInfo, context_info, encode_step, push_context
+from .features import (
+    ContextInfo,
+    all_context_infos,
+    context_info,
+    encode_step,
+    push_context,
+)
 from .predictor import UserModel
 from .values import Takeover, expected_to_go, takeover_values
 from .world import KEEP, N_INPUTS, SWITCH, World
@@ -74,8 +80,6 @@ class Assistant:
         self.world = world
         self.condition = condition
         self.model = model
-        if warm and model is not None and condition in ("prior", "learned"):
-            model.warm()  # ~25 ms on the maze: every table before the first keypress
         self.horizon = 0 if condition == "timeopt" else horizon
         self.heuristic = "takeover" if condition == "timeopt" else heuristic
         tk = takeover if takeover is not None else takeover_values(world)
@@ -103,6 +107,24 @@ class Assistant:
             for u in range(N_INPUTS)
             for e in range(4)
         ]
+        # One input before the leaf: A1[s, g, u] = c(s, u) + min_a' Q^0_g(s.u, a'), 0 past
+        # the goal. It depends on the state only, so the whole height-1 layer of the
+        # rollout is one table per visible history: V1[s, g] = sum_u p(u|s, g) A1[s, g, u].
+        nxt = world.next_state
+        after = np.minimum(self._leaf[:, nxt], self._c_sw + self._leaf[:, world.switched[nxt]])
+        after = np.where(world.goal_mask[:, nxt], 0.0, after)  # (G, S, U)
+        self._A1 = np.ascontiguousarray(world.cost[:, None, :] + after.transpose(1, 0, 2))
+        self._v1: dict[object, NDArray[np.float64]] = {}
+        if warm and model is not None and condition in ("prior", "learned"):
+            # every table before the first keypress: ~30 ms on the maze
+            if model.is_prior:
+                self._v1_table(None)
+            else:
+                model.warm()
+                bound = model.bound_features
+                for info in all_context_infos(model.memory):
+                    for conf in (False, True):
+                        self._v1_table(bound.history_key(info, conf), info, conf)
 
     # -- public -----------------------------------------------------------------------
     def decide(
@@ -146,30 +168,52 @@ class Assistant:
             return cached
         world = self.world
         assert self.model is not None
+        if h == 1:
+            if self._history_free:
+                row: NDArray[np.float64] = self._v1_table(None)[s]
+            else:
+                info = context_info(ctx)
+                hkey = self.model.bound_features.history_key(info, confident)
+                row = self._v1_table(hkey, info, confident)[s]
+            self._cache[key] = row
+            return row
         p = np.exp(self.model.log_probs(s, ctx, confident))  # (G, U)
         nxt = world.next_state[s]  # (U,)
         cost = world.cost[s]  # (U,)
-        if h == 1:
-            keep = self._leaf[:, nxt]  # (G, U)
-            sw = self._c_sw + self._leaf[:, world.switched[nxt]]
-            after = np.minimum(keep, sw)
-        else:
-            after = np.empty((world.n_goals, N_INPUTS))
-            eff = world.effect[s]
-            for u in range(N_INPUTS):
-                su = int(nxt[u])
-                steps = self._keep_sw_steps[u * 4 + int(eff[u])]
-                vk = self._value(h - 1, su, push_context(ctx, steps[KEEP], self.memory), confident)
-                vs = self._value(
-                    h - 1,
-                    int(world.switched[su]),
-                    push_context(ctx, steps[SWITCH], self.memory),
-                    confident,
-                )
-                after[:, u] = np.minimum(vk, self._c_sw + vs)
+        after = np.empty((world.n_goals, N_INPUTS))
+        eff = world.effect[s]
+        for u in range(N_INPUTS):
+            su = int(nxt[u])
+            steps = self._keep_sw_steps[u * 4 + int(eff[u])]
+            vk = self._value(h - 1, su, push_context(ctx, steps[KEEP], self.memory), confident)
+            vs = self._value(
+                h - 1,
+                int(world.switched[su]),
+                push_context(ctx, steps[SWITCH], self.memory),
+                confident,
+            )
+            after[:, u] = np.minimum(vk, self._c_sw + vs)
         after = np.where(world.goal_mask[:, nxt], 0.0, after)
         out: NDArray[np.float64] = (p * (cost[None, :] + after)).sum(axis=1)
         if len(self._cache) >= _CACHE_LIMIT:
             self._cache.clear()
         self._cache[key] = out
         return out
+
+    def _v1_table(
+        self, hkey: object, info: ContextInfo | None = None, confident: bool = False
+    ) -> NDArray[np.float64]:
+        """``V1[s, g]`` for one visible history (``None``: p_me, which has none)."""
+        v1 = self._v1.get(hkey)
+        if v1 is None:
+            assert self.model is not None
+            if hkey is None:
+                logp = np.asarray(self.model.prior.log_policy).transpose(1, 0, 2)
+            else:
+                assert info is not None
+                logp = self.model.table(info, confident)
+            v1 = np.ascontiguousarray((np.exp(logp) * self._A1).sum(axis=2))
+            if len(self._v1) >= _CACHE_LIMIT:
+                self._v1.clear()
+            self._v1[hkey] = v1
+        return v1
