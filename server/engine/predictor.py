@@ -226,7 +226,9 @@ def clip_belief(belief: NDArray[np.float64], max_prob: float = MAX_BELIEF) -> ND
         return b.copy()
     rest = float(b[:top].sum() + b[top + 1 :].sum())  # not 1 - b[top]: that loses digits
     if rest > 0:
-        out = b * ((1.0 - max_prob) / rest)
+        out = b.copy()
+        out[top] = 0.0
+        out = out / rest * (1.0 - max_prob)  # each entry / rest <= 1: no overflow
     else:
         out = np.full(G, (1.0 - max_prob) / (G - 1))
     out[top] = max_prob

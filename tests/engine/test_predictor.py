@@ -231,3 +231,15 @@ def test_maxent_fit_rejects_ragged_data() -> None:
     world = World(load_map("tiny"))
     with pytest.raises(ValueError, match="one length"):
         MaxEntPrior().fit(world, [0, 1], [0], [0, 0])
+
+
+def test_clip_survives_a_subnormal_remainder() -> None:
+    """The rest of the mass can be ~1e-320 after a long run of evidence; scaling it up
+    must not overflow to inf (0 * inf = NaN) - seen in a simulation before the fix."""
+    from server.engine.predictor import clip_belief
+
+    b = np.array([1.0, 1e-320, 0.0, 0.0])
+    out = clip_belief(b)
+    assert np.all(np.isfinite(out))
+    assert out[0] == 0.99
+    assert out.sum() == pytest.approx(1.0)
