@@ -139,15 +139,20 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def plot_costs(result: dict[str, Any], path: str | Path) -> None:
-    """PNG: mean user cost per round per condition with 95% intervals."""
+    """PNG: mean user cost per round per condition with 95% intervals; beside it (when
+    ``direct`` ran) the paired per-episode difference to ``direct``, whose intervals are
+    much tighter because every condition plays the same participants and dice."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     meta = result["meta"]
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     conds = conditions_in(result)
+    paired = "direct" in conds and all("paired_vs_direct" in r for r in result[conds[0]])
+    fig, axes = plt.subplots(
+        1, 2 if paired else 1, figsize=(11 if paired else 6.4, 4.0), dpi=110, squeeze=False
+    )
     n = len(conds)
     for i, cond in enumerate(conds):
         rows = result[cond]
@@ -155,17 +160,30 @@ def plot_costs(result: dict[str, Any], path: str | Path) -> None:
         y = [r["user_cost_mean"] for r in rows]
         lo = [r["user_cost_mean"] - r["user_cost_ci95"][0] for r in rows]
         hi = [r["user_cost_ci95"][1] - r["user_cost_mean"] for r in rows]
-        ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=cond)
-    ax.set_xlabel("DAgger round")
-    ax.set_ylabel("mean user cost per episode")
-    ax.set_title(
+        axes[0, 0].errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=cond)
+        if paired and cond != "direct":
+            d = [r["paired_vs_direct"]["mean"] for r in rows]
+            dlo = [m - r["paired_vs_direct"]["ci95"][0] for m, r in zip(d, rows, strict=True)]
+            dhi = [r["paired_vs_direct"]["ci95"][1] - m for m, r in zip(d, rows, strict=True)]
+            axes[0, 1].errorbar(
+                x, d, yerr=[dlo, dhi], marker="o", capsize=3, label=cond, color=f"C{i}"
+            )
+    ticks = sorted({r["round"] for c in conds for r in result[c]})
+    axes[0, 0].set_ylabel("mean user cost per episode")
+    axes[0, 0].set_title(
         f"{meta['config']['population']} users on {meta['map']['name']} "
         f"(95% intervals, n={meta['config']['episodes']} per point)",
         fontsize=9,
     )
-    ax.set_xticks(sorted({r["round"] for c in conds for r in result[c]}))
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if paired:
+        axes[0, 1].axhline(0.0, color="C0", lw=1)
+        axes[0, 1].set_ylabel("user cost minus direct (same episodes)")
+        axes[0, 1].set_title("paired difference to direct, 95% intervals", fontsize=9)
+    for ax in axes[0]:
+        ax.set_xlabel("DAgger round")
+        ax.set_xticks(ticks)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, format="png")
     plt.close(fig)
