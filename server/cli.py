@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -171,7 +172,47 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         "Markdown: a summary of the last round per run, then each run's learning curve.",
     )
     rep.add_argument("files", nargs="+", type=Path, metavar="JSON")
-    return p, {"simulate": sim, "report": rep}
+    srv = sub.add_parser(
+        "serve",
+        help="run the study server (SQLite by default; migrations applied at start)",
+        description="Run the study server. With no options it uses an embedded SQLite "
+        "file and the bundled demo study; DATABASE_URL or --database-url points it at "
+        "PostgreSQL. Settings come from the environment (docs/settings.md).",
+    )
+    srv.add_argument("--host", help="address to listen on (default: ASSISTLAB_HOST or 127.0.0.1)")
+    srv.add_argument("--port", type=_integer("--port", 1), help="port (default: 8000)")
+    srv.add_argument(
+        "--database-url",
+        metavar="URL",
+        help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
+    )
+    srv.add_argument(
+        "--study",
+        type=Path,
+        metavar="FILE",
+        help="a study file (TOML, docs/study-config.md); default: the demo study",
+    )
+    srv.add_argument(
+        "--workers",
+        type=_integer("--workers", 1),
+        help="app processes (default: 1; more need PostgreSQL)",
+    )
+    db = sub.add_parser(
+        "db",
+        help="database migrations",
+        description="Apply or inspect the database migrations (Alembic).",
+    )
+    db.add_argument(
+        "action",
+        choices=("upgrade", "current"),
+        help="upgrade: apply every migration; current: print the revision",
+    )
+    db.add_argument(
+        "--database-url",
+        metavar="URL",
+        help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
+    )
+    return p, {"simulate": sim, "report": rep, "serve": srv, "db": db}
 
 
 def _parse_params(items: Sequence[str], parser: _Parser) -> dict[str, Any]:
@@ -292,7 +333,95 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.command == "report":
         return _report(args, commands["report"])
+    if args.command == "serve":
+        return _serve(args, commands["serve"])
+    if args.command == "db":
+        return _db(args, commands["db"])
     return _simulate(args, commands["simulate"])
+
+
+def _settings(args: argparse.Namespace, parser: _Parser, **extra: Any) -> Any:
+    """Settings from the environment, overridden by the options given."""
+    from pydantic import ValidationError
+
+    from server.config import Settings
+
+    overrides = {k: v for k, v in extra.items() if v is not None}
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "settings"
+        parser.error(f"bad setting {where}: {first['msg']}")
+
+
+def _migrate(url: str, parser: _Parser) -> None:
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server.db import upgrade
+
+    try:
+        upgrade(url)
+    except (SQLAlchemyError, OSError, ValueError, ImportError) as exc:
+        parser.error(
+            f"cannot migrate the database at {url}: {type(exc).__name__}: "
+            f"{str(exc).splitlines()[0]}"
+        )
+
+
+def _serve(args: argparse.Namespace, parser: _Parser) -> int:
+    import uvicorn
+
+    from server.app import create_app
+    from server.study.config import StudyConfigError
+
+    settings = _settings(
+        args,
+        parser,
+        host=args.host,
+        port=args.port,
+        database_url=args.database_url,
+        study_file=args.study,
+        workers=args.workers,
+    )
+    try:  # the study first: a bad file should not leave a new database behind
+        app = create_app(settings)
+    except StudyConfigError as exc:
+        parser.error(str(exc))
+    _migrate(settings.database_url, parser)
+    sys.stderr.write(
+        f"assistlab: study {app.state.study.id} on {settings.database_url}, "
+        f"http://{settings.host}:{settings.port}/\n"
+    )
+    if settings.workers > 1:
+        # Several processes import the app themselves: hand them the settings by env.
+        for key, value in (
+            ("DATABASE_URL", settings.database_url),
+            ("STUDY_FILE", settings.study_file),
+        ):
+            if value is not None:
+                os.environ[f"ASSISTLAB_{key}"] = str(value)
+        uvicorn.run(
+            "server.app:create_app",
+            factory=True,
+            host=settings.host,
+            port=settings.port,
+            workers=settings.workers,
+            log_level="info",
+        )
+    else:
+        uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    return 0
+
+
+def _db(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.db import current_revision
+
+    settings = _settings(args, parser, database_url=args.database_url)
+    if args.action == "upgrade":
+        _migrate(settings.database_url, parser)
+    sys.stdout.write(f"{current_revision(settings.database_url) or '(empty)'}\n")
+    return 0
 
 
 def _report(args: argparse.Namespace, parser: _Parser) -> int:

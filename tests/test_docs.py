@@ -35,3 +35,15 @@ def test_every_population_feature_and_map_is_documented() -> None:
     maps = (DOCS / "maps.md").read_text()
     for name in bundled_maps():
         assert f"`{name}`" in maps, name
+
+
+def test_every_setting_and_study_field_is_documented() -> None:
+    from server.config import ENV_PREFIX, Settings
+    from server.study.config import StudyConfig
+
+    settings = (DOCS / "settings.md").read_text()
+    for name in Settings.model_fields:
+        assert f"| `{name}` | `{ENV_PREFIX}{name.upper()}`" in settings, name
+    study = (DOCS / "study-config.md").read_text()
+    for name in StudyConfig.model_fields:
+        assert f"| `{name}` |" in study, name

@@ -1,0 +1,111 @@
+"""The server's settings: one :class:`Settings`, read from the environment.
+
+Every field is read from ``ASSISTLAB_<FIELD>`` (case-insensitive); the database URL is
+also accepted as plain ``DATABASE_URL``, the name hosting platforms set. Each field and
+its variable is documented in ``docs/settings.md`` (a test keeps the two in step). Tests
+do not touch the environment: they build ``Settings(...)`` and pass it to
+``create_app``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal, Self
+
+from pydantic import AliasChoices, Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "ASSISTLAB_"
+PLACEHOLDER_SECRET = "change-me"
+MIN_SECRET_LENGTH = 32
+
+
+class Settings(BaseSettings):
+    """How one server process runs; see ``docs/settings.md``."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        env_ignore_empty=True,  # ASSISTLAB_STUDY_FILE= means "not set", not Path("")
+        extra="forbid",
+        frozen=True,
+        hide_input_in_errors=True,  # the input holds the secret key
+        populate_by_name=True,
+        use_attribute_docstrings=True,
+    )
+
+    env: Literal["development", "test", "production"] = "development"
+    """Where the server runs. In ``production`` a placeholder or short secret key is
+    refused at start-up."""
+
+    database_url: str = Field(
+        default="sqlite:///./assistlab.db",
+        validation_alias=AliasChoices("ASSISTLAB_DATABASE_URL", "DATABASE_URL", "database_url"),
+    )
+    """SQLAlchemy URL of the database: an SQLite file by default, or
+    ``postgresql+psycopg://user:password@host/db``. ``ASSISTLAB_DATABASE_URL`` wins over
+    ``DATABASE_URL`` when both are set."""
+
+    secret_key: str = Field(default=PLACEHOLDER_SECRET, repr=False)
+    """Key that signs participant session tokens. Must be at least 32 characters and not
+    the placeholder in production; e.g. ``python -c "import secrets;
+    print(secrets.token_urlsafe(48))"``."""
+
+    study_file: Path | None = None
+    """A study configuration file (TOML, ``docs/study-config.md``); unset means the
+    bundled demo study."""
+
+    host: str = "127.0.0.1"
+    """Interface ``assistlab serve`` listens on; ``0.0.0.0`` for all interfaces."""
+
+    port: int = Field(default=8000, ge=0, le=65535)
+    """TCP port ``assistlab serve`` listens on (0: any free port)."""
+
+    workers: int = Field(default=1, ge=1)
+    """Number of app processes ``assistlab serve`` starts."""
+
+    max_frame_bytes: int = Field(default=4096, ge=64)
+    """Largest websocket frame a client may send, in bytes; a larger one gets an error
+    frame."""
+
+    min_key_interval_ms: int = Field(default=30, ge=0)
+    """Keypresses closer together than this, in milliseconds, are faster than a human can
+    press and are refused with an error frame (0 turns the check off)."""
+
+    public_url: str | None = None
+    """The URL participants reach the server at (e.g. ``https://study.example.org``),
+    used for links handed to MTurk and Prolific; unset means the request's own URL."""
+
+    @field_validator("database_url")
+    @classmethod
+    def _supported_database(cls, url: str) -> str:
+        """Only the two backends the migrations are tested on."""
+        scheme = url.split(":", 1)[0].split("+", 1)[0].lower()
+        if "://" not in url or scheme not in ("sqlite", "postgresql", "postgres"):
+            raise ValueError(
+                f"unsupported database URL {url.split('@')[-1]!r}: use sqlite:///PATH or "
+                "postgresql://user@host/db (postgresql+psycopg:// and postgres:// too)"
+            )
+        return url
+
+    @model_validator(mode="after")
+    def _refuse_placeholder_secret(self) -> Self:
+        if self.env == "production":
+            if self.secret_key == PLACEHOLDER_SECRET:
+                raise ValueError(
+                    f"{ENV_PREFIX}SECRET_KEY is the placeholder {PLACEHOLDER_SECRET!r}; set "
+                    f"it to a random string of at least {MIN_SECRET_LENGTH} characters "
+                    "in production"
+                )
+            if len(self.secret_key) < MIN_SECRET_LENGTH:
+                raise ValueError(
+                    f"{ENV_PREFIX}SECRET_KEY is {len(self.secret_key)} characters; production "
+                    f"needs at least {MIN_SECRET_LENGTH}"
+                )
+        return self
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The settings from the environment, read once per process."""
+    return Settings()

@@ -1,0 +1,1 @@
+"""The participant-facing study app: models, schemas, repository, service, routes, ws."""

@@ -1,0 +1,345 @@
+"""The study configuration file: a TOML file validated by pydantic (docs/study-config.md).
+
+:func:`load_study` reads and validates a file; :func:`demo_study` is the bundled demo.
+Every problem raises :class:`StudyConfigError` naming the file and the field path,
+``study.toml: conditions.1: unknown condition 'magic' (valid: ...)``, so a bad file
+stops start-up with one line that says what to fix.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal, Self
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from server.engine.assist import CONDITIONS
+from server.engine.maps import GridMap, MapError, bundled_maps, load_map
+from server.engine.world import WorldConfig
+
+__all__ = [
+    "Payment",
+    "StudyConfig",
+    "StudyConfigError",
+    "SurveyItem",
+    "demo_study",
+    "load_study",
+    "parse_study",
+]
+
+SLUG = r"^[a-z0-9][a-z0-9-]{1,62}$"
+DEMO_FILE = "demo.toml"
+_BASE_DIR = "base_dir"  # validation context key: the folder relative map paths start from
+_TOML_POSITION = re.compile(r"^(?P<msg>.*) \(at line (?P<line>\d+), column (?P<col>\d+)\)$")
+
+
+class StudyConfigError(ValueError):
+    """A study file that cannot be read or is invalid.
+
+    ``problems`` holds ``(field path, message)`` pairs; the path is ``""`` for problems
+    of the file as a whole (unreadable, TOML syntax: then ``line``/``column`` are set).
+    """
+
+    def __init__(
+        self,
+        source: str,
+        problems: list[tuple[str, str]],
+        *,
+        line: int | None = None,
+        column: int | None = None,
+    ) -> None:
+        self.source = source
+        self.problems = problems
+        self.line = line
+        self.column = column
+        position = "".join(f":{n}" for n in (line, column) if n is not None)
+        parts = [f"{source}{position}: {f'{loc}: ' if loc else ''}{msg}" for loc, msg in problems]
+        super().__init__("; ".join(parts))
+
+
+def _check_map(ref: str, info: ValidationInfo) -> str:
+    """A bundled map name stays as it is; a path becomes absolute (relative to the file)."""
+    names = bundled_maps()
+    if ref in names:
+        load_map(ref)
+        return ref
+    path = Path(ref).expanduser()
+    base = (info.context or {}).get(_BASE_DIR)
+    if not path.is_absolute() and base is not None:
+        path = Path(base) / path
+    if not path.exists():
+        where = f" (looked for {path})" if str(path) != ref else ""
+        raise ValueError(
+            f"unknown map {ref!r}: neither a bundled map ({', '.join(names)}) nor a map file{where}"
+        )
+    try:
+        load_map(str(path))
+    except MapError as exc:
+        raise ValueError(str(exc)) from exc  # names the map file, line and column
+    return str(path.resolve())
+
+
+def _check_condition(name: str) -> str:
+    if name not in CONDITIONS:
+        raise ValueError(f"unknown condition {name!r} (valid: {', '.join(CONDITIONS)})")
+    return name
+
+
+def _unique(values: list[str], what: str) -> list[str]:
+    duplicates = sorted({v for v in values if values.count(v) > 1})
+    if duplicates:
+        raise ValueError(f"duplicate {what}: {', '.join(duplicates)}")
+    return values
+
+
+MapRef = Annotated[str, AfterValidator(_check_map)]
+ConditionName = Annotated[str, AfterValidator(_check_condition)]
+StudyId = Annotated[str, Field(pattern=SLUG)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+
+class Payment(_Strict):
+    """Base pay and the performance bonus, in US dollars.
+
+    bonus = min(bonus_cap_usd, max(0, reference_cost - user_cost) * bonus_per_point_usd)
+    where user_cost is the participant's total cost over the scored (non-practice) trials.
+    """
+
+    base_usd: float = Field(default=0.0, ge=0)
+    """Pay for completing the study."""
+
+    bonus_per_point_usd: float = Field(default=0.0, ge=0)
+    """Bonus per point of cost the participant saves below ``reference_cost``."""
+
+    bonus_cap_usd: float = Field(default=0.0, ge=0)
+    """Largest bonus one participant can earn."""
+
+    reference_cost: float = Field(default=0.0, ge=0)
+    """Total cost over the scored trials at which the bonus starts."""
+
+    def bonus_usd(self, user_cost: float) -> float:
+        """The bonus for a participant whose scored trials cost ``user_cost`` in total,
+        rounded to cents."""
+        saved = max(0.0, self.reference_cost - user_cost)
+        return round(min(self.bonus_cap_usd, saved * self.bonus_per_point_usd), 2)
+
+
+class SurveyItem(_Strict):
+    """One question of the end-of-study survey."""
+
+    id: str = Field(pattern=r"^[a-z][a-z0-9_]{0,39}$")
+    """Key of the answer in the database and the export."""
+
+    kind: Literal["likert", "text"]
+    """``likert``: a rating on a ``scale``-point scale; ``text``: free text."""
+
+    prompt: str = Field(min_length=1, max_length=500)
+    """The question as the participant reads it."""
+
+    scale: Literal[5, 7] | None = None
+    """Number of points of a Likert item (default 7); not allowed on text items."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _likert_defaults_to_seven(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("kind") == "likert" and "scale" not in data:
+            return {**data, "scale": 7}
+        return data
+
+    @model_validator(mode="after")
+    def _scale_matches_kind(self) -> Self:
+        if self.kind == "text" and self.scale is not None:
+            raise ValueError("scale applies only to likert items")
+        return self
+
+
+def _default_survey() -> list[SurveyItem]:
+    likert = {
+        "control": "I felt in control of the robot.",
+        "helpfulness": "The automatic mode switches helped me reach the goal.",
+        "frustration": "I felt frustrated while playing.",
+    }
+    items = [SurveyItem(id=k, kind="likert", prompt=p, scale=7) for k, p in likert.items()]
+    comments = "Anything else you would like to tell us about the task?"
+    return [*items, SurveyItem(id="comments", kind="text", prompt=comments)]
+
+
+class StudyConfig(_Strict):
+    """One study: what participants play, in which conditions, and how they are paid."""
+
+    id: StudyId
+    """Short identifier (lowercase letters, digits, hyphens; 2-63 characters), stored with
+    every participant."""
+
+    name: str = Field(min_length=1, max_length=200)
+    """Title shown to participants and researchers."""
+
+    maps: Annotated[list[MapRef], AfterValidator(lambda v: _unique(v, "maps"))] = Field(
+        min_length=1
+    )
+    """Bundled map names or paths to map files (relative to the study file)."""
+
+    conditions: Annotated[
+        list[ConditionName], AfterValidator(lambda v: _unique(v, "conditions"))
+    ] = Field(min_length=1)
+    """Assistance conditions compared: a subset of direct, timeopt, prior, learned."""
+
+    design: Literal["between", "within"] = "between"
+    """``between``: each participant plays one condition; ``within``: all of them."""
+
+    trials_per_participant: int = Field(default=3, ge=1)
+    """Scored trials each participant plays (under ``within``, a multiple of the number
+    of conditions, split evenly)."""
+
+    practice_trials: int = Field(default=1, ge=0)
+    """Unscored trials before the first scored one, played in ``direct``; they also feed
+    the prior p_me."""
+
+    horizon: int = Field(default=2, ge=0, le=3)
+    """Look-ahead of the assistant's QMDP selection, in steps (0..3)."""
+
+    feature_memory: int = Field(default=2, ge=1, le=3)
+    """Memory k of the learned user model's features (1..3)."""
+
+    assignment: Literal["least_filled"] = "least_filled"
+    """How a new participant's condition is chosen: the one with fewest participants."""
+
+    refresh_policy: Literal["resume", "restart_trial", "exclude"] = "resume"
+    """What a page reload in a trial does: continue it, start it again, or end the
+    participant's session."""
+
+    excluded_studies: Annotated[
+        list[StudyId], AfterValidator(lambda v: _unique(v, "excluded_studies"))
+    ] = []
+    """Ids of other studies whose workers are refused; a worker who already took part in
+    this study is refused anyway."""
+
+    payment: Payment = Payment()
+    """Base pay and bonus rule."""
+
+    survey: list[SurveyItem] = Field(default_factory=_default_survey)
+    """The end-of-study questions, in order."""
+
+    completion_code: str | None = Field(default=None, min_length=1, max_length=100)
+    """Code shown at the end for Prolific participants to paste."""
+
+    prolific_completion_url: str | None = Field(default=None, pattern=r"^https?://\S+$")
+    """Where Prolific participants are redirected at the end."""
+
+    max_steps: int = Field(default=WorldConfig().max_steps, ge=1)
+    """User inputs after which a trial ends as failed."""
+
+    @field_validator("survey")
+    @classmethod
+    def _unique_survey_ids(cls, items: list[SurveyItem]) -> list[SurveyItem]:
+        _unique([item.id for item in items], "survey ids")
+        return items
+
+    @model_validator(mode="after")
+    def _within_splits_evenly(self) -> Self:
+        n = len(self.conditions)
+        if self.design == "within" and self.trials_per_participant % n:
+            raise ValueError(
+                f"trials_per_participant ({self.trials_per_participant}) must be a multiple "
+                f"of the {n} conditions under design = 'within'"
+            )
+        return self
+
+    def world_config(self) -> WorldConfig:
+        """The engine's world constants for this study's trials."""
+        return WorldConfig(max_steps=self.max_steps)
+
+    def grid_maps(self) -> dict[str, GridMap]:
+        """The study's maps by their entry in ``maps`` (parses them: call once)."""
+        return {ref: load_map(ref) for ref in self.maps}
+
+    def to_toml(self) -> str:
+        """The study as a study file; ``parse_study(c.to_toml(), ...) == c``."""
+        data = self.model_dump(mode="json", exclude_none=True)
+        tables = {k: data.pop(k) for k in ("payment", "survey")}
+        lines = [f"{k} = {_toml_value(v)}" for k, v in data.items()]
+        lines += ["", "[payment]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in tables["payment"].items()]
+        for item in tables["survey"]:
+            lines += ["", "[[survey]]", *(f"{k} = {_toml_value(v)}" for k, v in item.items())]
+        if not tables["survey"]:
+            lines.insert(len(data), "survey = []")
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)  # also a valid TOML basic string
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as a TOML value")
+
+
+def parse_study(text: str, *, source: str, base_dir: Path | None = None) -> StudyConfig:
+    """Validate a study file's text; ``source`` names it in errors, relative map paths
+    start from ``base_dir`` (default: the working directory)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        match = _TOML_POSITION.match(str(exc))
+        if match is None:
+            raise StudyConfigError(source, [("", f"invalid TOML: {exc}")]) from None
+        line, col = int(match["line"]), int(match["col"])
+        msg = f"invalid TOML: {match['msg'][:1].lower()}{match['msg'][1:]}"
+        raise StudyConfigError(source, [("", msg)], line=line, column=col) from None
+    try:
+        return StudyConfig.model_validate(data, context={_BASE_DIR: base_dir})
+    except ValidationError as exc:
+        problems = [(_field_path(e["loc"]), _message(e)) for e in exc.errors()]
+        raise StudyConfigError(source, problems) from None
+
+
+def load_study(path: Path) -> StudyConfig:
+    """Read and validate a study file; map paths in it are relative to its folder."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise StudyConfigError(str(path), [("", f"cannot read the study file: {reason}")]) from None
+    return parse_study(text, source=str(path), base_dir=Path(path).parent)
+
+
+def demo_study() -> StudyConfig:
+    """The bundled demo study (``server/study/demo.toml``)."""
+    text = resources.files("server.study").joinpath(DEMO_FILE).read_text("utf-8")
+    return parse_study(text, source=DEMO_FILE)
+
+
+def _field_path(loc: tuple[int | str, ...]) -> str:
+    return ".".join(str(part) for part in loc)
+
+
+def _message(error: Any) -> str:
+    kind, msg = error["type"], str(error["msg"])
+    if kind == "extra_forbidden":
+        return "unknown field (see docs/study-config.md for the valid ones)"
+    if kind == "missing":
+        return "required field is missing"
+    if kind == "value_error":
+        return msg.removeprefix("Value error, ")
+    return msg[:1].lower() + msg[1:]

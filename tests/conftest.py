@@ -1,0 +1,37 @@
+"""Shared test configuration.
+
+PostgreSQL tests read their server's URL from ``ASSISTLAB_TEST_POSTGRES_URL`` and skip
+without it, so a laptop without PostgreSQL still runs the rest. CI sets
+``ASSISTLAB_REQUIRE_POSTGRES=1`` too: then a skipped ``postgres`` test is a failure, and
+so is a run in which no ``postgres`` test ran at all.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+_REQUIRE = {"postgres": "ASSISTLAB_REQUIRE_POSTGRES"}
+_ran: dict[str, int] = {}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  # type: ignore[no-untyped-def]
+    outcome = yield
+    report = outcome.get_result()
+    for marker, env in _REQUIRE.items():
+        if item.get_closest_marker(marker) is None:
+            continue
+        if report.when == "call" and report.passed:
+            _ran[marker] = _ran.get(marker, 0) + 1
+        if report.skipped and os.environ.get(env) == "1":
+            report.outcome = "failed"
+            report.longrepr = f"{env}=1 but this {marker} test was skipped: {report.longrepr}"
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    for marker, env in _REQUIRE.items():
+        if os.environ.get(env) == "1" and _ran.get(marker, 0) == 0 and exitstatus == 0:
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
+            print(f"\n{env}=1 but no {marker} test passed")

@@ -1,0 +1,307 @@
+"""The migrations build exactly the schema the models describe, on SQLite and PostgreSQL.
+
+PostgreSQL tests read ``ASSISTLAB_TEST_POSTGRES_URL`` (a server URL whose user may
+create databases) and run in a fresh database per test, dropped afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta, timezone
+from pathlib import Path
+
+import pytest
+import sqlalchemy as sa
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.db import (
+    MIGRATIONS_DIR,
+    current_revision,
+    downgrade,
+    make_engine,
+    normalize_url,
+    session_factory,
+    upgrade,
+)
+from server.study.models import (
+    Base,
+    Episode,
+    Event,
+    ModelVersion,
+    Participant,
+    Step,
+    Study,
+    SurveyAnswer,
+)
+
+POSTGRES_ENV = "ASSISTLAB_TEST_POSTGRES_URL"
+TABLES = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    """A fresh, empty PostgreSQL database; dropped after the test."""
+    server_url = os.environ.get(POSTGRES_ENV)
+    if not server_url:
+        pytest.skip(f"{POSTGRES_ENV} is not set (e.g. postgresql://postgres@127.0.0.1:5432/test)")
+    name = f"assistlab_t_{secrets.token_hex(6)}"
+    admin = make_engine(server_url, isolation_level="AUTOCOMMIT", poolclass=sa.pool.NullPool)
+    with admin.connect() as conn:
+        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    try:
+        yield normalize_url(server_url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """An empty database on each backend."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'assistlab.db'}"
+    url: str = request.getfixturevalue("postgres_url")
+    return url
+
+
+@pytest.fixture
+def engine(db_url: str) -> Iterator[sa.Engine]:
+    """An engine on a database migrated to head."""
+    upgrade(db_url)
+    engine = make_engine(db_url)
+    try:
+        yield engine
+    finally:
+        engine.dispose()
+
+
+def _schema_diff(engine: sa.Engine) -> list[object]:
+    with engine.connect() as conn:
+        context = MigrationContext.configure(conn, opts={"compare_type": True})
+        return list(compare_metadata(context, Base.metadata))
+
+
+def test_migrations_agree_with_models(engine: sa.Engine, db_url: str) -> None:
+    assert _schema_diff(engine) == []
+    assert set(sa.inspect(engine).get_table_names()) == TABLES | {"alembic_version"}
+    assert current_revision(db_url) == "0001"
+
+
+def test_check_constraints_agree_with_models(engine: sa.Engine) -> None:
+    # compare_metadata ignores CHECK constraints: compare their names and columns here.
+    inspector = sa.inspect(engine)
+    for table in Base.metadata.sorted_tables:
+        expected = {str(c.name) for c in table.constraints if isinstance(c, sa.CheckConstraint)}
+        found = {str(c["name"]) for c in inspector.get_check_constraints(table.name)}
+        assert found == expected, table.name
+
+
+def test_upgrade_twice_is_a_no_op(engine: sa.Engine, db_url: str) -> None:
+    with Session(engine) as session, session.begin():
+        session.add(Study(id="s", name="S", config={"a": 1}))
+    upgrade(db_url)
+    assert current_revision(db_url) == "0001"
+    with Session(engine) as session:
+        assert session.get(Study, "s") is not None
+
+
+def test_downgrade_to_base_drops_every_table(engine: sa.Engine, db_url: str) -> None:
+    downgrade(db_url, "base")
+    assert current_revision(db_url) is None
+    assert set(sa.inspect(engine).get_table_names()) <= {"alembic_version"}
+    upgrade(db_url)
+    assert _schema_diff(engine) == []
+
+
+def test_fresh_database_has_no_revision(db_url: str) -> None:
+    assert current_revision(db_url) is None
+
+
+def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'p.db'}")
+    try:
+        with engine.connect() as conn:
+            pragma = conn.exec_driver_sql
+            assert pragma("PRAGMA journal_mode").scalar() == "wal"
+            assert pragma("PRAGMA foreign_keys").scalar() == 1
+            assert pragma("PRAGMA synchronous").scalar() == 1  # NORMAL
+            assert pragma("PRAGMA busy_timeout").scalar() == 5000
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize(
+    "url", ["postgres://u:p@h:5432/d", "postgresql://u:p@h:5432/d", "postgresql+psycopg://u:p@h/d"]
+)
+def test_postgres_urls_use_psycopg(url: str) -> None:
+    assert normalize_url(url).drivername == "postgresql+psycopg"
+    assert make_engine(url).dialect.driver == "psycopg"
+
+
+def test_migrations_dir_is_the_top_level_one() -> None:
+    assert (MIGRATIONS_DIR / "env.py").is_file()
+    assert MIGRATIONS_DIR.parent == Path(__file__).resolve().parents[2]
+
+
+# --- constraints and types, on both backends ------------------------------------------
+
+
+def _add_episode(session: Session) -> Episode:
+    # No relationship() links the models, so the unit of work does not order inserts by
+    # foreign key: flush parents first.
+    session.add(Study(id="s", name="S", config={}))
+    session.flush()
+    session.add(
+        ModelVersion(
+            study_id="s",
+            version=0,
+            features=["f"],
+            memory=1,
+            theta=[0.5],
+            lambda_=0.1,
+            prior={"beta": 1.0, "w_time": 1.0, "w_input": 1.0},
+            n_steps=0,
+        )
+    )
+    participant = Participant(study_id="s", platform="mturk", worker_id="W1", assignment_id="A1")
+    session.add(participant)
+    session.flush()
+    episode = Episode(
+        participant_id=participant.id,
+        study_id="s",
+        trial_index=0,
+        condition="direct",
+        map_name="maze",
+        map_digest="0" * 64,
+        goal=1,
+        model_version=0,
+    )
+    session.add(episode)
+    session.flush()
+    return episode
+
+
+def _step(episode: Episode, seq: int) -> Step:
+    return Step(
+        episode_id=episode.id,
+        seq=seq,
+        t=seq,
+        state_before=0,
+        key=1,
+        effect=1,
+        state_input=1,
+        action=0,
+        state_after=1,
+        belief=[0.5, 0.5],
+        q_keep=1.0,
+        q_switch=2.0,
+        cost=1.0,
+        time=1.0,
+        decision_us=120.0,
+    )
+
+
+def test_a_resent_step_is_rejected(engine: sa.Engine) -> None:
+    with session_factory(engine)() as session:
+        episode = _add_episode(session)
+        session.add(_step(episode, 1))
+        session.commit()
+        session.add(_step(episode, 1))
+        with pytest.raises(IntegrityError):
+            session.commit()
+        session.rollback()
+        session.add(_step(episode, 2))
+        session.commit()
+        assert session.scalars(sa.select(Step.seq).order_by(Step.seq)).all() == [1, 2]
+
+
+@pytest.mark.parametrize(
+    ("table", "column", "value"),
+    [
+        (Participant, "status", "paid"),
+        (Participant, "platform", "mechanical-turk"),
+        (Episode, "outcome", "won"),
+    ],
+)
+def test_check_constraints_reject_unknown_values(
+    engine: sa.Engine, table: type[Base], column: str, value: str
+) -> None:
+    with session_factory(engine)() as session:
+        _add_episode(session)
+        session.commit()
+        with pytest.raises(IntegrityError):
+            session.execute(sa.update(table).values({column: value}))
+
+
+def test_unknown_event_kind_and_duplicate_answer_are_rejected(engine: sa.Engine) -> None:
+    with session_factory(engine)() as session:
+        episode = _add_episode(session)
+        session.commit()
+        session.add(Event(participant_id=episode.participant_id, kind="click"))
+        with pytest.raises(IntegrityError):
+            session.commit()
+        session.rollback()
+        for _ in range(2):
+            session.add(SurveyAnswer(participant_id=episode.participant_id, item="q1", value="3"))
+        with pytest.raises(IntegrityError):
+            session.commit()
+
+
+def test_foreign_keys_are_enforced(engine: sa.Engine) -> None:
+    with session_factory(engine)() as session:
+        session.add(Participant(study_id="nope", platform="bot", worker_id="W", assignment_id="A"))
+        with pytest.raises(IntegrityError):
+            session.commit()
+        session.rollback()
+        _add_episode(session)
+        session.commit()
+        # The model version must be one of the study's own.
+        with pytest.raises(IntegrityError):
+            session.execute(sa.update(Episode).values(model_version=7))
+
+
+def test_deleting_a_participant_deletes_their_data(engine: sa.Engine) -> None:
+    with session_factory(engine)() as session:
+        episode = _add_episode(session)
+        session.add(_step(episode, 1))
+        session.add(
+            Event(participant_id=episode.participant_id, episode_id=episode.id, kind="blur")
+        )
+        session.add(SurveyAnswer(participant_id=episode.participant_id, item="q1", value="3"))
+        session.commit()
+        session.execute(sa.delete(Participant))
+        session.commit()
+        for model in (Episode, Step, Event, SurveyAnswer):
+            assert session.scalar(sa.select(sa.func.count()).select_from(model)) == 0
+
+
+def test_defaults_and_utc_datetimes(engine: sa.Engine) -> None:
+    factory = session_factory(engine)
+    with factory() as session:
+        episode = _add_episode(session)
+        participant = session.get_one(Participant, episode.participant_id)
+        plus_two = timezone(timedelta(hours=2))
+        participant.consented_at = datetime(2030, 1, 1, 14, 0, tzinfo=plus_two)
+        session.commit()
+        ids = {participant.id, episode.id}
+    with factory() as session:
+        participant = session.get_one(Participant, participant.id)
+        assert participant.status == "allocated"
+        assert len(participant.id) >= 22
+        assert len(ids) == 2
+        assert participant.consented_at == datetime(2030, 1, 1, 12, 0, tzinfo=UTC)
+        assert participant.consented_at.tzinfo == UTC
+        assert participant.created_at.tzinfo == UTC
+        assert abs(datetime.now(UTC) - participant.created_at) < timedelta(minutes=1)
+        episode = session.get_one(Episode, episode.id)
+        assert (episode.outcome, episode.n_steps, episode.n_fights) == ("running", 0, 0)
+        assert episode.practice is False
+        participant.started_at = datetime(2030, 1, 1)  # naive: refused
+        with pytest.raises(sa.exc.StatementError, match="naive datetime"):
+            session.commit()

@@ -1,0 +1,102 @@
+"""Settings: read from the environment, placeholder secrets refused in production."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from server.config import PLACEHOLDER_SECRET, Settings, get_settings
+
+STRONG_KEY = "k" * 32
+
+
+@pytest.fixture(autouse=True)
+def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in [f"ASSISTLAB_{f.upper()}" for f in Settings.model_fields] + ["DATABASE_URL"]:
+        monkeypatch.delenv(name, raising=False)
+    get_settings.cache_clear()
+
+
+def test_defaults() -> None:
+    s = Settings()
+    assert s.env == "development"
+    assert s.database_url == "sqlite:///./assistlab.db"
+    assert s.secret_key == PLACEHOLDER_SECRET
+    assert s.study_file is None
+    assert (s.host, s.port, s.workers) == ("127.0.0.1", 8000, 1)
+    assert (s.max_frame_bytes, s.min_key_interval_ms, s.public_url) == (4096, 30, None)
+
+
+def test_prefixed_database_url(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ASSISTLAB_DATABASE_URL", "sqlite:///prefixed.db")
+    assert Settings().database_url == "sqlite:///prefixed.db"
+
+
+def test_plain_database_url(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DATABASE_URL", "postgresql+psycopg://u:p@localhost/db")
+    assert Settings().database_url == "postgresql+psycopg://u:p@localhost/db"
+
+
+def test_prefixed_database_url_wins(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DATABASE_URL", "sqlite:///plain.db")
+    monkeypatch.setenv("ASSISTLAB_DATABASE_URL", "sqlite:///prefixed.db")
+    assert Settings().database_url == "sqlite:///prefixed.db"
+
+
+def test_other_fields_from_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("ASSISTLAB_PORT", "9001")
+    monkeypatch.setenv("ASSISTLAB_STUDY_FILE", str(tmp_path / "study.toml"))
+    monkeypatch.setenv("ASSISTLAB_ENV", "test")
+    s = Settings()
+    assert (s.port, s.study_file, s.env) == (9001, tmp_path / "study.toml", "test")
+
+
+def test_empty_variable_means_unset(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ASSISTLAB_STUDY_FILE", "")
+    assert Settings().study_file is None
+
+
+def test_constructor_overrides_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ASSISTLAB_DATABASE_URL", "sqlite:///env.db")
+    assert Settings(database_url="sqlite:///arg.db").database_url == "sqlite:///arg.db"
+
+
+@pytest.mark.parametrize("key", [PLACEHOLDER_SECRET, "x" * 31])
+def test_weak_secret_refused_in_production(key: str) -> None:
+    with pytest.raises(ValidationError, match="ASSISTLAB_SECRET_KEY") as info:
+        Settings(env="production", secret_key=key)
+    if key != PLACEHOLDER_SECRET:
+        assert key not in str(info.value)  # a real (if short) key stays out of logs
+
+
+def test_placeholder_refused_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ASSISTLAB_ENV", "production")
+    with pytest.raises(ValidationError, match="ASSISTLAB_SECRET_KEY"):
+        Settings()
+    monkeypatch.setenv("ASSISTLAB_SECRET_KEY", STRONG_KEY)
+    assert Settings().secret_key == STRONG_KEY
+
+
+@pytest.mark.parametrize("env", ["development", "test"])
+def test_placeholder_accepted_outside_production(env: str) -> None:
+    assert Settings(env=env).secret_key == PLACEHOLDER_SECRET  # type: ignore[arg-type]
+
+
+def test_secret_not_in_repr() -> None:
+    assert STRONG_KEY not in repr(Settings(secret_key=STRONG_KEY))
+
+
+def test_unknown_env_refused() -> None:
+    with pytest.raises(ValidationError, match="env"):
+        Settings(env="staging")  # type: ignore[arg-type]
+
+
+def test_get_settings_is_cached(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ASSISTLAB_PORT", "8123")
+    first = get_settings()
+    monkeypatch.setenv("ASSISTLAB_PORT", "8124")
+    assert get_settings() is first
+    assert first.port == 8123
+    get_settings.cache_clear()
