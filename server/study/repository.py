@@ -1,0 +1,243 @@
+"""Every query of the study app (STYLE.md: queries live in a repository).
+
+:class:`Repository` wraps one SQLAlchemy ``Session`` and never commits: the caller's
+unit of work (the route's session dependency, a test) commits or rolls back once.
+Idempotent writes use ``INSERT ... ON CONFLICT``, spelled per dialect (SQLite and
+PostgreSQL both support it and ``RETURNING``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.orm import Session
+
+from server.engine.features import DEFAULT_FEATURES
+from server.engine.world import WorldConfig
+from server.study.config import StudyConfig
+from server.study.models import (
+    Episode,
+    Event,
+    ModelVersion,
+    Participant,
+    Step,
+    Study,
+    SurveyAnswer,
+)
+
+__all__ = ["ENDED_EARLY", "Repository", "StepInsert"]
+
+# Participants who left before finishing: they do not hold a condition slot.
+ENDED_EARLY = ("returned", "abandoned")
+
+
+@dataclass(frozen=True)
+class StepInsert:
+    """What :meth:`Repository.insert_steps` did: new and already-stored sequence numbers."""
+
+    inserted: tuple[int, ...]
+    duplicates: tuple[int, ...]
+
+
+class Repository:
+    """The study app's queries over one session."""
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+
+    def _insert(self, table: type[Any]) -> Any:
+        """The dialect's INSERT, which has ``on_conflict_do_nothing`` / ``_do_update``."""
+        name = self.session.get_bind().dialect.name
+        if name == "postgresql":
+            return postgresql.insert(table)
+        if name == "sqlite":
+            return sqlite.insert(table)
+        raise NotImplementedError(f"no upsert for the {name} dialect")
+
+    # --- studies ----------------------------------------------------------------------
+
+    def get_study(self, study_id: str) -> Study | None:
+        return self.session.get(Study, study_id)
+
+    def insert_study(self, config: StudyConfig) -> Study:
+        """The study row and its model version 0: the prior (theta = 0 over the default
+        features, so p_kl is p_me at the world's own weights)."""
+        study = Study(id=config.id, name=config.name, config=config.model_dump(mode="json"))
+        self.session.add(study)
+        self.session.flush()  # no relationship(): the parent row goes first
+        world = WorldConfig()
+        self.session.add(
+            ModelVersion(
+                study_id=config.id,
+                version=0,
+                features=list(DEFAULT_FEATURES),
+                memory=config.feature_memory,
+                theta=[0.0] * len(DEFAULT_FEATURES),
+                lambda_=0.0,
+                prior={"beta": 1.0, "w_time": world.w_time, "w_input": world.w_input},
+                n_steps=0,
+                note="prior",
+            )
+        )
+        self.session.flush()
+        return study
+
+    def get_model_version(self, study_id: str, version: int) -> ModelVersion | None:
+        return self.session.get(ModelVersion, (study_id, version))
+
+    # --- participants -----------------------------------------------------------------
+
+    def get_participant(self, participant_id: str) -> Participant | None:
+        return self.session.get(Participant, participant_id)
+
+    def find_participant(self, study_id: str, worker_id: str) -> Participant | None:
+        query = sa.select(Participant).where(
+            Participant.study_id == study_id, Participant.worker_id == worker_id
+        )
+        return self.session.scalars(query).one_or_none()
+
+    def worker_seen_in(self, study_ids: Iterable[str], worker_id: str) -> str | None:
+        """The first of ``study_ids`` (in their order) that ``worker_id`` took part in."""
+        ids = list(study_ids)
+        if not ids:
+            return None
+        query = sa.select(Participant.study_id).where(
+            Participant.worker_id == worker_id, Participant.study_id.in_(ids)
+        )
+        seen = set(self.session.scalars(query))
+        return next((s for s in ids if s in seen), None)
+
+    def count_by_condition(self, study_id: str) -> dict[str, int]:
+        """Participants per stored ``condition`` value, not counting those who left early."""
+        query = (
+            sa.select(Participant.condition, sa.func.count())
+            .where(
+                Participant.study_id == study_id,
+                Participant.status.not_in(ENDED_EARLY),
+                Participant.condition.is_not(None),
+            )
+            .group_by(Participant.condition)
+        )
+        return {str(condition): int(n) for condition, n in self.session.execute(query).all()}
+
+    def insert_participant(self, participant: Participant) -> bool:
+        """Add ``participant`` in a savepoint; False (and nothing added) if the worker
+        already has a row in the study (a concurrent allocation won the race)."""
+        try:
+            with self.session.begin_nested():
+                self.session.add(participant)
+        except sa.exc.IntegrityError:
+            return False
+        return True
+
+    def set_token_hash(self, participant: Participant, digest: str) -> None:
+        participant.token_hash = digest
+        self.session.flush()
+
+    def update_status(
+        self,
+        participant: Participant,
+        *,
+        from_status: str,
+        to_status: str,
+        timestamps: Mapping[str, datetime] | None = None,
+    ) -> bool:
+        """Compare-and-set the status (and ``*_at`` columns); False if the row was no
+        longer in ``from_status`` (another process moved it first)."""
+        query = (
+            sa.update(Participant)
+            .where(Participant.id == participant.id, Participant.status == from_status)
+            .values(status=to_status, **dict(timestamps or {}))
+            .execution_options(synchronize_session=False)
+        )
+        result = self.session.execute(query)
+        moved = isinstance(result, sa.CursorResult) and result.rowcount == 1
+        self.session.refresh(participant)
+        return moved
+
+    # --- episodes, steps, events, survey ------------------------------------------------
+
+    def insert_episode(self, episode: Episode) -> Episode:
+        self.session.add(episode)
+        self.session.flush()
+        return episode
+
+    def open_episode(self, participant_id: str) -> Episode | None:
+        """The participant's running episode (the latest, should there be several)."""
+        query = (
+            sa.select(Episode)
+            .where(Episode.participant_id == participant_id, Episode.outcome == "running")
+            .order_by(Episode.trial_index.desc())
+            .limit(1)
+        )
+        return self.session.scalars(query).first()
+
+    def list_episodes(self, participant_id: str) -> Sequence[Episode]:
+        query = (
+            sa.select(Episode)
+            .where(Episode.participant_id == participant_id)
+            .order_by(Episode.trial_index)
+        )
+        return self.session.scalars(query).all()
+
+    def insert_steps(self, episode_id: str, steps: Sequence[Mapping[str, Any]]) -> StepInsert:
+        """Insert step rows (column -> value, without ``episode_id``); a ``seq`` already
+        stored, or repeated in ``steps``, is skipped and reported as a duplicate."""
+        rows: dict[int, dict[str, Any]] = {}
+        repeated: list[int] = []
+        for step in steps:
+            seq = int(step["seq"])
+            if seq in rows:
+                repeated.append(seq)
+            else:
+                rows[seq] = {**step, "episode_id": episode_id}
+        if not rows:
+            return StepInsert(inserted=(), duplicates=tuple(repeated))
+        query = (
+            self._insert(Step)
+            .values(list(rows.values()))
+            .on_conflict_do_nothing(index_elements=["episode_id", "seq"])
+            .returning(Step.seq)
+        )
+        inserted = set(self.session.scalars(query))
+        stored = tuple(s for s in rows if s in inserted)
+        duplicates = tuple(s for s in rows if s not in inserted) + tuple(repeated)
+        return StepInsert(inserted=stored, duplicates=duplicates)
+
+    def list_steps(self, episode_id: str) -> Sequence[Step]:
+        query = sa.select(Step).where(Step.episode_id == episode_id).order_by(Step.seq)
+        return self.session.scalars(query).all()
+
+    def count_steps(self, episode_id: str) -> int:
+        query = sa.select(sa.func.count()).select_from(Step).where(Step.episode_id == episode_id)
+        return int(self.session.scalar(query) or 0)
+
+    def insert_event(self, event: Event) -> Event:
+        self.session.add(event)
+        self.session.flush()
+        return event
+
+    def upsert_survey_answers(self, participant_id: str, answers: Mapping[str, str]) -> None:
+        """Store each item's answer; answering an item again replaces the value."""
+        if not answers:
+            return
+        rows = [
+            {"participant_id": participant_id, "item": item, "value": value}
+            for item, value in answers.items()
+        ]
+        insert = self._insert(SurveyAnswer).values(rows)
+        query = insert.on_conflict_do_update(
+            index_elements=["participant_id", "item"], set_={"value": insert.excluded.value}
+        )
+        self.session.execute(query)
+
+    def survey_answers(self, participant_id: str) -> dict[str, str]:
+        query = sa.select(SurveyAnswer.item, SurveyAnswer.value).where(
+            SurveyAnswer.participant_id == participant_id
+        )
+        return {item: value for item, value in self.session.execute(query).all()}

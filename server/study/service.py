@@ -1,0 +1,317 @@
+"""The participant lifecycle: allocation, status transitions, sessions, the trial plan.
+
+Functions over a SQLAlchemy ``Session`` (through :class:`Repository`) and the
+:class:`StudyConfig`; no web framework here. None of them commits: the caller's unit
+of work does, once. The rules are in docs/participants.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from server.engine.maps import GridMap
+from server.study import tokens
+from server.study.config import StudyConfig
+from server.study.models import EXTERNAL_ID, Participant, Study, utcnow
+from server.study.repository import ENDED_EARLY, Repository
+
+__all__ = [
+    "ALLOWED",
+    "PREVIEW_ASSIGNMENT",
+    "Allocation",
+    "AllocationError",
+    "BadTransition",
+    "RepeatWorker",
+    "TrialSpec",
+    "advance",
+    "allocate",
+    "authenticate",
+    "condition_orders",
+    "ensure_study",
+    "trial_plan",
+]
+
+# MTurk's assignmentId while a worker previews a HIT they have not accepted.
+PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
+PRACTICE_CONDITION = "direct"
+
+# Allowed moves: the happy path, leaving early from any live status, and the
+# researcher's decision on a submission (a bonus usually follows an approval).
+ALLOWED: Mapping[str, tuple[str, ...]] = {
+    "allocated": ("consented", *ENDED_EARLY),
+    "consented": ("started", *ENDED_EARLY),
+    "started": ("completed", *ENDED_EARLY),
+    "completed": ("submitted", *ENDED_EARLY),
+    "submitted": ("approved", "rejected", "bonused"),
+    "approved": ("bonused",),
+    "rejected": (),
+    "bonused": (),
+    "returned": (),
+    "abandoned": (),
+}
+# The timestamp column each status sets when it is entered.
+_TIMESTAMP = {
+    "consented": "consented_at",
+    "started": "started_at",
+    "completed": "completed_at",
+    "submitted": "submitted_at",
+}
+
+
+class AllocationError(ValueError):
+    """A worker who cannot be given a place in the study."""
+
+
+class RepeatWorker(AllocationError):
+    """A worker who already took part in this study or in one it excludes."""
+
+    def __init__(self, message: str, *, study_id: str) -> None:
+        super().__init__(message)
+        self.study_id = study_id
+
+
+class BadTransition(ValueError):
+    """A status change the lifecycle does not allow."""
+
+    def __init__(self, from_status: str, to_status: str, allowed: Sequence[str]) -> None:
+        nexts = ", ".join(allowed) if allowed else "none: the status is final"
+        super().__init__(
+            f"participant cannot move from {from_status!r} to {to_status!r} (allowed: {nexts})"
+        )
+        self.from_status, self.to_status, self.allowed = from_status, to_status, tuple(allowed)
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """A participant's place in the study and a fresh session token for it."""
+
+    participant: Participant
+    token: str
+    resumed: bool
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial of a participant's plan; ``index`` is the episode's ``trial_index``."""
+
+    index: int
+    practice: bool
+    condition: str
+    map_name: str
+    goal: int
+
+
+def ensure_study(session: Session, study: StudyConfig) -> Study:
+    """The study's row, inserted with its prior model (version 0) on first use."""
+    repo = Repository(session)
+    return repo.get_study(study.id) or repo.insert_study(study)
+
+
+# --- allocation ------------------------------------------------------------------------
+
+
+def _check_external_id(name: str, value: str | None, *, required: bool) -> None:
+    limit = EXTERNAL_ID.length or 64
+    if required and not value:
+        raise AllocationError(f"{name} is missing")
+    if value is not None and len(value) > limit:
+        raise AllocationError(f"{name} is longer than {limit} characters")
+
+
+def condition_orders(conditions: Sequence[str]) -> list[tuple[str, ...]]:
+    """The rows of a Williams Latin square over ``conditions``: each condition appears
+    once in every position and follows every other equally often (n rows for even n,
+    2n for odd n)."""
+    n = len(conditions)
+    base = [0]
+    for k in range(1, n):  # 0, 1, n-1, 2, n-2, ...
+        base.append((k + 1) // 2 if k % 2 else n - k // 2)
+    rows = [tuple(conditions[(b + r) % n] for b in base) for r in range(n)]
+    if n % 2:
+        rows += [row[::-1] for row in rows]
+    return rows
+
+
+def _choose_condition(repo: Repository, study: StudyConfig) -> str:
+    """Least filled: the option with fewest participants who have not left early; ties go
+    to the earliest option (the config's order, or the Latin square's row order)."""
+    if study.design == "within":
+        options = [",".join(row) for row in condition_orders(study.conditions)]
+    else:
+        options = list(study.conditions)
+    counts = repo.count_by_condition(study.id)
+    return min(options, key=lambda option: (counts.get(option, 0), options.index(option)))
+
+
+def _resume(
+    repo: Repository, participant: Participant, assignment_id: str, secret: str
+) -> Allocation:
+    if participant.assignment_id != assignment_id:
+        raise RepeatWorker(
+            f"worker already took part in study {participant.study_id!r} "
+            "(under another assignment)",
+            study_id=participant.study_id,
+        )
+    if participant.status in ENDED_EARLY:
+        raise RepeatWorker(
+            f"worker already left study {participant.study_id!r} ({participant.status})",
+            study_id=participant.study_id,
+        )
+    token = tokens.issue(participant.id, secret)
+    repo.set_token_hash(participant, tokens.token_hash(token))  # retires older tokens
+    return Allocation(participant=participant, token=token, resumed=True)
+
+
+def allocate(
+    session: Session,
+    study: StudyConfig,
+    *,
+    platform: str,
+    worker_id: str,
+    assignment_id: str,
+    hit_id: str | None,
+    external_session_id: str | None,
+    secret: str,
+) -> Allocation:
+    """Give ``worker_id`` a place in ``study``, or hand back the place they have.
+
+    Raises :class:`RepeatWorker` if the worker took part in this study under another
+    assignment (or left it early), or in any of ``study.excluded_studies``;
+    :class:`AllocationError` for a preview or a missing / too long id.
+    """
+    if assignment_id == PREVIEW_ASSIGNMENT:
+        raise AllocationError("a HIT preview cannot start the study: accept the HIT first")
+    _check_external_id("worker id", worker_id, required=True)
+    _check_external_id("assignment id", assignment_id, required=True)
+    _check_external_id("HIT id", hit_id, required=False)
+    _check_external_id("session id", external_session_id, required=False)
+    repo = Repository(session)
+    if repo.get_study(study.id) is None:
+        raise LookupError(f"study {study.id!r} is not in the database: call ensure_study first")
+
+    existing = repo.find_participant(study.id, worker_id)
+    if existing is not None:
+        return _resume(repo, existing, assignment_id, secret)
+    seen = repo.worker_seen_in(study.excluded_studies, worker_id)
+    if seen is not None:
+        raise RepeatWorker(
+            f"worker already took part in study {seen!r}, which study {study.id!r} excludes",
+            study_id=seen,
+        )
+
+    participant = Participant(
+        study_id=study.id,
+        platform=platform,
+        worker_id=worker_id,
+        assignment_id=assignment_id,
+        hit_id=hit_id,
+        external_session_id=external_session_id,
+        condition=_choose_condition(repo, study),
+        status="allocated",
+    )
+    if not repo.insert_participant(participant):
+        # Another request for the same worker committed first (a double click, two tabs).
+        winner = repo.find_participant(study.id, worker_id)
+        if winner is None:
+            raise AllocationError(f"could not allocate worker in study {study.id!r}; try again")
+        return _resume(repo, winner, assignment_id, secret)
+    token = tokens.issue(participant.id, secret)
+    repo.set_token_hash(participant, tokens.token_hash(token))
+    return Allocation(participant=participant, token=token, resumed=False)
+
+
+def authenticate(
+    session: Session,
+    token: str,
+    secret: str,
+    *,
+    max_age: float = tokens.DEFAULT_MAX_AGE_S,
+) -> Participant:
+    """The participant ``token`` belongs to; :class:`tokens.TokenError` if it is invalid,
+    expired, or retired by a newer token (a resume elsewhere)."""
+    participant_id = tokens.verify(token, secret, max_age=max_age)
+    participant = Repository(session).get_participant(participant_id)
+    if participant is None:
+        raise tokens.TokenError("session token names no participant")
+    stored = participant.token_hash or ""
+    if not hmac.compare_digest(stored, tokens.token_hash(token)):
+        raise tokens.TokenError("session token was replaced by a newer one (resumed elsewhere)")
+    return participant
+
+
+# --- status lifecycle ------------------------------------------------------------------
+
+
+def advance(
+    session: Session, participant: Participant, to_status: str, *, now: datetime | None = None
+) -> Participant:
+    """Move ``participant`` to ``to_status``, setting that status's ``*_at`` timestamp;
+    :class:`BadTransition` if the move is not allowed (or another process moved it)."""
+    from_status = participant.status
+    allowed = ALLOWED.get(from_status, ())
+    if to_status not in allowed:
+        raise BadTransition(from_status, to_status, allowed)
+    column = _TIMESTAMP.get(to_status)
+    timestamps = {column: now or utcnow()} if column else {}
+    repo = Repository(session)
+    if not repo.update_status(
+        participant, from_status=from_status, to_status=to_status, timestamps=timestamps
+    ):
+        # The row moved under us; report the transition from where it actually is.
+        raise BadTransition(participant.status, to_status, ALLOWED.get(participant.status, ()))
+    return participant
+
+
+# --- the trial plan --------------------------------------------------------------------
+
+
+def _plan_rng(study: StudyConfig, participant_id: str) -> np.random.Generator:
+    # hashlib, not hash(): str hashes are salted per process, and every process (and a
+    # replay next year) must rebuild the same plan.
+    digest = hashlib.sha256(f"assistlab.plan\x00{study.id}\x00{participant_id}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:16], "big"))
+
+
+def _scored_conditions(study: StudyConfig, participant: Participant) -> list[str]:
+    n = study.trials_per_participant
+    if participant.condition is None:
+        raise ValueError(f"participant {participant.id} has no condition yet")
+    if study.design == "between":
+        return [participant.condition] * n
+    order = participant.condition.split(",")
+    if sorted(order) != sorted(study.conditions):
+        raise ValueError(f"condition order {participant.condition!r} does not fit the study")
+    per_condition = n // len(order)  # the config guarantees an even split
+    return [condition for condition in order for _ in range(per_condition)]
+
+
+def trial_plan(
+    study: StudyConfig,
+    participant: Participant,
+    *,
+    maps: Mapping[str, GridMap] | None = None,
+) -> list[TrialSpec]:
+    """The participant's trials in order: ``practice_trials`` in ``direct``, then the
+    scored ones (under ``within``, blocks in the participant's condition order).
+
+    Practice and scored trials each cycle through ``study.maps`` from the first map; true
+    goals are drawn from a generator seeded by the study and participant ids, so the plan
+    is the same in every process. ``maps`` (``study.grid_maps()``) saves parsing them.
+    """
+    grids = maps if maps is not None else study.grid_maps()
+    rng = _plan_rng(study, participant.id)
+    kinds = [(True, PRACTICE_CONDITION, i) for i in range(study.practice_trials)]
+    kinds += [(False, c, i) for i, c in enumerate(_scored_conditions(study, participant))]
+    plan = []
+    for index, (practice, condition, k) in enumerate(kinds):
+        map_name = study.maps[k % len(study.maps)]
+        goal = int(rng.integers(grids[map_name].n_goals))
+        plan.append(TrialSpec(index, practice, condition, map_name, goal))
+    return plan
