@@ -21,9 +21,12 @@ from pydantic import BaseModel
 
 from server import __version__
 from server.config import Settings, get_settings
-from server.db import make_engine, ping, session_factory
+from server.db import current_revision_of, make_engine, ping, session_factory
 from server.deps import StudyDep
 from server.study.config import StudyConfig, demo_study, load_study
+from server.study.play import EngineCache
+from server.study.service import ensure_study
+from server.study.ws import router as ws_router
 
 ROOT = Path(__file__).resolve().parent.parent
 STATIC_DIR = ROOT / "static"
@@ -61,6 +64,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     engine = make_engine(app.state.settings.database_url)
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
+    if ping(engine)[0] and current_revision_of(engine) is not None:
+        # the study's row and its prior model (version 0), once per database
+        with app.state.sessions() as s:
+            ensure_study(s, app.state.study)
+            s.commit()
     try:
         yield
     finally:
@@ -78,6 +86,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.study = study
     app.state.engine = None
     app.state.templates = Jinja2Templates(directory=TEMPLATES_DIR)
+    app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
     app.include_router(router)
+    app.include_router(ws_router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     return app

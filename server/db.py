@@ -100,3 +100,9 @@ def ping(engine: sa.Engine | None) -> tuple[bool, str]:
     except sa.exc.SQLAlchemyError as exc:
         return False, f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
     return True, "ok"
+
+
+def current_revision_of(engine: sa.Engine) -> str | None:
+    """The migration revision of the database behind ``engine`` (None: not migrated)."""
+    with engine.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()

@@ -92,6 +92,13 @@ class Repository:
 
     # --- participants -----------------------------------------------------------------
 
+    def latest_model_version(self, study_id: str) -> int:
+        """The newest model version of the study (0, the prior, until a refit)."""
+        query = sa.select(sa.func.max(ModelVersion.version)).where(
+            ModelVersion.study_id == study_id
+        )
+        return int(self.session.scalar(query) or 0)
+
     def get_participant(self, participant_id: str) -> Participant | None:
         return self.session.get(Participant, participant_id)
 

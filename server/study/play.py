@@ -1,0 +1,215 @@
+"""Playing trials: the engine on one side, the database on the other (no web code).
+
+An episode in progress is a :class:`~server.engine.LiveEpisode`. It is never the source
+of truth: the stored steps are. Any process rebuilds it by replaying the stored keys
+(the engine is deterministic given the keys and the model version), which is how a
+reconnect that lands on another app process resumes at the same state.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from time import perf_counter_ns
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from server.engine import (
+    Assistant,
+    FeatureSet,
+    LiveEpisode,
+    StepRecord,
+    UserModel,
+    World,
+    WorldConfig,
+    count_fights,
+    soft_values,
+)
+from server.engine.maps import GridMap
+from server.study.config import StudyConfig
+from server.study.models import Episode, ModelVersion, Participant, utcnow
+from server.study.repository import Repository
+from server.study.service import trial_plan
+
+__all__ = ["EngineCache", "Played", "next_episode", "play_key", "rebuild", "finish"]
+
+
+class EngineCache:
+    """Per-process engine objects: one World per map, one UserModel per (map, model
+    version), one Assistant per (map, condition, version). Built on first use; their
+    caches warm up across participants, which is what keeps a keypress in microseconds."""
+
+    def __init__(self, study: StudyConfig) -> None:
+        self.study = study
+        self._grids: dict[str, GridMap] = study.grid_maps()
+        self._worlds: dict[str, World] = {}
+        self._models: dict[tuple[str, int], UserModel] = {}
+        self._assistants: dict[tuple[str, str, int], Assistant] = {}
+        self._lock = threading.Lock()  # websocket handlers run in a thread pool
+
+    @property
+    def grids(self) -> dict[str, GridMap]:
+        return self._grids
+
+    def world(self, map_name: str) -> World:
+        with self._lock:
+            w = self._worlds.get(map_name)
+            if w is None:
+                w = World(self._grids[map_name], WorldConfig(max_steps=self.study.max_steps))
+                self._worlds[map_name] = w
+            return w
+
+    def model(self, map_name: str, mv: ModelVersion) -> UserModel:
+        key = (map_name, mv.version)
+        with self._lock:
+            m = self._models.get(key)
+        if m is None:
+            world = self.world(map_name)
+            prior = soft_values(
+                world,
+                beta=float(mv.prior["beta"]),
+                w_time=float(mv.prior["w_time"]),
+                w_input=float(mv.prior["w_input"]),
+            )
+            m = UserModel(
+                world,
+                prior,
+                features=FeatureSet(names=tuple(mv.features), memory=mv.memory),
+                theta=np.asarray(mv.theta, dtype=float),
+                version=mv.version,
+            )
+            with self._lock:
+                m = self._models.setdefault(key, m)
+        return m
+
+    def assistant(self, map_name: str, condition: str, mv: ModelVersion) -> Assistant:
+        key = (map_name, condition, mv.version)
+        with self._lock:
+            a = self._assistants.get(key)
+        if a is None:
+            model = self.model(map_name, mv)
+            a = Assistant(self.world(map_name), condition, model=model, horizon=self.study.horizon)
+            with self._lock:
+                a = self._assistants.setdefault(key, a)
+        return a
+
+    def live(self, episode: Episode, mv: ModelVersion) -> LiveEpisode:
+        """A fresh LiveEpisode for ``episode`` (no keys applied)."""
+        model = self.model(episode.map_name, mv)
+        assistant = self.assistant(episode.map_name, episode.condition, mv)
+        return LiveEpisode(self.world(episode.map_name), episode.goal, assistant, model)
+
+
+def _model_version(repo: Repository, episode: Episode) -> ModelVersion:
+    mv = repo.get_model_version(episode.study_id, episode.model_version or 0)
+    if mv is None:
+        raise LookupError(f"study {episode.study_id} has no model version {episode.model_version}")
+    return mv
+
+
+def next_episode(
+    session: Session, study: StudyConfig, participant: Participant, cache: EngineCache
+) -> Episode | None:
+    """The participant's running episode, else a new one for the next trial of the plan;
+    None when every trial is done. ``learned`` trials use the newest model version."""
+    repo = Repository(session)
+    running = repo.open_episode(participant.id)
+    if running is not None:
+        return running
+    played = {e.trial_index for e in repo.list_episodes(participant.id)}
+    for spec in trial_plan(study, participant, maps=cache.grids):
+        if spec.index in played:
+            continue
+        version = repo.latest_model_version(study.id) if spec.condition == "learned" else 0
+        episode = Episode(
+            participant_id=participant.id,
+            study_id=study.id,
+            trial_index=spec.index,
+            practice=spec.practice,
+            condition=spec.condition,
+            map_name=spec.map_name,
+            map_digest=cache.grids[spec.map_name].digest(),
+            goal=spec.goal,
+            model_version=version,
+        )
+        return repo.insert_episode(episode)
+    return None
+
+
+def rebuild(session: Session, episode: Episode, cache: EngineCache) -> tuple[LiveEpisode, int]:
+    """The episode's LiveEpisode with every stored key replayed, and the last stored seq
+    (-1 if none). Raises if a stored step does not replay to the same state (which would
+    mean the engine or the model changed under a running episode)."""
+    repo = Repository(session)
+    live = cache.live(episode, _model_version(repo, episode))
+    last = -1
+    for step in repo.list_steps(episode.id):
+        rec = live.step(step.key)
+        if rec.state_after != step.state_after or rec.action != step.action:
+            raise RuntimeError(f"episode {episode.id} step {step.seq} does not replay")
+        last = step.seq
+    return live, last
+
+
+@dataclass(frozen=True)
+class Played:
+    """One applied key: the engine's record and whether it was new to the database."""
+
+    record: StepRecord
+    stored: bool
+    decision_us: float
+
+
+def play_key(
+    session: Session,
+    episode: Episode,
+    live: LiveEpisode,
+    *,
+    seq: int,
+    key: int,
+    client_ms: float | None,
+) -> Played:
+    """Apply ``key`` as step ``seq`` and store it (idempotent on (episode, seq))."""
+    t0 = perf_counter_ns()
+    rec = live.step(key)
+    decision_us = (perf_counter_ns() - t0) / 1e3
+    result = Repository(session).insert_steps(
+        episode.id,
+        [
+            {
+                "seq": seq,
+                "t": rec.t,
+                "state_before": rec.state,
+                "key": rec.input,
+                "effect": rec.effect,
+                "state_input": rec.state_input,
+                "action": rec.action,
+                "state_after": rec.state_after,
+                "belief": [float(b) for b in rec.belief],
+                "q_keep": rec.q[0],
+                "q_switch": rec.q[1],
+                "cost": rec.cost,
+                "time": rec.time,
+                "decision_us": decision_us,
+                "client_time_ms": client_ms,
+            }
+        ],
+    )
+    return Played(rec, bool(result.inserted), decision_us)
+
+
+def finish(session: Session, episode: Episode, *, reached: bool) -> Episode:
+    """Close a finished episode: its outcome and the totals of its stored steps."""
+    steps = Repository(session).list_steps(episode.id)
+    inputs = np.array([s.key for s in steps], dtype=np.intp)
+    actions = np.array([s.action for s in steps], dtype=np.intp)
+    episode.outcome = "reached" if reached else "step_limit"
+    episode.ended_at = utcnow()
+    episode.n_steps = episode.n_inputs = len(steps)
+    episode.user_cost = float(sum(s.cost for s in steps))
+    episode.total_time = float(sum(s.time for s in steps))
+    episode.n_switches = int(np.sum(actions == 1))
+    episode.n_fights = count_fights(inputs, actions)
+    session.flush()
+    return episode

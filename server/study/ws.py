@@ -1,0 +1,342 @@
+"""The game's websocket (docs/protocol.md): numbered keys in, steps and acks out.
+
+A thin adapter: it parses frames, and for each key calls :func:`server.study.play.play_key`
+in one short transaction, then acknowledges the sequence number once the transaction has
+committed. The episode is rebuilt from the database on every ``hello``, so a reconnect
+to any process resumes at the same state. Bad frames get an error frame and change
+nothing; they never reach another session.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from starlette.concurrency import run_in_threadpool
+
+from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode
+from server.study.models import Episode, Event, Participant
+from server.study.play import EngineCache, finish, next_episode, play_key, rebuild
+from server.study.repository import Repository
+from server.study.service import BadTransition, advance, authenticate
+from server.study.tokens import TokenError
+
+router = APIRouter()
+
+CLOSE_BAD_TOKEN = 4401
+CLOSE_TOO_LARGE = 1009
+CLOSE_SERVER_ERROR = 1011
+CLIENT_EVENTS = ("focus", "blur", "resize", "visibility", "reload", "error")
+_KEYS = {name: i for i, name in enumerate(INPUT_NAMES)}
+
+
+class FrameError(ValueError):
+    def __init__(self, code: str, message: str, **extra: Any) -> None:
+        super().__init__(message)
+        self.code = code
+        self.extra = extra
+
+
+@dataclass
+class Connection:
+    participant: Participant
+    episode: Episode | None = None
+    live: LiveEpisode | None = None
+    expected: int = 0
+    last_key_at: float = field(default=-1e9)
+
+
+def _field(msg: dict[str, Any], name: str, kind: type | tuple[type, ...], what: str) -> Any:
+    value = msg.get(name)
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise FrameError("bad_field", f"field {name!r} must be {what}, got {value!r}")
+    return value
+
+
+def _state_frame(conn: Connection, cache: EngineCache, total: int) -> dict[str, Any]:
+    if conn.episode is None or conn.live is None:
+        return {"type": "state", "finished": True, "trials": total}
+    ep, live = conn.episode, conn.live
+    grid = cache.grids[ep.map_name]
+    x, y, mode = live.world.coords(live.state)
+    return {
+        "type": "state",
+        "finished": False,
+        "episode": ep.id,
+        "trial": ep.trial_index,
+        "trials": total,
+        "practice": ep.practice,
+        "map": {
+            "name": grid.name,
+            "rows": grid.to_text().splitlines(),
+            "width": grid.width,
+            "height": grid.height,
+            "goals": [list(g) for g in grid.goals],
+        },
+        "goal": ep.goal,
+        "t": live.t,
+        "x": x,
+        "y": y,
+        "mode": "HV"[mode],
+        "done": live.done,
+    }
+
+
+@router.websocket("/ws")
+async def play_socket(websocket: WebSocket, token: str = "") -> None:
+    app = websocket.app
+    settings, sessions, cache = app.state.settings, app.state.sessions, app.state.engines
+
+    def auth() -> Participant:
+        with sessions() as s:
+            return authenticate(s, token, settings.secret_key)
+
+    try:
+        participant = await run_in_threadpool(auth)
+    except TokenError as exc:
+        await websocket.close(code=CLOSE_BAD_TOKEN, reason=str(exc)[:120])
+        return
+    await websocket.accept()
+    conn = Connection(participant)
+    study = app.state.study
+    total = study.practice_trials + study.trials_per_participant
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            raw = message.get("text")
+            if raw is None:
+                raw = (message.get("bytes") or b"").decode("utf-8", "replace")
+            if len(raw.encode("utf-8")) > settings.max_frame_bytes:
+                await websocket.close(
+                    code=CLOSE_TOO_LARGE, reason=f"frame above {settings.max_frame_bytes} bytes"
+                )
+                return
+            try:
+                for frame in await _handle(conn, raw, app, cache, total):
+                    await websocket.send_text(json.dumps(frame))
+            except FrameError as exc:
+                await websocket.send_text(
+                    json.dumps(
+                        {"type": "error", "code": exc.code, "message": str(exc), **exc.extra}
+                    )
+                )
+    except WebSocketDisconnect:
+        pass
+    except Exception:  # a server fault: close so the client reconnects to a rebuilt state
+        await websocket.close(code=CLOSE_SERVER_ERROR)
+        raise
+    finally:
+        await run_in_threadpool(_log_event, sessions, conn, "disconnect", {})
+
+
+def _log_event(
+    sessions: Any, conn: Connection, kind: str, data: dict[str, Any], client_ms: float | None = None
+) -> None:
+    with sessions() as s:
+        Repository(s).insert_event(
+            Event(
+                participant_id=conn.participant.id,
+                episode_id=conn.episode.id if conn.episode is not None else None,
+                kind=kind,
+                payload=data,
+                client_time_ms=client_ms,
+            )
+        )
+        s.commit()
+
+
+async def _handle(
+    conn: Connection, raw: str, app: Any, cache: EngineCache, total: int
+) -> list[dict[str, Any]]:
+    try:
+        msg = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise FrameError("bad_json", f"not JSON: {exc.msg} at {exc.pos}") from None
+    if not isinstance(msg, dict):
+        raise FrameError("bad_json", "a frame must be a JSON object")
+    kind = msg.get("type")
+    if kind == "ping":
+        return [{"type": "pong", "nonce": msg.get("nonce")}]
+    if kind == "hello":
+        return await run_in_threadpool(_hello, conn, msg, app, cache, total)
+    if kind == "key":
+        return await _key(conn, msg, app, cache, total)
+    if kind == "event":
+        ev = _field(msg, "kind", str, f"one of {', '.join(CLIENT_EVENTS)}")
+        if ev not in CLIENT_EVENTS:
+            raise FrameError("bad_field", f"event kind {ev!r}; valid: {', '.join(CLIENT_EVENTS)}")
+        raw_data = msg.get("data")
+        data: dict[str, Any] = raw_data if isinstance(raw_data, dict) else {}
+        client_ms = msg.get("client_ms") if isinstance(msg.get("client_ms"), int | float) else None
+        await run_in_threadpool(_log_event, app.state.sessions, conn, ev, data, client_ms)
+        return []
+    raise FrameError("unknown_type", f"unknown frame type {kind!r}; valid: hello, key, event, ping")
+
+
+def _hello(
+    conn: Connection, msg: dict[str, Any], app: Any, cache: EngineCache, total: int
+) -> list[dict[str, Any]]:
+    last_ack = msg.get("last_ack", -1)
+    if isinstance(last_ack, bool) or not isinstance(last_ack, int):
+        raise FrameError("bad_field", f"field 'last_ack' must be an integer, got {last_ack!r}")
+    study = app.state.study
+    with app.state.sessions() as s:
+        participant = Repository(s).get_participant(conn.participant.id)
+        assert participant is not None
+        if participant.status == "consented":
+            try:
+                advance(s, participant, "started")
+            except BadTransition:
+                pass  # another connection moved it first
+        if participant.status == "completed" and next_episode(s, study, participant, cache) is None:
+            return [_state_frame(Connection(participant), cache, total)]
+        if participant.status not in ("started",):
+            raise FrameError(
+                "not_playing", f"participant is {participant.status}: there is nothing to play"
+            )
+        episode = next_episode(s, study, participant, cache)
+        if episode is None:  # every trial played: on to the survey
+            advance(s, participant, "completed")
+            conn.episode, conn.live = None, None
+            s.commit()
+            return [_state_frame(conn, cache, total)]
+        live, last = rebuild(s, episode, cache)
+        if last >= 0 or last_ack >= 0:
+            Repository(s).insert_event(
+                Event(
+                    participant_id=participant.id,
+                    episode_id=episode.id,
+                    kind="reconnect",
+                    payload={"last_ack": last_ack, "stored": last},
+                )
+            )
+        s.commit()
+    conn.episode, conn.live, conn.expected = episode, live, last + 1
+    frames = [_state_frame(conn, cache, total)]
+    if last >= 0:
+        frames.append({"type": "ack", "seq": last})
+    return frames
+
+
+async def _key(
+    conn: Connection, msg: dict[str, Any], app: Any, cache: EngineCache, total: int
+) -> list[dict[str, Any]]:
+    seq = _field(msg, "seq", int, "an integer >= 0")
+    name = _field(msg, "key", str, f"one of {', '.join(INPUT_NAMES)}")
+    if name not in _KEYS:
+        raise FrameError(
+            "bad_field", f"unknown key {name!r}; valid: {', '.join(INPUT_NAMES)}", seq=seq
+        )
+    client_ms = msg.get("client_ms")
+    if isinstance(client_ms, bool) or not isinstance(client_ms, int | float | None):
+        raise FrameError("bad_field", "field 'client_ms' must be a number", seq=seq)
+    if conn.episode is None or conn.live is None:
+        raise FrameError("hello_first", "send hello before keys", seq=seq)
+    if seq < conn.expected:
+        return await run_in_threadpool(_replay_step, app, conn, seq)
+    if seq > conn.expected:
+        raise FrameError(
+            "seq_gap",
+            f"key {seq} arrived before key {conn.expected}; re-send from {conn.expected}",
+            seq=seq,
+            expected=conn.expected,
+        )
+    if conn.live.done:
+        raise FrameError("episode_over", "the trial has ended", seq=seq)
+    now = time.monotonic()
+    interval = app.state.settings.min_key_interval_ms / 1000.0
+    if now - conn.last_key_at < interval:
+        raise FrameError(
+            "too_fast",
+            f"keys must be at least {app.state.settings.min_key_interval_ms} ms apart",
+            seq=seq,
+        )
+    conn.last_key_at = now
+    return await run_in_threadpool(_apply, app, conn, seq, _KEYS[name], client_ms, cache, total)
+
+
+def _step_frame(
+    seq: int,
+    effect: int,
+    action: int,
+    state_after: int,
+    live: LiveEpisode,
+    done: bool,
+    reached: bool,
+) -> dict[str, Any]:
+    x, y, mode = live.world.coords(state_after)
+    return {
+        "type": "step",
+        "seq": seq,
+        "effect": EFFECT_NAMES[effect],
+        "action": ACTION_NAMES[action],
+        "x": x,
+        "y": y,
+        "mode": "HV"[mode],
+        "done": done,
+        "reached": reached,
+    }
+
+
+def _apply(
+    app: Any,
+    conn: Connection,
+    seq: int,
+    key: int,
+    client_ms: float | None,
+    cache: EngineCache,
+    total: int,
+) -> list[dict[str, Any]]:
+    assert conn.episode is not None
+    assert conn.live is not None
+    live = conn.live
+    try:
+        with app.state.sessions() as s:
+            episode = s.merge(conn.episode)
+            played = play_key(s, episode, live, seq=seq, key=key, client_ms=client_ms)
+            rec = played.record
+            if rec.done:
+                finish(s, episode, reached=rec.reached)
+            s.commit()
+    except Exception:
+        # Nothing was stored: the engine state must not run ahead of the database.
+        conn.live = None
+        conn.episode = None
+        raise
+    conn.expected = seq + 1
+    frames = [
+        _step_frame(seq, rec.effect, rec.action, rec.state_after, live, rec.done, rec.reached),
+        {"type": "ack", "seq": seq},
+    ]
+    if rec.done:
+        frames += _hello(conn, {"last_ack": -1}, app, cache, total)
+    return frames
+
+
+def _replay_step(app: Any, conn: Connection, seq: int) -> list[dict[str, Any]]:
+    """A key already stored (re-sent after a reconnect): answer it from the database."""
+    assert conn.episode is not None
+    assert conn.live is not None
+    with app.state.sessions() as s:
+        steps = {st.seq: st for st in Repository(s).list_steps(conn.episode.id)}
+    st = steps.get(seq)
+    if st is None:
+        raise FrameError("seq_repeat", f"key {seq} belongs to an earlier trial", seq=seq)
+    reached = conn.live.reached and seq == max(steps)
+    return [
+        _step_frame(
+            seq,
+            st.effect,
+            st.action,
+            st.state_after,
+            conn.live,
+            conn.live.done and seq == max(steps),
+            reached,
+        ),
+        {"type": "ack", "seq": seq},
+    ]

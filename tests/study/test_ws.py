@@ -1,0 +1,368 @@
+"""The game's websocket through TestClient (docs/protocol.md): nothing lost, nothing doubled."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from starlette.websockets import WebSocketDisconnect
+
+from server.app import create_app
+from server.config import Settings
+from server.db import upgrade
+from server.engine import INPUT_NAMES, make_user
+from server.engine.users import Observation
+from server.study.models import Episode, Event, Step
+from server.study.service import advance, allocate
+
+STUDY = """
+id = "ws-test"
+name = "websocket test"
+maps = ["open"]
+conditions = ["timeopt"]
+trials_per_participant = 2
+practice_trials = 1
+"""
+
+
+def _make_app(tmp_path: Path, min_key_interval_ms: int = 0) -> Any:
+    url = f"sqlite:///{tmp_path / 'ws.db'}"
+    upgrade(url)
+    (tmp_path / "study.toml").write_text(STUDY)
+    settings = Settings(
+        env="test",
+        database_url=url,
+        study_file=tmp_path / "study.toml",
+        min_key_interval_ms=min_key_interval_ms,
+        secret_key="x" * 40,
+    )
+    return create_app(settings)
+
+
+@pytest.fixture
+def app(tmp_path: Path) -> Any:
+    return _make_app(tmp_path)
+
+
+@pytest.fixture
+def client(app: Any) -> Iterator[TestClient]:
+    with TestClient(app) as c:
+        yield c
+
+
+def _participant(app: Any, worker: str = "W1") -> str:
+    with app.state.sessions() as s:
+        alloc = allocate(
+            s,
+            app.state.study,
+            platform="mturk",
+            worker_id=worker,
+            assignment_id=f"A-{worker}",
+            hit_id="H",
+            external_session_id=None,
+            secret=app.state.settings.secret_key,
+        )
+        advance(s, alloc.participant, "consented")
+        s.commit()
+        return alloc.token
+
+
+def _recv(ws: Any) -> dict[str, Any]:
+    return json.loads(ws.receive_text())
+
+
+def _until(ws: Any, kind: str) -> dict[str, Any]:
+    while True:
+        frame = _recv(ws)
+        if frame["type"] == kind:
+            return frame
+
+
+class Player:
+    """A boltzmann user playing from the frames it receives, as the bots will."""
+
+    def __init__(self, app: Any, seed: int) -> None:
+        self.app = app
+        self.rng = np.random.default_rng(seed)
+        self.user = make_user("boltzmann", beta=5.0)
+        self.state: dict[str, Any] | None = None
+
+    def begin(self, state: dict[str, Any]) -> None:
+        self.state = state
+        self.world = self.app.state.engines.world(state["map"]["name"])
+        self.user.begin_trial(self.world, state["goal"])
+        self.x, self.y, self.mode = state["x"], state["y"], "HV".index(state["mode"])
+        self.switched = False
+
+    def key(self) -> str:
+        s = self.world.state(self.x, self.y, self.mode)
+        obs = Observation(s, self.x, self.y, self.mode, self.switched, -1, 0)
+        return INPUT_NAMES[self.user.act(obs, self.rng)]
+
+    def saw(self, step: dict[str, Any]) -> None:
+        self.x, self.y, self.mode = step["x"], step["y"], "HV".index(step["mode"])
+        self.switched = step["action"] == "switch"
+
+
+def _stored(app: Any) -> list[tuple[str, int, int]]:
+    with app.state.sessions() as s:
+        rows = s.query(Step.episode_id, Step.seq, Step.key).order_by(Step.id).all()
+    return [(e, q, k) for e, q, k in rows]
+
+
+def test_a_whole_session_with_a_dropped_connection_loses_and_doubles_nothing(
+    app: Any, client: TestClient
+) -> None:
+    token = _participant(app)
+    player = Player(app, seed=3)
+    sent: dict[tuple[str, int], str] = {}  # (episode, seq) -> key
+    acked: dict[str, int] = {}
+    drops = n_sent = 0  # participant ids (so goals) are random: count keys globally
+    finished = False
+    while not finished:
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            episode_id = player.state["episode"] if player.state else None
+            ws.send_text(
+                json.dumps(
+                    {
+                        "type": "hello",
+                        "episode": episode_id,
+                        "last_ack": acked.get(episode_id or "", -1),
+                    }
+                )
+            )
+            state = _until(ws, "state")
+            while True:
+                if state.get("finished"):
+                    finished = True
+                    break
+                player.begin(state)
+                ep = state["episode"]
+                seq = acked.get(ep, -1) + 1
+                # re-send what was sent and not acknowledged (the client keeps it)
+                while (ep, seq) in sent:
+                    ws.send_text(
+                        json.dumps(
+                            {"type": "key", "seq": seq, "key": sent[(ep, seq)], "client_ms": 0}
+                        )
+                    )
+                    step = _until(ws, "step")
+                    player.saw(step)
+                    acked[ep] = _until(ws, "ack")["seq"]
+                    seq += 1
+                done = False
+                while not done:
+                    key = player.key()
+                    sent[(ep, seq)] = key
+                    ws.send_text(
+                        json.dumps(
+                            {"type": "key", "seq": seq, "key": key, "client_ms": seq * 100.0}
+                        )
+                    )
+                    n_sent += 1
+                    if drops < 3 and n_sent == 4 + 3 * drops:  # drop before the answer
+                        drops += 1
+                        break
+                    step = _until(ws, "step")
+                    player.saw(step)
+                    acked[ep] = _until(ws, "ack")["seq"]
+                    done = step["done"]
+                    seq += 1
+                if not done:
+                    break  # the socket closes; reconnect
+                state = _until(ws, "state")
+    assert drops == 3
+    stored = _stored(app)
+    assert len(stored) == len(set((e, q) for e, q, _ in stored))  # none doubled
+    assert {(e, q): INPUT_NAMES[k] for e, q, k in stored} == sent  # none lost, none changed
+    with app.state.sessions() as s:
+        episodes = s.query(Episode).order_by(Episode.trial_index).all()
+        kinds = [k for (k,) in s.query(Event.kind).all()]
+    assert [e.outcome for e in episodes] == ["reached"] * 3
+    assert episodes[0].practice
+    assert sum(e.n_steps for e in episodes) == len(stored)
+    assert "reconnect" in kinds
+    assert "disconnect" in kinds
+
+
+def test_a_reconnect_resumes_at_the_same_state(app: Any, client: TestClient) -> None:
+    token = _participant(app)
+    with client.websocket_connect(f"/ws?token={token}") as ws:
+        ws.send_text(json.dumps({"type": "hello", "episode": None, "last_ack": -1}))
+        first = _until(ws, "state")
+        for seq, key in enumerate(["up", "up", "rotate"]):
+            ws.send_text(json.dumps({"type": "key", "seq": seq, "key": key}))
+            last = _until(ws, "step")
+            _until(ws, "ack")
+    with client.websocket_connect(f"/ws?token={token}") as ws:
+        ws.send_text(json.dumps({"type": "hello", "episode": first["episode"], "last_ack": 2}))
+        again = _until(ws, "state")
+        assert _recv(ws) == {"type": "ack", "seq": 2}
+    assert again["episode"] == first["episode"]
+    assert (again["x"], again["y"], again["mode"], again["t"]) == (
+        last["x"],
+        last["y"],
+        last["mode"],
+        3,
+    )
+
+
+@pytest.mark.parametrize(
+    ("frame", "code"),
+    [
+        ("not json", "bad_json"),
+        ("[1, 2]", "bad_json"),
+        ('{"type": "dance"}', "unknown_type"),
+        ('{"type": "key", "seq": "0", "key": "up"}', "bad_field"),
+        ('{"type": "key", "seq": 0, "key": "jump"}', "bad_field"),
+        ('{"type": "key", "seq": true, "key": "up"}', "bad_field"),
+        ('{"type": "key", "seq": 5, "key": "up"}', "seq_gap"),
+        ('{"type": "event", "kind": "explode"}', "bad_field"),
+    ],
+)
+def test_bad_frames_get_an_error_frame_and_change_nothing(
+    app: Any, client: TestClient, frame: str, code: str
+) -> None:
+    token = _participant(app)
+    with client.websocket_connect(f"/ws?token={token}") as ws:
+        ws.send_text(json.dumps({"type": "hello", "episode": None, "last_ack": -1}))
+        _until(ws, "state")
+        ws.send_text(frame)
+        err = _recv(ws)
+        assert err["type"] == "error"
+        assert err["code"] == code
+        assert err["message"]
+        # the session goes on
+        ws.send_text(json.dumps({"type": "key", "seq": 0, "key": "up"}))
+        assert _until(ws, "ack") == {"type": "ack", "seq": 0}
+    assert [q for _, q, _ in _stored(app)] == [0]
+
+
+def test_keys_before_hello_faster_than_a_human_and_oversized_frames(tmp_path: Path) -> None:
+    app = _make_app(tmp_path, min_key_interval_ms=10_000)
+    with TestClient(app) as client:
+        token = _participant(app)
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            ws.send_text(json.dumps({"type": "key", "seq": 0, "key": "up"}))
+            assert _recv(ws)["code"] == "hello_first"
+            ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
+            _until(ws, "state")
+            ws.send_text(json.dumps({"type": "key", "seq": 0, "key": "up"}))
+            _until(ws, "ack")
+            ws.send_text(json.dumps({"type": "key", "seq": 1, "key": "up"}))
+            assert _recv(ws)["code"] == "too_fast"
+            ws.send_text("x" * 5000)
+            with pytest.raises(WebSocketDisconnect) as exc:
+                ws.receive_text()
+            assert exc.value.code == 1009
+    assert [q for _, q, _ in _stored(app)] == [0]
+
+
+def test_a_bad_token_is_refused_and_one_participant_cannot_touch_another(
+    app: Any, client: TestClient
+) -> None:
+    with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect("/ws?token=bogus"):
+        pass
+    assert exc.value.code == 4401
+    a, b = _participant(app, "WA"), _participant(app, "WB")
+    with client.websocket_connect(f"/ws?token={a}") as ws:
+        ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
+        ep_a = _until(ws, "state")["episode"]
+    with client.websocket_connect(f"/ws?token={b}") as ws:
+        # B names A's episode: B still gets only its own
+        ws.send_text(json.dumps({"type": "hello", "episode": ep_a, "last_ack": -1}))
+        assert _until(ws, "state")["episode"] != ep_a
+
+
+_values = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-5, 10**12),
+    st.floats(),
+    st.text(max_size=20),
+    st.lists(st.integers(), max_size=3),
+)
+_frames = st.one_of(
+    st.text(max_size=60),
+    st.dictionaries(
+        st.sampled_from(
+            ["type", "seq", "key", "kind", "data", "last_ack", "client_ms", "nonce", "episode"]
+        ),
+        _values,
+        max_size=5,
+    ).map(json.dumps),
+    st.fixed_dictionaries(
+        {
+            "type": st.sampled_from(["key", "event", "hello", "ping", "x"]),
+            "seq": _values,
+            "key": st.one_of(_values, st.sampled_from(list(INPUT_NAMES))),
+        }
+    ).map(json.dumps),
+)
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(frames=st.lists(_frames, min_size=1, max_size=6))
+def test_random_frames_never_break_the_session(app: Any, frames: list[str]) -> None:
+    """Whatever arrives, the server answers with documented frames and keeps the session:
+    afterwards the next key is applied and acknowledged, and only real keys are stored."""
+    with TestClient(app) as client:
+        token = _participant(app, worker=f"H{next(_workers)}")
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
+            _until(ws, "state")
+            for frame in frames:
+                ws.send_text(frame)
+            ws.send_text(json.dumps({"type": "ping", "nonce": "end"}))
+            seen = []
+            while True:
+                f = _recv(ws)
+                seen.append(f)
+                if f == {"type": "pong", "nonce": "end"}:
+                    break
+            assert {f["type"] for f in seen} <= {"error", "step", "ack", "state", "pong"}
+            assert all(f["code"] in ERROR_CODES for f in seen if f["type"] == "error")
+            stored = [q for (q,) in _seqs(app, token)]
+            nxt = len(stored)
+            ws.send_text(json.dumps({"type": "key", "seq": nxt, "key": "rotate"}))
+            assert _until(ws, "ack")["seq"] == nxt
+        assert [q for (q,) in _seqs(app, token)] == list(range(nxt + 1))
+
+
+_workers = itertools.count()
+ERROR_CODES = {
+    "bad_json",
+    "unknown_type",
+    "bad_field",
+    "seq_gap",
+    "seq_repeat",
+    "too_fast",
+    "episode_over",
+    "hello_first",
+    "not_playing",
+}
+
+
+def _seqs(app: Any, token: str) -> list[tuple[int]]:
+    from server.study.tokens import verify
+
+    pid = verify(token, app.state.settings.secret_key)
+    with app.state.sessions() as s:
+        return [
+            (q,)
+            for (q,) in s.query(Step.seq)
+            .join(Episode, Episode.id == Step.episode_id)
+            .filter(Episode.participant_id == pid)
+            .order_by(Step.seq)
+            .all()
+        ]
