@@ -23,6 +23,7 @@ from server import __version__
 from server.config import Settings, get_settings
 from server.db import current_revision_of, make_engine, ping, session_factory
 from server.deps import StudyDep
+from server.study.api import router as api_router
 from server.study.config import StudyConfig, demo_study, load_study
 from server.study.play import EngineCache
 from server.study.service import ensure_study
@@ -89,5 +90,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
     app.include_router(router)
     app.include_router(ws_router)
+    app.include_router(api_router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     return app

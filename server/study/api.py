@@ -1,0 +1,213 @@
+"""The participant's HTTP API: join, consent, answer the survey, submit.
+
+The pages call it from the browser and the headless bots call it over HTTP; the game
+itself runs over the websocket (ws.py). Routes parse, call one service function in one
+transaction, and serialise; the session is bound by the bearer token.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated, Any, Literal
+from urllib.parse import urlsplit
+
+from fastapi import APIRouter, Depends, Header, HTTPException, Request
+from pydantic import BaseModel, Field
+from sqlalchemy.orm import Session
+
+from server.deps import SettingsDep, StudyDep
+from server.study.config import StudyConfig
+from server.study.models import Participant
+from server.study.repository import Repository
+from server.study.service import AllocationError, BadTransition, advance, allocate, authenticate
+from server.study.tokens import TokenError
+
+router = APIRouter(prefix="/api")
+
+PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
+# Only MTurk's own hosts may receive the final form (turkSubmitTo comes from the query
+# string, so anything else would let a link post a worker's assignment elsewhere).
+MTURK_HOSTS = ("www.mturk.com", "workersandbox.mturk.com")
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """One transaction per request: committed if the route returns, rolled back if not."""
+    with request.app.state.sessions() as session:
+        try:
+            yield session
+            session.commit()
+        except BaseException:
+            session.rollback()
+            raise
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def get_participant(
+    session: SessionDep, settings: SettingsDep, authorization: str = Header(default="")
+) -> Participant:
+    scheme, _, token = authorization.partition(" ")
+    if scheme.lower() != "bearer" or not token:
+        raise HTTPException(401, "send the session token as 'Authorization: Bearer TOKEN'")
+    try:
+        return authenticate(session, token, settings.secret_key)
+    except TokenError as exc:
+        raise HTTPException(401, str(exc)) from exc
+
+
+ParticipantDep = Annotated[Participant, Depends(get_participant)]
+
+
+class JoinRequest(BaseModel):
+    platform: Literal["mturk", "prolific", "local", "bot"]
+    worker_id: str = Field(min_length=1, max_length=64)
+    assignment_id: str = Field(min_length=1, max_length=64)
+    hit_id: str | None = Field(default=None, max_length=64)
+    external_session_id: str | None = Field(default=None, max_length=64)
+
+
+class Joined(BaseModel):
+    token: str
+    participant: str
+    status: str
+    resumed: bool
+    trials: int
+
+
+class Status(BaseModel):
+    participant: str
+    status: str
+
+
+class SurveyRequest(BaseModel):
+    answers: dict[str, str | int]
+
+
+class SubmitRequest(BaseModel):
+    turk_submit_to: str | None = Field(default=None, max_length=200)
+
+
+class Submitted(BaseModel):
+    status: str
+    mturk_action: str | None = None
+    assignment_id: str | None = None
+    completion_code: str | None = None
+    redirect: str | None = None
+
+
+@router.post("/join", status_code=201)
+def join(body: JoinRequest, session: SessionDep, study: StudyDep, settings: SettingsDep) -> Joined:
+    """Allocate (or resume) a place; a preview cannot start, a repeat worker is refused."""
+    if body.assignment_id == PREVIEW_ASSIGNMENT:
+        raise HTTPException(409, "this is a preview: accept the HIT to start the task")
+    try:
+        alloc = allocate(
+            session,
+            study,
+            platform=body.platform,
+            worker_id=body.worker_id,
+            assignment_id=body.assignment_id,
+            hit_id=body.hit_id,
+            external_session_id=body.external_session_id,
+            secret=settings.secret_key,
+        )
+    except AllocationError as exc:
+        raise HTTPException(403, str(exc)) from exc
+    p = alloc.participant
+    return Joined(
+        token=alloc.token,
+        participant=p.id,
+        status=p.status,
+        resumed=alloc.resumed,
+        trials=study.practice_trials + study.trials_per_participant,
+    )
+
+
+def _move(session: Session, participant: Participant, to: str) -> Status:
+    try:
+        advance(session, participant, to)
+    except BadTransition as exc:
+        raise HTTPException(409, str(exc)) from exc
+    return Status(participant=participant.id, status=participant.status)
+
+
+@router.post("/consent")
+def consent(session: SessionDep, participant: ParticipantDep) -> Status:
+    if participant.status != "allocated":  # consenting twice (a reload) is harmless
+        return Status(participant=participant.id, status=participant.status)
+    return _move(session, participant, "consented")
+
+
+@router.get("/me")
+def me(participant: ParticipantDep) -> Status:
+    return Status(participant=participant.id, status=participant.status)
+
+
+def _check_answers(study: StudyConfig, answers: dict[str, str | int]) -> dict[str, str]:
+    items = {item.id: item for item in study.survey}
+    unknown = sorted(set(answers) - set(items))
+    if unknown:
+        raise HTTPException(422, f"unknown survey items {unknown}; valid: {sorted(items)}")
+    out: dict[str, str] = {}
+    for key, value in answers.items():
+        item = items[key]
+        if item.kind == "likert":
+            scale = item.scale or 7
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= scale:
+                raise HTTPException(422, f"{key}: a rating from 1 to {scale}, got {value!r}")
+        elif len(str(value)) > 2000:
+            raise HTTPException(422, f"{key}: at most 2000 characters")
+        out[key] = str(value)
+    missing = sorted(i for i, item in items.items() if item.kind == "likert" and i not in out)
+    if missing:
+        raise HTTPException(422, f"please answer {missing}")
+    return out
+
+
+@router.post("/survey")
+def survey(
+    body: SurveyRequest, session: SessionDep, study: StudyDep, participant: ParticipantDep
+) -> Status:
+    if participant.status != "completed":
+        raise HTTPException(
+            409, f"the survey comes after the trials (status: {participant.status})"
+        )
+    Repository(session).upsert_survey_answers(participant.id, _check_answers(study, body.answers))
+    return Status(participant=participant.id, status=participant.status)
+
+
+def mturk_action(turk_submit_to: str | None) -> str:
+    """``turkSubmitTo`` + ``/mturk/externalSubmit``, for MTurk's own hosts only."""
+    if not turk_submit_to:
+        raise HTTPException(422, "turk_submit_to is required for an MTurk assignment")
+    parts = urlsplit(turk_submit_to)
+    if parts.scheme != "https" or parts.hostname not in MTURK_HOSTS or parts.port:
+        raise HTTPException(
+            422,
+            f"turk_submit_to must be https://{MTURK_HOSTS[0]} or "
+            f"https://{MTURK_HOSTS[1]}, got {turk_submit_to!r}",
+        )
+    return f"https://{parts.hostname}/mturk/externalSubmit"
+
+
+@router.post("/submit")
+def submit(
+    body: SubmitRequest, session: SessionDep, study: StudyDep, participant: ParticipantDep
+) -> Submitted:
+    """Mark the work submitted and say where the final form goes (MTurk) or which code /
+    redirect ends it (Prolific, local)."""
+    answered = Repository(session).survey_answers(participant.id)
+    if participant.status == "completed" and any(
+        i.kind == "likert" and i.id not in answered for i in study.survey
+    ):
+        raise HTTPException(409, "answer the survey first")
+    action = mturk_action(body.turk_submit_to) if participant.platform == "mturk" else None
+    if participant.status != "submitted":
+        _move(session, participant, "submitted")
+    out: dict[str, Any] = {"status": participant.status}
+    if participant.platform == "mturk":
+        out.update(mturk_action=action, assignment_id=participant.assignment_id)
+    else:
+        out.update(completion_code=study.completion_code, redirect=study.prolific_completion_url)
+    return Submitted(**out)
