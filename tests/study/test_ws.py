@@ -33,8 +33,8 @@ practice_trials = 1
 """
 
 
-def _make_app(tmp_path: Path, min_key_interval_ms: int = 0) -> Any:
-    url = f"sqlite:///{tmp_path / 'ws.db'}"
+def _make_app(tmp_path: Path, min_key_interval_ms: int = 0, url: str | None = None) -> Any:
+    url = url or f"sqlite:///{tmp_path / 'ws.db'}"
     upgrade(url)
     (tmp_path / "study.toml").write_text(STUDY)
     settings = Settings(
@@ -48,7 +48,13 @@ def _make_app(tmp_path: Path, min_key_interval_ms: int = 0) -> Any:
 
 
 @pytest.fixture
-def app(tmp_path: Path) -> Any:
+def app(tmp_path: Path, db_url: str) -> Any:
+    """The app on each backend (SQLite file, PostgreSQL; see conftest.py)."""
+    return _make_app(tmp_path, url=db_url)
+
+
+@pytest.fixture
+def sqlite_app(tmp_path: Path) -> Any:
     return _make_app(tmp_path)
 
 
@@ -313,9 +319,10 @@ _frames = st.one_of(
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(frames=st.lists(_frames, min_size=1, max_size=6))
-def test_random_frames_never_break_the_session(app: Any, frames: list[str]) -> None:
+def test_random_frames_never_break_the_session(sqlite_app: Any, frames: list[str]) -> None:
     """Whatever arrives, the server answers with documented frames and keeps the session:
     afterwards the next key is applied and acknowledged, and only real keys are stored."""
+    app = sqlite_app
     with TestClient(app) as client:
         token = _participant(app, worker=f"H{next(_workers)}")
         with client.websocket_connect(f"/ws?token={token}") as ws:
