@@ -25,6 +25,7 @@ from server.db import current_revision_of, make_engine, ping, session_factory
 from server.deps import StudyDep
 from server.study.api import router as api_router
 from server.study.config import StudyConfig, demo_study, load_study
+from server.study.pages import router as pages_router
 from server.study.play import EngineCache
 from server.study.service import ensure_study
 from server.study.ws import router as ws_router
@@ -91,5 +92,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(router)
     app.include_router(ws_router)
     app.include_router(api_router)
+    app.include_router(pages_router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     return app

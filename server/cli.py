@@ -212,7 +212,41 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         metavar="URL",
         help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
     )
-    return p, {"simulate": sim, "report": rep, "serve": srv, "db": db}
+    bots = sub.add_parser(
+        "bots",
+        help="headless bot users that play the whole study over HTTP and websockets",
+        description="Play the whole flow (preview, join, consent, trials, survey, submit) "
+        "as N simulated workers against a running server on this machine, and print a "
+        "JSON summary (docs/bots.md).",
+    )
+    bots.add_argument(
+        "--url",
+        required=True,
+        help="the server, e.g. http://127.0.0.1:8000 (loopback addresses only)",
+    )
+    bots.add_argument("--n", type=_positive("--n"), default=20, help="bots (default: 20)")
+    bots.add_argument(
+        "--population",
+        default="boltzmann",
+        help=f"their brains: {', '.join(POPULATIONS)}, or module:Class (default: %(default)s)",
+    )
+    bots.add_argument(
+        "--concurrency",
+        type=_positive("--concurrency"),
+        default=10,
+        help="bots playing at once (default: 10)",
+    )
+    bots.add_argument(
+        "--drop-every",
+        type=_integer("--drop-every", 0),
+        default=0,
+        metavar="K",
+        help="drop the connection after every K keys and reconnect (default: 0)",
+    )
+    bots.add_argument(
+        "--seed", type=_integer("--seed", 0), default=0, help="random seed (default: 0)"
+    )
+    return p, {"simulate": sim, "report": rep, "serve": srv, "db": db, "bots": bots}
 
 
 def _parse_params(items: Sequence[str], parser: _Parser) -> dict[str, Any]:
@@ -337,6 +371,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _serve(args, commands["serve"])
     if args.command == "db":
         return _db(args, commands["db"])
+    if args.command == "bots":
+        return _bots(args, commands["bots"])
     return _simulate(args, commands["simulate"])
 
 
@@ -412,6 +448,25 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
     else:
         uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
     return 0
+
+
+def _bots(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.bots import run_bots
+
+    try:
+        summary = run_bots(
+            args.url,
+            args.n,
+            args.population,
+            concurrency=args.concurrency,
+            drop_every=args.drop_every,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        parser.error(str(exc).splitlines()[0])
+    sys.stdout.write(json.dumps(summary) + "\n")
+    ok = summary["completed"] == summary["participants"] and summary["lost_steps"] == 0
+    return 0 if ok else 1
 
 
 def _db(args: argparse.Namespace, parser: _Parser) -> int:

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 # Milliseconds a SQLite connection waits for another writer's lock before failing.
-SQLITE_BUSY_TIMEOUT_MS = 5000
+SQLITE_BUSY_TIMEOUT_MS = 30000
 
 
 def normalize_url(url: str | URL) -> URL:
@@ -33,6 +33,8 @@ def normalize_url(url: str | URL) -> URL:
 
 
 def _set_sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+    # Transactions are begun explicitly (_sqlite_begin), not by the driver.
+    dbapi_connection.isolation_level = None
     cursor = dbapi_connection.cursor()
     try:
         # WAL: readers never block the writer; NORMAL is durable across application
@@ -45,13 +47,25 @@ def _set_sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
         cursor.close()
 
 
+def _sqlite_begin(conn: sa.Connection) -> None:
+    # Take the write lock when the transaction starts. pysqlite's own deferred BEGIN
+    # comes late (a SAVEPOINT released before it commits for real), and a read that is
+    # later upgraded to a write fails with "database is locked" instead of waiting.
+    conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+
 def make_engine(url: str | URL, **kwargs: Any) -> sa.Engine:
     """An engine for ``url``; extra keyword arguments go to :func:`sqlalchemy.create_engine`."""
     parsed = normalize_url(url)
+    if "pool_size" not in kwargs and "poolclass" not in kwargs:
+        # websocket handlers and requests run in a thread pool of 40: let them all hold
+        # a connection for their short transactions instead of queueing for 5.
+        kwargs.update(pool_size=10, max_overflow=30)
     if parsed.get_backend_name() == "sqlite":
         connect_args = {"check_same_thread": False, **kwargs.pop("connect_args", {})}
         engine = sa.create_engine(parsed, connect_args=connect_args, **kwargs)
         sa.event.listen(engine, "connect", _set_sqlite_pragmas)
+        sa.event.listen(engine, "begin", _sqlite_begin)
         return engine
     kwargs.setdefault("pool_pre_ping", True)
     return sa.create_engine(parsed, **kwargs)

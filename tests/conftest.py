@@ -1,9 +1,10 @@
 """Shared test configuration.
 
-PostgreSQL tests read their server's URL from ``ASSISTLAB_TEST_POSTGRES_URL`` and skip
-without it, so a laptop without PostgreSQL still runs the rest. CI sets
-``ASSISTLAB_REQUIRE_POSTGRES=1`` too: then a skipped ``postgres`` test is a failure, and
-so is a run in which no ``postgres`` test ran at all.
+PostgreSQL tests read their server's URL from ``ASSISTLAB_TEST_POSTGRES_URL`` and browser
+tests need Debian's Chromium and Playwright's package; without them they skip, so a
+laptop without either still runs the rest. CI sets ``ASSISTLAB_REQUIRE_POSTGRES=1`` and
+``ASSISTLAB_REQUIRE_BROWSER=1``: then a skipped test of that marker is a failure, and so
+is a run in which no test of that marker passed.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import os
 
 import pytest
 
-_REQUIRE = {"postgres": "ASSISTLAB_REQUIRE_POSTGRES"}
+_REQUIRE = {"postgres": "ASSISTLAB_REQUIRE_POSTGRES", "browser": "ASSISTLAB_REQUIRE_BROWSER"}
 _ran: dict[str, int] = {}
 
 

@@ -8,10 +8,11 @@ transaction, and serialise; the session is bound by the bearer token.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
-from fastapi import APIRouter, Depends, Header, HTTPException, Request
+from fastapi import APIRouter, Header, HTTPException, Request
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
@@ -30,33 +31,32 @@ PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
 MTURK_HOSTS = ("www.mturk.com", "workersandbox.mturk.com")
 
 
-def get_session(request: Request) -> Iterator[Session]:
-    """One transaction per request: committed if the route returns, rolled back if not."""
-    with request.app.state.sessions() as session:
-        try:
-            yield session
-            session.commit()
-        except BaseException:
-            session.rollback()
-            raise
+@contextmanager
+def transaction(request: Request) -> Iterator[Session]:
+    """One transaction, committed when the block ends (rolled back on an exception).
+
+    Deliberately a block inside the route, not a yield dependency: a dependency's
+    teardown runs in another hop through the thread pool, and with the pool full of
+    requests waiting for SQLite's write lock, the lock holder could not get a thread to
+    commit (50 bots deadlocked a server that way). It also commits before the response
+    is sent, so a client acting at once on a 201 finds its row.
+    """
+    with request.app.state.sessions.begin() as session:
+        yield session
 
 
-SessionDep = Annotated[Session, Depends(get_session)]
-
-
-def get_participant(
-    session: SessionDep, settings: SettingsDep, authorization: str = Header(default="")
-) -> Participant:
+def authorized(session: Session, request: Request, authorization: str) -> Participant:
+    """The participant of the bearer token in ``authorization``, else 401."""
     scheme, _, token = authorization.partition(" ")
     if scheme.lower() != "bearer" or not token:
         raise HTTPException(401, "send the session token as 'Authorization: Bearer TOKEN'")
     try:
-        return authenticate(session, token, settings.secret_key)
+        return authenticate(session, token, request.app.state.settings.secret_key)
     except TokenError as exc:
         raise HTTPException(401, str(exc)) from exc
 
 
-ParticipantDep = Annotated[Participant, Depends(get_participant)]
+AuthHeader = Annotated[str, Header(alias="Authorization")]
 
 
 class JoinRequest(BaseModel):
@@ -97,21 +97,22 @@ class Submitted(BaseModel):
 
 
 @router.post("/join", status_code=201)
-def join(body: JoinRequest, session: SessionDep, study: StudyDep, settings: SettingsDep) -> Joined:
+def join(body: JoinRequest, request: Request, study: StudyDep, settings: SettingsDep) -> Joined:
     """Allocate (or resume) a place; a preview cannot start, a repeat worker is refused."""
     if body.assignment_id == PREVIEW_ASSIGNMENT:
         raise HTTPException(409, "this is a preview: accept the HIT to start the task")
     try:
-        alloc = allocate(
-            session,
-            study,
-            platform=body.platform,
-            worker_id=body.worker_id,
-            assignment_id=body.assignment_id,
-            hit_id=body.hit_id,
-            external_session_id=body.external_session_id,
-            secret=settings.secret_key,
-        )
+        with transaction(request) as session:
+            alloc = allocate(
+                session,
+                study,
+                platform=body.platform,
+                worker_id=body.worker_id,
+                assignment_id=body.assignment_id,
+                hit_id=body.hit_id,
+                external_session_id=body.external_session_id,
+                secret=settings.secret_key,
+            )
     except AllocationError as exc:
         raise HTTPException(403, str(exc)) from exc
     p = alloc.participant
@@ -133,15 +134,19 @@ def _move(session: Session, participant: Participant, to: str) -> Status:
 
 
 @router.post("/consent")
-def consent(session: SessionDep, participant: ParticipantDep) -> Status:
-    if participant.status != "allocated":  # consenting twice (a reload) is harmless
-        return Status(participant=participant.id, status=participant.status)
-    return _move(session, participant, "consented")
+def consent(request: Request, authorization: AuthHeader = "") -> Status:
+    with transaction(request) as session:
+        participant = authorized(session, request, authorization)
+        if participant.status != "allocated":  # consenting twice (a reload) is harmless
+            return Status(participant=participant.id, status=participant.status)
+        return _move(session, participant, "consented")
 
 
 @router.get("/me")
-def me(participant: ParticipantDep) -> Status:
-    return Status(participant=participant.id, status=participant.status)
+def me(request: Request, authorization: AuthHeader = "") -> Status:
+    with transaction(request) as session:
+        participant = authorized(session, request, authorization)
+        return Status(participant=participant.id, status=participant.status)
 
 
 def _check_answers(study: StudyConfig, answers: dict[str, str | int]) -> dict[str, str]:
@@ -167,14 +172,17 @@ def _check_answers(study: StudyConfig, answers: dict[str, str | int]) -> dict[st
 
 @router.post("/survey")
 def survey(
-    body: SurveyRequest, session: SessionDep, study: StudyDep, participant: ParticipantDep
+    body: SurveyRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
 ) -> Status:
-    if participant.status != "completed":
-        raise HTTPException(
-            409, f"the survey comes after the trials (status: {participant.status})"
-        )
-    Repository(session).upsert_survey_answers(participant.id, _check_answers(study, body.answers))
-    return Status(participant=participant.id, status=participant.status)
+    with transaction(request) as session:
+        participant = authorized(session, request, authorization)
+        if participant.status != "completed":
+            raise HTTPException(
+                409, f"the survey comes after the trials (status: {participant.status})"
+            )
+        answers = _check_answers(study, body.answers)
+        Repository(session).upsert_survey_answers(participant.id, answers)
+        return Status(participant=participant.id, status=participant.status)
 
 
 def mturk_action(turk_submit_to: str | None) -> str:
@@ -193,21 +201,25 @@ def mturk_action(turk_submit_to: str | None) -> str:
 
 @router.post("/submit")
 def submit(
-    body: SubmitRequest, session: SessionDep, study: StudyDep, participant: ParticipantDep
+    body: SubmitRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
 ) -> Submitted:
     """Mark the work submitted and say where the final form goes (MTurk) or which code /
     redirect ends it (Prolific, local)."""
-    answered = Repository(session).survey_answers(participant.id)
-    if participant.status == "completed" and any(
-        i.kind == "likert" and i.id not in answered for i in study.survey
-    ):
-        raise HTTPException(409, "answer the survey first")
-    action = mturk_action(body.turk_submit_to) if participant.platform == "mturk" else None
-    if participant.status != "submitted":
-        _move(session, participant, "submitted")
-    out: dict[str, Any] = {"status": participant.status}
-    if participant.platform == "mturk":
-        out.update(mturk_action=action, assignment_id=participant.assignment_id)
-    else:
-        out.update(completion_code=study.completion_code, redirect=study.prolific_completion_url)
+    with transaction(request) as session:
+        participant = authorized(session, request, authorization)
+        answered = Repository(session).survey_answers(participant.id)
+        if participant.status == "completed" and any(
+            i.kind == "likert" and i.id not in answered for i in study.survey
+        ):
+            raise HTTPException(409, "answer the survey first")
+        action = mturk_action(body.turk_submit_to) if participant.platform == "mturk" else None
+        if participant.status != "submitted":
+            _move(session, participant, "submitted")
+        out: dict[str, Any] = {"status": participant.status}
+        if participant.platform == "mturk":
+            out.update(mturk_action=action, assignment_id=participant.assignment_id)
+        else:
+            out.update(
+                completion_code=study.completion_code, redirect=study.prolific_completion_url
+            )
     return Submitted(**out)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from time import perf_counter_ns
 
 import numpy as np
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.engine import (
@@ -122,7 +123,7 @@ def next_episode(
         if spec.index in played:
             continue
         version = repo.latest_model_version(study.id) if spec.condition == "learned" else 0
-        episode = Episode(
+        new = Episode(
             participant_id=participant.id,
             study_id=study.id,
             trial_index=spec.index,
@@ -133,7 +134,11 @@ def next_episode(
             goal=spec.goal,
             model_version=version,
         )
-        return repo.insert_episode(episode)
+        try:
+            with session.begin_nested():  # another socket of the same participant may race
+                return repo.insert_episode(new)
+        except IntegrityError:  # it created this trial's episode first: use that one
+            return repo.open_episode(participant.id)
     return None
 
 

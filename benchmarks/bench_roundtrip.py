@@ -1,0 +1,241 @@
+"""Web round trip of a keypress: headless bots against a real `assistlab serve`.
+
+Starts ``assistlab serve`` itself (one uvicorn process, a fresh SQLite file; and, with
+``--postgres-url``, a second server on a fresh PostgreSQL database
+``assistlab_bench_<hex>``, created with AUTOCOMMIT and dropped afterwards), then runs
+1, 50 and 200 concurrent bots (``--quick``: 1 and 5) through the whole flow (preview,
+join, consent, practice + 2 trials on the ``open`` map under ``timeopt`` / ``prior``,
+survey, submit). The round trip of a key is the bot's time from sending the ``key``
+frame to reading its ``step`` frame: websocket, server loop, the engine's decision and
+the step's database commit (the ``step`` is sent after the commit).
+
+Two paces: ``human`` bots wait ``--think-ms`` (default 150 ms) between keys, about the
+fastest a person presses; ``flat-out`` bots press the next key as soon as they have the
+answer to the last, which measures the server at saturation. The server runs with
+``ASSISTLAB_MIN_KEY_INTERVAL_MS=0`` so neither pace is refused.
+
+On Linux the bots (this process) are pinned to core 0 and the server to core 1 (a
+2-core machine: the two share it, and PostgreSQL runs on both); ``--no-pin`` pins
+neither. Before the measured runs, 3 bots warm the server's engine caches (excluded).
+
+Usage: python benchmarks/bench_roundtrip.py [--quick] [--json PATH]
+       [--postgres-url postgresql://postgres@127.0.0.1:5432/test] [--think-ms MS]
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as C  # noqa: E402  (pins to one core before numpy loads)
+
+from server.bots import run_bots  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+STUDY = """
+id = "bench-roundtrip"
+name = "round-trip benchmark"
+maps = ["open"]
+conditions = ["timeopt", "prior"]
+trials_per_participant = 2
+practice_trials = 1
+"""
+POPULATION = "boltzmann"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def serve(database_url: str, tmp: Path, *, pin: bool) -> Iterator[str]:
+    """``assistlab serve`` on a free loopback port; yields its URL."""
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ASSISTLAB_")}
+    env.pop("DATABASE_URL", None)
+    env["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = "0"
+    study = tmp / "study.toml"
+    study.write_text(STUDY)
+    log_path = tmp / f"server-{port}.log"
+    cores = os.cpu_count() or 1
+
+    def pin_server() -> None:  # runs in the child before exec
+        if pin and cores > 1 and hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, {1})
+        elif hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, set(range(cores)))
+
+    with log_path.open("w") as log:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "serve",
+                "--port",
+                str(port),
+                "--database-url",
+                database_url,
+                "--study",
+                str(study),
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            preexec_fn=pin_server,
+        )
+        url = f"http://127.0.0.1:{port}"
+        try:
+            import httpx2
+
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if httpx2.get(f"{url}/healthz", timeout=1.0).status_code == 200:
+                        break
+                except httpx2.HTTPError:
+                    pass
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit(f"serve did not start:\n{log_path.read_text()[-3000:]}")
+                time.sleep(0.2)
+            yield url
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    tracebacks = log_path.read_text().count("Traceback")
+    if tracebacks:
+        print(f"note: the server logged {tracebacks} traceback(s) ({log_path})")
+
+
+@contextmanager
+def postgres_database(server_url: str) -> Iterator[str]:
+    """A fresh database on the PostgreSQL server at ``server_url``; dropped afterwards."""
+    import sqlalchemy as sa
+
+    from server.db import make_engine, normalize_url
+
+    name = f"assistlab_bench_{secrets.token_hex(4)}"
+    admin = make_engine(server_url, isolation_level="AUTOCOMMIT", poolclass=sa.pool.NullPool)
+    with admin.connect() as conn:
+        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    try:
+        yield normalize_url(server_url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()
+
+
+def measure(url: str, backend: str, sizes: list[int], think_ms: float) -> list[dict[str, Any]]:
+    run_bots(url, 3, POPULATION, concurrency=3, seed=999)  # warm-up, not reported
+    rows = []
+    for pace, ms in (("human", think_ms), ("flat-out", 0.0)):
+        for n in sizes:
+            s = run_bots(url, n, POPULATION, concurrency=n, seed=n, think_ms=ms, timeout_s=300)
+            s.update(backend=backend, pace=pace, think_ms=ms, bots=n)
+            rows.append(s)
+            print(
+                f"  {backend} {pace:8s} {n:4d} bots: p50 {s['rtt_ms_p50']} ms, "
+                f"p99 {s['rtt_ms_p99']} ms, {s['keys_per_s']} keys/s, errors {s['errors']}",
+                flush=True,
+            )
+    return rows
+
+
+def main() -> int:
+    p = C.parser(__doc__.splitlines()[0])
+    p.add_argument("--postgres-url", metavar="URL", help="also run on a fresh database here")
+    p.add_argument("--think-ms", type=float, default=150.0, help="pause of 'human' bots")
+    args = p.parse_args()
+    info = C.machine_info()
+    C.print_machine(info)
+    sizes = [1, 5] if args.quick else [1, 50, 200]
+    pin = not args.no_pin
+    print(
+        f"one uvicorn process ({'pinned to core 1' if pin else 'not pinned'}), bots in this "
+        f"process ({'core 0' if pin else 'not pinned'}); population {POPULATION}, map open, "
+        "3 episodes per bot (practice + timeopt/prior trials), human pace "
+        f"{args.think_ms:g} ms between keys"
+    )
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="bench-roundtrip-") as d:
+        tmp = Path(d)
+        with serve(f"sqlite:///{tmp / 'bench.db'}", tmp, pin=pin) as url:
+            rows += measure(url, "sqlite", sizes, args.think_ms)
+        if args.postgres_url:
+            with postgres_database(args.postgres_url) as db_url:
+                with serve(db_url, tmp, pin=pin) as url:
+                    rows += measure(url, "postgresql", sizes, args.think_ms)
+    print("\nkeypress round trip, ms (send key -> its step frame), and throughput")
+    C.print_table(
+        [
+            "backend",
+            "pace",
+            "bots",
+            "keys",
+            "p50",
+            "p90",
+            "p99",
+            "max",
+            "keys/s",
+            "completed",
+            "lost",
+            "errors",
+            "seconds",
+        ],
+        [
+            [
+                r["backend"],
+                r["pace"],
+                r["bots"],
+                r["keys_sent"],
+                r["rtt_ms_p50"],
+                r["rtt_ms_p90"],
+                r["rtt_ms_p99"],
+                r["rtt_ms_max"],
+                r["keys_per_s"],
+                f"{r['completed']}/{r['bots']}",
+                r["lost_steps"],
+                r["errors"],
+                r["seconds"],
+            ]
+            for r in rows
+        ],
+        digits=[0, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 1],
+    )
+    for r in rows:
+        if r["error_samples"]:
+            head = f"{r['backend']} {r['pace']} {r['bots']} bots"
+            print(f"{head}, first errors: {r['error_samples']}")
+    C.write_json(
+        args.json,
+        {
+            "benchmark": "roundtrip",
+            "quick": args.quick,
+            "machine": info,
+            "think_ms": args.think_ms,
+            "rows": rows,
+        },
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

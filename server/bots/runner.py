@@ -1,0 +1,173 @@
+"""Run N headless bots against a server on this machine and summarise them (docs/bots.md).
+
+``run_bots(url, n, population, ...)`` returns one JSON-ready dict; ``assistlab bots``
+prints it. At most ``concurrency`` bots play at a time (an ``asyncio.Semaphore``); each
+has its own HTTP client and websocket. Only loopback URLs are accepted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import secrets
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from server.engine.users import resolve_population
+
+from .client import Bot, BotConfig, BotResult, check_loopback
+
+__all__ = ["run_bots", "run_bots_async", "summarise"]
+
+ERROR_SAMPLES = 5
+
+
+def run_bots(
+    url: str,
+    n: int,
+    population: str,
+    *,
+    concurrency: int = 10,
+    user_params: dict[str, Any] | None = None,
+    seed: int = 0,
+    drop_every: int = 0,
+    timeout_s: float = 120.0,
+    max_keys: int = 5000,
+    think_ms: float = 0.0,
+    reconnect_delay_ms: float = 50.0,
+    platform: str = "mturk",
+    run_id: str | None = None,
+) -> dict[str, Any]:
+    """Play ``n`` bots of ``population`` against the server at ``url``; the summary.
+
+    ValueError (before any traffic) for a URL that is not on this machine, an unknown
+    population or bad parameters. Every bot stops by itself after ``timeout_s`` seconds
+    or ``max_keys`` keys. ``drop_every`` > 0 closes each bot's socket after every N-th
+    key, before its answer (fault injection). ``think_ms`` is the least time between two
+    keys of a bot; a bot also slows down by itself when the server answers ``too_fast``.
+    """
+    return asyncio.run(
+        run_bots_async(
+            url,
+            n,
+            population,
+            concurrency=concurrency,
+            user_params=user_params,
+            seed=seed,
+            drop_every=drop_every,
+            timeout_s=timeout_s,
+            max_keys=max_keys,
+            think_ms=think_ms,
+            reconnect_delay_ms=reconnect_delay_ms,
+            platform=platform,
+            run_id=run_id,
+        )
+    )
+
+
+async def run_bots_async(
+    url: str,
+    n: int,
+    population: str,
+    *,
+    concurrency: int = 10,
+    user_params: dict[str, Any] | None = None,
+    seed: int = 0,
+    drop_every: int = 0,
+    timeout_s: float = 120.0,
+    max_keys: int = 5000,
+    think_ms: float = 0.0,
+    reconnect_delay_ms: float = 50.0,
+    platform: str = "mturk",
+    run_id: str | None = None,
+) -> dict[str, Any]:
+    """:func:`run_bots` inside a running event loop."""
+    url = check_loopback(url)
+    for name, value, low in (
+        ("n", n, 1),
+        ("concurrency", concurrency, 1),
+        ("drop_every", drop_every, 0),
+        ("max_keys", max_keys, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if not timeout_s > 0:
+        raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+    for name, ms in (("think_ms", think_ms), ("reconnect_delay_ms", reconnect_delay_ms)):
+        if isinstance(ms, bool) or not isinstance(ms, int | float) or not ms >= 0:
+            raise ValueError(f"{name} must be a number >= 0, got {ms!r}")
+    if platform not in ("mturk", "bot"):
+        raise ValueError(f"platform must be 'mturk' or 'bot', got {platform!r}")
+    params = dict(user_params or {})
+    resolve_population(population)(**params)  # fail now, with the engine's message
+    config = BotConfig(
+        url=url,
+        population=population,
+        user_params=params,
+        seed=seed,
+        run_id=run_id or secrets.token_hex(4),
+        platform=platform,
+        drop_every=drop_every,
+        think_ms=think_ms,
+        reconnect_delay_ms=reconnect_delay_ms,
+        timeout_s=timeout_s,
+        max_keys=max_keys,
+    )
+    gate = asyncio.Semaphore(concurrency)
+
+    async def one(i: int) -> BotResult:
+        async with gate:
+            return await Bot(config, i).run()
+
+    t0 = time.perf_counter()
+    results = await asyncio.gather(*(one(i) for i in range(n)))
+    seconds = time.perf_counter() - t0
+    summary = summarise(results, seconds)
+    summary.update(
+        url=url,
+        run_id=config.run_id,
+        population=population,
+        user_params=params,
+        concurrency=concurrency,
+        drop_every=drop_every,
+        seed=seed,
+    )
+    return summary
+
+
+def summarise(results: Sequence[BotResult], seconds: float) -> dict[str, Any]:
+    """The JSON summary of a run's bot results (docs/bots.md lists the fields)."""
+    rtts = np.asarray([r for b in results for r in b.rtts], dtype=np.float64)
+
+    def pct(q: float) -> float | None:
+        return round(float(np.percentile(rtts, q)), 3) if rtts.size else None
+
+    errors = [f"{b.worker_id}: {e}" for b in results for e in b.errors]
+    keys = sum(b.keys_sent for b in results)
+    return {
+        "participants": sum(1 for b in results if b.joined),
+        "previews_refused": sum(1 for b in results if b.preview_checked),
+        "bots": len(results),
+        "completed": sum(1 for b in results if b.completed),
+        "episodes": sum(b.episodes for b in results),
+        "steps": sum(b.steps for b in results),
+        "keys_sent": keys,
+        "resent": sum(b.resent for b in results),
+        "implied_acks": sum(b.implied_acks for b in results),
+        "lost_steps": sum(b.lost_steps for b in results),
+        "acked_mismatch": sum(b.acked_mismatch for b in results),
+        "drops": sum(b.drops for b in results),
+        "connections": sum(b.connections for b in results),
+        "too_fast": sum(b.too_fast for b in results),
+        "errors": len(errors),
+        "error_samples": errors[:ERROR_SAMPLES],
+        "rtt_samples": int(rtts.size),
+        "rtt_ms_p50": pct(50),
+        "rtt_ms_p90": pct(90),
+        "rtt_ms_p99": pct(99),
+        "rtt_ms_max": round(float(rtts.max()), 3) if rtts.size else None,
+        "keys_per_s": round(keys / seconds, 1) if seconds > 0 else None,
+        "seconds": round(seconds, 3),
+    }

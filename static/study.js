@@ -1,0 +1,374 @@
+// The participant's flow on the study page (docs/game.md): join, consent, instructions,
+// the game (game.js), the survey, and the end (a form POSTed to MTurk, or a Prolific
+// completion code). The page's template hands over the launch parameters and the study
+// in a JSON script tag; the session token lives in sessionStorage, keyed by assignment,
+// so a reload resumes where the participant was.
+
+import { Game } from "./game.js";
+
+const page = JSON.parse(document.getElementById("page-data").textContent);
+const launch = page.launch;
+const study = page.study;
+const storeKey = `assistlab:${study.id}:${launch.assignment_id}`;
+
+let token = null;
+let game = null;
+
+class ApiError extends Error {
+  constructor(status, detail) {
+    super(detail);
+    this.status = status;
+  }
+}
+
+async function api(path, { method = "GET", body } = {}) {
+  const headers = { Accept: "application/json" };
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  if (token) headers.Authorization = `Bearer ${token}`;
+  let response;
+  try {
+    response = await fetch(path, {
+      method,
+      headers,
+      body: body === undefined ? undefined : JSON.stringify(body),
+    });
+  } catch {
+    throw new ApiError(0, "The server cannot be reached. Check your connection and try again.");
+  }
+  let data = null;
+  try {
+    data = await response.json();
+  } catch {
+    data = null;
+  }
+  if (!response.ok) {
+    const detail = data && data.detail;
+    const text = typeof detail === "string" ? detail : JSON.stringify(detail ?? response.status);
+    throw new ApiError(response.status, text);
+  }
+  return data;
+}
+
+// --- screens ---------------------------------------------------------------------------
+
+function show(id) {
+  for (const section of document.querySelectorAll("[data-screen]")) {
+    section.hidden = section.id !== `screen-${id}`;
+  }
+  document.body.dataset.view = id;
+  const target = document.querySelector(`#screen-${id} [data-autofocus]:not([disabled])`);
+  if (target) target.focus();
+}
+
+function message(title, text) {
+  document.getElementById("message-title").textContent = title;
+  document.getElementById("message-text").textContent = text;
+  show("message");
+}
+
+function $(id) {
+  return document.getElementById(id);
+}
+
+// --- the flow --------------------------------------------------------------------------
+
+async function main() {
+  if (launch.preview) {
+    // a preview shows the task, but nothing may start: no join, no token
+    $("preview-notice").hidden = false;
+    $("start-button").disabled = true;
+    show("instructions");
+    return;
+  }
+  let status = null;
+  let resumed = false;
+  token = sessionStorage.getItem(storeKey);
+  if (token) {
+    try {
+      status = (await api("/api/me")).status;
+      resumed = true;
+    } catch (err) {
+      if (err.status !== 401) return message("Something went wrong", err.message);
+      token = null;
+    }
+  }
+  if (!token) {
+    try {
+      const joined = await api("/api/join", {
+        method: "POST",
+        body: {
+          platform: launch.platform,
+          worker_id: launch.worker_id,
+          assignment_id: launch.assignment_id,
+          hit_id: launch.hit_id,
+          external_session_id: launch.external_session_id,
+        },
+      });
+      token = joined.token;
+      status = joined.status;
+      resumed = joined.resumed;
+      sessionStorage.setItem(storeKey, token);
+    } catch (err) {
+      if (err.status === 403) {
+        return message(
+          "You cannot take part in this study",
+          `${err.message}. This study is for people who have not taken part before. ` +
+            "Please return the task; thank you for your interest.",
+        );
+      }
+      if (err.status === 409) return message("This is a preview", err.message);
+      return message("The task could not start", err.message);
+    }
+  }
+  route(status, resumed);
+}
+
+function route(status, resumed) {
+  switch (status) {
+    case "allocated":
+      return showConsent();
+    case "consented":
+      return showInstructions();
+    case "started":
+      return startGame(resumed);
+    case "completed":
+      return showSurvey();
+    case "submitted":
+      return finish(true);
+    default:
+      return message(
+        "This session has ended",
+        `Your session is ${status}: there is nothing more to do here.`,
+      );
+  }
+}
+
+function showConsent() {
+  const check = $("consent-check");
+  const button = $("consent-button");
+  check.dataset.autofocus = "";
+  check.addEventListener("change", () => {
+    button.disabled = !check.checked;
+  });
+  button.addEventListener("click", async () => {
+    button.disabled = true;
+    try {
+      await api("/api/consent", { method: "POST" });
+      showInstructions();
+    } catch (err) {
+      $("consent-error").textContent = err.message;
+      button.disabled = false;
+    }
+  });
+  show("consent");
+}
+
+function showInstructions() {
+  const button = $("start-button");
+  button.dataset.autofocus = "";
+  button.addEventListener("click", () => startGame(false), { once: true });
+  show("instructions");
+}
+
+function startGame(resumed) {
+  show("game");
+  game = new Game({
+    root: $("game"),
+    canvas: $("game-canvas"),
+    token,
+    practiceTrials: study.practice_trials,
+    onCounter: (text) => {
+      $("trial-counter").textContent = text;
+    },
+    onMode: (text) => {
+      $("mode-label").textContent = text;
+    },
+    onCue: (text) => {
+      $("cue").textContent = text || "\u00a0";
+    },
+    onStatus: (text) => {
+      $("status-line").textContent = text || "\u00a0";
+    },
+    onFinished: () => {
+      game = null;
+      setTimeout(showSurvey, 600);
+    },
+    onFatal: (text) => message("The game stopped", text),
+  });
+  if (resumed) game.logEvent("reload", { resumed: true });
+  game.start();
+}
+
+function likertItem(item) {
+  const set = document.createElement("fieldset");
+  set.className = "likert";
+  const legend = document.createElement("legend");
+  legend.textContent = item.prompt;
+  set.append(legend);
+  const scale = document.createElement("div");
+  scale.className = "likert-scale";
+  const low = document.createElement("span");
+  low.className = "anchor";
+  low.textContent = "Strongly disagree";
+  scale.append(low);
+  for (let v = 1; v <= (item.scale || 7); v++) {
+    const label = document.createElement("label");
+    const input = document.createElement("input");
+    input.type = "radio";
+    input.name = item.id;
+    input.value = String(v);
+    input.required = true;
+    label.append(input, document.createTextNode(String(v)));
+    scale.append(label);
+  }
+  const high = document.createElement("span");
+  high.className = "anchor";
+  high.textContent = "Strongly agree";
+  scale.append(high);
+  set.append(scale);
+  return set;
+}
+
+function textItem(item) {
+  const wrap = document.createElement("p");
+  const label = document.createElement("label");
+  label.htmlFor = `survey-${item.id}`;
+  label.textContent = item.prompt;
+  const area = document.createElement("textarea");
+  area.id = `survey-${item.id}`;
+  area.name = item.id;
+  area.rows = 4;
+  area.maxLength = 2000;
+  wrap.append(label, document.createElement("br"), area);
+  return wrap;
+}
+
+function showSurvey() {
+  const form = $("survey-form");
+  form.replaceChildren();
+  for (const item of study.survey) {
+    form.append(item.kind === "likert" ? likertItem(item) : textItem(item));
+  }
+  const error = document.createElement("p");
+  error.className = "form-error";
+  error.id = "survey-error";
+  error.setAttribute("role", "alert");
+  const button = document.createElement("button");
+  button.type = "submit";
+  button.id = "survey-submit";
+  button.textContent = "Submit";
+  form.append(error, button);
+  form.addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const answers = {};
+    const unanswered = [];
+    for (const item of study.survey) {
+      if (item.kind === "likert") {
+        const chosen = form.querySelector(`input[name="${item.id}"]:checked`);
+        if (chosen) answers[item.id] = Number(chosen.value);
+        else unanswered.push(item.prompt);
+      } else {
+        const text = form.elements.namedItem(item.id).value.trim();
+        if (text) answers[item.id] = text;
+      }
+    }
+    if (unanswered.length) {
+      error.textContent = `Please answer: ${unanswered.join(" / ")}`;
+      return;
+    }
+    button.disabled = true;
+    error.textContent = "";
+    try {
+      await api("/api/survey", { method: "POST", body: { answers } });
+      await finish(false, answers);
+    } catch (err) {
+      error.textContent = err.message;
+      button.disabled = false;
+    }
+  });
+  const first = form.querySelector("input, textarea");
+  if (first) first.dataset.autofocus = "";
+  show("survey");
+}
+
+async function finish(again, answers = {}) {
+  let done;
+  try {
+    done = await api("/api/submit", {
+      method: "POST",
+      body: { turk_submit_to: launch.turk_submit_to },
+    });
+  } catch (err) {
+    return message("Your work could not be submitted", err.message);
+  }
+  if (done.mturk_action) {
+    const post = () => postToMturk(done.mturk_action, done.assignment_id, answers);
+    if (again) {
+      $("done-text").textContent =
+        "Your work is saved. If Mechanical Turk did not register it, send it again:";
+      const button = $("done-button");
+      button.hidden = false;
+      button.dataset.autofocus = "";
+      button.addEventListener("click", post, { once: true });
+      return show("done");
+    }
+    $("done-text").textContent = "Sending your work to Mechanical Turk\u2026";
+    show("done");
+    return post();
+  }
+  sessionStorage.removeItem(storeKey);
+  $("done-text").textContent = "Your answers are saved. Thank you for taking part.";
+  if (done.completion_code) {
+    $("done-code").textContent = done.completion_code;
+    $("done-code-line").hidden = false;
+  }
+  if (done.redirect) {
+    const line = $("done-redirect");
+    const link = document.createElement("a");
+    link.href = done.redirect;
+    link.textContent = "return to Prolific";
+    line.append("You will be taken back to Prolific in a few seconds, or ", link, ".");
+    line.hidden = false;
+    setTimeout(() => location.assign(done.redirect), 4000);
+  }
+  show("done");
+}
+
+/** MTurk's external question ends with a form POSTed to externalSubmit. */
+function postToMturk(action, assignmentId, answers) {
+  const form = document.createElement("form");
+  form.method = "POST";
+  form.action = action;
+  const add = (name, value) => {
+    const input = document.createElement("input");
+    input.type = "hidden";
+    input.name = name;
+    input.value = String(value);
+    form.append(input);
+  };
+  add("assignmentId", assignmentId);
+  for (const [name, value] of Object.entries(answers)) add(name, value);
+  if (Object.keys(answers).length === 0) add("completed", "1"); // MTurk wants a field
+  document.body.append(form);
+  sessionStorage.removeItem(storeKey);
+  form.submit();
+}
+
+// --- page events, logged on the game's socket -------------------------------------------
+
+window.addEventListener("focus", () => game && game.logEvent("focus"));
+window.addEventListener("blur", () => game && game.logEvent("blur"));
+document.addEventListener("visibilitychange", () => {
+  if (game) game.logEvent("visibility", { state: document.visibilityState });
+});
+let resizeTimer = null;
+window.addEventListener("resize", () => {
+  clearTimeout(resizeTimer);
+  resizeTimer = setTimeout(() => {
+    if (!game) return;
+    game.logEvent("resize", { width: window.innerWidth, height: window.innerHeight });
+    game.resize();
+  }, 250);
+});
+
+main();

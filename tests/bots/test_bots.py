@@ -1,0 +1,186 @@
+"""Headless bots against a real `assistlab serve` (issue 3, item 8): real HTTP, real
+websockets, the whole flow; nothing lost, also with dropped connections."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx2
+import pytest
+
+from server.bots import check_loopback, run_bots
+
+ROOT = Path(__file__).resolve().parent.parent.parent
+STUDY = """
+id = "bots-test"
+name = "bots test"
+maps = ["open"]
+conditions = ["timeopt", "prior"]
+trials_per_participant = 2
+practice_trials = 1
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _serve(tmp: Path, min_key_interval_ms: int | None) -> Iterator[str]:
+    (tmp / "study.toml").write_text(STUDY)
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ASSISTLAB_")}
+    env.pop("DATABASE_URL", None)
+    if min_key_interval_ms is not None:
+        env["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = str(min_key_interval_ms)
+    log = (tmp / "server.log").open("w")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--database-url",
+            f"sqlite:///{tmp / 'bots.db'}",
+            "--study",
+            str(tmp / "study.toml"),
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                if httpx2.get(f"{url}/healthz", timeout=1.0).status_code == 200:
+                    break
+            except httpx2.HTTPError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"serve did not start:\n{(tmp / 'server.log').read_text()}")
+            time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A server that lets bots press as fast as they like."""
+    yield from _serve(tmp_path_factory.mktemp("bots"), min_key_interval_ms=0)
+
+
+@pytest.fixture(scope="module")
+def default_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A server with the default settings (keys at least 30 ms apart)."""
+    yield from _serve(tmp_path_factory.mktemp("bots-default"), min_key_interval_ms=None)
+
+
+def test_twenty_bots_play_the_whole_flow_and_lose_nothing(server: str) -> None:
+    s = run_bots(server, n=20, population="boltzmann", concurrency=10, timeout_s=60)
+    assert s["errors"] == 0, s["error_samples"]
+    assert s["participants"] == 20
+    assert s["previews_refused"] == 20
+    assert s["completed"] == 20
+    assert s["episodes"] == 60  # 1 practice + 2 trials each
+    assert s["lost_steps"] == 0
+    assert s["acked_mismatch"] == 0
+    assert s["steps"] == s["keys_sent"] > 0  # no drops: every key acknowledged
+    assert s["resent"] == 0
+    assert s["rtt_samples"] == s["keys_sent"]
+    assert 0 < s["rtt_ms_p50"] <= s["rtt_ms_p99"]
+    for name in ("participants", "completed", "episodes", "steps", "lost_steps", "errors"):
+        assert isinstance(s[name], int)
+
+
+def test_dropped_connections_lose_nothing(server: str) -> None:
+    s = run_bots(server, n=5, population="stubborn", concurrency=5, drop_every=7, seed=1)
+    assert s["errors"] == 0, s["error_samples"]
+    assert s["completed"] == 5
+    assert s["episodes"] == 15
+    assert s["lost_steps"] == 0
+    assert s["acked_mismatch"] == 0
+    assert s["drops"] > 0
+    assert s["resent"] > 0
+    assert s["connections"] == 5 + s["drops"]
+    assert s["steps"] == s["keys_sent"]  # every key sent was stored exactly once
+
+
+def test_a_plug_in_population_on_the_bot_platform(server: str) -> None:
+    s = run_bots(
+        server,
+        n=2,
+        population="server.engine.users:AdaptiveUser",
+        user_params={"beta": 4.0},
+        think_ms=5,
+        platform="bot",
+    )
+    assert s["errors"] == 0, s["error_samples"]
+    assert s["completed"] == 2
+    assert s["lost_steps"] == 0
+
+
+def test_bots_slow_down_when_the_server_says_too_fast(default_server: str) -> None:
+    s = run_bots(default_server, n=3, population="boltzmann", concurrency=3, drop_every=5)
+    assert s["errors"] == 0, s["error_samples"]
+    assert s["completed"] == 3
+    assert s["lost_steps"] == 0
+    assert s["too_fast"] > 0  # refused, then re-sent more slowly: never counted as an error
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "http://10.0.0.1:8000",
+        "http://192.168.1.5",
+        "https://example.com",
+        "http://0.0.0.0:8000",
+        "http://[fe80::1]:8000",
+        "ftp://127.0.0.1",
+        "http://localhost.example.com",
+    ],
+)
+def test_only_loopback_servers_are_allowed(url: str) -> None:
+    with pytest.raises(ValueError, match="machine|http"):
+        run_bots(url, n=1, population="boltzmann")
+
+
+@pytest.mark.parametrize(
+    "url", ["http://127.0.0.1:8000", "http://127.1.2.3", "http://localhost:9", "http://[::1]:80/"]
+)
+def test_loopback_urls_pass_the_guard(url: str) -> None:
+    assert check_loopback(url) == url.rstrip("/")
+
+
+def test_bad_population_or_parameters_fail_before_any_traffic() -> None:
+    with pytest.raises(ValueError, match="unknown population"):
+        run_bots("http://127.0.0.1:9", n=1, population="nobody")
+    with pytest.raises(ValueError, match="beta"):
+        run_bots("http://127.0.0.1:9", n=1, population="boltzmann", user_params={"beta": -1})
+    with pytest.raises(ValueError, match="concurrency"):
+        run_bots("http://127.0.0.1:9", n=1, population="boltzmann", concurrency=0)
+
+
+def test_an_unreachable_server_is_an_error_not_a_hang() -> None:
+    s = run_bots(f"http://127.0.0.1:{_free_port()}", n=2, population="boltzmann", timeout_s=10)
+    assert s["completed"] == 0
+    assert s["errors"] == 2
+    assert s["participants"] == 0

@@ -1,0 +1,199 @@
+"""The participant's whole flow in a real headless Chromium (issue 3, Must show).
+
+A real ``assistlab serve`` (conftest.py) with a small study: the map ``tiny``
+(``S..1 / .#.. / ...2``), one practice trial and one scored trial in ``direct``. The
+game is played with the keyboard only; the page's ``#game`` element exposes the state
+the test needs as data attributes (goal, x, y, mode, episode, ready, steps).
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+from pathlib import Path
+from typing import Any
+from urllib.parse import parse_qs
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+SANDBOX = "https%3A%2F%2Fworkersandbox.mturk.com"
+SCREENSHOT = os.environ.get("ASSISTLAB_GAME_SCREENSHOT")
+
+READY_OR_SURVEY = """() => document.body.dataset.view === 'survey'
+    || document.querySelector('#game').dataset.ready === '1'"""
+
+
+def _mturk_url(server: dict[str, Any], worker: str, assignment: str) -> str:
+    return (
+        f"{server['url']}/?workerId={worker}&assignmentId={assignment}&hitId=H1"
+        f"&turkSubmitTo={SANDBOX}"
+    )
+
+
+def _game(page: Any) -> dict[str, str]:
+    data: dict[str, str] = page.eval_on_selector("#game", "e => ({...e.dataset})")
+    return data
+
+
+def _next_key(d: dict[str, str]) -> str:
+    """The keys to ``tiny``'s goals from anywhere on the path the test takes: down the
+    left column (vertical mode), then right along the goal's row (horizontal mode)."""
+    x, y, gy = int(d["x"]), int(d["y"]), int(d["goalY"])
+    if y != gy:
+        assert x == 0, d
+        return "ArrowDown" if d["mode"] == "V" else "Space"
+    return "ArrowRight" if d["mode"] == "H" else "Space"
+
+
+def _press(page: Any, key: str) -> None:
+    """Press ``key`` and wait until its step has been animated."""
+    before = int(_game(page)["steps"])
+    page.keyboard.press(key)
+    page.wait_for_function(
+        "n => Number(document.querySelector('#game').dataset.steps) > n", arg=before
+    )
+
+
+def _play_trial(page: Any, keys: int | None = None) -> str:
+    """Play the current trial to its goal (or only ``keys`` keys); returns ``next`` when
+    the next trial shows, ``survey`` after the last one, ``paused`` after ``keys``."""
+    page.wait_for_function(READY_OR_SURVEY)
+    episode = _game(page)["episode"]
+    for pressed in range(40):
+        page.wait_for_function(READY_OR_SURVEY)
+        if page.evaluate("document.body.dataset.view") == "survey":
+            return "survey"
+        d = _game(page)
+        if d["episode"] != episode:
+            return "next"
+        if keys is not None and pressed == keys:
+            return "paused"
+        _press(page, _next_key(d))
+    raise AssertionError(f"the goal was not reached: {_game(page)}")
+
+
+def _consent_with_the_keyboard(page: Any) -> None:
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    assert page.evaluate("document.activeElement.id") == "consent-check"
+    page.keyboard.press("Space")
+    page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.id") == "consent-button"
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#screen-instructions:not([hidden])")
+    assert page.evaluate("document.activeElement.id") == "start-button"
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#screen-game:not([hidden])")
+
+
+def _answer_the_survey(page: Any) -> None:
+    page.wait_for_selector("#screen-survey:not([hidden])")
+    for name, value in (("control", 5), ("helpfulness", 4), ("frustration", 2)):
+        page.check(f"input[name='{name}'][value='{value}']")
+    page.fill("textarea[name='comments']", "fine & <dandy>")
+    page.click("#survey-submit")
+
+
+def _steps(db: Path, worker: str) -> list[tuple[int, int, int]]:
+    with sqlite3.connect(db) as conn:
+        rows = conn.execute(
+            "SELECT e.trial_index, s.seq, s.key FROM step s JOIN episode e ON s.episode_id = e.id"
+            " JOIN participant p ON e.participant_id = p.id WHERE p.worker_id = ?"
+            " ORDER BY e.trial_index, s.seq",
+            (worker,),
+        ).fetchall()
+    return [tuple(r) for r in rows]
+
+
+def test_a_worker_plays_the_study_and_the_form_goes_to_the_sandbox(
+    page: Any, server: dict[str, Any], tmp_path: Path
+) -> None:
+    posted: list[dict[str, Any]] = []
+
+    def mturk(route: Any) -> None:
+        req = route.request
+        posted.append({"url": req.url, "method": req.method, "body": req.post_data or ""})
+        route.fulfill(status=200, content_type="text/html", body="<p id='mturk'>received</p>")
+
+    page.route("https://workersandbox.mturk.com/**", mturk)
+    page.goto(_mturk_url(server, "W1", "A1"))
+    _consent_with_the_keyboard(page)
+
+    page.wait_for_function(READY_OR_SURVEY)
+    assert _game(page)["practice"] == "1"
+    assert page.inner_text("#trial-counter") == "Practice"
+    assert _play_trial(page) == "next"
+
+    page.wait_for_function(READY_OR_SURVEY)
+    d = _game(page)
+    assert d["practice"] == "0"
+    assert page.inner_text("#trial-counter") == "Trial 1 of 1"
+    assert _play_trial(page, keys=1) == "paused"
+    page.screenshot(path=SCREENSHOT or str(tmp_path / "game.png"))
+    assert _play_trial(page) == "survey"
+
+    _answer_the_survey(page)
+    page.wait_for_selector("#mturk")
+    assert len(posted) == 1
+    assert posted[0]["url"] == "https://workersandbox.mturk.com/mturk/externalSubmit"
+    assert posted[0]["method"] == "POST"
+    form = parse_qs(posted[0]["body"])
+    assert "assignmentId=A1" in posted[0]["body"]
+    assert form["assignmentId"] == ["A1"]
+    assert form["control"] == ["5"]
+    assert form["comments"] == ["fine & <dandy>"]
+    # every key pressed is one step row: none lost, none doubled
+    steps = _steps(server["db"], "W1")
+    assert [s[0] for s in steps].count(0) >= 3
+    assert len(steps) == len(set((t, s) for t, s, _ in steps))
+
+
+def test_a_reload_in_the_middle_of_a_trial_resumes_it(page: Any, server: dict[str, Any]) -> None:
+    page.goto(_mturk_url(server, "W2", "A2"))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    page.click("#start-button")
+    assert _play_trial(page) == "next"  # the practice
+    assert _play_trial(page, keys=2) == "paused"  # two keys into the scored trial
+    before = _game(page)
+    page.wait_for_function("() => document.querySelector('#game').dataset.acked === '1'")
+
+    page.reload()
+    page.wait_for_selector("#screen-game:not([hidden])")  # no consent, no instructions
+    page.wait_for_function(READY_OR_SURVEY)
+    after = _game(page)
+    for key in ("episode", "x", "y", "mode", "goal", "trial"):
+        assert after[key] == before[key], key
+    assert page.inner_text("#trial-counter") == "Trial 1 of 1"
+
+    assert _play_trial(page) == "survey"
+    steps = _steps(server["db"], "W2")
+    scored = [s for t, s, _ in steps if t == 1]
+    assert scored == list(range(len(scored)))  # 0, 1, 2, ...: none lost or doubled
+    with sqlite3.connect(server["db"]) as conn:
+        kinds = {
+            k
+            for (k,) in conn.execute(
+                "SELECT ev.kind FROM event ev JOIN participant p ON ev.participant_id = p.id"
+                " WHERE p.worker_id = 'W2'"
+            )
+        }
+    assert {"reload", "reconnect", "disconnect"} <= kinds
+
+
+def test_a_preview_cannot_start(page: Any, server: dict[str, Any]) -> None:
+    api_calls: list[str] = []
+    page.on("request", lambda req: api_calls.append(req.url) if "/api/" in req.url else None)
+    preview = "ASSIGNMENT_ID_NOT_AVAILABLE"
+    page.goto(f"{server['url']}/?assignmentId={preview}&hitId=H1&turkSubmitTo={SANDBOX}")
+    page.wait_for_selector("#screen-instructions:not([hidden])")
+    assert page.is_disabled("#start-button")
+    assert page.is_visible("#preview-notice")
+    assert "accept the HIT to start" in page.inner_text("#preview-notice")
+    page.keyboard.press("Enter")
+    page.keyboard.press("Space")
+    page.wait_for_timeout(300)
+    assert page.is_visible("#screen-instructions")
+    assert api_calls == []

@@ -1,0 +1,97 @@
+"""The study page's server side (no browser): launch parameters, preview, missing ids."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.config import Settings
+from server.db import upgrade
+from server.study.pages import launch_params
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Any:
+    url = f"sqlite:///{tmp_path / 'pages.db'}"
+    upgrade(url)
+    with TestClient(create_app(Settings(env="test", database_url=url))) as c:
+        yield c
+
+
+def _page_data(html: str) -> Any:
+    match = re.search(r'<script type="application/json" id="page-data">(.*?)</script>', html, re.S)
+    assert match is not None
+    return json.loads(match.group(1))
+
+
+def test_an_mturk_link_renders_the_study_page(client: TestClient) -> None:
+    r = client.get(
+        "/?workerId=W1&assignmentId=A1&hitId=H1&turkSubmitTo=https%3A%2F%2Fworkersandbox.mturk.com"
+    )
+    assert r.status_code == 200
+    data = _page_data(r.text)
+    assert data["launch"] == {
+        "platform": "mturk",
+        "preview": False,
+        "worker_id": "W1",
+        "assignment_id": "A1",
+        "hit_id": "H1",
+        "external_session_id": None,
+        "turk_submit_to": "https://workersandbox.mturk.com",
+        "missing": [],
+    }
+    assert data["study"]["trials"] == 4  # the demo: 1 practice + 3 trials
+    assert [i["id"] for i in data["study"]["survey"]] == [
+        "control",
+        "helpfulness",
+        "frustration",
+        "comments",
+    ]
+    assert not re.search(r'id="start-button"\s+disabled', r.text)
+    assert "/static/study.js" in r.text
+
+
+def test_a_preview_shows_the_task_with_the_start_button_disabled(client: TestClient) -> None:
+    r = client.get("/?assignmentId=ASSIGNMENT_ID_NOT_AVAILABLE&hitId=H1&turkSubmitTo=x")
+    assert r.status_code == 200
+    assert _page_data(r.text)["launch"]["preview"] is True
+    assert re.search(r'id="start-button"\s+disabled', r.text)
+    assert "accept the HIT to start" in r.text
+
+
+def test_missing_ids_name_the_parameters(client: TestClient) -> None:
+    r = client.get("/?workerId=W1&hitId=H1&turkSubmitTo=x")
+    assert r.status_code == 400
+    assert "<code>assignmentId</code>" in r.text.split("Please open")[0]
+    r = client.get("/")
+    assert r.status_code == 400
+    assert "<code>workerId</code>" in r.text
+    r = client.get("/?PROLIFIC_PID=P1&STUDY_ID=S1")
+    assert r.status_code == 400
+    assert "<code>SESSION_ID</code>" in r.text.split("Please open")[0]
+
+
+def test_values_are_escaped(client: TestClient) -> None:
+    evil = "</script><script>alert(1)</script>"
+    r = client.get("/", params={"workerId": evil, "assignmentId": "A1"})
+    assert r.status_code == 200
+    assert evil not in r.text
+    assert _page_data(r.text)["launch"]["worker_id"] == evil
+
+
+def test_prolific_and_local_launches() -> None:
+    prolific = launch_params({"PROLIFIC_PID": "P1", "STUDY_ID": "S1", "SESSION_ID": "X1"})
+    assert prolific["platform"] == "prolific"
+    assert (prolific["worker_id"], prolific["assignment_id"], prolific["hit_id"]) == (
+        "P1",
+        "X1",
+        "S1",
+    )
+    local = launch_params({"workerId": "W", "assignmentId": "A"})
+    assert (local["platform"], local["missing"]) == ("local", [])
