@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 
 from server.db import (
     MIGRATIONS_DIR,
+    SQLITE_BUSY_TIMEOUT_MS,
     current_revision,
     downgrade,
     make_engine,
@@ -88,7 +89,7 @@ def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path: Path) -> None:
             assert pragma("PRAGMA journal_mode").scalar() == "wal"
             assert pragma("PRAGMA foreign_keys").scalar() == 1
             assert pragma("PRAGMA synchronous").scalar() == 1  # NORMAL
-            assert pragma("PRAGMA busy_timeout").scalar() == 5000
+            assert pragma("PRAGMA busy_timeout").scalar() == SQLITE_BUSY_TIMEOUT_MS
     finally:
         engine.dispose()
 
