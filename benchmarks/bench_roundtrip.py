@@ -26,11 +26,8 @@ from __future__ import annotations
 
 import os
 import secrets
-import socket
-import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,6 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402  (pins to one core before numpy loads)
 
 from server.bots import run_bots  # noqa: E402
+from server.bots.local import local_server  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDY = """
@@ -53,22 +51,12 @@ practice_trials = 1
 POPULATION = "boltzmann"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @contextmanager
 def serve(database_url: str, tmp: Path, *, pin: bool) -> Iterator[str]:
-    """``assistlab serve`` on a free loopback port; yields its URL."""
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ASSISTLAB_")}
-    env.pop("DATABASE_URL", None)
-    env["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = "0"
+    """``assistlab serve`` on a free loopback port (pinned to core 1); yields its URL."""
     study = tmp / "study.toml"
     study.write_text(STUDY)
-    log_path = tmp / f"server-{port}.log"
+    log_path = tmp / f"server-{len(list(tmp.glob('server-*.log')))}.log"
     cores = os.cpu_count() or 1
 
     def pin_server() -> None:  # runs in the child before exec
@@ -77,48 +65,11 @@ def serve(database_url: str, tmp: Path, *, pin: bool) -> Iterator[str]:
         elif hasattr(os, "sched_setaffinity"):
             os.sched_setaffinity(0, set(range(cores)))
 
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "server.cli",
-                "serve",
-                "--port",
-                str(port),
-                "--database-url",
-                database_url,
-                "--study",
-                str(study),
-            ],
-            cwd=ROOT,
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            preexec_fn=pin_server,
-        )
-        url = f"http://127.0.0.1:{port}"
-        try:
-            import httpx2
-
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx2.get(f"{url}/healthz", timeout=1.0).status_code == 200:
-                        break
-                except httpx2.HTTPError:
-                    pass
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise SystemExit(f"serve did not start:\n{log_path.read_text()[-3000:]}")
-                time.sleep(0.2)
-            yield url
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0"}
+    with local_server(
+        study, database_url, log_path, settings=settings, preexec_fn=pin_server
+    ) as url:
+        yield url
     tracebacks = log_path.read_text().count("Traceback")
     if tracebacks:
         print(f"note: the server logged {tracebacks} traceback(s) ({log_path})")

@@ -3,18 +3,13 @@ websockets, the whole flow; nothing lost, also with dropped connections."""
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx2
 import pytest
 
 from server.bots import check_loopback, run_bots
+from server.bots.local import free_port, local_server
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 STUDY = """
@@ -27,59 +22,15 @@ practice_trials = 1
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _serve(tmp: Path, min_key_interval_ms: int | None) -> Iterator[str]:
     (tmp / "study.toml").write_text(STUDY)
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ASSISTLAB_")}
-    env.pop("DATABASE_URL", None)
+    settings = {}
     if min_key_interval_ms is not None:
-        env["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = str(min_key_interval_ms)
-    log = (tmp / "server.log").open("w")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "server.cli",
-            "serve",
-            "--port",
-            str(port),
-            "--database-url",
-            f"sqlite:///{tmp / 'bots.db'}",
-            "--study",
-            str(tmp / "study.toml"),
-        ],
-        cwd=ROOT,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                if httpx2.get(f"{url}/healthz", timeout=1.0).status_code == 200:
-                    break
-            except httpx2.HTTPError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"serve did not start:\n{(tmp / 'server.log').read_text()}")
-            time.sleep(0.2)
+        settings["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = str(min_key_interval_ms)
+    with local_server(
+        tmp / "study.toml", f"sqlite:///{tmp / 'bots.db'}", tmp / "server.log", settings=settings
+    ) as url:
         yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        log.close()
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +131,7 @@ def test_bad_population_or_parameters_fail_before_any_traffic() -> None:
 
 
 def test_an_unreachable_server_is_an_error_not_a_hang() -> None:
-    s = run_bots(f"http://127.0.0.1:{_free_port()}", n=2, population="boltzmann", timeout_s=10)
+    s = run_bots(f"http://127.0.0.1:{free_port()}", n=2, population="boltzmann", timeout_s=10)
     assert s["completed"] == 0
     assert s["errors"] == 2
     assert s["participants"] == 0

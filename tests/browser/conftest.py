@@ -10,16 +10,13 @@ failure, and so is a run in which no ``browser`` test passed (tests/conftest.py)
 from __future__ import annotations
 
 import os
-import socket
-import subprocess
-import sys
-import time
-import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+from server.bots.local import local_server
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = os.environ.get("ASSISTLAB_CHROMIUM", "/usr/bin/chromium")
@@ -42,60 +39,17 @@ completion_code = "BROWSER-OK"
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """``assistlab serve`` on a free port with the small study; yields its URL and db."""
     tmp = tmp_path_factory.mktemp("browser")
     (tmp / "study.toml").write_text(STUDY)
     db = tmp / "b.db"
-    port = _free_port()
-    env = {**os.environ, "ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_ENV": "test"}
-    env.pop("ASSISTLAB_STUDY_FILE", None)
-    log = (tmp / "server.log").open("wb")
-    cmd = [
-        sys.executable,
-        "-m",
-        "server.cli",
-        "serve",
-        "--port",
-        str(port),
-        "--database-url",
-        f"sqlite:///{db}",
-        "--study",
-        str(tmp / "study.toml"),
-    ]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 30
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"server exited: {(tmp / 'server.log').read_text()[-2000:]}")
-            try:
-                with urllib.request.urlopen(f"{url}/healthz", timeout=1) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("server did not answer /healthz within 30 s")
-            time.sleep(0.1)
+    settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_ENV": "test"}
+    with local_server(
+        tmp / "study.toml", f"sqlite:///{db}", tmp / "server.log", settings=settings
+    ) as url:
         yield {"url": url, "db": db, "log": tmp / "server.log"}
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        log.close()
 
 
 @pytest.fixture(scope="module")
