@@ -222,7 +222,18 @@ class StudyConfig(_Strict):
 
     refresh_policy: Literal["resume", "restart_trial", "exclude"] = "resume"
     """What a page reload in a trial does: continue it, start it again, or end the
-    participant's session."""
+    participant's session. Only ``resume`` is implemented so far; the others are refused
+    at start-up rather than silently treated as ``resume``."""
+
+    @field_validator("refresh_policy")
+    @classmethod
+    def _implemented_policy(cls, policy: str) -> str:
+        if policy != "resume":
+            raise ValueError(
+                f"refresh_policy {policy!r} is not implemented yet (docs/protocol.md); "
+                "valid for now: 'resume'"
+            )
+        return policy
 
     excluded_studies: Annotated[
         list[StudyId], AfterValidator(lambda v: _unique(v, "excluded_studies"))

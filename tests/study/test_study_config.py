@@ -187,3 +187,11 @@ def test_study_config_error_is_a_value_error() -> None:
 def test_bonus_formula(user_cost: float, bonus: float) -> None:
     payment = Payment(base_usd=1.5, bonus_per_point_usd=0.01, bonus_cap_usd=1.0, reference_cost=180)
     assert payment.bonus_usd(user_cost) == bonus
+
+
+@pytest.mark.parametrize("policy", ["restart_trial", "exclude"])
+def test_unimplemented_refresh_policies_are_refused(tmp_path: Path, policy: str) -> None:
+    message = bad(tmp_path, MINIMAL + f'refresh_policy = "{policy}"\n')
+    assert "refresh_policy" in message
+    assert "not implemented yet" in message
+    assert "'resume'" in message
