@@ -25,7 +25,6 @@ Usage: python benchmarks/bench_roundtrip.py [--quick] [--json PATH]
 from __future__ import annotations
 
 import os
-import secrets
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -38,6 +37,7 @@ import _common as C  # noqa: E402  (pins to one core before numpy loads)
 
 from server.bots import run_bots  # noqa: E402
 from server.bots.local import local_server  # noqa: E402
+from server.db import fresh_postgres_database  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDY = """
@@ -73,25 +73,6 @@ def serve(database_url: str, tmp: Path, *, pin: bool) -> Iterator[str]:
     tracebacks = log_path.read_text().count("Traceback")
     if tracebacks:
         print(f"note: the server logged {tracebacks} traceback(s) ({log_path})")
-
-
-@contextmanager
-def postgres_database(server_url: str) -> Iterator[str]:
-    """A fresh database on the PostgreSQL server at ``server_url``; dropped afterwards."""
-    import sqlalchemy as sa
-
-    from server.db import make_engine, normalize_url
-
-    name = f"assistlab_bench_{secrets.token_hex(4)}"
-    admin = make_engine(server_url, isolation_level="AUTOCOMMIT", poolclass=sa.pool.NullPool)
-    with admin.connect() as conn:
-        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
-    try:
-        yield normalize_url(server_url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        admin.dispose()
 
 
 def measure(url: str, backend: str, sizes: list[int], think_ms: float) -> list[dict[str, Any]]:
@@ -131,7 +112,7 @@ def main() -> int:
         with serve(f"sqlite:///{tmp / 'bench.db'}", tmp, pin=pin) as url:
             rows += measure(url, "sqlite", sizes, args.think_ms)
         if args.postgres_url:
-            with postgres_database(args.postgres_url) as db_url:
+            with fresh_postgres_database(args.postgres_url, "assistlab_bench") as db_url:
                 with serve(db_url, tmp, pin=pin) as url:
                     rows += measure(url, "postgresql", sizes, args.think_ms)
     print("\nkeypress round trip, ms (send key -> its step frame), and throughput")

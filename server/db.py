@@ -8,6 +8,9 @@ migrations in ``migrations/`` programmatically; the URL travels to ``env.py`` in
 
 from __future__ import annotations
 
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -120,3 +123,19 @@ def current_revision_of(engine: sa.Engine) -> str | None:
     """The migration revision of the database behind ``engine`` (None: not migrated)."""
     with engine.connect() as conn:
         return MigrationContext.configure(conn).get_current_revision()
+
+
+@contextmanager
+def fresh_postgres_database(server_url: str, prefix: str = "assistlab_t") -> Iterator[str]:
+    """A new, empty database on the PostgreSQL server at ``server_url`` (its user needs
+    CREATEDB); yields its URL and drops it afterwards, open connections included."""
+    name = f"{prefix}_{secrets.token_hex(6)}"
+    admin = make_engine(server_url, isolation_level="AUTOCOMMIT", poolclass=sa.pool.NullPool)
+    with admin.connect() as conn:
+        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    try:
+        yield normalize_url(server_url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()

@@ -24,47 +24,19 @@ __all__ = ["run_bots", "run_bots_async", "summarise"]
 ERROR_SAMPLES = 5
 
 
-def run_bots(
-    url: str,
-    n: int,
-    population: str,
-    *,
-    concurrency: int = 10,
-    user_params: dict[str, Any] | None = None,
-    seed: int = 0,
-    drop_every: int = 0,
-    timeout_s: float = 120.0,
-    max_keys: int = 5000,
-    think_ms: float = 0.0,
-    reconnect_delay_ms: float = 50.0,
-    platform: str = "mturk",
-    run_id: str | None = None,
-) -> dict[str, Any]:
+def run_bots(url: str, n: int, population: str, **options: Any) -> dict[str, Any]:
     """Play ``n`` bots of ``population`` against the server at ``url``; the summary.
 
-    ValueError (before any traffic) for a URL that is not on this machine, an unknown
-    population or bad parameters. Every bot stops by itself after ``timeout_s`` seconds
-    or ``max_keys`` keys. ``drop_every`` > 0 closes each bot's socket after every N-th
-    key, before its answer (fault injection). ``think_ms`` is the least time between two
-    keys of a bot; a bot also slows down by itself when the server answers ``too_fast``.
+    ``options`` are :func:`run_bots_async`'s keyword arguments (concurrency, user_params,
+    seed, drop_every, timeout_s, max_keys, think_ms, reconnect_delay_ms, platform,
+    run_id). ValueError (before any traffic) for a URL that is not on this machine, an
+    unknown population or bad parameters. Every bot stops by itself after ``timeout_s``
+    seconds or ``max_keys`` keys. ``drop_every`` > 0 closes each bot's socket after every
+    N-th key, before its answer (fault injection). ``think_ms`` is the least time between
+    two keys of a bot; a bot also slows down by itself when the server answers
+    ``too_fast``.
     """
-    return asyncio.run(
-        run_bots_async(
-            url,
-            n,
-            population,
-            concurrency=concurrency,
-            user_params=user_params,
-            seed=seed,
-            drop_every=drop_every,
-            timeout_s=timeout_s,
-            max_keys=max_keys,
-            think_ms=think_ms,
-            reconnect_delay_ms=reconnect_delay_ms,
-            platform=platform,
-            run_id=run_id,
-        )
-    )
+    return asyncio.run(run_bots_async(url, n, population, **options))
 
 
 async def run_bots_async(
