@@ -297,17 +297,37 @@ def _apply(
     live = conn.live
     try:
         with app.state.sessions() as s:
-            episode = s.merge(conn.episode)
-            played = play_key(s, episode, live, seq=seq, key=key, client_ms=client_ms)
-            rec = played.record
-            if rec.done:
-                finish(s, episode, reached=rec.reached)
-            s.commit()
+            # The stored row, never our cached copy: writing a stale copy back (merge)
+            # reopened a finished trial when two sockets of one participant overlapped.
+            episode = s.get(Episode, conn.episode.id)
+            if episode is None:
+                raise LookupError(f"episode {conn.episode.id} vanished")
+            if Repository(s).count_steps(episode.id) != live.t or episode.outcome != "running":
+                # Another socket of this participant moved the episode on (a reconnect
+                # racing the old socket's last key): catch up from the database first.
+                live, last = rebuild(s, episode, cache)
+                over = live.done or episode.outcome != "running"
+                s.expunge(episode)  # keep it readable after this session, never reloaded
+                conn.live, conn.episode, conn.expected = live, episode, last + 1
+                resynced = True  # answered below, once this session let go of the database
+            else:
+                resynced, over = False, False
+                played = play_key(s, episode, live, seq=seq, key=key, client_ms=client_ms)
+                rec = played.record
+                if rec.done:
+                    finish(s, episode, reached=rec.reached)
+                s.commit()
     except Exception:
         # Nothing was stored: the engine state must not run ahead of the database.
         conn.live = None
         conn.episode = None
         raise
+    if resynced:
+        if seq < conn.expected:
+            return _replay_step(app, conn, seq)
+        if over:
+            raise FrameError("episode_over", "the trial has ended", seq=seq)
+        return _apply(app, conn, seq, key, client_ms, cache, total)
     conn.expected = seq + 1
     frames = [
         _step_frame(seq, rec.effect, rec.action, rec.state_after, live, rec.done, rec.reached),
