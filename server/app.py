@@ -89,6 +89,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = None
     app.state.templates = Jinja2Templates(directory=TEMPLATES_DIR)
     app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
+    app.state.live_sockets = {}  # participant id -> its live game Connection (server/study/ws.py)
     app.include_router(router)
     app.include_router(ws_router)
     app.include_router(api_router)

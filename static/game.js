@@ -79,6 +79,8 @@ export class Game {
     this.attempt = 0;
     this.stopped = false;
     this.synced = false; // hello answered (a ping after it came back)
+    this.freshPage = true; // until a `state` arrives: the hello says this page was (re)loaded
+    this.closeMessage = null; // the message of an `excluded` error, shown at the close
     this.syncNonce = null;
     this.pings = new Map();
     this.rtt = null;
@@ -138,7 +140,12 @@ export class Game {
     const ws = new WebSocket(url);
     this.ws = ws;
     ws.addEventListener("open", () => {
-      this.send({ type: "hello", last_ack: this.lastAck, episode: this.episode });
+      this.send({
+        type: "hello",
+        last_ack: this.lastAck,
+        episode: this.episode,
+        reload: this.freshPage,
+      });
       this.syncNonce = `sync-${Math.random().toString(36).slice(2)}`;
       this.send({ type: "ping", nonce: this.syncNonce });
     });
@@ -158,6 +165,11 @@ export class Game {
         "This session was opened in another tab or window, or it has expired. " +
           "Close the other tab and reload this page to continue.",
       );
+      return;
+    }
+    if (ev.code === 4403) {
+      this.stopped = true;
+      this.fatal(this.closeMessage || "Your part in this study has ended.");
       return;
     }
     if (ev.code === 4409) {
@@ -233,6 +245,7 @@ export class Game {
 
   applyState(msg) {
     this.hold = null;
+    this.freshPage = false;
     if (msg.finished) {
       this.state = null;
       this.setPhase("finished");
@@ -341,6 +354,9 @@ export class Game {
         return;
       case "hello_first":
         this.send({ type: "hello", last_ack: this.lastAck, episode: this.episode });
+        return;
+      case "excluded":
+        this.closeMessage = msg.message; // the close (4403) follows
         return;
       case "not_playing":
         this.stopped = true;

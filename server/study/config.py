@@ -221,19 +221,11 @@ class StudyConfig(_Strict):
     """How a new participant's condition is chosen: the one with fewest participants."""
 
     refresh_policy: Literal["resume", "restart_trial", "exclude"] = "resume"
-    """What a page reload in a trial does: continue it, start it again, or end the
-    participant's session. Only ``resume`` is implemented so far; the others are refused
-    at start-up rather than silently treated as ``resume``."""
-
-    @field_validator("refresh_policy")
-    @classmethod
-    def _implemented_policy(cls, policy: str) -> str:
-        if policy != "resume":
-            raise ValueError(
-                f"refresh_policy {policy!r} is not implemented yet (docs/protocol.md); "
-                "valid for now: 'resume'"
-            )
-        return policy
+    """What a page reload in the middle of a trial does (a dropped connection always
+    resumes): ``resume`` continues it; ``restart_trial`` keeps the keys so far as a
+    ``restarted`` attempt and starts the trial again from the map's start;
+    ``exclude`` ends the participant's part (status ``abandoned``; a reload during a
+    practice round restarts the round instead). The instructions tell workers which."""
 
     excluded_studies: Annotated[
         list[StudyId], AfterValidator(lambda v: _unique(v, "excluded_studies"))

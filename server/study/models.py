@@ -58,7 +58,9 @@ PARTICIPANT_STATUSES = (
     "rejected",
     "bonused",
 )
-EPISODE_OUTCOMES = ("running", "reached", "step_limit", "abandoned", "excluded")
+# ``restarted``: replaced by a new attempt after a reload (refresh_policy restart_trial);
+# ``excluded``: the participant was excluded by a reload during it (refresh_policy exclude).
+EPISODE_OUTCOMES = ("running", "reached", "step_limit", "restarted", "abandoned", "excluded")
 EVENT_KINDS = (
     "focus",
     "blur",
@@ -68,6 +70,9 @@ EVENT_KINDS = (
     "reconnect",
     "visibility",
     "error",
+    "restart",
+    "exclude",
+    "superseded",
 )
 
 # MTurk's WorkerId, AssignmentId and HITId are at most 64 characters, Prolific's ids 24.
@@ -161,6 +166,8 @@ class Participant(Base):
     condition: Mapped[str | None] = mapped_column(String(64))
     status: Mapped[str] = mapped_column(String(16), default="allocated")
     token_hash: Mapped[str | None] = mapped_column(String(128))
+    # The id of the participant's live game socket: keys from any other are refused (4409).
+    live_socket: Mapped[str | None] = mapped_column(String(32))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
@@ -195,7 +202,7 @@ class Episode(Base):
 
     __tablename__ = "episode"
     __table_args__ = (
-        UniqueConstraint("participant_id", "trial_index"),
+        UniqueConstraint("participant_id", "trial_index", "attempt"),
         CheckConstraint(_in("outcome", EPISODE_OUTCOMES), name="outcome"),
         # The model that assisted must be one of this study's versions.
         ForeignKeyConstraint(
@@ -208,6 +215,8 @@ class Episode(Base):
     participant_id: Mapped[str] = mapped_column(ForeignKey("participant.id", ondelete="CASCADE"))
     study_id: Mapped[str] = mapped_column(ForeignKey("study.id"))
     trial_index: Mapped[int] = mapped_column(Integer)  # 0-based, practice rounds included
+    # 0, then 1, 2, ... for each restart of the trial after a reload (restart_trial)
+    attempt: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     practice: Mapped[bool] = mapped_column(Boolean, default=False)
     condition: Mapped[str] = mapped_column(String(64))
     map_name: Mapped[str] = mapped_column(String(128))

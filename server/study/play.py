@@ -33,7 +33,16 @@ from server.study.models import Episode, ModelVersion, Participant, utcnow
 from server.study.repository import Repository
 from server.study.service import trial_plan
 
-__all__ = ["EngineCache", "Played", "next_episode", "play_key", "rebuild", "finish"]
+__all__ = [
+    "EngineCache",
+    "Played",
+    "close_episode",
+    "finish",
+    "next_episode",
+    "play_key",
+    "rebuild",
+    "restart_episode",
+]
 
 
 class EngineCache:
@@ -118,7 +127,8 @@ def next_episode(
     running = repo.open_episode(participant.id)
     if running is not None:
         return running
-    played = {e.trial_index for e in repo.list_episodes(participant.id)}
+    # A restarted attempt does not count as played: its trial has a newer attempt.
+    played = {e.trial_index for e in repo.list_episodes(participant.id) if e.outcome != "restarted"}
     for spec in trial_plan(study, participant, maps=cache.grids):
         if spec.index in played:
             continue
@@ -206,10 +216,16 @@ def play_key(
 
 def finish(session: Session, episode: Episode, *, reached: bool) -> Episode:
     """Close a finished episode: its outcome and the totals of its stored steps."""
+    return close_episode(session, episode, "reached" if reached else "step_limit")
+
+
+def close_episode(session: Session, episode: Episode, outcome: str) -> Episode:
+    """End ``episode`` with ``outcome`` and the totals of its stored steps (also for an
+    attempt cut short by a reload: its totals cover the keys it got)."""
     steps = Repository(session).list_steps(episode.id)
     inputs = np.array([s.key for s in steps], dtype=np.intp)
     actions = np.array([s.action for s in steps], dtype=np.intp)
-    episode.outcome = "reached" if reached else "step_limit"
+    episode.outcome = outcome
     episode.ended_at = utcnow()
     episode.n_steps = episode.n_inputs = len(steps)
     episode.user_cost = float(sum(s.cost for s in steps))
@@ -218,3 +234,23 @@ def finish(session: Session, episode: Episode, *, reached: bool) -> Episode:
     episode.n_fights = count_fights(inputs, actions)
     session.flush()
     return episode
+
+
+def restart_episode(session: Session, episode: Episode) -> Episode:
+    """``refresh_policy = "restart_trial"``: keep ``episode`` as a ``restarted`` attempt
+    and open the next attempt of the same trial (same map, goal, condition and model
+    version), from the map's start."""
+    close_episode(session, episode, "restarted")
+    again = Episode(
+        participant_id=episode.participant_id,
+        study_id=episode.study_id,
+        trial_index=episode.trial_index,
+        attempt=episode.attempt + 1,
+        practice=episode.practice,
+        condition=episode.condition,
+        map_name=episode.map_name,
+        map_digest=episode.map_digest,
+        goal=episode.goal,
+        model_version=episode.model_version,
+    )
+    return Repository(session).insert_episode(again)

@@ -102,6 +102,15 @@ class Repository:
     def get_participant(self, participant_id: str) -> Participant | None:
         return self.session.get(Participant, participant_id)
 
+    def lock_participant(self, participant_id: str) -> Participant | None:
+        """The participant's row, fresh from the database and locked until the
+        transaction ends (``SELECT ... FOR UPDATE`` on PostgreSQL; SQLite's ``BEGIN
+        IMMEDIATE`` already serialises writers). Everything a game socket writes goes
+        through this lock, so one participant's sockets never interleave."""
+        return self.session.get(
+            Participant, participant_id, with_for_update=True, populate_existing=True
+        )
+
     def find_participant(self, study_id: str, worker_id: str) -> Participant | None:
         query = sa.select(Participant).where(
             Participant.study_id == study_id, Participant.worker_id == worker_id
@@ -179,7 +188,7 @@ class Repository:
         query = (
             sa.select(Episode)
             .where(Episode.participant_id == participant_id, Episode.outcome == "running")
-            .order_by(Episode.trial_index.desc())
+            .order_by(Episode.trial_index.desc(), Episode.attempt.desc())
             .limit(1)
         )
         return self.session.scalars(query).first()
@@ -188,7 +197,7 @@ class Repository:
         query = (
             sa.select(Episode)
             .where(Episode.participant_id == participant_id)
-            .order_by(Episode.trial_index)
+            .order_by(Episode.trial_index, Episode.attempt)
         )
         return self.session.scalars(query).all()
 

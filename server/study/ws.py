@@ -5,6 +5,11 @@ in one short transaction, then acknowledges the sequence number once the transac
 committed. The episode is rebuilt from the database on every ``hello``, so a reconnect
 to any process resumes at the same state. Bad frames get an error frame and change
 nothing; they never reach another session.
+
+One live socket per participant: a ``hello`` claims the participant (its socket id is
+stored on the participant's row, under a row lock) and every key checks the claim in the
+transaction that stores it. An older socket in this process is closed with 4409 at once;
+one in another process is closed with 4409 at its next key, which is not stored.
 """
 
 from __future__ import annotations
@@ -18,8 +23,16 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
 
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode
-from server.study.models import Episode, Event, Participant
-from server.study.play import EngineCache, finish, next_episode, play_key, rebuild
+from server.study.models import Episode, Event, Participant, new_id
+from server.study.play import (
+    EngineCache,
+    close_episode,
+    finish,
+    next_episode,
+    play_key,
+    rebuild,
+    restart_episode,
+)
 from server.study.repository import Repository
 from server.study.service import BadTransition, advance, authenticate
 from server.study.tokens import TokenError
@@ -27,6 +40,8 @@ from server.study.tokens import TokenError
 router = APIRouter()
 
 CLOSE_BAD_TOKEN = 4401
+CLOSE_EXCLUDED = 4403
+CLOSE_SUPERSEDED = 4409
 CLOSE_TOO_LARGE = 1009
 CLOSE_SERVER_ERROR = 1011
 CLIENT_EVENTS = ("focus", "blur", "resize", "visibility", "reload", "error")
@@ -40,13 +55,31 @@ class FrameError(ValueError):
         self.extra = extra
 
 
+class Superseded(Exception):
+    """A newer socket of the same participant has claimed it: this one must close."""
+
+
+class Excluded(Exception):
+    """The refresh policy ``exclude`` ended the participant's part (a reload mid-trial)."""
+
+
+EXCLUDED_MESSAGE = (
+    "You reloaded the page during a trial. This study's rules do not allow that (the "
+    "trial could not be used), so your part in the study has ended. Please return the "
+    "task; it cannot be submitted."
+)
+
+
 @dataclass
 class Connection:
     participant: Participant
+    websocket: WebSocket | None = None
+    socket_id: str = field(default_factory=new_id)
     episode: Episode | None = None
     live: LiveEpisode | None = None
     expected: int = 0
     last_key_at: float = field(default=-1e9)
+    superseded: bool = False
 
 
 def _field(msg: dict[str, Any], name: str, kind: type | tuple[type, ...], what: str) -> Any:
@@ -100,11 +133,11 @@ async def play_socket(websocket: WebSocket, token: str = "") -> None:
         await websocket.close(code=CLOSE_BAD_TOKEN, reason=str(exc)[:120])
         return
     await websocket.accept()
-    conn = Connection(participant)
+    conn = Connection(participant, websocket)
     study = app.state.study
     total = study.practice_trials + study.trials_per_participant
     try:
-        while True:
+        while not conn.superseded:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 break
@@ -127,11 +160,49 @@ async def play_socket(websocket: WebSocket, token: str = "") -> None:
                 )
     except WebSocketDisconnect:
         pass
-    except Exception:  # a server fault: close so the client reconnects to a rebuilt state
+    except Superseded:
+        # Claimed by a socket in another process: this key was not stored.
+        await _close_superseded(app, conn)
+    except Excluded as exc:
+        await websocket.send_text(
+            json.dumps({"type": "error", "code": "excluded", "message": str(exc)})
+        )
+        await websocket.close(code=CLOSE_EXCLUDED, reason="excluded by the study's refresh policy")
+    except Exception:
+        if conn.superseded:
+            return  # closed under us by the newer socket (a send after the close)
+        # A server fault: close so the client reconnects to a rebuilt state.
         await websocket.close(code=CLOSE_SERVER_ERROR)
         raise
     finally:
+        live_sockets = app.state.live_sockets
+        if live_sockets.get(conn.participant.id) is conn:
+            del live_sockets[conn.participant.id]
         await run_in_threadpool(_log_event, sessions, conn, "disconnect", {})
+
+
+async def _claim(app: Any, conn: Connection) -> None:
+    """``conn`` holds the participant now: close an older socket of theirs in this process."""
+    live_sockets: dict[str, Connection] = app.state.live_sockets
+    older = live_sockets.get(conn.participant.id)
+    live_sockets[conn.participant.id] = conn
+    if older is not None and older is not conn and not older.superseded:
+        await _close_superseded(app, older)
+
+
+async def _close_superseded(app: Any, conn: Connection) -> None:
+    conn.superseded = True
+    if conn.websocket is not None:
+        try:
+            await conn.websocket.close(
+                code=CLOSE_SUPERSEDED, reason="superseded by a newer connection"
+            )
+        except Exception:
+            # It is closed already (the client left first): uvicorn raises its
+            # ClientDisconnected, Starlette a RuntimeError. Must not reach the caller,
+            # which is the newer socket's handler.
+            pass
+    await run_in_threadpool(_log_event, app.state.sessions, conn, "superseded", {})
 
 
 def _log_event(
@@ -163,7 +234,9 @@ async def _handle(
     if kind == "ping":
         return [{"type": "pong", "nonce": msg.get("nonce")}]
     if kind == "hello":
-        return await run_in_threadpool(_hello, conn, msg, app, cache, total)
+        frames = await run_in_threadpool(_hello, conn, msg, app, cache, total)
+        await _claim(app, conn)
+        return frames
     if kind == "key":
         return await _key(conn, msg, app, cache, total)
     if kind == "event":
@@ -184,9 +257,13 @@ def _hello(
     last_ack = msg.get("last_ack", -1)
     if isinstance(last_ack, bool) or not isinstance(last_ack, int):
         raise FrameError("bad_field", f"field 'last_ack' must be an integer, got {last_ack!r}")
+    reload = msg.get("reload", False)
+    if not isinstance(reload, bool):
+        raise FrameError("bad_field", f"field 'reload' must be true or false, got {reload!r}")
     study = app.state.study
     with app.state.sessions() as s:
-        participant = Repository(s).get_participant(conn.participant.id)
+        repo = Repository(s)
+        participant = repo.lock_participant(conn.participant.id)
         assert participant is not None
         if participant.status == "consented":
             try:
@@ -205,14 +282,17 @@ def _hello(
             conn.episode, conn.live = None, None
             s.commit()
             return [_state_frame(conn, cache, total)]
+        if reload and study.refresh_policy != "resume":
+            episode = _apply_refresh_policy(s, study.refresh_policy, participant, episode)
+        participant.live_socket = conn.socket_id  # the claim every key checks
         live, last = rebuild(s, episode, cache)
         if last >= 0 or last_ack >= 0:
-            Repository(s).insert_event(
+            repo.insert_event(
                 Event(
                     participant_id=participant.id,
                     episode_id=episode.id,
                     kind="reconnect",
-                    payload={"last_ack": last_ack, "stored": last},
+                    payload={"last_ack": last_ack, "stored": last, "reload": reload},
                 )
             )
         s.commit()
@@ -221,6 +301,42 @@ def _hello(
     if last >= 0:
         frames.append({"type": "ack", "seq": last})
     return frames
+
+
+def _apply_refresh_policy(
+    s: Any, policy: str, participant: Participant, episode: Episode
+) -> Episode:
+    """A page reload in the middle of ``episode`` (it has stored keys): ``restart_trial``
+    keeps it as a ``restarted`` attempt and opens the next; ``exclude`` ends the
+    participant's part (a practice round is restarted instead: it is not data)."""
+    repo = Repository(s)
+    n_steps = repo.count_steps(episode.id)
+    if n_steps == 0:
+        return episode  # nothing played yet: nothing to restart
+    if policy == "restart_trial" or (policy == "exclude" and episode.practice):
+        again = restart_episode(s, episode)
+        repo.insert_event(
+            Event(
+                participant_id=participant.id,
+                episode_id=episode.id,
+                kind="restart",
+                payload={"steps": n_steps, "attempt": again.attempt, "next_episode": again.id},
+            )
+        )
+        return again
+    close_episode(s, episode, "excluded")
+    advance(s, participant, "abandoned")
+    participant.live_socket = None
+    repo.insert_event(
+        Event(
+            participant_id=participant.id,
+            episode_id=episode.id,
+            kind="exclude",
+            payload={"steps": n_steps, "reason": "reload during a trial"},
+        )
+    )
+    s.commit()
+    raise Excluded(EXCLUDED_MESSAGE)
 
 
 async def _key(
@@ -299,6 +415,9 @@ def _apply(
         with app.state.sessions() as s:
             # The stored row, never our cached copy: writing a stale copy back (merge)
             # reopened a finished trial when two sockets of one participant overlapped.
+            participant = Repository(s).lock_participant(conn.participant.id)
+            if participant is None or participant.live_socket != conn.socket_id:
+                raise Superseded()
             episode = s.get(Episode, conn.episode.id)
             if episode is None:
                 raise LookupError(f"episode {conn.episode.id} vanished")
@@ -317,6 +436,8 @@ def _apply(
                 if rec.done:
                     finish(s, episode, reached=rec.reached)
                 s.commit()
+    except Superseded:
+        raise
     except Exception:
         # Nothing was stored: the engine state must not run ahead of the database.
         conn.live = None

@@ -8,13 +8,18 @@ the test needs as data attributes (goal, x, y, mode, episode, ready, steps).
 
 from __future__ import annotations
 
+import json
 import os
 import sqlite3
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs
 
 import pytest
+
+from server.bots.local import local_server
+from tests.browser.conftest import STUDY
 
 pytestmark = pytest.mark.browser
 
@@ -181,6 +186,59 @@ def test_a_reload_in_the_middle_of_a_trial_resumes_it(page: Any, server: dict[st
             )
         }
     assert {"reload", "reconnect", "disconnect"} <= kinds
+    with sqlite3.connect(server["db"]) as conn:
+        reloads = [
+            json.loads(payload)["reload"]
+            for (payload,) in conn.execute(
+                "SELECT ev.payload FROM event ev JOIN participant p ON ev.participant_id = p.id"
+                " WHERE p.worker_id = 'W2' AND ev.kind = 'reconnect'"
+            )
+        ]
+    assert reloads == [True]  # the page said it was reloaded; the study's policy: resume
+
+
+@pytest.fixture(scope="module")
+def restart_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """The same study with ``refresh_policy = "restart_trial"``."""
+    tmp = tmp_path_factory.mktemp("browser-restart")
+    study = STUDY.replace('id = "browser-test"', 'id = "browser-restart"')
+    (tmp / "study.toml").write_text(study + 'refresh_policy = "restart_trial"\n')
+    db = tmp / "r.db"
+    settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_ENV": "test"}
+    with local_server(
+        tmp / "study.toml", f"sqlite:///{db}", tmp / "server.log", settings=settings
+    ) as url:
+        yield {"url": url, "db": db}
+
+
+def test_under_restart_trial_a_reload_starts_the_trial_again(
+    page: Any, restart_server: dict[str, Any]
+) -> None:
+    page.goto(_mturk_url(restart_server, "W5", "A5"))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    assert "that trial starts again" in page.inner_text("#refresh-policy")
+    page.click("#start-button")
+    page.wait_for_function(READY_OR_SURVEY)
+    start = _game(page)
+    assert _play_trial(page, keys=2) == "paused"  # two keys into the practice round
+    page.wait_for_function("() => document.querySelector('#game').dataset.acked === '1'")
+
+    page.reload()
+    page.wait_for_function(READY_OR_SURVEY)
+    again = _game(page)
+    assert again["episode"] != start["episode"]  # a new attempt of the same trial
+    for key in ("x", "y", "mode", "goal", "trial"):
+        assert again[key] == start[key], key
+    assert _play_trial(page) == "next"
+    with sqlite3.connect(restart_server["db"]) as conn:
+        rows = conn.execute(
+            "SELECT trial_index, attempt, outcome, n_steps FROM episode"
+            " ORDER BY trial_index, attempt"
+        ).fetchall()
+    assert rows[0] == (0, 0, "restarted", 2)
+    assert rows[1][:3] == (0, 1, "reached")
 
 
 def test_a_preview_cannot_start(page: Any, server: dict[str, Any]) -> None:

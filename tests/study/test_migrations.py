@@ -26,6 +26,8 @@ from server.db import (
     upgrade,
 )
 from server.study.models import (
+    EPISODE_OUTCOMES,
+    EVENT_KINDS,
     Base,
     Episode,
     Event,
@@ -36,6 +38,7 @@ from server.study.models import (
     SurveyAnswer,
 )
 
+HEAD = "0002"
 TABLES = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 
 
@@ -48,7 +51,7 @@ def _schema_diff(engine: sa.Engine) -> list[object]:
 def test_migrations_agree_with_models(engine: sa.Engine, db_url: str) -> None:
     assert _schema_diff(engine) == []
     assert set(sa.inspect(engine).get_table_names()) == TABLES | {"alembic_version"}
-    assert current_revision(db_url) == "0001"
+    assert current_revision(db_url) == HEAD
 
 
 def test_check_constraints_agree_with_models(engine: sa.Engine) -> None:
@@ -64,7 +67,7 @@ def test_upgrade_twice_is_a_no_op(engine: sa.Engine, db_url: str) -> None:
     with Session(engine) as session, session.begin():
         session.add(Study(id="s", name="S", config={"a": 1}))
     upgrade(db_url)
-    assert current_revision(db_url) == "0001"
+    assert current_revision(db_url) == HEAD
     with Session(engine) as session:
         assert session.get(Study, "s") is not None
 
@@ -263,3 +266,85 @@ def test_defaults_and_utc_datetimes(engine: sa.Engine) -> None:
         participant.started_at = datetime(2030, 1, 1)  # naive: refused
         with pytest.raises(sa.exc.StatementError, match="naive datetime"):
             session.commit()
+
+
+def test_every_value_the_models_list_passes_the_migrated_checks(engine: sa.Engine) -> None:
+    # The CHECK texts are written out in the migrations: each value the models allow
+    # must get through them, and each trial can have several attempts.
+    with session_factory(engine)() as session:
+        episode = _add_episode(session)
+        session.commit()
+        for outcome in EPISODE_OUTCOMES:
+            session.execute(sa.update(Episode).values(outcome=outcome))
+        for kind in EVENT_KINDS:
+            session.add(Event(participant_id=episode.participant_id, kind=kind))
+        session.flush()
+
+        def attempt(n: int) -> Episode:
+            return Episode(
+                participant_id=episode.participant_id,
+                study_id="s",
+                trial_index=0,
+                attempt=n,
+                condition="direct",
+                map_name="maze",
+                map_digest="0" * 64,
+                goal=1,
+            )
+
+        session.add(attempt(1))
+        session.commit()  # a second attempt of the same trial
+        session.add(attempt(1))  # but not the same attempt twice
+        with pytest.raises(IntegrityError):
+            session.commit()
+
+
+def test_0002_keeps_the_rows_of_0001_and_refuses_a_lossy_downgrade(
+    engine: sa.Engine, db_url: str
+) -> None:
+    downgrade(db_url, "0001")
+    with engine.begin() as conn:
+        conn.execute(
+            sa.text(
+                "INSERT INTO study (id, name, config, created_at) "
+                "VALUES ('s', 'S', '{}', CURRENT_TIMESTAMP)"
+            )
+        )
+        conn.execute(
+            sa.text(
+                "INSERT INTO participant (id, study_id, platform, worker_id, assignment_id, "
+                "status, created_at, updated_at) VALUES ('p', 's', 'mturk', 'W', 'A', "
+                "'started', CURRENT_TIMESTAMP, CURRENT_TIMESTAMP)"
+            )
+        )
+        conn.execute(
+            sa.text(
+                "INSERT INTO episode (id, participant_id, study_id, trial_index, practice, "
+                "condition, map_name, map_digest, goal, started_at, outcome, n_steps, "
+                "user_cost, total_time, n_inputs, n_switches, n_fights) VALUES ('e', 'p', "
+                "'s', 0, false, 'direct', 'maze', 'd', 0, CURRENT_TIMESTAMP, 'reached', "
+                "3, 3.0, 3.0, 3, 0, 0)"
+            )
+        )
+    upgrade(db_url)
+    with session_factory(engine)() as session:
+        old = session.get(Episode, "e")
+        assert old is not None
+        assert (old.attempt, old.outcome, old.n_steps) == (0, "reached", 3)
+        session.add(
+            Episode(
+                participant_id="p",
+                study_id="s",
+                trial_index=0,
+                attempt=1,
+                outcome="restarted",
+                condition="direct",
+                map_name="maze",
+                map_digest="d",
+                goal=0,
+            )
+        )
+        session.commit()
+    with pytest.raises(RuntimeError, match="cannot downgrade below 0002: 1 restarted"):
+        downgrade(db_url, "0001")
+    assert current_revision(db_url) == HEAD

@@ -189,9 +189,15 @@ def test_bonus_formula(user_cost: float, bonus: float) -> None:
     assert payment.bonus_usd(user_cost) == bonus
 
 
-@pytest.mark.parametrize("policy", ["restart_trial", "exclude"])
-def test_unimplemented_refresh_policies_are_refused(tmp_path: Path, policy: str) -> None:
-    message = bad(tmp_path, MINIMAL + f'refresh_policy = "{policy}"\n')
+@pytest.mark.parametrize("policy", ["resume", "restart_trial", "exclude"])
+def test_every_refresh_policy_loads(tmp_path: Path, policy: str) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text(MINIMAL + f'refresh_policy = "{policy}"\n')
+    assert load_study(path).refresh_policy == policy
+
+
+def test_an_unknown_refresh_policy_names_the_valid_ones(tmp_path: Path) -> None:
+    message = bad(tmp_path, MINIMAL + 'refresh_policy = "reload"\n')
     assert "refresh_policy" in message
-    assert "not implemented yet" in message
-    assert "'resume'" in message
+    for policy in ("resume", "restart_trial", "exclude"):
+        assert policy in message

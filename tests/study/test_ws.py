@@ -20,7 +20,7 @@ from server.config import Settings
 from server.db import upgrade
 from server.engine import INPUT_NAMES, make_user
 from server.engine.users import Observation
-from server.study.models import Episode, Event, Step
+from server.study.models import Episode, Event, Participant, Step
 from server.study.service import advance, allocate
 
 STUDY = """
@@ -33,10 +33,12 @@ practice_trials = 1
 """
 
 
-def _make_app(tmp_path: Path, min_key_interval_ms: int = 0, url: str | None = None) -> Any:
+def _make_app(
+    tmp_path: Path, min_key_interval_ms: int = 0, url: str | None = None, extra: str = ""
+) -> Any:
     url = url or f"sqlite:///{tmp_path / 'ws.db'}"
     upgrade(url)
-    (tmp_path / "study.toml").write_text(STUDY)
+    (tmp_path / "study.toml").write_text(STUDY + extra)
     settings = Settings(
         env="test",
         database_url=url,
@@ -300,7 +302,18 @@ _frames = st.one_of(
     st.text(max_size=60),
     st.dictionaries(
         st.sampled_from(
-            ["type", "seq", "key", "kind", "data", "last_ack", "client_ms", "nonce", "episode"]
+            [
+                "type",
+                "seq",
+                "key",
+                "kind",
+                "data",
+                "last_ack",
+                "reload",
+                "client_ms",
+                "nonce",
+                "episode",
+            ]
         ),
         _values,
         max_size=5,
@@ -373,3 +386,181 @@ def _seqs(app: Any, token: str) -> list[tuple[int]]:
             .order_by(Step.seq)
             .all()
         ]
+
+
+# --- one live socket per participant (close 4409) ----------------------------------------
+
+
+def _hello(ws: Any, last_ack: int = -1, **extra: Any) -> dict[str, Any]:
+    ws.send_text(json.dumps({"type": "hello", "last_ack": last_ack, **extra}))
+    return _until(ws, "state")
+
+
+def _press(ws: Any, seq: int, key: str) -> dict[str, Any]:
+    ws.send_text(json.dumps({"type": "key", "seq": seq, "key": key, "client_ms": 1.0}))
+    step = _until(ws, "step")
+    assert _until(ws, "ack") == {"type": "ack", "seq": seq}
+    return step
+
+
+def _close_code(ws: Any) -> int:
+    """Read frames until the server closes ``ws``; its close code."""
+    try:
+        while True:
+            ws.receive_text()
+    except WebSocketDisconnect as exc:
+        return int(exc.code)
+
+
+def _kinds(app: Any) -> list[str]:
+    with app.state.sessions() as s:
+        return [k for (k,) in s.query(Event.kind).order_by(Event.id).all()]
+
+
+def test_a_newer_socket_closes_the_older_one_with_4409(app: Any, client: TestClient) -> None:
+    token = _participant(app)
+    with client.websocket_connect(f"/ws?token={token}") as old:
+        first = _hello(old)
+        _press(old, 0, "up")
+        with client.websocket_connect(f"/ws?token={token}") as new:
+            again = _hello(new, last_ack=0)
+            assert again["episode"] == first["episode"]
+            assert again["t"] == 1
+            assert _close_code(old) == 4409  # closed at once, in this process
+            _press(new, 1, "up")
+    assert [q for _, q, _ in _stored(app)] == [0, 1]
+    assert "superseded" in _kinds(app)
+
+
+def test_a_socket_superseded_from_another_process_stores_nothing_more(
+    tmp_path: Path, db_url: str
+) -> None:
+    # Two app processes on one database: the older socket hears of the newer one at its
+    # next key, which is refused (not stored) and closes with 4409.
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    app_a = _make_app(tmp_path / "a", url=db_url)
+    app_b = _make_app(tmp_path / "b", url=db_url)
+    with TestClient(app_a) as client_a, TestClient(app_b) as client_b:
+        token = _participant(app_a)
+        with client_a.websocket_connect(f"/ws?token={token}") as old:
+            first = _hello(old)
+            _press(old, 0, "up")
+            with client_b.websocket_connect(f"/ws?token={token}") as new:
+                again = _hello(new, last_ack=0)
+                assert (again["episode"], again["t"]) == (first["episode"], 1)
+                old.send_text(json.dumps({"type": "key", "seq": 1, "key": "down"}))
+                assert _close_code(old) == 4409
+                step = _press(new, 1, "up")
+                assert step["seq"] == 1
+        assert [(q, INPUT_NAMES[k]) for _, q, k in _stored(app_a)] == [(0, "up"), (1, "up")]
+
+
+# --- refresh policies -------------------------------------------------------------------
+
+
+def _episodes(app: Any) -> list[Episode]:
+    with app.state.sessions() as s:
+        rows = s.query(Episode).order_by(Episode.trial_index, Episode.attempt).all()
+        s.expunge_all()
+        return rows
+
+
+def test_restart_trial_keeps_the_attempt_and_starts_the_trial_again(
+    tmp_path: Path, db_url: str
+) -> None:
+    app = _make_app(tmp_path, url=db_url, extra='refresh_policy = "restart_trial"\n')
+    with TestClient(app) as client:
+        token = _participant(app)
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            first = _hello(ws, reload=True)  # a fresh page with nothing played: no restart
+            for seq in range(3):
+                _press(ws, seq, ["up", "up", "rotate"][seq])
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            dropped = _hello(ws, last_ack=2)  # a dropped connection resumes
+            assert (dropped["episode"], dropped["t"]) == (first["episode"], 3)
+            _press(ws, 3, "up")
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            again = _hello(ws, last_ack=3, reload=True)  # a page reload restarts
+            assert again["episode"] != first["episode"]
+            assert (again["trial"], again["t"]) == (first["trial"], 0)
+            assert (again["x"], again["y"], again["mode"]) == (
+                first["x"],
+                first["y"],
+                first["mode"],
+            )
+            assert again["goal"] == first["goal"]
+            _press(ws, 0, "up")  # the new attempt numbers its keys from 0
+        old, new, *_ = _episodes(app)
+        assert (old.trial_index, old.attempt, old.outcome, old.n_steps) == (0, 0, "restarted", 4)
+        assert old.ended_at is not None
+        assert (new.trial_index, new.attempt, new.outcome) == (0, 1, "running")
+        assert (new.goal, new.map_name, new.condition) == (old.goal, old.map_name, old.condition)
+        by_episode: dict[str, list[int]] = {}
+        for e, q, _ in _stored(app):
+            by_episode.setdefault(e, []).append(q)
+        assert by_episode == {old.id: [0, 1, 2, 3], new.id: [0]}
+        assert "restart" in _kinds(app)
+
+
+def test_exclude_restarts_practice_and_ends_the_part_on_a_scored_trial(
+    tmp_path: Path, db_url: str
+) -> None:
+    app = _make_app(tmp_path, url=db_url, extra='refresh_policy = "exclude"\n')
+    with TestClient(app) as client:
+        token = _participant(app)
+        player = Player(app, seed=5)
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            practice = _hello(ws)
+            _press(ws, 0, "up")
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            state = _hello(ws, last_ack=0, reload=True)  # practice: restarted, not excluded
+            assert state["practice"]
+            assert state["t"] == 0
+            assert state["episode"] != practice["episode"]
+            seq = 0
+            while state["practice"]:  # play the practice round to the end
+                player.begin(state)
+                done = False
+                while not done:
+                    step = _press(ws, seq, player.key())
+                    player.saw(step)
+                    done, seq = step["done"], seq + 1
+                state = _until(ws, "state")
+            scored = state
+            _press(ws, 0, "up")
+        with client.websocket_connect(f"/ws?token={token}") as ws:
+            ws.send_text(json.dumps({"type": "hello", "last_ack": 0, "reload": True}))
+            error = _recv(ws)
+            assert error["type"] == "error"
+            assert error["code"] == "excluded"
+            assert "reloaded" in error["message"]
+            with pytest.raises(WebSocketDisconnect) as exc:
+                ws.receive_text()
+            assert exc.value.code == 4403
+        with client.websocket_connect(f"/ws?token={token}") as ws:  # nothing left to play
+            ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
+            assert _recv(ws)["code"] == "not_playing"
+        outcomes = [(e.trial_index, e.attempt, e.outcome) for e in _episodes(app)]
+        assert outcomes == [(0, 0, "restarted"), (0, 1, "reached"), (1, 0, "excluded")]
+        with app.state.sessions() as s:
+            participant = s.query(Participant).one()
+            assert participant.status == "abandoned"
+            assert participant.live_socket is None
+        assert scored["trial"] == 1
+        assert "exclude" in _kinds(app)
+        response = client.post(
+            "/api/join",
+            json={"platform": "mturk", "worker_id": "W1", "assignment_id": "A-W1", "hit_id": "H"},
+        )
+        assert response.status_code == 403
+        assert "abandoned" in response.json()["detail"]
+
+
+def test_a_reload_flag_that_is_not_a_boolean_is_refused(app: Any, client: TestClient) -> None:
+    token = _participant(app)
+    with client.websocket_connect(f"/ws?token={token}") as ws:
+        ws.send_text(json.dumps({"type": "hello", "last_ack": -1, "reload": "yes"}))
+        error = _recv(ws)
+        assert (error["code"], "reload" in error["message"]) == ("bad_field", True)
+        _hello(ws)
