@@ -99,6 +99,12 @@ class Repository:
         )
         return int(self.session.scalar(query) or 0)
 
+    def lock_study(self, study_id: str) -> Study | None:
+        """The study's row, locked until the transaction ends (``FOR UPDATE`` on
+        PostgreSQL; SQLite's ``BEGIN IMMEDIATE`` serialises writers already), so that
+        allocations count the conditions and insert one at a time."""
+        return self.session.get(Study, study_id, with_for_update=True, populate_existing=True)
+
     def get_participant(self, participant_id: str) -> Participant | None:
         return self.session.get(Participant, participant_id)
 

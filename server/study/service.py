@@ -193,7 +193,8 @@ def allocate(
     _check_external_id("HIT id", hit_id, required=False)
     _check_external_id("session id", external_session_id, required=False)
     repo = Repository(session)
-    if repo.get_study(study.id) is None:
+    # One allocation at a time per study: least-filled counts must see every earlier one.
+    if repo.lock_study(study.id) is None:
         raise LookupError(f"study {study.id!r} is not in the database: call ensure_study first")
 
     existing = repo.find_participant(study.id, worker_id)

@@ -9,6 +9,7 @@ import base64
 import json
 import subprocess
 import sys
+import threading
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import asdict
@@ -412,3 +413,32 @@ def test_a_lost_allocation_race_resumes_the_winner(
     again = _allocate(session, study, "W1", "A1")
     assert (again.resumed, again.participant.id) == (True, winner.id)
     assert session.scalar(sa.select(sa.func.count()).select_from(Participant)) == 1
+
+
+def test_a_burst_of_simultaneous_joins_is_still_balanced(
+    engine: sa.Engine, session: Session, study: StudyConfig
+) -> None:
+    # Each join counts the conditions and inserts in its own transaction; without a
+    # per-study lock, joins that overlap all see the same counts and pick the same
+    # condition (PostgreSQL without the lock: uneven counts in 3 runs out of 3).
+    n = 16
+    barrier = threading.Barrier(n)
+    factory = session_factory(engine)
+    errors: list[BaseException] = []
+
+    def join(i: int) -> None:
+        try:
+            with factory() as s:
+                barrier.wait(timeout=30)
+                _allocate(s, study, f"B{i}")
+        except BaseException as exc:  # reported below, with the others
+            errors.append(exc)
+
+    threads = [threading.Thread(target=join, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert errors == []
+    counts = Counter(session.scalars(sa.select(Participant.condition)).all())
+    assert counts == dict.fromkeys(CONDITIONS, n // len(CONDITIONS))
