@@ -47,3 +47,15 @@ def test_every_setting_and_study_field_is_documented() -> None:
     study = (DOCS / "study-config.md").read_text()
     for name in StudyConfig.model_fields:
         assert f"| `{name}` |" in study, name
+
+
+def test_every_database_column_is_documented() -> None:
+    from server.study.models import Base
+
+    text = (DOCS / "data.md").read_text()
+    for table in Base.metadata.sorted_tables:
+        heading = f"## `{table.name}`"
+        assert heading in text, f"table {table.name} is not in docs/data.md"
+        section = text.split(heading, 1)[1].split("\n## ", 1)[0]
+        for column in table.columns:
+            assert f"| `{column.name}` |" in section, f"{table.name}.{column.name}"

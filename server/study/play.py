@@ -189,6 +189,9 @@ def play_key(
     t0 = perf_counter_ns()
     rec = live.step(key)
     decision_us = (perf_counter_ns() - t0) / 1e3
+    # NULL, not the engine's zeros, where nothing was compared: under ``direct``, and on
+    # the key that reached the goal (no decision follows it).
+    compared = episode.condition != "direct" and not rec.reached
     result = Repository(session).insert_steps(
         episode.id,
         [
@@ -202,8 +205,8 @@ def play_key(
                 "action": rec.action,
                 "state_after": rec.state_after,
                 "belief": [float(b) for b in rec.belief],
-                "q_keep": rec.q[0],
-                "q_switch": rec.q[1],
+                "q_keep": rec.q[0] if compared else None,
+                "q_switch": rec.q[1] if compared else None,
                 "cost": rec.cost,
                 "time": rec.time,
                 "decision_us": decision_us,

@@ -199,6 +199,14 @@ def test_a_whole_session_with_a_dropped_connection_loses_and_doubles_nothing(
     assert sum(e.n_steps for e in episodes) == len(stored)
     assert "reconnect" in kinds
     assert "disconnect" in kinds
+    # q_keep / q_switch are NULL where nothing was compared: the practice round (direct)
+    # and each trial's last key (it reached the goal); set on every other timeopt key.
+    with app.state.sessions() as s:
+        rows = s.query(Episode.practice, Episode.n_steps, Step.seq, Step.q_keep, Step.q_switch)
+        rows = rows.join(Step, Step.episode_id == Episode.id).all()
+    for practice, n_steps, seq, q_keep, q_switch in rows:
+        compared = not practice and seq < n_steps - 1
+        assert (q_keep is not None, q_switch is not None) == (compared, compared)
 
 
 def test_a_reconnect_resumes_at_the_same_state(app: Any, client: TestClient) -> None:
