@@ -155,7 +155,16 @@ def test_a_worker_plays_the_study_and_the_form_goes_to_the_sandbox(
 
 
 def test_a_reload_in_the_middle_of_a_trial_resumes_it(page: Any, server: dict[str, Any]) -> None:
-    page.goto(_mturk_url(server, "W2", "A2"))
+    reload_mid_trial_resumes(page, server, "W2", "A2")
+
+
+def reload_mid_trial_resumes(
+    page: Any, server: dict[str, Any], worker: str, assignment: str
+) -> None:
+    """Two keys into the scored trial, reload: the same episode, position and mode come
+    back, the trial finishes with steps 0, 1, 2, ... and the events say what happened.
+    ``page`` is a Playwright page or test_firefox's BiDi tab (the same calls)."""
+    page.goto(_mturk_url(server, worker, assignment))
     page.wait_for_selector("#screen-consent:not([hidden])")
     page.check("#consent-check")
     page.click("#consent-button")
@@ -174,26 +183,17 @@ def test_a_reload_in_the_middle_of_a_trial_resumes_it(page: Any, server: dict[st
     assert page.inner_text("#trial-counter") == "Trial 1 of 1"
 
     assert _play_trial(page) == "survey"
-    steps = _steps(server["db"], "W2")
+    steps = _steps(server["db"], worker)
     scored = [s for t, s, _ in steps if t == 1]
     assert scored == list(range(len(scored)))  # 0, 1, 2, ...: none lost or doubled
     with sqlite3.connect(server["db"]) as conn:
-        kinds = {
-            k
-            for (k,) in conn.execute(
-                "SELECT ev.kind FROM event ev JOIN participant p ON ev.participant_id = p.id"
-                " WHERE p.worker_id = 'W2'"
-            )
-        }
-    assert {"reload", "reconnect", "disconnect"} <= kinds
-    with sqlite3.connect(server["db"]) as conn:
-        reloads = [
-            json.loads(payload)["reload"]
-            for (payload,) in conn.execute(
-                "SELECT ev.payload FROM event ev JOIN participant p ON ev.participant_id = p.id"
-                " WHERE p.worker_id = 'W2' AND ev.kind = 'reconnect'"
-            )
-        ]
+        events = conn.execute(
+            "SELECT ev.kind, ev.payload FROM event ev JOIN participant p"
+            " ON ev.participant_id = p.id WHERE p.worker_id = ?",
+            (worker,),
+        ).fetchall()
+    assert {"reload", "reconnect", "disconnect"} <= {kind for kind, _ in events}
+    reloads = [json.loads(payload)["reload"] for kind, payload in events if kind == "reconnect"]
     assert reloads == [True]  # the page said it was reloaded; the study's policy: resume
 
 
