@@ -212,6 +212,40 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         metavar="URL",
         help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
     )
+    models = sub.add_parser(
+        "models",
+        help="the study's user models: list them, refit the prior on direct data",
+        description="List the study's model versions, or refit the prior p_me on the "
+        "study's direct-teleoperation data (practice rounds and direct trials) and store "
+        "it as the next version; new episodes use it at once (docs/cli.md).",
+    )
+    models.add_argument(
+        "action",
+        choices=("list", "fit-prior"),
+        help="list: print every version; fit-prior: fit p_me and store it",
+    )
+    models.add_argument(
+        "--database-url",
+        metavar="URL",
+        help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
+    )
+    models.add_argument(
+        "--study",
+        type=Path,
+        metavar="FILE",
+        help="the study file the server runs (default: the demo study)",
+    )
+    models.add_argument(
+        "--min-steps",
+        type=_positive("--min-steps"),
+        default=200,
+        help="fit-prior: store nothing with fewer direct steps than this (default: 200)",
+    )
+    models.add_argument(
+        "--include-bots",
+        action="store_true",
+        help="fit-prior: count participants of platform 'bot' too (default: left out)",
+    )
     bots = sub.add_parser(
         "bots",
         help="headless bot users that play the whole study over HTTP and websockets",
@@ -244,9 +278,23 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         help="drop the connection after every K keys and reconnect (default: 0)",
     )
     bots.add_argument(
+        "--platform",
+        choices=("mturk", "bot"),
+        default="mturk",
+        help="join as MTurk workers (the sandbox submit is checked) or as platform 'bot', "
+        "which `assistlab models fit-prior` leaves out (default: %(default)s)",
+    )
+    bots.add_argument(
         "--seed", type=_integer("--seed", 0), default=0, help="random seed (default: 0)"
     )
-    return p, {"simulate": sim, "report": rep, "serve": srv, "db": db, "bots": bots}
+    return p, {
+        "simulate": sim,
+        "report": rep,
+        "serve": srv,
+        "db": db,
+        "models": models,
+        "bots": bots,
+    }
 
 
 def _parse_params(items: Sequence[str], parser: _Parser) -> dict[str, Any]:
@@ -373,6 +421,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _db(args, commands["db"])
     if args.command == "bots":
         return _bots(args, commands["bots"])
+    if args.command == "models":
+        return _models(args, commands["models"])
     return _simulate(args, commands["simulate"])
 
 
@@ -461,6 +511,7 @@ def _bots(args: argparse.Namespace, parser: _Parser) -> int:
             concurrency=args.concurrency,
             drop_every=args.drop_every,
             seed=args.seed,
+            platform=args.platform,
         )
     except ValueError as exc:
         parser.error(str(exc).splitlines()[0])
@@ -476,6 +527,82 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
     if args.action == "upgrade":
         _migrate(settings.database_url, parser)
     sys.stdout.write(f"{current_revision(settings.database_url) or '(empty)'}\n")
+    return 0
+
+
+def _models(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.app import load_configured_study
+    from server.db import current_revision, make_engine, normalize_url, session_factory
+    from server.study.config import StudyConfigError
+    from server.study.repository import Repository
+    from server.study.training import fit_prior
+
+    settings = _settings(args, parser, database_url=args.database_url, study_file=args.study)
+    try:
+        study = load_configured_study(settings)
+    except StudyConfigError as exc:
+        parser.error(str(exc))
+    url = settings.database_url
+    parsed = normalize_url(url)
+    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
+        if not Path(parsed.database).is_file():  # opening it would create an empty file
+            parser.error(f"no database file {parsed.database!r}: check --database-url")
+    try:
+        revision = current_revision(url)
+    except Exception as exc:  # a bad URL or a server that does not answer
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        parser.error(f"cannot open the database {url}: {type(exc).__name__}: {first}")
+    if revision is None:
+        parser.error(f"the database {url} has no tables: run `assistlab db upgrade` first")
+    engine = make_engine(url)
+    try:
+        with session_factory(engine)() as session:
+            repo = Repository(session)
+            if repo.get_study(study.id) is None:
+                parser.error(
+                    f"study {study.id!r} is not in {url}: start `assistlab serve` with it once"
+                )
+            out: dict[str, Any]
+            if args.action == "fit-prior":
+                fit = fit_prior(
+                    session, study, min_steps=args.min_steps, include_bots=args.include_bots
+                )
+                session.commit()
+                out = {
+                    "study": study.id,
+                    "stored": fit.version is not None,
+                    "version": fit.version.version if fit.version is not None else None,
+                    "beta": fit.beta,
+                    "w_time": fit.w_time,
+                    "w_input": fit.w_input,
+                    "n_steps": fit.n_steps,
+                    "n_episodes": fit.n_episodes,
+                    "nll": fit.nll,
+                    "skipped_changed_map": fit.skipped_changed_map,
+                }
+                if fit.version is None:
+                    out["reason"] = (
+                        f"{fit.n_steps} direct steps, fewer than --min-steps {args.min_steps}"
+                    )
+            else:
+                out = {
+                    "study": study.id,
+                    "versions": [
+                        {
+                            "version": mv.version,
+                            "kind": mv.kind,
+                            "created_at": mv.created_at.isoformat(),
+                            "prior": mv.prior,
+                            "n_steps": mv.n_steps,
+                            "heldout_nll": mv.heldout_nll,
+                            "note": mv.note,
+                        }
+                        for mv in repo.list_model_versions(study.id)
+                    ],
+                }
+    finally:
+        engine.dispose()
+    sys.stdout.write(json.dumps(out, indent=2) + "\n")
     return 0
 
 

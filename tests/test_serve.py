@@ -26,9 +26,9 @@ def test_db_upgrade_then_current(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert main(["db", "current", "--database-url", url]) == 0
     assert capsys.readouterr().out.strip() == "(empty)"
     assert main(["db", "upgrade", "--database-url", url]) == 0
-    assert capsys.readouterr().out.strip() == "0001"
+    assert capsys.readouterr().out.strip() == "0002"
     assert main(["db", "upgrade", "--database-url", url]) == 0  # a no-op the second time
-    assert capsys.readouterr().out.strip() == "0001"
+    assert capsys.readouterr().out.strip() == "0002"
 
 
 @pytest.mark.parametrize(

@@ -7,6 +7,8 @@ Index order: ``log_probs(...)[g, u]``; beliefs are ``b[g]``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
@@ -26,7 +28,7 @@ from .values import (
     soft_values,
     takeover_values,
 )
-from .world import World
+from .world import INPUT_NAMES, World
 
 __all__ = [
     "MAX_BELIEF",
@@ -61,24 +63,59 @@ class MaxEntPrior:
     def fit(
         self, world: World, states: ArrayLike, inputs: ArrayLike, goals: ArrayLike
     ) -> MaxEntPrior:
-        s = np.asarray(states, dtype=np.intp)
-        u = np.asarray(inputs, dtype=np.intp)
-        g = np.asarray(goals, dtype=np.intp)
-        if not (s.shape == u.shape == g.shape and s.ndim == 1):
-            raise ValueError("states, inputs and goals must be 1-D arrays of one length")
-        wi = world.config.w_input
-        self.n_steps_ = int(s.size)
+        """Fit on one map's demonstrations: ``(state, input, goal)`` per step."""
+        self.fit_many([(world, states, inputs, goals)])
+        self.values_ = soft_values(
+            world, beta=self.beta_, w_time=self.w_time_, w_input=self.w_input_
+        )
+        return self
+
+    def fit_many(
+        self, demonstrations: Sequence[tuple[World, ArrayLike, ArrayLike, ArrayLike]]
+    ) -> MaxEntPrior:
+        """Fit one (beta, w_time) on the demonstrations of several maps at once: the
+        likelihood is the product over every step of every map. The worlds must share
+        ``w_input`` (one cost scale). Sets ``beta_``, ``w_time_``, ``w_input_``,
+        ``nll_`` (per step; NaN without data), ``n_steps_``, ``n_evals_``; ``values_``
+        only through :meth:`fit`."""
+        if not demonstrations:
+            raise ValueError("fit_many needs at least one (world, states, inputs, goals)")
+        wi = demonstrations[0][0].config.w_input
+        terms = []
+        for world, states, inputs, goals in demonstrations:
+            s = np.asarray(states, dtype=np.intp)
+            u = np.asarray(inputs, dtype=np.intp)
+            g = np.asarray(goals, dtype=np.intp)
+            if not (s.shape == u.shape == g.shape and s.ndim == 1):
+                raise ValueError("states, inputs and goals must be 1-D arrays of one length")
+            if world.config.w_input != wi:
+                raise ValueError("every world of a joint fit must have the same w_input")
+            if s.size and (s.min() < 0 or s.max() >= world.n_states):
+                raise ValueError(
+                    f"a state is outside 0..{world.n_states - 1} of map {world.map.name!r}"
+                )
+            if u.size and (u.min() < 0 or u.max() >= len(INPUT_NAMES)):
+                raise ValueError(f"an input is outside 0..{len(INPUT_NAMES) - 1}")
+            if g.size and (g.min() < 0 or g.max() >= world.n_goals):
+                raise ValueError(
+                    f"a goal is outside 0..{world.n_goals - 1} of map {world.map.name!r}"
+                )
+            if s.size:
+                terms.append((world, s, u, g))
+        n = sum(int(s.size) for _, s, _, _ in terms)
+        self.n_steps_ = n
         self.n_evals_ = 0
-        if s.size == 0:
-            self.beta_, self.w_time_, self.w_input_ = self.beta, world.config.w_time, wi
+        self.w_input_ = wi
+        if n == 0:
+            self.beta_, self.w_time_ = self.beta, demonstrations[0][0].config.w_time
             self.nll_ = float("nan")
-            self.values_ = soft_values(world, beta=self.beta_, w_time=self.w_time_, w_input=wi)
             return self
-        keys, counts = np.unique(np.stack([g, s, u]), axis=1, return_counts=True)
-        kg, ks, ku = keys
-        w = counts / s.size
-        nxt = world.next_state[ks, ku]
-        reward = np.stack([world.time, np.ones_like(world.time)], axis=2)  # (S, U, 2)
+        prepared = []
+        for world, s, u, g in terms:
+            keys, counts = np.unique(np.stack([g, s, u]), axis=1, return_counts=True)
+            kg, ks, ku = keys
+            reward = np.stack([world.time, np.ones_like(world.time)], axis=2)  # (S, U, 2)
+            prepared.append((world, kg, ks, ku, counts / n, world.next_state[ks, ku], reward))
 
         def split(x: NDArray[np.float64]) -> tuple[float, float]:
             a, b = np.exp(x)
@@ -88,18 +125,20 @@ class MaxEntPrior:
         def nll(x: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
             self.n_evals_ += 1
             beta, wt = split(x)
-            try:
-                sv = soft_values(world, beta=beta, w_time=wt, w_input=wi)
-            except SoftValueError:  # outside the model's domain: push a and b up
-                return 1e3, np.array([-1e3, -1e3])
-            f = -float(np.dot(w, sv.log_policy[kg, ks, ku]))
-            X = expected_to_go(world, sv, reward)  # (G, S, 2)
-            d = reward[ks, ku] + X[kg, nxt] - X[kg, ks]  # (n, 2): -d log p / d(a, b)
-            grad = (w[:, None] * d).sum(axis=0) * np.exp(x)
-            return f, grad
+            f, grad = 0.0, np.zeros(2)
+            for world, kg, ks, ku, w, nxt, reward in prepared:
+                try:
+                    sv = soft_values(world, beta=beta, w_time=wt, w_input=wi)
+                except SoftValueError:  # outside the model's domain: push a and b up
+                    return 1e3, np.array([-1e3, -1e3])
+                f -= float(np.dot(w, sv.log_policy[kg, ks, ku]))
+                X = expected_to_go(world, sv, reward)  # (G, S, 2)
+                d = reward[ks, ku] + X[kg, nxt] - X[kg, ks]  # (n, 2): -d log p / d(a, b)
+                grad += (w[:, None] * d).sum(axis=0)
+            return f, grad * np.exp(x)
 
-        a0 = self.beta * max(world.config.w_time, 1e-3)
-        x0 = np.log([a0, self.beta * wi])
+        w_time0 = demonstrations[0][0].config.w_time
+        x0 = np.log([self.beta * max(w_time0, 1e-3), self.beta * wi])
         lo, hi = np.log(self.bounds[0]), np.log(self.bounds[1])
         res = minimize(
             nll,
@@ -110,9 +149,7 @@ class MaxEntPrior:
             options={"ftol": 1e-12, "gtol": 1e-8},
         )
         self.beta_, self.w_time_ = split(np.asarray(res.x))
-        self.w_input_ = wi
         self.nll_ = float(res.fun)
-        self.values_ = soft_values(world, beta=self.beta_, w_time=self.w_time_, w_input=wi)
         return self
 
 

@@ -61,6 +61,9 @@ PARTICIPANT_STATUSES = (
 # ``restarted``: replaced by a new attempt after a reload (refresh_policy restart_trial);
 # ``excluded``: the participant was excluded by a reload during it (refresh_policy exclude).
 EPISODE_OUTCOMES = ("running", "reached", "step_limit", "restarted", "abandoned", "excluded")
+# ``prior``: p_me alone (theta = 0), fit on direct teleoperation; ``learned``: p_kl, the
+# prior tilted by a fitted theta (the retraining job).
+MODEL_KINDS = ("prior", "learned")
 EVENT_KINDS = (
     "focus",
     "blur",
@@ -183,9 +186,11 @@ class ModelVersion(Base):
     """
 
     __tablename__ = "model_version"
+    __table_args__ = (CheckConstraint(_in("kind", MODEL_KINDS), name="kind"),)
 
     study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), primary_key=True)
     version: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    kind: Mapped[str] = mapped_column(String(16), default="prior", server_default="prior")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     features: Mapped[list[str]] = mapped_column(JSON)  # feature names, in theta's order
     memory: Mapped[int] = mapped_column(Integer)

@@ -38,6 +38,7 @@ __all__ = [
     "Played",
     "close_episode",
     "finish",
+    "model_version_for",
     "next_episode",
     "play_key",
     "rebuild",
@@ -118,11 +119,25 @@ def _model_version(repo: Repository, episode: Episode) -> ModelVersion:
     return mv
 
 
+def model_version_for(repo: Repository, study_id: str, condition: str) -> int:
+    """The model version a new episode of ``condition`` uses: ``learned`` the newest
+    learned version (the newest prior until the first is fitted); every other
+    condition the newest prior p_me (version 0 until practice data refit it). The goal
+    belief, logged in every condition, uses the same model."""
+    prior = repo.latest_model_version(study_id, "prior")
+    if prior is None:
+        raise LookupError(f"study {study_id} has no prior model version (ensure_study)")
+    if condition == "learned":
+        learned = repo.latest_model_version(study_id, "learned")
+        return prior if learned is None else learned
+    return prior
+
+
 def next_episode(
     session: Session, study: StudyConfig, participant: Participant, cache: EngineCache
 ) -> Episode | None:
     """The participant's running episode, else a new one for the next trial of the plan;
-    None when every trial is done. ``learned`` trials use the newest model version."""
+    None when every trial is done; the model version is :func:`model_version_for`'s."""
     repo = Repository(session)
     running = repo.open_episode(participant.id)
     if running is not None:
@@ -132,7 +147,7 @@ def next_episode(
     for spec in trial_plan(study, participant, maps=cache.grids):
         if spec.index in played:
             continue
-        version = repo.latest_model_version(study.id) if spec.condition == "learned" else 0
+        version = model_version_for(repo, study.id, spec.condition)
         new = Episode(
             participant_id=participant.id,
             study_id=study.id,

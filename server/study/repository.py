@@ -92,12 +92,32 @@ class Repository:
 
     # --- participants -----------------------------------------------------------------
 
-    def latest_model_version(self, study_id: str) -> int:
-        """The newest model version of the study (0, the prior, until a refit)."""
+    def latest_model_version(self, study_id: str, kind: str | None = None) -> int | None:
+        """The newest model version of the study (of ``kind``, if given); None if none."""
         query = sa.select(sa.func.max(ModelVersion.version)).where(
             ModelVersion.study_id == study_id
         )
-        return int(self.session.scalar(query) or 0)
+        if kind is not None:
+            query = query.where(ModelVersion.kind == kind)
+        latest = self.session.scalar(query)
+        return None if latest is None else int(latest)
+
+    def list_model_versions(self, study_id: str) -> Sequence[ModelVersion]:
+        query = (
+            sa.select(ModelVersion)
+            .where(ModelVersion.study_id == study_id)
+            .order_by(ModelVersion.version)
+        )
+        return self.session.scalars(query).all()
+
+    def add_model_version(self, mv: ModelVersion) -> ModelVersion:
+        """Store ``mv`` as the study's next version (its ``version`` is set here). Call
+        under :meth:`lock_study`, so that two fits never take the same number."""
+        latest = self.latest_model_version(mv.study_id)
+        mv.version = 0 if latest is None else latest + 1
+        self.session.add(mv)
+        self.session.flush()
+        return mv
 
     def lock_study(self, study_id: str) -> Study | None:
         """The study's row, locked until the transaction ends (``FOR UPDATE`` on

@@ -243,3 +243,39 @@ def test_clip_survives_a_subnormal_remainder() -> None:
     assert np.all(np.isfinite(out))
     assert out[0] == 0.99
     assert out.sum() == pytest.approx(1.0)
+
+
+def test_a_joint_fit_over_two_maps_recovers_beta_and_matches_the_pooled_likelihood() -> None:
+    """Practice rounds cycle through a study's maps: one (beta, w_time) fits them all."""
+    slow, other = World(parse_map(SLOW_MAP)), World(load_map("swamps"))
+    data_slow = direct_teleop_data(slow, 3.0, n_episodes=200, seed=12)
+    data_other = direct_teleop_data(other, 3.0, n_episodes=60, seed=13)
+    fit = MaxEntPrior().fit_many([(slow, *data_slow), (other, *data_other)])
+    assert fit.n_steps_ == len(data_slow[0]) + len(data_other[0])
+    assert fit.beta_ == pytest.approx(3.0, rel=0.15)
+    # nll_ is the mean over all steps of both maps at the fitted parameters
+    total = 0.0
+    for world, (s, u, g) in ((slow, data_slow), (other, data_other)):
+        sv = soft_values(world, beta=fit.beta_, w_time=fit.w_time_)
+        total -= float(np.sum(sv.log_policy[np.asarray(g), np.asarray(s), np.asarray(u)]))
+    assert fit.nll_ == pytest.approx(total / fit.n_steps_, rel=1e-6)
+    # a map with no data adds nothing
+    alone = MaxEntPrior().fit_many([(slow, *data_slow), (other, [], [], [])])
+    single = MaxEntPrior().fit(slow, *data_slow)
+    assert alone.beta_ == pytest.approx(single.beta_, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("states", "inputs", "goals", "message"),
+    [
+        ([10**6], [0], [0], "state is outside"),
+        ([0], [7], [0], "input is outside"),
+        ([0], [0], [9], "goal is outside"),
+    ],
+)
+def test_a_joint_fit_names_data_outside_the_map(
+    states: list[int], inputs: list[int], goals: list[int], message: str
+) -> None:
+    world = World(parse_map(SLOW_MAP))
+    with pytest.raises(ValueError, match=message):
+        MaxEntPrior().fit_many([(world, states, inputs, goals)])

@@ -14,8 +14,11 @@ from pathlib import Path
 
 import pytest
 import sqlalchemy as sa
+from sqlalchemy.orm import Session
 
-from server.db import fresh_postgres_database, make_engine, upgrade
+from server.db import fresh_postgres_database, make_engine, session_factory, upgrade
+from server.study.config import StudyConfig
+from server.study.service import ensure_study
 
 POSTGRES_ENV = "ASSISTLAB_TEST_POSTGRES_URL"
 
@@ -48,3 +51,13 @@ def engine(db_url: str) -> Iterator[sa.Engine]:
         yield engine
     finally:
         engine.dispose()
+
+
+@pytest.fixture
+def session(engine: sa.Engine, study: StudyConfig) -> Iterator[Session]:
+    """A session on a migrated database holding ``study`` (each module defines its
+    ``study`` fixture) and its prior model version."""
+    with session_factory(engine)() as session:
+        ensure_study(session, study)
+        session.commit()
+        yield session

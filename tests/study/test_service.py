@@ -11,7 +11,6 @@ import subprocess
 import sys
 import threading
 from collections import Counter
-from collections.abc import Iterator
 from dataclasses import asdict
 from datetime import UTC, datetime
 from itertools import pairwise
@@ -46,14 +45,6 @@ CONDITIONS = ["direct", "timeopt", "prior", "learned"]
 @pytest.fixture
 def study() -> StudyConfig:
     return demo_study().model_copy(update={"conditions": CONDITIONS})
-
-
-@pytest.fixture
-def session(engine: sa.Engine, study: StudyConfig) -> Iterator[Session]:
-    with session_factory(engine)() as session:
-        ensure_study(session, study)
-        session.commit()
-        yield session
 
 
 def _allocate(
