@@ -1,4 +1,4 @@
-"""Trial attempts (refresh_policy restart_trial) and one live socket per participant.
+"""Trial attempts, one live socket per participant, and the kind of a model version.
 
 - ``episode.attempt``: 0 for a trial's first attempt, 1, 2, ... for each restart after a
   reload; the unique key becomes (participant_id, trial_index, attempt).
@@ -6,6 +6,8 @@
 - ``participant.live_socket``: the id of the participant's current game socket; a key
   from an older one is refused with close code 4409.
 - ``event.kind`` gains ``restart``, ``exclude`` and ``superseded``.
+- ``model_version.kind``: ``prior`` (p_me alone, refit on direct teleoperation) or
+  ``learned`` (p_kl); existing versions are priors.
 
 Revision ID: 0002
 Revises: 0001
@@ -37,6 +39,11 @@ KINDS_0002 = (
 
 
 def upgrade() -> None:
+    with op.batch_alter_table("model_version") as batch:
+        batch.add_column(
+            sa.Column("kind", sa.String(length=16), server_default="prior", nullable=False)
+        )
+        batch.create_check_constraint(op.f("ck_model_version_kind"), "kind IN ('prior', 'learned')")
     with op.batch_alter_table("participant") as batch:
         batch.add_column(sa.Column("live_socket", sa.String(length=32), nullable=True))
     with op.batch_alter_table("episode") as batch:
@@ -83,3 +90,6 @@ def downgrade() -> None:
         batch.drop_column("attempt")
     with op.batch_alter_table("participant") as batch:
         batch.drop_column("live_socket")
+    with op.batch_alter_table("model_version") as batch:
+        batch.drop_constraint(op.f("ck_model_version_kind"), type_="check")
+        batch.drop_column("kind")
