@@ -10,8 +10,13 @@ is a run in which no test of that marker passed.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
 import pytest
+
+from server.db import fresh_postgres_database
+
+POSTGRES_ENV = "ASSISTLAB_TEST_POSTGRES_URL"
 
 _REQUIRE = {"postgres": "ASSISTLAB_REQUIRE_POSTGRES", "browser": "ASSISTLAB_REQUIRE_BROWSER"}
 _ran: dict[str, int] = {}
@@ -36,3 +41,14 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         if os.environ.get(env) == "1" and _ran.get(marker, 0) == 0 and exitstatus == 0:
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
             print(f"\n{env}=1 but no {marker} test passed")
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    """A fresh, empty PostgreSQL database on ``ASSISTLAB_TEST_POSTGRES_URL``'s server
+    (whose user may create databases); dropped after the test. Skips without it."""
+    server_url = os.environ.get(POSTGRES_ENV)
+    if not server_url:
+        pytest.skip(f"{POSTGRES_ENV} is not set (e.g. postgresql://postgres@127.0.0.1:5432/test)")
+    with fresh_postgres_database(server_url) as url:
+        yield url

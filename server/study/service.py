@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from datetime import datetime
 
 import numpy as np
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.engine.maps import GridMap
@@ -111,7 +112,17 @@ class TrialSpec:
 def ensure_study(session: Session, study: StudyConfig) -> Study:
     """The study's row, inserted with its prior model (version 0) on first use."""
     repo = Repository(session)
-    return repo.get_study(study.id) or repo.insert_study(study)
+    existing = repo.get_study(study.id)
+    if existing is not None:
+        return existing
+    try:
+        with session.begin_nested():  # several app processes start at once on a new database
+            return repo.insert_study(study)
+    except IntegrityError:  # another process inserted it first: use that row
+        winner = repo.get_study(study.id)
+        if winner is None:
+            raise
+        return winner
 
 
 # --- allocation ------------------------------------------------------------------------

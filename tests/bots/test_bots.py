@@ -135,3 +135,23 @@ def test_an_unreachable_server_is_an_error_not_a_hang() -> None:
     assert s["completed"] == 0
     assert s["errors"] == 2
     assert s["participants"] == 0
+
+
+@pytest.mark.postgres
+def test_two_app_processes_on_postgres_lose_nothing_across_reconnects(
+    tmp_path: Path, postgres_url: str
+) -> None:
+    """``assistlab serve --workers 2``: the kernel hands each new connection to either
+    process, so a reconnect after a drop often lands on the other one, which rebuilds
+    the episode from the database (and claims the participant there)."""
+    (tmp_path / "study.toml").write_text(STUDY)
+    settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_WORKERS": "2"}
+    log = tmp_path / "server.log"
+    with local_server(tmp_path / "study.toml", postgres_url, log, settings=settings) as url:
+        s = run_bots(url, n=8, population="stubborn", concurrency=8, drop_every=5, seed=4)
+    assert s["errors"] == 0, s["error_samples"]
+    assert (s["completed"], s["episodes"], s["lost_steps"]) == (8, 24, 0)
+    assert s["drops"] > 0
+    text = log.read_text()
+    assert text.count("Started server process") == 2  # two app processes served
+    assert "Traceback" not in text

@@ -8,7 +8,6 @@ per test, dropped afterwards.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,21 +15,9 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.db import fresh_postgres_database, make_engine, session_factory, upgrade
+from server.db import make_engine, session_factory, upgrade
 from server.study.config import StudyConfig
 from server.study.service import ensure_study
-
-POSTGRES_ENV = "ASSISTLAB_TEST_POSTGRES_URL"
-
-
-@pytest.fixture
-def postgres_url() -> Iterator[str]:
-    """A fresh, empty PostgreSQL database; dropped after the test."""
-    server_url = os.environ.get(POSTGRES_ENV)
-    if not server_url:
-        pytest.skip(f"{POSTGRES_ENV} is not set (e.g. postgresql://postgres@127.0.0.1:5432/test)")
-    with fresh_postgres_database(server_url) as url:
-        yield url
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])

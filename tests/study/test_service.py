@@ -14,6 +14,7 @@ from collections import Counter
 from dataclasses import asdict
 from datetime import UTC, datetime
 from itertools import pairwise
+from typing import Any
 
 import pytest
 import sqlalchemy as sa
@@ -22,7 +23,7 @@ from sqlalchemy.orm import Session
 from server.db import session_factory
 from server.study import tokens
 from server.study.config import StudyConfig, demo_study
-from server.study.models import Episode, Event, Participant
+from server.study.models import Episode, Event, ModelVersion, Participant
 from server.study.repository import Repository
 from server.study.service import (
     ALLOWED,
@@ -433,3 +434,21 @@ def test_a_burst_of_simultaneous_joins_is_still_balanced(
     assert errors == []
     counts = Counter(session.scalars(sa.select(Participant.condition)).all())
     assert counts == dict.fromkeys(CONDITIONS, n // len(CONDITIONS))
+
+
+def test_a_lost_race_to_insert_the_study_uses_the_winner(
+    session: Session, study: StudyConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Two app processes start at once on a new database: both miss the study's row and
+    # insert it; the loser must take the winner's row, not fail its start-up.
+    lookups = iter([None])  # the first lookup misses the row the other process committed
+    real = Repository.get_study
+
+    def racing(self: Repository, study_id: str) -> Any:
+        return next(lookups, real(self, study_id))
+
+    monkeypatch.setattr(Repository, "get_study", racing)
+    row = ensure_study(session, study)
+    session.commit()
+    assert row.id == study.id
+    assert session.scalar(sa.select(sa.func.count()).select_from(ModelVersion)) == 1
