@@ -80,9 +80,10 @@ def machine_info() -> dict[str, Any]:
 
 
 def print_machine(info: dict[str, Any]) -> None:
-    pinned = info["affinity"] if info["affinity"] is not None else "not pinned"
+    affinity = info["affinity"]
+    pinned = f"pinned to {affinity}" if affinity is not None else "not pinned"
     print(
-        f"machine: {info['cpu']} ({info['logical_cpus']} logical CPUs, pinned to {pinned}, "
+        f"machine: {info['cpu']} ({info['logical_cpus']} logical CPUs, {pinned}, "
         f"{info['process_threads']} thread(s)); "
         f"{info['implementation']} {info['python']}, numpy {info['numpy']}, "
         f"scipy {info['scipy']}; {info['platform']}"

@@ -16,9 +16,12 @@ answer to the last, which measures the server at saturation. The server runs wit
 
 On Linux the bots (this process) are pinned to core 0 and the server to core 1 (a
 2-core machine: the two share it, and PostgreSQL runs on both); ``--no-pin`` pins
-neither. Before the measured runs, 3 bots warm the server's engine caches (excluded).
+neither. ``--workers N`` runs N app processes (``assistlab serve --workers N``; nothing
+is pinned then, so that they can use every core: compare with a ``--no-pin`` run of one
+process). Before the measured runs, 3 bots per process warm the engine caches
+(excluded).
 
-Usage: python benchmarks/bench_roundtrip.py [--quick] [--json PATH]
+Usage: python benchmarks/bench_roundtrip.py [--quick] [--json PATH] [--workers N]
        [--postgres-url postgresql://postgres@127.0.0.1:5432/test] [--think-ms MS]
 """
 
@@ -52,8 +55,9 @@ POPULATION = "boltzmann"
 
 
 @contextmanager
-def serve(database_url: str, tmp: Path, *, pin: bool) -> Iterator[str]:
-    """``assistlab serve`` on a free loopback port (pinned to core 1); yields its URL."""
+def serve(database_url: str, tmp: Path, *, pin: bool, workers: int = 1) -> Iterator[str]:
+    """``assistlab serve`` on a free loopback port (pinned to core 1 if ``pin``) with
+    ``workers`` app processes; yields its URL."""
     study = tmp / "study.toml"
     study.write_text(STUDY)
     log_path = tmp / f"server-{len(list(tmp.glob('server-*.log')))}.log"
@@ -65,7 +69,7 @@ def serve(database_url: str, tmp: Path, *, pin: bool) -> Iterator[str]:
         elif hasattr(os, "sched_setaffinity"):
             os.sched_setaffinity(0, set(range(cores)))
 
-    settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0"}
+    settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_WORKERS": str(workers)}
     with local_server(
         study, database_url, log_path, settings=settings, preexec_fn=pin_server
     ) as url:
@@ -75,13 +79,16 @@ def serve(database_url: str, tmp: Path, *, pin: bool) -> Iterator[str]:
         print(f"note: the server logged {tracebacks} traceback(s) ({log_path})")
 
 
-def measure(url: str, backend: str, sizes: list[int], think_ms: float) -> list[dict[str, Any]]:
-    run_bots(url, 3, POPULATION, concurrency=3, seed=999)  # warm-up, not reported
+def measure(
+    url: str, backend: str, sizes: list[int], think_ms: float, workers: int
+) -> list[dict[str, Any]]:
+    warm = 3 * workers  # each process warms its own engine caches
+    run_bots(url, warm, POPULATION, concurrency=warm, seed=999)  # warm-up, not reported
     rows = []
     for pace, ms in (("human", think_ms), ("flat-out", 0.0)):
         for n in sizes:
             s = run_bots(url, n, POPULATION, concurrency=n, seed=n, think_ms=ms, timeout_s=300)
-            s.update(backend=backend, pace=pace, think_ms=ms, bots=n)
+            s.update(backend=backend, pace=pace, think_ms=ms, bots=n, workers=workers)
             rows.append(s)
             print(
                 f"  {backend} {pace:8s} {n:4d} bots: p50 {s['rtt_ms_p50']} ms, "
@@ -95,13 +102,18 @@ def main() -> int:
     p = C.parser(__doc__.splitlines()[0])
     p.add_argument("--postgres-url", metavar="URL", help="also run on a fresh database here")
     p.add_argument("--think-ms", type=float, default=150.0, help="pause of 'human' bots")
+    p.add_argument("--workers", type=int, default=1, help="app processes (default: 1)")
     args = p.parse_args()
+    if args.workers < 1:
+        p.error(f"--workers must be >= 1, got {args.workers}")
     info = C.machine_info()
     C.print_machine(info)
     sizes = [1, 5] if args.quick else [1, 50, 200]
-    pin = not args.no_pin
+    workers = args.workers
+    pin = not args.no_pin and workers == 1
+    processes = "one uvicorn process" if workers == 1 else f"{workers} uvicorn processes"
     print(
-        f"one uvicorn process ({'pinned to core 1' if pin else 'not pinned'}), bots in this "
+        f"{processes} ({'pinned to core 1' if pin else 'not pinned'}), bots in this "
         f"process ({'core 0' if pin else 'not pinned'}); population {POPULATION}, map open, "
         "3 episodes per bot (practice + timeopt/prior trials), human pace "
         f"{args.think_ms:g} ms between keys"
@@ -109,16 +121,17 @@ def main() -> int:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench-roundtrip-") as d:
         tmp = Path(d)
-        with serve(f"sqlite:///{tmp / 'bench.db'}", tmp, pin=pin) as url:
-            rows += measure(url, "sqlite", sizes, args.think_ms)
+        with serve(f"sqlite:///{tmp / 'bench.db'}", tmp, pin=pin, workers=workers) as url:
+            rows += measure(url, "sqlite", sizes, args.think_ms, workers)
         if args.postgres_url:
             with fresh_postgres_database(args.postgres_url, "assistlab_bench") as db_url:
-                with serve(db_url, tmp, pin=pin) as url:
-                    rows += measure(url, "postgresql", sizes, args.think_ms)
+                with serve(db_url, tmp, pin=pin, workers=workers) as url:
+                    rows += measure(url, "postgresql", sizes, args.think_ms, workers)
     print("\nkeypress round trip, ms (send key -> its step frame), and throughput")
     C.print_table(
         [
             "backend",
+            "procs",
             "pace",
             "bots",
             "keys",
@@ -135,6 +148,7 @@ def main() -> int:
         [
             [
                 r["backend"],
+                r["workers"],
                 r["pace"],
                 r["bots"],
                 r["keys_sent"],
@@ -150,7 +164,7 @@ def main() -> int:
             ]
             for r in rows
         ],
-        digits=[0, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 1],
+        digits=[0, 0, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 1],
     )
     for r in rows:
         if r["error_samples"]:
@@ -163,6 +177,7 @@ def main() -> int:
             "quick": args.quick,
             "machine": info,
             "think_ms": args.think_ms,
+            "workers": workers,
             "rows": rows,
         },
     )

@@ -135,6 +135,12 @@ function route(status, resumed) {
       return showSurvey();
     case "submitted":
       return finish(true);
+    case "abandoned":
+      return message(
+        "Your part in this study has ended",
+        "The study ended your session (for example, the page was reloaded during a trial, " +
+          "which this study does not allow). Please return the task: it cannot be submitted.",
+      );
     default:
       return message(
         "This session has ended",

@@ -197,18 +197,58 @@ def reload_mid_trial_resumes(
     assert reloads == [True]  # the page said it was reloaded; the study's policy: resume
 
 
-@pytest.fixture(scope="module")
-def restart_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    """The same study with ``refresh_policy = "restart_trial"``."""
-    tmp = tmp_path_factory.mktemp("browser-restart")
-    study = STUDY.replace('id = "browser-test"', 'id = "browser-restart"')
-    (tmp / "study.toml").write_text(study + 'refresh_policy = "restart_trial"\n')
-    db = tmp / "r.db"
+def _policy_server(
+    tmp_path_factory: pytest.TempPathFactory, policy: str
+) -> Iterator[dict[str, Any]]:
+    tmp = tmp_path_factory.mktemp(f"browser-{policy}")
+    study = STUDY.replace('id = "browser-test"', f'id = "browser-{policy.replace("_", "-")}"')
+    (tmp / "study.toml").write_text(study + f'refresh_policy = "{policy}"\n')
+    db = tmp / "p.db"
     settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_ENV": "test"}
     with local_server(
         tmp / "study.toml", f"sqlite:///{db}", tmp / "server.log", settings=settings
     ) as url:
         yield {"url": url, "db": db}
+
+
+@pytest.fixture(scope="module")
+def restart_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """The same study with ``refresh_policy = "restart_trial"``."""
+    yield from _policy_server(tmp_path_factory, "restart_trial")
+
+
+@pytest.fixture(scope="module")
+def exclude_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """The same study with ``refresh_policy = "exclude"``."""
+    yield from _policy_server(tmp_path_factory, "exclude")
+
+
+def test_under_exclude_a_reload_mid_trial_ends_the_part_with_a_clear_page(
+    page: Any, exclude_server: dict[str, Any]
+) -> None:
+    page.goto(_mturk_url(exclude_server, "W6", "A6"))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    assert "your part in the study ends" in page.inner_text("#refresh-policy")
+    page.click("#start-button")
+    assert _play_trial(page) == "next"  # the practice
+    assert _play_trial(page, keys=2) == "paused"  # two keys into the scored trial
+    page.wait_for_function("() => document.querySelector('#game').dataset.acked === '1'")
+
+    page.reload()
+    page.wait_for_selector("#screen-message:not([hidden])")
+    assert "You reloaded the page during a trial" in page.inner_text("#message-text")
+    page.reload()  # and again: the session has ended, the page says so
+    page.wait_for_selector("#screen-message:not([hidden])")
+    assert page.inner_text("#message-title") == "Your part in this study has ended"
+    with sqlite3.connect(exclude_server["db"]) as conn:
+        status = conn.execute("SELECT status FROM participant WHERE worker_id = 'W6'").fetchone()
+        outcomes = conn.execute(
+            "SELECT trial_index, outcome FROM episode ORDER BY trial_index"
+        ).fetchall()
+    assert status == ("abandoned",)
+    assert outcomes == [(0, "reached"), (1, "excluded")]
 
 
 def test_under_restart_trial_a_reload_starts_the_trial_again(
