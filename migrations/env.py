@@ -65,9 +65,15 @@ def run_migrations_online() -> None:
             if sqlite:
                 # Batch mode rebuilds a table and drops the old one; with foreign keys on,
                 # SQLite's DROP TABLE deletes the rows first and ON DELETE CASCADE would
-                # empty every child table. The pragma only works outside a transaction.
-                connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
-                connection.commit()
+                # empty every child table (or the drop fails on a referenced row). The
+                # pragma is ignored inside a transaction, and any statement through the
+                # SQLAlchemy connection begins one (make_engine's BEGIN IMMEDIATE): set
+                # it on the driver's connection, before anything else runs.
+                raw = connection.connection.driver_connection
+                assert raw is not None
+                raw.execute("PRAGMA foreign_keys=OFF")
+                if raw.execute("PRAGMA foreign_keys").fetchone()[0] != 0:
+                    raise RuntimeError("could not switch SQLite's foreign keys off to migrate")
             context.configure(connection=connection, **_OPTIONS)
             with context.begin_transaction():
                 context.run_migrations()

@@ -71,11 +71,17 @@ def downgrade() -> None:
     events = bind.execute(
         sa.text("SELECT count(*) FROM event WHERE kind IN ('restart', 'exclude', 'superseded')")
     ).scalar()
-    if attempts or restarted or events:
+    # A refit prior (kind 'prior', version > 0) would pass for a learned model under 0001,
+    # whose learned trials take the newest version.
+    refits = bind.execute(
+        sa.text("SELECT count(*) FROM model_version WHERE kind = 'prior' AND version > 0")
+    ).scalar()
+    if attempts or restarted or events or refits:
         raise RuntimeError(
             f"cannot downgrade below 0002: {attempts} restarted-trial attempts, {restarted} "
-            f"restarted episodes and {events} restart/exclude/superseded events exist; "
-            "export the data first (revision 0001 has no place for them)"
+            f"restarted episodes, {events} restart/exclude/superseded events and {refits} "
+            "refit prior model versions exist; export the data first (revision 0001 has no "
+            "place for them)"
         )
     with op.batch_alter_table("event") as batch:
         batch.drop_constraint(op.f("ck_event_kind"), type_="check")

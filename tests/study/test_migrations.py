@@ -299,38 +299,77 @@ def test_every_value_the_models_list_passes_the_migrated_checks(engine: sa.Engin
             session.commit()
 
 
-def test_0002_keeps_the_rows_of_0001_and_refuses_a_lossy_downgrade(
+_ROWS_0001 = [
+    "INSERT INTO study (id, name, config, created_at) VALUES ('s', 'S', '{}', CURRENT_TIMESTAMP)",
+    "INSERT INTO model_version (study_id, version, created_at, features, memory, theta, "
+    "lambda_reg, prior, n_steps) VALUES ('s', 0, CURRENT_TIMESTAMP, '[]', 2, '[]', 0, '{}', 0)",
+    "INSERT INTO participant (id, study_id, platform, worker_id, assignment_id, status, "
+    "created_at, updated_at) VALUES ('p', 's', 'mturk', 'W', 'A', 'started', "
+    "CURRENT_TIMESTAMP, CURRENT_TIMESTAMP)",
+    "INSERT INTO episode (id, participant_id, study_id, trial_index, practice, condition, "
+    "map_name, map_digest, goal, model_version, started_at, outcome, n_steps, user_cost, "
+    "total_time, n_inputs, n_switches, n_fights) VALUES ('e', 'p', 's', 0, false, 'direct', "
+    "'maze', 'd', 0, 0, CURRENT_TIMESTAMP, 'reached', 2, 2.0, 2.0, 2, 0, 0)",
+    "INSERT INTO episode (id, participant_id, study_id, trial_index, practice, condition, "
+    "map_name, map_digest, goal, model_version, started_at, outcome, n_steps, user_cost, "
+    "total_time, n_inputs, n_switches, n_fights) VALUES ('f', 'p', 's', 1, false, 'direct', "
+    "'maze', 'd', 0, NULL, CURRENT_TIMESTAMP, 'running', 0, 0, 0, 0, 0, 0)",
+    *(
+        "INSERT INTO step (episode_id, seq, t, state_before, key, effect, state_input, "
+        f"action, state_after, belief, cost, time, decision_us, received_at) VALUES ('e', {i}, "
+        f"{i}, 0, 0, 0, 0, 0, 0, '[1.0]', 1, 1, 1, CURRENT_TIMESTAMP)"
+        for i in range(2)
+    ),
+    "INSERT INTO event (participant_id, episode_id, kind, payload, created_at) "
+    "VALUES ('p', 'e', 'focus', '{}', CURRENT_TIMESTAMP)",
+    "INSERT INTO event (participant_id, episode_id, kind, payload, created_at) "
+    "VALUES ('p', 'f', 'reload', '{}', CURRENT_TIMESTAMP)",
+    "INSERT INTO survey_answer (participant_id, item, value, created_at) "
+    "VALUES ('p', 'control', '5', CURRENT_TIMESTAMP)",
+]
+
+
+def _counts(engine: sa.Engine) -> dict[str, int]:
+    with engine.connect() as conn:
+        return {
+            t: int(conn.execute(sa.text(f"SELECT count(*) FROM {t}")).scalar() or 0)
+            for t in sorted(TABLES)
+        }
+
+
+def test_0002_keeps_every_row_of_a_0001_database_up_down_and_up(
     engine: sa.Engine, db_url: str
 ) -> None:
+    # A study database as 0001 left it: a model version every episode points at, steps,
+    # events, answers. SQLite's batch mode rebuilds tables; with foreign keys on, its DROP
+    # TABLE would refuse (model_version) or cascade-delete children (steps, events).
     downgrade(db_url, "0001")
     with engine.begin() as conn:
-        conn.execute(
-            sa.text(
-                "INSERT INTO study (id, name, config, created_at) "
-                "VALUES ('s', 'S', '{}', CURRENT_TIMESTAMP)"
-            )
-        )
-        conn.execute(
-            sa.text(
-                "INSERT INTO participant (id, study_id, platform, worker_id, assignment_id, "
-                "status, created_at, updated_at) VALUES ('p', 's', 'mturk', 'W', 'A', "
-                "'started', CURRENT_TIMESTAMP, CURRENT_TIMESTAMP)"
-            )
-        )
-        conn.execute(
-            sa.text(
-                "INSERT INTO episode (id, participant_id, study_id, trial_index, practice, "
-                "condition, map_name, map_digest, goal, started_at, outcome, n_steps, "
-                "user_cost, total_time, n_inputs, n_switches, n_fights) VALUES ('e', 'p', "
-                "'s', 0, false, 'direct', 'maze', 'd', 0, CURRENT_TIMESTAMP, 'reached', "
-                "3, 3.0, 3.0, 3, 0, 0)"
-            )
-        )
+        for statement in _ROWS_0001:
+            conn.execute(sa.text(statement))
+    before = _counts(engine)
+    assert before["step"] == 2
+    assert before["event"] == 2
     upgrade(db_url)
+    assert _counts(engine) == before
+    downgrade(db_url, "0001")  # nothing only 0002 can hold: allowed, and keeps every row
+    assert _counts(engine) == before
+    upgrade(db_url)
+    assert _counts(engine) == before
     with session_factory(engine)() as session:
         old = session.get(Episode, "e")
         assert old is not None
-        assert (old.attempt, old.outcome, old.n_steps) == (0, "reached", 3)
+        assert (old.attempt, old.outcome, old.n_steps, old.model_version) == (0, "reached", 2, 0)
+        assert session.get(ModelVersion, ("s", 0)).kind == "prior"  # type: ignore[union-attr]
+
+
+def test_0002_refuses_a_downgrade_that_would_lose_rows(engine: sa.Engine, db_url: str) -> None:
+    downgrade(db_url, "0001")
+    with engine.begin() as conn:
+        for statement in _ROWS_0001:
+            conn.execute(sa.text(statement))
+    upgrade(db_url)
+    with session_factory(engine)() as session:
         session.add(
             Episode(
                 participant_id="p",
@@ -346,5 +385,18 @@ def test_0002_keeps_the_rows_of_0001_and_refuses_a_lossy_downgrade(
         )
         session.commit()
     with pytest.raises(RuntimeError, match="cannot downgrade below 0002: 1 restarted"):
+        downgrade(db_url, "0001")
+    assert current_revision(db_url) == HEAD
+    assert _counts(engine)["episode"] == 3
+    with engine.begin() as conn:
+        conn.execute(sa.text("DELETE FROM episode WHERE attempt = 1"))
+        conn.execute(
+            sa.text(
+                "INSERT INTO model_version (study_id, version, kind, created_at, features, "
+                "memory, theta, lambda_reg, prior, n_steps) VALUES ('s', 1, 'prior', "
+                "CURRENT_TIMESTAMP, '[]', 2, '[]', 0, '{}', 10)"
+            )
+        )
+    with pytest.raises(RuntimeError, match="1 refit prior model versions"):
         downgrade(db_url, "0001")
     assert current_revision(db_url) == HEAD
