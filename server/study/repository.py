@@ -34,6 +34,12 @@ __all__ = ["ENDED_EARLY", "Repository", "StepInsert"]
 
 # Participants who left before finishing: they do not hold a condition slot.
 ENDED_EARLY = ("returned", "abandoned")
+# Row locks are FOR NO KEY UPDATE on PostgreSQL: they serialise the writers that take
+# them, but not a foreign-key check (KEY SHARE) of a child row being inserted. A plain
+# FOR UPDATE on the study row deadlocked a re-join (study locked, then the participant
+# updated) against a socket's hello (participant locked, then an episode inserted, whose
+# foreign key needs KEY SHARE on the study).
+_NO_KEY = {"key_share": True}
 
 
 @dataclass(frozen=True)
@@ -120,21 +126,21 @@ class Repository:
         return mv
 
     def lock_study(self, study_id: str) -> Study | None:
-        """The study's row, locked until the transaction ends (``FOR UPDATE`` on
+        """The study's row, locked until the transaction ends (``FOR NO KEY UPDATE`` on
         PostgreSQL; SQLite's ``BEGIN IMMEDIATE`` serialises writers already), so that
         allocations count the conditions and insert one at a time."""
-        return self.session.get(Study, study_id, with_for_update=True, populate_existing=True)
+        return self.session.get(Study, study_id, with_for_update=_NO_KEY, populate_existing=True)
 
     def get_participant(self, participant_id: str) -> Participant | None:
         return self.session.get(Participant, participant_id)
 
     def lock_participant(self, participant_id: str) -> Participant | None:
         """The participant's row, fresh from the database and locked until the
-        transaction ends (``SELECT ... FOR UPDATE`` on PostgreSQL; SQLite's ``BEGIN
+        transaction ends (``SELECT ... FOR NO KEY UPDATE`` on PostgreSQL; SQLite's ``BEGIN
         IMMEDIATE`` already serialises writers). Everything a game socket writes goes
         through this lock, so one participant's sockets never interleave."""
         return self.session.get(
-            Participant, participant_id, with_for_update=True, populate_existing=True
+            Participant, participant_id, with_for_update=_NO_KEY, populate_existing=True
         )
 
     def find_participant(self, study_id: str, worker_id: str) -> Participant | None:

@@ -10,6 +10,7 @@ import json
 import subprocess
 import sys
 import threading
+import time
 from collections import Counter
 from dataclasses import asdict
 from datetime import UTC, datetime
@@ -20,7 +21,7 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.db import session_factory
+from server.db import make_engine, session_factory, upgrade
 from server.study import tokens
 from server.study.config import StudyConfig, demo_study
 from server.study.models import Episode, Event, ModelVersion, Participant
@@ -452,3 +453,61 @@ def test_a_lost_race_to_insert_the_study_uses_the_winner(
     session.commit()
     assert row.id == study.id
     assert session.scalar(sa.select(sa.func.count()).select_from(ModelVersion)) == 1
+
+
+@pytest.mark.postgres
+def test_a_rejoin_and_a_hello_of_one_worker_at_once_do_not_deadlock(postgres_url: str) -> None:
+    # A second tab's /api/join (study row locked, then the participant's token updated)
+    # against the first tab's hello (participant locked, then an episode inserted, whose
+    # foreign key takes KEY SHARE on the study row). With FOR UPDATE locks PostgreSQL
+    # found a deadlock and aborted one of them.
+    from server.study.play import EngineCache, next_episode
+
+    study = demo_study().model_copy(update={"id": "deadlock", "practice_trials": 0})
+    upgrade(postgres_url)
+    engine = make_engine(postgres_url)
+    factory = session_factory(engine)
+    try:
+        with factory() as s:
+            ensure_study(s, study)
+            participant = _allocate(s, study, "W").participant
+            advance(s, participant, "consented")
+            advance(s, participant, "started")
+            s.commit()
+            pid = participant.id
+        joined, locked = threading.Event(), threading.Event()
+        outcome: dict[str, str] = {}
+
+        def rejoin() -> None:
+            try:
+                with factory() as s:
+                    Repository(s).lock_study(study.id)
+                    joined.set()
+                    locked.wait(timeout=10)
+                    time.sleep(0.2)  # the hello is now waiting on the study row
+                    _allocate(s, study, "W")
+                outcome["join"] = "ok"
+            except Exception as exc:  # reported by the assertion below
+                outcome["join"] = f"{type(exc).__name__}: {exc}"
+
+        def hello() -> None:
+            try:
+                with factory() as s:
+                    joined.wait(timeout=10)
+                    me = Repository(s).lock_participant(pid)
+                    assert me is not None
+                    locked.set()
+                    next_episode(s, study, me, EngineCache(study))
+                    s.commit()
+                outcome["hello"] = "ok"
+            except Exception as exc:
+                outcome["hello"] = f"{type(exc).__name__}: {exc}"
+
+        threads = [threading.Thread(target=rejoin), threading.Thread(target=hello)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=60)
+        assert outcome == {"join": "ok", "hello": "ok"}
+    finally:
+        engine.dispose()
