@@ -532,7 +532,13 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
 
 def _models(args: argparse.Namespace, parser: _Parser) -> int:
     from server.app import load_configured_study
-    from server.db import current_revision, make_engine, normalize_url, session_factory
+    from server.db import (
+        current_revision,
+        head_revision,
+        make_engine,
+        normalize_url,
+        session_factory,
+    )
     from server.study.config import StudyConfigError
     from server.study.repository import Repository
     from server.study.training import fit_prior
@@ -554,6 +560,11 @@ def _models(args: argparse.Namespace, parser: _Parser) -> int:
         parser.error(f"cannot open the database {url}: {type(exc).__name__}: {first}")
     if revision is None:
         parser.error(f"the database {url} has no tables: run `assistlab db upgrade` first")
+    if revision != head_revision():
+        parser.error(
+            f"the database {url} is at revision {revision}, this version needs "
+            f"{head_revision()}: run `assistlab db upgrade` first"
+        )
     engine = make_engine(url)
     try:
         with session_factory(engine)() as session:

@@ -353,7 +353,12 @@ export class Game {
         this.pump();
         return;
       case "hello_first":
-        this.send({ type: "hello", last_ack: this.lastAck, episode: this.episode });
+        this.send({
+          type: "hello",
+          last_ack: this.lastAck,
+          episode: this.episode,
+          reload: this.freshPage,
+        });
         return;
       case "excluded":
         this.closeMessage = msg.message; // the close (4403) follows

@@ -4,7 +4,8 @@
   reload; the unique key becomes (participant_id, trial_index, attempt).
 - ``episode.outcome`` gains ``restarted`` (an attempt replaced by a new one).
 - ``participant.live_socket``: the id of the participant's current game socket; a key
-  from an older one is refused with close code 4409.
+  from an older one is refused with close code 4409. ``participant.socket_claims``
+  counts (and so orders) the claims.
 - ``event.kind`` gains ``restart``, ``exclude`` and ``superseded``.
 - ``model_version.kind``: ``prior`` (p_me alone, refit on direct teleoperation) or
   ``learned`` (p_kl); existing versions are priors.
@@ -46,6 +47,9 @@ def upgrade() -> None:
         batch.create_check_constraint(op.f("ck_model_version_kind"), "kind IN ('prior', 'learned')")
     with op.batch_alter_table("participant") as batch:
         batch.add_column(sa.Column("live_socket", sa.String(length=32), nullable=True))
+        batch.add_column(
+            sa.Column("socket_claims", sa.Integer(), server_default="0", nullable=False)
+        )
     with op.batch_alter_table("episode") as batch:
         batch.add_column(sa.Column("attempt", sa.Integer(), server_default="0", nullable=False))
         batch.drop_constraint(op.f("uq_episode_participant_id_trial_index"), type_="unique")
@@ -95,6 +99,7 @@ def downgrade() -> None:
         )
         batch.drop_column("attempt")
     with op.batch_alter_table("participant") as batch:
+        batch.drop_column("socket_claims")
         batch.drop_column("live_socket")
     with op.batch_alter_table("model_version") as batch:
         batch.drop_constraint(op.f("ck_model_version_kind"), type_="check")

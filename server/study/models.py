@@ -171,6 +171,8 @@ class Participant(Base):
     token_hash: Mapped[str | None] = mapped_column(String(128))
     # The id of the participant's live game socket: keys from any other are refused (4409).
     live_socket: Mapped[str | None] = mapped_column(String(32))
+    # How many times a game socket claimed the participant (each hello): numbers claims.
+    socket_claims: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime())

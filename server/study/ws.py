@@ -15,6 +15,7 @@ one in another process is closed with 4409 at its next key, which is not stored.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,6 +39,7 @@ from server.study.service import BadTransition, advance, authenticate
 from server.study.tokens import TokenError
 
 router = APIRouter()
+logger = logging.getLogger(__name__)
 
 CLOSE_BAD_TOKEN = 4401
 CLOSE_EXCLUDED = 4403
@@ -80,6 +82,7 @@ class Connection:
     expected: int = 0
     last_key_at: float = field(default=-1e9)
     superseded: bool = False
+    claim: int = 0  # the participant's socket_claims when this socket claimed it (0: never)
 
 
 def _field(msg: dict[str, Any], name: str, kind: type | tuple[type, ...], what: str) -> Any:
@@ -161,13 +164,14 @@ async def play_socket(websocket: WebSocket, token: str = "") -> None:
     except WebSocketDisconnect:
         pass
     except Superseded:
-        # Claimed by a socket in another process: this key was not stored.
-        await _close_superseded(app, conn)
+        # Claimed by a newer socket (in another process, or committed while this key
+        # waited for the lock): this key was not stored.
+        if not conn.superseded:
+            await _close_superseded(app, conn)
     except Excluded as exc:
-        await websocket.send_text(
-            json.dumps({"type": "error", "code": "excluded", "message": str(exc)})
-        )
-        await websocket.close(code=CLOSE_EXCLUDED, reason="excluded by the study's refresh policy")
+        older = app.state.live_sockets.get(conn.participant.id)
+        for excluded in (conn, older) if older is not None and older is not conn else (conn,):
+            await _close_excluded(excluded, str(exc))
     except Exception:
         if conn.superseded:
             return  # closed under us by the newer socket (a send after the close)
@@ -182,12 +186,22 @@ async def play_socket(websocket: WebSocket, token: str = "") -> None:
 
 
 async def _claim(app: Any, conn: Connection) -> None:
-    """``conn`` holds the participant now: close an older socket of theirs in this process."""
+    """After ``conn``'s hello committed its claim: make it this process's live socket of
+    the participant and close an older one with 4409. Claims are numbered in the order
+    they committed (under the row lock), so two hellos whose answers arrive here in the
+    other order still leave the later claim standing."""
+    if conn.claim == 0:
+        return  # nothing was claimed (the participant has nothing left to play)
     live_sockets: dict[str, Connection] = app.state.live_sockets
-    older = live_sockets.get(conn.participant.id)
+    current = live_sockets.get(conn.participant.id)
+    if current is conn:
+        return
+    if current is not None and current.claim > conn.claim:
+        await _close_superseded(app, conn)  # a later claim got here first
+        return
     live_sockets[conn.participant.id] = conn
-    if older is not None and older is not conn and not older.superseded:
-        await _close_superseded(app, older)
+    if current is not None and not current.superseded:
+        await _close_superseded(app, current)
 
 
 async def _close_superseded(app: Any, conn: Connection) -> None:
@@ -200,9 +214,30 @@ async def _close_superseded(app: Any, conn: Connection) -> None:
         except Exception:
             # It is closed already (the client left first): uvicorn raises its
             # ClientDisconnected, Starlette a RuntimeError. Must not reach the caller,
-            # which is the newer socket's handler.
+            # which may be the newer socket's handler.
             pass
-    await run_in_threadpool(_log_event, app.state.sessions, conn, "superseded", {})
+    try:
+        await run_in_threadpool(_log_event, app.state.sessions, conn, "superseded", {})
+    except Exception:  # the event is a note; the newer socket must not fail for it
+        logger.exception(
+            "could not log the superseded event of participant %s", conn.participant.id
+        )
+
+
+async def _close_excluded(conn: Connection, message: str) -> None:
+    """Tell a socket of an excluded participant why, and close it with 4403."""
+    conn.superseded = True  # its own handler must not answer or reconnect any more
+    if conn.websocket is None:
+        return
+    try:
+        await conn.websocket.send_text(
+            json.dumps({"type": "error", "code": "excluded", "message": message})
+        )
+        await conn.websocket.close(
+            code=CLOSE_EXCLUDED, reason="excluded by the study's refresh policy"
+        )
+    except Exception:
+        pass  # closed already: the page will find the participant abandoned on reload
 
 
 def _log_event(
@@ -252,8 +287,17 @@ async def _handle(
 
 
 def _hello(
-    conn: Connection, msg: dict[str, Any], app: Any, cache: EngineCache, total: int
+    conn: Connection,
+    msg: dict[str, Any],
+    app: Any,
+    cache: EngineCache,
+    total: int,
+    *,
+    internal: bool = False,
 ) -> list[dict[str, Any]]:
+    """A client's ``hello`` (claims the participant for ``conn``), or with ``internal``
+    the server's own move to the next trial after a trial ended on ``conn`` (which must
+    still hold the claim: a newer socket may have claimed the participant meanwhile)."""
     last_ack = msg.get("last_ack", -1)
     if isinstance(last_ack, bool) or not isinstance(last_ack, int):
         raise FrameError("bad_field", f"field 'last_ack' must be an integer, got {last_ack!r}")
@@ -265,6 +309,8 @@ def _hello(
         repo = Repository(s)
         participant = repo.lock_participant(conn.participant.id)
         assert participant is not None
+        if internal and participant.live_socket != conn.socket_id:
+            raise Superseded()
         if participant.status == "consented":
             try:
                 advance(s, participant, "started")
@@ -282,11 +328,16 @@ def _hello(
             conn.episode, conn.live = None, None
             s.commit()
             return [_state_frame(conn, cache, total)]
+        restarted = False
         if reload and study.refresh_policy != "resume":
-            episode = _apply_refresh_policy(s, study.refresh_policy, participant, episode)
-        participant.live_socket = conn.socket_id  # the claim every key checks
+            again = _apply_refresh_policy(s, study.refresh_policy, participant, episode)
+            restarted, episode = again is not episode, again
+        if not internal:  # the claim every key checks, numbered in commit order
+            participant.socket_claims += 1
+            participant.live_socket = conn.socket_id
+            claim = participant.socket_claims
         live, last = rebuild(s, episode, cache)
-        if last >= 0 or last_ack >= 0:
+        if (last >= 0 or last_ack >= 0) and not restarted:  # a restart logged its own event
             repo.insert_event(
                 Event(
                     participant_id=participant.id,
@@ -296,6 +347,8 @@ def _hello(
                 )
             )
         s.commit()
+    if not internal:
+        conn.claim = claim
     conn.episode, conn.live, conn.expected = episode, live, last + 1
     frames = [_state_frame(conn, cache, total)]
     if last >= 0:
@@ -455,7 +508,7 @@ def _apply(
         {"type": "ack", "seq": seq},
     ]
     if rec.done:
-        frames += _hello(conn, {"last_ack": -1}, app, cache, total)
+        frames += _hello(conn, {"last_ack": -1}, app, cache, total, internal=True)
     return frames
 
 

@@ -180,6 +180,10 @@ def test_the_models_command_lists_and_refits(
         main(["models", "list", "--database-url", url])
     assert exc.value.code == 2
     assert "no database file" in capsys.readouterr().err
+    upgrade(url, "0001")
+    with pytest.raises(SystemExit):  # an older schema
+        main(["models", "list", *argv])
+    assert "is at revision 0001, this version needs 0002" in capsys.readouterr().err
     upgrade(url)
     with pytest.raises(SystemExit):  # the server never ran this study
         main(["models", "list", *argv])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from starlette.websockets import WebSocketDisconnect
 
+import server.study.ws as ws_module
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
@@ -572,3 +574,86 @@ def test_a_reload_flag_that_is_not_a_boolean_is_refused(app: Any, client: TestCl
         error = _recv(ws)
         assert (error["code"], "reload" in error["message"]) == ("bad_field", True)
         _hello(ws)
+
+
+def test_a_trial_ending_while_a_newer_tab_claims_does_not_take_the_claim_back(
+    tmp_path: Path, db_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Socket A's last key of a trial is being stored (slowly) when tab B says hello: B
+    # waits for the row lock, claims after A's commit and closes A. A's move to the next
+    # trial must then find the claim gone, not write it back (which had left both tabs
+    # closed with 4409).
+    app = _make_app(tmp_path, url=db_url, extra="max_steps = 1\n")
+    real_finish = ws_module.finish
+
+    def slow_finish(*args: Any, **kwargs: Any) -> Any:
+        time.sleep(0.5)
+        return real_finish(*args, **kwargs)
+
+    monkeypatch.setattr(ws_module, "finish", slow_finish)
+    with TestClient(app) as client:
+        token = _participant(app)
+        with client.websocket_connect(f"/ws?token={token}") as a:
+            _hello(a)
+            a.send_text(json.dumps({"type": "key", "seq": 0, "key": "up", "client_ms": 1.0}))
+            time.sleep(0.2)  # A's transaction holds the participant's row
+            with client.websocket_connect(f"/ws?token={token}") as b:
+                state = _hello(b)
+                assert _close_code(a) == 4409
+                assert state["trial"] == 1  # A's last key was stored; B goes on from there
+                step = _press(b, 0, "up")  # B holds the claim: its key is stored
+                assert step["seq"] == 0
+        with app.state.sessions() as s:
+            participant = s.query(Participant).one()
+            assert participant.socket_claims == 2
+        assert _kinds(app).count("superseded") == 1
+
+
+def test_a_key_waiting_while_a_newer_socket_claims_logs_one_supersession(
+    app: Any, client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real_rebuild = ws_module.rebuild
+    slow = {"once": False}
+
+    def slow_rebuild(*args: Any, **kwargs: Any) -> Any:
+        if slow["once"]:
+            slow["once"] = False
+            time.sleep(0.5)  # the newer hello holds the row lock meanwhile
+        return real_rebuild(*args, **kwargs)
+
+    monkeypatch.setattr(ws_module, "rebuild", slow_rebuild)
+    token = _participant(app)
+    with client.websocket_connect(f"/ws?token={token}") as a:
+        _hello(a)
+        _press(a, 0, "up")
+        with client.websocket_connect(f"/ws?token={token}") as b:
+            slow["once"] = True
+            b.send_text(json.dumps({"type": "hello", "last_ack": 0}))
+            time.sleep(0.2)
+            a.send_text(json.dumps({"type": "key", "seq": 1, "key": "up", "client_ms": 1.0}))
+            assert _close_code(a) == 4409
+            _until(b, "state")
+            _press(b, 1, "down")
+    assert [(q, INPUT_NAMES[k]) for _, q, k in _stored(app)] == [(0, "up"), (1, "down")]
+    assert _kinds(app).count("superseded") == 1
+
+
+def test_an_excluded_participants_other_tab_is_told_so(tmp_path: Path) -> None:
+    app = _make_app(tmp_path, extra='refresh_policy = "exclude"\nmax_steps = 2\n')
+    with TestClient(app) as client:
+        token = _participant(app)
+        with client.websocket_connect(f"/ws?token={token}") as old:
+            assert _hello(old)["practice"]
+            _press(old, 0, "rotate")
+            _press(old, 1, "rotate")  # the practice round ends at the step limit
+            assert not _until(old, "state")["practice"]
+            _press(old, 0, "rotate")  # a key into the scored trial
+            with client.websocket_connect(f"/ws?token={token}") as new:
+                new.send_text(json.dumps({"type": "hello", "last_ack": 0, "reload": True}))
+                assert _recv(new)["code"] == "excluded"
+                assert _close_code(new) == 4403
+                # a key from the other tab (so that a regression fails here, not hangs)
+                old.send_text(json.dumps({"type": "key", "seq": 1, "key": "up"}))
+                error = _recv(old)
+                assert (error["type"], error["code"]) == ("error", "excluded")
+                assert _close_code(old) == 4403
