@@ -73,6 +73,23 @@ def _positive(name: str) -> Any:
     return _integer(name, 1)
 
 
+def _database_url_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--database-url",
+        metavar="URL",
+        help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
+    )
+
+
+def _study_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--study",
+        type=Path,
+        metavar="FILE",
+        help="a study file (TOML, docs/study-config.md); default: the demo study",
+    )
+
+
 def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
     p = _Parser(prog="assistlab", description="Shared-autonomy studies with learned user models.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -181,17 +198,8 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
     )
     srv.add_argument("--host", help="address to listen on (default: ASSISTLAB_HOST or 127.0.0.1)")
     srv.add_argument("--port", type=_integer("--port", 1), help="port (default: 8000)")
-    srv.add_argument(
-        "--database-url",
-        metavar="URL",
-        help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
-    )
-    srv.add_argument(
-        "--study",
-        type=Path,
-        metavar="FILE",
-        help="a study file (TOML, docs/study-config.md); default: the demo study",
-    )
+    _database_url_option(srv)
+    _study_option(srv)
     srv.add_argument(
         "--workers",
         type=_integer("--workers", 1),
@@ -207,11 +215,7 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         choices=("upgrade", "current"),
         help="upgrade: apply every migration; current: print the revision",
     )
-    db.add_argument(
-        "--database-url",
-        metavar="URL",
-        help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
-    )
+    _database_url_option(db)
     models = sub.add_parser(
         "models",
         help="the study's user models: list them, refit the prior on direct data",
@@ -224,17 +228,8 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         choices=("list", "fit-prior"),
         help="list: print every version; fit-prior: fit p_me and store it",
     )
-    models.add_argument(
-        "--database-url",
-        metavar="URL",
-        help="SQLAlchemy URL (default: DATABASE_URL, else sqlite:///./assistlab.db)",
-    )
-    models.add_argument(
-        "--study",
-        type=Path,
-        metavar="FILE",
-        help="the study file the server runs (default: the demo study)",
-    )
+    _database_url_option(models)
+    _study_option(models)
     models.add_argument(
         "--min-steps",
         type=_positive("--min-steps"),

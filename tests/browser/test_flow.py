@@ -92,6 +92,18 @@ def _consent_with_the_keyboard(page: Any) -> None:
     page.wait_for_selector("#screen-game:not([hidden])")
 
 
+def _consent_and_start(page: Any, server: dict[str, Any], worker: str, assignment: str) -> str:
+    """Open the study as a sandbox worker, consent, start; the instructions' line on
+    what a reload does (read before starting)."""
+    page.goto(_mturk_url(server, worker, assignment))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    policy: str = page.inner_text("#refresh-policy")
+    page.click("#start-button")
+    return policy
+
+
 def _answer_the_survey(page: Any) -> None:
     page.wait_for_selector("#screen-survey:not([hidden])")
     for name, value in (("control", 5), ("helpfulness", 4), ("frustration", 2)):
@@ -164,11 +176,7 @@ def reload_mid_trial_resumes(
     """Two keys into the scored trial, reload: the same episode, position and mode come
     back, the trial finishes with steps 0, 1, 2, ... and the events say what happened.
     ``page`` is a Playwright page or test_firefox's BiDi tab (the same calls)."""
-    page.goto(_mturk_url(server, worker, assignment))
-    page.wait_for_selector("#screen-consent:not([hidden])")
-    page.check("#consent-check")
-    page.click("#consent-button")
-    page.click("#start-button")
+    _consent_and_start(page, server, worker, assignment)
     assert _play_trial(page) == "next"  # the practice
     assert _play_trial(page, keys=2) == "paused"  # two keys into the scored trial
     before = _game(page)
@@ -226,12 +234,8 @@ def exclude_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[st
 def test_under_exclude_a_reload_mid_trial_ends_the_part_with_a_clear_page(
     page: Any, exclude_server: dict[str, Any]
 ) -> None:
-    page.goto(_mturk_url(exclude_server, "W6", "A6"))
-    page.wait_for_selector("#screen-consent:not([hidden])")
-    page.check("#consent-check")
-    page.click("#consent-button")
-    assert "your part in the study ends" in page.inner_text("#refresh-policy")
-    page.click("#start-button")
+    policy = _consent_and_start(page, exclude_server, "W6", "A6")
+    assert "your part in the study ends" in policy
     assert _play_trial(page) == "next"  # the practice
     assert _play_trial(page, keys=2) == "paused"  # two keys into the scored trial
     page.wait_for_function("() => document.querySelector('#game').dataset.acked === '1'")
@@ -254,12 +258,8 @@ def test_under_exclude_a_reload_mid_trial_ends_the_part_with_a_clear_page(
 def test_under_restart_trial_a_reload_starts_the_trial_again(
     page: Any, restart_server: dict[str, Any]
 ) -> None:
-    page.goto(_mturk_url(restart_server, "W5", "A5"))
-    page.wait_for_selector("#screen-consent:not([hidden])")
-    page.check("#consent-check")
-    page.click("#consent-button")
-    assert "that trial starts again" in page.inner_text("#refresh-policy")
-    page.click("#start-button")
+    policy = _consent_and_start(page, restart_server, "W5", "A5")
+    assert "that trial starts again" in policy
     page.wait_for_function(READY_OR_SURVEY)
     start = _game(page)
     assert _play_trial(page, keys=2) == "paused"  # two keys into the practice round
