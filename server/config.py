@@ -76,6 +76,22 @@ class Settings(BaseSettings):
     """The URL participants reach the server at (e.g. ``https://study.example.org``),
     used for links handed to MTurk and Prolific; unset means the request's own URL."""
 
+    trainer: Literal["embedded", "off"] = "embedded"
+    """``embedded``: every app process runs the live trainer's scheduler (a lease lets one
+    fit at a time; the fit runs in a child process). ``off``: this process never fits;
+    run ``assistlab trainer`` on its own (docker-compose does)."""
+
+    trainer_poll_seconds: float = Field(default=2.0, gt=0)
+    """How often the trainer checks whether a fit is due, in seconds."""
+
+    trainer_lease_seconds: float = Field(default=30.0, gt=0)
+    """How long a trainer's lease lasts without renewal; a killed trainer's lease frees
+    itself after this long (renewed every third of it while a fit runs)."""
+
+    model_poll_seconds: float = Field(default=1.0, gt=0)
+    """How often an app process checks for a newly activated model version (PostgreSQL
+    also notifies at once); a new version serves within this plus its warm-up."""
+
     @field_validator("database_url")
     @classmethod
     def _supported_database(cls, url: str) -> str:

@@ -58,8 +58,20 @@ def _sqlite_begin(conn: sa.Connection) -> None:
     conn.exec_driver_sql("BEGIN IMMEDIATE")
 
 
-def make_engine(url: str | URL, **kwargs: Any) -> sa.Engine:
-    """An engine for ``url``; extra keyword arguments go to :func:`sqlalchemy.create_engine`."""
+def _sqlite_begin_read(conn: sa.Connection) -> None:
+    # A reader's transaction: in WAL mode it reads one snapshot and never blocks (or
+    # waits for) the writers. Only for engines that never write (make_engine(readonly)).
+    conn.exec_driver_sql("BEGIN DEFERRED")
+
+
+def make_engine(url: str | URL, *, readonly: bool = False, **kwargs: Any) -> sa.Engine:
+    """An engine for ``url``; extra keyword arguments go to :func:`sqlalchemy.create_engine`.
+
+    ``readonly``: for long reads that must not hold up writers (the trainer's data, an
+    export). On SQLite its transactions begin DEFERRED, so they read a WAL snapshot
+    without taking the write lock; on PostgreSQL its sessions are read-only (a write
+    fails).
+    """
     parsed = normalize_url(url)
     if "pool_size" not in kwargs and "poolclass" not in kwargs:
         # websocket handlers and requests run in a thread pool of 40: let them all hold
@@ -69,9 +81,11 @@ def make_engine(url: str | URL, **kwargs: Any) -> sa.Engine:
         connect_args = {"check_same_thread": False, **kwargs.pop("connect_args", {})}
         engine = sa.create_engine(parsed, connect_args=connect_args, **kwargs)
         sa.event.listen(engine, "connect", _set_sqlite_pragmas)
-        sa.event.listen(engine, "begin", _sqlite_begin)
+        sa.event.listen(engine, "begin", _sqlite_begin_read if readonly else _sqlite_begin)
         return engine
     kwargs.setdefault("pool_pre_ping", True)
+    if readonly:
+        kwargs.setdefault("execution_options", {"postgresql_readonly": True})
     return sa.create_engine(parsed, **kwargs)
 
 

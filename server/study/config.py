@@ -35,6 +35,7 @@ __all__ = [
     "StudyConfig",
     "StudyConfigError",
     "SurveyItem",
+    "Training",
     "demo_study",
     "load_study",
     "parse_study",
@@ -140,6 +141,54 @@ class Payment(_Strict):
         return round(min(self.bonus_cap_usd, saved * self.bonus_per_point_usd), 2)
 
 
+class Training(_Strict):
+    """When the live trainer fits a new user model (one DAgger iteration, docs/trainer.md)
+    and when it lets the new model serve.
+
+    A fit starts when ``every_episodes`` learned episodes ended since the last fit, or
+    ``every_minutes`` passed since it with at least one new one, or a researcher asks
+    (``POST /admin/api/train``, the console's button); never with fewer than
+    ``min_steps`` learned steps. The new model serves only if its held-out NLL on the
+    newest round is at most the active model's plus ``max_nll_increase``.
+    """
+
+    enabled: bool = True
+    """Run the trainer for this study (inside ``assistlab serve``, or ``assistlab
+    trainer``). Off: the learned condition keeps the prior."""
+
+    every_episodes: int | None = Field(default=20, ge=1)
+    """Fit after this many learned episodes ended since the last fit (unset: never on
+    this count)."""
+
+    every_minutes: float | None = Field(default=None, gt=0)
+    """Fit when this many minutes passed since the last fit and new learned episodes
+    ended (unset: never on the clock)."""
+
+    min_steps: int = Field(default=200, ge=1)
+    """Fewest stored learned steps (all rounds) to fit on; fewer: the run is skipped."""
+
+    include_bots: bool = False
+    """Train on participants of platform ``bot`` too. Rehearsals need it; a real study
+    must leave it off."""
+
+    refit_prior: bool = True
+    """Refit p_me on the direct/practice steps first and store it as a new ``prior``
+    version (when there are new ones), as ``assistlab models fit-prior`` does."""
+
+    max_nll_increase: float = Field(default=0.0, ge=0)
+    """Acceptance rule: the new model's held-out NLL per step on the newest round
+    (participant folds) may exceed the active model's NLL on it by at most this many
+    nats; otherwise it is stored as ``rejected`` and the active model keeps serving."""
+
+    lambdas: list[Annotated[float, Field(gt=0)]] = Field(
+        default_factory=lambda: [1e-5, 1e-4, 1e-3, 1e-2, 1e-1], min_length=1
+    )
+    """The L2 grid; lambda is chosen by held-out NLL over participant folds."""
+
+    folds: int = Field(default=4, ge=2, le=20)
+    """Participant folds of the held-out NLL (lambda choice and acceptance)."""
+
+
 class SurveyItem(_Strict):
     """One question of the end-of-study survey."""
 
@@ -236,6 +285,9 @@ class StudyConfig(_Strict):
     payment: Payment = Payment()
     """Base pay and bonus rule."""
 
+    training: Training = Training()
+    """The live trainer's schedule and acceptance rule (docs/trainer.md)."""
+
     survey: list[SurveyItem] = Field(default_factory=_default_survey)
     """The end-of-study questions, in order."""
 
@@ -275,10 +327,11 @@ class StudyConfig(_Strict):
     def to_toml(self) -> str:
         """The study as a study file; ``parse_study(c.to_toml(), ...) == c``."""
         data = self.model_dump(mode="json", exclude_none=True)
-        tables = {k: data.pop(k) for k in ("payment", "survey")}
+        tables = {k: data.pop(k) for k in ("payment", "training", "survey")}
         lines = [f"{k} = {_toml_value(v)}" for k, v in data.items()]
-        lines += ["", "[payment]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in tables["payment"].items()]
+        for name in ("payment", "training"):
+            lines += ["", f"[{name}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in tables[name].items()]
         for item in tables["survey"]:
             lines += ["", "[[survey]]", *(f"{k} = {_toml_value(v)}" for k, v in item.items())]
         if not tables["survey"]:

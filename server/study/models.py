@@ -64,6 +64,13 @@ EPISODE_OUTCOMES = ("running", "reached", "step_limit", "restarted", "abandoned"
 # ``prior``: p_me alone (theta = 0), fit on direct teleoperation; ``learned``: p_kl, the
 # prior tilted by a fitted theta (the retraining job).
 MODEL_KINDS = ("prior", "learned")
+# ``accepted``: may serve (the newest accepted version of a kind is the active one);
+# ``rejected``: the trainer's acceptance rule refused it (kept, with its reason, to audit).
+MODEL_STATUSES = ("accepted", "rejected")
+# Why a trainer run started, and how it ended (docs/trainer.md).
+TRAINER_TRIGGERS = ("episodes", "minutes", "manual")
+TRAINER_RUN_STATUSES = ("requested", "running", "accepted", "rejected", "failed", "skipped")
+TOKEN_SCOPES = ("read", "write")
 EVENT_KINDS = (
     "focus",
     "blur",
@@ -188,7 +195,10 @@ class ModelVersion(Base):
     """
 
     __tablename__ = "model_version"
-    __table_args__ = (CheckConstraint(_in("kind", MODEL_KINDS), name="kind"),)
+    __table_args__ = (
+        CheckConstraint(_in("kind", MODEL_KINDS), name="kind"),
+        CheckConstraint(_in("status", MODEL_STATUSES), name="status"),
+    )
 
     study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), primary_key=True)
     version: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
@@ -202,6 +212,19 @@ class ModelVersion(Base):
     n_steps: Mapped[int] = mapped_column(Integer)  # training steps the fit saw
     heldout_nll: Mapped[float | None] = mapped_column(Float)
     note: Mapped[str | None] = mapped_column(Text)
+    # --- the trainer's audit trail (migration 0003; NULL for versions made before it) ---
+    status: Mapped[str] = mapped_column(String(16), default="accepted", server_default="accepted")
+    reason: Mapped[str | None] = mapped_column(Text)  # why accepted or rejected
+    parent_version: Mapped[int | None] = mapped_column(Integer)  # the active one at the fit
+    dagger_round: Mapped[int | None] = mapped_column(Integer)  # the round it starts
+    n_episodes: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    train_nll: Mapped[float | None] = mapped_column(Float)
+    heldout_nll_active: Mapped[float | None] = mapped_column(Float)
+    heldout_steps: Mapped[int | None] = mapped_column(Integer)
+    fit_seconds: Mapped[float | None] = mapped_column(Float)
+    code_version: Mapped[str | None] = mapped_column(String(64))
+    metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    activated_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class Episode(Base):
@@ -297,4 +320,103 @@ class SurveyAnswer(Base):
     participant_id: Mapped[str] = mapped_column(ForeignKey("participant.id", ondelete="CASCADE"))
     item: Mapped[str] = mapped_column(String(64))
     value: Mapped[str] = mapped_column(Text)  # Likert answers as their number, free text as is
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class TrainerRun(Base):
+    """One attempt of the trainer at a DAgger iteration (docs/trainer.md): requested,
+    running, then accepted / rejected (a version was stored), failed or skipped."""
+
+    __tablename__ = "trainer_run"
+    __table_args__ = (
+        CheckConstraint(_in("trigger", TRAINER_TRIGGERS), name="trigger"),
+        CheckConstraint(_in("status", TRAINER_RUN_STATUSES), name="status"),
+        Index(None, "study_id", "status"),
+    )
+
+    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"))
+    trigger: Mapped[str] = mapped_column(String(16))
+    status: Mapped[str] = mapped_column(String(16), default="requested")
+    requested_by: Mapped[str | None] = mapped_column(String(128))
+    holder: Mapped[str | None] = mapped_column(String(128))  # host:pid of the trainer
+    requested_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    model_version: Mapped[int | None] = mapped_column(Integer)  # the learned version stored
+    prior_version: Mapped[int | None] = mapped_column(Integer)  # the prior version stored
+    n_steps: Mapped[int | None] = mapped_column(Integer)
+    n_episodes: Mapped[int | None] = mapped_column(Integer)
+    fit_seconds: Mapped[float | None] = mapped_column(Float)
+    reason: Mapped[str | None] = mapped_column(Text)
+    log: Mapped[str | None] = mapped_column(Text)
+
+
+class TrainerLease(Base):
+    """Who may fit now: one row per study. A trainer takes it when it is free or expired
+    and renews it while it fits; a killed trainer's lease frees itself at ``expires_at``."""
+
+    __tablename__ = "trainer_lease"
+
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), primary_key=True)
+    holder: Mapped[str | None] = mapped_column(String(128))
+    run_id: Mapped[int | None] = mapped_column(BigInteger().with_variant(Integer(), "sqlite"))
+    acquired_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+
+class ApiToken(Base):
+    """A researcher's bearer token for ``/admin/api``; only its SHA-256 is stored."""
+
+    __tablename__ = "api_token"
+    __table_args__ = (CheckConstraint(_in("scope", TOKEN_SCOPES), name="scope"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(100))
+    scope: Mapped[str] = mapped_column(String(8))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    prefix: Mapped[str] = mapped_column(String(16))  # the token's first characters, to tell it
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_used_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+
+class Researcher(Base):
+    """An account of the console (``assistlab admin create-user``); argon2 password hash."""
+
+    __tablename__ = "researcher"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    username: Mapped[str] = mapped_column(String(64), unique=True)
+    password_hash: Mapped[str] = mapped_column(String(255))
+    scope: Mapped[str] = mapped_column(String(8), default="write", server_default="write")
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_login_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    disabled_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+
+class AdminSession(Base):
+    """A signed-in console session: the cookie holds a random token, the row its SHA-256
+    and the CSRF token its forms must carry."""
+
+    __tablename__ = "admin_session"
+
+    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    researcher_id: Mapped[int] = mapped_column(ForeignKey("researcher.id", ondelete="CASCADE"))
+    csrf_token: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime())
+
+
+class LoginAttempt(Base):
+    """A console sign-in attempt: failed ones are counted per username and address to
+    rate-limit guessing across every app process."""
+
+    __tablename__ = "login_attempt"
+    __table_args__ = (Index(None, "username", "created_at"), Index(None, "address", "created_at"))
+
+    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True)
+    username: Mapped[str] = mapped_column(String(64))
+    address: Mapped[str] = mapped_column(String(64))
+    succeeded: Mapped[bool] = mapped_column(Boolean)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)

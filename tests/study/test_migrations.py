@@ -36,10 +36,19 @@ from server.study.models import (
     Step,
     Study,
     SurveyAnswer,
+    TrainerRun,
 )
 
-HEAD = "0002"
-TABLES = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
+HEAD = "0003"
+TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
+TABLES = TABLES_0001 | {
+    "trainer_run",
+    "trainer_lease",
+    "api_token",
+    "researcher",
+    "admin_session",
+    "login_attempt",
+}
 
 
 def _schema_diff(engine: sa.Engine) -> list[object]:
@@ -333,7 +342,7 @@ def _counts(engine: sa.Engine) -> dict[str, int]:
     with engine.connect() as conn:
         return {
             t: int(conn.execute(sa.text(f"SELECT count(*) FROM {t}")).scalar() or 0)
-            for t in sorted(TABLES)
+            for t in sorted(TABLES_0001)
         }
 
 
@@ -386,7 +395,10 @@ def test_0002_refuses_a_downgrade_that_would_lose_rows(engine: sa.Engine, db_url
         session.commit()
     with pytest.raises(RuntimeError, match="cannot downgrade below 0002: 1 restarted"):
         downgrade(db_url, "0001")
-    assert current_revision(db_url) == HEAD
+    # PostgreSQL rolls the whole downgrade back (transactional DDL); on SQLite 0003's
+    # step has come down before 0002's refused.
+    stopped_at = HEAD if db_url.startswith("postgresql") else "0002"
+    assert current_revision(db_url) == stopped_at
     assert _counts(engine)["episode"] == 3
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM episode WHERE attempt = 1"))
@@ -399,4 +411,21 @@ def test_0002_refuses_a_downgrade_that_would_lose_rows(engine: sa.Engine, db_url
         )
     with pytest.raises(RuntimeError, match="1 refit prior model versions"):
         downgrade(db_url, "0001")
+    assert current_revision(db_url) == stopped_at
+
+
+def test_0003_refuses_a_downgrade_that_would_lose_the_trainer_log(
+    engine: sa.Engine, db_url: str
+) -> None:
+    with session_factory(engine)() as session:
+        session.add(Study(id="s", name="s", config={}))
+        session.flush()
+        session.add(TrainerRun(study_id="s", trigger="manual", status="failed", reason="x"))
+        session.commit()
+    with pytest.raises(RuntimeError, match="cannot downgrade below 0003: 1 trainer_run"):
+        downgrade(db_url, "0002")
     assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("DELETE FROM trainer_run"))
+    downgrade(db_url, "0002")
+    assert current_revision(db_url) == "0002"

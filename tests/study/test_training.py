@@ -183,7 +183,7 @@ def test_the_models_command_lists_and_refits(
     upgrade(url, "0001")
     with pytest.raises(SystemExit):  # an older schema
         main(["models", "list", *argv])
-    assert "is at revision 0001, this version needs 0002" in capsys.readouterr().err
+    assert "is at revision 0001, this version needs 0003" in capsys.readouterr().err
     upgrade(url)
     with pytest.raises(SystemExit):  # the server never ran this study
         main(["models", "list", *argv])
