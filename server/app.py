@@ -20,6 +20,9 @@ from fastapi.templating import Jinja2Templates
 from pydantic import BaseModel
 
 from server import __version__
+from server.admin.api import router as admin_api_router
+from server.admin.console import router as console_router
+from server.admin.export_api import router as export_router
 from server.config import Settings, get_settings
 from server.db import current_revision_of, make_engine, ping, session_factory
 from server.deps import StudyDep
@@ -94,5 +97,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(ws_router)
     app.include_router(api_router)
     app.include_router(pages_router)
+    app.include_router(admin_api_router)
+    app.include_router(export_router)
+    app.include_router(console_router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     return app

@@ -6,6 +6,7 @@ assistlab simulate [options]     the offline DAgger experiment (docs/results.md)
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
@@ -88,6 +89,13 @@ def _study_option(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="a study file (TOML, docs/study-config.md); default: the demo study",
     )
+
+
+# Commands whose parser and code live beside what they drive. Each module has
+# ``add_parser(sub) -> _Parser`` (``sub`` is the subparsers action; use
+# ``sub.add_parser(NAME, ...)``) and ``run(args, parser) -> int``. Imported when the
+# parser is built, so keep their top level light (import heavy things inside ``run``).
+COMMAND_MODULES: dict[str, str] = {}
 
 
 def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
@@ -282,7 +290,12 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
     bots.add_argument(
         "--seed", type=_integer("--seed", 0), default=0, help="random seed (default: 0)"
     )
+    extra = {
+        name: importlib.import_module(module).add_parser(sub)
+        for name, module in COMMAND_MODULES.items()
+    }
     return p, {
+        **extra,
         "simulate": sim,
         "report": rep,
         "serve": srv,
@@ -418,6 +431,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _bots(args, commands["bots"])
     if args.command == "models":
         return _models(args, commands["models"])
+    if args.command in COMMAND_MODULES:
+        module = importlib.import_module(COMMAND_MODULES[args.command])
+        return int(module.run(args, commands[args.command]))
     return _simulate(args, commands["simulate"])
 
 

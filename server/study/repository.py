@@ -98,13 +98,18 @@ class Repository:
 
     # --- participants -----------------------------------------------------------------
 
-    def latest_model_version(self, study_id: str, kind: str | None = None) -> int | None:
-        """The newest model version of the study (of ``kind``, if given); None if none."""
+    def latest_model_version(
+        self, study_id: str, kind: str | None = None, *, accepted_only: bool = True
+    ) -> int | None:
+        """The newest model version of the study (of ``kind``, if given; only ``accepted``
+        ones unless ``accepted_only`` is false); None if none."""
         query = sa.select(sa.func.max(ModelVersion.version)).where(
             ModelVersion.study_id == study_id
         )
         if kind is not None:
             query = query.where(ModelVersion.kind == kind)
+        if accepted_only:
+            query = query.where(ModelVersion.status == "accepted")
         latest = self.session.scalar(query)
         return None if latest is None else int(latest)
 
@@ -119,7 +124,7 @@ class Repository:
     def add_model_version(self, mv: ModelVersion) -> ModelVersion:
         """Store ``mv`` as the study's next version (its ``version`` is set here). Call
         under :meth:`lock_study`, so that two fits never take the same number."""
-        latest = self.latest_model_version(mv.study_id)
+        latest = self.latest_model_version(mv.study_id, accepted_only=False)
         mv.version = 0 if latest is None else latest + 1
         self.session.add(mv)
         self.session.flush()
