@@ -18,6 +18,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from pydantic import BaseModel
+from starlette.concurrency import run_in_threadpool
 
 from server import __version__
 from server.admin.api import router as admin_api_router
@@ -32,6 +33,8 @@ from server.study.pages import router as pages_router
 from server.study.play import EngineCache
 from server.study.service import ensure_study
 from server.study.ws import router as ws_router
+from server.training.hotswap import ActiveModels
+from server.training.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 STATIC_DIR = ROOT / "static"
@@ -45,14 +48,23 @@ class Health(BaseModel):
     study: str
     version: str
     database: str
+    # The model versions this process hands to new episodes (server/training/hotswap.py);
+    # null before its first look at the database.
+    models: dict[str, int | None] | None = None
 
 
 @router.get("/healthz", responses={503: {"model": Health}})
 def healthz(request: Request, study: StudyDep) -> JSONResponse:
-    """The process is up, serving ``study``, and its database answers (503 if not)."""
+    """The process is up, serving ``study`` with ``models``, and its database answers
+    (503 if not)."""
     ok, detail = ping(request.app.state.engine)
+    watcher = request.app.state.models
     body = Health(
-        status="ok" if ok else "unavailable", study=study.id, version=__version__, database=detail
+        status="ok" if ok else "unavailable",
+        study=study.id,
+        version=__version__,
+        database=detail,
+        models=watcher.versions() if watcher is not None else None,
     )
     return JSONResponse(body.model_dump(), status_code=200 if ok else 503)
 
@@ -66,18 +78,50 @@ def load_configured_study(settings: Settings) -> StudyConfig:
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     # One engine (a connection pool) per process. Migrations are not run here: with
     # several app processes they would race; `assistlab serve` runs them once before.
-    engine = make_engine(app.state.settings.database_url)
+    settings: Settings = app.state.settings
+    study: StudyConfig = app.state.study
+    engine = make_engine(settings.database_url)
+    read_engine = make_engine(settings.database_url, readonly=True)
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
+    # Long or frequent reads (the model watcher, exports): never SQLite's write lock.
+    app.state.read_sessions = session_factory(read_engine)
+    background: list[ActiveModels | Trainer] = []
     if ping(engine)[0] and current_revision_of(engine) is not None:
         # the study's row and its prior model (version 0), once per database
         with app.state.sessions() as s:
-            ensure_study(s, app.state.study)
+            ensure_study(s, study)
             s.commit()
+        models = ActiveModels(
+            app.state.read_sessions,
+            study,
+            app.state.engines,
+            poll_seconds=settings.model_poll_seconds,
+            database_url=settings.database_url,
+        )
+        await run_in_threadpool(models.refresh)  # warm before the first keypress
+        models.start()
+        app.state.models = models
+        background.append(models)
+        if settings.trainer == "embedded":
+            trainer = Trainer(
+                settings.database_url,
+                study,
+                executor="process",  # the fit never competes with keypresses for the GIL
+                lease_seconds=settings.trainer_lease_seconds,
+                poll_seconds=settings.trainer_poll_seconds,
+                engine=engine,
+            )
+            trainer.start()
+            app.state.trainer = trainer
+            background.append(trainer)
     try:
         yield
     finally:
+        for job in reversed(background):
+            await run_in_threadpool(job.stop)
         engine.dispose()
+        read_engine.dispose()
         app.state.engine = None
 
 
@@ -90,6 +134,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.study = study
     app.state.engine = None
+    app.state.models = None  # the hot-swap watcher (server/training/hotswap.py), at start-up
+    app.state.trainer = None  # the embedded trainer, unless settings.trainer is "off"
     app.state.templates = Jinja2Templates(directory=TEMPLATES_DIR)
     app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
     app.state.live_sockets = {}  # participant id -> its live game Connection (server/study/ws.py)

@@ -95,7 +95,9 @@ def _study_option(parser: argparse.ArgumentParser) -> None:
 # ``add_parser(sub) -> _Parser`` (``sub`` is the subparsers action; use
 # ``sub.add_parser(NAME, ...)``) and ``run(args, parser) -> int``. Imported when the
 # parser is built, so keep their top level light (import heavy things inside ``run``).
-COMMAND_MODULES: dict[str, str] = {}
+COMMAND_MODULES: dict[str, str] = {
+    "trainer": "server.training.cli",
+}
 
 
 def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
@@ -541,25 +543,14 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
     return 0
 
 
-def _models(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.app import load_configured_study
-    from server.db import (
-        current_revision,
-        head_revision,
-        make_engine,
-        normalize_url,
-        session_factory,
-    )
-    from server.study.config import StudyConfigError
-    from server.study.repository import Repository
-    from server.study.training import fit_prior
+def _open_study_database(url: str, study: Any, parser: _Parser) -> None:
+    """Exit with one line unless ``url`` is an existing database migrated to head that
+    holds ``study`` (a command must not create an empty SQLite file by opening it)."""
+    from sqlalchemy.orm import Session
 
-    settings = _settings(args, parser, database_url=args.database_url, study_file=args.study)
-    try:
-        study = load_configured_study(settings)
-    except StudyConfigError as exc:
-        parser.error(str(exc))
-    url = settings.database_url
+    from server.db import current_revision, head_revision, make_engine, normalize_url
+    from server.study.repository import Repository
+
     parsed = normalize_url(url)
     if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
         if not Path(parsed.database).is_file():  # opening it would create an empty file
@@ -578,12 +569,33 @@ def _models(args: argparse.Namespace, parser: _Parser) -> int:
         )
     engine = make_engine(url)
     try:
+        with engine.connect() as conn:
+            with Session(conn) as session:
+                found = Repository(session).get_study(study.id)
+    finally:
+        engine.dispose()
+    if found is None:
+        parser.error(f"study {study.id!r} is not in {url}: start `assistlab serve` with it once")
+
+
+def _models(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.app import load_configured_study
+    from server.db import make_engine, session_factory
+    from server.study.config import StudyConfigError
+    from server.study.repository import Repository
+    from server.study.training import fit_prior
+
+    settings = _settings(args, parser, database_url=args.database_url, study_file=args.study)
+    try:
+        study = load_configured_study(settings)
+    except StudyConfigError as exc:
+        parser.error(str(exc))
+    url = settings.database_url
+    _open_study_database(url, study, parser)
+    engine = make_engine(url)
+    try:
         with session_factory(engine)() as session:
             repo = Repository(session)
-            if repo.get_study(study.id) is None:
-                parser.error(
-                    f"study {study.id!r} is not in {url}: start `assistlab serve` with it once"
-                )
             out: dict[str, Any]
             if args.action == "fit-prior":
                 fit = fit_prior(

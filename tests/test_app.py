@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 from server import __version__
 from server.app import create_app
 from server.config import Settings
+from server.db import upgrade
 from server.study.config import StudyConfigError
 
 
@@ -27,7 +28,15 @@ def test_healthz_reports_the_demo_study_and_the_database(tmp_path: Path) -> None
         "study": "demo",
         "version": __version__,
         "database": "ok",
+        "models": None,  # not migrated: nothing is served yet
     }
+
+
+def test_healthz_reports_the_model_versions_this_process_serves(tmp_path: Path) -> None:
+    upgrade(_db(tmp_path))
+    settings = Settings(env="test", database_url=_db(tmp_path), trainer="off")
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/healthz").json()["models"] == {"prior": 0, "learned": None}
 
 
 def test_healthz_is_503_when_the_database_does_not_answer(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import httpx2
 import pytest
 
 from server.cli import main
+from server.db import head_revision
 
 
 def _free_port() -> int:
@@ -26,9 +27,9 @@ def test_db_upgrade_then_current(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert main(["db", "current", "--database-url", url]) == 0
     assert capsys.readouterr().out.strip() == "(empty)"
     assert main(["db", "upgrade", "--database-url", url]) == 0
-    assert capsys.readouterr().out.strip() == "0002"
+    assert capsys.readouterr().out.strip() == head_revision()
     assert main(["db", "upgrade", "--database-url", url]) == 0  # a no-op the second time
-    assert capsys.readouterr().out.strip() == "0002"
+    assert capsys.readouterr().out.strip() == head_revision()
 
 
 @pytest.mark.parametrize(
@@ -91,6 +92,7 @@ def test_serve_starts_on_sqlite_with_no_other_service(tmp_path: Path) -> None:
             "study": "demo",
             "version": body["version"],
             "database": "ok",
+            "models": {"prior": 0, "learned": None},
         }
         assert (tmp_path / "assistlab.db").exists()  # the embedded default
     finally:

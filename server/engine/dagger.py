@@ -46,7 +46,11 @@ def _contexts(
 
 
 def build_tilt_data(
-    model: UserModel, episodes: Sequence[EpisodeLog], *, n_folds: int = 4
+    model: UserModel,
+    episodes: Sequence[EpisodeLog],
+    *,
+    n_folds: int = 4,
+    folds: Sequence[int] | None = None,
 ) -> TiltData:
     """The learner's rows: steps with the same (fold, goal, state, visible history) merged,
     with counts per input. The visible history is what the model's features can see of
@@ -55,9 +59,15 @@ def build_tilt_data(
     Folds hold out people: an episode goes to fold ``participant % n_folds`` (or
     ``episode_id % n_folds`` when every episode has the same participant, as in data
     with no participants). The fold is the row's group, which the held-out lambda
-    selection splits on; all of a participant's trials land in one fold.
+    selection splits on; all of a participant's trials land in one fold. ``folds``
+    (one per episode) sets them instead, so that data built map by map shares folds.
     """
+    if folds is not None and len(folds) != len(episodes):
+        raise ValueError(f"folds has {len(folds)} entries for {len(episodes)} episodes")
     K, U = model.features.size, 5
+    given = (
+        None if folds is None else [f for f, ep in zip(folds, episodes, strict=True) if ep.n_steps]
+    )
     eps = [ep for ep in episodes if ep.n_steps]
     if not eps:
         return TiltData(
@@ -69,7 +79,8 @@ def build_tilt_data(
     unit = [ep.participant if by_person else ep.episode_id for ep in eps]
     # consecutive participant numbers spread evenly; rank them so ids with gaps do too
     rank = {u: i for i, u in enumerate(sorted(set(unit)))}
-    fold = np.repeat(np.array([rank[u] % n_folds for u in unit], dtype=np.int64), lengths)
+    per_episode = [rank[u] % n_folds for u in unit] if given is None else list(given)
+    fold = np.repeat(np.array(per_episode, dtype=np.int64), lengths)
     goal = np.repeat(np.array([ep.goal for ep in eps], dtype=np.int64), lengths)
     state = np.concatenate([ep.states for ep in eps]).astype(np.int64)
     inputs = np.concatenate([ep.inputs for ep in eps]).astype(np.intp)

@@ -175,10 +175,12 @@ class Training(_Strict):
     """Refit p_me on the direct/practice steps first and store it as a new ``prior``
     version (when there are new ones), as ``assistlab models fit-prior`` does."""
 
-    max_nll_increase: float = Field(default=0.0, ge=0)
+    max_nll_increase: float = Field(default=0.01, ge=0)
     """Acceptance rule: the new model's held-out NLL per step on the newest round
     (participant folds) may exceed the active model's NLL on it by at most this many
-    nats; otherwise it is stored as ``rejected`` and the active model keeps serving."""
+    nats; otherwise it is stored as ``rejected`` and the active model keeps serving. The
+    new model's folds are fit on a part of the data, so a margin of 0 rejects a model
+    that is as good as the active one about half the time."""
 
     lambdas: list[Annotated[float, Field(gt=0)]] = Field(
         default_factory=lambda: [1e-5, 1e-4, 1e-3, 1e-2, 1e-1], min_length=1

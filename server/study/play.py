@@ -9,6 +9,7 @@ reconnect that lands on another app process resumes at the same state.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from time import perf_counter_ns
 
@@ -58,6 +59,10 @@ class EngineCache:
         self._models: dict[tuple[str, int], UserModel] = {}
         self._assistants: dict[tuple[str, str, int], Assistant] = {}
         self._lock = threading.Lock()  # websocket handlers run in a thread pool
+        # The model versions this process serves to new episodes ({"prior": v, "learned":
+        # v}), set by the hot-swap watcher (server/training/hotswap.py); None: ask the
+        # database for the newest accepted ones.
+        self.served: Callable[[], dict[str, int | None] | None] = lambda: None
 
     @property
     def grids(self) -> dict[str, GridMap]:
@@ -119,11 +124,23 @@ def _model_version(repo: Repository, episode: Episode) -> ModelVersion:
     return mv
 
 
-def model_version_for(repo: Repository, study_id: str, condition: str) -> int:
+def model_version_for(
+    repo: Repository,
+    study_id: str,
+    condition: str,
+    served: dict[str, int | None] | None = None,
+) -> int:
     """The model version a new episode of ``condition`` uses: ``learned`` the newest
-    learned version (the newest prior until the first is fitted); every other
-    condition the newest prior p_me (version 0 until practice data refit it). The goal
-    belief, logged in every condition, uses the same model."""
+    accepted learned version (the newest prior until the first is fitted); every other
+    condition the newest accepted prior p_me (version 0 until practice data refit it).
+    The goal belief, logged in every condition, uses the same model. ``served``: the
+    versions this process has warmed and serves (the hot-swap watcher's), used instead
+    of the database's newest when given."""
+    if served is not None and served.get("prior") is not None:
+        learned_served = served.get("learned")
+        if condition == "learned" and learned_served is not None:
+            return learned_served
+        return int(served["prior"])  # type: ignore[arg-type]
     prior = repo.latest_model_version(study_id, "prior")
     if prior is None:
         raise LookupError(f"study {study_id} has no prior model version (ensure_study)")
@@ -147,7 +164,7 @@ def next_episode(
     for spec in trial_plan(study, participant, maps=cache.grids):
         if spec.index in played:
             continue
-        version = model_version_for(repo, study.id, spec.condition)
+        version = model_version_for(repo, study.id, spec.condition, cache.served())
         new = Episode(
             participant_id=participant.id,
             study_id=study.id,

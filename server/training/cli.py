@@ -1,0 +1,92 @@
+"""``assistlab trainer``: the live trainer as a process of its own (docs/trainer.md).
+
+For deployments with several app processes (docker-compose runs one trainer and the app
+processes with ``ASSISTLAB_TRAINER=off``). ``--once`` fits now and prints the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from typing import Any
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub: Any) -> Any:
+    from server.cli import _database_url_option, _study_option
+
+    p = sub.add_parser(
+        "trainer",
+        help="run the live DAgger trainer on its own (one fit at a time across processes)",
+        description="Fit new user models on the study's database when the study file's "
+        "[training] says a fit is due (or a researcher asks), and store them as model "
+        "versions that every app process picks up within seconds (docs/trainer.md).",
+    )
+    _database_url_option(p)
+    _study_option(p)
+    p.add_argument(
+        "--once",
+        action="store_true",
+        help="fit now (a manual request), print the run as JSON and exit",
+    )
+    return p
+
+
+def _run_json(run: Any) -> dict[str, Any]:
+    fields = (
+        "id",
+        "trigger",
+        "status",
+        "model_version",
+        "prior_version",
+        "n_steps",
+        "n_episodes",
+        "fit_seconds",
+        "reason",
+    )
+    return {name: getattr(run, name) for name in fields}
+
+
+def run(args: argparse.Namespace, parser: Any) -> int:
+    from server.app import load_configured_study
+    from server.cli import _open_study_database, _settings
+    from server.study.config import StudyConfigError
+    from server.training.trainer import Trainer
+
+    settings = _settings(args, parser, database_url=args.database_url, study_file=args.study)
+    try:
+        study = load_configured_study(settings)
+    except StudyConfigError as exc:
+        parser.error(str(exc))
+    _open_study_database(settings.database_url, study, parser)
+    trainer = Trainer(
+        settings.database_url,
+        study,
+        executor="thread",  # this process does nothing else
+        lease_seconds=settings.trainer_lease_seconds,
+        poll_seconds=settings.trainer_poll_seconds,
+    )
+    try:
+        if args.once:
+            result = trainer.run_now(requested_by="cli:trainer --once")
+            if result is None:
+                parser.error("another trainer holds the lease (a fit is running): try again later")
+            assert result is not None
+            sys.stdout.write(json.dumps(_run_json(result), indent=2) + "\n")
+            return 0 if result.status in ("accepted", "rejected", "skipped") else 1
+        done = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: done.set())
+        sys.stderr.write(
+            f"assistlab trainer: study {study.id} on {settings.database_url.split('@')[-1]}, "
+            f"looking every {settings.trainer_poll_seconds:g} s as {trainer.holder}\n"
+        )
+        trainer.start()
+        done.wait()
+        return 0
+    finally:
+        trainer.stop()

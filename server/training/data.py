@@ -1,0 +1,201 @@
+"""What one fit reads from the study's database, in one short read transaction.
+
+:func:`read_training_data` returns plain arrays and small records (no ORM objects, no
+session), so the fit can run after the database was let go, in another thread or
+process. On SQLite the read goes through a read-only engine whose transactions begin
+DEFERRED: it reads one WAL snapshot and never takes (or waits for) the write lock that
+every keypress needs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from server.engine.episode import EpisodeLog
+from server.study.config import StudyConfig
+from server.study.models import Episode, ModelVersion, Participant, Step
+from server.study.training import DEMONSTRATION_OUTCOMES, Demonstrations, demonstrations
+from server.training.runs import active_versions
+
+__all__ = ["TrainingData", "VersionInfo", "count_learned", "read_training_data"]
+
+
+@dataclass(frozen=True)
+class VersionInfo:
+    """What the fit needs of a stored model version."""
+
+    version: int
+    kind: str
+    features: tuple[str, ...]
+    memory: int
+    theta: tuple[float, ...]
+    prior: dict[str, float]
+    n_steps: int
+    dagger_round: int | None
+
+    @classmethod
+    def of(cls, mv: ModelVersion) -> VersionInfo:
+        return cls(
+            version=mv.version,
+            kind=mv.kind,
+            features=tuple(mv.features),
+            memory=int(mv.memory),
+            theta=tuple(float(x) for x in mv.theta),
+            prior={k: float(v) for k, v in mv.prior.items()},
+            n_steps=int(mv.n_steps),
+            dagger_round=mv.dagger_round,
+        )
+
+
+@dataclass
+class TrainingData:
+    """The direct demonstrations (for p_me) and every ended ``learned`` episode, per map,
+    as the engine's :class:`EpisodeLog` (``participant`` is a dense index over the
+    study's participants, ``episode_id`` a dense index over episodes)."""
+
+    demos: Demonstrations
+    learned: dict[str, list[EpisodeLog]] = field(default_factory=dict)
+    active_prior: VersionInfo | None = None
+    active_learned: VersionInfo | None = None
+    base: VersionInfo | None = None  # version 0: the features and memory every fit uses
+    skipped_changed_map: int = 0
+
+    @property
+    def n_learned_steps(self) -> int:
+        return sum(e.n_steps for eps in self.learned.values() for e in eps)
+
+    @property
+    def n_learned_episodes(self) -> int:
+        return sum(len(eps) for eps in self.learned.values())
+
+    @property
+    def newest_version(self) -> int:
+        """The version whose episodes are the newest round: the active learned version,
+        or (before the first) the active prior."""
+        active = self.active_learned or self.active_prior
+        return active.version if active is not None else 0
+
+
+def _learned_episodes(session: Session, study: StudyConfig, include_bots: bool) -> Any:
+    query = (
+        sa.select(
+            Episode.id,
+            Episode.participant_id,
+            Episode.map_name,
+            Episode.map_digest,
+            Episode.goal,
+            Episode.model_version,
+            Episode.outcome,
+        )
+        .join(Participant, Participant.id == Episode.participant_id)
+        .where(
+            Episode.study_id == study.id,
+            Episode.condition == "learned",
+            Episode.practice.is_(False),
+            Episode.outcome.in_(DEMONSTRATION_OUTCOMES),
+        )
+        .order_by(Episode.started_at, Episode.id)
+    )
+    if not include_bots:
+        query = query.where(Participant.platform != "bot")
+    return session.execute(query).all()
+
+
+def count_learned(session: Session, study: StudyConfig, include_bots: bool) -> tuple[int, int]:
+    """``(episodes, steps)`` of the study's ended learned episodes: what a fit would see."""
+    query = (
+        sa.select(sa.func.count(), sa.func.coalesce(sa.func.sum(Episode.n_steps), 0))
+        .join(Participant, Participant.id == Episode.participant_id)
+        .where(
+            Episode.study_id == study.id,
+            Episode.condition == "learned",
+            Episode.practice.is_(False),
+            Episode.outcome.in_(DEMONSTRATION_OUTCOMES),
+        )
+    )
+    if not include_bots:
+        query = query.where(Participant.platform != "bot")
+    n, steps = session.execute(query).one()
+    return int(n), int(steps)
+
+
+def read_training_data(session: Session, study: StudyConfig, *, include_bots: bool) -> TrainingData:
+    """Everything one fit needs. Call inside one (read) transaction."""
+    demos = demonstrations(session, study, include_bots=include_bots)
+    active = active_versions(session, study.id)
+    infos = {}
+    for kind in ("prior", "learned"):
+        v = active[kind]
+        if v is not None:
+            mv = session.get(ModelVersion, (study.id, v))
+            if mv is not None:
+                infos[kind] = VersionInfo.of(mv)
+    base_mv = session.get(ModelVersion, (study.id, 0))
+    data = TrainingData(
+        demos=demos,
+        active_prior=infos.get("prior"),
+        active_learned=infos.get("learned"),
+        base=VersionInfo.of(base_mv) if base_mv is not None else None,
+    )
+    digests = {name: grid.digest() for name, grid in study.grid_maps().items()}
+    n_goals = {name: grid.n_goals for name, grid in study.grid_maps().items()}
+    keep: dict[str, tuple[str, int, int, int, bool]] = {}
+    people: dict[str, int] = {}
+    for ep_id, person, map_name, digest, goal, version, outcome in _learned_episodes(
+        session, study, include_bots
+    ):
+        if digests.get(map_name) != digest:
+            data.skipped_changed_map += 1
+            continue
+        people.setdefault(person, len(people))
+        keep[ep_id] = (map_name, int(goal), people[person], int(version or 0), outcome == "reached")
+    if not keep:
+        return data
+    rows: dict[str, list[tuple[Any, ...]]] = {ep: [] for ep in keep}
+    steps = (
+        sa.select(
+            Step.episode_id,
+            Step.state_before,
+            Step.key,
+            Step.effect,
+            Step.action,
+            Step.belief,
+            Step.cost,
+            Step.time,
+        )
+        .where(Step.episode_id.in_(list(keep)))
+        .order_by(Step.episode_id, Step.seq)
+    )
+    for row in session.execute(steps):
+        rows[row[0]].append(tuple(row[1:]))
+    for index, (ep_id, (map_name, goal, person, version, reached)) in enumerate(keep.items()):
+        st = rows[ep_id]
+        if not st:
+            continue
+        G = n_goals[map_name]
+        beliefs = np.empty((len(st) + 1, G))
+        beliefs[0] = 1.0 / G  # the uniform prior before the first key
+        beliefs[1:] = np.asarray([r[4] for r in st], dtype=float)
+        log = EpisodeLog(
+            goal=goal,
+            condition="learned",
+            model_version=version,
+            states=np.asarray([r[0] for r in st], dtype=np.intp),
+            inputs=np.asarray([r[1] for r in st], dtype=np.intp),
+            effects=np.asarray([r[2] for r in st], dtype=np.intp),
+            actions=np.asarray([r[3] for r in st], dtype=np.intp),
+            beliefs=beliefs,
+            q=np.zeros((len(st), 2)),
+            cost=np.asarray([r[5] for r in st], dtype=float),
+            time=np.asarray([r[6] for r in st], dtype=float),
+            reached=reached,
+            episode_id=index,
+            participant=person,
+        )
+        data.learned.setdefault(map_name, []).append(log)
+    return data

@@ -1,0 +1,193 @@
+"""Fill a study database with simulated participants, as the server would store them.
+
+For the trainer's tests and benchmarks, which need thousands to a million stored steps
+without playing them over the network. Each participant plays its real trial plan
+(``server.study.service.trial_plan``: practice rounds in ``direct``, then its trials)
+with a simulated user of ``population`` through the same :class:`LiveEpisode` and
+engine objects as the websocket, under the model version the server would have given
+it; rows are written in bulk. Participants are of platform ``bot``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.orm import Session, sessionmaker
+
+from server.engine import count_fights
+from server.engine.users import resolve_population
+from server.study.config import StudyConfig
+from server.study.models import Episode, Participant, Step, new_id, utcnow
+from server.study.play import EngineCache, model_version_for
+from server.study.repository import Repository
+from server.study.service import ensure_study, trial_plan
+
+__all__ = ["Filled", "fill_study"]
+
+
+@dataclass(frozen=True)
+class Filled:
+    participants: int
+    episodes: int
+    steps: int
+
+
+def fill_study(
+    sessions: sessionmaker[Session],
+    study: StudyConfig,
+    *,
+    participants: int,
+    population: str = "stubborn",
+    user_params: dict[str, Any] | None = None,
+    seed: int = 0,
+    condition: str | None = None,
+    cache: EngineCache | None = None,
+    batch_steps: int = 20_000,
+) -> Filled:
+    """Add ``participants`` simulated, finished participants (status ``submitted``) with
+    every episode and step of their plan. ``condition``: everyone's (between-subject);
+    default the study's first. Episodes use the versions new episodes would get now."""
+    cls = resolve_population(population)
+    cache = cache if cache is not None else EngineCache(study)
+    condition = condition if condition is not None else study.conditions[0]
+    rng = np.random.default_rng(seed)
+    n_episodes = n_steps = 0
+    with sessions.begin() as session:
+        ensure_study(session, study)
+        repo = Repository(session)
+        versions = {
+            cond: model_version_for(repo, study.id, cond)
+            for cond in ("direct", "timeopt", "prior", "learned")
+        }
+        mvs = {v: repo.get_model_version(study.id, v) for v in set(versions.values())}
+        for mv in mvs.values():
+            assert mv is not None
+            session.expunge(mv)
+    pending_eps: list[dict[str, Any]] = []
+    pending_steps: list[dict[str, Any]] = []
+    people: list[dict[str, Any]] = []
+
+    def flush() -> None:
+        with sessions.begin() as session:
+            if people:
+                session.execute(sa.insert(Participant), people)
+            if pending_eps:
+                session.execute(sa.insert(Episode), pending_eps)
+            if pending_steps:
+                session.execute(sa.insert(Step), pending_steps)
+        people.clear()
+        pending_eps.clear()
+        pending_steps.clear()
+
+    tag = f"{seed}-{new_id()[:6]}"
+    for p in range(participants):
+        now = utcnow()
+        person = Participant(
+            id=new_id(),
+            study_id=study.id,
+            platform="bot",
+            worker_id=f"synthetic-{tag}-{p}",
+            assignment_id=f"synthetic-{tag}-{p}",
+            condition=condition,
+            status="submitted",
+        )
+        people.append(
+            {
+                "id": person.id,
+                "study_id": study.id,
+                "platform": "bot",
+                "worker_id": person.worker_id,
+                "assignment_id": person.assignment_id,
+                "condition": condition,
+                "status": "submitted",
+                "created_at": now,
+                "updated_at": now,
+                "submitted_at": now,
+            }
+        )
+        user = cls(**(user_params or {}))
+        for spec in trial_plan(study, person, maps=cache.grids):
+            version = versions[spec.condition]
+            mv = mvs[version]
+            assert mv is not None
+            episode = Episode(
+                id=new_id(),
+                participant_id=person.id,
+                study_id=study.id,
+                trial_index=spec.index,
+                practice=spec.practice,
+                condition=spec.condition,
+                map_name=spec.map_name,
+                map_digest=cache.grids[spec.map_name].digest(),
+                goal=spec.goal,
+                model_version=version,
+            )
+            live = cache.live(episode, mv)
+            user.begin_trial(live.world, spec.goal)
+            base = int(rng.integers(2**63))
+            inputs, actions, cost, time = [], [], 0.0, 0.0
+            while not live.done:
+                step_rng = np.random.Generator(np.random.PCG64([base, live.t]))
+                rec = live.step(int(user.act(live.observation(), step_rng)))
+                compared = spec.condition != "direct" and not rec.reached
+                pending_steps.append(
+                    {
+                        "episode_id": episode.id,
+                        "seq": rec.t,
+                        "t": rec.t,
+                        "state_before": rec.state,
+                        "key": rec.input,
+                        "effect": rec.effect,
+                        "state_input": rec.state_input,
+                        "action": rec.action,
+                        "state_after": rec.state_after,
+                        "belief": [float(b) for b in rec.belief],
+                        "q_keep": rec.q[0] if compared else None,
+                        "q_switch": rec.q[1] if compared else None,
+                        "cost": rec.cost,
+                        "time": rec.time,
+                        "decision_us": 0.0,
+                        "client_time_ms": None,
+                        "received_at": now,
+                    }
+                )
+                inputs.append(rec.input)
+                actions.append(rec.action)
+                cost += rec.cost
+                time += rec.time
+            user.end_trial(reached=live.reached)
+            pending_eps.append(
+                {
+                    "id": episode.id,
+                    "participant_id": person.id,
+                    "study_id": study.id,
+                    "trial_index": spec.index,
+                    "attempt": 0,
+                    "practice": spec.practice,
+                    "condition": spec.condition,
+                    "map_name": spec.map_name,
+                    "map_digest": episode.map_digest,
+                    "goal": spec.goal,
+                    "model_version": version,
+                    "started_at": now,
+                    "ended_at": utcnow(),
+                    "outcome": "reached" if live.reached else "step_limit",
+                    "n_steps": len(inputs),
+                    "user_cost": cost,
+                    "total_time": time,
+                    "n_inputs": len(inputs),
+                    "n_switches": int(sum(actions)),
+                    "n_fights": count_fights(
+                        np.asarray(inputs, dtype=np.intp), np.asarray(actions, dtype=np.intp)
+                    ),
+                }
+            )
+            n_episodes += 1
+            n_steps += len(inputs)
+        if len(pending_steps) >= batch_steps:
+            flush()
+    flush()
+    return Filled(participants, n_episodes, n_steps)

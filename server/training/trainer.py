@@ -1,0 +1,432 @@
+"""The live trainer: decides when a fit is due, takes the study's lease, runs the fit
+off the event loop, and stores what it found (docs/trainer.md).
+
+One :meth:`Trainer.tick` is one look at the study:
+
+1. a short write transaction: is a fit due (a manual request, ``every_episodes`` new
+   learned episodes, ``every_minutes`` passed)? If so, take the lease (free or expired)
+   and mark the run ``running``; a run left ``running`` by a trainer whose lease expired
+   is marked ``failed`` first;
+2. the fit (:func:`fit_job`): reads the data in one read-only transaction, lets the
+   database go, fits. It runs in a child process (``executor="process"``: the embedded
+   trainer of ``assistlab serve``, so that no keypress waits for the GIL) or a thread
+   (``assistlab trainer``, a process of its own). The lease is renewed meanwhile;
+3. a short write transaction stores the versions and the run, *if the lease is still
+   this run's* (a fencing check: a trainer that lost its lease while it fitted stores
+   nothing), and frees the lease. On PostgreSQL it then notifies the app processes.
+
+A trainer killed at any point loses only its fit: the lease frees itself at its expiry
+and the next trainer marks the run ``failed``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import functools
+import logging
+import multiprocessing
+import os
+import socket
+import threading
+import traceback
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from server import __version__
+from server.db import make_engine, session_factory
+from server.study.config import StudyConfig
+from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
+from server.study.repository import Repository
+from server.training.data import count_learned, read_training_data
+from server.training.fit import FitOutcome, fit_iteration, outcome_metrics
+
+__all__ = ["NOTIFY_CHANNEL", "Due", "Trainer", "code_version", "fit_job"]
+
+logger = logging.getLogger(__name__)
+NOTIFY_CHANNEL = "assistlab_models"
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """``assistlab <version>`` and the git commit when run from a checkout."""
+    git = Path(__file__).resolve().parents[2] / ".git"
+    commit = ""
+    try:
+        head = (git / "HEAD").read_text().strip()
+        if head.startswith("ref: "):
+            ref = git / head[5:]
+            commit = ref.read_text().strip() if ref.is_file() else ""
+        else:
+            commit = head
+    except OSError:  # not a checkout (an installed package, a worktree's .git file)
+        pass
+    return f"assistlab {__version__}" + (f" ({commit[:12]})" if commit else "")
+
+
+def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
+    """Read the study's data in one read-only transaction, let the database go, fit.
+    Runs in a child process or a thread: takes and returns only plain, picklable data."""
+    study = StudyConfig.model_validate(study_json)
+    engine = make_engine(database_url, readonly=True, poolclass=sa.pool.NullPool)
+    try:
+        with session_factory(engine)() as session, session.begin():
+            data = read_training_data(session, study, include_bots=study.training.include_bots)
+    finally:
+        engine.dispose()
+    return fit_iteration(data, study)
+
+
+def _die_with_parent() -> None:
+    """Pool initializer: the fit child dies when its parent does (Linux), so a killed
+    server leaves no orphan fitting (the fencing check would refuse its result anyway)."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+@dataclass(frozen=True)
+class Due:
+    """Why a fit is due now: the trigger, and the requested run to use (manual)."""
+
+    trigger: str
+    run_id: int | None = None
+
+
+class Trainer:
+    """The study's trainer; see the module's docstring. ``holder`` names this process in
+    the lease and the runs (``host:pid`` by default)."""
+
+    def __init__(
+        self,
+        database_url: str,
+        study: StudyConfig,
+        *,
+        executor: str = "thread",
+        lease_seconds: float = 30.0,
+        poll_seconds: float = 2.0,
+        holder: str | None = None,
+        engine: sa.Engine | None = None,
+    ) -> None:
+        if executor not in ("thread", "process"):
+            raise ValueError(f"executor must be 'thread' or 'process', got {executor!r}")
+        self.database_url = database_url
+        self.study = study
+        self.executor_kind = executor
+        self.lease_seconds = lease_seconds
+        self.poll_seconds = poll_seconds
+        self.holder = holder or f"{socket.gethostname()}:{os.getpid()}"
+        self._owns_engine = engine is None
+        self.engine = engine if engine is not None else make_engine(database_url)
+        self.sessions: sessionmaker[Session] = session_factory(self.engine)
+        self._pool: cf.Executor | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # --- lifecycle ----------------------------------------------------------------
+
+    def _executor(self) -> cf.Executor:
+        if self._pool is None:
+            if self.executor_kind == "process":
+                self._pool = cf.ProcessPoolExecutor(
+                    max_workers=1,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_die_with_parent,
+                )
+            else:
+                self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fit")
+        return self._pool
+
+    def start(self) -> None:
+        """Run :meth:`serve_forever` in a daemon thread (the embedded trainer)."""
+        self._thread = threading.Thread(target=self.serve_forever, name="trainer", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._owns_engine:
+            self.engine.dispose()
+
+    def serve_forever(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.tick()
+            except Exception:  # a database that is away: log, wait, try again
+                logger.exception("trainer tick failed")
+            self._stop.wait(self.poll_seconds)
+
+    # --- one look ---------------------------------------------------------------------
+
+    def due(self, session: Session) -> Due | None:
+        """Whether a fit is due now, and why."""
+        tr = self.study.training
+        requested = session.scalars(
+            sa.select(TrainerRun.id)
+            .where(TrainerRun.study_id == self.study.id, TrainerRun.status == "requested")
+            .order_by(TrainerRun.id)
+            .limit(1)
+        ).first()
+        if requested is not None:
+            return Due("manual", int(requested))
+        if not tr.enabled:
+            return None
+        last = session.scalars(
+            sa.select(TrainerRun)
+            .where(
+                TrainerRun.study_id == self.study.id,
+                TrainerRun.status.in_(("accepted", "rejected")),
+            )
+            .order_by(TrainerRun.id.desc())
+            .limit(1)
+        ).first()
+        episodes, steps = count_learned(session, self.study, tr.include_bots)
+        seen = (last.n_episodes or 0) if last is not None else 0
+        new = episodes - seen
+        if new <= 0 or steps < tr.min_steps:
+            return None
+        if tr.every_episodes is not None and new >= tr.every_episodes:
+            return Due("episodes")
+        if tr.every_minutes is not None:
+            since = last.ended_at if last is not None and last.ended_at else None
+            if since is None or utcnow() - since >= timedelta(minutes=tr.every_minutes):
+                return Due("minutes")
+        return None
+
+    def tick(self) -> TrainerRun | None:
+        """Look once; fit if due. Returns the run it ended (None if nothing was due or
+        another trainer holds the lease)."""
+        run_id = self._begin()
+        if run_id is None:
+            return None
+        return self._run(run_id)
+
+    def run_now(self, requested_by: str = "cli") -> TrainerRun | None:
+        """A manual fit at once (``assistlab trainer --once``): request, then tick."""
+        from server.training.runs import request_fit
+
+        with self.sessions.begin() as session:
+            request_fit(session, self.study.id, requested_by=requested_by)
+        return self.tick()
+
+    def _begin(self) -> int | None:
+        """Take the lease and open the run, in one transaction; None if not due or not
+        ours to take."""
+        try:
+            with self.sessions.begin() as session:
+                due = self.due(session)
+                if due is None:
+                    return None
+                lease = self._take_lease(session)
+                if lease is None:
+                    return None
+                now = utcnow()
+                if due.run_id is not None:
+                    run = session.get(TrainerRun, due.run_id)
+                    assert run is not None
+                else:
+                    run = TrainerRun(study_id=self.study.id, trigger=due.trigger, requested_at=now)
+                    session.add(run)
+                run.status, run.holder, run.started_at = "running", self.holder, now
+                session.flush()
+                lease.run_id = run.id
+                return int(run.id)
+        except IntegrityError:  # two trainers inserted the lease row at once: next tick
+            return None
+
+    def _take_lease(self, session: Session) -> TrainerLease | None:
+        now = utcnow()
+        lease = session.get(
+            TrainerLease, self.study.id, with_for_update={"key_share": True}, populate_existing=True
+        )
+        if lease is None:
+            lease = TrainerLease(study_id=self.study.id)
+            session.add(lease)
+        elif lease.holder is not None and lease.expires_at is not None and lease.expires_at > now:
+            return None  # another trainer is fitting
+        if lease.holder is not None and lease.run_id is not None:
+            # Its holder died (the lease expired unrenewed): its run can never finish.
+            dead = session.get(TrainerRun, lease.run_id)
+            if dead is not None and dead.status == "running":
+                dead.status, dead.ended_at = "failed", now
+                dead.reason = (
+                    f"the trainer {dead.holder} stopped mid-fit (its lease expired at "
+                    f"{lease.expires_at:%Y-%m-%d %H:%M:%S} UTC); nothing was stored"
+                )
+        lease.holder, lease.acquired_at = self.holder, now
+        lease.expires_at = now + timedelta(seconds=self.lease_seconds)
+        session.flush()
+        return lease
+
+    def _renew(self, run_id: int) -> bool:
+        with self.sessions.begin() as session:
+            query = (
+                sa.update(TrainerLease)
+                .where(
+                    TrainerLease.study_id == self.study.id,
+                    TrainerLease.holder == self.holder,
+                    TrainerLease.run_id == run_id,
+                )
+                .values(expires_at=utcnow() + timedelta(seconds=self.lease_seconds))
+            )
+            result = session.execute(query)
+            return isinstance(result, sa.CursorResult) and result.rowcount == 1
+
+    def _run(self, run_id: int) -> TrainerRun:
+        future = self._executor().submit(
+            fit_job, self.database_url, self.study.model_dump(mode="json")
+        )
+        while True:
+            try:
+                outcome = future.result(timeout=self.lease_seconds / 3)
+                error = None
+                break
+            except cf.TimeoutError:
+                if not self._renew(run_id):
+                    logger.warning("trainer run %s lost its lease while fitting", run_id)
+            except Exception as exc:  # the fit failed: record why
+                outcome, error = None, exc
+                break
+        return self._finish(run_id, outcome, error)
+
+    def _finish(
+        self, run_id: int, outcome: FitOutcome | None, error: BaseException | None
+    ) -> TrainerRun:
+        with self.sessions.begin() as session:
+            run = session.get(TrainerRun, run_id, populate_existing=True)
+            assert run is not None
+            lease = session.get(
+                TrainerLease,
+                self.study.id,
+                with_for_update={"key_share": True},
+                populate_existing=True,
+            )
+            ours = lease is not None and lease.holder == self.holder and lease.run_id == run_id
+            now = utcnow()
+            run.ended_at = now
+            if not ours:
+                run.status = "failed"
+                run.reason = (
+                    "the lease expired while fitting (another trainer took over); nothing stored"
+                )
+            elif error is not None:
+                run.status = "failed"
+                run.reason = f"{type(error).__name__}: {error}"
+                run.log = "".join(traceback.format_exception(error))[-4000:]
+            else:
+                assert outcome is not None
+                self._store(session, run, outcome)
+            if ours and lease is not None:
+                lease.holder, lease.run_id, lease.expires_at = None, None, None
+            session.flush()
+            session.expunge(run)
+        if run.status == "accepted":
+            self._notify()
+        logger.info("trainer run %s %s: %s", run.id, run.status, run.reason)
+        return run
+
+    def _store(self, session: Session, run: TrainerRun, outcome: FitOutcome) -> None:
+        repo = Repository(session)
+        repo.lock_study(self.study.id)  # version numbers are taken one at a time
+        now = utcnow()
+        run.n_steps, run.n_episodes = outcome.n_steps, outcome.n_episodes
+        run.fit_seconds = outcome.fit_seconds
+        run.log = "\n".join(outcome.log)
+        p = outcome.prior
+        prior = {"beta": p.beta, "w_time": p.w_time, "w_input": p.w_input}
+        active_prior = repo.latest_model_version(self.study.id, "prior")
+        if p.new:
+            mv = repo.add_model_version(
+                ModelVersion(
+                    study_id=self.study.id,
+                    kind="prior",
+                    features=list(outcome.features),
+                    memory=outcome.memory,
+                    theta=[0.0] * len(outcome.features),
+                    lambda_=0.0,
+                    prior=prior,
+                    n_steps=p.n_steps,
+                    n_episodes=p.n_episodes,
+                    train_nll=p.nll,
+                    status="accepted",
+                    reason="prior refit on the direct and practice steps",
+                    parent_version=active_prior,
+                    dagger_round=0,
+                    fit_seconds=outcome.fit_seconds,
+                    code_version=code_version(),
+                    activated_at=now,
+                    note=f"prior p_me refit by trainer run {run.id} on {p.n_steps} direct steps",
+                )
+            )
+            run.prior_version = mv.version
+        if outcome.theta is None:
+            run.status = "skipped" if run.prior_version is None else "accepted"
+            run.reason = outcome.reason + (
+                f"; prior refit stored as version {run.prior_version}"
+                if run.prior_version is not None
+                else ""
+            )
+            return
+        active_learned = repo.latest_model_version(self.study.id, "learned")
+        parent = active_learned if active_learned is not None else active_prior
+        rounds = session.scalar(
+            sa.select(sa.func.count()).where(
+                ModelVersion.study_id == self.study.id,
+                ModelVersion.kind == "learned",
+                ModelVersion.status == "accepted",
+            )
+        )
+        mv = repo.add_model_version(
+            ModelVersion(
+                study_id=self.study.id,
+                kind="learned",
+                features=list(outcome.features),
+                memory=outcome.memory,
+                theta=list(outcome.theta),
+                lambda_=outcome.lambda_ or 0.0,
+                prior=prior,
+                n_steps=outcome.n_steps,
+                n_episodes=outcome.n_episodes,
+                train_nll=outcome.train_nll,
+                heldout_nll=outcome.heldout_nll,
+                heldout_nll_active=outcome.heldout_nll_active,
+                heldout_steps=outcome.heldout_steps,
+                status="accepted" if outcome.accepted else "rejected",
+                reason=outcome.reason,
+                parent_version=parent,
+                dagger_round=int(rounds or 0) + 1 if outcome.accepted else None,
+                fit_seconds=outcome.fit_seconds,
+                code_version=code_version(),
+                metrics=outcome_metrics(outcome),
+                activated_at=now if outcome.accepted else None,
+                note=f"DAgger iteration by trainer run {run.id}",
+            )
+        )
+        run.model_version = mv.version
+        run.status = "accepted" if outcome.accepted else "rejected"
+        run.reason = outcome.reason
+
+    def _notify(self) -> None:
+        """Wake every app process's model watcher at once (PostgreSQL; SQLite polls)."""
+        if self.engine.dialect.name != "postgresql":
+            return
+        try:
+            with self.engine.begin() as conn:
+                conn.execute(
+                    sa.text("SELECT pg_notify(:c, :s)"), {"c": NOTIFY_CHANNEL, "s": self.study.id}
+                )
+        except sa.exc.SQLAlchemyError:
+            logger.exception("could not notify the app processes (they poll anyway)")
