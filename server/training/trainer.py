@@ -82,9 +82,15 @@ def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
     return fit_iteration(data, study)
 
 
-def _die_with_parent() -> None:
-    """Pool initializer: the fit child dies when its parent does (Linux), so a killed
-    server leaves no orphan fitting (the fencing check would refuse its result anyway)."""
+def _fit_child() -> None:
+    """Pool initializer of the fit's child process: it yields the CPU to the app process
+    (nice 10: on a busy core the keypresses get about nine tenths of it), and it dies
+    when its parent does (Linux), so a killed server leaves no orphan fitting (the
+    fencing check would refuse its result anyway)."""
+    try:
+        os.nice(10)
+    except OSError:
+        pass
     try:
         import ctypes
         import signal
@@ -141,7 +147,7 @@ class Trainer:
                 self._pool = cf.ProcessPoolExecutor(
                     max_workers=1,
                     mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_die_with_parent,
+                    initializer=_fit_child,
                 )
             else:
                 self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fit")
