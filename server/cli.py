@@ -468,10 +468,32 @@ def _migrate(url: str, parser: _Parser) -> None:
         )
 
 
+def _logging_config() -> dict[str, Any]:
+    """uvicorn's logging, plus the app's own loggers (``server.*``: the trainer, the
+    model watcher) on the same stderr handler, at INFO."""
+    import copy
+
+    from uvicorn.config import LOGGING_CONFIG
+
+    config: dict[str, Any] = copy.deepcopy(LOGGING_CONFIG)
+    config["formatters"]["app"] = {
+        "format": "%(asctime)s %(levelname)s %(name)s: %(message)s",
+    }
+    config["handlers"]["app"] = {
+        "formatter": "app",
+        "class": "logging.StreamHandler",
+        "stream": "ext://sys.stderr",
+    }
+    config["loggers"]["server"] = {"handlers": ["app"], "level": "INFO", "propagate": False}
+    return config
+
+
 def _serve(args: argparse.Namespace, parser: _Parser) -> int:
     import uvicorn
 
     from server.app import create_app
+
+    logging_config = _logging_config()
     from server.study.config import StudyConfigError
 
     settings = _settings(
@@ -507,9 +529,12 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
             port=settings.port,
             workers=settings.workers,
             log_level="info",
+            log_config=logging_config,
         )
     else:
-        uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+        uvicorn.run(
+            app, host=settings.host, port=settings.port, log_level="info", log_config=logging_config
+        )
     return 0
 
 
@@ -627,8 +652,20 @@ def _models(args: argparse.Namespace, parser: _Parser) -> int:
                             "kind": mv.kind,
                             "created_at": mv.created_at.isoformat(),
                             "prior": mv.prior,
+                            "status": mv.status,
+                            "dagger_round": mv.dagger_round,
+                            "parent_version": mv.parent_version,
                             "n_steps": mv.n_steps,
+                            "n_episodes": mv.n_episodes,
+                            "lambda": mv.lambda_,
+                            "train_nll": mv.train_nll,
                             "heldout_nll": mv.heldout_nll,
+                            "heldout_nll_active": mv.heldout_nll_active,
+                            "theta_by_feature": dict(zip(mv.features, mv.theta, strict=False)),
+                            "activated_at": mv.activated_at.isoformat()
+                            if mv.activated_at
+                            else None,
+                            "reason": mv.reason,
                             "note": mv.note,
                         }
                         for mv in repo.list_model_versions(study.id)

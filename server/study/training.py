@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 from server.engine import DEFAULT_FEATURES, World
 from server.engine.predictor import MaxEntPrior
 from server.study.config import StudyConfig
-from server.study.models import Episode, ModelVersion, Participant, Step
+from server.study.models import Episode, ModelVersion, Participant, Step, utcnow
 from server.study.repository import Repository
 
 __all__ = ["DEMONSTRATION_OUTCOMES", "Demonstrations", "PriorFit", "demonstrations", "fit_prior"]
@@ -141,6 +141,8 @@ def fit_prior(
     )
     if data.n_steps < min_steps:
         return result
+    from server.training.trainer import code_version  # the trainer imports this module
+
     repo = Repository(session)
     if repo.lock_study(study.id) is None:
         raise LookupError(f"study {study.id!r} is not in the database: start the server once")
@@ -158,6 +160,14 @@ def fit_prior(
             prior={"beta": beta, "w_time": w_time, "w_input": float(config.w_input)},
             n_steps=data.n_steps,
             heldout_nll=None,
+            n_episodes=data.episodes,
+            train_nll=nll,
+            status="accepted",
+            reason="prior refit by assistlab models fit-prior",
+            parent_version=repo.latest_model_version(study.id, "prior"),
+            dagger_round=0,
+            code_version=code_version(),
+            activated_at=utcnow(),
             note=note
             or f"prior p_me refit on {data.n_steps} direct steps of {data.episodes} episodes",
         )

@@ -10,6 +10,7 @@ every keypress needs.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,7 @@ class VersionInfo:
     prior: dict[str, float]
     n_steps: int
     dagger_round: int | None
+    created_at: datetime | None = None
 
     @classmethod
     def of(cls, mv: ModelVersion) -> VersionInfo:
@@ -49,6 +51,7 @@ class VersionInfo:
             prior={k: float(v) for k, v in mv.prior.items()},
             n_steps=int(mv.n_steps),
             dagger_round=mv.dagger_round,
+            created_at=mv.created_at,
         )
 
 
@@ -64,6 +67,9 @@ class TrainingData:
     active_learned: VersionInfo | None = None
     base: VersionInfo | None = None  # version 0: the features and memory every fit uses
     skipped_changed_map: int = 0
+    # The newest round: ``episode_id`` of the learned episodes the active learned version
+    # never saw (they ended after it was stored; before the first learned version, all).
+    unseen: set[int] = field(default_factory=set)
 
     @property
     def n_learned_steps(self) -> int:
@@ -74,9 +80,9 @@ class TrainingData:
         return sum(len(eps) for eps in self.learned.values())
 
     @property
-    def newest_version(self) -> int:
-        """The version whose episodes are the newest round: the active learned version,
-        or (before the first) the active prior."""
+    def active_version(self) -> int:
+        """The version that serves the learned condition now: the active learned one, or
+        (before the first) the active prior."""
         active = self.active_learned or self.active_prior
         return active.version if active is not None else 0
 
@@ -91,6 +97,7 @@ def _learned_episodes(session: Session, study: StudyConfig, include_bots: bool) 
             Episode.goal,
             Episode.model_version,
             Episode.outcome,
+            Episode.ended_at,
         )
         .join(Participant, Participant.id == Episode.participant_id)
         .where(
@@ -144,16 +151,25 @@ def read_training_data(session: Session, study: StudyConfig, *, include_bots: bo
     )
     digests = {name: grid.digest() for name, grid in study.grid_maps().items()}
     n_goals = {name: grid.n_goals for name, grid in study.grid_maps().items()}
-    keep: dict[str, tuple[str, int, int, int, bool]] = {}
+    keep: dict[str, tuple[str, int, int, int, bool, bool]] = {}
     people: dict[str, int] = {}
-    for ep_id, person, map_name, digest, goal, version, outcome in _learned_episodes(
+    seen_before = data.active_learned.created_at if data.active_learned is not None else None
+    for ep_id, person, map_name, digest, goal, version, outcome, ended in _learned_episodes(
         session, study, include_bots
     ):
         if digests.get(map_name) != digest:
             data.skipped_changed_map += 1
             continue
         people.setdefault(person, len(people))
-        keep[ep_id] = (map_name, int(goal), people[person], int(version or 0), outcome == "reached")
+        unseen = seen_before is None or ended is None or ended > seen_before
+        keep[ep_id] = (
+            map_name,
+            int(goal),
+            people[person],
+            int(version or 0),
+            outcome == "reached",
+            unseen,
+        )
     if not keep:
         return data
     rows: dict[str, list[tuple[Any, ...]]] = {ep: [] for ep in keep}
@@ -173,10 +189,14 @@ def read_training_data(session: Session, study: StudyConfig, *, include_bots: bo
     )
     for row in session.execute(steps):
         rows[row[0]].append(tuple(row[1:]))
-    for index, (ep_id, (map_name, goal, person, version, reached)) in enumerate(keep.items()):
+    for index, (ep_id, (map_name, goal, person, version, reached, unseen)) in enumerate(
+        keep.items()
+    ):
         st = rows[ep_id]
         if not st:
             continue
+        if unseen:
+            data.unseen.add(index)
         G = n_goals[map_name]
         beliefs = np.empty((len(st) + 1, G))
         beliefs[0] = 1.0 / G  # the uniform prior before the first key

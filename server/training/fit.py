@@ -138,7 +138,7 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
     tr = study.training
     n_folds = tr.folds
     prior_params = {"beta": prior.beta, "w_time": prior.w_time, "w_input": prior.w_input}
-    newest = data.newest_version
+    active_version = data.active_version
     parts_all: list[TiltData] = []
     parts_new: list[TiltData] = []
     parts_active: list[TiltData] = []
@@ -151,7 +151,7 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
         folds = [ep.participant % n_folds for ep in eps]
         parts_all.append(build_tilt_data(base_model, eps, n_folds=n_folds, folds=folds))
         steps_per_map[name] = sum(ep.n_steps for ep in eps)
-        recent = [ep for ep in eps if ep.model_version == newest]
+        recent = [ep for ep in eps if ep.episode_id in data.unseen]
         if recent:
             recent_folds = [ep.participant % n_folds for ep in recent]
             parts_new.append(
@@ -209,21 +209,41 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
             count += test.n_steps
         heldout = total / count if count else None
     if heldout is None or heldout_active is None:
-        accepted = True
-        reason = (
-            "accepted: no episodes were played under the active version yet, so there is "
-            "no newest round to compare on"
+        # Nothing ended since the active version was stored: this fit saw the data it
+        # saw. Store nothing learned (the prior refit, if any, still stands).
+        return FitOutcome(
+            prior=prior,
+            features=tuple(names),
+            memory=memory,
+            theta=None,
+            lambda_=None,
+            cv_nll={},
+            train_nll=None,
+            prior_nll=None,
+            heldout_nll=None,
+            heldout_nll_active=None,
+            heldout_steps=0,
+            n_steps=n_steps,
+            n_episodes=n_episodes,
+            n_rows=0,
+            steps_per_map=steps_per_map,
+            accepted=False,
+            reason=(
+                f"no learned episode ended since version {active_version} was stored: "
+                "nothing new to learn from or to compare on"
+            ),
+            fit_seconds=time.perf_counter() - t0,
+            log=log,
         )
-    else:
-        limit = heldout_active + tr.max_nll_increase
-        accepted = heldout <= limit
-        verdict = "accepted" if accepted else "rejected"
-        sign = "<=" if accepted else ">"
-        reason = (
-            f"{verdict}: held-out NLL on the newest round (version {newest}, {heldout_steps} "
-            f"steps) {heldout:.4f} {sign} active {heldout_active:.4f} + margin "
-            f"{tr.max_nll_increase:g}"
-        )
+    limit = heldout_active + tr.max_nll_increase
+    accepted = heldout <= limit
+    verdict = "accepted" if accepted else "rejected"
+    sign = "<=" if accepted else ">"
+    reason = (
+        f"{verdict}: held-out NLL on the newest round ({heldout_steps} steps the active "
+        f"version {active_version} never saw) {heldout:.4f} {sign} active "
+        f"{heldout_active:.4f} + margin {tr.max_nll_increase:g}"
+    )
     log.append(reason)
     return FitOutcome(
         prior=prior,

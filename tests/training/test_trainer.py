@@ -199,7 +199,8 @@ def test_a_rejected_version_is_kept_but_never_served(db_url: str, engine: sa.Eng
     run = _trainer(db_url, engine, crippled).tick()
     assert run is not None
     assert run.status == "rejected"
-    assert (run.reason or "").startswith("rejected: held-out NLL on the newest round (version 1")
+    assert "the active version 1 never saw" in (run.reason or "")
+    assert (run.reason or "").startswith("rejected: held-out NLL on the newest round")
     with sessions() as s:
         mv = s.get(ModelVersion, (study.id, run.model_version))
         assert mv is not None
@@ -209,3 +210,30 @@ def test_a_rejected_version_is_kept_but_never_served(db_url: str, engine: sa.Eng
         assert mv.heldout_nll > mv.heldout_nll_active
         assert model_version_for(Repository(s), study.id, "learned") == 1
         assert active_versions(s, study.id)["learned"] == 1
+
+
+def test_nothing_new_since_the_active_version_stores_no_learned_version(
+    db_url: str, engine: sa.Engine
+) -> None:
+    study = loop_study()
+    sessions = session_factory(engine)
+    fill_study(sessions, study, participants=4, population="stubborn")
+    trainer = _trainer(db_url, engine, study)
+    first = trainer.tick()
+    assert first is not None
+    assert first.status == "accepted"
+    again = trainer.run_now(requested_by="user:alice")  # the same data once more
+    assert again is not None
+    assert again.status == "skipped"
+    assert again.model_version is None
+    assert "no learned episode ended since version 2 was stored" in (again.reason or "")
+    # episodes that end afterwards are the newest round, whatever version played them
+    fill_study(sessions, study, participants=4, population="stubborn", seed=9)
+    third = trainer.run_now(requested_by="user:alice")
+    assert third is not None
+    assert third.model_version is not None
+    with sessions() as s:
+        mv = s.get(ModelVersion, (study.id, third.model_version))
+        assert mv is not None
+        assert mv.heldout_steps is not None
+        assert 0 < mv.heldout_steps < mv.n_steps
