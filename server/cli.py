@@ -96,6 +96,7 @@ def _study_option(parser: argparse.ArgumentParser) -> None:
 # ``sub.add_parser(NAME, ...)``) and ``run(args, parser) -> int``. Imported when the
 # parser is built, so keep their top level light (import heavy things inside ``run``).
 COMMAND_MODULES: dict[str, str] = {}
+COMMAND_MODULES["admin"] = "server.admin.cli"
 
 
 def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
@@ -437,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _simulate(args, commands["simulate"])
 
 
-def _settings(args: argparse.Namespace, parser: _Parser, **extra: Any) -> Any:
+def _settings(args: argparse.Namespace, parser: argparse.ArgumentParser, **extra: Any) -> Any:
     """Settings from the environment, overridden by the options given."""
     from pydantic import ValidationError
 
@@ -463,6 +464,31 @@ def _migrate(url: str, parser: _Parser) -> None:
         parser.error(
             f"cannot migrate the database at {url}: {type(exc).__name__}: "
             f"{str(exc).splitlines()[0]}"
+        )
+
+
+def _require_migrated(url: str, parser: argparse.ArgumentParser) -> None:
+    """Exit 2 with one line unless ``url`` is an existing database migrated to head.
+
+    For commands that read or change a study's database but must not create one (an
+    SQLite URL to a missing file would otherwise make an empty file)."""
+    from server.db import current_revision, head_revision, normalize_url
+
+    parsed = normalize_url(url)
+    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
+        if not Path(parsed.database).is_file():  # opening it would create an empty file
+            parser.error(f"no database file {parsed.database!r}: check --database-url")
+    try:
+        revision = current_revision(url)
+    except Exception as exc:  # a bad URL or a server that does not answer
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        parser.error(f"cannot open the database {url}: {type(exc).__name__}: {first}")
+    if revision is None:
+        parser.error(f"the database {url} has no tables: run `assistlab db upgrade` first")
+    if revision != head_revision():
+        parser.error(
+            f"the database {url} is at revision {revision}, this version needs "
+            f"{head_revision()}: run `assistlab db upgrade` first"
         )
 
 
@@ -543,13 +569,7 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
 
 def _models(args: argparse.Namespace, parser: _Parser) -> int:
     from server.app import load_configured_study
-    from server.db import (
-        current_revision,
-        head_revision,
-        make_engine,
-        normalize_url,
-        session_factory,
-    )
+    from server.db import make_engine, session_factory
     from server.study.config import StudyConfigError
     from server.study.repository import Repository
     from server.study.training import fit_prior
@@ -560,22 +580,7 @@ def _models(args: argparse.Namespace, parser: _Parser) -> int:
     except StudyConfigError as exc:
         parser.error(str(exc))
     url = settings.database_url
-    parsed = normalize_url(url)
-    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
-        if not Path(parsed.database).is_file():  # opening it would create an empty file
-            parser.error(f"no database file {parsed.database!r}: check --database-url")
-    try:
-        revision = current_revision(url)
-    except Exception as exc:  # a bad URL or a server that does not answer
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        parser.error(f"cannot open the database {url}: {type(exc).__name__}: {first}")
-    if revision is None:
-        parser.error(f"the database {url} has no tables: run `assistlab db upgrade` first")
-    if revision != head_revision():
-        parser.error(
-            f"the database {url} is at revision {revision}, this version needs "
-            f"{head_revision()}: run `assistlab db upgrade` first"
-        )
+    _require_migrated(url, parser)
     engine = make_engine(url)
     try:
         with session_factory(engine)() as session:
