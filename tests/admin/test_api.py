@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -556,3 +557,16 @@ def test_train_requests_one_run_and_runs_list_it(
     assert newer["run"] != body["run"]  # the first no longer waits: a new request
     items = _get(client, "/admin/api/trainer/runs?limit=1", read_headers)["items"]
     assert [r["id"] for r in items] == [newer["run"]]  # newest first
+
+
+def test_every_route_of_the_admin_api_is_documented() -> None:
+    from fastapi.routing import APIRoute
+
+    from server.admin.api import router
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "api.md").read_text()
+    routes = [r for r in router.routes if isinstance(r, APIRoute)]
+    assert len(routes) >= 9
+    for route in routes:
+        for method in route.methods:
+            assert f"### `{method} {route.path}" in text, (method, route.path)
