@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -53,13 +52,3 @@ def postgres_url() -> Iterator[str]:
         pytest.skip(f"{POSTGRES_ENV} is not set (e.g. postgresql://postgres@127.0.0.1:5432/test)")
     with fresh_postgres_database(server_url) as url:
         yield url
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
-    """An empty database on each backend: an SQLite file, and a fresh PostgreSQL
-    database (``postgres_url``: marked ``postgres``, skipped without the server)."""
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'assistlab.db'}"
-    url: str = request.getfixturevalue("postgres_url")
-    return url

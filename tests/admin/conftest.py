@@ -19,6 +19,7 @@ from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
 from server.engine.maps import WALL, GridMap
+from tests.study.conftest import db_url  # noqa: F401  (the fixture: SQLite and PostgreSQL)
 
 STUDY_ID = "admin-test"
 SECRET = "admin-test-secret-" + "x" * 30
@@ -48,7 +49,7 @@ def make_app(tmp_path: Path, url: str) -> FastAPI:
 
 
 @pytest.fixture
-def app(tmp_path: Path, db_url: str) -> FastAPI:
+def app(tmp_path: Path, db_url: str) -> FastAPI:  # noqa: F811  (the fixture above)
     return make_app(tmp_path, db_url)
 
 

@@ -1,10 +1,15 @@
-"""Database fixtures of the study tests: every test that takes ``db_url`` (in
-``tests/conftest.py``) or ``engine`` runs once on an SQLite file and once on PostgreSQL.
+"""Database fixtures of the study tests: every test that takes ``db_url`` or ``engine``
+runs once on an SQLite file and once on PostgreSQL.
+
+PostgreSQL cases read ``ASSISTLAB_TEST_POSTGRES_URL`` (a server URL whose user may
+create databases), are marked ``postgres``, skip without it, and run in a fresh database
+per test, dropped afterwards.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import sqlalchemy as sa
@@ -13,6 +18,15 @@ from sqlalchemy.orm import Session
 from server.db import make_engine, session_factory, upgrade
 from server.study.config import StudyConfig
 from server.study.service import ensure_study
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """An empty database on each backend."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'assistlab.db'}"
+    url: str = request.getfixturevalue("postgres_url")
+    return url
 
 
 @pytest.fixture
