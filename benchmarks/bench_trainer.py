@@ -239,7 +239,8 @@ def part_swap(tmp: Path, size: int, pin: bool) -> dict[str, Any]:
         t0 = time.perf_counter()
         run = trainer.run_now(requested_by="benchmark")
         wall = time.perf_counter() - t0
-        assert run is not None and run.status == "accepted", run and run.reason
+        if run is None or run.status != "accepted":
+            raise RuntimeError(f"the fit did not store a version: {run and run.reason}")
         new = run.model_version
         served_at = None
         first_at = None

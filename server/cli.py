@@ -97,6 +97,7 @@ def _study_option(parser: argparse.ArgumentParser) -> None:
 # parser is built, so keep their top level light (import heavy things inside ``run``).
 COMMAND_MODULES: dict[str, str] = {
     "trainer": "server.training.cli",
+    "admin": "server.admin.cli",
 }
 
 
@@ -439,7 +440,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _simulate(args, commands["simulate"])
 
 
-def _settings(args: argparse.Namespace, parser: _Parser, **extra: Any) -> Any:
+def _settings(args: argparse.Namespace, parser: argparse.ArgumentParser, **extra: Any) -> Any:
     """Settings from the environment, overridden by the options given."""
     from pydantic import ValidationError
 
@@ -486,6 +487,31 @@ def _logging_config() -> dict[str, Any]:
     }
     config["loggers"]["server"] = {"handlers": ["app"], "level": "INFO", "propagate": False}
     return config
+
+
+def _require_migrated(url: str, parser: argparse.ArgumentParser) -> None:
+    """Exit 2 with one line unless ``url`` is an existing database migrated to head.
+
+    For commands that read or change a study's database but must not create one (an
+    SQLite URL to a missing file would otherwise make an empty file)."""
+    from server.db import current_revision, head_revision, normalize_url
+
+    parsed = normalize_url(url)
+    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
+        if not Path(parsed.database).is_file():  # opening it would create an empty file
+            parser.error(f"no database file {parsed.database!r}: check --database-url")
+    try:
+        revision = current_revision(url)
+    except Exception as exc:  # a bad URL or a server that does not answer
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        parser.error(f"cannot open the database {url}: {type(exc).__name__}: {first}")
+    if revision is None:
+        parser.error(f"the database {url} has no tables: run `assistlab db upgrade` first")
+    if revision != head_revision():
+        parser.error(
+            f"the database {url} is at revision {revision}, this version needs "
+            f"{head_revision()}: run `assistlab db upgrade` first"
+        )
 
 
 def _serve(args: argparse.Namespace, parser: _Parser) -> int:
@@ -573,25 +599,10 @@ def _open_study_database(url: str, study: Any, parser: _Parser) -> None:
     holds ``study`` (a command must not create an empty SQLite file by opening it)."""
     from sqlalchemy.orm import Session
 
-    from server.db import current_revision, head_revision, make_engine, normalize_url
+    from server.db import make_engine
     from server.study.repository import Repository
 
-    parsed = normalize_url(url)
-    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
-        if not Path(parsed.database).is_file():  # opening it would create an empty file
-            parser.error(f"no database file {parsed.database!r}: check --database-url")
-    try:
-        revision = current_revision(url)
-    except Exception as exc:  # a bad URL or a server that does not answer
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        parser.error(f"cannot open the database {url}: {type(exc).__name__}: {first}")
-    if revision is None:
-        parser.error(f"the database {url} has no tables: run `assistlab db upgrade` first")
-    if revision != head_revision():
-        parser.error(
-            f"the database {url} is at revision {revision}, this version needs "
-            f"{head_revision()}: run `assistlab db upgrade` first"
-        )
+    _require_migrated(url, parser)
     engine = make_engine(url)
     try:
         with engine.connect() as conn:
