@@ -1,0 +1,45 @@
+// /admin/participants: every participant of the study, filtered and paged.
+
+import { dash, el, num, shortId, when } from "./dom.js";
+import { listPage, numCell } from "./table.js";
+
+/** A date input's day as the start (or the end) of that day in the browser's zone. */
+function dayBound(day, end) {
+  if (!day) return undefined;
+  const d = new Date(`${day}T00:00:00`);
+  if (end) d.setDate(d.getDate() + 1);
+  return d.toISOString();
+}
+
+listPage({
+  endpoint: "/admin/api/participants",
+  noun: "participant",
+  toParams: (f) => ({ ...f, since: dayBound(f.since, false), until: dayBound(f.until, true) }),
+  cells: [
+    (p) =>
+      el(
+        "td",
+        {},
+        el(
+          "a",
+          { href: `/admin/episodes?participant=${encodeURIComponent(p.id)}`, class: "id", title: p.id },
+          shortId(p.id),
+        ),
+      ),
+    (p) => p.platform,
+    (p) => el("span", { class: "id", title: p.worker_pseudonym }, dash(p.worker_pseudonym)),
+    (p) => dash(p.condition),
+    (p) => el("span", { class: "tag" }, p.status),
+    (p) => when(p.created_at),
+    (p) => when(p.started_at),
+    (p) => when(p.completed_at),
+    (p) => when(p.submitted_at),
+    (p) =>
+      el(
+        "td",
+        { class: "num" },
+        el("a", { href: `/admin/episodes?participant=${encodeURIComponent(p.id)}` }, String(p.episodes ?? 0)),
+      ),
+    (p) => numCell(num(p.user_cost, 1)),
+  ],
+});
