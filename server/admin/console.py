@@ -41,8 +41,9 @@ PAGES = (  # the nav bar: path, label, page name
 
 
 class ConsoleRoute(APIRoute):
-    """A route whose refusals are pages: 401 is the sign-in form (status 401), any other
-    HTTP error the console's error page with its message."""
+    """A route whose refusals are pages for a browser (``Accept: text/html``): 401 is the
+    sign-in form (status 401), any other HTTP error the console's error page with its
+    message. Other clients get the API's JSON errors (``{"detail": ...}``)."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
@@ -51,6 +52,8 @@ class ConsoleRoute(APIRoute):
             try:
                 return await handler(request)
             except HTTPException as exc:
+                if "text/html" not in request.headers.get("accept", ""):
+                    raise  # a script or curl: the API's JSON error
                 if exc.status_code == 401:
                     target = request.url.path
                     if request.url.query:

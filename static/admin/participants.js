@@ -14,7 +14,11 @@ function dayBound(day, end) {
 listPage({
   endpoint: "/admin/api/participants",
   noun: "participant",
-  toParams: (f) => ({ ...f, since: dayBound(f.since, false), until: dayBound(f.until, true) }),
+  toParams: (f) => ({
+    ...f,
+    created_since: dayBound(f.created_since, false),
+    created_until: dayBound(f.created_until, true),
+  }),
   cells: [
     (p) =>
       el(

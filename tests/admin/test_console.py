@@ -34,6 +34,7 @@ from server.db import upgrade
 from server.study.models import AdminSession, LoginAttempt, utcnow
 
 PASSWORD = "correct horse battery"
+BROWSER = {"Accept": "text/html,application/xhtml+xml,*/*;q=0.8"}  # as a browser's page load
 PAGES = (
     "/admin",
     "/admin/participants",
@@ -56,7 +57,7 @@ def app(request: pytest.FixtureRequest, tmp_path: Path) -> FastAPI:
 
 @pytest.fixture
 def client(app: FastAPI) -> Iterator[TestClient]:
-    with TestClient(app) as c:
+    with TestClient(app, headers=BROWSER) as c:
         with app.state.sessions.begin() as s:
             create_user(s, "ada", PASSWORD)
             create_user(s, "reader", PASSWORD, scope="read")
@@ -135,7 +136,7 @@ def test_the_session_cookie_is_httponly_strict_and_scoped_to_admin(client: TestC
 
 
 def test_over_https_the_cookies_are_secure(app: FastAPI) -> None:
-    with TestClient(app, base_url="https://testserver") as c:
+    with TestClient(app, base_url="https://testserver", headers=BROWSER) as c:
         with app.state.sessions.begin() as s:
             create_user(s, "ada", PASSWORD)
         form = c.get("/admin/login")
@@ -246,6 +247,34 @@ def test_anonymous_requests_get_the_sign_in_page_with_401_and_next(client: TestC
         assert f'name="next" value="{path}?status=started"' in r.text
     assert client.post("/admin/logout", data={}).status_code == 401
     assert client.get("/admin/login").status_code == 200
+
+
+def test_a_script_without_a_session_gets_a_json_401(client: TestClient) -> None:
+    r = client.get("/admin/models", headers={"Accept": "application/json"})
+    assert r.status_code == 401
+    assert "sign in at /admin/login" in r.json()["detail"]
+
+
+def test_a_write_through_the_session_needs_the_csrf_header(
+    client: TestClient, app: FastAPI
+) -> None:
+    """POST /admin/api/train from the console: 403 without X-CSRF-Token or with a wrong
+    one, 202 with the session's; a read-only account is refused either way."""
+    assert _sign_in(client, "ada", PASSWORD).status_code == 303
+    csrf = _form_token(client.get("/admin").text)
+    for headers in ({}, {"X-CSRF-Token": "forged"}):
+        r = client.post("/admin/api/train", headers=headers)
+        assert r.status_code == 403, headers
+        assert "CSRF" in r.json()["detail"]
+    r = client.post("/admin/api/train", headers={"X-CSRF-Token": csrf})
+    assert r.status_code == 202, r.text
+    assert r.json()["requested_by"] == "user:ada"
+    client.cookies.clear()
+    assert _sign_in(client, "reader", PASSWORD).status_code == 303
+    csrf = _form_token(client.get("/admin").text)
+    r = client.post("/admin/api/train", headers={"X-CSRF-Token": csrf})
+    assert r.status_code == 403
+    assert "needs scope write" in r.json()["detail"]
 
 
 def test_next_never_leads_off_the_console(client: TestClient) -> None:

@@ -202,7 +202,9 @@ def test_the_live_page_shows_bots_playing(
     page: Any, console_server: dict[str, Any], shots: Path
 ) -> None:
     _sign_in(page, console_server)
-    page.wait_for_function("() => Number(document.querySelector('#live-tiles').dataset.refreshes) >= 1")
+    page.wait_for_function(
+        "() => Number(document.querySelector('#live-tiles').dataset.refreshes) >= 1"
+    )
     ended_before = int(page.inner_text("#tile-ended"))
     assert ended_before >= 12 * 3  # 12 bots x 3 episodes each
     assert page.inner_text("#tile-learned") == "v2"
@@ -245,9 +247,7 @@ def test_the_live_page_shows_bots_playing(
     )
 
 
-def test_the_fit_button_queues_a_manual_run(
-    page: Any, console_server: dict[str, Any]
-) -> None:
+def test_the_fit_button_queues_a_manual_run(page: Any, console_server: dict[str, Any]) -> None:
     _sign_in(page, console_server)
     page.click("#fit-now")
     page.wait_for_function("() => document.querySelector('#fit-result').dataset.run")
@@ -357,9 +357,7 @@ def test_a_replay_steps_with_the_keys(
         timeout=20_000,
     )
     # the slider jumps
-    page.eval_on_selector(
-        "#slider", "e => { e.value = '2'; e.dispatchEvent(new Event('input')); }"
-    )
+    page.eval_on_selector("#slider", "e => { e.value = '2'; e.dispatchEvent(new Event('input')); }")
     assert _replay_state(page)["step"] == 2
 
 
@@ -444,4 +442,3 @@ def test_firefox_signs_in_watches_live_and_steps_a_replay(
         ).fetchone()[0]
     assert signed >= 1
     assert n_steps >= 2
-
