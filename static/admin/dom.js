@@ -58,6 +58,16 @@ export function when(iso) {
   );
 }
 
+/** A time stamp for a table cell: "12-15 07:57" this year (with the year otherwise),
+ * the full time to the second in its tooltip. */
+export function stamp(iso) {
+  if (!iso) return "\u2013";
+  const full = when(iso);
+  const d = new Date(iso);
+  const short = d.getFullYear() === new Date().getFullYear() ? full.slice(5, 16) : full.slice(0, 16);
+  return el("span", { class: "nowrap", title: full }, short);
+}
+
 /** "12 s ago", "3 min ago", "2 h ago" relative to `now` (ISO strings or Dates). */
 export function ago(iso, now = new Date()) {
   if (!iso) return "\u2013";

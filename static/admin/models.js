@@ -2,7 +2,7 @@
 // trainer's runs with their logs.
 
 import { getJSON } from "./api.js";
-import { dash, duration, el, num, setText, showError, when } from "./dom.js";
+import { dash, duration, el, num, setText, showError, stamp } from "./dom.js";
 
 function versionText(v) {
   return v === null || v === undefined ? "\u2013" : `v${v}`;
@@ -10,7 +10,8 @@ function versionText(v) {
 
 function lambdaText(m) {
   const v = m.lambda_reg ?? m.lambda ?? m.lambda_;
-  return typeof v === "number" ? v.toExponential(0) : "\u2013";
+  if (typeof v !== "number") return "\u2013";
+  return v === 0 ? "0" : v.toExponential(0);
 }
 
 function thetaList(m) {
@@ -56,7 +57,7 @@ function renderVersions(data) {
       el("td", { class: "num" }, num(m.heldout_nll_active, 4)),
       el("td", { class: "num" }, num(m.fit_seconds, 1)),
       el("td", { class: "small" }, dash(m.code_version)),
-      el("td", { class: "small" }, when(m.created_at)),
+      el("td", { class: "small" }, stamp(m.created_at)),
       el("td", {}, thetaList(m)),
     );
   });
@@ -73,7 +74,7 @@ function renderRuns(data) {
       el("td", {}, el("span", { class: `run-status ${r.status}` }, r.status)),
       el("td", {}, r.trigger),
       el("td", { class: "small" }, dash(r.requested_by)),
-      el("td", { class: "small" }, when(r.requested_at)),
+      el("td", { class: "small" }, stamp(r.requested_at)),
       el("td", { class: "small" }, duration(r.started_at, r.ended_at)),
       el(
         "td",

@@ -1,6 +1,6 @@
 // /admin/participants: every participant of the study, filtered and paged.
 
-import { dash, el, num, shortId, when } from "./dom.js";
+import { dash, el, num, shortId, stamp } from "./dom.js";
 import { listPage, numCell } from "./table.js";
 
 /** A date input's day as the start (or the end) of that day in the browser's zone. */
@@ -34,10 +34,10 @@ listPage({
     (p) => el("span", { class: "id", title: p.worker_pseudonym }, dash(p.worker_pseudonym)),
     (p) => dash(p.condition),
     (p) => el("span", { class: "tag" }, p.status),
-    (p) => when(p.created_at),
-    (p) => when(p.started_at),
-    (p) => when(p.completed_at),
-    (p) => when(p.submitted_at),
+    (p) => stamp(p.created_at),
+    (p) => stamp(p.started_at),
+    (p) => stamp(p.completed_at),
+    (p) => stamp(p.submitted_at),
     (p) =>
       el(
         "td",

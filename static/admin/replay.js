@@ -179,6 +179,7 @@ function tick() {
   const total = anim.moveMs + anim.rotateMs + anim.switchMs;
   if (t - anim.start >= total) {
     anim = null;
+    root.dataset.animating = "0";
     drawStill();
     if (playing) nextTimer = setTimeout(advance, PAUSE_MS / speed());
     return;
@@ -190,6 +191,7 @@ function tick() {
 
 function stopAnimation() {
   anim = null;
+  root.dataset.animating = "0";
   clearTimeout(nextTimer);
   nextTimer = null;
 }
@@ -223,6 +225,7 @@ function goTo(f, animate = false) {
     rotateMs: mid.angle !== from.angle ? ROTATE_MS / k : 0,
     switchMs: to.angle !== mid.angle ? SWITCH_MS / k : 0,
   };
+  root.dataset.animating = "1";
   requestAnimationFrame(tick);
 }
 
@@ -238,8 +241,7 @@ function advance() {
 function setPlaying(on) {
   playing = on && steps.length > 0;
   root.dataset.playing = playing ? "1" : "0";
-  playButton.textContent = playing ? "\u23F8" : "\u25B6";
-  playButton.setAttribute("aria-label", playing ? "Pause" : "Play");
+  playButton.textContent = playing ? "Pause" : "Play";
   if (!playing) {
     clearTimeout(nextTimer);
     nextTimer = null;

@@ -16,9 +16,11 @@ the live page and steps through a replay.
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
 import threading
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -100,9 +102,21 @@ def _add_learned_version(url: str, version: int, dagger_round: int) -> None:
 
 
 def _bots(url: str, n: int, seed: int, think_ms: float = 0.0) -> dict[str, Any]:
-    summary = run_bots(
-        url, n, "boltzmann", concurrency=n, seed=seed, think_ms=think_ms, platform="bot"
+    """``n`` bots play the whole study; in a thread of their own, because Playwright's
+    sync API keeps an event loop running in this one."""
+    out: list[dict[str, Any]] = []
+    player = threading.Thread(
+        target=lambda: out.append(
+            run_bots(
+                url, n, "boltzmann", concurrency=n, seed=seed, think_ms=think_ms, platform="bot"
+            )
+        ),
+        daemon=True,
     )
+    player.start()
+    player.join(timeout=180)
+    assert out, "the bots did not finish in 180 s"
+    summary = out[0]
     assert summary["errors"] == 0, summary["error_samples"]
     assert summary["completed"] == n, summary
     return summary
@@ -135,10 +149,23 @@ def console_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[st
         yield {"url": base, "db": db, "database_url": url, "log": tmp / "server.log"}
 
 
+@contextmanager
+def _expected_401(page: Any) -> Iterator[None]:
+    """Chromium logs "Failed to load resource: ... 401" for a page served with 401 (the
+    sign-in form of an anonymous request, a wrong password); the ``page`` fixture fails
+    a test on console errors, so the ones logged inside this block are let through."""
+    errors = getattr(page, "errors", None)  # a BiDi tab's is a method: Firefox logs none
+    before = len(errors) if isinstance(errors, list) else 0
+    yield
+    if isinstance(errors, list):
+        errors[before:] = [e for e in errors[before:] if "status of 401" not in e]
+
+
 def _sign_in(page: Any, server: dict[str, Any], path: str = "/admin") -> None:
     """Open ``path`` anonymously (the sign-in form, 401), sign in, land on ``path``."""
-    page.goto(server["url"] + path)
-    page.wait_for_selector("#login-form")
+    with _expected_401(page):
+        page.goto(server["url"] + path)
+        page.wait_for_selector("#login-form")
     page.fill("#username", USER)
     page.fill("#password", PASSWORD)
     page.click("#sign-in")
@@ -182,12 +209,13 @@ def _replay_state(page: Any) -> dict[str, Any]:
 def test_the_sign_in_page_refuses_a_wrong_password(
     page: Any, console_server: dict[str, Any], shots: Path
 ) -> None:
-    response = page.goto(console_server["url"] + "/admin/models")
-    assert response.status == 401
-    page.fill("#username", USER)
-    page.fill("#password", "not the password")
-    page.click("#sign-in")
-    page.wait_for_selector("#login-error")
+    with _expected_401(page):
+        response = page.goto(console_server["url"] + "/admin/models")
+        assert response.status == 401
+        page.fill("#username", USER)
+        page.fill("#password", "not the password")
+        page.click("#sign-in")
+        page.wait_for_selector("#login-error")
     assert page.inner_text("#login-error") == "Wrong username or password."
     assert page.input_value("#username") == USER
     assert page.input_value("#password") == ""
@@ -212,7 +240,7 @@ def test_the_live_page_shows_bots_playing(
 
     done: list[dict[str, Any]] = []
     players = threading.Thread(
-        target=lambda: done.append(_bots(console_server["url"], 2, seed=9, think_ms=150)),
+        target=lambda: done.append(_bots(console_server["url"], 3, seed=9, think_ms=250)),
         daemon=True,
     )
     players.start()
@@ -220,28 +248,32 @@ def test_the_live_page_shows_bots_playing(
         page.wait_for_function(
             "() => Number(document.querySelector('#playing').dataset.count) >= 1", timeout=20_000
         )
-        row = page.locator("#playing tbody tr").first
-        keys_then = int(row.locator("td").nth(4).inner_text())
-        # two refreshes later the same bot has pressed more keys (or moved to a trial)
-        n = int(page.eval_on_selector("#live-tiles", "e => e.dataset.refreshes"))
-        page.wait_for_function(
-            "n => Number(document.querySelector('#live-tiles').dataset.refreshes) >= n + 2",
-            arg=n,
-        )
-        playing = page.locator("#playing tbody tr")
-        assert playing.count() >= 1
-        cells = [c.inner_text() for c in playing.first.locator("td").all()]
+        first = page.locator("#playing tbody tr").first
+        who = first.get_attribute("data-participant")
+        keys_then = int(first.locator("td").nth(4).inner_text())
+        # a later refresh shows the same participant further on: the page follows them
+        cells = page.wait_for_function(
+            """([who, n]) => {
+              const row = document.querySelector(`#playing tr[data-participant="${who}"]`);
+              if (!row) return null;
+              const cells = [...row.querySelectorAll('td')].map(td => td.innerText);
+              return Number(cells[4]) > n ? cells : null;
+            }""",
+            arg=[who, keys_then],
+            timeout=15_000,
+        ).json_value()
         assert cells[1] in ("direct", "learned")
-        assert "/ 3" in cells[2]  # trial i / n (1 practice + 2 scored)
+        assert re.fullmatch(r"[123] / 3( practice)?", cells[2].strip()), cells[2]
         assert cells[3] == "open"
+        assert cells[5].endswith("ago") or cells[5] == "just now", cells[5]
         assert float(page.inner_text("#tile-keys")) > 0
-        assert int(cells[4]) != keys_then or cells[5] != "no key yet"
+        assert int(page.inner_text("#tile-running")) >= 1
         page.screenshot(path=str(shots / "console-live.png"), full_page=True)
     finally:
         players.join(timeout=120)
     assert done, "the live bots did not finish"
     page.wait_for_function(
-        "n => Number(document.querySelector('#tile-ended').innerText) >= n + 6",
+        "n => Number(document.querySelector('#tile-ended').innerText) >= n + 9",
         arg=ended_before,
         timeout=10_000,
     )
@@ -340,6 +372,9 @@ def test_a_replay_steps_with_the_keys(
             assert abs(float(s["qkeep"]) - q_keep) < 1e-3
         if action == 1 and not seen_switch:
             seen_switch = True
+            page.wait_for_function(
+                "() => document.querySelector('#replay').dataset.animating === '0'"
+            )
             page.screenshot(path=str(shots / "console-replay.png"), full_page=True)
     if not seen_switch:
         page.screenshot(path=str(shots / "console-replay.png"), full_page=True)
@@ -401,7 +436,9 @@ def test_sign_out_ends_the_session(page: Any, console_server: dict[str, Any]) ->
     page.click("#sign-out")
     page.wait_for_selector("#login-form")
     assert page.url.endswith("/admin/login")
-    response = page.goto(console_server["url"] + "/admin")
+    with _expected_401(page):
+        response = page.goto(console_server["url"] + "/admin")
+        page.wait_for_selector("#login-form")
     assert response.status == 401
 
 
