@@ -457,6 +457,13 @@ def test_firefox_signs_in_watches_live_and_steps_a_replay(
     assert int(tab.inner_text("#tile-ended")) >= 36
     assert tab.inner_text("#tile-learned") == "v2"
     tab.screenshot(shots / "console-firefox-live.png")
+    # the list pages load in Firefox too (the tab fixture fails on any script error)
+    for path, table in (("participants", "#list"), ("episodes", "#list")):
+        tab.goto(f"{console_server['url']}/admin/{path}")
+        tab.wait_for_function(f"() => document.querySelector('{table}').dataset.loaded === '1'")
+        assert int(tab.eval_on_selector(table, "e => e.dataset.total")) >= 12
+    tab.goto(f"{console_server['url']}/admin/models")
+    tab.wait_for_function("() => Number(document.querySelector('#versions').dataset.count) >= 3")
 
     episode, n_steps = _episode_with_switches(console_server["db"])
     tab.goto(f"{console_server['url']}/admin/episodes/{episode}")
