@@ -4,6 +4,11 @@ Every schema change goes through a migration in ``migrations/versions``; a test
 (``tests/study/test_migrations.py``) fails when models and migrations disagree.
 Queries do not live here: they belong in the repository module.
 
+Every column says what it means in ``doc`` and, where it has one, its unit in
+``info["unit"]`` (Python-side only: neither reaches the DDL). They are the one source of
+the data dictionary: the export's codebook (``server/admin/codebook.py``) and the column
+tables of ``docs/data.md`` are generated from them (a test keeps the two equal).
+
 Conventions: primary keys ``id``, foreign keys ``<table>_id``, timestamps ``*_at``
 (timezone-aware UTC on both backends, see :class:`UTCDateTime`). Random string ids
 (participant, episode) are unguessable, because they appear in URLs and tokens.
@@ -143,10 +148,17 @@ class Study(Base):
 
     __tablename__ = "study"
 
-    id: Mapped[str] = mapped_column(String(64), primary_key=True)
-    name: Mapped[str] = mapped_column(String(255))
-    config: Mapped[dict[str, Any]] = mapped_column(JSON)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    id: Mapped[str] = mapped_column(
+        String(64), primary_key=True, doc="the study's slug (`id` in the study file)"
+    )
+    name: Mapped[str] = mapped_column(String(255), doc="the study's display name")
+    config: Mapped[dict[str, Any]] = mapped_column(
+        JSON,
+        doc="the validated study file as the server loaded it, an object (docs/study-config.md)",
+    )
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the study was first started"
+    )
 
 
 class Participant(Base):
@@ -166,26 +178,72 @@ class Participant(Base):
         Index(None, "worker_id"),
     )
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"))
-    platform: Mapped[str] = mapped_column(String(16))
-    worker_id: Mapped[str] = mapped_column(EXTERNAL_ID)
-    assignment_id: Mapped[str] = mapped_column(EXTERNAL_ID)
-    hit_id: Mapped[str | None] = mapped_column(EXTERNAL_ID)
-    external_session_id: Mapped[str | None] = mapped_column(EXTERNAL_ID)  # Prolific SESSION_ID
-    condition: Mapped[str | None] = mapped_column(String(64))
-    status: Mapped[str] = mapped_column(String(16), default="allocated")
-    token_hash: Mapped[str | None] = mapped_column(String(128))
+    id: Mapped[str] = mapped_column(
+        String(32),
+        primary_key=True,
+        default=new_id,
+        doc="random participant id (appears in the session token)",
+    )
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), doc="the study")
+    platform: Mapped[str] = mapped_column(String(16), doc="`mturk`, `prolific`, `local` or `bot`")
+    worker_id: Mapped[str] = mapped_column(
+        EXTERNAL_ID,
+        doc="MTurk `workerId` / Prolific `PROLIFIC_PID` (at most 64 characters); "
+        "pseudonymised in exports",
+    )
+    assignment_id: Mapped[str] = mapped_column(
+        EXTERNAL_ID,
+        doc="MTurk `assignmentId` / Prolific `SESSION_ID`; pseudonymised in exports",
+    )
+    hit_id: Mapped[str | None] = mapped_column(
+        EXTERNAL_ID, doc="MTurk `hitId` / Prolific `STUDY_ID`; pseudonymised in exports"
+    )
+    external_session_id: Mapped[str | None] = mapped_column(  # Prolific SESSION_ID
+        EXTERNAL_ID, doc="Prolific `SESSION_ID`; pseudonymised in exports"
+    )
+    condition: Mapped[str | None] = mapped_column(
+        String(64),
+        doc="between-subject: the condition (`direct`, `timeopt`, `prior`, `learned`); "
+        "within-subject: the order, comma-joined (`direct,timeopt,learned,prior`)",
+    )
+    status: Mapped[str] = mapped_column(
+        String(16),
+        default="allocated",
+        doc="`allocated`, `consented`, `started`, `completed`, `submitted`, `returned`, "
+        "`abandoned`, `approved`, `rejected`, `bonused`",
+    )
+    token_hash: Mapped[str | None] = mapped_column(
+        String(128),
+        doc="SHA-256 of the current session token (the token itself is never stored); a "
+        "newer token retires the older one; never exported",
+    )
     # The id of the participant's live game socket: keys from any other are refused (4409).
-    live_socket: Mapped[str | None] = mapped_column(String(32))
+    live_socket: Mapped[str | None] = mapped_column(
+        String(32),
+        doc="id of the participant's live game socket; keys from any other socket are "
+        "refused (close 4409, docs/protocol.md); never exported",
+    )
     # How many times a game socket claimed the participant (each hello): numbers claims.
-    socket_claims: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
-    consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    submitted_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    socket_claims: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        server_default="0",
+        doc="how many game connections claimed the participant (one per `hello` of the "
+        "page: first connection, reconnects, reloads, other tabs)",
+        info={"unit": "connections"},
+    )
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, doc="allocation")
+    updated_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, onupdate=utcnow, doc="last change of the row"
+    )
+    consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), doc="consent given")
+    started_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="first `hello` of the game"
+    )
+    completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), doc="last trial finished")
+    submitted_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="survey submitted (the form went to MTurk / the code was shown)"
+    )
 
 
 class ModelVersion(Base):
@@ -200,31 +258,104 @@ class ModelVersion(Base):
         CheckConstraint(_in("status", MODEL_STATUSES), name="status"),
     )
 
-    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), primary_key=True)
-    version: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
-    kind: Mapped[str] = mapped_column(String(16), default="prior", server_default="prior")
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    features: Mapped[list[str]] = mapped_column(JSON)  # feature names, in theta's order
-    memory: Mapped[int] = mapped_column(Integer)
-    theta: Mapped[list[float]] = mapped_column(JSON)  # theta[k] weights features[k]
-    lambda_: Mapped[float] = mapped_column("lambda_reg", Float)
-    prior: Mapped[dict[str, float]] = mapped_column(JSON)  # beta, w_time, w_input
-    n_steps: Mapped[int] = mapped_column(Integer)  # training steps the fit saw
-    heldout_nll: Mapped[float | None] = mapped_column(Float)
-    note: Mapped[str | None] = mapped_column(Text)
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), primary_key=True, doc="the study")
+    version: Mapped[int] = mapped_column(
+        Integer, primary_key=True, autoincrement=False, doc="0, 1, 2, ... per study"
+    )
+    kind: Mapped[str] = mapped_column(
+        String(16),
+        default="prior",
+        server_default="prior",
+        doc="`prior`: p_me alone (theta = 0), version 0 or a refit on direct data "
+        "(`assistlab models fit-prior`); `learned`: p_kl, the prior tilted by a fitted theta",
+    )
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the version was stored"
+    )
+    features: Mapped[list[str]] = mapped_column(  # feature names, in theta's order
+        JSON, doc="a list: the feature names, in the order of `theta` (docs/engine.md)"
+    )
+    memory: Mapped[int] = mapped_column(
+        Integer, doc="how many past steps the features see (k)", info={"unit": "steps"}
+    )
+    theta: Mapped[list[float]] = mapped_column(  # theta[k] weights features[k]
+        JSON, doc="a list: the learned weights; `theta[k]` weights `features[k]`"
+    )
+    lambda_: Mapped[float] = mapped_column(
+        "lambda_reg", Float, doc="the regularisation the fit chose (ALGORITHMS.md section 5)"
+    )
+    prior: Mapped[dict[str, float]] = mapped_column(  # beta, w_time, w_input
+        JSON, doc="an object: the prior's `beta`, `w_time`, `w_input`"
+    )
+    n_steps: Mapped[int] = mapped_column(  # training steps the fit saw
+        Integer, doc="training steps the fit saw (0 for version 0)", info={"unit": "steps"}
+    )
+    heldout_nll: Mapped[float | None] = mapped_column(
+        Float,
+        doc="held-out negative log-likelihood per step of the fit",
+        info={"unit": "nats per step"},
+    )
+    note: Mapped[str | None] = mapped_column(Text, doc="free text (how the version was made)")
     # --- the trainer's audit trail (migration 0003; NULL for versions made before it) ---
-    status: Mapped[str] = mapped_column(String(16), default="accepted", server_default="accepted")
-    reason: Mapped[str | None] = mapped_column(Text)  # why accepted or rejected
-    parent_version: Mapped[int | None] = mapped_column(Integer)  # the active one at the fit
-    dagger_round: Mapped[int | None] = mapped_column(Integer)  # the round it starts
-    n_episodes: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
-    train_nll: Mapped[float | None] = mapped_column(Float)
-    heldout_nll_active: Mapped[float | None] = mapped_column(Float)
-    heldout_steps: Mapped[int | None] = mapped_column(Integer)
-    fit_seconds: Mapped[float | None] = mapped_column(Float)
-    code_version: Mapped[str | None] = mapped_column(String(64))
-    metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
-    activated_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    status: Mapped[str] = mapped_column(
+        String(16),
+        default="accepted",
+        server_default="accepted",
+        doc="`accepted` (may serve: the newest accepted version of a kind is the active "
+        "one) or `rejected` (the trainer's acceptance rule refused it; kept to audit)",
+    )
+    reason: Mapped[str | None] = mapped_column(  # why accepted or rejected
+        Text, doc="why the trainer accepted or rejected it (the rule and the two NLLs)"
+    )
+    parent_version: Mapped[int | None] = mapped_column(  # the active one at the fit
+        Integer, doc="the version that was active for the condition when this one was fit"
+    )
+    dagger_round: Mapped[int | None] = mapped_column(  # the round it starts
+        Integer,
+        doc="the DAgger round this version starts (1, 2, ... for accepted learned "
+        "versions; 0 for priors; NULL when rejected)",
+    )
+    n_episodes: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        server_default="0",
+        doc="training episodes the fit saw",
+        info={"unit": "episodes"},
+    )
+    train_nll: Mapped[float | None] = mapped_column(
+        Float,
+        doc="mean negative log-likelihood per step on the training steps",
+        info={"unit": "nats per step"},
+    )
+    heldout_nll_active: Mapped[float | None] = mapped_column(
+        Float,
+        doc="NLL per step of the newest round's steps under the version active at the "
+        "fit; `heldout_nll` is the same steps under this version, held out by "
+        "participant folds",
+        info={"unit": "nats per step"},
+    )
+    heldout_steps: Mapped[int | None] = mapped_column(
+        Integer,
+        doc="steps of the newest round both NLLs were computed on",
+        info={"unit": "steps"},
+    )
+    fit_seconds: Mapped[float | None] = mapped_column(
+        Float,
+        doc="wall-clock time of the fit (reading the data excluded)",
+        info={"unit": "seconds"},
+    )
+    code_version: Mapped[str | None] = mapped_column(
+        String(64), doc="the assistlab version (and git commit, when known) that made it"
+    )
+    metrics: Mapped[dict[str, Any] | None] = mapped_column(
+        JSON,
+        doc="an object: the fit's details (held-out NLL per lambda, rows, steps per map, "
+        "the prior refit)",
+    )
+    activated_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(),
+        doc="when it was stored as accepted (the hot-swap delay starts here)",
+    )
 
 
 class Episode(Base):
@@ -241,27 +372,83 @@ class Episode(Base):
         Index(None, "study_id"),
     )
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    participant_id: Mapped[str] = mapped_column(ForeignKey("participant.id", ondelete="CASCADE"))
-    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"))
-    trial_index: Mapped[int] = mapped_column(Integer)  # 0-based, practice rounds included
+    id: Mapped[str] = mapped_column(
+        String(32), primary_key=True, default=new_id, doc="random episode id"
+    )
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participant.id", ondelete="CASCADE"), doc="the participant"
+    )
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), doc="the study")
+    trial_index: Mapped[int] = mapped_column(  # 0-based, practice rounds included
+        Integer, doc="0-based position in the participant's plan, practice rounds included"
+    )
     # 0, then 1, 2, ... for each restart of the trial after a reload (restart_trial)
-    attempt: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
-    practice: Mapped[bool] = mapped_column(Boolean, default=False)
-    condition: Mapped[str] = mapped_column(String(64))
-    map_name: Mapped[str] = mapped_column(String(128))
-    map_digest: Mapped[str] = mapped_column(String(64))
-    goal: Mapped[int] = mapped_column(Integer)  # index of the true goal
-    model_version: Mapped[int | None] = mapped_column(Integer)  # NULL: no model consulted
-    started_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    outcome: Mapped[str] = mapped_column(String(16), default="running")
-    n_steps: Mapped[int] = mapped_column(Integer, default=0)
-    user_cost: Mapped[float] = mapped_column(Float, default=0.0)
-    total_time: Mapped[float] = mapped_column(Float, default=0.0)
-    n_inputs: Mapped[int] = mapped_column(Integer, default=0)
-    n_switches: Mapped[int] = mapped_column(Integer, default=0)
-    n_fights: Mapped[int] = mapped_column(Integer, default=0)
+    attempt: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        server_default="0",
+        doc='0; 1, 2, ... for each restart after a reload (`refresh_policy = "restart_trial"`)',
+    )
+    practice: Mapped[bool] = mapped_column(
+        Boolean, default=False, doc="a practice round (always in `direct`)"
+    )
+    condition: Mapped[str] = mapped_column(
+        String(64), doc="`direct`, `timeopt`, `prior` or `learned`"
+    )
+    map_name: Mapped[str] = mapped_column(String(128), doc="the map (docs/maps.md)")
+    map_digest: Mapped[str] = mapped_column(
+        String(64),
+        doc="SHA-256 of the map's layout (cells, start, mode, goals), so a changed map "
+        "file is detectable",
+    )
+    goal: Mapped[int] = mapped_column(  # index of the true goal
+        Integer, doc="the participant's true goal (index into the map's goals)"
+    )
+    model_version: Mapped[int | None] = mapped_column(  # NULL: no model consulted
+        Integer,
+        doc="the `model_version.version` the assistant and the goal belief used",
+    )
+    started_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="the episode was created (the trial was shown)"
+    )
+    ended_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="the trial ended (NULL while `running`)"
+    )
+    outcome: Mapped[str] = mapped_column(
+        String(16),
+        default="running",
+        doc="`running`; `reached` (the goal); `step_limit` (`max_steps` keys without "
+        "reaching it); `restarted` (replaced by a newer attempt after a reload); "
+        "`excluded` (the participant was excluded by a reload during it); `abandoned` "
+        "(left unfinished)",
+    )
+    n_steps: Mapped[int] = mapped_column(
+        Integer, default=0, doc="stored steps (keys) of the episode", info={"unit": "keys"}
+    )
+    user_cost: Mapped[float] = mapped_column(
+        Float,
+        default=0.0,
+        doc="the sum of `step.cost`: the cost the paper's figures compare",
+        info={"unit": "cost units"},
+    )
+    total_time: Mapped[float] = mapped_column(
+        Float, default=0.0, doc="the sum of `step.time`", info={"unit": "time units"}
+    )
+    n_inputs: Mapped[int] = mapped_column(
+        Integer, default=0, doc="the user's keys (equal to `n_steps`)", info={"unit": "keys"}
+    )
+    n_switches: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        doc="automatic switches (`action = switch`)",
+        info={"unit": "switches"},
+    )
+    n_fights: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        doc="keys that undid an automatic switch right after it (docs/engine.md)",
+        info={"unit": "keys"},
+    )
 
 
 class Step(Base):
@@ -270,25 +457,73 @@ class Step(Base):
     __tablename__ = "step"
     __table_args__ = (UniqueConstraint("episode_id", "seq"),)
 
-    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True)
-    episode_id: Mapped[str] = mapped_column(ForeignKey("episode.id", ondelete="CASCADE"))
-    seq: Mapped[int] = mapped_column(Integer)  # the client's sequence number
-    t: Mapped[int] = mapped_column(Integer)  # engine time step
-    state_before: Mapped[int] = mapped_column(Integer)
-    key: Mapped[int] = mapped_column(Integer)
-    effect: Mapped[int] = mapped_column(Integer)  # the key's direct effect
-    state_input: Mapped[int] = mapped_column(Integer)  # state after the user's input alone
-    action: Mapped[int] = mapped_column(Integer)  # the robot's action
-    state_after: Mapped[int] = mapped_column(Integer)
-    belief: Mapped[list[float]] = mapped_column(JSON)  # belief[g] over the candidate goals
+    id: Mapped[int] = mapped_column(
+        BIG_ID, primary_key=True, autoincrement=True, doc="row id (insertion order)"
+    )
+    episode_id: Mapped[str] = mapped_column(
+        ForeignKey("episode.id", ondelete="CASCADE"), doc="the episode"
+    )
+    seq: Mapped[int] = mapped_column(  # the client's sequence number
+        Integer, doc="the client's sequence number of the key, 0, 1, 2, ... per episode"
+    )
+    t: Mapped[int] = mapped_column(  # engine time step
+        Integer, doc="the engine's time step (equal to `seq`)", info={"unit": "steps"}
+    )
+    state_before: Mapped[int] = mapped_column(Integer, doc="the state before the key")
+    key: Mapped[int] = mapped_column(
+        Integer, doc="the key (0 left, 1 right, 2 up, 3 down, 4 rotate)"
+    )
+    effect: Mapped[int] = mapped_column(  # the key's direct effect
+        Integer, doc="the key's direct effect (0 moved, 1 wrong_axis, 2 blocked, 3 rotated)"
+    )
+    state_input: Mapped[int] = mapped_column(  # state after the user's input alone
+        Integer, doc="the state after the key alone"
+    )
+    action: Mapped[int] = mapped_column(  # the robot's action
+        Integer, doc="the assistant's action after the key (0 keep, 1 switch)"
+    )
+    state_after: Mapped[int] = mapped_column(
+        Integer, doc="the state after the action: the next step's `state_before`"
+    )
+    belief: Mapped[list[float]] = mapped_column(  # belief[g] over the candidate goals
+        JSON,
+        doc="a list: the belief over the goals after this key, `belief[g]`, summing to 1 "
+        "(stored clipped at 0.99)",
+        info={"unit": "probability"},
+    )
     # Expected costs the assistant compared; NULL when the condition consults no model.
-    q_keep: Mapped[float | None] = mapped_column(Float)
-    q_switch: Mapped[float | None] = mapped_column(Float)
-    cost: Mapped[float] = mapped_column(Float)
-    time: Mapped[float] = mapped_column(Float)
-    decision_us: Mapped[float] = mapped_column(Float)  # server decision time, microseconds
-    client_time_ms: Mapped[float | None] = mapped_column(Float)  # the client's clock
-    received_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    q_keep: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the belief-weighted expected cost to go of keeping the mode, as the assistant "
+        "compared it; NULL under `direct` and on the key that reached the goal",
+        info={"unit": "cost units"},
+    )
+    q_switch: Mapped[float | None] = mapped_column(
+        Float, doc="the same for switching", info={"unit": "cost units"}
+    )
+    cost: Mapped[float] = mapped_column(
+        Float,
+        doc="the key's cost, including an automatic switch's",
+        info={"unit": "cost units"},
+    )
+    time: Mapped[float] = mapped_column(
+        Float,
+        doc="the key's duration, including an automatic switch's",
+        info={"unit": "time units"},
+    )
+    decision_us: Mapped[float] = mapped_column(  # server decision time, microseconds
+        Float,
+        doc="server time for the engine to apply the key and decide",
+        info={"unit": "microseconds"},
+    )
+    client_time_ms: Mapped[float | None] = mapped_column(  # the client's clock
+        Float,
+        doc="the page's clock when the key was pressed (`Date.now()`)",
+        info={"unit": "milliseconds since 1970, worker's clock"},
+    )
+    received_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the server stored the key"
+    )
 
 
 class Event(Base):
@@ -301,13 +536,32 @@ class Event(Base):
         Index(None, "episode_id"),
     )
 
-    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True)
-    participant_id: Mapped[str] = mapped_column(ForeignKey("participant.id", ondelete="CASCADE"))
-    episode_id: Mapped[str | None] = mapped_column(ForeignKey("episode.id", ondelete="CASCADE"))
-    kind: Mapped[str] = mapped_column(String(16))
-    payload: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    client_time_ms: Mapped[float | None] = mapped_column(Float)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    id: Mapped[int] = mapped_column(
+        BIG_ID, primary_key=True, autoincrement=True, doc="row id (insertion order)"
+    )
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participant.id", ondelete="CASCADE"), doc="the participant"
+    )
+    episode_id: Mapped[str | None] = mapped_column(
+        ForeignKey("episode.id", ondelete="CASCADE"), doc="the episode being played, if any"
+    )
+    kind: Mapped[str] = mapped_column(
+        String(16),
+        doc="from the page: `focus`, `blur`, `visibility`, `resize`, `reload`, `error`; from "
+        "the server: `disconnect`, `reconnect`, `restart`, `exclude`, `superseded` "
+        "(docs/data.md says what each means and what its payload holds)",
+    )
+    payload: Mapped[dict[str, Any]] = mapped_column(
+        JSON, default=dict, doc="an object: details, by kind"
+    )
+    client_time_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the page's clock (page events only)",
+        info={"unit": "milliseconds since 1970, worker's clock"},
+    )
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the server stored it"
+    )
 
 
 class SurveyAnswer(Base):
@@ -316,11 +570,19 @@ class SurveyAnswer(Base):
     __tablename__ = "survey_answer"
     __table_args__ = (UniqueConstraint("participant_id", "item"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    participant_id: Mapped[str] = mapped_column(ForeignKey("participant.id", ondelete="CASCADE"))
-    item: Mapped[str] = mapped_column(String(64))
-    value: Mapped[str] = mapped_column(Text)  # Likert answers as their number, free text as is
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True, doc="row id")
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participant.id", ondelete="CASCADE"), doc="the participant"
+    )
+    item: Mapped[str] = mapped_column(
+        String(64), doc="the survey item's `id` (docs/study-config.md)"
+    )
+    value: Mapped[str] = mapped_column(  # Likert answers as their number, free text as is
+        Text, doc='a Likert answer as its number (`"1"` .. `"7"`), free text as written'
+    )
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when it was stored"
+    )
 
 
 class TrainerRun(Base):
@@ -334,22 +596,50 @@ class TrainerRun(Base):
         Index(None, "study_id", "status"),
     )
 
-    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True)
-    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"))
-    trigger: Mapped[str] = mapped_column(String(16))
-    status: Mapped[str] = mapped_column(String(16), default="requested")
-    requested_by: Mapped[str | None] = mapped_column(String(128))
-    holder: Mapped[str | None] = mapped_column(String(128))  # host:pid of the trainer
-    requested_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    model_version: Mapped[int | None] = mapped_column(Integer)  # the learned version stored
-    prior_version: Mapped[int | None] = mapped_column(Integer)  # the prior version stored
-    n_steps: Mapped[int | None] = mapped_column(Integer)
-    n_episodes: Mapped[int | None] = mapped_column(Integer)
-    fit_seconds: Mapped[float | None] = mapped_column(Float)
-    reason: Mapped[str | None] = mapped_column(Text)
-    log: Mapped[str | None] = mapped_column(Text)
+    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True, doc="row id")
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), doc="the study")
+    trigger: Mapped[str] = mapped_column(
+        String(16),
+        doc="`episodes` (`every_episodes` were reached), `minutes` (`every_minutes` "
+        "passed), `manual` (`POST /admin/api/train` or the console)",
+    )
+    status: Mapped[str] = mapped_column(
+        String(16),
+        default="requested",
+        doc="`requested` (a manual request waiting), `running`, `accepted`, `rejected` (a "
+        "version was stored either way), `failed` (an error or a trainer that died: see "
+        "`reason`), `skipped` (too little data)",
+    )
+    requested_by: Mapped[str | None] = mapped_column(
+        String(128), doc="the token or researcher that asked (manual runs)"
+    )
+    holder: Mapped[str | None] = mapped_column(  # host:pid of the trainer
+        String(128), doc="`host:pid` of the trainer process that ran it"
+    )
+    requested_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when it was asked for (or became due)"
+    )
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), doc="when the fit started")
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), doc="when it ended")
+    model_version: Mapped[int | None] = mapped_column(  # the learned version stored
+        Integer, doc="the learned version it stored"
+    )
+    prior_version: Mapped[int | None] = mapped_column(  # the prior version stored
+        Integer, doc="the prior version it stored (when the prior was refit)"
+    )
+    n_steps: Mapped[int | None] = mapped_column(
+        Integer, doc="learned training steps", info={"unit": "steps"}
+    )
+    n_episodes: Mapped[int | None] = mapped_column(
+        Integer, doc="learned training episodes", info={"unit": "episodes"}
+    )
+    fit_seconds: Mapped[float | None] = mapped_column(
+        Float, doc="wall-clock time of the fit", info={"unit": "seconds"}
+    )
+    reason: Mapped[str | None] = mapped_column(
+        Text, doc="why it was accepted, rejected, skipped or failed"
+    )
+    log: Mapped[str | None] = mapped_column(Text, doc="the trainer's log lines of this run")
 
 
 class TrainerLease(Base):
@@ -358,11 +648,17 @@ class TrainerLease(Base):
 
     __tablename__ = "trainer_lease"
 
-    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), primary_key=True)
-    holder: Mapped[str | None] = mapped_column(String(128))
-    run_id: Mapped[int | None] = mapped_column(BigInteger().with_variant(Integer(), "sqlite"))
-    acquired_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), primary_key=True, doc="the study")
+    holder: Mapped[str | None] = mapped_column(
+        String(128), doc="`host:pid` of the trainer holding it (NULL: free)"
+    )
+    run_id: Mapped[int | None] = mapped_column(
+        BigInteger().with_variant(Integer(), "sqlite"), doc="the `trainer_run` it is fitting"
+    )
+    acquired_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), doc="when it was taken")
+    expires_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="when it frees itself unless renewed"
+    )
 
 
 class ApiToken(Base):
@@ -371,14 +667,22 @@ class ApiToken(Base):
     __tablename__ = "api_token"
     __table_args__ = (CheckConstraint(_in("scope", TOKEN_SCOPES), name="scope"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    name: Mapped[str] = mapped_column(String(100))
-    scope: Mapped[str] = mapped_column(String(8))
-    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
-    prefix: Mapped[str] = mapped_column(String(16))  # the token's first characters, to tell it
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    last_used_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True, doc="row id")
+    name: Mapped[str] = mapped_column(String(100), doc="what the token is for")
+    scope: Mapped[str] = mapped_column(String(8), doc="`read` or `write`")
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True, doc="SHA-256 of the token")
+    prefix: Mapped[str] = mapped_column(  # the token's first characters, to tell it
+        String(16), doc="the token's first characters, to tell tokens apart in listings"
+    )
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when it was made"
+    )
+    last_used_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="its last accepted request"
+    )
+    revoked_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="when it was revoked (NULL: valid)"
+    )
 
 
 class Researcher(Base):
@@ -386,13 +690,24 @@ class Researcher(Base):
 
     __tablename__ = "researcher"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    username: Mapped[str] = mapped_column(String(64), unique=True)
-    password_hash: Mapped[str] = mapped_column(String(255))
-    scope: Mapped[str] = mapped_column(String(8), default="write", server_default="write")
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    last_login_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    disabled_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True, doc="row id")
+    username: Mapped[str] = mapped_column(String(64), unique=True, doc="sign-in name")
+    password_hash: Mapped[str] = mapped_column(String(255), doc="argon2id hash of the password")
+    scope: Mapped[str] = mapped_column(
+        String(8),
+        default="write",
+        server_default="write",
+        doc="`read` or `write`, as for tokens",
+    )
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the account was made"
+    )
+    last_login_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="last successful sign-in"
+    )
+    disabled_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="when the account was disabled (NULL: active)"
+    )
 
 
 class AdminSession(Base):
@@ -401,11 +716,18 @@ class AdminSession(Base):
 
     __tablename__ = "admin_session"
 
-    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
-    researcher_id: Mapped[int] = mapped_column(ForeignKey("researcher.id", ondelete="CASCADE"))
-    csrf_token: Mapped[str] = mapped_column(String(64))
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    expires_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    token_hash: Mapped[str] = mapped_column(
+        String(64), primary_key=True, doc="SHA-256 of the session cookie's value"
+    )
+    researcher_id: Mapped[int] = mapped_column(
+        ForeignKey("researcher.id", ondelete="CASCADE"), doc="the researcher"
+    )
+    csrf_token: Mapped[str] = mapped_column(
+        String(64),
+        doc="the token every form and write request of the session must carry",
+    )
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, doc="sign-in")
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime(), doc="when the session ends")
 
 
 class LoginAttempt(Base):
@@ -415,8 +737,10 @@ class LoginAttempt(Base):
     __tablename__ = "login_attempt"
     __table_args__ = (Index(None, "username", "created_at"), Index(None, "address", "created_at"))
 
-    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True)
-    username: Mapped[str] = mapped_column(String(64))
-    address: Mapped[str] = mapped_column(String(64))
-    succeeded: Mapped[bool] = mapped_column(Boolean)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True, doc="row id")
+    username: Mapped[str] = mapped_column(String(64), doc="the name tried")
+    address: Mapped[str] = mapped_column(String(64), doc="the client's address")
+    succeeded: Mapped[bool] = mapped_column(Boolean, doc="whether it signed in")
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when it was tried"
+    )
