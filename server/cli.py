@@ -13,7 +13,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
@@ -22,6 +22,10 @@ from server.engine.features import FeatureSet
 from server.engine.maps import MapError, bundled_maps, load_map
 from server.engine.users import POPULATIONS, Observation, resolve_population
 from server.engine.world import INPUT_NAMES, World, WorldConfig
+
+if TYPE_CHECKING:
+    from server.config import Settings
+    from server.study.config import StudyConfig
 
 __all__ = ["main"]
 
@@ -541,7 +545,10 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
     return 0
 
 
-def _models(args: argparse.Namespace, parser: _Parser) -> int:
+def _study_database(args: argparse.Namespace, parser: _Parser) -> tuple[Settings, StudyConfig]:
+    """``(settings, study)`` of a command that reads a study's existing database
+    (``--database-url``, ``--study``): exit 2 with one line unless the study file is
+    valid, the database exists, is migrated to head and holds the study."""
     from server.app import load_configured_study
     from server.db import (
         current_revision,
@@ -552,7 +559,6 @@ def _models(args: argparse.Namespace, parser: _Parser) -> int:
     )
     from server.study.config import StudyConfigError
     from server.study.repository import Repository
-    from server.study.training import fit_prior
 
     settings = _settings(args, parser, database_url=args.database_url, study_file=args.study)
     try:
@@ -576,14 +582,27 @@ def _models(args: argparse.Namespace, parser: _Parser) -> int:
             f"the database {url} is at revision {revision}, this version needs "
             f"{head_revision()}: run `assistlab db upgrade` first"
         )
-    engine = make_engine(url)
+    engine = make_engine(url, readonly=True)
+    try:
+        with session_factory(engine)() as session:
+            missing = Repository(session).get_study(study.id) is None
+    finally:
+        engine.dispose()
+    if missing:
+        parser.error(f"study {study.id!r} is not in {url}: start `assistlab serve` with it once")
+    return settings, study
+
+
+def _models(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.db import make_engine, session_factory
+    from server.study.repository import Repository
+    from server.study.training import fit_prior
+
+    settings, study = _study_database(args, parser)
+    engine = make_engine(settings.database_url)
     try:
         with session_factory(engine)() as session:
             repo = Repository(session)
-            if repo.get_study(study.id) is None:
-                parser.error(
-                    f"study {study.id!r} is not in {url}: start `assistlab serve` with it once"
-                )
             out: dict[str, Any]
             if args.action == "fit-prior":
                 fit = fit_prior(
