@@ -100,6 +100,8 @@ def _study_option(parser: argparse.ArgumentParser) -> None:
 # ``sub.add_parser(NAME, ...)``) and ``run(args, parser) -> int``. Imported when the
 # parser is built, so keep their top level light (import heavy things inside ``run``).
 COMMAND_MODULES: dict[str, str] = {}
+COMMAND_MODULES["export"] = "server.admin.export_cli"
+COMMAND_MODULES["results"] = "server.admin.results_cli"
 
 
 def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:

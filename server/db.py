@@ -89,6 +89,19 @@ def make_engine(url: str | URL, *, readonly: bool = False, **kwargs: Any) -> sa.
     return sa.create_engine(parsed, **kwargs)
 
 
+@contextmanager
+def readonly_session(url: str | URL) -> Iterator[Session]:
+    """A session on a read-only engine of its own (one connection, no pool), disposed
+    when the block ends: for a read that must not take SQLite's write lock (the app's
+    own engine begins every transaction IMMEDIATE)."""
+    engine = make_engine(url, readonly=True, poolclass=sa.pool.NullPool)
+    try:
+        with session_factory(engine)() as session:
+            yield session
+    finally:
+        engine.dispose()
+
+
 def session_factory(engine: sa.Engine) -> sessionmaker[Session]:
     """Sessions bound to ``engine``; objects stay readable after commit (serialise them)."""
     return sessionmaker(engine, expire_on_commit=False)

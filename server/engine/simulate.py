@@ -26,7 +26,7 @@ from .users import resolve_population
 from .values import soft_values
 from .world import ROTATE, World, WorldConfig
 
-__all__ = ["SimulationConfig", "run_simulation", "summarise"]
+__all__ = ["SimulationConfig", "ci95", "run_simulation", "summarise"]
 
 Progress = Callable[[int, int, str], None]
 
@@ -75,7 +75,9 @@ class SimulationConfig:
         return d
 
 
-def _ci95(x: np.ndarray) -> list[float]:
+def ci95(x: np.ndarray) -> list[float]:
+    """``[low, high]``: the 95% t interval of the mean of ``x`` (``[m, m]`` for fewer than
+    two values or no spread)."""
     m = float(np.mean(x))
     if x.size < 2 or float(np.std(x)) == 0.0:
         return [m, m]
@@ -92,7 +94,7 @@ def summarise(episodes: list[EpisodeLog]) -> dict[str, Any]:
     return {
         "episodes": len(st),
         "user_cost_mean": float(cost.mean()),
-        "user_cost_ci95": _ci95(cost),
+        "user_cost_ci95": ci95(cost),
         "inputs_mean": float(np.mean([s.inputs for s in st])),
         "time_mean": float(np.mean([s.time for s in st])),
         "fights_mean": float(np.mean([s.fights for s in st])),
@@ -201,7 +203,7 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
                 diff = np.array([e.stats().user_cost for e in logs]) - base
                 results[cond][-1]["paired_vs_direct"] = {
                     "mean": float(diff.mean()),
-                    "ci95": _ci95(diff),
+                    "ci95": ci95(diff),
                 }
     out: dict[str, Any] = {
         "meta": {

@@ -1,0 +1,69 @@
+"""The admin side's reads of one study's data: the rows of each exported table, the
+episodes the results score. (The model versions: ``Repository.list_model_versions``.)
+
+Core ``SELECT`` statements and session queries only; nothing here writes or commits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from server.study.models import Base, Episode, Participant
+
+__all__ = ["count_rows", "episodes_to_score", "scoped_rows"]
+
+_EPISODE = Base.metadata.tables["episode"]
+_PARTICIPANT = Base.metadata.tables["participant"]
+
+
+def _scope(table: sa.Table, study_id: str) -> sa.ColumnElement[bool]:
+    """The condition that keeps ``table``'s rows of ``study_id``: its own ``study_id``,
+    or for steps their episode's and for events and answers their participant's."""
+    if table.name == "study":
+        return table.c.id == study_id
+    if "study_id" in table.c:
+        return table.c.study_id == study_id
+    if "episode_id" in table.c and "participant_id" not in table.c:
+        return table.c.episode_id.in_(
+            sa.select(_EPISODE.c.id).where(_EPISODE.c.study_id == study_id)
+        )
+    if "participant_id" in table.c:
+        return table.c.participant_id.in_(
+            sa.select(_PARTICIPANT.c.id).where(_PARTICIPANT.c.study_id == study_id)
+        )
+    raise ValueError(f"table {table.name} has no link to a study")
+
+
+def scoped_rows(
+    table: sa.Table, study_id: str, columns: Sequence[sa.Column[Any]]
+) -> sa.Select[Any]:
+    """``columns`` of ``table``'s rows of ``study_id``, in primary key order."""
+    return sa.select(*columns).where(_scope(table, study_id)).order_by(*table.primary_key.columns)
+
+
+def count_rows(table: sa.Table, study_id: str) -> sa.Select[int]:
+    """How many rows :func:`scoped_rows` gives."""
+    return sa.select(sa.func.count()).select_from(table).where(_scope(table, study_id))
+
+
+def episodes_to_score(session: Session, study_id: str, *, include_bots: bool) -> Sequence[Episode]:
+    """The study's scored (non-practice) episodes that were not restarted, of every
+    attempt, in (participant, trial, attempt) order; platform ``bot`` left out unless
+    ``include_bots``. (Which attempt counts is the caller's rule.)"""
+    query = (
+        sa.select(Episode)
+        .join(Participant, Participant.id == Episode.participant_id)
+        .where(
+            Episode.study_id == study_id,
+            Episode.practice.is_(False),
+            Episode.outcome != "restarted",
+        )
+        .order_by(Episode.participant_id, Episode.trial_index, Episode.attempt)
+    )
+    if not include_bots:
+        query = query.where(Participant.platform != "bot")
+    return session.scalars(query).all()

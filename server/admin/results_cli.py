@@ -1,0 +1,54 @@
+"""``assistlab results``: the live study's user cost per DAgger round and condition
+(docs/results-live.md, docs/cli.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from server.cli import _check_output, _database_url_option, _Parser, _study_database, _study_option
+
+
+def add_parser(sub: Any) -> _Parser:
+    p: _Parser = sub.add_parser(
+        "results",
+        help="the live study's results per DAgger round and condition",
+        description="Print the live study's user cost, fights, inputs, time and success "
+        "per DAgger round and condition, with 95% intervals and (within-subject) the "
+        "paired difference to direct (docs/results-live.md).",
+    )
+    p.add_argument("--json", type=Path, metavar="PATH", help="also write the results as JSON")
+    p.add_argument(
+        "--include-bots",
+        action="store_true",
+        help="count participants of platform 'bot' too (default: left out)",
+    )
+    _database_url_option(p)
+    _study_option(p)
+    return p
+
+
+def run(args: argparse.Namespace, parser: _Parser) -> int:
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server.admin.results import format_results, study_results
+    from server.db import readonly_session
+
+    _check_output(args.json, "--json", parser)
+    settings, study = _study_database(args, parser)
+    try:
+        with readonly_session(settings.database_url) as session:
+            results = study_results(session, study, include_bots=args.include_bots)
+    except SQLAlchemyError as exc:
+        parser.error(f"cannot read the results: {type(exc).__name__}: {str(exc).splitlines()[0]}")
+    sys.stdout.write(format_results(results))
+    if args.json is not None:
+        try:
+            args.json.write_text(json.dumps(results, indent=1, allow_nan=False) + "\n")
+        except OSError as exc:
+            parser.error(f"--json: cannot write {str(args.json)!r}: {exc.strerror or exc}")
+        sys.stdout.write(f"wrote {args.json}\n")
+    return 0
