@@ -77,7 +77,9 @@ function paddedRange(values) {
     hi += 0.5;
   }
   const pad = (hi - lo) * 0.1;
-  return [lo - pad, hi + pad];
+  // counts and costs cannot be negative: no axis below 0 for them
+  const floor = finite.every((v) => v >= 0) ? 0 : -Infinity;
+  return [Math.max(floor, lo - pad), hi + pad];
 }
 
 function makeChart(box, opts, data) {
@@ -230,10 +232,13 @@ function renderTable(rows) {
   document.getElementById("results").dataset.rows = String(rows.length);
 }
 
+const includeBots = document.getElementById("include-bots");
+
 async function load() {
   let data;
+  document.body.dataset.loaded = "0";
   try {
-    data = await getJSON("/admin/api/results");
+    data = await getJSON("/admin/api/results", { include_bots: includeBots.checked ? "true" : "false" });
     showError("curves-error", null);
   } catch (err) {
     showError("curves-error", err);
@@ -248,6 +253,16 @@ async function load() {
   renderTable(rows);
   document.body.dataset.loaded = "1";
 }
+
+const fromUrl = new URLSearchParams(location.search).get("include_bots");
+if (fromUrl !== null) includeBots.checked = fromUrl === "true";
+includeBots.addEventListener("change", () => {
+  const q = new URLSearchParams(location.search);
+  q.set("include_bots", includeBots.checked ? "true" : "false");
+  history.replaceState(null, "", `${location.pathname}?${q}`);
+  charts.length = 0;
+  load();
+});
 
 window.addEventListener("resize", () => {
   for (const [u, box] of charts) u.setSize({ width: Math.max(280, box.clientWidth || 480), height: HEIGHT });

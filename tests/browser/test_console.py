@@ -46,6 +46,7 @@ practice_trials = 1
 
 [training]
 enabled = false
+include_bots = true  # the curves page counts the bots by default, as a rehearsal would
 """
 USER, PASSWORD = "ada", "a long console password"
 
@@ -429,6 +430,15 @@ def test_the_learning_curves_are_drawn_per_round(
     nll_versions = int(page.eval_on_selector("#chart-nll", "e => e.dataset.points"))
     assert nll_versions >= 2  # v1 and v2 have held-out NLLs
     page.screenshot(path=str(shots / "console-curves.png"), full_page=True)
+    # without the bots nothing is left to count (every participant here is a bot)
+    page.uncheck("#include-bots")
+    page.wait_for_function("() => document.body.dataset.loaded === '1'")
+    assert "include_bots=false" in page.url
+    assert page.eval_on_selector("#chart-cost", "e => e.dataset.points") == "0"
+    assert "No scored episodes yet" in page.inner_text("#chart-cost")
+    page.check("#include-bots")
+    page.wait_for_function("() => document.body.dataset.loaded === '1'")
+    assert int(page.eval_on_selector("#chart-cost", "e => e.dataset.points")) >= 2
 
 
 def test_sign_out_ends_the_session(page: Any, console_server: dict[str, Any]) -> None:
