@@ -474,6 +474,10 @@ def test_firefox_signs_in_watches_live_and_steps_a_replay(
         assert int(tab.eval_on_selector(table, "e => e.dataset.total")) >= 12
     tab.goto(f"{console_server['url']}/admin/models")
     tab.wait_for_function("() => Number(document.querySelector('#versions').dataset.count) >= 3")
+    tab.goto(f"{console_server['url']}/admin/curves")
+    tab.wait_for_function("() => document.body.dataset.loaded === '1'")
+    assert tab.evaluate("() => document.querySelectorAll('.uplot canvas').length") == 3
+    tab.screenshot(shots / "console-firefox-curves.png")
 
     episode, n_steps = _episode_with_switches(console_server["db"])
     tab.goto(f"{console_server['url']}/admin/episodes/{episode}")
