@@ -13,7 +13,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
@@ -22,6 +22,10 @@ from server.engine.features import FeatureSet
 from server.engine.maps import MapError, bundled_maps, load_map
 from server.engine.users import POPULATIONS, Observation, resolve_population
 from server.engine.world import INPUT_NAMES, World, WorldConfig
+
+if TYPE_CHECKING:
+    from server.config import Settings
+    from server.study.config import StudyConfig
 
 __all__ = ["main"]
 
@@ -98,6 +102,8 @@ def _study_option(parser: argparse.ArgumentParser) -> None:
 COMMAND_MODULES: dict[str, str] = {
     "trainer": "server.training.cli",
     "admin": "server.admin.cli",
+    "export": "server.admin.export_cli",
+    "results": "server.admin.results_cli",
 }
 
 
@@ -597,38 +603,43 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
 def _open_study_database(url: str, study: Any, parser: _Parser) -> None:
     """Exit with one line unless ``url`` is an existing database migrated to head that
     holds ``study`` (a command must not create an empty SQLite file by opening it)."""
-    from sqlalchemy.orm import Session
-
-    from server.db import make_engine
+    from server.db import make_engine, session_factory
     from server.study.repository import Repository
 
     _require_migrated(url, parser)
-    engine = make_engine(url)
+    engine = make_engine(url, readonly=True)
     try:
-        with engine.connect() as conn:
-            with Session(conn) as session:
-                found = Repository(session).get_study(study.id)
+        with session_factory(engine)() as session:
+            missing = Repository(session).get_study(study.id) is None
     finally:
         engine.dispose()
-    if found is None:
+    if missing:
         parser.error(f"study {study.id!r} is not in {url}: start `assistlab serve` with it once")
 
 
-def _models(args: argparse.Namespace, parser: _Parser) -> int:
+def _study_database(args: argparse.Namespace, parser: _Parser) -> tuple[Settings, StudyConfig]:
+    """``(settings, study)`` of a command that reads a study's existing database
+    (``--database-url``, ``--study``): exit 2 with one line unless the study file is
+    valid, the database exists, is migrated to head and holds the study."""
     from server.app import load_configured_study
-    from server.db import make_engine, session_factory
     from server.study.config import StudyConfigError
-    from server.study.repository import Repository
-    from server.study.training import fit_prior
 
     settings = _settings(args, parser, database_url=args.database_url, study_file=args.study)
     try:
         study = load_configured_study(settings)
     except StudyConfigError as exc:
         parser.error(str(exc))
-    url = settings.database_url
-    _open_study_database(url, study, parser)
-    engine = make_engine(url)
+    _open_study_database(settings.database_url, study, parser)
+    return settings, study
+
+
+def _models(args: argparse.Namespace, parser: _Parser) -> int:
+    from server.db import make_engine, session_factory
+    from server.study.repository import Repository
+    from server.study.training import fit_prior
+
+    settings, study = _study_database(args, parser)
+    engine = make_engine(settings.database_url)
     try:
         with session_factory(engine)() as session:
             repo = Repository(session)

@@ -52,17 +52,10 @@ def _run_json(run: Any) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace, parser: Any) -> int:
-    from server.app import load_configured_study
-    from server.cli import _open_study_database, _settings
-    from server.study.config import StudyConfigError
+    from server.cli import _study_database
     from server.training.trainer import Trainer
 
-    settings = _settings(args, parser, database_url=args.database_url, study_file=args.study)
-    try:
-        study = load_configured_study(settings)
-    except StudyConfigError as exc:
-        parser.error(str(exc))
-    _open_study_database(settings.database_url, study, parser)
+    settings, study = _study_database(args, parser)
     trainer = Trainer(
         settings.database_url,
         study,

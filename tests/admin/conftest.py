@@ -1,6 +1,7 @@
 """Fixtures of the admin tests: the app on a migrated database (``db_url``: SQLite and
 PostgreSQL), API tokens of each scope, and a :class:`Game` that plays real keys through
-the websocket, so the admin API is tested on rows the game wrote."""
+the websocket, so the admin API is tested on rows the game wrote; the study tests'
+``engine`` and ``session`` (on ``db_url``) for the export tests."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
 from server.engine.maps import WALL, GridMap
-from tests.study.conftest import db_url  # noqa: F401  (the fixture: SQLite and PostgreSQL)
+from tests.study.conftest import db_url, engine, session  # noqa: F401  (fixtures)
 
 STUDY_ID = "admin-test"
 SECRET = "admin-test-secret-" + "x" * 30

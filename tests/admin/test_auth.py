@@ -25,6 +25,9 @@ from .conftest import bearer, token
 # this short: anything else under /admin must answer 401 without a credential.
 PUBLIC = frozenset({("GET", "/admin/login"), ("POST", "/admin/login")})
 WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+# POSTs that change no study data, so any signed-in account may make them (a read-only
+# researcher must be able to sign out); they still need a credential (the 401 walk).
+ANY_SCOPE = frozenset({("POST", "/admin/logout")})
 # Routes this branch defines; the walk must find at least these (a walk that found
 # nothing would pass vacuously).
 KNOWN = {
@@ -102,7 +105,7 @@ def test_every_write_route_refuses_a_read_token(app: FastAPI, client: TestClient
     writes = [
         (method, path, url)
         for method, path, url in admin_routes(app)
-        if method in WRITE_METHODS and (method, path) not in PUBLIC
+        if method in WRITE_METHODS and (method, path) not in PUBLIC | ANY_SCOPE
     ]
     assert ("POST", "/admin/api/train") in {(m, p) for m, p, _ in writes}
     answered = {(m, p): client.request(m, url, headers=headers) for m, p, url in writes}
