@@ -37,6 +37,7 @@ from server.study.models import Base
 
 __all__ = [
     "BATCH_ROWS",
+    "CHUNK_BYTES",
     "EXPORTED_TABLES",
     "FORMATS",
     "NEVER_EXPORTED_COLUMNS",

@@ -765,3 +765,20 @@ def test_an_export_reads_one_snapshot_and_never_blocks_a_writer(db_url: str) -> 
     assert len(rows) == 6001  # the deleted first step is still in the snapshot
     cost = rows[0].index("cost")
     assert rows[-1][cost] == "1.0"  # the change came after the snapshot
+
+
+@pytest.mark.postgres
+def test_the_read_only_engine_refuses_writes_on_postgres(postgres_url: str) -> None:
+    """psycopg 3 honours ``postgresql_readonly`` (server/db.py): an export cannot write."""
+    upgrade(postgres_url)
+    engine = make_engine(postgres_url, readonly=True)
+    study = Base.metadata.tables["study"]
+    try:
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("SHOW transaction_read_only").scalar() == "on"
+            with pytest.raises(sa.exc.InternalError, match="read-only transaction"):
+                conn.execute(
+                    study.insert().values(id="x", name="x", config={}, created_at=utcnow())
+                )
+    finally:
+        engine.dispose()
