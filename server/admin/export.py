@@ -13,8 +13,8 @@ Encodings, per codebook type (``server/admin/codebook.py``):
   compact JSON text; booleans ``true`` / ``false``; floats as Python's shortest repr.
 - JSONL: one object per row, keys in column order; times ISO 8601 strings; JSON
   columns as nested values; NULL as ``null``.
-- Parquet: int64, float64, bool, string, ``timestamp[us, UTC]``; JSON columns as JSON
-  text; written in batches.
+- Parquet (files only, ``server/admin/export_files.py``): int64, float64, bool, string,
+  ``timestamp[us, UTC]``; JSON columns as JSON text; written in batches.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ import io
 import json
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import sqlalchemy as sa
@@ -45,6 +44,7 @@ __all__ = [
     "PSEUDONYMISED_COLUMNS",
     "TEXT_FORMATS",
     "UnknownExport",
+    "compact_json",
     "encode",
     "export_codebook",
     "export_columns",
@@ -53,7 +53,6 @@ __all__ = [
     "snapshot",
     "stream_export",
     "table_count",
-    "write_parquet",
 ]
 
 EXPORTED_TABLES = (
@@ -87,7 +86,7 @@ PSEUDONYMISED_COLUMNS = {
 }
 TEXT_FORMATS = ("csv", "jsonl")
 FORMATS = (*TEXT_FORMATS, "parquet")
-BATCH_ROWS = 2000  # rows fetched per round trip (yield_per) and per Parquet batch
+BATCH_ROWS = 2000  # rows fetched per round trip (yield_per) and per Parquet row group
 CHUNK_BYTES = 64 * 1024  # bytes of CSV / JSONL handed out at a time
 
 
@@ -203,14 +202,15 @@ def iter_rows(
 # --- encodings ---------------------------------------------------------------------
 
 
-def _compact_json(value: Any) -> str:
+def compact_json(value: Any) -> str:
+    """JSON without spaces (how JSON columns are written as text)."""
     return json.dumps(value, ensure_ascii=False, separators=(",", ":"))
 
 
 def _csv_converters(kinds: Sequence[str]) -> list[Callable[[Any], Any] | None]:
     by_kind: dict[str, Callable[[Any], Any]] = {
         "time": lambda v: v.isoformat(),
-        "JSON": _compact_json,
+        "JSON": compact_json,
         "boolean": lambda v: "true" if v else "false",
     }
     return [by_kind.get(k) for k in kinds]
@@ -253,7 +253,7 @@ def _jsonl_chunks(
     lines: list[str] = []
     size = 0
     for values in _converted(rows, _json_converters(kinds)):
-        line = _compact_json(dict(zip(names, values, strict=True))) + "\n"
+        line = compact_json(dict(zip(names, values, strict=True))) + "\n"
         lines.append(line)
         size += len(line)
         if size >= chunk_bytes:
@@ -290,62 +290,3 @@ def stream_export(
             yield from encode(fmt, table, iter_rows(conn, table, study_id, secret_key=secret_key))
     finally:
         engine.dispose()
-
-
-def _arrow_type(kind: str) -> Any:
-    import pyarrow as pa
-
-    return {
-        "text": pa.string(),
-        "integer": pa.int64(),
-        "float": pa.float64(),
-        "boolean": pa.bool_(),
-        "time": pa.timestamp("us", tz="UTC"),
-        "JSON": pa.string(),
-    }[kind]
-
-
-def write_parquet(
-    path: Path, table: str, rows: Iterable[tuple[Any, ...]], *, batch_rows: int = BATCH_ROWS
-) -> int:
-    """Write ``rows`` of ``table`` as a Parquet file, one row group per ``batch_rows``
-    rows; returns the number of rows. Each field carries its codebook unit and meaning
-    as metadata. Needs pyarrow (``pip install 'assistlab[parquet]'``)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    columns = export_columns(table)
-    kinds = [column_type(c) for c in columns]
-    schema = pa.schema(
-        [
-            pa.field(
-                c.name,
-                _arrow_type(kind),
-                nullable=bool(c.nullable),
-                metadata={"type": kind, "unit": c.info.get("unit") or "", "meaning": c.doc or ""},
-            )
-            for c, kind in zip(columns, kinds, strict=True)
-        ]
-    )
-    json_at = [i for i, k in enumerate(kinds) if k == "JSON"]
-    n = 0
-    with pq.ParquetWriter(str(path), schema) as writer:
-        batch: list[tuple[Any, ...]] = []
-
-        def flush() -> None:
-            cols = [list(col) for col in zip(*batch, strict=True)] or [[] for _ in columns]
-            for i in json_at:
-                cols[i] = [None if v is None else _compact_json(v) for v in cols[i]]
-            arrays = [pa.array(col, type=f.type) for col, f in zip(cols, schema, strict=True)]
-            writer.write_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
-
-        for row in rows:
-            batch.append(row)
-            if len(batch) >= batch_rows:
-                flush()
-                n += len(batch)
-                batch = []
-        if batch or n == 0:
-            flush()
-            n += len(batch)
-    return n

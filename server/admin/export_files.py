@@ -19,21 +19,23 @@ from typing import Any
 import sqlalchemy as sa
 
 from server import __version__
-from server.admin.codebook import codebook_markdown
+from server.admin.codebook import build_codebook, codebook_markdown
 from server.admin.export import (
+    BATCH_ROWS,
     EXPORTED_TABLES,
     FORMATS,
+    NEVER_EXPORTED_COLUMNS,
+    compact_json,
     export_codebook,
     iter_rows,
     snapshot,
     table_count,
-    write_parquet,
 )
 from server.admin.export import encode as encode_rows
 from server.study.config import StudyConfig
 from server.study.models import utcnow
 
-__all__ = ["MANIFEST", "code_version", "file_digest", "write_export"]
+__all__ = ["MANIFEST", "code_version", "file_digest", "write_export", "write_parquet"]
 
 MANIFEST = "manifest.json"
 ROOT = Path(__file__).resolve().parent.parent.parent
@@ -69,6 +71,65 @@ def file_digest(path: Path) -> tuple[str, int]:
             digest.update(block)
             size += len(block)
     return digest.hexdigest(), size
+
+
+def _arrow_type(kind: str) -> Any:
+    import pyarrow as pa
+
+    return {
+        "text": pa.string(),
+        "integer": pa.int64(),
+        "float": pa.float64(),
+        "boolean": pa.bool_(),
+        "time": pa.timestamp("us", tz="UTC"),
+        "JSON": pa.string(),
+    }[kind]
+
+
+def write_parquet(
+    path: Path, table: str, rows: Iterable[tuple[Any, ...]], *, batch_rows: int = BATCH_ROWS
+) -> int:
+    """Write ``rows`` of ``table`` as a Parquet file, one row group per ``batch_rows``
+    rows; returns the number of rows. Each field carries its codebook unit and meaning
+    as metadata. Needs pyarrow (``pip install 'assistlab[parquet]'``)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (entry,) = build_codebook([table], omit=NEVER_EXPORTED_COLUMNS)["tables"]
+    columns = entry["columns"]
+    schema = pa.schema(
+        [
+            pa.field(
+                c["name"],
+                _arrow_type(c["type"]),
+                nullable=c["nullable"],
+                metadata={"type": c["type"], "unit": c["unit"] or "", "meaning": c["meaning"]},
+            )
+            for c in columns
+        ]
+    )
+    json_at = [i for i, c in enumerate(columns) if c["type"] == "JSON"]
+    n = 0
+    with pq.ParquetWriter(str(path), schema) as writer:
+        batch: list[tuple[Any, ...]] = []
+
+        def flush() -> None:
+            cols = [list(col) for col in zip(*batch, strict=True)] or [[] for _ in columns]
+            for i in json_at:
+                cols[i] = [None if v is None else compact_json(v) for v in cols[i]]
+            arrays = [pa.array(col, type=f.type) for col, f in zip(cols, schema, strict=True)]
+            writer.write_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
+
+        for row in rows:
+            batch.append(row)
+            if len(batch) >= batch_rows:
+                flush()
+                n += len(batch)
+                batch = []
+        if batch or n == 0:
+            flush()
+            n += len(batch)
+    return n
 
 
 class _Ticker:

@@ -622,6 +622,11 @@ def test_parquet_round_trip_and_a_clear_error_without_pyarrow(
 
     field = pq.read_schema(out / "step.parquet").field("decision_us")
     assert field.metadata[b"unit"] == b"microseconds"
+    schema = pq.read_schema(out / "step.parquet")
+    assert schema.field("received_at").metadata[b"unit"] == b"UTC"
+    assert str(schema.field("received_at").type) == "timestamp[us, tz=UTC]"
+    assert schema.field("q_keep").nullable
+    assert not schema.field("cost").nullable
 
     monkeypatch.setitem(sys.modules, "pyarrow", None)  # as if it were not installed
     line = _one_line_error(
