@@ -103,3 +103,35 @@ def test_the_markdown_codebook_has_a_section_and_a_row_per_column() -> None:
     for column in Base.metadata.tables["step"].columns:
         assert f"| `{column.name}` |" in md
     assert "| `q_keep` | float, NULL | cost units |" in md
+
+
+def test_the_export_codebook_lists_every_exported_column_and_what_is_left_out() -> None:
+    from server.admin.export import (
+        EXPORTED_TABLES,
+        NEVER_EXPORTED_COLUMNS,
+        NEVER_EXPORTED_TABLES,
+        PSEUDONYMISED_COLUMNS,
+        export_codebook,
+    )
+
+    # every table is either exported or never exported, with a reason
+    assert set(EXPORTED_TABLES) | set(NEVER_EXPORTED_TABLES) == set(Base.metadata.tables)
+    assert not set(EXPORTED_TABLES) & set(NEVER_EXPORTED_TABLES)
+    book = export_codebook(pseudonymised=True)
+    assert [t["name"] for t in book["tables"]] == list(EXPORTED_TABLES)
+    for table in book["tables"]:
+        omitted = NEVER_EXPORTED_COLUMNS.get(table["name"], {})
+        expected = [c.name for c in Base.metadata.tables[table["name"]].columns]
+        assert [c["name"] for c in table["columns"]] == [n for n in expected if n not in omitted]
+        for c in table["columns"]:
+            hidden = c["name"] in PSEUDONYMISED_COLUMNS.get(table["name"], ())
+            assert c["pseudonymised"] is hidden
+    assert set(book["never_exported"]["tables"]) == set(NEVER_EXPORTED_TABLES)
+    assert set(book["never_exported"]["columns"]) == {
+        "participant.token_hash",
+        "participant.live_socket",
+    }
+    assert all(why for why in book["never_exported"]["tables"].values())
+    raw = export_codebook(pseudonymised=False)
+    assert raw["pseudonymised"] is False
+    assert not any(c["pseudonymised"] for t in raw["tables"] for c in t["columns"])
