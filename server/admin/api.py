@@ -50,11 +50,17 @@ Offset = Annotated[int, Query(ge=0, description="rows to skip")]
 
 
 @contextmanager
-def _work(request: Request) -> Iterator[Session]:
-    """One transaction; an unknown id becomes a 404 with the service's message."""
+def _work(request: Request, *, write: bool = False) -> Iterator[Session]:
+    """One transaction (a read-only one unless ``write``: on SQLite a reader never takes
+    the write lock every keypress needs); an unknown id becomes a 404 with the service's
+    message."""
     try:
-        with transaction(request) as session:
-            yield session
+        if write:
+            with transaction(request) as session:
+                yield session
+        else:
+            with request.app.state.read_sessions.begin() as session:
+                yield session
     except service.NotFound as exc:
         raise HTTPException(404, str(exc)) from exc
 
@@ -217,5 +223,5 @@ def get_trainer_runs(
 @router.post("/train", status_code=202)
 def post_train(principal: WriteDep, request: Request, study: StudyDep) -> TrainRequested:
     """Ask the trainer for a fit now; a request already waiting is returned instead."""
-    with _work(request) as session:
+    with _work(request, write=True) as session:
         return service.request_training(session, study.id, requested_by=principal.label)

@@ -7,7 +7,7 @@ credential on a write route is 403. A request carries either
 - ``Authorization: Bearer TOKEN``: an API token (``assistlab admin create-token``), of
   scope ``read`` or ``write``; only its SHA-256 is stored, and a revoked one is refused;
 - the console's session cookie (``server/admin/sessions.py``); a write through it must
-  also carry the session's CSRF token (form field or ``X-CSRF-Token`` header).
+  also carry the session's CSRF token in an ``X-CSRF-Token`` header.
 
 No web framework state is kept here beyond the request: the lookups go through one
 short read of the database.
@@ -104,11 +104,14 @@ def revoke_token(session: Session, token_id: int, *, now: datetime | None = None
     return row
 
 
-def principal_from_bearer(session: Session, authorization: str | None) -> Principal | None:
+def principal_from_bearer(
+    session: Session, authorization: str | None, *, touch: Session | None = None
+) -> Principal | None:
     """The principal of an ``Authorization: Bearer`` API token, None without one.
 
     Raises 401 for a header that names a token that is unknown or revoked (a wrong
-    token must not fall through to the cookie)."""
+    token must not fall through to the cookie). ``last_used_at`` is updated (at most once
+    a minute) through ``touch``, or through ``session`` itself when not given."""
     if not authorization:
         return None
     scheme, _, token = authorization.partition(" ")
@@ -124,16 +127,23 @@ def principal_from_bearer(session: Session, authorization: str | None) -> Princi
     now = utcnow()
     # One write a minute at most per token, not one per request.
     if row.last_used_at is None or (now - row.last_used_at).total_seconds() > 60:
-        session.execute(sa.update(ApiToken).where(ApiToken.id == row.id).values(last_used_at=now))
+        writer = touch if touch is not None else session
+        writer.execute(sa.update(ApiToken).where(ApiToken.id == row.id).values(last_used_at=now))
     return Principal(kind="token", name=row.name, scope=row.scope)  # type: ignore[arg-type]
 
 
 def _authenticate(request: Request) -> Principal:
     from server.admin.sessions import principal_from_session
 
-    with request.app.state.sessions.begin() as session:
-        principal = principal_from_bearer(session, request.headers.get("authorization"))
-        if principal is None:
+    # A read-only transaction (no SQLite write lock per admin request); a token's
+    # once-a-minute last_used_at goes through a short write of its own.
+    state = request.app.state
+    header = request.headers.get("authorization")
+    with state.read_sessions.begin() as session:
+        if header:
+            with state.sessions.begin() as writer:
+                principal = principal_from_bearer(session, header, touch=writer)
+        else:
             principal = principal_from_session(session, request)
     if principal is None:
         raise HTTPException(
@@ -152,7 +162,7 @@ def require_read(request: Request) -> Principal:
 
 async def require_write(request: Request) -> Principal:
     """A credential of scope ``write``; a console session's write must carry its CSRF
-    token too (``X-CSRF-Token`` header or a ``csrf_token`` form field)."""
+    token too, in an ``X-CSRF-Token`` header (the console's scripts send it)."""
     from starlette.concurrency import run_in_threadpool
 
     principal = await run_in_threadpool(_authenticate, request)
@@ -160,12 +170,6 @@ async def require_write(request: Request) -> Principal:
         raise HTTPException(403, f"{principal.label} has scope read; this needs scope write")
     if principal.kind == "user":
         sent = request.headers.get("x-csrf-token")
-        if sent is None and request.headers.get("content-type", "").startswith(
-            ("application/x-www-form-urlencoded", "multipart/form-data")
-        ):
-            form = await request.form()
-            value = form.get("csrf_token")
-            sent = value if isinstance(value, str) else None
         expected = principal.csrf_token or ""
         if not sent or not expected or not hmac.compare_digest(sent, expected):
             raise HTTPException(403, "missing or wrong CSRF token: reload the page and retry")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -34,32 +33,17 @@ from server.admin.export import (
 from server.admin.export import encode as encode_rows
 from server.study.config import StudyConfig
 from server.study.models import utcnow
+from server.version import git_commit
 
 __all__ = ["MANIFEST", "code_version", "file_digest", "write_export", "write_parquet"]
 
 MANIFEST = "manifest.json"
-ROOT = Path(__file__).resolve().parent.parent.parent
 Progress = Callable[[int, int, str], None]
 
 
 def code_version() -> dict[str, str | None]:
-    """``{"version": server.__version__, "git_commit": HEAD or None}``; the commit when
-    the code runs from a git checkout (a ``.git`` beside ``server/``) and git answers."""
-    commit = None
-    if (ROOT / ".git").exists():
-        try:
-            done = subprocess.run(
-                ["git", "-C", str(ROOT), "rev-parse", "HEAD"],
-                capture_output=True,
-                text=True,
-                timeout=10,
-                check=False,
-            )
-        except (OSError, subprocess.SubprocessError):
-            done = None
-        if done is not None and done.returncode == 0:
-            commit = done.stdout.strip() or None
-    return {"version": __version__, "git_commit": commit}
+    """``{"version": server.__version__, "git_commit": HEAD or None}`` for the manifest."""
+    return {"version": __version__, "git_commit": git_commit()}
 
 
 def file_digest(path: Path) -> tuple[str, int]:

@@ -22,6 +22,7 @@ from server.engine.predictor import MaxEntPrior
 from server.study.config import StudyConfig
 from server.study.models import Episode, ModelVersion, Participant, Step, utcnow
 from server.study.repository import Repository
+from server.version import code_version
 
 __all__ = ["DEMONSTRATION_OUTCOMES", "Demonstrations", "PriorFit", "demonstrations", "fit_prior"]
 
@@ -141,8 +142,6 @@ def fit_prior(
     )
     if data.n_steps < min_steps:
         return result
-    from server.training.trainer import code_version  # the trainer imports this module
-
     repo = Repository(session)
     if repo.lock_study(study.id) is None:
         raise LookupError(f"study {study.id!r} is not in the database: start the server once")

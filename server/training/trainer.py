@@ -22,7 +22,6 @@ and the next trainer marks the run ``failed``.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import functools
 import logging
 import multiprocessing
 import os
@@ -31,42 +30,24 @@ import threading
 import traceback
 from dataclasses import dataclass
 from datetime import timedelta
-from pathlib import Path
 from typing import Any
 
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from server import __version__
 from server.db import make_engine, session_factory
 from server.study.config import StudyConfig
 from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
 from server.study.repository import Repository
 from server.training.data import count_learned, read_training_data
 from server.training.fit import FitOutcome, fit_iteration, outcome_metrics
+from server.version import code_version
 
-__all__ = ["NOTIFY_CHANNEL", "Due", "Trainer", "code_version", "fit_job"]
+__all__ = ["NOTIFY_CHANNEL", "Due", "Trainer", "fit_job"]
 
 logger = logging.getLogger(__name__)
 NOTIFY_CHANNEL = "assistlab_models"
-
-
-@functools.lru_cache(maxsize=1)
-def code_version() -> str:
-    """``assistlab <version>`` and the git commit when run from a checkout."""
-    git = Path(__file__).resolve().parents[2] / ".git"
-    commit = ""
-    try:
-        head = (git / "HEAD").read_text().strip()
-        if head.startswith("ref: "):
-            ref = git / head[5:]
-            commit = ref.read_text().strip() if ref.is_file() else ""
-        else:
-            commit = head
-    except OSError:  # not a checkout (an installed package, a worktree's .git file)
-        pass
-    return f"assistlab {__version__}" + (f" ({commit[:12]})" if commit else "")
 
 
 def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:

@@ -33,7 +33,6 @@ from server.admin.export import (
     export_codebook,
     stream_export,
 )
-from server.admin.export_files import ROOT
 from server.admin.pseudonym import pseudonymise
 from server.app import create_app
 from server.cli import main
@@ -53,6 +52,7 @@ from server.study.models import (
 )
 from server.study.service import ensure_study
 from server.training.runs import request_fit
+from server.version import ROOT
 
 STUDY_ID = "export-test"
 STUDY = f"""
