@@ -117,14 +117,23 @@ def format_table(result: dict[str, Any]) -> str:
                     "" if nll is None else f"{nll:.4f}",
                 )
             )
-    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(cols)]
-    left = {0}
+    lines = text_table(cols, rows)
+    last = {c: result[c][-1] for c in conditions_in(result)}
+    summary = "last round: " + ", ".join(f"{c} {v['user_cost_mean']:.2f}" for c, v in last.items())
+    return head + "\n" + "\n".join(lines) + "\n\n" + summary + "\n"
 
-    def fmt(row: tuple[str, ...]) -> str:
+
+def text_table(cols: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """A plain table's lines: the first column left-aligned, the others right-aligned,
+    a rule under the header, and a blank line wherever the first column changes (one
+    block per condition)."""
+    widths = [max([len(c), *(len(row[i]) for row in rows)]) for i, c in enumerate(cols)]
+
+    def fmt(row: Sequence[str]) -> str:
         return "  ".join(
-            v.ljust(w) if i in left else v.rjust(w)
+            v.ljust(w) if i == 0 else v.rjust(w)
             for i, (v, w) in enumerate(zip(row, widths, strict=True))
-        )
+        ).rstrip()
 
     lines = [fmt(cols), "  ".join("-" * w for w in widths)]
     prev = None
@@ -133,9 +142,7 @@ def format_table(result: dict[str, Any]) -> str:
             lines.append("")
         lines.append(fmt(row))
         prev = row[0]
-    last = {c: result[c][-1] for c in conditions_in(result)}
-    summary = "last round: " + ", ".join(f"{c} {v['user_cost_mean']:.2f}" for c, v in last.items())
-    return head + "\n" + "\n".join(lines) + "\n\n" + summary + "\n"
+    return lines
 
 
 def plot_costs(result: dict[str, Any], path: str | Path) -> None:

@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 
 from server.admin.queries import episodes_to_score
 from server.engine.simulate import ci95
+from server.report import text_table
 from server.study.config import StudyConfig
 from server.study.models import Episode, ModelVersion, utcnow
 from server.study.repository import Repository
@@ -229,21 +230,7 @@ def format_results(results: dict[str, Any]) -> str:
                 ",".join(str(v) for v in r["model_versions"]),
             )
         )
-    widths = [max([len(c), *(len(row[i]) for row in rows)]) for i, c in enumerate(cols)]
-
-    def fmt(row: tuple[str, ...]) -> str:
-        return "  ".join(
-            v.ljust(w) if i == 0 else v.rjust(w)
-            for i, (v, w) in enumerate(zip(row, widths, strict=True))
-        ).rstrip()
-
-    lines = [fmt(cols), "  ".join("-" * w for w in widths)]
-    prev = None
-    for row in rows:
-        if prev is not None and row[0] != prev:
-            lines.append("")
-        lines.append(fmt(row))
-        prev = row[0]
+    lines = text_table(cols, rows)
     if not rows:
         return head + "\n" + "\n".join(lines) + "\n\nno scored episodes yet\n"
     last = max(r["round"] for r in rows_in)

@@ -12,6 +12,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from time import perf_counter_ns
+from typing import Any
 
 import numpy as np
 from sqlalchemy.exc import IntegrityError
@@ -44,6 +45,7 @@ __all__ = [
     "play_key",
     "rebuild",
     "restart_episode",
+    "step_row",
 ]
 
 
@@ -221,32 +223,33 @@ def play_key(
     t0 = perf_counter_ns()
     rec = live.step(key)
     decision_us = (perf_counter_ns() - t0) / 1e3
+    row = step_row(rec, seq=seq, condition=episode.condition, decision_us=decision_us)
+    result = Repository(session).insert_steps(episode.id, [{**row, "client_time_ms": client_ms}])
+    return Played(rec, bool(result.inserted), decision_us)
+
+
+def step_row(rec: StepRecord, *, seq: int, condition: str, decision_us: float) -> dict[str, Any]:
+    """The ``step`` row of one applied key (without ``episode_id`` and the client's
+    clock): what the server stores and the synthetic filler writes alike."""
     # NULL, not the engine's zeros, where nothing was compared: under ``direct``, and on
     # the key that reached the goal (no decision follows it).
-    compared = episode.condition != "direct" and not rec.reached
-    result = Repository(session).insert_steps(
-        episode.id,
-        [
-            {
-                "seq": seq,
-                "t": rec.t,
-                "state_before": rec.state,
-                "key": rec.input,
-                "effect": rec.effect,
-                "state_input": rec.state_input,
-                "action": rec.action,
-                "state_after": rec.state_after,
-                "belief": [float(b) for b in rec.belief],
-                "q_keep": rec.q[0] if compared else None,
-                "q_switch": rec.q[1] if compared else None,
-                "cost": rec.cost,
-                "time": rec.time,
-                "decision_us": decision_us,
-                "client_time_ms": client_ms,
-            }
-        ],
-    )
-    return Played(rec, bool(result.inserted), decision_us)
+    compared = condition != "direct" and not rec.reached
+    return {
+        "seq": seq,
+        "t": rec.t,
+        "state_before": rec.state,
+        "key": rec.input,
+        "effect": rec.effect,
+        "state_input": rec.state_input,
+        "action": rec.action,
+        "state_after": rec.state_after,
+        "belief": [float(b) for b in rec.belief],
+        "q_keep": rec.q[0] if compared else None,
+        "q_switch": rec.q[1] if compared else None,
+        "cost": rec.cost,
+        "time": rec.time,
+        "decision_us": decision_us,
+    }
 
 
 def finish(session: Session, episode: Episode, *, reached: bool) -> Episode:

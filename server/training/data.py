@@ -87,47 +87,36 @@ class TrainingData:
         return active.version if active is not None else 0
 
 
-def _learned_episodes(session: Session, study: StudyConfig, include_bots: bool) -> Any:
-    query = (
-        sa.select(
-            Episode.id,
-            Episode.participant_id,
-            Episode.map_name,
-            Episode.map_digest,
-            Episode.goal,
-            Episode.model_version,
-            Episode.outcome,
-            Episode.ended_at,
-        )
-        .join(Participant, Participant.id == Episode.participant_id)
-        .where(
-            Episode.study_id == study.id,
-            Episode.condition == "learned",
-            Episode.practice.is_(False),
-            Episode.outcome.in_(DEMONSTRATION_OUTCOMES),
-        )
-        .order_by(Episode.started_at, Episode.id)
+def _ended_learned(query: Any, study: StudyConfig, include_bots: bool) -> Any:
+    """``query`` restricted to the study's ended, scored ``learned`` episodes (and their
+    participants' platform)."""
+    query = query.join(Participant, Participant.id == Episode.participant_id).where(
+        Episode.study_id == study.id,
+        Episode.condition == "learned",
+        Episode.practice.is_(False),
+        Episode.outcome.in_(DEMONSTRATION_OUTCOMES),
     )
-    if not include_bots:
-        query = query.where(Participant.platform != "bot")
-    return session.execute(query).all()
+    return query if include_bots else query.where(Participant.platform != "bot")
+
+
+def _learned_episodes(session: Session, study: StudyConfig, include_bots: bool) -> Any:
+    query = sa.select(
+        Episode.id,
+        Episode.participant_id,
+        Episode.map_name,
+        Episode.map_digest,
+        Episode.goal,
+        Episode.model_version,
+        Episode.outcome,
+        Episode.ended_at,
+    ).order_by(Episode.started_at, Episode.id)
+    return session.execute(_ended_learned(query, study, include_bots)).all()
 
 
 def count_learned(session: Session, study: StudyConfig, include_bots: bool) -> tuple[int, int]:
     """``(episodes, steps)`` of the study's ended learned episodes: what a fit would see."""
-    query = (
-        sa.select(sa.func.count(), sa.func.coalesce(sa.func.sum(Episode.n_steps), 0))
-        .join(Participant, Participant.id == Episode.participant_id)
-        .where(
-            Episode.study_id == study.id,
-            Episode.condition == "learned",
-            Episode.practice.is_(False),
-            Episode.outcome.in_(DEMONSTRATION_OUTCOMES),
-        )
-    )
-    if not include_bots:
-        query = query.where(Participant.platform != "bot")
-    n, steps = session.execute(query).one()
+    query = sa.select(sa.func.count(), sa.func.coalesce(sa.func.sum(Episode.n_steps), 0))
+    n, steps = session.execute(_ended_learned(query, study, include_bots)).one()
     return int(n), int(steps)
 
 

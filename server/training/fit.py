@@ -117,6 +117,42 @@ def _model(
     return UserModel(world, sv, features=fs, theta=theta, version=info.version if info else 0)
 
 
+def _nothing(
+    prior: PriorRefit,
+    names: tuple[str, ...],
+    memory: int,
+    reason: str,
+    t0: float,
+    log: list[str],
+    n_steps: int = 0,
+    n_episodes: int = 0,
+    steps_per_map: dict[str, int] | None = None,
+) -> FitOutcome:
+    """A fit that stores no learned version (the prior refit may still be new)."""
+    log.append(reason)
+    return FitOutcome(
+        prior=prior,
+        features=names,
+        memory=memory,
+        theta=None,
+        lambda_=None,
+        cv_nll={},
+        train_nll=None,
+        prior_nll=None,
+        heldout_nll=None,
+        heldout_nll_active=None,
+        heldout_steps=0,
+        n_steps=n_steps,
+        n_episodes=n_episodes,
+        n_rows=0,
+        steps_per_map=steps_per_map or {},
+        accepted=False,
+        reason=reason,
+        fit_seconds=time.perf_counter() - t0,
+        log=log,
+    )
+
+
 def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
     """One DAgger iteration; see the module's docstring."""
     t0 = time.perf_counter()
@@ -132,7 +168,7 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
             f"episodes: beta {prior.beta:.3f}, w_time {prior.w_time:.3f}"
         )
     base = data.base
-    names = base.features if base is not None else FeatureSet().names
+    names = tuple(base.features if base is not None else FeatureSet().names)
     memory = base.memory if base is not None else study.feature_memory
     fs = FeatureSet(names=tuple(names), memory=memory)
     tr = study.training
@@ -166,27 +202,7 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
     n_steps = sum(steps_per_map.values())
     n_episodes = data.n_learned_episodes
     if not parts_all or n_steps == 0:
-        return FitOutcome(
-            prior=prior,
-            features=tuple(names),
-            memory=memory,
-            theta=None,
-            lambda_=None,
-            cv_nll={},
-            train_nll=None,
-            prior_nll=None,
-            heldout_nll=None,
-            heldout_nll_active=None,
-            heldout_steps=0,
-            n_steps=0,
-            n_episodes=0,
-            n_rows=0,
-            steps_per_map={},
-            accepted=False,
-            reason="no learned steps to fit on",
-            fit_seconds=time.perf_counter() - t0,
-            log=log,
-        )
+        return _nothing(prior, names, memory, "no learned steps to fit on", t0, log)
     all_data = _concat(parts_all)
     learner = MinCrossEntropy(lambdas=tuple(tr.lambdas), n_folds=n_folds).fit(all_data)
     theta = np.asarray(learner.theta_, float)
@@ -211,30 +227,11 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
     if heldout is None or heldout_active is None:
         # Nothing ended since the active version was stored: this fit saw the data it
         # saw. Store nothing learned (the prior refit, if any, still stands).
-        return FitOutcome(
-            prior=prior,
-            features=tuple(names),
-            memory=memory,
-            theta=None,
-            lambda_=None,
-            cv_nll={},
-            train_nll=None,
-            prior_nll=None,
-            heldout_nll=None,
-            heldout_nll_active=None,
-            heldout_steps=0,
-            n_steps=n_steps,
-            n_episodes=n_episodes,
-            n_rows=0,
-            steps_per_map=steps_per_map,
-            accepted=False,
-            reason=(
-                f"no learned episode ended since version {active_version} was stored: "
-                "nothing new to learn from or to compare on"
-            ),
-            fit_seconds=time.perf_counter() - t0,
-            log=log,
+        why = (
+            f"no learned episode ended since version {active_version} was stored: "
+            "nothing new to learn from or to compare on"
         )
+        return _nothing(prior, names, memory, why, t0, log, n_steps, n_episodes, steps_per_map)
     limit = heldout_active + tr.max_nll_increase
     accepted = heldout <= limit
     verdict = "accepted" if accepted else "rejected"

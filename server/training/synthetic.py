@@ -21,7 +21,7 @@ from server.engine import count_fights
 from server.engine.users import resolve_population
 from server.study.config import StudyConfig
 from server.study.models import Episode, Participant, Step, new_id, utcnow
-from server.study.play import EngineCache, model_version_for
+from server.study.play import EngineCache, model_version_for, step_row
 from server.study.repository import Repository
 from server.study.service import ensure_study, trial_plan
 
@@ -132,27 +132,9 @@ def fill_study(
             while not live.done:
                 step_rng = np.random.Generator(np.random.PCG64([base, live.t]))
                 rec = live.step(int(user.act(live.observation(), step_rng)))
-                compared = spec.condition != "direct" and not rec.reached
+                row = step_row(rec, seq=rec.t, condition=spec.condition, decision_us=0.0)
                 pending_steps.append(
-                    {
-                        "episode_id": episode.id,
-                        "seq": rec.t,
-                        "t": rec.t,
-                        "state_before": rec.state,
-                        "key": rec.input,
-                        "effect": rec.effect,
-                        "state_input": rec.state_input,
-                        "action": rec.action,
-                        "state_after": rec.state_after,
-                        "belief": [float(b) for b in rec.belief],
-                        "q_keep": rec.q[0] if compared else None,
-                        "q_switch": rec.q[1] if compared else None,
-                        "cost": rec.cost,
-                        "time": rec.time,
-                        "decision_us": 0.0,
-                        "client_time_ms": None,
-                        "received_at": now,
-                    }
+                    {**row, "episode_id": episode.id, "client_time_ms": None, "received_at": now}
                 )
                 inputs.append(rec.input)
                 actions.append(rec.action)
