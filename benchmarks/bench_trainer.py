@@ -4,10 +4,11 @@ Part 1, **keypresses during a fit**: a fresh SQLite study database is filled wit
 ``--fit-steps`` stored learned steps (simulated stubborn participants written as the
 server stores them, ``server.training.synthetic``), then ``assistlab serve`` (one
 process, its embedded trainer fitting in a child process, as by default) serves
-``--bots`` human-paced bots (``--think-ms``) twice in one run: once with no fit, once
-while fits run back to back (a manual request is queued whenever none is waiting or
-running). Printed: the keypress round trip (bot's send to its ``step`` frame) p50 / p90
-/ p99 / max, and the share of the loaded window a fit was running.
+``--bots`` human-paced bots (``--think-ms``) in alternating phases, ``--rounds`` of each:
+no fit, then fits back to back (a manual request is queued whenever none is waiting or
+running). Printed per phase and, per kind, the median over its phases: the keypress
+round trip (bot's send to its ``step`` frame) p50 / p90 / p99 / max, and the share of a
+loaded phase a fit was running.
 
 Part 2, **hot-swap delay** for each of ``--sizes`` stored learned steps: a fresh
 database of that size, ``assistlab serve`` with ``ASSISTLAB_TRAINER=off`` and bots
@@ -154,61 +155,123 @@ def bots(base: str, n: int, think_ms: float, seed: int) -> dict[str, Any]:
     )  # fmt: skip
 
 
+def _fits_running(pump: FitPump) -> int:
+    with pump.sessions() as s:
+        return int(
+            s.scalar(
+                sa.select(sa.func.count()).where(TrainerRun.status.in_(("requested", "running")))
+            )
+            or 0
+        )
+
+
+def _wait(pump: FitPump, running: bool) -> None:
+    """Until a fit is under way (``running``) or none is left (not ``running``)."""
+    deadline = time.monotonic() + 120
+    while (_fits_running(pump) > 0) != running:
+        if time.monotonic() > deadline:
+            raise RuntimeError("the trainer did not start or finish a fit within 120 s")
+        time.sleep(0.05)
+
+
 def part_latency(tmp: Path, args: Any, pin: bool) -> dict[str, Any]:
+    """Phases of the same bots, alternating no fit / fits running, ``args.rounds`` of
+    each: the machine's drift (SQLite's commit latency here varies a lot from minute to
+    minute) lands on both kinds alike. Reported: each phase, and per kind the median of
+    the phases' percentiles."""
+    from server.study.models import utcnow
+
     url, fill_s = fresh_database(tmp, "latency.db", args.fit_steps)
     steps = learned_steps(url)
     print(f"\nfit data: {steps} learned steps (filled in {fill_s:.1f} s)")
     out: dict[str, Any] = {"fit_steps": steps, "bots": args.bots, "think_ms": args.think_ms}
     study_id = load_study(tmp / "study.toml").id
+    phases: list[dict[str, Any]] = []
     with serve(tmp, url, pin=pin, ASSISTLAB_TRAINER_POLL_SECONDS="0.2") as base:
         bots(base, 3, 0, seed=100)  # warm the engine caches
-        idle = bots(base, args.bots, args.think_ms, seed=1)
         pump = FitPump(url, study_id)
-        # the first fit must be under way before the loaded window opens
-        pump.thread.start()
-        deadline = time.monotonic() + 60
-        while True:
-            with pump.sessions() as s:
-                if s.scalar(sa.select(sa.func.count()).where(TrainerRun.status == "running")):
-                    break
-            if time.monotonic() > deadline:
-                raise RuntimeError("no fit started within 60 s")
-            time.sleep(0.05)
-        from server.study.models import utcnow
-
-        start = utcnow()
-        loaded = bots(base, args.bots, args.think_ms, seed=1)
-        end = utcnow()
-        pump.stop.set()
-        pump.thread.join()
-        busy, n_fits = pump.fit_seconds_within(start, end)
+        for r in range(args.rounds):
+            for loaded in (False, True):
+                if loaded:  # fits back to back through the whole phase
+                    pump = FitPump(url, study_id)
+                    pump.thread.start()
+                    _wait(pump, running=True)
+                start = utcnow()
+                summary = bots(base, args.bots, args.think_ms, seed=1 + r)
+                end = utcnow()
+                busy, n_fits = 0.0, 0
+                if loaded:
+                    pump.stop.set()
+                    pump.thread.join()
+                    busy, n_fits = pump.fit_seconds_within(start, end)
+                    _wait(pump, running=False)
+                window = (end - start).total_seconds()
+                phases.append(
+                    {
+                        "kind": "fits running" if loaded else "no fit",
+                        "round": r,
+                        "window_s": window,
+                        "fit_share": busy / window if window else 0.0,
+                        "fits": n_fits,
+                        **{
+                            k: summary[k]
+                            for k in (
+                                "keys_sent",
+                                "rtt_ms_p50",
+                                "rtt_ms_p90",
+                                "rtt_ms_p99",
+                                "rtt_ms_max",
+                                "lost_steps",
+                                "errors",
+                            )
+                        },  # fmt: skip
+                    }
+                )
         with pump.sessions() as s:
-            fits = [
+            fits = sorted(
                 r.fit_seconds
                 for r in s.scalars(sa.select(TrainerRun).where(TrainerRun.status == "accepted"))
                 if r.fit_seconds is not None
-            ]
+            )
         pump.engine.dispose()
-    window = (end - start).total_seconds()
-    rows = []
-    for name, s in (("no fit", idle), ("fits running", loaded)):
-        rows.append(
-            [name, s["keys_sent"], s["rtt_ms_p50"], s["rtt_ms_p90"], s["rtt_ms_p99"],
-             s["rtt_ms_max"], s["lost_steps"], s["errors"]]
-        )  # fmt: skip
-        out[name] = {k: s[k] for k in ("keys_sent", "rtt_ms_p50", "rtt_ms_p90", "rtt_ms_p99",
-                                        "rtt_ms_max", "lost_steps", "errors")}  # fmt: skip
     print(
         f"\nkeypress round trip, {args.bots} human-paced bots (think {args.think_ms:g} ms), "
-        f"with and without a fit of {steps} steps running (same run)"
+        f"phases without and with fits of {steps} steps running back to back (one run)"
     )
-    C.print_table(["", "keys", "p50 ms", "p90 ms", "p99 ms", "max ms", "lost", "errors"], rows)
-    fit_median = sorted(fits)[len(fits) // 2] if fits else float("nan")
-    print(
-        f"fits ran {busy:.1f} s of the {window:.1f} s loaded window ({busy / window:.0%}), "
-        f"{n_fits} fit(s); median fit {fit_median:.2f} s"
+    cols = ["phase", "keys", "p50 ms", "p90 ms", "p99 ms", "max ms", "fit share", "lost"]
+    C.print_table(
+        cols,
+        [
+            [
+                f"{p['kind']} #{p['round'] + 1}",
+                p["keys_sent"],
+                p["rtt_ms_p50"],
+                p["rtt_ms_p90"],
+                p["rtt_ms_p99"],
+                p["rtt_ms_max"],
+                p["fit_share"],
+                p["lost_steps"],
+            ]
+            for p in phases
+        ],  # fmt: skip
+        digits=[0, 0, 1, 1, 1, 1, 2, 0],
     )
-    out.update(window_s=window, fit_busy_s=busy, fits_in_window=n_fits, fit_median_s=fit_median)
+    medians: dict[str, dict[str, float]] = {}
+    for kind in ("no fit", "fits running"):
+        mine = [p for p in phases if p["kind"] == kind]
+        medians[kind] = {
+            q: float(sorted(p[q] for p in mine)[len(mine) // 2])
+            for q in ("rtt_ms_p50", "rtt_ms_p90", "rtt_ms_p99", "rtt_ms_max")
+        }
+    print("\nmedian over the phases of each kind")
+    C.print_table(
+        ["", "p50 ms", "p90 ms", "p99 ms", "max ms"],
+        [[k, *v.values()] for k, v in medians.items()],
+    )
+    ratio = medians["fits running"]["rtt_ms_p99"] / medians["no fit"]["rtt_ms_p99"]
+    fit_median = fits[len(fits) // 2] if fits else float("nan")
+    print(f"p99 with fits / without: {ratio:.2f}; median fit {fit_median:.2f} s ({len(fits)} fits)")
+    out.update(phases=phases, medians=medians, p99_ratio=ratio, fit_median_s=fit_median)
     return out
 
 
@@ -282,9 +345,10 @@ def main() -> int:
     p.add_argument("--sizes", default="10000,100000,1000000")
     p.add_argument("--bots", type=int, default=20)
     p.add_argument("--think-ms", type=float, default=150.0)
+    p.add_argument("--rounds", type=int, default=3, help="phases of each kind (default 3)")
     args = p.parse_args()
     if args.quick:
-        args.fit_steps, args.sizes, args.bots = 3000, "2000", 3
+        args.fit_steps, args.sizes, args.bots, args.rounds = 3000, "2000", 3, 1
     sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     info = C.machine_info()
     C.print_machine(info)

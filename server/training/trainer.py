@@ -63,15 +63,13 @@ def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
     return fit_iteration(data, study)
 
 
+FIT_NICE = 10  # the fit's priority below the app's: on a busy core keypresses come first
+
+
 def _fit_child() -> None:
-    """Pool initializer of the fit's child process: it yields the CPU to the app process
-    (nice 10: on a busy core the keypresses get about nine tenths of it), and it dies
-    when its parent does (Linux), so a killed server leaves no orphan fitting (the
-    fencing check would refuse its result anyway)."""
-    try:
-        os.nice(10)
-    except OSError:
-        pass
+    """Pool initializer of the fit's child process (already at the trainer thread's
+    nice, inherited at spawn): it dies when its parent does (Linux), so a killed server
+    leaves no orphan fitting (the fencing check would refuse its result anyway)."""
     try:
         import ctypes
         import signal
@@ -136,8 +134,23 @@ class Trainer:
 
     def start(self) -> None:
         """Run :meth:`serve_forever` in a daemon thread (the embedded trainer)."""
-        self._thread = threading.Thread(target=self.serve_forever, name="trainer", daemon=True)
+        self._thread = threading.Thread(target=self._background, name="trainer", daemon=True)
         self._thread.start()
+
+    def _background(self) -> None:
+        # Linux keeps a nice value per thread and a spawned process inherits its
+        # creator's: lowering this thread's priority before the pool exists puts the
+        # fit child, from its first import on, below the app's keypresses. Without it
+        # the child's start-up (the app's imports, about a second of CPU) competed with
+        # the keypresses at full priority: p99 rose from 87 to 365 ms during the first
+        # fits of bench_trainer.py.
+        try:
+            os.nice(FIT_NICE)
+        except OSError:
+            pass
+        if self.executor_kind == "process":
+            self._executor().submit(int).result()  # spawn the child now, not mid-study
+        self.serve_forever()
 
     def stop(self) -> None:
         self._stop.set()
