@@ -20,6 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
         ("bench_values.py", "soft_values"),
         ("bench_fit.py", "merged rows"),
         ("bench_roundtrip.py", "keypress round trip"),
+        ("bench_trainer.py", "hot-swap delay"),
         ("bench_export.py", "rows/s"),
     ],
 )
