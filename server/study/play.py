@@ -112,6 +112,19 @@ class EngineCache:
                 a = self._assistants.setdefault(key, a)
         return a
 
+    def versions(self) -> set[int]:
+        """The model versions this cache holds objects for."""
+        with self._lock:
+            return {v for _, v in self._models} | {v for _, _, v in self._assistants}
+
+    def forget(self, keep: set[int]) -> None:
+        """Drop the models and assistants of every version not in ``keep`` (their tables
+        take megabytes per map). An episode still running on a dropped version gets them
+        rebuilt on its next key, as after a restart."""
+        with self._lock:
+            self._models = {k: m for k, m in self._models.items() if k[1] in keep}
+            self._assistants = {k: a for k, a in self._assistants.items() if k[2] in keep}
+
     def live(self, episode: Episode, mv: ModelVersion) -> LiveEpisode:
         """A fresh LiveEpisode for ``episode`` (no keys applied)."""
         model = self.model(episode.map_name, mv)

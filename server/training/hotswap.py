@@ -51,6 +51,8 @@ class ActiveModels:
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
         self.swaps: list[tuple[str, int, float]] = []  # (kind, version, warm-up seconds)
+        # per kind, the version served before its last swap (its episodes still run)
+        self._before: dict[str, int | None] = {}
         self.on_swap: Callable[[str, int], None] | None = None
         cache.served = self.versions  # next_episode asks the cache what this process serves
 
@@ -82,6 +84,7 @@ class ActiveModels:
             with self._lock:
                 if self._versions is None:
                     self._versions = {"prior": None, "learned": None}
+                self._before[kind] = self._versions[kind]
                 self._versions[kind] = mv.version
             self.swaps.append((kind, mv.version, seconds))
             logger.info("serving %s model version %s (warmed in %.2f s)", kind, mv.version, seconds)
@@ -93,7 +96,13 @@ class ActiveModels:
             for kind in ("prior", "learned"):
                 if found[kind] is None:
                     self._versions[kind] = None
-            return dict(self._versions)
+            served = dict(self._versions)
+        # Keep what is served and, per kind, what was served before its last swap
+        # (episodes that started under it are still running); older versions' objects
+        # are dropped, so a long study's fits do not pile up in memory.
+        keep = {v for v in (*served.values(), *self._before.values()) if v is not None}
+        self.cache.forget(keep)
+        return served
 
     def _warm(self, kind: str, mv: ModelVersion) -> None:
         conditions = ["learned"] if kind == "learned" else list(self.study.conditions)

@@ -97,3 +97,30 @@ def test_a_rejected_version_is_never_served(db_url: str, engine: sa.Engine) -> N
         )
     models = ActiveModels(sessions, study, EngineCache(study))
     assert models.refresh() == {"prior": 0, "learned": None}
+
+
+def test_old_versions_are_dropped_from_the_process(db_url: str, engine: sa.Engine) -> None:
+    study = loop_study().model_copy(update={"practice_trials": 0})
+    sessions = session_factory(engine)
+    with sessions.begin() as s:
+        ensure_study(s, study)
+    cache = EngineCache(study)
+    models = ActiveModels(sessions, study, cache)
+    models.refresh()
+    trainer = Trainer(db_url, study, engine=engine)
+    made = []
+    for seed in range(3):
+        fill_study(sessions, study, participants=4, population="stubborn", seed=seed)
+        run = trainer.run_now()
+        assert run is not None
+        assert run.status == "accepted"
+        made.append(run.model_version)
+        models.refresh()
+    # served: the newest; kept: the one before it (its episodes may still run)
+    assert models.versions() == {"prior": 0, "learned": made[-1]}
+    assert cache.versions() == {0, made[-2], made[-1]}
+    # a straggler on a dropped version gets it rebuilt on demand
+    with sessions() as s:
+        old = s.get(ModelVersion, (study.id, made[0]))
+        assert old is not None
+        assert cache.model("open", old).version == made[0]
