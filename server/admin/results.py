@@ -232,7 +232,12 @@ def format_results(results: dict[str, Any]) -> str:
         )
     lines = text_table(cols, rows)
     if not rows:
-        return head + "\n" + "\n".join(lines) + "\n\nno scored episodes yet\n"
+        hint = (
+            ""
+            if results["include_bots"]
+            else " (participants of platform bot are left out: --include-bots counts them)"
+        )
+        return head + "\n" + "\n".join(lines) + f"\n\nno scored episodes yet{hint}\n"
     last = max(r["round"] for r in rows_in)
     latest = [r for r in rows_in if r["round"] == last]
     summary = f"round {last}: " + ", ".join(

@@ -154,11 +154,14 @@ function roundChart(box, rows, metric, ciKey, yLabel) {
 }
 
 function nllChart(box, versions) {
+  // Learned versions only: a prior version's NLL is of the direct steps under p_me, not
+  // of the learned steps, and would zigzag the lines between two different quantities.
   const usable = versions
+    .filter((v) => v.kind === "learned")
     .filter((v) => ["heldout_nll", "heldout_nll_active", "train_nll"].some((m) => typeof v[m] === "number"))
     .sort((a, b) => a.version - b.version);
   if (!usable.length) {
-    empty(box, "No fitted versions with a held-out NLL yet.");
+    empty(box, "No learned versions with a held-out NLL yet.");
     return;
   }
   const xs = usable.map((v) => v.version);

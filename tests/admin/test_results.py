@@ -287,7 +287,12 @@ def test_the_table_reads_like_simulates(built: Session, study: StudyConfig) -> N
     assert "1.2500" in learned[1]
     assert lines[-1] == "round 2: learned 15.00"
     empty = format_results({**study_results(built, study), "rows": []})
-    assert empty.endswith("no scored episodes yet\n")
+    assert empty.endswith(
+        "no scored episodes yet (participants of platform bot are left out: --include-bots "
+        "counts them)\n"
+    )
+    with_bots = format_results({**study_results(built, study, include_bots=True), "rows": []})
+    assert with_bots.endswith("no scored episodes yet\n")
 
 
 def test_the_command_prints_the_table_and_writes_json(
