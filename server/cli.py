@@ -495,17 +495,25 @@ def _logging_config() -> dict[str, Any]:
     return config
 
 
+def _existing_sqlite_file(url: str, parser: argparse.ArgumentParser) -> None:
+    """Exit 2 with one line if ``url`` names an SQLite file that does not exist (opening
+    it would create an empty one)."""
+    from server.db import normalize_url
+
+    parsed = normalize_url(url)
+    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
+        if not Path(parsed.database).is_file():
+            parser.error(f"no database file {parsed.database!r}: check --database-url")
+
+
 def _require_migrated(url: str, parser: argparse.ArgumentParser) -> None:
     """Exit 2 with one line unless ``url`` is an existing database migrated to head.
 
     For commands that read or change a study's database but must not create one (an
     SQLite URL to a missing file would otherwise make an empty file)."""
-    from server.db import current_revision, head_revision, normalize_url
+    from server.db import current_revision, head_revision
 
-    parsed = normalize_url(url)
-    if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
-        if not Path(parsed.database).is_file():  # opening it would create an empty file
-            parser.error(f"no database file {parsed.database!r}: check --database-url")
+    _existing_sqlite_file(url, parser)
     try:
         revision = current_revision(url)
     except Exception as exc:  # a bad URL or a server that does not answer
@@ -596,6 +604,8 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
     settings = _settings(args, parser, database_url=args.database_url)
     if args.action == "upgrade":
         _migrate(settings.database_url, parser)
+    else:
+        _existing_sqlite_file(settings.database_url, parser)  # `current` must not create one
     sys.stdout.write(f"{current_revision(settings.database_url) or '(empty)'}\n")
     return 0
 

@@ -68,6 +68,7 @@ def upgrade() -> None:
         sa.Column("holder", sa.String(length=128), nullable=True),
         sa.Column("requested_at", UTC_DATETIME, nullable=False),
         sa.Column("started_at", UTC_DATETIME, nullable=True),
+        sa.Column("data_read_at", UTC_DATETIME, nullable=True),
         sa.Column("ended_at", UTC_DATETIME, nullable=True),
         sa.Column("model_version", sa.Integer(), nullable=True),
         sa.Column("prior_version", sa.Integer(), nullable=True),

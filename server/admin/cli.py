@@ -145,8 +145,14 @@ def _read_password(args: argparse.Namespace, p: argparse.ArgumentParser) -> str:
         if not password:
             p.error("--password-stdin: no password on the first line of stdin")
         return password
-    password = getpass.getpass(f"password for {args.username}: ")
-    if getpass.getpass("the same password again: ") != password:
+    if not sys.stdin.isatty():
+        p.error("no terminal to ask for the password on: pipe it in with --password-stdin")
+    try:
+        password = getpass.getpass(f"password for {args.username}: ")
+        again = getpass.getpass("the same password again: ")
+    except (EOFError, KeyboardInterrupt):
+        p.error("no password given: nothing was created")
+    if again != password:
         p.error("the two passwords differ: nothing was created")
     return password
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Sequence
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -105,7 +105,10 @@ def _row(
 
 
 def _iso(value: datetime | None) -> str | None:
-    return None if value is None else value.isoformat()
+    """ISO 8601 in UTC with a ``Z``, as the rest of the admin API writes times."""
+    if value is None:
+        return None
+    return value.astimezone(UTC).isoformat().replace("+00:00", "Z")
 
 
 def study_results(
@@ -139,7 +142,7 @@ def study_results(
     ]
     return {
         "study": study.id,
-        "generated_at": utcnow().isoformat(),
+        "generated_at": _iso(utcnow()),
         "include_bots": include_bots,
         "design": study.design,
         "rows": rows,

@@ -60,6 +60,7 @@ class TrainerRunOut(_Columns):
     holder: str | None
     requested_at: datetime
     started_at: datetime | None
+    data_read_at: datetime | None
     ended_at: datetime | None
     model_version: int | None
     prior_version: int | None

@@ -340,7 +340,8 @@ class Bot:
                     "type": "key",
                     "seq": seq,
                     "key": key,
-                    "client_ms": round((sent_at - self.t0) * 1000.0, 3),
+                    # the page's Date.now(): milliseconds since 1970 (docs/data.md)
+                    "client_ms": round(time.time() * 1000.0, 3),
                 },
             )
             if drop:  # close before reading the answer: the key may or may not be stored

@@ -313,7 +313,7 @@ class ModelVersion(Base):
     dagger_round: Mapped[int | None] = mapped_column(  # the round it starts
         Integer,
         doc="the DAgger round this version starts (1, 2, ... for accepted learned "
-        "versions; 0 for priors; NULL when rejected)",
+        "versions; 0 for priors, version 0 included; NULL when rejected)",
     )
     n_episodes: Mapped[int] = mapped_column(
         Integer,
@@ -331,7 +331,9 @@ class ModelVersion(Base):
         Float,
         doc="NLL per step of the newest round's steps under the version active at the "
         "fit; `heldout_nll` is the same steps under this version, held out by "
-        "participant folds",
+        "participant folds. The newest round: the learned episodes that ended after the "
+        "active version's fit began to read (`trainer_run.data_read_at`), which it never "
+        "saw; before the first learned version, all of them",
         info={"unit": "nats per step"},
     )
     heldout_steps: Mapped[int | None] = mapped_column(
@@ -354,7 +356,8 @@ class ModelVersion(Base):
     )
     activated_at: Mapped[datetime | None] = mapped_column(
         UTCDateTime(),
-        doc="when it was stored as accepted (the hot-swap delay starts here)",
+        doc="when it was stored as accepted, the same instant as `created_at` (the "
+        "hot-swap delay starts here); NULL when rejected",
     )
 
 
@@ -620,6 +623,11 @@ class TrainerRun(Base):
         UTCDateTime(), default=utcnow, doc="when it was asked for (or became due)"
     )
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), doc="when the fit started")
+    data_read_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(),
+        doc="when the fit began to read its snapshot of the study: episodes that ended "
+        "later are not in its data (the next fit counts and scores them as new)",
+    )
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), doc="when it ended")
     model_version: Mapped[int | None] = mapped_column(  # the learned version stored
         Integer, doc="the learned version it stored"

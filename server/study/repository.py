@@ -28,6 +28,7 @@ from server.study.models import (
     Step,
     Study,
     SurveyAnswer,
+    utcnow,
 )
 
 __all__ = ["ENDED_EARLY", "Repository", "StepInsert"]
@@ -73,7 +74,10 @@ class Repository:
     def insert_study(self, config: StudyConfig) -> Study:
         """The study row and its model version 0: the prior (theta = 0 over the default
         features, so p_kl is p_me at the world's own weights)."""
-        study = Study(id=config.id, name=config.name, config=config.model_dump(mode="json"))
+        now = utcnow()
+        study = Study(
+            id=config.id, name=config.name, config=config.model_dump(mode="json"), created_at=now
+        )
         self.session.add(study)
         self.session.flush()  # no relationship(): the parent row goes first
         world = WorldConfig()
@@ -87,6 +91,10 @@ class Repository:
                 lambda_=0.0,
                 prior={"beta": 1.0, "w_time": world.w_time, "w_input": world.w_input},
                 n_steps=0,
+                status="accepted",
+                dagger_round=0,
+                created_at=now,
+                activated_at=now,
                 note="prior",
             )
         )

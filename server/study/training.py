@@ -143,6 +143,7 @@ def fit_prior(
     if data.n_steps < min_steps:
         return result
     repo = Repository(session)
+    now = utcnow()
     if repo.lock_study(study.id) is None:
         raise LookupError(f"study {study.id!r} is not in the database: start the server once")
     base = repo.get_model_version(study.id, 0)
@@ -166,7 +167,8 @@ def fit_prior(
             parent_version=repo.latest_model_version(study.id, "prior"),
             dagger_round=0,
             code_version=code_version(),
-            activated_at=utcnow(),
+            created_at=now,
+            activated_at=now,
             note=note
             or f"prior p_me refit on {data.n_steps} direct steps of {data.episodes} episodes",
         )

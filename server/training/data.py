@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 
 from server.engine.episode import EpisodeLog
 from server.study.config import StudyConfig
-from server.study.models import Episode, ModelVersion, Participant, Step
+from server.study.models import Episode, ModelVersion, Participant, Step, TrainerRun
 from server.study.training import DEMONSTRATION_OUTCOMES, Demonstrations, demonstrations
 from server.training.runs import active_versions
 
@@ -68,7 +68,7 @@ class TrainingData:
     base: VersionInfo | None = None  # version 0: the features and memory every fit uses
     skipped_changed_map: int = 0
     # The newest round: ``episode_id`` of the learned episodes the active learned version
-    # never saw (they ended after it was stored; before the first learned version, all).
+    # never saw (they ended after its fit began to read; before the first one, all).
     unseen: set[int] = field(default_factory=set)
 
     @property
@@ -113,11 +113,33 @@ def _learned_episodes(session: Session, study: StudyConfig, include_bots: bool) 
     return session.execute(_ended_learned(query, study, include_bots)).all()
 
 
-def count_learned(session: Session, study: StudyConfig, include_bots: bool) -> tuple[int, int]:
-    """``(episodes, steps)`` of the study's ended learned episodes: what a fit would see."""
+def count_learned(
+    session: Session,
+    study: StudyConfig,
+    include_bots: bool,
+    *,
+    ended_after: datetime | None = None,
+) -> tuple[int, int]:
+    """``(episodes, steps)`` of the study's ended learned episodes (that ended after
+    ``ended_after``, if given): what a fit would see."""
     query = sa.select(sa.func.count(), sa.func.coalesce(sa.func.sum(Episode.n_steps), 0))
+    if ended_after is not None:
+        query = query.where(Episode.ended_at > ended_after)
     n, steps = session.execute(_ended_learned(query, study, include_bots)).one()
     return int(n), int(steps)
+
+
+def _read_at(session: Session, study_id: str, active: VersionInfo | None) -> datetime | None:
+    """When the fit that made ``active`` began to read: episodes that ended later are
+    the ones it never saw (the newest round). None before the first learned version."""
+    if active is None:
+        return None
+    read_at = session.scalar(
+        sa.select(TrainerRun.data_read_at).where(
+            TrainerRun.study_id == study_id, TrainerRun.model_version == active.version
+        )
+    )
+    return read_at if read_at is not None else active.created_at  # made without a run
 
 
 def read_training_data(session: Session, study: StudyConfig, *, include_bots: bool) -> TrainingData:
@@ -142,7 +164,7 @@ def read_training_data(session: Session, study: StudyConfig, *, include_bots: bo
     n_goals = {name: grid.n_goals for name, grid in study.grid_maps().items()}
     keep: dict[str, tuple[str, int, int, int, bool, bool]] = {}
     people: dict[str, int] = {}
-    seen_before = data.active_learned.created_at if data.active_learned is not None else None
+    seen_before = _read_at(session, study.id, data.active_learned)
     for ep_id, person, map_name, digest, goal, version, outcome, ended in _learned_episodes(
         session, study, include_bots
     ):

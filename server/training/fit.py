@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -68,6 +69,7 @@ class FitOutcome:
     reason: str
     fit_seconds: float
     log: list[str] = field(default_factory=list)
+    data_read_at: datetime | None = None  # set by the job that read the data
 
     @property
     def theta_by_feature(self) -> dict[str, float]:

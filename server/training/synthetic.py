@@ -46,10 +46,12 @@ def fill_study(
     condition: str | None = None,
     cache: EngineCache | None = None,
     batch_steps: int = 20_000,
+    platform: str = "bot",
 ) -> Filled:
     """Add ``participants`` simulated, finished participants (status ``submitted``) with
     every episode and step of their plan. ``condition``: everyone's (between-subject);
-    default the study's first. Episodes use the versions new episodes would get now."""
+    default the study's first. Episodes use the versions new episodes would get now.
+    ``platform``: theirs (``bot``; a test may make them look like MTurk workers)."""
     cls = resolve_population(population)
     cache = cache if cache is not None else EngineCache(study)
     condition = condition if condition is not None else study.conditions[0]
@@ -88,7 +90,7 @@ def fill_study(
         person = Participant(
             id=new_id(),
             study_id=study.id,
-            platform="bot",
+            platform=platform,
             worker_id=f"synthetic-{tag}-{p}",
             assignment_id=f"synthetic-{tag}-{p}",
             condition=condition,
@@ -98,7 +100,7 @@ def fill_study(
             {
                 "id": person.id,
                 "study_id": study.id,
-                "platform": "bot",
+                "platform": platform,
                 "worker_id": person.worker_id,
                 "assignment_id": person.assignment_id,
                 "condition": condition,

@@ -28,7 +28,7 @@ import os
 import socket
 import threading
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import timedelta
 from typing import Any
 
@@ -57,10 +57,13 @@ def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
     engine = make_engine(database_url, readonly=True, poolclass=sa.pool.NullPool)
     try:
         with session_factory(engine)() as session, session.begin():
+            # Before the first query, which fixes the snapshot: an episode that ended
+            # after this is not in it (and counts as new for the next fit).
+            read_at = utcnow()
             data = read_training_data(session, study, include_bots=study.training.include_bots)
     finally:
         engine.dispose()
-    return fit_iteration(data, study)
+    return replace(fit_iteration(data, study), data_read_at=read_at)
 
 
 FIT_NICE = 10  # the fit's priority below the app's: on a busy core keypresses come first
@@ -154,10 +157,16 @@ class Trainer:
 
     def stop(self) -> None:
         self._stop.set()
+        if self._pool is not None:
+            if isinstance(self._pool, cf.ProcessPoolExecutor):
+                # A fit in progress is only lost work (its run is marked failed, its
+                # lease freed); end the child now and join it, so that its queues'
+                # semaphores are released.
+                for child in list(getattr(self._pool, "_processes", {}).values()):
+                    child.terminate()
+            self._pool.shutdown(wait=True, cancel_futures=True)
         if self._thread is not None:
             self._thread.join(timeout=5)
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
         if self._owns_engine:
             self.engine.dispose()
 
@@ -193,16 +202,18 @@ class Trainer:
             .order_by(TrainerRun.id.desc())
             .limit(1)
         ).first()
-        episodes, steps = count_learned(session, self.study, tr.include_bots)
-        seen = (last.n_episodes or 0) if last is not None else 0
-        new = episodes - seen
+        # New: ended after the last stored fit began to read (whatever counted then: a
+        # changed include_bots does not skew the count).
+        since = (last.data_read_at or last.started_at) if last is not None else None
+        new = count_learned(session, self.study, tr.include_bots, ended_after=since)[0]
+        steps = count_learned(session, self.study, tr.include_bots)[1]
         if new <= 0 or steps < tr.min_steps:
             return None
         if tr.every_episodes is not None and new >= tr.every_episodes:
             return Due("episodes")
         if tr.every_minutes is not None:
-            since = last.ended_at if last is not None and last.ended_at else None
-            if since is None or utcnow() - since >= timedelta(minutes=tr.every_minutes):
+            ended = last.ended_at if last is not None and last.ended_at else None
+            if ended is None or utcnow() - ended >= timedelta(minutes=tr.every_minutes):
                 return Due("minutes")
         return None
 
@@ -297,8 +308,10 @@ class Trainer:
             except cf.TimeoutError:
                 if not self._renew(run_id):
                     logger.warning("trainer run %s lost its lease while fitting", run_id)
-            except Exception as exc:  # the fit failed: record why
+            except Exception as exc:  # the fit failed (or the server stops): record why
                 outcome, error = None, exc
+                if self._stop.is_set():
+                    error = RuntimeError("the trainer was stopped mid-fit (the process shut down)")
                 break
         return self._finish(run_id, outcome, error)
 
@@ -344,6 +357,7 @@ class Trainer:
         now = utcnow()
         run.n_steps, run.n_episodes = outcome.n_steps, outcome.n_episodes
         run.fit_seconds = outcome.fit_seconds
+        run.data_read_at = outcome.data_read_at
         run.log = "\n".join(outcome.log)
         p = outcome.prior
         prior = {"beta": p.beta, "w_time": p.w_time, "w_input": p.w_input}
@@ -367,6 +381,7 @@ class Trainer:
                     dagger_round=0,
                     fit_seconds=outcome.fit_seconds,
                     code_version=code_version(),
+                    created_at=now,
                     activated_at=now,
                     note=f"prior p_me refit by trainer run {run.id} on {p.n_steps} direct steps",
                 )
@@ -411,6 +426,7 @@ class Trainer:
                 fit_seconds=outcome.fit_seconds,
                 code_version=code_version(),
                 metrics=outcome_metrics(outcome),
+                created_at=now,
                 activated_at=now if outcome.accepted else None,
                 note=f"DAgger iteration by trainer run {run.id}",
             )

@@ -156,6 +156,7 @@ def test_create_user_prompts_twice(
         return next(answers)
 
     monkeypatch.setattr("getpass.getpass", fake_getpass)
+    monkeypatch.setattr("sys.stdin.isatty", lambda: True)  # as from a terminal
     line = _fail(capsys, ["admin", "create-user", "carol", *db])
     assert "passwords differ" in line
     assert len(prompts) == 2
@@ -163,6 +164,16 @@ def test_create_user_prompts_twice(
     answers = iter([PASSWORD, PASSWORD])
     _run(capsys, ["admin", "create-user", "carol", *db])
     assert [u.username for u in _rows(sqlite_url, Researcher)] == ["carol"]
+
+
+def test_create_user_without_a_terminal_says_to_pipe_the_password(
+    sqlite_url: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a script, CI or a notebook: no terminal to prompt on (getpass would fail with EOF)
+    monkeypatch.setattr("sys.stdin.isatty", lambda: False)
+    line = _fail(capsys, ["admin", "create-user", "carol", "--database-url", sqlite_url])
+    assert "no terminal to ask for the password on: pipe it in with --password-stdin" in line
+    assert _rows(sqlite_url, Researcher) == []
 
 
 @pytest.mark.parametrize(

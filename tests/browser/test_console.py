@@ -249,19 +249,30 @@ def test_the_live_page_shows_bots_playing(
         page.wait_for_function(
             "() => Number(document.querySelector('#playing').dataset.count) >= 1", timeout=20_000
         )
-        first = page.locator("#playing tbody tr").first
-        who = first.get_attribute("data-participant")
-        keys_then = int(first.locator("td").nth(4).inner_text())
-        # a later refresh shows the same participant further on: the page follows them
+        # A later refresh shows someone further on: the page follows them. Any
+        # participant, compared refresh to refresh by (trial, keys): following one
+        # chosen row raced its episode's end (keys restart at 0) and its last trial (the
+        # row goes), and timed out under load.
         cells = page.wait_for_function(
-            """([who, n]) => {
-              const row = document.querySelector(`#playing tr[data-participant="${who}"]`);
-              if (!row) return null;
-              const cells = [...row.querySelectorAll('td')].map(td => td.innerText);
-              return Number(cells[4]) > n ? cells : null;
+            """() => {
+              const seen = (window.__seen = window.__seen || {});
+              const tiles = document.querySelector('#live-tiles').dataset.refreshes;
+              let found = null;
+              for (const row of document.querySelectorAll('#playing tbody tr')) {
+                const cells = [...row.querySelectorAll('td')].map(td => td.innerText);
+                const who = row.dataset.participant;
+                const now = [parseInt(cells[2]), Number(cells[4]), tiles];
+                const then = seen[who];
+                if (then && then[2] !== tiles &&
+                    (now[0] > then[0] || (now[0] === then[0] && now[1] > then[1]))) {
+                  found = cells;
+                }
+                seen[who] = now;
+              }
+              return found;
             }""",
-            arg=[who, keys_then],
-            timeout=15_000,
+            timeout=30_000,
+            polling=200,
         ).json_value()
         assert cells[1] in ("direct", "learned")
         assert re.fullmatch(r"[123] / 3( practice)?", cells[2].strip()), cells[2]

@@ -10,7 +10,7 @@ import pytest
 import sqlalchemy as sa
 
 from server.db import session_factory
-from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
+from server.study.models import Episode, ModelVersion, TrainerLease, TrainerRun, utcnow
 from server.study.play import model_version_for
 from server.study.repository import Repository
 from server.study.service import ensure_study
@@ -237,3 +237,60 @@ def test_nothing_new_since_the_active_version_stores_no_learned_version(
         assert mv is not None
         assert mv.heldout_steps is not None
         assert 0 < mv.heldout_steps < mv.n_steps
+
+
+def test_the_count_of_new_episodes_survives_a_change_of_include_bots(
+    db_url: str, engine: sa.Engine
+) -> None:
+    # A rehearsal with bots, then the real study on the same database without them: the
+    # humans' first 12 learned episodes are new, whatever the bots' fit counted.
+    sessions = session_factory(engine)
+    rehearsal = loop_study(include_bots=True)
+    fill_study(sessions, rehearsal, participants=4, population="stubborn")
+    first = _trainer(db_url, engine, rehearsal).tick()
+    assert first is not None
+    assert first.n_episodes == 12
+    assert first.data_read_at is not None
+    real = loop_study(include_bots=False, every_episodes=10, min_steps=50)
+    fill_study(sessions, real, participants=4, population="stubborn", seed=3, platform="mturk")
+    run = _trainer(db_url, engine, real).tick()
+    assert run is not None
+    assert run.trigger == "episodes"
+    assert run.n_episodes == 12  # the humans' only
+
+
+def test_the_newest_round_starts_where_the_active_versions_fit_read(
+    db_url: str, engine: sa.Engine
+) -> None:
+    study = loop_study()
+    sessions = session_factory(engine)
+    fill_study(sessions, study, participants=4, population="stubborn")
+    first = _trainer(db_url, engine, study).tick()
+    assert first is not None
+    assert first.model_version == 2
+    with sessions.begin() as s:
+        # version 0 and 2 start a round each, at their activation
+        v0 = s.get(ModelVersion, (study.id, 0))
+        assert v0 is not None
+        assert (v0.dagger_round, v0.activated_at) == (0, v0.created_at)
+        v2 = s.get(ModelVersion, (study.id, 2))
+        assert v2 is not None
+        assert v2.activated_at == v2.created_at
+        # As if the last 4 episodes had ended after that fit began to read (between its
+        # read and its store): the next fit must score them as the newest round.
+        last = s.scalars(
+            sa.select(Episode).where(Episode.condition == "learned").order_by(Episode.ended_at)
+        ).all()[-4:]
+        s.execute(
+            sa.update(TrainerRun)
+            .where(TrainerRun.id == first.id)
+            .values(data_read_at=min(e.ended_at for e in last) - timedelta(microseconds=1))  # type: ignore[type-var]
+        )
+        steps = sum(e.n_steps for e in last)
+    again = _trainer(db_url, engine, study).run_now()
+    assert again is not None
+    assert again.model_version is not None  # not skipped: there is something unseen
+    with sessions() as s:
+        mv = s.get(ModelVersion, (study.id, again.model_version))
+        assert mv is not None
+        assert mv.heldout_steps == steps
