@@ -191,7 +191,9 @@ def test_participants_are_listed_newest_first_with_pseudonyms(
     for p, worker in zip(items, ("W3", "W2", "W1"), strict=True):
         assert p["worker_pseudonym"] == pseudonymise(SECRET, STUDY_ID, worker)
         assert "worker_id" not in p  # read scope: never the raw id
-        assert "W" + worker[1] not in str(p)
+        # no field holds the raw id (a substring test of the whole item was flaky: the
+        # random 22-character participant id contains "W1".."W3" about 1% of the time)
+        assert worker not in {str(v) for v in p.values()}
     w1 = items[2]
     assert set(w1) == {
         "id", "platform", "worker_pseudonym", "condition", "status", "created_at",
