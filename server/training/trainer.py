@@ -80,7 +80,7 @@ def _fit_child() -> None:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
-        pass
+        pass  # not Linux: an orphaned fit is still refused by the fencing check
 
 
 @dataclass(frozen=True)
@@ -150,7 +150,7 @@ class Trainer:
         try:
             os.nice(FIT_NICE)
         except OSError:
-            pass
+            pass  # not permitted here: the fits run at the app's priority
         if self.executor_kind == "process":
             self._executor().submit(int).result()  # spawn the child now, not mid-study
         self.serve_forever()
