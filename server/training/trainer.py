@@ -142,17 +142,15 @@ class Trainer:
 
     def _background(self) -> None:
         # Linux keeps a nice value per thread and a spawned process inherits its
-        # creator's: lowering this thread's priority before the pool exists puts the
-        # fit child, from its first import on, below the app's keypresses. Without it
-        # the child's start-up (the app's imports, about a second of CPU) competed with
-        # the keypresses at full priority: p99 rose from 87 to 365 ms during the first
-        # fits of bench_trainer.py.
+        # creator's: lowering this thread's priority before the pool exists (the child
+        # is spawned from here, at the first fit) puts the fit child, from its first
+        # import on, below the app's keypresses. Set in the child's initializer instead,
+        # it came after the child's start-up (the app's imports, about a second of CPU),
+        # which competed with the keypresses at full priority.
         try:
             os.nice(FIT_NICE)
         except OSError:
             pass  # not permitted here: the fits run at the app's priority
-        if self.executor_kind == "process":
-            self._executor().submit(int).result()  # spawn the child now, not mid-study
         self.serve_forever()
 
     def stop(self) -> None:

@@ -253,7 +253,7 @@ def test_rounds_means_intervals_and_pairing(built: Session, study: StudyConfig) 
     assert [v["version"] for v in versions] == [0, 1, 2, 3, 4]
     assert versions[2]["status"] == "rejected"
     assert versions[2]["reason"] == "worse"
-    assert versions[1]["activated_at"] == T1.isoformat()
+    assert versions[1]["activated_at"] == T1.isoformat().replace("+00:00", "Z")  # as the API
     assert versions[1]["train_nll"] == 1.2
     json.dumps(res, allow_nan=False)
 
