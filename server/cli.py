@@ -495,15 +495,23 @@ def _logging_config() -> dict[str, Any]:
     return config
 
 
-def _existing_sqlite_file(url: str, parser: argparse.ArgumentParser) -> None:
-    """Exit 2 with one line if ``url`` names an SQLite file that does not exist (opening
-    it would create an empty one)."""
+def _missing_sqlite_file(url: str) -> str | None:
+    """The path of the SQLite file ``url`` names if it does not exist (opening it would
+    create an empty one), else None."""
     from server.db import normalize_url
 
     parsed = normalize_url(url)
     if parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:"):
         if not Path(parsed.database).is_file():
-            parser.error(f"no database file {parsed.database!r}: check --database-url")
+            return str(parsed.database)
+    return None
+
+
+def _existing_sqlite_file(url: str, parser: argparse.ArgumentParser) -> None:
+    """Exit 2 with one line if ``url`` names an SQLite file that does not exist."""
+    missing = _missing_sqlite_file(url)
+    if missing is not None:
+        parser.error(f"no database file {missing!r}: check --database-url")
 
 
 def _require_migrated(url: str, parser: argparse.ArgumentParser) -> None:
@@ -604,8 +612,10 @@ def _db(args: argparse.Namespace, parser: _Parser) -> int:
     settings = _settings(args, parser, database_url=args.database_url)
     if args.action == "upgrade":
         _migrate(settings.database_url, parser)
-    else:
-        _existing_sqlite_file(settings.database_url, parser)  # `current` must not create one
+    elif _missing_sqlite_file(settings.database_url):
+        # `current` must not create the file by opening it: no file, no tables
+        sys.stdout.write("(empty)\n")
+        return 0
     sys.stdout.write(f"{current_revision(settings.database_url) or '(empty)'}\n")
     return 0
 

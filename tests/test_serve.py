@@ -26,6 +26,7 @@ def test_db_upgrade_then_current(tmp_path: Path, capsys: pytest.CaptureFixture[s
     url = f"sqlite:///{tmp_path / 'a.db'}"
     assert main(["db", "current", "--database-url", url]) == 0
     assert capsys.readouterr().out.strip() == "(empty)"
+    assert not (tmp_path / "a.db").exists()  # asking did not create it
     assert main(["db", "upgrade", "--database-url", url]) == 0
     assert capsys.readouterr().out.strip() == head_revision()
     assert main(["db", "upgrade", "--database-url", url]) == 0  # a no-op the second time
