@@ -76,7 +76,7 @@ def _rss_now_kb() -> int:
                 if line.startswith("VmRSS:"):
                     return int(line.split()[1])
     except OSError:
-        pass
+        pass  # no /proc (not Linux): the peak below stands in
     return _peak_rss_kb()
 
 
@@ -253,7 +253,7 @@ def measure(backend: str, url: str, study_file: Path, token: str) -> list[dict[s
 
         runs.append(("cli", "parquet"))
     except ImportError:
-        pass
+        pass  # pyarrow is an optional extra: no Parquet row without it
     for mode, fmt in runs:
         proc = subprocess.run(
             [sys.executable, __file__, "--child", mode, fmt, url, str(study_file), token],
