@@ -121,10 +121,15 @@ def test_stubborn_users_teach_the_live_assistant_to_stop_fighting(tmp_path: Path
     stats, versions, runs = _per_version(played["url"])
     made = [r for r in runs if r.model_version is not None]
     assert len(made) >= 3, [(r.status, r.reason) for r in runs]  # the trainer made 3+ versions
-    learned_used = sorted(v for v in stats if v != 0)
+    kind = {mv.version: mv.kind for mv in versions}
+    accepted = {mv.version for mv in versions if mv.status == "accepted"}
+    served = sorted(v for v in stats if v != 0)
+    assert set(served) <= accepted  # only accepted versions ever served
+    # Until the first learned version exists, learned episodes use the newest prior (a
+    # refit of p_me, e.g. version 1); once one does, no prior serves the learned condition.
+    learned_used = [v for v in served if kind[v] == "learned"]
     assert len(learned_used) >= 2, stats  # later episodes record the new versions
-    accepted = {mv.version for mv in versions if mv.kind == "learned" and mv.status == "accepted"}
-    assert set(learned_used) <= accepted  # only accepted versions ever served
+    assert all(v < min(learned_used) for v in served if kind[v] == "prior"), (served, kind)
     # "The last version": the newest that played enough episodes to be measured (the
     # very newest may have been activated as the last bots finished: 2 episodes once).
     last = max(v for v in learned_used if stats[v]["n"] >= 5)
