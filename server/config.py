@@ -72,6 +72,39 @@ class Settings(BaseSettings):
     """Keypresses closer together than this, in milliseconds, are faster than a human can
     press and are refused with an error frame (0 turns the check off)."""
 
+    hello_timeout_seconds: float = Field(default=5.0, gt=0)
+    """Seconds a new game socket has to send ``hello`` before it is closed (4408)."""
+
+    idle_timeout_seconds: float = Field(default=60.0, gt=0)
+    """A game socket that sends no frame for this many seconds is closed (4408); the page
+    pings every 15 s, so only a dead client is."""
+
+    max_frames_per_second: float = Field(default=50.0, gt=0)
+    """Frames of one game socket per second, of any type (a burst of twice as many
+    passes); past it a frame gets the ``rate_limited`` error and is dropped."""
+
+    max_events_per_minute: int = Field(default=120, ge=1)
+    """``event`` frames of one game socket per minute; past it they are not stored."""
+
+    max_event_bytes: int = Field(default=1024, ge=2)
+    """Largest ``data`` of an ``event`` frame, as JSON, in bytes."""
+
+    max_sockets_per_participant: int = Field(default=4, ge=1)
+    """Open game sockets of one participant in one app process; past it a ``hello`` gets
+    ``too_many_sockets`` and close 4429."""
+
+    claim_poll_seconds: float = Field(default=1.0, gt=0)
+    """How often an app process checks that its game sockets still hold their claims
+    (a newer socket in another process, a retired token); on PostgreSQL a notification
+    also closes them at once."""
+
+    write_batch_ms: float = Field(default=5.0, gt=0, le=1000)
+    """The keypress writer stores what is pending from all sockets every this many
+    milliseconds (and at once for the key that ends a trial)."""
+
+    write_batch_rows: int = Field(default=256, ge=1)
+    """...or as soon as this many step rows are pending."""
+
     public_url: str | None = None
     """The URL participants reach the server at (e.g. ``https://study.example.org``),
     used for links handed to MTurk and Prolific; unset means the request's own URL."""

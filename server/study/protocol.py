@@ -1,0 +1,310 @@
+"""The game socket's protocol (docs/protocol.md): its frames, error codes and close codes.
+
+One module for the server (``server/study/ws.py``), the bots (``server/bots/``), the load
+benchmark and the docs test (``tests/test_protocol_docs.py`` checks docs/protocol.md's
+tables against these models and enums). No web code: pydantic and the standard library.
+
+Parsing is strict at the edge: a frame is standard JSON (no ``NaN`` or ``Infinity``), at
+most :data:`MAX_DEPTH` levels deep, every integer within :data:`MAX_INT`, every field of
+its declared type (``true`` is not a number, ``1.0`` is not a sequence number). What
+passes can be stored on SQLite and PostgreSQL alike.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum, StrEnum
+from typing import Annotated, Any, Literal
+
+import pydantic_core
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+
+__all__ = [
+    "CLIENT_EVENTS",
+    "KEYS",
+    "MAX_DEPTH",
+    "MAX_INT",
+    "Ack",
+    "ClientFrame",
+    "Close",
+    "ErrorCode",
+    "ErrorFrame",
+    "EventFrame",
+    "FrameError",
+    "Hello",
+    "KeyFrame",
+    "MapInfo",
+    "Ping",
+    "Pong",
+    "State",
+    "Step",
+    "parse_client_frame",
+]
+
+# The five inputs, in the engine's order (server/engine INPUT_NAMES).
+KEYS = ("left", "right", "up", "down", "rotate")
+KeyName = Literal["left", "right", "up", "down", "rotate"]
+# The event kinds a client may send (the server adds disconnect, reconnect, restart, ...).
+CLIENT_EVENTS = ("focus", "blur", "resize", "visibility", "reload", "error")
+ClientEvent = Literal["focus", "blur", "resize", "visibility", "reload", "error"]
+
+MAX_DEPTH = 8  # levels of nesting in a frame (the frame object itself is level 1)
+MAX_INT = 2**53  # |integer| anywhere in a frame: what a JavaScript number holds exactly
+MAX_SEQ = 1_000_000  # far above any episode's step limit
+MAX_ID = 64  # characters of an episode id
+MAX_TOKEN = 512  # characters of a session token
+MAX_CLIENT_MS = 1e15  # |client_ms|: Date.now() is about 1.8e12
+
+Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
+ClientMs = Annotated[float, Field(ge=-MAX_CLIENT_MS, le=MAX_CLIENT_MS, allow_inf_nan=False)]
+EpisodeId = Annotated[str, Field(min_length=1, max_length=MAX_ID)]
+
+
+class ErrorCode(StrEnum):
+    """The ``code`` of an ``error`` frame. Unless a close follows (``Close``), the
+    connection stays open and the refused frame changed nothing."""
+
+    BAD_JSON = "bad_json"  # not standard JSON, too deep, or not an object
+    UNKNOWN_TYPE = "unknown_type"  # ``type`` missing or not a client frame type
+    BAD_FIELD = "bad_field"  # a field missing, of the wrong type or out of range
+    BAD_TOKEN = "bad_token"  # invalid, expired or retired session token: close 4401
+    HELLO_FIRST = "hello_first"  # a key or event before ``hello``
+    SEQ_GAP = "seq_gap"  # ``seq`` beyond the next expected number: re-send from ``expected``
+    SEQ_REPEAT = "seq_repeat"  # ``seq`` of an episode that never stored it
+    TOO_FAST = "too_fast"  # keys closer than ``min_key_interval_ms``: re-send it later
+    EPISODE_OVER = "episode_over"  # a fresh key for an episode that has ended
+    UNKNOWN_EPISODE = "unknown_episode"  # ``episode`` is not one of this participant's
+    NOT_PLAYING = "not_playing"  # the participant has nothing to play (returned, ...)
+    EXCLUDED = "excluded"  # the refresh policy ended the participant's part: close 4403
+    TOO_LARGE = "too_large"  # a frame above ``max_frame_bytes``: close 1009
+    BINARY = "binary_frame"  # a binary frame: close 1003
+    RATE_LIMITED = "rate_limited"  # more frames or events than the socket's budget
+    HELLO_TIMEOUT = "hello_timeout"  # no ``hello`` within ``hello_timeout_seconds``: 4408
+    TOO_MANY_SOCKETS = "too_many_sockets"  # the participant's sockets are at the cap: 4429
+    WRITE_FAILED = "write_failed"  # keys not stored: a ``state`` follows, re-send after acked
+    UNREPLAYABLE = "unreplayable"  # the episode's stored keys no longer replay: it was ended
+
+
+class Close(IntEnum):
+    """Websocket close codes the server uses. The page reconnects (with backoff) after
+    any of them but ``BAD_TOKEN``, ``EXCLUDED`` and ``SUPERSEDED``."""
+
+    NORMAL = 1000  # the client's own close, or the server shutting down
+    UNSUPPORTED = 1003  # a binary frame
+    TOO_LARGE = 1009  # a frame above max_frame_bytes (far above: before any error frame)
+    SERVER_ERROR = 1011  # a server fault: reconnect, the state is rebuilt from the database
+    TRY_AGAIN = 1013  # the server is shutting down or cannot reach its database
+    BAD_TOKEN = 4401  # the token is invalid, expired or retired: do not reconnect
+    EXCLUDED = 4403  # the refresh policy ended the participant's part: do not reconnect
+    IDLE = 4408  # no hello in time, or no frame for ``idle_timeout_seconds``: reconnect
+    SUPERSEDED = 4409  # another socket (tab, window, process) claimed the participant
+    TOO_MANY = 4429  # too many sockets of one participant: reconnect later
+
+
+class FrameError(ValueError):
+    """A refused frame: answered with an ``error`` frame of ``code``."""
+
+    def __init__(self, code: ErrorCode, message: str, **extra: Any) -> None:
+        super().__init__(message)
+        self.code = code
+        self.extra = extra
+
+    def frame(self) -> ErrorFrame:
+        return ErrorFrame(code=self.code, message=str(self), **self.extra)
+
+
+class _Frame(BaseModel):
+    model_config = ConfigDict(extra="ignore", strict=True, frozen=True)
+
+
+# --- client to server -------------------------------------------------------------------
+
+
+class Hello(_Frame):
+    """The first frame of every connection: who (``token``), and what the client saw."""
+
+    type: Literal["hello"]
+    token: str = Field(min_length=1, max_length=MAX_TOKEN)
+    last_ack: int = Field(default=-1, ge=-1, le=MAX_SEQ)
+    episode: EpisodeId | None = None
+    reload: bool = False
+
+
+class KeyFrame(_Frame):
+    """One keypress: key ``seq`` of ``episode``."""
+
+    type: Literal["key"]
+    episode: EpisodeId
+    seq: Seq
+    key: KeyName
+    client_ms: ClientMs | None = None
+
+
+class EventFrame(_Frame):
+    """A page event to log (never answered)."""
+
+    type: Literal["event"]
+    kind: ClientEvent
+    data: dict[str, Any] = Field(default_factory=dict)
+    client_ms: ClientMs | None = None
+
+    @field_validator("data", mode="before")
+    @classmethod
+    def _plain(cls, value: Any) -> Any:
+        if not isinstance(value, dict):
+            raise ValueError("must be a JSON object")
+        return value
+
+
+class Ping(_Frame):
+    """Answered at once by ``pong`` with the same ``nonce`` (round trips, liveness)."""
+
+    type: Literal["ping"]
+    nonce: int | str | None = Field(default=None, union_mode="left_to_right")
+
+    @field_validator("nonce")
+    @classmethod
+    def _short(cls, value: int | str | None) -> int | str | None:
+        if isinstance(value, str) and len(value) > MAX_ID:
+            raise ValueError(f"at most {MAX_ID} characters")
+        return value
+
+
+ClientFrame = Annotated[Hello | KeyFrame | EventFrame | Ping, Field(discriminator="type")]
+_CLIENT = TypeAdapter(ClientFrame)
+CLIENT_TYPES = ("hello", "key", "event", "ping")
+
+
+# --- server to client -------------------------------------------------------------------
+
+
+class MapInfo(_Frame):
+    name: str
+    rows: list[str]  # the map file's rows (docs/maps.md): # wall, . free, ~ slow, S start
+    width: int
+    height: int
+    goals: list[list[int]]  # [x, y] of each goal, x from the left, y from the top
+
+
+class State(_Frame):
+    """The whole state: after ``hello``, after a trial's last key was stored (the next
+    trial, or ``finished``), and after a failed write (what is stored)."""
+
+    type: Literal["state"] = "state"
+    finished: bool
+    trials: int  # practice and scored trials together
+    episode: str | None = None
+    trial: int | None = None  # 0-based index in the plan (practice first)
+    practice: bool | None = None
+    map: MapInfo | None = None
+    goal: int | None = None  # 0-based index into map.goals: the participant's own goal
+    t: int | None = None  # keys applied so far in this episode (= acked + 1 after hello)
+    x: int | None = None
+    y: int | None = None
+    mode: Literal["H", "V"] | None = None
+    done: bool | None = None
+    acked: int = -1  # the highest stored seq of ``episode`` (-1: none); re-send the rest
+
+
+class Step(_Frame):
+    """The result of key ``seq``, sent as soon as it is applied (before it is stored)."""
+
+    type: Literal["step"] = "step"
+    episode: str
+    seq: int
+    effect: Literal["moved", "wrong_axis", "blocked", "rotated"]
+    action: Literal["keep", "switch"]
+    x: int
+    y: int
+    mode: Literal["H", "V"]
+    done: bool
+    reached: bool
+
+
+class Ack(_Frame):
+    """Key ``seq`` of ``episode`` and every key of it before are stored."""
+
+    type: Literal["ack"] = "ack"
+    episode: str
+    seq: int
+
+
+class ErrorFrame(_Frame):
+    type: Literal["error"] = "error"
+    code: ErrorCode
+    message: str
+    seq: int | None = None
+    expected: int | None = None
+    episode: str | None = None
+
+
+class Pong(_Frame):
+    type: Literal["pong"] = "pong"
+    nonce: int | str | None = None
+
+
+ServerFrame = State | Step | Ack | ErrorFrame | Pong
+
+
+def encode(frame: ServerFrame) -> str:
+    """A server frame as the JSON text sent (``None`` fields left out)."""
+    return frame.model_dump_json(exclude_none=True)
+
+
+# --- parsing ----------------------------------------------------------------------------
+
+
+def _check_plain(value: Any, depth: int) -> None:
+    """Standard JSON within the bounds: depth, integer size (NaN/Infinity never parse)."""
+    if depth > MAX_DEPTH:
+        raise FrameError(ErrorCode.BAD_JSON, f"nested deeper than {MAX_DEPTH} levels")
+    if isinstance(value, dict):
+        for item in value.values():
+            _check_plain(item, depth + 1)
+    elif isinstance(value, list):
+        for item in value:
+            _check_plain(item, depth + 1)
+    elif isinstance(value, int) and not isinstance(value, bool):
+        if abs(value) > MAX_INT:
+            raise FrameError(ErrorCode.BAD_JSON, f"an integer beyond ±2^53: {str(value)[:24]}...")
+    elif isinstance(value, float) and not math.isfinite(value):  # e.g. 1e999
+        raise FrameError(ErrorCode.BAD_JSON, "a number beyond the range of a double")
+
+
+def parse_client_frame(raw: str) -> Hello | KeyFrame | EventFrame | Ping:
+    """One client frame from its text; :class:`FrameError` says what is wrong and what is
+    valid. Never raises anything else (a deep frame is a ``bad_json``, not a crash)."""
+    try:
+        obj = pydantic_core.from_json(raw, allow_inf_nan=False)
+    except ValueError as exc:
+        raise FrameError(ErrorCode.BAD_JSON, f"not standard JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise FrameError(ErrorCode.BAD_JSON, "a frame must be a JSON object")
+    _check_plain(obj, 1)
+    kind = obj.get("type")
+    if kind not in CLIENT_TYPES:
+        raise FrameError(
+            ErrorCode.UNKNOWN_TYPE,
+            f"unknown frame type {str(kind)[:40]!r}; valid: {', '.join(CLIENT_TYPES)}",
+        )
+    try:
+        return _CLIENT.validate_python(obj)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        where = ".".join(str(p) for p in err["loc"][1:]) or "frame"
+        seq = obj.get("seq")
+        seq = seq if isinstance(seq, int) and not isinstance(seq, bool) else None
+        extra = {"seq": seq} if kind == "key" and seq is not None else {}
+        raise FrameError(
+            ErrorCode.BAD_FIELD,
+            f"{kind} field {where!r}: {err['msg']}{_valid(kind, where)}",
+            **extra,
+        ) from None
+
+
+def _valid(kind: str, where: str) -> str:
+    if where == "key":
+        return f" (valid: {', '.join(KEYS)})"
+    if where == "kind":
+        return f" (valid: {', '.join(CLIENT_EVENTS)})"
+    return ""
