@@ -25,13 +25,17 @@ from server.admin.api import router as admin_api_router
 from server.admin.console import router as console_router
 from server.admin.export_api import router as export_router
 from server.config import Settings, get_settings
-from server.db import current_revision_of, make_engine, ping, session_factory
+from server.db import current_revision_of, ping
 from server.deps import StudyDep
+from server.runtime import Database, Runtime
 from server.study.api import router as api_router
+from server.study.claims import Sockets
 from server.study.config import StudyConfig, demo_study, load_study
+from server.study.game import Game
 from server.study.pages import router as pages_router
 from server.study.play import EngineCache
 from server.study.service import ensure_study
+from server.study.writer import StepWriter
 from server.study.ws import router as ws_router
 from server.training.hotswap import ActiveModels
 from server.training.trainer import Trainer
@@ -57,7 +61,9 @@ class Health(BaseModel):
 def healthz(request: Request, study: StudyDep) -> JSONResponse:
     """The process is up, serving ``study`` with ``models``, and its database answers
     (503 if not)."""
-    ok, detail = ping(request.app.state.engine)
+    runtime: Runtime = request.app.state.runtime
+    # the read engine: on SQLite a health check never queues for the writers' lock
+    ok, detail = ping(runtime.db.read_engine if runtime.db is not None else None)
     watcher = request.app.state.models
     body = Health(
         status="ok" if ok else "unavailable",
@@ -76,33 +82,40 @@ def load_configured_study(settings: Settings) -> StudyConfig:
 
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    # One engine (a connection pool) per process. Migrations are not run here: with
-    # several app processes they would race; `assistlab serve` runs them once before.
-    settings: Settings = app.state.settings
-    study: StudyConfig = app.state.study
-    engine = make_engine(settings.database_url)
-    read_engine = make_engine(settings.database_url, readonly=True)
-    app.state.engine = engine
-    app.state.sessions = session_factory(engine)
-    # Long or frequent reads (the model watcher, exports): never SQLite's write lock.
-    app.state.read_sessions = session_factory(read_engine)
-    background: list[ActiveModels | Trainer] = []
-    if ping(engine)[0] and current_revision_of(engine) is not None:
+    # One Database (two pools) per process. Migrations are not run here: with several
+    # app processes they would race; `assistlab serve` runs them once before.
+    runtime: Runtime = app.state.runtime
+    settings, study = runtime.settings, runtime.study
+    db = Database(settings.database_url)
+    runtime.db = db
+    # The older names, for the admin routes and the tests that read them.
+    app.state.engine, app.state.sessions = db.engine, db.sessions
+    app.state.read_sessions = db.read_sessions  # long or frequent reads: never SQLite's lock
+    background: list[ActiveModels | Trainer | StepWriter | Sockets] = []
+    if ping(db.engine)[0] and current_revision_of(db.engine) is not None:
         # the study's row and its prior model (version 0), once per database
-        with app.state.sessions() as s:
+        with db.write() as s:
             ensure_study(s, study)
-            s.commit()
         models = ActiveModels(
-            app.state.read_sessions,
+            db.read_sessions,
             study,
-            app.state.engines,
+            runtime.engines,
             poll_seconds=settings.model_poll_seconds,
             database_url=settings.database_url,
         )
         await run_in_threadpool(models.refresh)  # warm before the first keypress
         models.start()
-        app.state.models = models
+        runtime.models = app.state.models = models
         background.append(models)
+        writer = StepWriter(
+            db, batch_ms=settings.write_batch_ms, batch_rows=settings.write_batch_rows
+        )
+        writer.start()
+        background.append(writer)
+        sockets = Sockets(settings.max_sockets_per_participant)
+        sockets.watch(db, settings.claim_poll_seconds)
+        background.append(sockets)
+        runtime.game = Game(db, study, runtime.engines, settings, writer, sockets)
         if settings.trainer == "embedded":
             trainer = Trainer(
                 settings.database_url,
@@ -110,18 +123,19 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
                 executor="process",  # the fit never competes with keypresses for the GIL
                 lease_seconds=settings.trainer_lease_seconds,
                 poll_seconds=settings.trainer_poll_seconds,
-                engine=engine,
+                engine=db.engine,
             )
             trainer.start()
-            app.state.trainer = trainer
+            runtime.trainer = app.state.trainer = trainer
             background.append(trainer)
     try:
         yield
     finally:
-        for job in reversed(background):
+        runtime.game = None
+        for job in reversed(background):  # the writer stores what is pending as it stops
             await run_in_threadpool(job.stop)
-        engine.dispose()
-        read_engine.dispose()
+        db.dispose()
+        runtime.db = None
         app.state.engine = None
 
 
@@ -138,7 +152,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.trainer = None  # the embedded trainer, unless settings.trainer is "off"
     app.state.templates = Jinja2Templates(directory=TEMPLATES_DIR)
     app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
-    app.state.live_sockets = {}  # participant id -> its live game Connection (server/study/ws.py)
+    app.state.runtime = Runtime(settings, study, app.state.engines)
     app.include_router(router)
     app.include_router(ws_router)
     app.include_router(api_router)

@@ -65,7 +65,15 @@ PARTICIPANT_STATUSES = (
 )
 # ``restarted``: replaced by a new attempt after a reload (refresh_policy restart_trial);
 # ``excluded``: the participant was excluded by a reload during it (refresh_policy exclude).
-EPISODE_OUTCOMES = ("running", "reached", "step_limit", "restarted", "abandoned", "excluded")
+EPISODE_OUTCOMES = (
+    "running",
+    "reached",
+    "step_limit",
+    "restarted",
+    "abandoned",
+    "excluded",
+    "unreplayable",
+)
 # ``prior``: p_me alone (theta = 0), fit on direct teleoperation; ``learned``: p_kl, the
 # prior tilted by a fitted theta (the retraining job).
 MODEL_KINDS = ("prior", "learned")
@@ -88,6 +96,7 @@ EVENT_KINDS = (
     "restart",
     "exclude",
     "superseded",
+    "unreplayable",
 )
 
 # MTurk's WorkerId, AssignmentId and HITId are at most 64 characters, Prolific's ids 24.
@@ -423,7 +432,8 @@ class Episode(Base):
         doc="`running`; `reached` (the goal); `step_limit` (`max_steps` keys without "
         "reaching it); `restarted` (replaced by a newer attempt after a reload); "
         "`excluded` (the participant was excluded by a reload during it); `abandoned` "
-        "(left unfinished)",
+        "(left unfinished); `unreplayable` (its stored keys no longer replayed after a "
+        "change to the engine or a map, so it was ended)",
     )
     n_steps: Mapped[int] = mapped_column(
         Integer, default=0, doc="stored steps (keys) of the episode", info={"unit": "keys"}
@@ -551,7 +561,8 @@ class Event(Base):
     kind: Mapped[str] = mapped_column(
         String(16),
         doc="from the page: `focus`, `blur`, `visibility`, `resize`, `reload`, `error`; from "
-        "the server: `disconnect`, `reconnect`, `restart`, `exclude`, `superseded` "
+        "the server: `disconnect`, `reconnect`, `restart`, `exclude`, `superseded`, "
+        "`unreplayable` "
         "(docs/data.md says what each means and what its payload holds)",
     )
     payload: Mapped[dict[str, Any]] = mapped_column(

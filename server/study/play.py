@@ -41,6 +41,7 @@ __all__ = [
     "close_episode",
     "finish",
     "model_version_for",
+    "model_version_of",
     "next_episode",
     "play_key",
     "rebuild",
@@ -132,7 +133,8 @@ class EngineCache:
         return LiveEpisode(self.world(episode.map_name), episode.goal, assistant, model)
 
 
-def _model_version(repo: Repository, episode: Episode) -> ModelVersion:
+def model_version_of(repo: Repository, episode: Episode) -> ModelVersion:
+    """The model version ``episode`` started with (LookupError if it is missing)."""
     mv = repo.get_model_version(episode.study_id, episode.model_version or 0)
     if mv is None:
         raise LookupError(f"study {episode.study_id} has no model version {episode.model_version}")
@@ -204,7 +206,7 @@ def rebuild(session: Session, episode: Episode, cache: EngineCache) -> tuple[Liv
     (-1 if none). Raises if a stored step does not replay to the same state (which would
     mean the engine or the model changed under a running episode)."""
     repo = Repository(session)
-    live = cache.live(episode, _model_version(repo, episode))
+    live = cache.live(episode, model_version_of(repo, episode))
     last = -1
     for step in repo.list_steps(episode.id):
         rec = live.step(step.key)

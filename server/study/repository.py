@@ -274,6 +274,12 @@ class Repository:
         query = sa.select(Step).where(Step.episode_id == episode_id).order_by(Step.seq)
         return self.session.scalars(query).all()
 
+    def last_seq(self, episode_id: str) -> int:
+        """The highest stored ``seq`` of the episode (-1: none)."""
+        query = sa.select(sa.func.max(Step.seq)).where(Step.episode_id == episode_id)
+        value = self.session.scalar(query)
+        return -1 if value is None else int(value)
+
     def count_steps(self, episode_id: str) -> int:
         query = sa.select(sa.func.count()).select_from(Step).where(Step.episode_id == episode_id)
         return int(self.session.scalar(query) or 0)

@@ -1,0 +1,85 @@
+"""What one app process holds while it runs, typed: :class:`Runtime` and :class:`Database`.
+
+``create_app`` builds a Runtime and stores it as ``app.state.runtime``; the lifespan
+opens its database and starts its background jobs. Request handlers, the game socket and
+the CLI reach the database the same way, through :meth:`Database.write` (one unit of
+work: one transaction, committed when the block ends, rolled back on an exception) or
+:meth:`Database.read` (a read that never takes SQLite's write lock).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import sqlalchemy as sa
+from sqlalchemy.orm import Session, sessionmaker
+
+from server.config import Settings
+from server.db import make_engine, session_factory
+from server.study.config import StudyConfig
+
+if TYPE_CHECKING:
+    from server.study.game import Game
+    from server.study.play import EngineCache
+    from server.training.hotswap import ActiveModels
+    from server.training.trainer import Trainer
+
+__all__ = ["Database", "Runtime"]
+
+
+class Database:
+    """A database's two engines: one for units of work that write (on SQLite their
+    transactions begin IMMEDIATE: writers queue for the lock instead of failing), one for
+    reads (DEFERRED on SQLite: a WAL snapshot that never waits for a writer; read-only
+    sessions on PostgreSQL)."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine: sa.Engine = make_engine(url)
+        self.read_engine: sa.Engine = make_engine(url, readonly=True)
+        self.sessions: sessionmaker[Session] = session_factory(self.engine)
+        self.read_sessions: sessionmaker[Session] = session_factory(self.read_engine)
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.engine.dialect.name == "sqlite"
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        """One unit of work: committed when the block ends, rolled back if it raises."""
+        with self.sessions.begin() as session:
+            yield session
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A read-only session; whatever it did is rolled back when the block ends."""
+        with self.read_sessions() as session:
+            yield session
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+        self.read_engine.dispose()
+
+
+@dataclass
+class Runtime:
+    """One app process: its settings and study, its database (after start-up), its
+    per-process engine objects, the game service and the background jobs."""
+
+    settings: Settings
+    study: StudyConfig
+    engines: EngineCache
+    db: Database | None = None
+    game: Game | None = None
+    models: ActiveModels | None = None
+    trainer: Trainer | None = None
+    extras: dict[str, object] = field(default_factory=dict)
+
+    def database(self) -> Database:
+        """The open database; RuntimeError before start-up (or after shutdown)."""
+        if self.db is None:
+            raise RuntimeError("the app has not started: its database is not open")
+        return self.db

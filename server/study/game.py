@@ -1,0 +1,525 @@
+"""The game service: the study's rules for one socket, with no web code.
+
+``ws.py`` parses a frame and calls one of :class:`Game`'s methods; each returns the
+frames to send (``server/study/protocol.py``) or raises one of this module's exceptions
+(:class:`BadToken`, :class:`Superseded`, :class:`Excluded`) or a ``FrameError``.
+
+- :meth:`Game.hello` (a unit of work) authenticates, claims the participant, applies the
+  refresh policy and rebuilds the episode from its stored keys.
+- :meth:`Game.key` applies a key **in memory** (no database: the engine is
+  deterministic and the episode's model version fixed) and hands its row to the
+  process's :class:`~server.study.writer.StepWriter`, which stores it with everything
+  else pending and reports back with :meth:`Game.stored` (the ``ack``) or a failure
+  (:meth:`Game.resync`, which rebuilds from the database).
+- :meth:`Game.next_trial` (a unit of work) opens the next trial once the key that ended
+  the last one is stored.
+
+A :class:`Conn` is one socket's game state. It is only touched from the event loop, but
+for the two flags the writer sets from its thread (``broken``, read by :meth:`Game.key`).
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from time import perf_counter_ns
+
+from sqlalchemy.orm import Session
+
+from server.config import Settings
+from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode, StepRecord
+from server.runtime import Database
+from server.study import tokens
+from server.study.claims import Sockets
+from server.study.config import StudyConfig
+from server.study.models import Episode, Event, Participant, new_id
+from server.study.play import (
+    EngineCache,
+    close_episode,
+    model_version_of,
+    next_episode,
+    restart_episode,
+    step_row,
+)
+from server.study.protocol import (
+    Ack,
+    ErrorCode,
+    ErrorFrame,
+    EventFrame,
+    FrameError,
+    Hello,
+    KeyFrame,
+    MapInfo,
+    ServerFrame,
+    State,
+    Step,
+)
+from server.study.repository import Repository
+from server.study.service import BadTransition, advance
+from server.study.writer import PendingEvent, PendingStep, StepWriter
+
+__all__ = ["BadToken", "Conn", "Excluded", "Game", "Superseded", "Unreplayable"]
+
+Records = dict[int, StepRecord]  # seq -> the engine's record of an applied key
+KEYS_INDEX = {name: i for i, name in enumerate(INPUT_NAMES)}
+EXCLUDED_MESSAGE = (
+    "You reloaded the page during a trial. This study's rules do not allow that (the "
+    "trial could not be used), so your part in the study has ended. Please return the "
+    "task; it cannot be submitted."
+)
+
+
+class BadToken(Exception):
+    """The hello's token is invalid, expired or retired: close 4401."""
+
+
+class Superseded(Exception):
+    """A newer socket of the same participant holds the claim: close 4409."""
+
+
+class Excluded(Exception):
+    """The refresh policy ``exclude`` ended the participant's part: close 4403."""
+
+
+class Unreplayable(RuntimeError):
+    """An episode's stored keys do not replay to their stored states."""
+
+
+@dataclass(eq=False)
+class Conn:
+    """One game socket's state. ``post`` delivers a writer or registry signal to the
+    socket's own task (thread-safe); ws.py sets it."""
+
+    socket_id: str = field(default_factory=new_id)
+    post: Callable[[object], None] = field(default=lambda _signal: None)
+    participant_id: str | None = None
+    token_hash: str = ""
+    claim: int = 0  # the participant's socket_claims when this socket claimed it
+    episode: Episode | None = None  # detached copy of the episode being played
+    live: LiveEpisode | None = None
+    expected: int = 0  # the next seq of the episode
+    stored: int = -1  # the highest seq of the episode known to be stored
+    records: dict[int, StepRecord] = field(default_factory=dict)  # applied this episode
+    epoch: int = 0  # bumped by every rebuild: the writer drops rows of older epochs
+    broken: bool = False  # a write of its rows failed: no key until a resync
+    ending: bool = False  # the key that ends the episode is applied, not yet stored
+    last_key_at: float = -1e9
+    closed: bool = False  # superseded, excluded or gone: nothing more is answered
+    events: list[float] = field(default_factory=list)  # monotonic times of recent events
+
+
+def _rebuild(session: Session, episode: Episode, cache: EngineCache) -> tuple[LiveEpisode, Records]:
+    repo = Repository(session)
+    live = cache.live(episode, model_version_of(repo, episode))
+    records: dict[int, StepRecord] = {}
+    for step in repo.list_steps(episode.id):
+        rec = live.step(step.key)
+        if rec.state_after != step.state_after or rec.action != step.action:
+            raise Unreplayable(f"episode {episode.id} step {step.seq} does not replay")
+        records[step.seq] = rec
+    return live, records
+
+
+class Game:
+    """The game of one app process over its database, engine cache and writer."""
+
+    def __init__(
+        self,
+        db: Database,
+        study: StudyConfig,
+        cache: EngineCache,
+        settings: Settings,
+        writer: StepWriter,
+        sockets: Sockets,
+    ) -> None:
+        self.db, self.study, self.cache, self.settings = db, study, cache, settings
+        self.writer, self.sockets = writer, sockets
+        self.trials = study.practice_trials + study.trials_per_participant
+
+    # --- frames out -------------------------------------------------------------------
+
+    def state(self, conn: Conn) -> State:
+        if conn.episode is None or conn.live is None:
+            return State(finished=True, trials=self.trials)
+        ep, live = conn.episode, conn.live
+        grid = self.cache.grids[ep.map_name]
+        x, y, mode = live.world.coords(live.state)
+        return State(
+            finished=False,
+            trials=self.trials,
+            episode=ep.id,
+            trial=ep.trial_index,
+            practice=ep.practice,
+            map=MapInfo(
+                name=grid.name,
+                rows=grid.to_text().splitlines(),
+                width=grid.width,
+                height=grid.height,
+                goals=[list(g) for g in grid.goals],
+            ),
+            goal=ep.goal,
+            t=live.t,
+            x=x,
+            y=y,
+            mode="HV"[mode],  # type: ignore[arg-type]
+            done=live.done,
+            acked=conn.stored,
+        )
+
+    @staticmethod
+    def step(episode_id: str, seq: int, rec: StepRecord, live: LiveEpisode) -> Step:
+        x, y, mode = live.world.coords(rec.state_after)
+        return Step(
+            episode=episode_id,
+            seq=seq,
+            effect=EFFECT_NAMES[rec.effect],  # type: ignore[arg-type]
+            action=ACTION_NAMES[rec.action],  # type: ignore[arg-type]
+            x=x,
+            y=y,
+            mode="HV"[mode],  # type: ignore[arg-type]
+            done=rec.done,
+            reached=rec.reached,
+        )
+
+    # --- hello ------------------------------------------------------------------------
+
+    def authenticate(self, conn: Conn, token: str) -> str:
+        """The participant id of ``token`` (signature and age only; no database)."""
+        try:
+            participant_id = tokens.verify(token, self.settings.secret_key)
+        except tokens.TokenError as exc:
+            raise BadToken(str(exc)) from None
+        if conn.participant_id not in (None, participant_id):
+            raise FrameError(ErrorCode.BAD_FIELD, "a socket plays for one participant only")
+        conn.participant_id = participant_id
+        return participant_id
+
+    def hello(self, conn: Conn, frame: Hello, participant_id: str) -> list[ServerFrame]:
+        """Claim the participant for ``conn`` and rebuild its episode (a unit of work)."""
+        frames: list[ServerFrame] = []
+        with self.db.write() as s:
+            repo = Repository(s)
+            participant = repo.lock_participant(participant_id)
+            if participant is None:
+                raise BadToken("session token names no participant")
+            if not hmac.compare_digest(
+                participant.token_hash or "", tokens.token_hash(frame.token)
+            ):
+                raise BadToken("session token was replaced by a newer one (resumed elsewhere)")
+            if conn.claim and participant.live_socket != conn.socket_id:
+                raise Superseded()  # a re-hello never takes the claim back from a newer socket
+            conn.participant_id, conn.token_hash = participant.id, participant.token_hash or ""
+            if participant.status == "consented":
+                try:
+                    advance(s, participant, "started")
+                except BadTransition:
+                    pass  # another socket moved it first
+            if participant.status not in ("started", "completed"):
+                raise FrameError(
+                    ErrorCode.NOT_PLAYING,
+                    f"participant is {participant.status}: there is nothing to play",
+                )
+            if not conn.claim:  # the claim every batch of keys checks, in commit order
+                participant.socket_claims += 1
+                participant.live_socket = conn.socket_id
+                conn.claim = participant.socket_claims
+                self.sockets.notify_claim(s, participant.id)
+            episode, live, records, notes = self._open(s, participant, reload=frame.reload)
+            if participant.status == "abandoned":  # excluded by the refresh policy
+                conn.closed = True
+            frames += notes
+            if frame.episode is not None and (episode is None or frame.episode != episode.id):
+                old = s.get(Episode, frame.episode)
+                if old is not None and old.participant_id == participant.id:
+                    last = repo.last_seq(old.id)
+                    if last >= 0:
+                        frames.append(Ack(episode=old.id, seq=last))
+            if episode is not None and records:
+                repo.insert_event(
+                    Event(
+                        participant_id=participant.id,
+                        episode_id=episode.id,
+                        kind="reconnect",
+                        payload={
+                            "last_ack": frame.last_ack,
+                            "stored": max(records),
+                            "reload": frame.reload,
+                        },
+                    )
+                )
+        if conn.closed:
+            raise Excluded(EXCLUDED_MESSAGE)  # after the unit of work stored the exclusion
+        self._begin(conn, episode, live, records)
+        return [*frames, self.state(conn)]
+
+    def _open(
+        self, s: Session, participant: Participant, *, reload: bool
+    ) -> tuple[Episode | None, LiveEpisode | None, Records, list[ServerFrame]]:
+        """The episode to play, rebuilt: the running one or the next trial's (None: all
+        played; the participant is then completed). A reload applies the refresh policy;
+        an episode that does not replay is ended as ``unreplayable``."""
+        notes: list[ServerFrame] = []
+        first = True
+        while True:
+            episode = next_episode(s, self.study, participant, self.cache)
+            if episode is None:
+                if participant.status == "started":
+                    advance(s, participant, "completed")
+                return None, None, {}, notes
+            if first and reload and self.study.refresh_policy != "resume":
+                again = self._refresh(s, participant, episode)
+                if again is None:
+                    return None, None, {}, notes  # excluded
+                episode = again
+            first = False
+            try:
+                live, records = _rebuild(s, episode, self.cache)
+            except Unreplayable as exc:
+                close_episode(s, episode, "unreplayable")
+                Repository(s).insert_event(
+                    Event(
+                        participant_id=participant.id,
+                        episode_id=episode.id,
+                        kind="unreplayable",
+                        payload={"reason": str(exc)},
+                    )
+                )
+                notes.append(
+                    ErrorFrame(
+                        code=ErrorCode.UNREPLAYABLE,
+                        message="this trial could not be resumed after a change to the "
+                        "study; it was ended and the next one starts",
+                        episode=episode.id,
+                    )
+                )
+                continue
+            s.expunge(episode)  # readable after the unit of work, never reloaded
+            return episode, live, records, notes
+
+    def _refresh(self, s: Session, participant: Participant, episode: Episode) -> Episode | None:
+        """A reload in the middle of ``episode``: ``restart_trial`` keeps it as a
+        ``restarted`` attempt and opens the next; ``exclude`` ends the participant's part
+        (a practice round is restarted instead: it is not data) and returns None."""
+        repo = Repository(s)
+        n_steps = repo.last_seq(episode.id) + 1
+        if n_steps == 0:
+            return episode  # nothing played yet: nothing to restart
+        if self.study.refresh_policy == "restart_trial" or episode.practice:
+            again = restart_episode(s, episode)
+            repo.insert_event(
+                Event(
+                    participant_id=participant.id,
+                    episode_id=episode.id,
+                    kind="restart",
+                    payload={"steps": n_steps, "attempt": again.attempt, "next_episode": again.id},
+                )
+            )
+            return again
+        close_episode(s, episode, "excluded")
+        advance(s, participant, "abandoned")
+        participant.live_socket = None
+        repo.insert_event(
+            Event(
+                participant_id=participant.id,
+                episode_id=episode.id,
+                kind="exclude",
+                payload={"steps": n_steps, "reason": "reload during a trial"},
+            )
+        )
+        return None
+
+    def _begin(
+        self, conn: Conn, episode: Episode | None, live: LiveEpisode | None, records: Records
+    ) -> None:
+        conn.epoch += 1  # rows of the state before are dropped by the writer
+        conn.episode, conn.live, conn.records = episode, live, records
+        conn.stored = max(records) if records else -1
+        conn.expected = conn.stored + 1
+        conn.broken = conn.ending = False
+
+    # --- keys -------------------------------------------------------------------------
+
+    def key(self, conn: Conn, frame: KeyFrame) -> list[ServerFrame] | None:
+        """Apply a key in memory and queue its row; the frames to send now. None: the key
+        names another episode, answer it from the database (:meth:`old_key`)."""
+        seq = frame.seq
+        if conn.episode is None or conn.live is None:
+            if not conn.claim:
+                raise FrameError(ErrorCode.HELLO_FIRST, "send hello before keys", seq=seq)
+            raise FrameError(ErrorCode.EPISODE_OVER, "every trial is over", seq=seq)
+        episode, live = conn.episode, conn.live
+        if frame.episode != episode.id:
+            return None
+        if conn.broken:
+            raise FrameError(
+                ErrorCode.WRITE_FAILED, "keys were not stored: wait for the state", seq=seq
+            )
+        if seq < conn.expected:
+            rec = conn.records.get(seq)
+            if rec is None:
+                raise FrameError(ErrorCode.SEQ_REPEAT, f"key {seq} was never applied", seq=seq)
+            again: list[ServerFrame] = [self.step(episode.id, seq, rec, live)]
+            if seq <= conn.stored:
+                again.append(Ack(episode=episode.id, seq=conn.stored))
+            return again
+        if seq > conn.expected:
+            raise FrameError(
+                ErrorCode.SEQ_GAP,
+                f"key {seq} arrived before key {conn.expected}; re-send from {conn.expected}",
+                seq=seq,
+                expected=conn.expected,
+                episode=episode.id,
+            )
+        if live.done:
+            raise FrameError(ErrorCode.EPISODE_OVER, "the trial has ended", seq=seq)
+        now = time.monotonic()
+        if now - conn.last_key_at < self.settings.min_key_interval_ms / 1000.0:
+            raise FrameError(
+                ErrorCode.TOO_FAST,
+                f"keys must be at least {self.settings.min_key_interval_ms} ms apart "
+                "(the server's clock); send this key again",
+                seq=seq,
+            )
+        conn.last_key_at = now
+        t0 = perf_counter_ns()
+        try:
+            rec = live.step(KEYS_INDEX[frame.key])
+        except Exception:
+            conn.live = None  # never run ahead of what can be rebuilt: reconnect
+            raise
+        decision_us = (perf_counter_ns() - t0) / 1e3
+        conn.expected, conn.records[seq] = seq + 1, rec
+        row = step_row(rec, seq=seq, condition=episode.condition, decision_us=decision_us)
+        row.update(episode_id=episode.id, client_time_ms=frame.client_ms)
+        ends = None
+        if rec.done:
+            conn.ending = True
+            ends = "reached" if rec.reached else "step_limit"
+        self.writer.submit(PendingStep(conn, conn.epoch, episode.id, seq, row, ends))
+        return [self.step(episode.id, seq, rec, live)]
+
+    def old_key(self, conn: Conn, frame: KeyFrame) -> list[ServerFrame]:
+        """A key naming another episode (re-sent after its trial ended): its stored step
+        and ack, or a refusal; never applied to the current episode (a read)."""
+        with self.db.read() as s:
+            episode = s.get(Episode, frame.episode)
+            if episode is None or episode.participant_id != conn.participant_id:
+                raise FrameError(
+                    ErrorCode.UNKNOWN_EPISODE,
+                    f"episode {frame.episode[:64]!r} is not one of this participant's",
+                    seq=frame.seq,
+                )
+            steps = Repository(s).list_steps(episode.id)
+            hit = next((st for st in steps if st.seq == frame.seq), None)
+            if hit is None:
+                raise FrameError(
+                    ErrorCode.EPISODE_OVER,
+                    f"episode {episode.id} has ended; key {frame.seq} was not stored",
+                    seq=frame.seq,
+                    episode=episode.id,
+                )
+            world = self.cache.world(episode.map_name)
+            x, y, mode = world.coords(hit.state_after)
+            last = steps[-1].seq
+            done = hit.seq == last and episode.outcome != "running"
+            return [
+                Step(
+                    episode=episode.id,
+                    seq=hit.seq,
+                    effect=EFFECT_NAMES[hit.effect],  # type: ignore[arg-type]
+                    action=ACTION_NAMES[hit.action],  # type: ignore[arg-type]
+                    x=x,
+                    y=y,
+                    mode="HV"[mode],  # type: ignore[arg-type]
+                    done=done,
+                    reached=done and episode.outcome == "reached",
+                ),
+                Ack(episode=episode.id, seq=last),
+            ]
+
+    def stored(self, conn: Conn, episode_id: str, seq: int) -> list[ServerFrame]:
+        """The writer stored ``conn``'s keys of ``episode_id`` up to ``seq``: the ack."""
+        if conn.episode is None or episode_id != conn.episode.id or seq <= conn.stored:
+            return []
+        conn.stored = seq
+        return [Ack(episode=episode_id, seq=seq)]
+
+    @staticmethod
+    def trial_over(conn: Conn) -> bool:
+        """The key that ended the episode is stored: time for :meth:`next_trial`."""
+        return conn.ending and conn.live is not None and conn.stored == conn.live.t - 1
+
+    def next_trial(self, conn: Conn) -> list[ServerFrame]:
+        """After the key that ended a trial is stored: the next trial's state (a unit of
+        work; ``conn`` must still hold the claim)."""
+        with self.db.write() as s:
+            participant = Repository(s).lock_participant(conn.participant_id or "")
+            if participant is None or participant.live_socket != conn.socket_id:
+                raise Superseded()
+            episode, live, records, notes = self._open(s, participant, reload=False)
+        self._begin(conn, episode, live, records)
+        return [*notes, self.state(conn)]
+
+    def resync(self, conn: Conn) -> list[ServerFrame]:
+        """After a failed write: the state as stored (a read); the client re-sends."""
+        with self.db.read() as s:
+            participant = s.get(Participant, conn.participant_id or "")
+            if participant is None or participant.live_socket != conn.socket_id:
+                raise Superseded()
+            assert conn.episode is not None
+            episode = s.get(Episode, conn.episode.id)
+            assert episode is not None
+            live, records = _rebuild(s, episode, self.cache)
+            s.expunge(episode)
+        self._begin(conn, episode, live, records)
+        failed = ErrorFrame(
+            code=ErrorCode.WRITE_FAILED,
+            message=f"keys after {conn.stored} were not stored; re-send them",
+            episode=episode.id,
+        )
+        if live.done:  # the key that ended the trial was stored after all
+            return [failed, *self.next_trial(conn)]
+        return [failed, self.state(conn)]
+
+    # --- events -----------------------------------------------------------------------
+
+    def event(self, conn: Conn, frame: EventFrame) -> None:
+        """Queue a page event for storage, within the socket's budget."""
+        if not conn.claim:
+            raise FrameError(ErrorCode.HELLO_FIRST, "send hello before events")
+        size = len(json.dumps(frame.data, separators=(",", ":")))
+        if size > self.settings.max_event_bytes:
+            raise FrameError(
+                ErrorCode.BAD_FIELD,
+                f"event data of {size} bytes; at most {self.settings.max_event_bytes}",
+            )
+        now = time.monotonic()
+        conn.events = [t for t in conn.events if now - t < 60.0]
+        if len(conn.events) >= self.settings.max_events_per_minute:
+            raise FrameError(
+                ErrorCode.RATE_LIMITED,
+                f"at most {self.settings.max_events_per_minute} events a minute; not stored",
+            )
+        conn.events.append(now)
+        self.log(conn, frame.kind, frame.data, frame.client_ms)
+
+    def log(
+        self, conn: Conn, kind: str, data: dict[str, object], client_ms: float | None = None
+    ) -> None:
+        """Queue an event row of ``conn``'s participant (stored with the next batch)."""
+        if conn.participant_id is None:
+            return
+        self.writer.submit(
+            PendingEvent(
+                {
+                    "participant_id": conn.participant_id,
+                    "episode_id": conn.episode.id if conn.episode is not None else None,
+                    "kind": kind,
+                    "payload": data,
+                    "client_time_ms": client_ms,
+                }
+            )
+        )

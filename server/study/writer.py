@@ -1,0 +1,254 @@
+"""The keypress writer: group commit of every socket's step rows, fenced by the claim.
+
+One per app process, on a thread of its own. Sockets hand it rows (:meth:`submit`); it
+stores everything pending in one transaction every ``write_batch_ms``, as soon as
+``write_batch_rows`` rows are pending, or at once for a key that ends a trial. Then it
+tells each socket what is durable (:class:`Stored`), and only then does the socket send
+its ``ack``. Inside the transaction it locks the rows of the participants concerned and
+keeps only the rows of sockets that still hold their participant's claim with the token
+they authenticated with (the fencing check): a socket superseded by a newer one in any
+process, or whose token a re-join retired, stores nothing more (:class:`Fenced`).
+
+A failed transaction stores nothing and acknowledges nothing: each socket concerned is
+marked ``broken`` (its next keys are refused until it is rebuilt) and told
+(:class:`Failed`); it rebuilds its state from the database and the client re-sends.
+``(episode_id, seq)`` is unique, so a row that is somehow stored already is reported as a
+failure of its socket too, never stored twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import sqlalchemy as sa
+from sqlalchemy.dialects import postgresql, sqlite
+
+from server.study.models import Episode, Event, Participant, Step
+from server.study.play import close_episode
+
+if TYPE_CHECKING:
+    from server.runtime import Database
+    from server.study.game import Conn
+
+__all__ = ["Failed", "Fenced", "PendingEvent", "PendingStep", "StepWriter", "Stored"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class PendingStep:
+    conn: Conn
+    epoch: int  # the socket's epoch when the key was applied
+    episode_id: str
+    seq: int
+    row: dict[str, Any]  # the step row, episode_id and client_time_ms included
+    ends: str | None  # the episode's outcome if this key ended it
+
+
+@dataclass(frozen=True, slots=True)
+class PendingEvent:
+    row: dict[str, Any]  # participant_id, episode_id, kind, payload, client_time_ms
+
+
+@dataclass(frozen=True, slots=True)
+class Stored:
+    """``episode_id``'s keys up to ``seq`` are durable."""
+
+    episode_id: str
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class Failed:
+    """Keys of the socket were not stored: rebuild from the database."""
+
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class Fenced:
+    """The socket lost its claim (``superseded``) or its token (``retired``)."""
+
+    reason: str
+
+
+_FLUSH = object()  # wakes the writer to store what is pending at once
+_STOP = object()
+
+
+class StepWriter:
+    """Group commit on a thread of its own (start/stop with the app's lifespan)."""
+
+    def __init__(
+        self,
+        db: Database,
+        *,
+        batch_ms: float = 5.0,
+        batch_rows: int = 256,
+        before_commit: Callable[[sa.orm.Session], None] | None = None,
+    ) -> None:
+        self.db = db
+        self.batch_s = batch_ms / 1000.0
+        self.batch_rows = batch_rows
+        self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        # a test's fault injection: runs inside each batch's transaction, before commit
+        self.before_commit = before_commit
+        self.batches = 0
+        self.rows = 0
+        self.failures = 0
+        insert = postgresql.insert if db.engine.dialect.name == "postgresql" else sqlite.insert
+        self._insert_steps = (
+            insert(Step)
+            .on_conflict_do_nothing(index_elements=["episode_id", "seq"])
+            .returning(Step.episode_id, Step.seq)
+        )
+        self._lock_for_update = db.engine.dialect.name == "postgresql"
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="step-writer", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Store what is pending, then end the thread."""
+        if self._thread is None:
+            return
+        self._queue.put(_STOP)
+        self._thread.join(timeout)
+        self._thread = None
+
+    def submit(self, item: PendingStep | PendingEvent) -> None:
+        """Queue a row (thread-safe, never blocks); a trial's last key is stored at once."""
+        self._queue.put(item)
+        if isinstance(item, PendingStep) and item.ends is not None:
+            self._queue.put(_FLUSH)
+
+    def flush(self) -> None:
+        self._queue.put(_FLUSH)
+
+    # --- the thread -------------------------------------------------------------------
+
+    def _run(self) -> None:
+        stopping = False
+        while not stopping:
+            first = self._queue.get()
+            if first is _STOP:
+                break
+            batch: list[PendingStep | PendingEvent] = []
+            if isinstance(first, PendingStep | PendingEvent):
+                batch.append(first)
+            deadline = time.monotonic() + self.batch_s
+            while len(batch) < self.batch_rows:
+                wait = deadline - time.monotonic()
+                try:
+                    item = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is _STOP:
+                    stopping = True
+                    break
+                if item is _FLUSH:
+                    break
+                assert isinstance(item, PendingStep | PendingEvent)
+                batch.append(item)
+            if batch:
+                self._store(batch)
+
+    def _store(self, batch: list[PendingStep | PendingEvent]) -> None:
+        steps = [
+            b
+            for b in batch
+            if isinstance(b, PendingStep) and b.epoch == b.conn.epoch and not b.conn.broken
+        ]
+        events = [b.row for b in batch if isinstance(b, PendingEvent)]
+        conns = {id(p.conn): p.conn for p in steps}
+        fenced: dict[int, str] = {}
+        try:
+            with self.db.write() as s:
+                fenced = self._fence(s, list(conns.values()))
+                rows = [p.row for p in steps if id(p.conn) not in fenced]
+                stored: set[tuple[str, int]] = set()
+                if rows:
+                    stored = {(e, q) for e, q in s.execute(self._insert_steps, rows)}
+                bad = {
+                    id(p.conn)
+                    for p in steps
+                    if id(p.conn) not in fenced and (p.episode_id, p.seq) not in stored
+                }
+                if bad:
+                    raise _Clash(bad)
+                for p in steps:
+                    if p.ends is not None and id(p.conn) not in fenced:
+                        episode = s.get(Episode, p.episode_id)
+                        if episode is not None and episode.outcome == "running":
+                            close_episode(s, episode, p.ends)
+                if events:
+                    s.execute(sa.insert(Event), events)
+                if self.before_commit is not None:
+                    self.before_commit(s)
+        except _Clash as exc:
+            # A row stored already (the socket ran behind the database): rebuild those
+            # sockets; store the rest of the batch again without them.
+            for key in exc.conns:
+                self._fail(conns[key], "a key was stored already")
+            rest = [
+                b for b in batch if not (isinstance(b, PendingStep) and id(b.conn) in exc.conns)
+            ]
+            if rest:
+                self._store(rest)
+            return
+        except Exception as exc:
+            self.failures += 1
+            logger.exception("a batch of %d keys and %d events failed", len(steps), len(events))
+            for conn in conns.values():
+                self._fail(conn, f"{type(exc).__name__}")
+            return
+        self.batches += 1
+        self.rows += len(steps) - sum(1 for p in steps if id(p.conn) in fenced)
+        highest: dict[int, tuple[Conn, str, int]] = {}
+        for p in steps:
+            if id(p.conn) in fenced:
+                continue
+            highest[id(p.conn)] = (p.conn, p.episode_id, p.seq)  # in submission order
+        for conn, episode_id, seq in highest.values():
+            conn.post(Stored(episode_id, seq))
+        for key, reason in fenced.items():
+            conns[key].post(Fenced(reason))
+
+    def _fence(self, s: sa.orm.Session, conns: list[Conn]) -> dict[int, str]:
+        """Lock the participants of ``conns`` and say which sockets lost their claim."""
+        ids = sorted({c.participant_id for c in conns if c.participant_id is not None})
+        if not ids:
+            return {}
+        query = sa.select(Participant.id, Participant.live_socket, Participant.token_hash).where(
+            Participant.id.in_(ids)
+        )
+        if self._lock_for_update:
+            # the same row lock a hello takes: a claim commits wholly before or after us
+            query = query.order_by(Participant.id).with_for_update(key_share=True)
+        rows = {pid: (sock, tok) for pid, sock, tok in s.execute(query)}
+        fenced: dict[int, str] = {}
+        for c in conns:
+            sock, tok = rows.get(c.participant_id or "", (None, None))
+            if tok != c.token_hash:
+                fenced[id(c)] = "retired"
+            elif sock != c.socket_id:
+                fenced[id(c)] = "superseded"
+        return fenced
+
+    @staticmethod
+    def _fail(conn: Conn, reason: str) -> None:
+        conn.broken = True
+        conn.post(Failed(reason))
+
+
+class _Clash(Exception):
+    def __init__(self, conns: set[int]) -> None:
+        super().__init__("rows stored already")
+        self.conns = conns
