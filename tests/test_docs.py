@@ -59,3 +59,21 @@ def test_every_database_column_is_documented() -> None:
         section = text.split(heading, 1)[1].split("\n## ", 1)[0]
         for column in table.columns:
             assert f"| `{column.name}` |" in section, f"{table.name}.{column.name}"
+
+
+def test_every_settings_default_in_the_docs_is_the_code_default() -> None:
+    """The Default column of docs/settings.md: `value` as the code has it, or "unset"."""
+    from server.config import Settings
+
+    rows = {}
+    for line in (DOCS / "settings.md").read_text().splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if line.startswith("| `") and len(cells) >= 3:
+            rows[cells[0].strip("`")] = cells[2]
+    for name, field in Settings.model_fields.items():
+        documented = rows.get(name)
+        code = "unset" if field.default is None else f"`{field.default}`"
+        assert documented == code, (
+            f"docs/settings.md says the default of {name} is {documented}; server/config.py "
+            f"has {code}: fix the Default cell"
+        )
