@@ -77,3 +77,36 @@ def test_every_settings_default_in_the_docs_is_the_code_default() -> None:
             f"docs/settings.md says the default of {name} is {documented}; server/config.py "
             f"has {code}: fix the Default cell"
         )
+
+
+def test_every_route_and_field_of_the_participant_api_is_documented() -> None:
+    """docs/api.md's first part: a `### METHOD /api/...` section per route, and a table
+    row per field of every request and response body."""
+    import typing
+
+    from fastapi.routing import APIRoute
+    from pydantic import BaseModel
+
+    from server.study.api import router
+
+    router_module = "server.study.api"
+    text = (DOCS / "api.md").read_text().split("\n# The admin API\n", 1)[0]
+    routes = [r for r in router.routes if isinstance(r, APIRoute)]
+    assert len(routes) >= 5
+    for route in routes:
+        for method in route.methods or ():
+            assert f"### `{method} {route.path}`" in text, (
+                f"docs/api.md has no section '### `{method} {route.path}`'"
+            )
+        hints = typing.get_type_hints(route.endpoint)
+        models = [  # the bodies (not the study and settings the route depends on)
+            t
+            for t in hints.values()
+            if isinstance(t, type) and issubclass(t, BaseModel) and t.__module__ == router_module
+        ]
+        for model in models:
+            for name in model.model_fields:
+                assert f"| `{name}` |" in text, (
+                    f"docs/api.md documents no field `{name}` of {model.__name__} "
+                    f"({route.path}): add a table row for it"
+                )
