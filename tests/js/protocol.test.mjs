@@ -1,0 +1,636 @@
+// The game client's protocol state machine (static/game/protocol.js) against the rules
+// of docs/protocol.md, with a fake clock and a recorded `send`: no browser, no server.
+// Run: node --test tests/js/
+
+import assert from "node:assert/strict";
+import { test } from "node:test";
+
+import {
+  BACKOFF_MAX_MS,
+  GameProtocol,
+  KEY_GAP_MS,
+  PING_EVERY_MS,
+  STALL_MS,
+  TOO_FAST_RESEND_MS,
+} from "../../static/game/protocol.js";
+
+const MAP = {
+  name: "tiny",
+  rows: ["S..1", ".#..", "...2"],
+  width: 4,
+  height: 3,
+  goals: [
+    [3, 0],
+    [3, 2],
+  ],
+};
+
+function state(episode, t = 0, extra = {}) {
+  return {
+    type: "state",
+    finished: false,
+    trials: 2,
+    episode,
+    trial: 0,
+    practice: true,
+    map: MAP,
+    goal: 0,
+    t,
+    x: t,
+    y: 0,
+    mode: "H",
+    done: false,
+    acked: t - 1,
+    ...extra,
+  };
+}
+
+function step(episode, seq, extra = {}) {
+  return {
+    type: "step",
+    episode,
+    seq,
+    effect: "moved",
+    action: "keep",
+    x: seq + 1,
+    y: 0,
+    mode: "H",
+    done: false,
+    reached: false,
+    ...extra,
+  };
+}
+
+/** A protocol client on a fake clock; `sent` holds every frame, `log` every hook call. */
+function harness(options = {}) {
+  const clock = { t: 1000 };
+  const sent = [];
+  const log = [];
+  const record =
+    (name) =>
+    (...args) =>
+      log.push([name, ...args]);
+  const hooks = {};
+  const names = ["open", "close", "state", "step", "ack", "link", "fatal", "warn", "rtt", "notice"];
+  for (const name of names) hooks[name] = record(name);
+  const p = new GameProtocol({
+    token: "tok-123",
+    send: (frame) => sent.push(frame),
+    now: () => clock.t,
+    wallMs: () => 1_700_000_000_000 + clock.t,
+    random: options.random ?? (() => 1),
+    episode: options.episode ?? null,
+    lastAck: options.lastAck ?? -1,
+    reload: options.reload ?? true,
+    hooks,
+  });
+  const h = {
+    p,
+    clock,
+    sent,
+    log,
+    /** Move the clock by `ms`, running every tick that falls due on the way. */
+    advance(ms) {
+      const end = clock.t + ms;
+      for (let i = 0; i < 10000; i++) {
+        const at = p.wakeAt();
+        if (at === null || at > end) break;
+        clock.t = Math.max(clock.t, at);
+        p.tick();
+      }
+      clock.t = end;
+    },
+    recv(frame) {
+      p.received(JSON.stringify(frame));
+    },
+    /** Frames of one type sent since `from`. */
+    of(type, from = 0) {
+      return sent.slice(from).filter((f) => f.type === type);
+    },
+    hooked(name) {
+      return log.filter((entry) => entry[0] === name);
+    },
+    /** Start, open, and receive `st`: a synced client. */
+    connect(st = state("E1")) {
+      p.start();
+      p.opened();
+      h.recv(st);
+    },
+  };
+  return h;
+}
+
+test("the hello carries the token, the episode, last_ack and reload; the URL is the page's", () => {
+  const h = harness({ episode: "E0", lastAck: 4, reload: true });
+  h.p.start();
+  assert.deepEqual(h.hooked("open"), [["open"]]);
+  assert.equal(h.sent.length, 0, "nothing is sent before the socket opens");
+  h.p.opened();
+  assert.deepEqual(h.sent[0], {
+    type: "hello",
+    token: "tok-123",
+    episode: "E0",
+    last_ack: 4,
+    reload: true,
+  });
+  h.recv(state("E0", 5));
+  // a later hello (a reconnect of a page that stayed open) says reload: false
+  h.p.closed(1006);
+  h.advance(10_000);
+  h.p.opened();
+  const hellos = h.of("hello");
+  assert.equal(hellos.length, 2);
+  assert.deepEqual(hellos[1], {
+    type: "hello",
+    token: "tok-123",
+    episode: "E0",
+    last_ack: 4,
+    reload: false,
+  });
+});
+
+test("a first visit's hello has no episode and last_ack -1", () => {
+  const h = harness();
+  h.p.start();
+  h.p.opened();
+  assert.deepEqual(h.sent[0], {
+    type: "hello",
+    token: "tok-123",
+    episode: null,
+    last_ack: -1,
+    reload: true,
+  });
+});
+
+test("keys before the first state are ignored; then numbered from its t, with the episode", () => {
+  const h = harness();
+  h.p.start();
+  h.p.opened();
+  assert.equal(h.p.press("right"), "ignored", "no map shown yet: a stray key");
+  h.recv(state("E1", 3));
+  assert.equal(h.of("key").length, 0);
+  assert.equal(h.p.press("right"), "sent");
+  assert.deepEqual(h.of("key"), [
+    { type: "key", episode: "E1", seq: 3, key: "right", client_ms: 1_700_000_001_000 },
+  ]);
+});
+
+test("a key pressed while reconnecting waits for the state of the same episode", () => {
+  const h = harness();
+  h.connect();
+  h.p.closed(1006);
+  assert.equal(h.p.press("down"), "queued");
+  assert.equal(h.p.press("up"), "ignored", "only one waits");
+  h.advance(1000);
+  h.p.opened();
+  assert.equal(h.of("key").length, 0, "not before the state");
+  h.recv(state("E1", 0));
+  assert.deepEqual(h.of("key").map((k) => [k.episode, k.seq, k.key]), [["E1", 0, "down"]]);
+});
+
+test("keys are kept until acknowledged; one in flight, one queued, the rest ignored", () => {
+  const h = harness();
+  h.connect();
+  assert.equal(h.p.press("right"), "sent");
+  assert.equal(h.p.press("down"), "queued");
+  assert.equal(h.p.press("up"), "ignored");
+  assert.equal(h.p.press("jump"), "ignored", "not a key of the game");
+  assert.deepEqual(h.of("key").map((k) => k.seq), [0]);
+  h.recv(step("E1", 0));
+  // the queued key goes as soon as the step is in (the page is not animating)
+  assert.deepEqual(h.of("key").map((k) => [k.seq, k.key]), [[0, "right"], [1, "down"]]);
+  assert.deepEqual(h.p.pending.map((k) => k.seq), [0, 1], "both kept: none acked");
+  h.recv(step("E1", 1));
+  h.recv({ type: "ack", episode: "E1", seq: 0 });
+  assert.deepEqual(h.p.pending.map((k) => k.seq), [1]);
+  h.recv({ type: "ack", episode: "E1", seq: 1 });
+  assert.deepEqual(h.p.pending, []);
+  assert.deepEqual(h.hooked("ack").at(-1), ["ack", "E1", 1]);
+});
+
+test("while the page animates a fresh key waits, and goes when the animation ends", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.p.setViewBusy(true);
+  h.recv(step("E1", 0));
+  assert.equal(h.p.press("right"), "queued");
+  assert.equal(h.of("key").length, 1);
+  assert.equal(h.p.ready(), false);
+  h.p.setViewBusy(false);
+  assert.deepEqual(h.of("key").map((k) => k.seq), [0, 1]);
+});
+
+test("an ack names its episode: an ack of another episode does not touch this one's keys", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv({ type: "ack", episode: "OTHER", seq: 0 });
+  assert.deepEqual(h.p.pending.map((k) => [k.episode, k.seq]), [["E1", 0]]);
+  assert.equal(h.p.acked, -1);
+  h.recv({ type: "ack", episode: "E1", seq: 0 });
+  assert.deepEqual(h.p.pending, []);
+  assert.equal(h.p.acked, 0);
+});
+
+test("a state's acked drops the keys it covers and re-sends the rest in order", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv(step("E1", 0));
+  h.p.press("right");
+  h.recv(step("E1", 1));
+  h.p.press("down");
+  h.recv(step("E1", 2));
+  h.p.press("rotate"); // in flight, no step yet
+  assert.deepEqual(h.p.pending.map((k) => k.seq), [0, 1, 2, 3]);
+  h.p.closed(1006);
+  h.advance(1000);
+  h.p.opened();
+  const from = h.sent.length;
+  h.recv(state("E1", 2)); // 0 and 1 stored; 2 applied then lost; 3 never seen
+  assert.deepEqual(h.p.pending.map((k) => k.seq), [2, 3]);
+  h.advance(KEY_GAP_MS * 3);
+  assert.deepEqual(
+    h.of("key", from).map((k) => [k.seq, k.key]),
+    [[2, "down"], [3, "rotate"]],
+  );
+  // there is no ping barrier: no ping had to come back before the re-sends
+  const frames = h.sent.slice(from).map((f) => f.type);
+  assert.ok(frames.indexOf("key") >= 0);
+});
+
+test("re-sent keys are spaced: each is fresh to a server that refuses keys back to back", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv(step("E1", 0));
+  h.p.press("right");
+  h.recv(step("E1", 1));
+  h.p.press("down");
+  h.recv({ type: "error", code: "write_failed", message: "db down", episode: "E1" });
+  const from = h.sent.length;
+  h.recv(state("E1", 0, { x: 0 }));
+  assert.deepEqual(h.of("key", from).map((k) => k.seq), [0], "the first at once");
+  h.advance(KEY_GAP_MS - 1);
+  assert.deepEqual(h.of("key", from).map((k) => k.seq), [0]);
+  h.advance(1);
+  assert.deepEqual(h.of("key", from).map((k) => k.seq), [0, 1]);
+  h.advance(KEY_GAP_MS);
+  assert.deepEqual(h.of("key", from).map((k) => k.seq), [0, 1, 2]);
+});
+
+test("a state for a new episode drops the other episodes' keys and the queued key", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.p.press("left"); // queued for E1
+  h.p.closed(1006);
+  h.advance(1000);
+  h.p.opened();
+  const from = h.sent.length;
+  h.recv(state("E2", 0, { trial: 1 }));
+  assert.deepEqual(h.p.pending, []);
+  assert.equal(h.p.queued, null);
+  assert.deepEqual(h.of("key", from), [], "nothing of E1 goes into E2");
+  assert.equal(h.p.press("up"), "sent");
+  assert.deepEqual(h.of("key", from).map((k) => [k.episode, k.seq, k.key]), [["E2", 0, "up"]]);
+});
+
+test("the previous trial's key is never re-sent into a new episode", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv(step("E1", 0));
+  h.p.press("right");
+  h.recv(step("E1", 1, { done: true, reached: true }));
+  // the last key's ack was lost with the connection
+  assert.equal(h.p.press("right"), "ignored", "the trial is over: no key for it");
+  h.p.closed(1006);
+  h.advance(1000);
+  h.p.opened();
+  assert.equal(h.of("hello").at(-1).episode, "E1");
+  const from = h.sent.length;
+  h.recv({ type: "ack", episode: "E1", seq: 1 }); // the server acks the old episode first
+  h.recv(state("E2", 0, { trial: 1 }));
+  h.recv({ type: "error", code: "seq_gap", message: "gap", episode: "E2", expected: 0 });
+  h.advance(5 * KEY_GAP_MS);
+  for (const k of h.of("key", from)) assert.notEqual(k.episode, "E1");
+  assert.deepEqual(h.of("key", from), [], "no key at all: none was pressed for E2");
+  // late frames of the old episode change nothing
+  h.recv(step("E1", 1, { done: true }));
+  h.recv({ type: "ack", episode: "E1", seq: 5 });
+  assert.deepEqual(h.hooked("step").map((s) => s[1].episode), ["E1", "E1"]);
+  assert.equal(h.p.episode, "E2");
+  assert.equal(h.p.acked, -1);
+});
+
+test("a key pressed just before the winning step is not carried into the next trial", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  assert.equal(h.p.press("right"), "queued");
+  h.p.setViewBusy(true);
+  h.recv(step("E1", 0, { done: true, reached: true }));
+  h.recv({ type: "ack", episode: "E1", seq: 0 });
+  h.recv(state("E2", 0, { trial: 1 }));
+  h.p.setViewBusy(false);
+  assert.deepEqual(h.of("key").map((k) => [k.episode, k.seq]), [["E1", 0]]);
+});
+
+test("too_fast: the same key (same seq) goes again a little later", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv({ type: "error", code: "too_fast", message: "slow down", seq: 0, episode: "E1" });
+  assert.equal(h.of("key").length, 1);
+  h.advance(TOO_FAST_RESEND_MS - 1);
+  assert.equal(h.of("key").length, 1);
+  h.advance(1);
+  const keys = h.of("key");
+  assert.equal(keys.length, 2);
+  assert.deepEqual(keys[1], keys[0], "same seq, key and client_ms");
+});
+
+test("too_fast for another episode's key re-sends nothing", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv({ type: "error", code: "too_fast", message: "x", seq: 0, episode: "OLD" });
+  h.advance(1000);
+  assert.equal(h.of("key").length, 1);
+});
+
+test("seq_gap: re-send from expected, in order", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv(step("E1", 0));
+  h.p.press("right");
+  h.recv(step("E1", 1));
+  h.p.press("down");
+  const from = h.sent.length;
+  h.recv({ type: "error", code: "seq_gap", message: "gap", seq: 2, expected: 1, episode: "E1" });
+  h.advance(3 * KEY_GAP_MS);
+  assert.deepEqual(h.of("key", from).map((k) => k.seq), [1, 2]);
+});
+
+test("seq_gap for a key this page no longer has: a hello re-synchronises and renumbers", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv({ type: "error", code: "bad_field", message: "client bug", seq: 0, episode: "E1" });
+  assert.deepEqual(h.p.pending, [], "a refused key is not re-sent");
+  h.p.press("left"); // numbered 1: key 0 was dropped
+  const from = h.sent.length - 1;
+  assert.equal(h.sent[from].seq, 1);
+  h.recv({ type: "error", code: "seq_gap", message: "gap", seq: 1, expected: 0, episode: "E1" });
+  assert.equal(h.of("hello", from).length, 1);
+  assert.equal(h.p.press("up"), "queued", "keys wait for the state");
+  h.recv(state("E1", 0));
+  assert.deepEqual(h.of("key", from + 1).map((k) => [k.seq, k.key]), [[0, "left"]]);
+  assert.ok(h.hooked("warn").length >= 1, "the refused frame is reported");
+});
+
+test("write_failed: keys wait for the state that follows, then go from its acked", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv(step("E1", 0));
+  h.p.press("right");
+  h.recv(step("E1", 1));
+  h.recv({ type: "error", code: "write_failed", message: "not stored", episode: "E1" });
+  assert.equal(h.p.press("down"), "queued", "no fresh key until the state");
+  const from = h.sent.length;
+  h.advance(1000);
+  assert.deepEqual(h.of("key", from), []);
+  h.recv(state("E1", 1, { x: 1 })); // key 0 stored, key 1 not
+  h.advance(5 * KEY_GAP_MS);
+  assert.deepEqual(h.of("key", from).map((k) => [k.seq, k.key]), [[1, "right"], [2, "down"]]);
+  // the view keeps the step shown (key 1 comes back the same), so it does not jump back
+  const [, shown, how] = h.hooked("state").at(-1);
+  assert.equal(how.jump, false);
+  assert.equal(shown.x, 2);
+  // the step of the re-sent key 1 is not animated again
+  const steps = h.hooked("step").length;
+  h.recv(step("E1", 1));
+  assert.equal(h.hooked("step").length, steps);
+});
+
+test("episode_over drops the key and never re-sends it", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv({ type: "error", code: "episode_over", message: "over", seq: 0, episode: "E1" });
+  assert.deepEqual(h.p.pending, []);
+  h.p.closed(1006);
+  h.advance(1000);
+  h.p.opened();
+  const from = h.sent.length;
+  h.recv(state("E1", 0));
+  h.advance(1000);
+  assert.deepEqual(h.of("key", from), []);
+});
+
+test("backoff: 0.25 s doubling to 8 s, jittered; a successful hello does not reset it", () => {
+  const h = harness({ random: () => 1 });
+  h.p.start();
+  const delays = [];
+  for (let i = 0; i < 8; i++) {
+    h.p.opened();
+    h.recv(state("E1", 0)); // a successful hello ...
+    h.p.closed(1011); // ... and the server fails again
+    delays.push(h.hooked("link").at(-1)[1].delayMs);
+    h.advance(delays.at(-1));
+    assert.equal(h.hooked("open").length, i + 2, "reconnects when the delay is over");
+  }
+  assert.deepEqual(delays, [250, 500, 1000, 2000, 4000, 8000, 8000, 8000]);
+  assert.ok(Math.max(...delays) <= BACKOFF_MAX_MS);
+  const jittered = harness({ random: () => 0 });
+  jittered.p.start();
+  jittered.p.closed(1006);
+  assert.equal(jittered.hooked("link").at(-1)[1].delayMs, 125, "jitter: down to half");
+});
+
+test("the backoff is reset only when a key is acknowledged", () => {
+  const h = harness({ random: () => 1 });
+  h.p.start();
+  for (let i = 0; i < 4; i++) {
+    h.p.opened();
+    h.p.closed(1006);
+    h.advance(10_000);
+  }
+  h.p.opened();
+  h.recv(state("E1", 0));
+  h.recv({ type: "ack", episode: "E1", seq: -1 }); // acknowledges nothing new
+  h.p.closed(1006);
+  assert.equal(h.hooked("link").at(-1)[1].delayMs, 4000);
+  h.advance(10_000);
+  h.p.opened();
+  h.recv(state("E1", 0));
+  h.p.press("right");
+  h.recv(step("E1", 0));
+  h.recv({ type: "ack", episode: "E1", seq: 0 });
+  h.p.closed(1006);
+  assert.equal(h.hooked("link").at(-1)[1].delayMs, 250);
+});
+
+for (const code of [4401, 4403, 4409]) {
+  test(`no reconnect after close ${code}`, () => {
+    const h = harness();
+    h.connect();
+    h.p.press("right");
+    h.p.closed(code);
+    h.advance(60_000);
+    assert.equal(h.hooked("open").length, 1);
+    assert.equal(h.hooked("fatal").length, 1);
+    assert.equal(h.hooked("fatal")[0][2], code);
+    assert.equal(h.p.link, "stopped");
+    assert.equal(h.p.press("right"), "ignored");
+  });
+}
+
+test("excluded: its message is what the 4403 close shows", () => {
+  const h = harness();
+  h.connect();
+  h.recv({ type: "error", code: "excluded", message: "You reloaded the page during a trial." });
+  h.p.closed(4403);
+  assert.equal(h.hooked("fatal")[0][1], "You reloaded the page during a trial.");
+});
+
+test("other closes reconnect: 1000, 1006, 1011, 1013, 4408, 4429; 1003 and 1009 say why", () => {
+  for (const code of [1000, 1006, 1011, 1013, 4408, 4429, 1003, 1009]) {
+    const h = harness();
+    h.connect();
+    h.p.closed(code);
+    h.advance(10_000);
+    assert.equal(h.hooked("open").length, 2, `close ${code}`);
+    const problem = h.hooked("link").find((l) => l[1].phase === "reconnecting")[1].problem;
+    if (code === 1003 || code === 1009) assert.ok(problem, `close ${code} is explained`);
+    else assert.equal(problem, null);
+  }
+});
+
+test("heartbeat: a ping every 15 s; no frame within 5 s means stalled, and a reconnect", () => {
+  const h = harness();
+  h.connect();
+  const first = h.of("ping").length; // the round-trip ping after the state
+  h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+  h.advance(PING_EVERY_MS);
+  assert.equal(h.of("ping").length, first + 1);
+  h.recv({ type: "pong", nonce: h.of("ping").at(-1).nonce });
+  h.advance(PING_EVERY_MS - 1);
+  assert.equal(h.of("ping").length, first + 1);
+  h.advance(1);
+  assert.equal(h.of("ping").length, first + 2);
+  h.advance(STALL_MS - 1);
+  assert.equal(h.hooked("close").length, 0, "not yet stalled");
+  h.advance(1);
+  const phases = h.hooked("link").map((l) => l[1].phase);
+  assert.ok(phases.includes("stalled"));
+  assert.equal(phases.at(-1), "reconnecting");
+  assert.equal(h.hooked("close").length, 1, "the page is asked to drop the socket");
+  h.advance(1000);
+  assert.equal(h.hooked("open").length, 2);
+});
+
+test("any frame counts as a sign of life, and a pong gives the round trip", () => {
+  const h = harness();
+  h.connect();
+  h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+  h.advance(PING_EVERY_MS);
+  h.advance(STALL_MS - 10);
+  h.recv({ type: "ack", episode: "E1", seq: -1 }); // not the pong, but a frame
+  h.advance(STALL_MS);
+  assert.ok(!h.hooked("link").some((l) => l[1].phase === "stalled"));
+  const h2 = harness();
+  h2.connect();
+  h2.advance(25);
+  h2.recv({ type: "pong", nonce: h2.of("ping")[0].nonce });
+  assert.deepEqual(h2.hooked("rtt"), [["rtt", 25]]);
+});
+
+test("a key with no answer within 5 s counts as a stall too", () => {
+  const h = harness();
+  h.connect();
+  h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+  h.advance(1000);
+  h.p.press("right");
+  h.advance(STALL_MS);
+  assert.ok(h.hooked("link").some((l) => l[1].phase === "stalled"));
+});
+
+test("a hello with no answer within 5 s counts as a stall", () => {
+  const h = harness();
+  h.p.start();
+  h.p.opened();
+  h.advance(STALL_MS);
+  assert.ok(h.hooked("link").some((l) => l[1].phase === "stalled"));
+});
+
+test("a finished state stops: the socket is closed and never reopened", () => {
+  const h = harness();
+  h.connect();
+  h.recv({ type: "state", finished: true, trials: 2, acked: -1 });
+  assert.equal(h.p.link, "stopped");
+  assert.deepEqual(h.hooked("close"), [["close", 1000]]);
+  h.p.closed(1000);
+  h.advance(60_000);
+  assert.equal(h.hooked("open").length, 1);
+});
+
+test("events are sent after the hello, and queued (at most 50) while disconnected", () => {
+  const h = harness();
+  h.p.start();
+  for (let i = 0; i < 60; i++) h.p.logEvent("focus", { i });
+  h.p.opened();
+  assert.equal(h.sent[0].type, "hello");
+  const events = h.of("event");
+  assert.equal(events.length, 50);
+  assert.deepEqual(events[0], {
+    type: "event",
+    kind: "focus",
+    data: { i: 0 },
+    client_ms: 1_700_000_001_000,
+  });
+});
+
+test("a step is shown once: duplicates and other episodes' steps are not animated", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.recv(step("E1", 0));
+  h.recv(step("E1", 0));
+  h.recv(step("E9", 1));
+  assert.equal(h.hooked("step").length, 1);
+});
+
+test("a reconnect whose state is ahead of the page (steps lost) jumps to it", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.p.closed(1006); // key 0 was stored, its step and ack lost
+  h.advance(1000);
+  h.p.opened();
+  const from = h.sent.length;
+  h.recv(state("E1", 1, { x: 1 }));
+  const [, shown, how] = h.hooked("state").at(-1);
+  assert.equal(how.jump, true);
+  assert.equal(shown.x, 1);
+  assert.deepEqual(h.p.pending, []);
+  h.advance(1000);
+  assert.deepEqual(h.of("key", from), []);
+  assert.equal(h.p.press("right"), "sent");
+  assert.equal(h.of("key", from)[0].seq, 1);
+});
+
+test("not_playing stops the game with the server's message", () => {
+  const h = harness();
+  h.p.start();
+  h.p.opened();
+  h.recv({ type: "error", code: "not_playing", message: "You returned the task." });
+  assert.equal(h.hooked("fatal")[0][1], "You returned the task.");
+  h.p.closed(1000);
+  h.advance(60_000);
+  assert.equal(h.hooked("open").length, 1);
+});
