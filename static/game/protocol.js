@@ -512,6 +512,15 @@ export class GameProtocol {
     this.settle();
   }
 
+  /**
+   * Forget the key waiting to go out. The page calls it when it shows a new trial: a key
+   * pressed while the last one was ending belongs to neither.
+   */
+  dropQueued() {
+    this.queued = null;
+    this.settle();
+  }
+
   pressNow(key) {
     const k = {
       episode: this.episode,

@@ -1,0 +1,109 @@
+// How one step of the game moves the robot on screen (docs/game.md, "Timing"): pure
+// functions of the step and the time, with no DOM, so the renderer only asks "where is
+// the robot at time t" and Node can test the timings (tests/js/animation.test.mjs).
+// static/admin/replay.js uses the same timings at speed 1.
+
+export const FAST_MS = 140; // one move onto a fast cell
+export const SLOW_MS = 3 * FAST_MS; // a slow cell takes about three times as long
+export const ROTATE_MS = 160; // the participant's own rotation
+export const SWITCH_MS = 550; // an automatic switch by the system: slow enough to notice
+export const SHAKE_MS = 220; // a blocked move or a key along the wrong axis
+export const FLASH_AFTER_MS = 400; // the switch's halo stays a little after the turn
+export const BETWEEN_TRIALS_MS = 1300; // "goal reached" before the next trial appears
+
+export function easeInOut(u) {
+  return u < 0.5 ? 2 * u * u : 1 - (-2 * u + 2) ** 2 / 2;
+}
+
+/** The robot's angle in a mode: lying (H) is 0, standing (V) a quarter turn. */
+export function angleOf(mode) {
+  return mode === "V" ? Math.PI / 2 : 0;
+}
+
+/** The robot at rest in a cell and mode. */
+export function restPose(x, y, mode) {
+  return { x, y, angle: angleOf(mode) };
+}
+
+/**
+ * The animation of one `step` frame: the participant's move or rotation first, then the
+ * system's switch (its `action`), each eased.
+ * @param {{x: number, y: number, angle: number}} from  the pose shown before the step
+ * @param {"H"|"V"} modeBefore
+ * @param {object} step   the `step` frame (effect, action, x, y, mode)
+ * @param {string[]} rows the map's rows (to know a slow cell)
+ * @param {number} start  ms, the clock the renderer uses
+ */
+export function planStep(from, modeBefore, step, rows, start) {
+  const cell = rows[step.y]?.[step.x] ?? ".";
+  const moveMs = step.effect === "moved" ? (cell === "~" ? SLOW_MS : FAST_MS) : 0;
+  const rotated = step.effect === "rotated";
+  const userMode = rotated ? (modeBefore === "H" ? "V" : "H") : modeBefore;
+  const rotateMs = rotated ? ROTATE_MS : 0;
+  const switchMs = step.action === "switch" ? SWITCH_MS : 0;
+  const shaken = step.effect === "blocked" || step.effect === "wrong_axis";
+  return {
+    start,
+    from: { ...from },
+    to: { x: step.x, y: step.y },
+    moveMs,
+    rotateMs,
+    switchMs,
+    angleFrom: from.angle,
+    angleUser: angleOf(userMode),
+    angleEnd: angleOf(step.mode),
+    end: start + moveMs + rotateMs + switchMs,
+    shakeUntil: shaken ? start + SHAKE_MS : 0,
+    flashUntil: switchMs ? start + moveMs + rotateMs + switchMs + FLASH_AFTER_MS : 0,
+  };
+}
+
+/** Where the robot is drawn at time `t` during `anim` (its end pose once it is over). */
+export function poseAt(anim, t) {
+  let u = t - anim.start;
+  const { x, y } = anim.to;
+  if (u < anim.moveMs) {
+    const k = easeInOut(Math.max(0, u) / anim.moveMs);
+    return {
+      x: anim.from.x + (x - anim.from.x) * k,
+      y: anim.from.y + (y - anim.from.y) * k,
+      angle: anim.angleFrom,
+    };
+  }
+  u -= anim.moveMs;
+  if (u < anim.rotateMs) {
+    const k = easeInOut(u / anim.rotateMs);
+    return { x, y, angle: anim.angleFrom + (anim.angleUser - anim.angleFrom) * k };
+  }
+  u -= anim.rotateMs;
+  if (u < anim.switchMs) {
+    const k = easeInOut(u / anim.switchMs);
+    return { x, y, angle: anim.angleUser + (anim.angleEnd - anim.angleUser) * k };
+  }
+  return { x, y, angle: anim.angleEnd };
+}
+
+export const SWITCH_CUE_MS = 2500; // how long the switch's explanation stays
+
+/**
+ * The line under the grid that explains a step: `{text, ms}` (`ms` > 0: cleared after
+ * that long), or null to leave the line as it is (the step that ends a trial).
+ * A switch is explained first: it is what the participant must notice.
+ */
+export function cueFor(step, modeBefore) {
+  if (step.action === "switch") {
+    const word = step.mode === "V" ? "vertical (\u2191 \u2193)" : "horizontal (\u2190 \u2192)";
+    return { text: `The system switched the robot to ${word}.`, ms: SWITCH_CUE_MS };
+  }
+  if (step.effect === "blocked") {
+    return { text: "Blocked: a wall or the edge of the grid is in the way.", ms: 0 };
+  }
+  if (step.effect === "wrong_axis") {
+    const text =
+      modeBefore === "H"
+        ? "The robot is horizontal: use \u2190 \u2192, or Space to rotate it."
+        : "The robot is vertical: use \u2191 \u2193, or Space to rotate it.";
+    return { text, ms: 0 };
+  }
+  return step.done ? null : { text: "", ms: 0 };
+}

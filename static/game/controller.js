@@ -1,0 +1,438 @@
+// The game on the page (docs/game.md): the keyboard, the status lines, the `#game` data
+// attributes the browser tests read, a real WebSocket wired to the protocol state machine
+// (protocol.js), and the animation (animation.js) drawn on the canvas (render.js).
+//
+// Steps and states are shown in the order they arrived, one at a time: a step animates,
+// and the step or state after it waits (`display`). While anything is on screen or
+// waiting, the protocol holds fresh keys back (`setViewBusy`), so one key is in flight
+// and at most one more waits (docs/game.md, "Timing").
+
+import { BETWEEN_TRIALS_MS, cueFor, planStep, poseAt, restPose } from "./animation.js";
+import { GameProtocol } from "./protocol.js";
+import { cellSize, drawScene, fitCanvas, parseRows } from "./render.js";
+
+const KEY_NAMES = {
+  ArrowLeft: "left",
+  ArrowRight: "right",
+  ArrowUp: "up",
+  ArrowDown: "down",
+  " ": "rotate",
+  Spacebar: "rotate",
+};
+
+const MODE_TEXT = {
+  H: "horizontal mode: \u2190 \u2192 move",
+  V: "vertical mode: \u2191 \u2193 move",
+};
+
+const LOST = "Connection lost \u2014 reconnecting";
+
+function now() {
+  return performance.now();
+}
+
+export class Game {
+  /**
+   * @param {object} options
+   * @param {HTMLElement} options.root   element carrying the data-* attributes
+   * @param {HTMLCanvasElement} options.canvas
+   * @param {string} options.token       the participant's session token
+   * @param {number} options.practiceTrials
+   * @param {(text: string) => void} [options.onCounter]
+   * @param {(text: string) => void} [options.onCue]
+   * @param {(text: string) => void} [options.onStatus]
+   * @param {(text: string) => void} [options.onMode]
+   * @param {() => void} [options.onFinished]
+   * @param {(message: string) => void} [options.onFatal]
+   */
+  constructor(options) {
+    this.opt = options;
+    this.root = options.root;
+    this.canvas = options.canvas;
+    this.ctx = this.canvas.getContext("2d");
+    this.ws = null;
+    this.stopped = false;
+    this.phase = "connecting";
+    this.link = "connecting"; // the protocol's last reported phase
+
+    this.view = null; // the state on screen, with the steps shown since
+    this.rows = [];
+    this.mode = "H";
+    this.robot = restPose(0, 0, "H"); // drawn position (cells) and angle (rad) at rest
+    this.anim = null; // the step being animated
+    this.display = []; // steps and states waiting for the animation: {kind, ...}
+    this.holdUntil = 0; // "goal reached" shows until then
+    this.viewBusy = false;
+    this.stepsShown = 0;
+    this.shakeUntil = 0;
+    this.flashUntil = 0;
+    this.cell = 0;
+    this.timers = { wake: null, anim: null, hold: null, cue: null };
+
+    const saved = this.loadResume();
+    this.proto = new GameProtocol({
+      token: options.token,
+      send: (frame) => this.sendFrame(frame),
+      now,
+      wallMs: () => Date.now(),
+      episode: saved.episode,
+      lastAck: saved.acked,
+      reload: true, // a new Game is a (re)loaded page
+      hooks: {
+        open: () => this.openSocket(),
+        close: (code) => this.closeSocket(code),
+        wake: (at) => this.wake(at),
+        state: (view, how) => this.enqueue({ kind: "state", view, how }),
+        step: (step) => this.enqueue({ kind: "step", step }),
+        ack: (episode, seq) => this.onAck(episode, seq),
+        link: (info) => this.onLink(info),
+        rtt: (ms) => this.onRtt(ms),
+        fatal: (message) => this.fatal(message),
+        warn: (message) => console.warn("assistlab:", message),
+        notice: (code) => {
+          if (code === "unreplayable") this.cue("This trial could not go on: the next one starts.");
+        },
+      },
+    });
+    this.onKeyDown = this.onKeyDown.bind(this);
+    this.draw = this.draw.bind(this);
+  }
+
+  // --- lifecycle ---------------------------------------------------------------------
+
+  start() {
+    window.addEventListener("keydown", this.onKeyDown);
+    this.canvas.focus({ preventScroll: true });
+    this.status("Connecting\u2026");
+    this.proto.start();
+    requestAnimationFrame(this.draw);
+  }
+
+  stop() {
+    if (this.stopped) return;
+    this.stopped = true;
+    window.removeEventListener("keydown", this.onKeyDown);
+    clearTimeout(this.timers.wake);
+    this.proto.stop();
+    this.closeSocket(1000);
+  }
+
+  /** Log a page event (focus, blur, resize, visibility, reload) on the socket. */
+  logEvent(kind, data = {}) {
+    this.proto.logEvent(kind, data);
+  }
+
+  fatal(message) {
+    this.setPhase("stopped");
+    this.status(message);
+    this.stop();
+    if (this.opt.onFatal) this.opt.onFatal(message);
+  }
+
+  // --- the socket --------------------------------------------------------------------
+
+  /** A new socket for the protocol; the old one's late events are ignored. */
+  openSocket() {
+    const scheme = location.protocol === "https:" ? "wss" : "ws";
+    let ws;
+    try {
+      ws = new WebSocket(`${scheme}://${location.host}/ws`); // the token goes in the hello
+    } catch {
+      setTimeout(() => this.proto.closed(1006, "cannot open"), 0);
+      return;
+    }
+    this.ws = ws;
+    ws.addEventListener("open", () => {
+      if (this.ws === ws) this.proto.opened();
+    });
+    ws.addEventListener("message", (ev) => {
+      if (this.ws === ws && typeof ev.data === "string") this.proto.received(ev.data);
+    });
+    ws.addEventListener("close", (ev) => {
+      if (this.ws !== ws) return;
+      this.ws = null;
+      this.proto.closed(ev.code, ev.reason);
+    });
+  }
+
+  /** Drop the current socket (stalled, finished, stopped): the protocol already knows. */
+  closeSocket(code) {
+    const ws = this.ws;
+    this.ws = null;
+    if (!ws) return;
+    try {
+      ws.close(code === 1000 ? 1000 : 4000, code === 1000 ? "done" : "stalled");
+    } catch {
+      // already closing
+    }
+  }
+
+  sendFrame(frame) {
+    if (this.ws && this.ws.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify(frame));
+  }
+
+  /** The protocol wants tick() at `at`; every call into it ends here, so refresh too. */
+  wake(at) {
+    clearTimeout(this.timers.wake);
+    this.timers.wake = null;
+    if (at !== null && !this.stopped) {
+      this.timers.wake = setTimeout(() => this.proto.tick(), Math.max(0, at - now()));
+    }
+    this.setAttrs();
+  }
+
+  // --- what the protocol reports -----------------------------------------------------
+
+  onLink({ phase, delayMs, problem }) {
+    this.link = phase;
+    if (this.stopped || phase === "stopped") return; // fatal() or the end says why
+    if (phase === "connected") {
+      if (this.view && (this.phase === "connecting" || this.phase === "reconnecting")) {
+        this.setPhase("playing");
+      }
+      this.status("Connected.");
+      return;
+    }
+    if (phase === "connecting" || phase === "syncing") {
+      if (!this.view) return; // the first connection: "Connecting..." is already shown
+    }
+    if (this.phase === "playing" || this.phase === "connecting") {
+      this.setPhase(this.view ? "reconnecting" : "connecting");
+    }
+    if (phase === "reconnecting") {
+      const why = problem ? `${problem} ` : "";
+      const wait = Math.round(delayMs / 100) / 10;
+      this.status(`${why}${LOST} in ${wait} s\u2026`);
+    } else if (this.view) {
+      this.status(`${LOST}\u2026`);
+    }
+  }
+
+  onAck(episode, seq) {
+    this.root.dataset.acked = String(seq);
+    this.saveResume({ episode, acked: seq });
+  }
+
+  onRtt(ms) {
+    this.root.dataset.rtt = String(Math.round(ms));
+    if (this.phase === "playing") this.status(`Connected (${Math.round(ms)} ms).`);
+  }
+
+  // --- showing steps and states in order ---------------------------------------------
+
+  enqueue(item) {
+    this.display.push(item);
+    this.drain();
+  }
+
+  /** Show what waits, one item at a time: a step animates before the next item shows. */
+  drain() {
+    while (!this.anim && now() >= this.holdUntil && this.display.length && !this.stopped) {
+      const item = this.display.shift();
+      if (item.kind === "state") this.applyState(item.view, item.how);
+      else this.animateStep(item.step);
+    }
+    this.syncBusy();
+  }
+
+  /** Fresh keys wait while a step animates, "goal reached" shows, or something waits. */
+  syncBusy() {
+    const busy = this.anim !== null || now() < this.holdUntil || this.display.length > 0;
+    if (busy !== this.viewBusy) {
+      this.viewBusy = busy;
+      this.proto.setViewBusy(busy);
+    }
+    this.setAttrs();
+  }
+
+  applyState(view, how) {
+    if (view.finished) {
+      this.view = null;
+      this.setPhase("finished");
+      this.cue("All trials done.");
+      this.status("Finished.");
+      this.clearResume();
+      this.stop();
+      if (this.opt.onFinished) this.opt.onFinished();
+      return;
+    }
+    if (how.newEpisode) {
+      this.proto.dropQueued(); // pressed while the last trial was ending
+      this.cue(view.practice ? "Practice round: try the keys." : "");
+    }
+    const first = this.view === null;
+    if (how.jump || how.newEpisode || first) {
+      this.view = view;
+      this.rows = parseRows(view.map.rows);
+      this.robot = restPose(view.x, view.y, view.mode);
+      this.mode = view.mode;
+      this.resize();
+    } else {
+      const { x, y, done } = this.view; // the steps shown since stay on screen
+      this.view = { ...view, x, y, mode: this.mode, done };
+    }
+    this.updateCounter();
+    this.updateMode();
+    if (this.phase !== "stopped") {
+      this.setPhase(this.link === "connected" ? "playing" : "reconnecting");
+    }
+  }
+
+  animateStep(step) {
+    const modeBefore = this.mode;
+    const start = now();
+    const anim = planStep(this.robot, modeBefore, step, this.rows, start);
+    this.anim = anim;
+    if (anim.shakeUntil) this.shakeUntil = anim.shakeUntil;
+    if (anim.flashUntil) this.flashUntil = anim.flashUntil;
+    const cue = cueFor(step, modeBefore);
+    if (cue) this.cue(cue.text, cue.ms);
+    this.view = { ...this.view, x: step.x, y: step.y, mode: step.mode, done: step.done };
+    this.mode = step.mode;
+    this.updateMode();
+    this.timers.anim = setTimeout(() => this.endAnimation(step), anim.end - start);
+  }
+
+  endAnimation(step) {
+    this.anim = null;
+    this.robot = restPose(step.x, step.y, step.mode);
+    this.stepsShown += 1;
+    if (step.done) {
+      this.holdUntil = now() + BETWEEN_TRIALS_MS;
+      if (this.phase !== "stopped") this.setPhase("between");
+      this.cue(step.reached ? "Goal reached!" : "This trial is over.");
+      clearTimeout(this.timers.hold);
+      this.timers.hold = setTimeout(() => this.drain(), BETWEEN_TRIALS_MS + 5);
+    }
+    this.drain();
+  }
+
+  // --- keys --------------------------------------------------------------------------
+
+  onKeyDown(ev) {
+    const name = KEY_NAMES[ev.key] ?? (ev.code === "Space" ? "rotate" : undefined);
+    if (name === undefined || ev.altKey || ev.ctrlKey || ev.metaKey) return;
+    ev.preventDefault(); // the arrows and space must not scroll the page
+    if (this.phase !== "playing" && this.phase !== "reconnecting") return;
+    if (!this.view || this.view.done) return; // the trial on screen is over: a stray key
+    this.proto.press(name);
+  }
+
+  // --- page text and data attributes -------------------------------------------------
+
+  setPhase(phase) {
+    this.phase = phase;
+    this.setAttrs();
+  }
+
+  /** `data-ready` is 1 when a key pressed now would be sent at once. */
+  ready() {
+    return this.phase === "playing" && !this.viewBusy && this.proto.ready() && !this.view?.done;
+  }
+
+  setAttrs() {
+    const d = this.root.dataset;
+    d.phase = this.phase;
+    d.ready = this.ready() ? "1" : "0";
+    d.steps = String(this.stepsShown);
+    const s = this.view;
+    if (s) {
+      d.episode = String(s.episode);
+      d.goal = String(s.goal);
+      d.goalX = String(s.map.goals[s.goal][0]);
+      d.goalY = String(s.map.goals[s.goal][1]);
+      d.x = String(s.x);
+      d.y = String(s.y);
+      d.mode = s.mode;
+      d.trial = String(s.trial);
+      d.practice = s.practice ? "1" : "0";
+      d.map = s.map.name;
+    }
+  }
+
+  updateCounter() {
+    const s = this.view;
+    const p = this.opt.practiceTrials ?? 0;
+    const text = s.practice
+      ? p > 1
+        ? `Practice ${s.trial + 1} of ${p}`
+        : "Practice"
+      : `Trial ${s.trial - p + 1} of ${s.trials - p}`;
+    if (this.opt.onCounter) this.opt.onCounter(text);
+  }
+
+  updateMode() {
+    if (this.opt.onMode) this.opt.onMode(`Robot: ${MODE_TEXT[this.mode] ?? ""}`);
+  }
+
+  cue(text, ms = 0) {
+    clearTimeout(this.timers.cue);
+    if (this.opt.onCue) this.opt.onCue(text);
+    if (ms > 0) this.timers.cue = setTimeout(() => this.opt.onCue && this.opt.onCue(""), ms);
+  }
+
+  status(text) {
+    if (this.opt.onStatus) this.opt.onStatus(text);
+  }
+
+  // --- where a reload resumes ---------------------------------------------------------
+
+  storageKey() {
+    return `assistlab:game:${this.opt.token.slice(0, 16)}:resume`;
+  }
+
+  /** The episode and last ack of this tab, for the hello after a reload. */
+  loadResume() {
+    try {
+      const saved = JSON.parse(sessionStorage.getItem(this.storageKey()) ?? "null");
+      if (saved && typeof saved.episode === "string" && Number.isInteger(saved.acked)) {
+        return saved;
+      }
+    } catch {
+      // no storage (privacy mode) or a stale value: start without
+    }
+    return { episode: null, acked: -1 };
+  }
+
+  saveResume(value) {
+    try {
+      sessionStorage.setItem(this.storageKey(), JSON.stringify(value));
+    } catch {
+      // no storage: a reload then says hello without an episode, which is allowed
+    }
+  }
+
+  clearResume() {
+    try {
+      sessionStorage.removeItem(this.storageKey());
+    } catch {
+      // nothing stored
+    }
+  }
+
+  // --- drawing -----------------------------------------------------------------------
+
+  resize() {
+    if (!this.view) return;
+    const { width, height } = this.view.map;
+    this.cell = cellSize(width, height, this.root.parentElement?.clientWidth, window.innerHeight);
+    fitCanvas(this.canvas, this.ctx, this.view.map, this.cell, window.devicePixelRatio || 1);
+  }
+
+  draw() {
+    if (this.phase === "finished" || this.phase === "stopped") return;
+    requestAnimationFrame(this.draw);
+    if (!this.view || !this.cell) return;
+    const t = now();
+    drawScene(this.ctx, {
+      map: this.view.map,
+      rows: this.rows,
+      goal: this.view.goal,
+      pose: this.anim ? poseAt(this.anim, t) : this.robot,
+      cell: this.cell,
+      t,
+      shakeUntil: this.shakeUntil,
+      flashUntil: this.flashUntil,
+    });
+  }
+}

@@ -1,0 +1,363 @@
+// The game's page side (static/game/controller.js) in Node, on stand-ins for the DOM, the
+// canvas, the WebSocket and the timers, against a scripted server: what the browser
+// tests (tests/browser/) check in a real browser, here without one. The clock and every
+// timer are fake, so the test runs in milliseconds.
+// Run: node --test tests/js/
+
+import assert from "node:assert/strict";
+import { afterEach, beforeEach, test } from "node:test";
+
+// --- stand-ins ---------------------------------------------------------------------------
+
+const clock = { t: 0, timers: [], nextId: 1 };
+
+function fakeSetTimeout(fn, ms = 0) {
+  const id = clock.nextId++;
+  clock.timers.push({ id, at: clock.t + Math.max(0, ms), fn });
+  return id;
+}
+
+function fakeClearTimeout(id) {
+  clock.timers = clock.timers.filter((t) => t.id !== id);
+}
+
+/** Move the fake clock by `ms`, running the timers that fall due, in order. */
+function advance(ms) {
+  const end = clock.t + ms;
+  for (;;) {
+    clock.timers.sort((a, b) => a.at - b.at || a.id - b.id);
+    const next = clock.timers[0];
+    if (!next || next.at > end) break;
+    clock.timers.shift();
+    clock.t = next.at;
+    next.fn();
+  }
+  clock.t = end;
+}
+
+class FakeSocket {
+  static OPEN = 1;
+  static all = [];
+
+  constructor(url) {
+    this.url = url;
+    this.readyState = 0;
+    this.sent = [];
+    this.listeners = {};
+    this.closedWith = null;
+    FakeSocket.all.push(this);
+  }
+
+  addEventListener(type, fn) {
+    (this.listeners[type] ??= []).push(fn);
+  }
+
+  emit(type, ev = {}) {
+    for (const fn of this.listeners[type] ?? []) fn(ev);
+  }
+
+  send(text) {
+    assert.equal(this.readyState, FakeSocket.OPEN, "sent on a socket that is not open");
+    this.sent.push(JSON.parse(text));
+  }
+
+  close(code) {
+    this.closedWith = code;
+    this.readyState = 3;
+  }
+
+  // the server's side
+  open() {
+    this.readyState = FakeSocket.OPEN;
+    this.emit("open");
+  }
+
+  recv(frame) {
+    this.emit("message", { data: JSON.stringify(frame) });
+  }
+
+  drop(code) {
+    this.readyState = 3;
+    this.emit("close", { code, reason: "" });
+  }
+
+  of(type) {
+    return this.sent.filter((f) => f.type === type);
+  }
+}
+
+const saved = {};
+const ctxStub = new Proxy(
+  { canvas: { width: 0, height: 0 }, measureText: () => ({ width: 40 }) },
+  { get: (obj, name) => (name in obj ? obj[name] : () => undefined), set: () => true },
+);
+
+function install() {
+  clock.t = 1000;
+  clock.timers = [];
+  FakeSocket.all = [];
+  for (const k of Object.keys(saved)) delete saved[k];
+  const store = new Map();
+  const globals = {
+    setTimeout: fakeSetTimeout,
+    clearTimeout: fakeClearTimeout,
+    performance: { now: () => clock.t },
+    WebSocket: FakeSocket,
+    location: { protocol: "http:", host: "127.0.0.1:8000" },
+    window: { addEventListener: () => {}, removeEventListener: () => {}, innerHeight: 900 },
+    requestAnimationFrame: () => 0,
+    sessionStorage: {
+      getItem: (k) => (store.has(k) ? store.get(k) : null),
+      setItem: (k, v) => store.set(k, String(v)),
+      removeItem: (k) => store.delete(k),
+    },
+  };
+  for (const [name, value] of Object.entries(globals)) {
+    saved[name] = Object.getOwnPropertyDescriptor(globalThis, name);
+    Object.defineProperty(globalThis, name, { value, configurable: true, writable: true });
+  }
+  return store;
+}
+
+function uninstall() {
+  for (const [name, desc] of Object.entries(saved)) {
+    if (desc) Object.defineProperty(globalThis, name, desc);
+    else delete globalThis[name];
+  }
+}
+
+const { Game } = await import("../../static/game.js");
+
+const MAP = {
+  name: "tiny",
+  rows: ["S..1", ".#..", "...2"],
+  width: 4,
+  height: 3,
+  goals: [
+    [3, 0],
+    [3, 2],
+  ],
+};
+
+function state(episode, t = 0, extra = {}) {
+  return {
+    type: "state",
+    finished: false,
+    trials: 2,
+    episode,
+    trial: 0,
+    practice: true,
+    map: MAP,
+    goal: 0,
+    t,
+    x: t,
+    y: 0,
+    mode: "H",
+    done: false,
+    acked: t - 1,
+    ...extra,
+  };
+}
+
+function step(episode, seq, extra = {}) {
+  return {
+    type: "step",
+    episode,
+    seq,
+    effect: "moved",
+    action: "keep",
+    x: seq + 1,
+    y: 0,
+    mode: "H",
+    done: false,
+    reached: false,
+    ...extra,
+  };
+}
+
+function makeGame(store) {
+  const out = { status: [], fatal: [], finished: 0, counter: [] };
+  const root = { dataset: {}, parentElement: { clientWidth: 640 } };
+  const canvas = { style: {}, getContext: () => ctxStub, focus: () => {} };
+  const game = new Game({
+    root,
+    canvas,
+    token: "tok-abcdefghijklmnopqrstuvwxyz",
+    practiceTrials: 1,
+    onStatus: (t) => out.status.push(t),
+    onFatal: (t) => out.fatal.push(t),
+    onFinished: () => {
+      out.finished += 1;
+    },
+    onCounter: (t) => out.counter.push(t),
+  });
+  const press = (key) => game.onKeyDown({ key, preventDefault: () => {} });
+  return { game, root, out, press, store, socket: () => FakeSocket.all.at(-1) };
+}
+
+let store;
+beforeEach(() => {
+  store = install();
+});
+afterEach(uninstall);
+
+test("the URL has no token; the hello has it; keys go after the state with the episode", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  assert.equal(ws.url, "ws://127.0.0.1:8000/ws");
+  ws.open();
+  assert.deepEqual(ws.sent[0], {
+    type: "hello",
+    token: "tok-abcdefghijklmnopqrstuvwxyz",
+    episode: null,
+    last_ack: -1,
+    reload: true,
+  });
+  assert.equal(g.root.dataset.ready, "0");
+  g.press("ArrowRight"); // nothing shown yet
+  assert.equal(ws.of("key").length, 0);
+  ws.recv(state("E1"));
+  assert.equal(g.root.dataset.phase, "playing");
+  assert.equal(g.root.dataset.ready, "1");
+  assert.equal(g.root.dataset.episode, "E1");
+  assert.deepEqual(g.out.counter, ["Practice"]);
+  g.press("ArrowRight");
+  assert.deepEqual(ws.of("key").map((k) => [k.episode, k.seq, k.key]), [["E1", 0, "right"]]);
+  assert.equal(g.root.dataset.ready, "0");
+});
+
+test("one key in flight, one queued, more ignored; the queued one goes after the animation", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  g.press("ArrowRight");
+  g.press(" ");
+  g.press("ArrowLeft");
+  assert.equal(ws.of("key").length, 1);
+  ws.recv(step("E1", 0));
+  assert.equal(ws.of("key").length, 1, "not during the animation");
+  assert.equal(g.root.dataset.steps, "0");
+  advance(200);
+  assert.equal(g.root.dataset.steps, "1");
+  assert.deepEqual(ws.of("key").map((k) => [k.seq, k.key]), [[0, "right"], [1, "rotate"]]);
+  ws.recv({ type: "ack", episode: "E1", seq: 1 });
+  assert.equal(g.root.dataset.acked, "1");
+});
+
+test("the end of a trial: no key meanwhile goes into the next one", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  g.press("ArrowRight");
+  ws.recv(step("E1", 0, { done: true, reached: true }));
+  g.press("ArrowRight"); // during the last animation
+  ws.recv({ type: "ack", episode: "E1", seq: 0 });
+  ws.recv(state("E2", 0, { trial: 1, practice: false }));
+  g.press("ArrowRight"); // still on screen: the end of E1
+  advance(200);
+  assert.equal(g.root.dataset.phase, "between");
+  g.press("ArrowDown"); // "Goal reached!"
+  assert.equal(g.root.dataset.episode, "E1");
+  advance(1400);
+  assert.equal(g.root.dataset.episode, "E2");
+  assert.equal(g.root.dataset.phase, "playing");
+  assert.equal(g.root.dataset.ready, "1");
+  assert.deepEqual(g.out.counter.at(-1), "Trial 1 of 1");
+  assert.deepEqual(ws.of("key").map((k) => [k.episode, k.seq]), [["E1", 0]]);
+});
+
+test("a dropped socket reconnects with backoff and says so; the hello says reload: false", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  g.press("ArrowRight");
+  ws.drop(1006);
+  assert.equal(g.root.dataset.phase, "reconnecting");
+  assert.match(g.out.status.at(-1), /^Connection lost \u2014 reconnecting in 0\.\d s/);
+  advance(300);
+  const ws2 = g.socket();
+  assert.notEqual(ws2, ws);
+  ws2.open();
+  assert.deepEqual(ws2.sent[0], {
+    type: "hello",
+    token: "tok-abcdefghijklmnopqrstuvwxyz",
+    episode: "E1",
+    last_ack: -1,
+    reload: false,
+  });
+  ws2.recv(state("E1", 0));
+  assert.deepEqual(ws2.of("key").map((k) => [k.episode, k.seq]), [["E1", 0]], "re-sent");
+  assert.equal(g.root.dataset.phase, "playing");
+});
+
+test("a stalled socket (no pong in 5 s) is dropped and replaced", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  // the page pings at once for the round trip; the server never answers
+  advance(5000);
+  assert.match(g.out.status.join("\n"), /Connection lost \u2014 reconnecting/);
+  assert.equal(ws.closedWith, 4000);
+  advance(300);
+  assert.equal(FakeSocket.all.length, 2);
+});
+
+test("a reload resumes: the hello names the stored episode and last ack", () => {
+  const first = makeGame(store);
+  first.game.start();
+  const ws = first.socket();
+  ws.open();
+  ws.recv(state("E1", 3));
+  first.press("ArrowRight");
+  ws.recv(step("E1", 3));
+  ws.recv({ type: "ack", episode: "E1", seq: 3 });
+  // the page reloads: a new Game on the same sessionStorage
+  const again = makeGame(store);
+  again.game.start();
+  again.socket().open();
+  const hello = again.socket().sent[0];
+  assert.equal(hello.episode, "E1");
+  assert.equal(hello.last_ack, 3);
+  assert.equal(hello.reload, true);
+});
+
+test("4409 stops the game with its message and never reconnects", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  ws.drop(4409);
+  advance(60_000);
+  assert.equal(FakeSocket.all.length, 1);
+  assert.deepEqual(g.out.fatal, ["The task was opened in another tab or window: continue there."]);
+  assert.equal(g.root.dataset.phase, "stopped");
+});
+
+test("finished: the survey opens after the last animation, the socket is closed", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  g.press("ArrowRight");
+  ws.recv(step("E1", 0, { done: true, reached: true }));
+  ws.recv({ type: "ack", episode: "E1", seq: 0 });
+  ws.recv({ type: "state", finished: true, trials: 2, acked: -1 });
+  assert.equal(ws.closedWith, 1000);
+  assert.equal(g.out.finished, 0, "not before the goal is seen reached");
+  advance(2000);
+  assert.equal(g.out.finished, 1);
+  assert.equal(g.root.dataset.phase, "finished");
+  advance(60_000);
+  assert.equal(FakeSocket.all.length, 1);
+});
