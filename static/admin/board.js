@@ -1,7 +1,8 @@
-// The grid board of a replay, drawn as the game draws it (static/game.js): white fast
-// cells, green slow cells, blue walls, numbered goal rings with the true goal in orange,
-// the robot as a bar whose orientation is its mode (lying: H, standing: V). game.js's
-// drawing is a method of its live Game class, so only its row parser is imported here.
+// The grid board of a replay, drawn as the game draws it (static/game/render.js): white
+// fast cells, green slow cells, blue walls, numbered goal rings with the true goal in
+// orange, the robot as a bar whose orientation is its mode (lying: H, standing: V). Only
+// the game's row parser is imported here (through static/game.js); the board draws its
+// own extras (the start cell, for one).
 
 import { parseRows } from "../game.js";
 

@@ -20,7 +20,7 @@ const EFFECT_LABEL = {
   blocked: "blocked (wall or edge)",
   rotated: "rotated",
 };
-// the game's timings (static/game.js), at speed 1
+// the game's timings (static/game/animation.js), at speed 1
 const FAST_MS = 140;
 const SLOW_MS = 3 * FAST_MS;
 const ROTATE_MS = 160;
