@@ -14,9 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from starlette.websockets import WebSocketDisconnect
 
-import server.study.ws as ws_module
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
@@ -24,6 +22,7 @@ from server.engine import INPUT_NAMES, make_user
 from server.engine.users import Observation
 from server.study.models import Episode, Event, Participant, Step
 from server.study.service import advance, allocate
+from tests.study.wsclient import Sock
 
 STUDY = """
 id = "ws-test"
@@ -36,7 +35,11 @@ practice_trials = 1
 
 
 def _make_app(
-    tmp_path: Path, min_key_interval_ms: int = 0, url: str | None = None, extra: str = ""
+    tmp_path: Path,
+    min_key_interval_ms: int = 0,
+    url: str | None = None,
+    extra: str = "",
+    **settings_kw: Any,
 ) -> Any:
     url = url or f"sqlite:///{tmp_path / 'ws.db'}"
     upgrade(url)
@@ -47,6 +50,7 @@ def _make_app(
         study_file=tmp_path / "study.toml",
         min_key_interval_ms=min_key_interval_ms,
         secret_key="x" * 40,
+        **settings_kw,
     )
     return create_app(settings)
 
@@ -138,57 +142,41 @@ def test_a_whole_session_with_a_dropped_connection_loses_and_doubles_nothing(
     drops = n_sent = 0  # participant ids (so goals) are random: count keys globally
     finished = False
     while not finished:
-        with client.websocket_connect(f"/ws?token={token}") as ws:
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            ws.acked = acked
             episode_id = player.state["episode"] if player.state else None
-            ws.send_text(
-                json.dumps(
-                    {
-                        "type": "hello",
-                        "episode": episode_id,
-                        "last_ack": acked.get(episode_id or "", -1),
-                    }
-                )
-            )
-            state = _until(ws, "state")
+            state = ws.hello(episode=episode_id, last_ack=acked.get(episode_id or "", -1))
             while True:
                 if state.get("finished"):
                     finished = True
                     break
                 player.begin(state)
                 ep = state["episode"]
-                seq = acked.get(ep, -1) + 1
+                assert state["acked"] == state["t"] - 1  # what is stored, after a hello
+                seq = state["acked"] + 1
                 # re-send what was sent and not acknowledged (the client keeps it)
                 while (ep, seq) in sent:
-                    ws.send_text(
-                        json.dumps(
-                            {"type": "key", "seq": seq, "key": sent[(ep, seq)], "client_ms": 0}
-                        )
-                    )
-                    step = _until(ws, "step")
-                    player.saw(step)
-                    acked[ep] = _until(ws, "ack")["seq"]
+                    player.saw(ws.press(seq, sent[(ep, seq)]))
                     seq += 1
                 done = False
                 while not done:
                     key = player.key()
                     sent[(ep, seq)] = key
-                    ws.send_text(
-                        json.dumps(
-                            {"type": "key", "seq": seq, "key": key, "client_ms": seq * 100.0}
-                        )
-                    )
+                    ws.key(seq, key, client_ms=seq * 100.0)
                     n_sent += 1
                     if drops < 3 and n_sent == 4 + 3 * drops:  # drop before the answer
                         drops += 1
                         break
-                    step = _until(ws, "step")
+                    step = ws.until("step", seq=seq)
+                    while acked.get(ep, -1) < seq:
+                        ws.recv()
                     player.saw(step)
-                    acked[ep] = _until(ws, "ack")["seq"]
                     done = step["done"]
                     seq += 1
                 if not done:
                     break  # the socket closes; reconnect
-                state = _until(ws, "state")
+                state = ws.until("state")
     assert drops == 3
     stored = _stored(app)
     assert len(stored) == len(set((e, q) for e, q, _ in stored))  # none doubled
@@ -213,18 +201,17 @@ def test_a_whole_session_with_a_dropped_connection_loses_and_doubles_nothing(
 
 def test_a_reconnect_resumes_at_the_same_state(app: Any, client: TestClient) -> None:
     token = _participant(app)
-    with client.websocket_connect(f"/ws?token={token}") as ws:
-        ws.send_text(json.dumps({"type": "hello", "episode": None, "last_ack": -1}))
-        first = _until(ws, "state")
+    with client.websocket_connect("/ws") as raw:
+        ws = Sock(raw, token)
+        first = ws.hello(episode=None)
+        assert first["acked"] == -1  # a fresh episode: nothing stored
         for seq, key in enumerate(["up", "up", "rotate"]):
-            ws.send_text(json.dumps({"type": "key", "seq": seq, "key": key}))
-            last = _until(ws, "step")
-            _until(ws, "ack")
-    with client.websocket_connect(f"/ws?token={token}") as ws:
-        ws.send_text(json.dumps({"type": "hello", "episode": first["episode"], "last_ack": 2}))
-        again = _until(ws, "state")
-        assert _recv(ws) == {"type": "ack", "seq": 2}
+            last = ws.press(seq, key)
+    with client.websocket_connect("/ws") as raw:
+        ws = Sock(raw, token)
+        again = ws.hello(episode=first["episode"], last_ack=2)
     assert again["episode"] == first["episode"]
+    assert again["acked"] == 2  # the state says what is stored: no ping barrier needed
     assert (again["x"], again["y"], again["mode"], again["t"]) == (
         last["x"],
         last["y"],
@@ -239,65 +226,89 @@ def test_a_reconnect_resumes_at_the_same_state(app: Any, client: TestClient) -> 
         ("not json", "bad_json"),
         ("[1, 2]", "bad_json"),
         ('{"type": "dance"}', "unknown_type"),
-        ('{"type": "key", "seq": "0", "key": "up"}', "bad_field"),
-        ('{"type": "key", "seq": 0, "key": "jump"}', "bad_field"),
-        ('{"type": "key", "seq": true, "key": "up"}', "bad_field"),
-        ('{"type": "key", "seq": 5, "key": "up"}', "seq_gap"),
+        ('{"type": "key", "episode": "E", "seq": "0", "key": "up"}', "bad_field"),
+        ('{"type": "key", "episode": "E", "seq": 0, "key": "jump"}', "bad_field"),
+        ('{"type": "key", "episode": "E", "seq": true, "key": "up"}', "bad_field"),
+        ('{"type": "key", "episode": "E", "seq": 0.0, "key": "up"}', "bad_field"),
+        ('{"type": "key", "seq": 0, "key": "up"}', "bad_field"),  # no episode
+        ('{"type": "key", "episode": "E", "seq": 5, "key": "up"}', "seq_gap"),
+        ('{"type": "key", "episode": "nope", "seq": 0, "key": "up"}', "unknown_episode"),
         ('{"type": "event", "kind": "explode"}', "bad_field"),
+        ('{"type": "event", "kind": "focus", "data": [1]}', "bad_field"),
+        # defects found by a client written from the docs alone (issue 8): each crashed
+        # the socket (1011), the insert, or stored non-standard JSON
+        ('{"type": "event", "kind": "focus", "data": ' + "[" * 1000 + "]" * 1000 + "}", "bad_json"),
+        (
+            '{"type": "key", "episode": "E", "seq": 0, "key": "up", "client_ms": '
+            + "9" * 400
+            + "}",
+            "bad_json",
+        ),
+        ('{"type": "key", "episode": "E", "seq": 0, "key": "up", "client_ms": NaN}', "bad_json"),
+        ('{"type": "key", "episode": "E", "seq": 0, "key": "up", "client_ms": 1e999}', "bad_json"),
+        ('{"type": "event", "kind": "focus", "data": {"x": NaN}}', "bad_json"),
+        ('{"type": "event", "kind": "focus", "data": {"x": Infinity}}', "bad_json"),
+        ('{"type": "event", "kind": "focus", "data": {"x": -Infinity}}', "bad_json"),
     ],
 )
 def test_bad_frames_get_an_error_frame_and_change_nothing(
     app: Any, client: TestClient, frame: str, code: str
 ) -> None:
     token = _participant(app)
-    with client.websocket_connect(f"/ws?token={token}") as ws:
-        ws.send_text(json.dumps({"type": "hello", "episode": None, "last_ack": -1}))
-        _until(ws, "state")
-        ws.send_text(frame)
-        err = _recv(ws)
+    with client.websocket_connect("/ws") as raw:
+        ws = Sock(raw, token)
+        ws.hello()
+        ws.send(frame.replace('"E"', json.dumps(ws.episode)))
+        err = ws.recv()
         assert err["type"] == "error"
         assert err["code"] == code
         assert err["message"]
         # the session goes on
-        ws.send_text(json.dumps({"type": "key", "seq": 0, "key": "up"}))
-        assert _until(ws, "ack") == {"type": "ack", "seq": 0}
+        ws.press(0, "up")
     assert [q for _, q, _ in _stored(app)] == [0]
+    assert "focus" not in _kinds(app)  # no refused event was stored
 
 
 def test_keys_before_hello_faster_than_a_human_and_oversized_frames(tmp_path: Path) -> None:
     app = _make_app(tmp_path, min_key_interval_ms=10_000)
     with TestClient(app) as client:
         token = _participant(app)
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            ws.send_text(json.dumps({"type": "key", "seq": 0, "key": "up"}))
-            assert _recv(ws)["code"] == "hello_first"
-            ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
-            _until(ws, "state")
-            ws.send_text(json.dumps({"type": "key", "seq": 0, "key": "up"}))
-            _until(ws, "ack")
-            ws.send_text(json.dumps({"type": "key", "seq": 1, "key": "up"}))
-            assert _recv(ws)["code"] == "too_fast"
-            ws.send_text("x" * 5000)
-            with pytest.raises(WebSocketDisconnect) as exc:
-                ws.receive_text()
-            assert exc.value.code == 1009
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            ws.send({"type": "key", "episode": "E", "seq": 0, "key": "up"})
+            assert ws.recv()["code"] == "hello_first"
+            ws.send({"type": "event", "kind": "focus"})
+            assert ws.recv()["code"] == "hello_first"
+            ws.hello()
+            ws.press(0, "up")
+            ws.key(1, "up")
+            assert ws.recv()["code"] == "too_fast"
+            ws.send("x" * 5000)
+            error = ws.recv()  # the documented error frame, then the close
+            assert (error["type"], error["code"]) == ("error", "too_large")
+            assert ws.close_code() == 1009
     assert [q for _, q, _ in _stored(app)] == [0]
 
 
 def test_a_bad_token_is_refused_and_one_participant_cannot_touch_another(
     app: Any, client: TestClient
 ) -> None:
-    with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect("/ws?token=bogus"):
-        pass
-    assert exc.value.code == 4401
+    with client.websocket_connect("/ws") as raw:
+        ws = Sock(raw, "bogus")
+        ws.send({"type": "hello", "token": "bogus"})
+        error = ws.recv()  # accepted first, so a browser sees the 4401 (not an HTTP 403)
+        assert (error["type"], error["code"]) == ("error", "bad_token")
+        assert ws.close_code() == 4401
     a, b = _participant(app, "WA"), _participant(app, "WB")
-    with client.websocket_connect(f"/ws?token={a}") as ws:
-        ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
-        ep_a = _until(ws, "state")["episode"]
-    with client.websocket_connect(f"/ws?token={b}") as ws:
-        # B names A's episode: B still gets only its own
-        ws.send_text(json.dumps({"type": "hello", "episode": ep_a, "last_ack": -1}))
-        assert _until(ws, "state")["episode"] != ep_a
+    with client.websocket_connect("/ws") as raw:
+        ep_a = Sock(raw, a).hello()["episode"]
+    with client.websocket_connect("/ws") as raw:
+        # B names A's episode: B still gets only its own, and cannot key into A's
+        ws = Sock(raw, b)
+        assert ws.hello(episode=ep_a)["episode"] != ep_a
+        ws.key(0, "up", episode=ep_a)
+        assert ws.recv()["code"] == "unknown_episode"
+    assert _stored(app) == []
 
 
 _values = st.one_of(
@@ -331,6 +342,7 @@ _frames = st.one_of(
     st.fixed_dictionaries(
         {
             "type": st.sampled_from(["key", "event", "hello", "ping", "x"]),
+            "episode": st.one_of(_values, st.just("EP")),
             "seq": _values,
             "key": st.one_of(_values, st.sampled_from(list(INPUT_NAMES))),
         }
@@ -348,24 +360,24 @@ def test_random_frames_never_break_the_session(sqlite_app: Any, frames: list[str
     app = sqlite_app
     with TestClient(app) as client:
         token = _participant(app, worker=f"H{next(_workers)}")
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
-            _until(ws, "state")
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            ws.hello()
             for frame in frames:
-                ws.send_text(frame)
-            ws.send_text(json.dumps({"type": "ping", "nonce": "end"}))
+                ws.send(frame.replace('"EP"', json.dumps(ws.episode)))
+            ws.send({"type": "ping", "nonce": "end"})
             seen = []
             while True:
-                f = _recv(ws)
+                f = ws.recv()
                 seen.append(f)
                 if f == {"type": "pong", "nonce": "end"}:
                     break
             assert {f["type"] for f in seen} <= {"error", "step", "ack", "state", "pong"}
             assert all(f["code"] in ERROR_CODES for f in seen if f["type"] == "error")
+            time.sleep(0.05)  # let the writer store the keys it acknowledges after the pong
             stored = [q for (q,) in _seqs(app, token)]
             nxt = len(stored)
-            ws.send_text(json.dumps({"type": "key", "seq": nxt, "key": "rotate"}))
-            assert _until(ws, "ack")["seq"] == nxt
+            ws.press(nxt, "rotate")
         assert [q for (q,) in _seqs(app, token)] == list(range(nxt + 1))
 
 
@@ -378,8 +390,10 @@ ERROR_CODES = {
     "seq_repeat",
     "too_fast",
     "episode_over",
+    "unknown_episode",
     "hello_first",
     "not_playing",
+    "bad_token",
 }
 
 
@@ -401,27 +415,6 @@ def _seqs(app: Any, token: str) -> list[tuple[int]]:
 # --- one live socket per participant (close 4409) ----------------------------------------
 
 
-def _hello(ws: Any, last_ack: int = -1, **extra: Any) -> dict[str, Any]:
-    ws.send_text(json.dumps({"type": "hello", "last_ack": last_ack, **extra}))
-    return _until(ws, "state")
-
-
-def _press(ws: Any, seq: int, key: str) -> dict[str, Any]:
-    ws.send_text(json.dumps({"type": "key", "seq": seq, "key": key, "client_ms": 1.0}))
-    step = _until(ws, "step")
-    assert _until(ws, "ack") == {"type": "ack", "seq": seq}
-    return step
-
-
-def _close_code(ws: Any) -> int:
-    """Read frames until the server closes ``ws``; its close code."""
-    try:
-        while True:
-            ws.receive_text()
-    except WebSocketDisconnect as exc:
-        return int(exc.code)
-
-
 def _kinds(app: Any) -> list[str]:
     with app.state.sessions() as s:
         return [k for (k,) in s.query(Event.kind).order_by(Event.id).all()]
@@ -429,41 +422,70 @@ def _kinds(app: Any) -> list[str]:
 
 def test_a_newer_socket_closes_the_older_one_with_4409(app: Any, client: TestClient) -> None:
     token = _participant(app)
-    with client.websocket_connect(f"/ws?token={token}") as old:
-        first = _hello(old)
-        _press(old, 0, "up")
-        with client.websocket_connect(f"/ws?token={token}") as new:
-            again = _hello(new, last_ack=0)
+    with client.websocket_connect("/ws") as raw_old:
+        old = Sock(raw_old, token)
+        first = old.hello()
+        old.press(0, "up")
+        with client.websocket_connect("/ws") as raw_new:
+            new = Sock(raw_new, token)
+            again = new.hello(last_ack=0)
             assert again["episode"] == first["episode"]
             assert again["t"] == 1
-            assert _close_code(old) == 4409  # closed at once, in this process
-            _press(new, 1, "up")
+            assert old.close_code() == 4409  # closed at once, in this process
+            new.press(1, "up")
     assert [q for _, q, _ in _stored(app)] == [0, 1]
     assert "superseded" in _kinds(app)
+
+
+def _two_apps(tmp_path: Path, db_url: str, **kw: Any) -> tuple[Any, Any]:
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    return _make_app(tmp_path / "a", url=db_url, **kw), _make_app(tmp_path / "b", url=db_url, **kw)
 
 
 def test_a_socket_superseded_from_another_process_stores_nothing_more(
     tmp_path: Path, db_url: str
 ) -> None:
-    # Two app processes on one database: the older socket hears of the newer one at its
-    # next key, which is refused (not stored) and closes with 4409.
-    (tmp_path / "a").mkdir()
-    (tmp_path / "b").mkdir()
-    app_a = _make_app(tmp_path / "a", url=db_url)
-    app_b = _make_app(tmp_path / "b", url=db_url)
+    # Two app processes on one database: the older socket's next key is applied in
+    # memory (its step may come back) but the batch that would store it finds the claim
+    # gone: not stored, never acknowledged, and the socket closes with 4409.
+    app_a, app_b = _two_apps(tmp_path, db_url, claim_poll_seconds=60.0)
     with TestClient(app_a) as client_a, TestClient(app_b) as client_b:
         token = _participant(app_a)
-        with client_a.websocket_connect(f"/ws?token={token}") as old:
-            first = _hello(old)
-            _press(old, 0, "up")
-            with client_b.websocket_connect(f"/ws?token={token}") as new:
-                again = _hello(new, last_ack=0)
+        with client_a.websocket_connect("/ws") as raw_old:
+            old = Sock(raw_old, token)
+            first = old.hello()
+            old.press(0, "up")
+            with client_b.websocket_connect("/ws") as raw_new:
+                new = Sock(raw_new, token)
+                again = new.hello(last_ack=0)
                 assert (again["episode"], again["t"]) == (first["episode"], 1)
-                old.send_text(json.dumps({"type": "key", "seq": 1, "key": "down"}))
-                assert _close_code(old) == 4409
-                step = _press(new, 1, "up")
+                old.key(1, "down")
+                assert old.close_code() == 4409
+                assert old.acked[first["episode"]] == 0  # key 1 was never acknowledged
+                step = new.press(1, "up")
                 assert step["seq"] == 1
         assert [(q, INPUT_NAMES[k]) for _, q, k in _stored(app_a)] == [(0, "up"), (1, "up")]
+
+
+def test_a_supersession_in_another_process_is_pushed_without_a_key(
+    tmp_path: Path, db_url: str
+) -> None:
+    # The older socket sends nothing: it is told by the claim watch (the poll, and on
+    # PostgreSQL a NOTIFY) instead of at its next key.
+    app_a, app_b = _two_apps(tmp_path, db_url, claim_poll_seconds=0.2)
+    with TestClient(app_a) as client_a, TestClient(app_b) as client_b:
+        token = _participant(app_a)
+        with client_a.websocket_connect("/ws") as raw_old:
+            old = Sock(raw_old, token)
+            old.hello()
+            old.press(0, "up")
+            with client_b.websocket_connect("/ws") as raw_new:
+                Sock(raw_new, token).hello(last_ack=0)
+                started = time.monotonic()
+                assert old.close_code() == 4409
+                assert time.monotonic() - started < 5.0
+    assert "superseded" in _kinds(app_a)
 
 
 # --- refresh policies -------------------------------------------------------------------
@@ -482,25 +504,28 @@ def test_restart_trial_keeps_the_attempt_and_starts_the_trial_again(
     app = _make_app(tmp_path, url=db_url, extra='refresh_policy = "restart_trial"\n')
     with TestClient(app) as client:
         token = _participant(app)
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            first = _hello(ws, reload=True)  # a fresh page with nothing played: no restart
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            first = ws.hello(reload=True)  # a fresh page with nothing played: no restart
             for seq in range(3):
-                _press(ws, seq, ["up", "up", "rotate"][seq])
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            dropped = _hello(ws, last_ack=2)  # a dropped connection resumes
+                ws.press(seq, ["up", "up", "rotate"][seq])
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            dropped = ws.hello(last_ack=2)  # a dropped connection resumes
             assert (dropped["episode"], dropped["t"]) == (first["episode"], 3)
-            _press(ws, 3, "up")
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            again = _hello(ws, last_ack=3, reload=True)  # a page reload restarts
+            ws.press(3, "up")
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            again = ws.hello(last_ack=3, reload=True)  # a page reload restarts
             assert again["episode"] != first["episode"]
-            assert (again["trial"], again["t"]) == (first["trial"], 0)
+            assert (again["trial"], again["t"], again["acked"]) == (first["trial"], 0, -1)
             assert (again["x"], again["y"], again["mode"]) == (
                 first["x"],
                 first["y"],
                 first["mode"],
             )
             assert again["goal"] == first["goal"]
-            _press(ws, 0, "up")  # the new attempt numbers its keys from 0
+            ws.press(0, "up")  # the new attempt numbers its keys from 0
         old, new, *_ = _episodes(app)
         assert (old.trial_index, old.attempt, old.outcome, old.n_steps) == (0, 0, "restarted", 4)
         assert old.ended_at is not None
@@ -520,11 +545,13 @@ def test_exclude_restarts_practice_and_ends_the_part_on_a_scored_trial(
     with TestClient(app) as client:
         token = _participant(app)
         player = Player(app, seed=5)
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            practice = _hello(ws)
-            _press(ws, 0, "up")
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            state = _hello(ws, last_ack=0, reload=True)  # practice: restarted, not excluded
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            practice = ws.hello()
+            ws.press(0, "up")
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            state = ws.hello(last_ack=0, reload=True)  # practice: restarted, not excluded
             assert state["practice"]
             assert state["t"] == 0
             assert state["episode"] != practice["episode"]
@@ -533,24 +560,24 @@ def test_exclude_restarts_practice_and_ends_the_part_on_a_scored_trial(
                 player.begin(state)
                 done = False
                 while not done:
-                    step = _press(ws, seq, player.key())
+                    step = ws.press(seq, player.key())
                     player.saw(step)
                     done, seq = step["done"], seq + 1
-                state = _until(ws, "state")
+                state = ws.until("state")
             scored = state
-            _press(ws, 0, "up")
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            ws.send_text(json.dumps({"type": "hello", "last_ack": 0, "reload": True}))
-            error = _recv(ws)
+            ws.press(0, "up")
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            ws.send({"type": "hello", "token": token, "last_ack": 0, "reload": True})
+            error = ws.recv()
             assert error["type"] == "error"
             assert error["code"] == "excluded"
             assert "reloaded" in error["message"]
-            with pytest.raises(WebSocketDisconnect) as exc:
-                ws.receive_text()
-            assert exc.value.code == 4403
-        with client.websocket_connect(f"/ws?token={token}") as ws:  # nothing left to play
-            ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
-            assert _recv(ws)["code"] == "not_playing"
+            assert ws.close_code() == 4403
+        with client.websocket_connect("/ws") as raw:  # nothing left to play
+            ws = Sock(raw, token)
+            ws.send({"type": "hello", "token": token})
+            assert ws.recv()["code"] == "not_playing"
         outcomes = [(e.trial_index, e.attempt, e.outcome) for e in _episodes(app)]
         assert outcomes == [(0, 0, "restarted"), (0, 1, "reached"), (1, 0, "excluded")]
         with app.state.sessions() as s:
@@ -569,39 +596,50 @@ def test_exclude_restarts_practice_and_ends_the_part_on_a_scored_trial(
 
 def test_a_reload_flag_that_is_not_a_boolean_is_refused(app: Any, client: TestClient) -> None:
     token = _participant(app)
-    with client.websocket_connect(f"/ws?token={token}") as ws:
-        ws.send_text(json.dumps({"type": "hello", "last_ack": -1, "reload": "yes"}))
-        error = _recv(ws)
+    with client.websocket_connect("/ws") as raw:
+        ws = Sock(raw, token)
+        ws.send({"type": "hello", "token": token, "last_ack": -1, "reload": "yes"})
+        error = ws.recv()
         assert (error["code"], "reload" in error["message"]) == ("bad_field", True)
-        _hello(ws)
+        ws.hello()
+
+
+def _slow_batches(app: Any, seconds: float, when: dict[str, bool]) -> None:
+    """Make the app's writer hold each batch's transaction open for ``seconds`` while
+    ``when["on"]`` (after the fencing check, which locked the participants)."""
+
+    def hold(_session: Any) -> None:
+        if when["on"]:
+            when["on"] = False
+            time.sleep(seconds)
+
+    app.state.runtime.game.writer.before_commit = hold
 
 
 def test_a_trial_ending_while_a_newer_tab_claims_does_not_take_the_claim_back(
-    tmp_path: Path, db_url: str, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, db_url: str
 ) -> None:
     # Socket A's last key of a trial is being stored (slowly) when tab B says hello: B
     # waits for the row lock, claims after A's commit and closes A. A's move to the next
     # trial must then find the claim gone, not write it back (which had left both tabs
     # closed with 4409).
     app = _make_app(tmp_path, url=db_url, extra="max_steps = 1\n")
-    real_finish = ws_module.finish
-
-    def slow_finish(*args: Any, **kwargs: Any) -> Any:
-        time.sleep(0.5)
-        return real_finish(*args, **kwargs)
-
-    monkeypatch.setattr(ws_module, "finish", slow_finish)
     with TestClient(app) as client:
         token = _participant(app)
-        with client.websocket_connect(f"/ws?token={token}") as a:
-            _hello(a)
-            a.send_text(json.dumps({"type": "key", "seq": 0, "key": "up", "client_ms": 1.0}))
-            time.sleep(0.2)  # A's transaction holds the participant's row
-            with client.websocket_connect(f"/ws?token={token}") as b:
-                state = _hello(b)
-                assert _close_code(a) == 4409
+        slow = {"on": False}
+        _slow_batches(app, 0.5, slow)
+        with client.websocket_connect("/ws") as raw_a:
+            a = Sock(raw_a, token)
+            a.hello()
+            slow["on"] = True
+            a.key(0, "up")
+            time.sleep(0.2)  # A's batch holds the participant's row
+            with client.websocket_connect("/ws") as raw_b:
+                b = Sock(raw_b, token)
+                state = b.hello()
+                assert a.close_code() == 4409
                 assert state["trial"] == 1  # A's last key was stored; B goes on from there
-                step = _press(b, 0, "up")  # B holds the claim: its key is stored
+                step = b.press(0, "up")  # B holds the claim: its key is stored
                 assert step["seq"] == 0
         with app.state.sessions() as s:
             participant = s.query(Participant).one()
@@ -610,30 +648,19 @@ def test_a_trial_ending_while_a_newer_tab_claims_does_not_take_the_claim_back(
 
 
 def test_a_key_waiting_while_a_newer_socket_claims_logs_one_supersession(
-    app: Any, client: TestClient, monkeypatch: pytest.MonkeyPatch
+    app: Any, client: TestClient
 ) -> None:
-    real_rebuild = ws_module.rebuild
-    slow = {"once": False}
-
-    def slow_rebuild(*args: Any, **kwargs: Any) -> Any:
-        if slow["once"]:
-            slow["once"] = False
-            time.sleep(0.5)  # the newer hello holds the row lock meanwhile
-        return real_rebuild(*args, **kwargs)
-
-    monkeypatch.setattr(ws_module, "rebuild", slow_rebuild)
     token = _participant(app)
-    with client.websocket_connect(f"/ws?token={token}") as a:
-        _hello(a)
-        _press(a, 0, "up")
-        with client.websocket_connect(f"/ws?token={token}") as b:
-            slow["once"] = True
-            b.send_text(json.dumps({"type": "hello", "last_ack": 0}))
-            time.sleep(0.2)
-            a.send_text(json.dumps({"type": "key", "seq": 1, "key": "up", "client_ms": 1.0}))
-            assert _close_code(a) == 4409
-            _until(b, "state")
-            _press(b, 1, "down")
+    with client.websocket_connect("/ws") as raw_a:
+        a = Sock(raw_a, token)
+        a.hello()
+        a.press(0, "up")
+        with client.websocket_connect("/ws") as raw_b:
+            b = Sock(raw_b, token)
+            b.hello(last_ack=0)
+            a.key(1, "up")  # too late: the claim is B's
+            assert a.close_code() == 4409
+            b.press(1, "down")
     assert [(q, INPUT_NAMES[k]) for _, q, k in _stored(app)] == [(0, "up"), (1, "down")]
     assert _kinds(app).count("superseded") == 1
 
@@ -642,18 +669,18 @@ def test_an_excluded_participants_other_tab_is_told_so(tmp_path: Path) -> None:
     app = _make_app(tmp_path, extra='refresh_policy = "exclude"\nmax_steps = 2\n')
     with TestClient(app) as client:
         token = _participant(app)
-        with client.websocket_connect(f"/ws?token={token}") as old:
-            assert _hello(old)["practice"]
-            _press(old, 0, "rotate")
-            _press(old, 1, "rotate")  # the practice round ends at the step limit
-            assert not _until(old, "state")["practice"]
-            _press(old, 0, "rotate")  # a key into the scored trial
-            with client.websocket_connect(f"/ws?token={token}") as new:
-                new.send_text(json.dumps({"type": "hello", "last_ack": 0, "reload": True}))
-                assert _recv(new)["code"] == "excluded"
-                assert _close_code(new) == 4403
-                # a key from the other tab (so that a regression fails here, not hangs)
-                old.send_text(json.dumps({"type": "key", "seq": 1, "key": "up"}))
-                error = _recv(old)
+        with client.websocket_connect("/ws") as raw_old:
+            old = Sock(raw_old, token)
+            assert old.hello()["practice"]
+            old.press(0, "rotate")
+            old.press(1, "rotate")  # the practice round ends at the step limit
+            assert not old.until("state")["practice"]
+            old.press(0, "rotate")  # a key into the scored trial
+            with client.websocket_connect("/ws") as raw_new:
+                new = Sock(raw_new, token)
+                new.send({"type": "hello", "token": token, "last_ack": 0, "reload": True})
+                assert new.recv()["code"] == "excluded"
+                assert new.close_code() == 4403
+                error = old.recv()
                 assert (error["type"], error["code"]) == ("error", "excluded")
-                assert _close_code(old) == 4403
+                assert old.close_code() == 4403
