@@ -22,7 +22,7 @@ from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
 from server.config import Settings
-from server.engine.maps import MapError, parse_map
+from server.engine.maps import parse_map
 from server.study import protocol
 from server.study.protocol import Close, ErrorCode, FrameError, MapInfo, State
 
@@ -32,7 +32,7 @@ DOC_NAME = "docs/protocol.md"
 
 # State fields the "`state` fields:" list has no bullet for yet (the frame table names
 # them; the list does not say what they are). Take each out when the list gets it.
-STATE_FIELDS_WITHOUT_AN_ENTRY: frozenset[str] = frozenset({"finished", "episode"})
+STATE_FIELDS_WITHOUT_AN_ENTRY: frozenset[str] = frozenset()
 
 
 def _frame_type(model: type[BaseModel]) -> str:
@@ -576,12 +576,6 @@ def test_the_example_is_one_conversation() -> None:
             )
 
 
-@pytest.mark.xfail(
-    raises=MapError,
-    strict=True,
-    reason="docs/protocol.md writes a goal as G (its rows legend and the example); map files "
-    "write goals as 1-9 (docs/maps.md). Remove this mark when the doc is fixed",
-)
 def test_the_example_map_is_a_map_the_server_could_send() -> None:
     """Its rows parse as a map file whose size, goals and start are the state's."""
     for _, obj in _example():
@@ -595,13 +589,6 @@ def test_the_example_map_is_a_map_the_server_could_send() -> None:
             assert (*grid.start, "HV"[grid.start_mode]) == (obj["x"], obj["y"], obj["mode"])
 
 
-@pytest.mark.xfail(
-    raises=AssertionError,
-    strict=True,
-    reason="State.acked defaults to -1 (not None), so encode() sends it in a finished state "
-    "too; the state row lists only `finished`, `trials` before 'unless finished'. Remove this "
-    "mark when the row or the model is changed",
-)
 def test_a_finished_state_sends_the_fields_its_row_says() -> None:
     """The ``state`` row: ``finished``, ``trials``; unless finished: the rest."""
     fields = _rows("Server to client:")["state"]["fields"]

@@ -93,7 +93,7 @@ class Close(IntEnum):
     UNSUPPORTED = 1003  # a binary frame
     TOO_LARGE = 1009  # a frame above max_frame_bytes (far above: before any error frame)
     SERVER_ERROR = 1011  # a server fault: reconnect, the state is rebuilt from the database
-    TRY_AGAIN = 1013  # the server is shutting down or cannot reach its database
+    TRY_AGAIN = 1013  # the server cannot serve now (not ready, or its database is unreachable)
     BAD_TOKEN = 4401  # the token is invalid, expired or retired: do not reconnect
     EXCLUDED = 4403  # the refresh policy ended the participant's part: do not reconnect
     IDLE = 4408  # no hello in time, or no frame for ``idle_timeout_seconds``: reconnect

@@ -83,7 +83,9 @@ async def play_socket(websocket: WebSocket) -> None:
         game.log(conn, "disconnect", {})
 
 
-async def _receive(ws: WebSocket, settings: Settings, conn: Conn, inbox: asyncio.Queue[object]) -> None:
+async def _receive(
+    ws: WebSocket, settings: Settings, conn: Conn, inbox: asyncio.Queue[object]
+) -> None:
     """Frames into the queue until the client goes or stays silent too long."""
     while True:
         limit = settings.idle_timeout_seconds if conn.claim else settings.hello_timeout_seconds
@@ -106,9 +108,11 @@ async def _serve(
         while True:
             item = await inbox.get()
             if isinstance(item, _Gone):
+                if item.timed_out and not conn.claim:
+                    error = FrameError(ErrorCode.HELLO_TIMEOUT, "no hello in time").frame()
+                    raise _Closing(Close.IDLE, "no hello in time", error)
                 if item.timed_out:
-                    which = "hello" if not conn.claim else "frame"
-                    raise _Closing(Close.IDLE, f"no {which} in time")
+                    raise _Closing(Close.IDLE, "no frame in time")
                 return
             if conn.closed:
                 continue  # excluded or superseded: nothing more is answered
