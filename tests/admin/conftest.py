@@ -105,9 +105,10 @@ class Game:
         self.sent: dict[str, list[str]] = {}
 
     def __enter__(self) -> Game:
-        self._cm = self.client.websocket_connect(f"/ws?token={self.session_token}")
+        self._cm = self.client.websocket_connect("/ws")
         self.ws = self._cm.__enter__()
-        self.ws.send_text(json.dumps({"type": "hello", "episode": None, "last_ack": -1}))
+        hello = {"type": "hello", "token": self.session_token, "episode": None, "last_ack": -1}
+        self.ws.send_text(json.dumps(hello))
         self.state = self._until("state")
         return self
 
@@ -131,10 +132,13 @@ class Game:
     def key(self, name: str) -> dict[str, Any]:
         episode = self.episode
         sent = self.sent.setdefault(episode, [])
-        self.ws.send_text(json.dumps({"type": "key", "seq": len(sent), "key": name}))
+        seq = len(sent)
+        frame = {"type": "key", "episode": episode, "seq": seq, "key": name}
+        self.ws.send_text(json.dumps(frame))
         sent.append(name)
         step = self._until("step")
-        self._until("ack")
+        while self._until("ack")["seq"] < seq:  # an ack may cover several keys
+            pass
         self.steps.setdefault(episode, []).append(step)
         self.state.update(x=step["x"], y=step["y"], mode=step["mode"])
         if step["done"]:

@@ -110,8 +110,9 @@ def _play(client: TestClient, token: str, rng: np.random.Generator, drop_after: 
     acked = -1
     keys = 0
     while True:
-        with client.websocket_connect(f"/ws?token={token}") as ws:
-            ws.send_text(json.dumps({"type": "hello", "episode": episode, "last_ack": acked}))
+        with client.websocket_connect("/ws") as ws:
+            hello = {"type": "hello", "token": token, "episode": episode, "last_ack": acked}
+            ws.send_text(json.dumps(hello))
             state = _until(ws, "state")
             ws.send_text(
                 json.dumps(
@@ -123,9 +124,8 @@ def _play(client: TestClient, token: str, rng: np.random.Generator, drop_after: 
                 episode, seq = state["episode"], state["t"]
                 while True:
                     key = KEYS[int(rng.integers(len(KEYS)))]
-                    ws.send_text(
-                        json.dumps({"type": "key", "seq": seq, "key": key, "client_ms": seq * 50.0})
-                    )
+                    frame = {"type": "key", "episode": episode, "seq": seq, "key": key}
+                    ws.send_text(json.dumps({**frame, "client_ms": 1.7e12 + seq * 50.0}))
                     step = _until(ws, "step")
                     acked = _until(ws, "ack")["seq"]
                     keys += 1

@@ -57,8 +57,8 @@ def _auth(token: str) -> dict[str, str]:
 
 def _play_to_the_end(client: TestClient, token: str) -> None:
     """tiny: S..1 / .#.. / ...2 - either goal by a short walk; try both."""
-    with client.websocket_connect(f"/ws?token={token}") as ws:
-        ws.send_text(json.dumps({"type": "hello", "last_ack": -1}))
+    with client.websocket_connect("/ws") as ws:
+        ws.send_text(json.dumps({"type": "hello", "token": token, "last_ack": -1}))
         state = json.loads(ws.receive_text())
         seq = 0
         path = (
@@ -68,11 +68,13 @@ def _play_to_the_end(client: TestClient, token: str) -> None:
         )
         while not state.get("finished"):
             for key in path:
-                ws.send_text(json.dumps({"type": "key", "seq": seq, "key": key}))
+                frame = {"type": "key", "episode": state["episode"], "seq": seq, "key": key}
+                ws.send_text(json.dumps(frame))
                 seq += 1
-                frames = [json.loads(ws.receive_text()) for _ in range(2)]
+                frames = [json.loads(ws.receive_text()) for _ in range(2)]  # step, ack
                 if frames[0]["done"]:
                     state = json.loads(ws.receive_text())
+                    seq = 0
                     break
                 if frames[0]["action"] == "switch":  # the assistant rotated for us
                     path = [k for k in path if k != "rotate"]

@@ -39,7 +39,7 @@ from server.study.models import (
     TrainerRun,
 )
 
-HEAD = "0003"
+HEAD = "0004"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -424,8 +424,40 @@ def test_0003_refuses_a_downgrade_that_would_lose_the_trainer_log(
         session.commit()
     with pytest.raises(RuntimeError, match="cannot downgrade below 0003: 1 trainer_run"):
         downgrade(db_url, "0002")
-    assert current_revision(db_url) == HEAD
+    # PostgreSQL rolls the whole downgrade back; on SQLite 0004's step came down first.
+    assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0003")
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM trainer_run"))
     downgrade(db_url, "0002")
     assert current_revision(db_url) == "0002"
+
+
+def test_0004_refuses_a_downgrade_that_would_lose_unreplayable_episodes(
+    engine: sa.Engine, db_url: str
+) -> None:
+    with session_factory(engine)() as session:
+        session.add(Study(id="s", name="s", config={}))
+        session.flush()
+        session.add(
+            Participant(
+                id="p",
+                study_id="s",
+                platform="local",
+                worker_id="w",
+                assignment_id="a",
+                condition="direct",
+            )
+        )
+        session.flush()
+        session.add(Event(participant_id="p", kind="unreplayable", payload={}))
+        session.commit()
+    with pytest.raises(
+        RuntimeError,
+        match="cannot downgrade below 0004: 0 unreplayable episodes and 1 unreplayable events",
+    ):
+        downgrade(db_url, "0003")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("DELETE FROM event"))
+    downgrade(db_url, "0003")
+    assert current_revision(db_url) == "0003"

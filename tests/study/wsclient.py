@@ -22,7 +22,8 @@ class Sock:
 
     @property
     def episode(self) -> str:
-        assert self.state is not None and self.state.get("episode"), self.state
+        assert self.state is not None
+        assert self.state.get("episode"), self.state
         return str(self.state["episode"])
 
     def send(self, frame: dict[str, Any] | str) -> None:

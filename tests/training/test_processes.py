@@ -168,12 +168,13 @@ def test_a_new_version_reaches_two_app_processes_within_5_s(
         assert _served(b)["learned"] is None
         # A participant starts a trial on process A: it runs on version 0.
         token = _join(a, "swap-worker")
-        ws_url = a.replace("http://", "ws://") + f"/ws?token={token}"
+        ws_url = a.replace("http://", "ws://") + "/ws"
         with connect(ws_url, proxy=None) as ws:
-            ws.send(json.dumps({"type": "hello", "last_ack": -1}))
+            ws.send(json.dumps({"type": "hello", "token": token, "last_ack": -1}))
             first = _frames_until(ws, "state")
             for seq, key in enumerate(["left", "right", "left"]):
-                ws.send(json.dumps({"type": "key", "seq": seq, "key": key}))
+                frame = {"type": "key", "episode": first["episode"], "seq": seq, "key": key}
+                ws.send(json.dumps(frame))
                 _frames_until(ws, "ack")
             # Data to learn from, then a fit (in this process) that both servers pick up.
             engine = make_engine(postgres_url)
@@ -197,7 +198,8 @@ def test_a_new_version_reaches_two_app_processes_within_5_s(
                 seq = 3
                 state = None
                 while state is None:
-                    ws.send(json.dumps({"type": "key", "seq": seq, "key": "left"}))
+                    frame = {"type": "key", "episode": first["episode"], "seq": seq, "key": "left"}
+                    ws.send(json.dumps(frame))
                     step = _frames_until(ws, "step")
                     seq += 1
                     if step["done"]:
