@@ -562,6 +562,13 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
         f"assistlab: study {app.state.study.id} on {settings.database_url}, "
         f"http://{settings.host}:{settings.port}/\n"
     )
+    # The websocket layer's own frame cap (4x the protocol's, so a frame just above
+    # max_frame_bytes still gets the documented too_large error) and no per-message
+    # compression: a 15 KB compressed frame must not inflate to 15 MiB in memory.
+    websocket_options: dict[str, Any] = {
+        "ws_max_size": 4 * settings.max_frame_bytes,
+        "ws_per_message_deflate": False,
+    }
     if settings.workers > 1:
         # Several processes import the app themselves: hand them the settings by env.
         for key, value in (
@@ -578,10 +585,16 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
             workers=settings.workers,
             log_level="info",
             log_config=logging_config,
+            **websocket_options,
         )
     else:
         uvicorn.run(
-            app, host=settings.host, port=settings.port, log_level="info", log_config=logging_config
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level="info",
+            log_config=logging_config,
+            **websocket_options,
         )
     return 0
 

@@ -17,6 +17,8 @@ from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
 from server.deps import SettingsDep, StudyDep
+from server.runtime import Runtime
+from server.study.claims import notify_claim
 from server.study.config import StudyConfig
 from server.study.models import Participant
 from server.study.repository import Repository
@@ -33,7 +35,8 @@ MTURK_HOSTS = ("www.mturk.com", "workersandbox.mturk.com")
 
 @contextmanager
 def transaction(request: Request) -> Iterator[Session]:
-    """One transaction, committed when the block ends (rolled back on an exception).
+    """One unit of work (server/runtime.py), committed when the block ends (rolled back
+    on an exception).
 
     Deliberately a block inside the route, not a yield dependency: a dependency's
     teardown runs in another hop through the thread pool, and with the pool full of
@@ -41,7 +44,16 @@ def transaction(request: Request) -> Iterator[Session]:
     commit (50 bots deadlocked a server that way). It also commits before the response
     is sent, so a client acting at once on a 201 finds its row.
     """
-    with request.app.state.sessions.begin() as session:
+    runtime: Runtime = request.app.state.runtime
+    with runtime.database().write() as session:
+        yield session
+
+
+@contextmanager
+def reading(request: Request) -> Iterator[Session]:
+    """A read (never SQLite's write lock: a status check does not queue behind keys)."""
+    runtime: Runtime = request.app.state.runtime
+    with runtime.database().read() as session:
         yield session
 
 
@@ -113,6 +125,8 @@ def join(body: JoinRequest, request: Request, study: StudyDep, settings: Setting
                 external_session_id=body.external_session_id,
                 secret=settings.secret_key,
             )
+            if alloc.resumed:  # the old token is retired: its game sockets must close
+                notify_claim(session, alloc.participant.id)
     except AllocationError as exc:
         raise HTTPException(403, str(exc)) from exc
     p = alloc.participant
@@ -144,7 +158,7 @@ def consent(request: Request, authorization: AuthHeader = "") -> Status:
 
 @router.get("/me")
 def me(request: Request, authorization: AuthHeader = "") -> Status:
-    with transaction(request) as session:
+    with reading(request) as session:
         participant = authorized(session, request, authorization)
         return Status(participant=participant.id, status=participant.status)
 
