@@ -33,7 +33,7 @@ from server.config import Settings
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode, StepRecord
 from server.runtime import Database
 from server.study import tokens
-from server.study.claims import Sockets
+from server.study.claims import Lost, Sockets
 from server.study.config import StudyConfig
 from server.study.models import Episode, Event, Participant, new_id
 from server.study.play import (
@@ -46,6 +46,7 @@ from server.study.play import (
 )
 from server.study.protocol import (
     Ack,
+    Close,
     ErrorCode,
     ErrorFrame,
     EventFrame,
@@ -59,9 +60,9 @@ from server.study.protocol import (
 )
 from server.study.repository import Repository
 from server.study.service import BadTransition, advance
-from server.study.writer import PendingEvent, PendingStep, StepWriter
+from server.study.writer import Failed, Fenced, PendingEvent, PendingStep, StepWriter, Stored
 
-__all__ = ["BadToken", "Conn", "Excluded", "Game", "Superseded", "Unreplayable"]
+__all__ = ["BadToken", "Closing", "Conn", "Excluded", "Game", "Superseded", "Unreplayable"]
 
 Records = dict[int, StepRecord]  # seq -> the engine's record of an applied key
 KEYS_INDEX = {name: i for i, name in enumerate(INPUT_NAMES)}
@@ -72,16 +73,47 @@ EXCLUDED_MESSAGE = (
 )
 
 
-class BadToken(Exception):
+class Closing(Exception):
+    """The socket must close with ``code``, after sending ``error`` if any (and logging
+    the event ``event`` for the participant, if any)."""
+
+    code = Close.SERVER_ERROR
+    event: str | None = None
+
+    def __init__(
+        self, error: ErrorCode | None = None, message: str = "", code: Close | None = None
+    ):
+        super().__init__(message or self.__class__.__name__)
+        self.code = code if code is not None else self.code
+        self.error = None if error is None else ErrorFrame(code=error, message=message)
+
+
+class BadToken(Closing):
     """The hello's token is invalid, expired or retired: close 4401."""
 
+    code = Close.BAD_TOKEN
 
-class Superseded(Exception):
+    def __init__(self, message: str) -> None:
+        super().__init__(ErrorCode.BAD_TOKEN, message)
+
+
+class Superseded(Closing):
     """A newer socket of the same participant holds the claim: close 4409."""
 
+    code = Close.SUPERSEDED
+    event = "superseded"
 
-class Excluded(Exception):
+    def __init__(self) -> None:
+        super().__init__(None, "superseded by a newer connection")
+
+
+class Excluded(Closing):
     """The refresh policy ``exclude`` ended the participant's part: close 4403."""
+
+    code = Close.EXCLUDED
+
+    def __init__(self) -> None:
+        super().__init__(ErrorCode.EXCLUDED, EXCLUDED_MESSAGE)
 
 
 class Unreplayable(RuntimeError):
@@ -109,6 +141,8 @@ class Conn:
     last_key_at: float = -1e9
     closed: bool = False  # superseded, excluded or gone: nothing more is answered
     events: list[float] = field(default_factory=list)  # monotonic times of recent events
+    budget: float = -1.0  # frames it may still send now (a token bucket; -1: full)
+    budget_at: float = 0.0
 
 
 def _rebuild(session: Session, episode: Episode, cache: EngineCache) -> tuple[LiveEpisode, Records]:
@@ -251,7 +285,9 @@ class Game:
                     )
                 )
         if conn.closed:
-            raise Excluded(EXCLUDED_MESSAGE)  # after the unit of work stored the exclusion
+            for other in self.sockets.others(participant_id, conn):
+                other.post(Lost("excluded"))  # thread-safe: each is told on its own loop
+            raise Excluded()  # after the unit of work stored the exclusion
         self._begin(conn, episode, live, records)
         return [*frames, self.state(conn)]
 
@@ -339,6 +375,49 @@ class Game:
         conn.stored = max(records) if records else -1
         conn.expected = conn.stored + 1
         conn.broken = conn.ending = False
+
+    def admit(self, conn: Conn, frame: Hello) -> str:
+        """Before a hello's unit of work: the token's participant, within the cap."""
+        participant_id = self.authenticate(conn, frame.token)
+        if not conn.claim and self.sockets.full(participant_id, conn):
+            message = "too many open sockets of this participant"
+            raise Closing(ErrorCode.TOO_MANY_SOCKETS, message, Close.TOO_MANY)
+        self.sockets.add(participant_id, conn)
+        return participant_id
+
+    # --- frames and signals in --------------------------------------------------------
+
+    def check(self, conn: Conn, text: str | None) -> bool:
+        """A received frame's size and type (Closing if refused), and the socket's frame
+        budget (False: answer ``rate_limited`` and drop it)."""
+        limit = self.settings.max_frame_bytes
+        if text is None:
+            raise Closing(ErrorCode.BINARY, "send text frames", Close.UNSUPPORTED)
+        if len(text) * 4 > limit and len(text.encode()) > limit:
+            raise Closing(ErrorCode.TOO_LARGE, f"a frame is at most {limit} bytes", Close.TOO_LARGE)
+        rate = self.settings.max_frames_per_second
+        now = time.monotonic()
+        full = 2 * rate
+        level = full if conn.budget < 0 else conn.budget + (now - conn.budget_at) * rate
+        conn.budget, conn.budget_at = min(full, level), now
+        if conn.budget < 1:
+            return False
+        conn.budget -= 1
+        return True
+
+    def signal(self, conn: Conn, signal: object) -> list[ServerFrame]:
+        """A signal of the writer or the claim watch that needs no database: the ack of
+        stored keys, or Closing when the socket lost its claim or token."""
+        if isinstance(signal, Stored):
+            return self.stored(conn, signal.episode_id, signal.seq)
+        if isinstance(signal, Fenced | Lost):
+            if signal.reason == "excluded":
+                raise Excluded()
+            if signal.reason == "retired":
+                raise BadToken("session token was replaced by a newer one (resumed elsewhere)")
+            raise Superseded()
+        assert not isinstance(signal, Failed), "a failed write needs resync (a read)"
+        return []
 
     # --- keys -------------------------------------------------------------------------
 

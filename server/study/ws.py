@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from dataclasses import dataclass
 
 from fastapi import APIRouter, WebSocket
@@ -21,12 +20,10 @@ from starlette.websockets import WebSocketDisconnect
 
 from server.config import Settings
 from server.runtime import Runtime
-from server.study.claims import Lost
-from server.study.game import EXCLUDED_MESSAGE, BadToken, Conn, Excluded, Game, Superseded
+from server.study.game import Closing, Conn, Game
 from server.study.protocol import (
     Close,
     ErrorCode,
-    ErrorFrame,
     EventFrame,
     FrameError,
     Hello,
@@ -36,7 +33,7 @@ from server.study.protocol import (
     encode,
     parse_client_frame,
 )
-from server.study.writer import Failed, Fenced, Stored
+from server.study.writer import Failed
 
 router = APIRouter()
 logger = logging.getLogger(__name__)
@@ -52,16 +49,10 @@ class _Gone:
     timed_out: bool = False
 
 
-class _Closing(Exception):
-    def __init__(self, code: Close, reason: str, error: ErrorFrame | None = None) -> None:
-        super().__init__(reason)
-        self.code, self.reason, self.error = code, reason, error
-
-
 @router.websocket("/ws")
 async def play_socket(websocket: WebSocket) -> None:
     runtime: Runtime = websocket.app.state.runtime
-    await websocket.accept()
+    await websocket.accept()  # then 4401 for a bad token: a browser sees the code
     if runtime.game is None:
         await websocket.close(code=Close.TRY_AGAIN, reason="the server is not ready")
         return
@@ -75,7 +66,7 @@ async def play_socket(websocket: WebSocket) -> None:
     try:
         async with asyncio.TaskGroup() as group:
             receiver = group.create_task(_receive(websocket, runtime.settings, conn, inbox))
-            await _serve(websocket, game, runtime.settings, conn, inbox)
+            await _serve(websocket, game, conn, inbox)
             receiver.cancel()
     finally:
         conn.closed = True
@@ -100,74 +91,58 @@ async def _receive(
         inbox.put_nowait(_Frame(message.get("text")))
 
 
-async def _serve(
-    ws: WebSocket, game: Game, settings: Settings, conn: Conn, inbox: asyncio.Queue[object]
-) -> None:
-    budget, last = 2 * settings.max_frames_per_second, time.monotonic()
+async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: asyncio.Queue[object]) -> None:
+    """Answer frames and signals in order until the socket closes."""
     try:
         while True:
             item = await inbox.get()
             if isinstance(item, _Gone):
                 if item.timed_out and not conn.claim:
-                    error = FrameError(ErrorCode.HELLO_TIMEOUT, "no hello in time").frame()
-                    raise _Closing(Close.IDLE, "no hello in time", error)
+                    raise Closing(ErrorCode.HELLO_TIMEOUT, "no hello in time", Close.IDLE)
                 if item.timed_out:
-                    raise _Closing(Close.IDLE, "no frame in time")
+                    raise Closing(None, "no frame in time", Close.IDLE)
                 return
             if conn.closed:
                 continue  # excluded or superseded: nothing more is answered
             if isinstance(item, _Frame):
-                now = time.monotonic()
-                budget = min(
-                    2 * settings.max_frames_per_second,
-                    budget + (now - last) * settings.max_frames_per_second,
-                )
-                last = now
-                if budget < 1:
-                    await _send(ws, [FrameError(ErrorCode.RATE_LIMITED, "too many frames").frame()])
+                if not game.check(conn, item.text):
+                    item = FrameError(ErrorCode.RATE_LIMITED, "too many frames: wait a second")
+                    await _send(ws, [item.frame()])
                     continue
-                budget -= 1
-                await _send(ws, await _answer(game, conn, item.text, settings))
+                assert item.text is not None
+                frames = await _answer(game, conn, item.text)
+            elif isinstance(item, Failed):
+                frames = await run_in_threadpool(game.resync, conn)
             else:
-                await _send(ws, await _signal(game, conn, item))
-    except _Closing as close:
+                frames = game.signal(conn, item)
+            if game.trial_over(conn):
+                frames += await run_in_threadpool(game.next_trial, conn)
+            await _send(ws, frames)
+    except Closing as close:
+        if not conn.closed and close.event is not None:
+            game.log(conn, close.event, {})
         conn.closed = True
-        await _close(ws, close.code, close.reason, close.error)
-    except Superseded:
-        await _lost(ws, game, conn, "superseded")
+        await _close(ws, close)
     except WebSocketDisconnect:
         return
     except Exception:
         logger.exception("game socket of participant %s failed", conn.participant_id)
-        await _close(ws, Close.SERVER_ERROR, "server error: reconnect")
+        await _close(ws, Closing(None, "server error: reconnect", Close.SERVER_ERROR))
 
 
-async def _answer(
-    game: Game, conn: Conn, text: str | None, settings: Settings
-) -> list[ServerFrame]:
-    if text is None:
-        raise _Closing(
-            Close.UNSUPPORTED,
-            "binary frame",
-            FrameError(ErrorCode.BINARY, "send text frames").frame(),
-        )
-    if len(text) * 4 > settings.max_frame_bytes and len(text.encode()) > settings.max_frame_bytes:
-        raise _Closing(
-            Close.TOO_LARGE,
-            "frame too large",
-            FrameError(
-                ErrorCode.TOO_LARGE, f"a frame is at most {settings.max_frame_bytes} bytes"
-            ).frame(),
-        )
+async def _answer(game: Game, conn: Conn, text: str) -> list[ServerFrame]:
     try:
         frame = parse_client_frame(text)
         if isinstance(frame, KeyFrame):
             answer = game.key(conn, frame)
-            return (
-                answer if answer is not None else await run_in_threadpool(game.old_key, conn, frame)
-            )
+            if answer is None:  # a key of an earlier episode: answered from the database
+                answer = await run_in_threadpool(game.old_key, conn, frame)
+            return answer
         if isinstance(frame, Hello):
-            return await _hello(game, conn, frame)
+            participant_id = game.admit(conn, frame)
+            frames = await run_in_threadpool(game.hello, conn, frame, participant_id)
+            game.sockets.claimed(conn)  # on the loop: the registry is the loop's
+            return frames
         if isinstance(frame, EventFrame):
             game.event(conn, frame)
             return []
@@ -176,67 +151,15 @@ async def _answer(
         return [exc.frame()]
 
 
-async def _hello(game: Game, conn: Conn, frame: Hello) -> list[ServerFrame]:
-    try:
-        pid = game.authenticate(conn, frame.token)
-        if not conn.claim and game.sockets.full(pid, conn):
-            error = FrameError(
-                ErrorCode.TOO_MANY_SOCKETS, "too many open sockets of this participant"
-            )
-            raise _Closing(Close.TOO_MANY, "too many sockets", error.frame())
-        game.sockets.add(pid, conn)
-        frames = await run_in_threadpool(game.hello, conn, frame, pid)
-    except BadToken as exc:
-        raise _Closing(
-            Close.BAD_TOKEN, "bad token", FrameError(ErrorCode.BAD_TOKEN, str(exc)).frame()
-        ) from None
-    except Excluded as exc:
-        for other in game.sockets.others(conn.participant_id or "", conn):
-            other.post(Lost("excluded"))
-        raise _Closing(
-            Close.EXCLUDED, "excluded", FrameError(ErrorCode.EXCLUDED, str(exc)).frame()
-        ) from None
-    game.sockets.claimed(conn)
-    return frames
-
-
-async def _signal(game: Game, conn: Conn, signal: object) -> list[ServerFrame]:
-    if isinstance(signal, Stored):
-        frames = game.stored(conn, signal.episode_id, signal.seq)
-        if game.trial_over(conn):
-            frames += await run_in_threadpool(game.next_trial, conn)
-        return frames
-    if isinstance(signal, Failed):
-        return await run_in_threadpool(game.resync, conn)
-    if isinstance(signal, Fenced | Lost):
-        if signal.reason == "excluded":
-            error = FrameError(ErrorCode.EXCLUDED, EXCLUDED_MESSAGE).frame()
-            raise _Closing(Close.EXCLUDED, "excluded", error)
-        if signal.reason == "retired":
-            error = FrameError(
-                ErrorCode.BAD_TOKEN, "session token was replaced by a newer one"
-            ).frame()
-            raise _Closing(Close.BAD_TOKEN, "token retired", error)
-        raise Superseded()
-    return []
-
-
 async def _send(ws: WebSocket, frames: list[ServerFrame]) -> None:
     for frame in frames:
         await ws.send_text(encode(frame))
 
 
-async def _lost(ws: WebSocket, game: Game, conn: Conn, reason: str) -> None:
-    if not conn.closed:
-        conn.closed = True
-        game.log(conn, "superseded", {"reason": reason})
-    await _close(ws, Close.SUPERSEDED, "superseded by a newer connection")
-
-
-async def _close(ws: WebSocket, code: Close, reason: str, error: ErrorFrame | None = None) -> None:
+async def _close(ws: WebSocket, close: Closing) -> None:
     try:
-        if error is not None:
-            await ws.send_text(encode(error))
-        await ws.close(code=int(code), reason=reason)
+        if close.error is not None:
+            await ws.send_text(encode(close.error))
+        await ws.close(code=int(close.code), reason=str(close)[:120])
     except Exception:  # the client left first (uvicorn's ClientDisconnected, RuntimeError)
-        logger.debug("socket closed before our close (%s)", code.name)
+        logger.debug("socket closed before our close (%s)", close.code.name)
