@@ -1,18 +1,27 @@
 """One headless bot: a simulated user playing the study as one MTurk sandbox worker.
 
 The bot speaks to the server exactly as the pages do, over real HTTP (``httpx2``) and a
-real websocket (``websockets``), docs/protocol.md:
+real websocket (``websockets``), with the frames and codes of docs/protocol.md imported
+from ``server.study.protocol`` (so a change to the contract breaks the bots, not only
+the page):
 
 1. preview: ``GET /healthz``, then ``POST /api/join`` with the preview assignment id
    ``ASSIGNMENT_ID_NOT_AVAILABLE``, which must be refused with 409;
 2. ``POST /api/join`` (worker ``bot-<run id>-<n>``) and ``POST /api/consent``;
-3. the websocket: ``hello``, then every trial (practice included) key by key, the keys
-   chosen by a simulated user (server.engine.users) from what the frames show; keys are
-   numbered per episode from 0 and kept until acknowledged; with ``drop_every`` the
-   socket is closed right after every N-th key, before its answer, and the bot
-   reconnects with ``hello`` + ``last_ack`` and re-sends what was not acknowledged;
+3. the websocket ``/ws``: ``hello`` with the token, then every trial (practice included)
+   key by key, the keys chosen by a simulated user (server.engine.users) from what the
+   frames show. Keys are numbered per episode from 0 and kept until acknowledged; the
+   next key is sent once the last one's ``step`` arrived, without waiting for its
+   ``ack`` (which follows when the key is stored, and may cover several keys). After a
+   ``state`` (a reconnect, a failed write) the keys after its ``acked`` are re-sent. With
+   ``drop_every`` the socket is closed right after every N-th key, before its answer,
+   and the bot reconnects with ``hello`` + ``episode`` + ``last_ack``;
 4. ``POST /api/survey`` (random Likert answers) and ``POST /api/submit`` with the MTurk
    sandbox as ``turk_submit_to``; the returned ``mturk_action`` is checked.
+
+The bot is also a checker: a ``step`` or ``ack`` for a key it never sent
+(``acked_mismatch``) and a key of an ended trial never acknowledged (``lost_steps``) are
+counted, and so is every frame the protocol module refuses to parse.
 
 Every bot stops by itself: a wall-clock limit (``timeout_s``) and a key budget
 (``max_keys``). Only loopback servers are allowed (:func:`check_loopback`).
@@ -22,30 +31,61 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
-import json
 import re
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any, cast
 from urllib.parse import urlsplit
 
 import httpx2
 import numpy as np
+from pydantic import Field, TypeAdapter, ValidationError
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 
 from server.engine import INPUT_NAMES, World, make_user, parse_map
 from server.engine.users import Observation, SimulatedUser
+from server.study.protocol import (
+    Ack,
+    Close,
+    ErrorCode,
+    ErrorFrame,
+    Hello,
+    KeyFrame,
+    KeyName,
+    MapInfo,
+    Pong,
+    State,
+    Step,
+)
 
-__all__ = ["Bot", "BotConfig", "BotError", "BotResult", "check_loopback"]
+__all__ = ["Bot", "BotConfig", "BotError", "BotResult", "ServerFrame", "check_loopback"]
 
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
 SANDBOX = "https://workersandbox.mturk.com"
 SANDBOX_ACTION = f"{SANDBOX}/mturk/externalSubmit"
 LIKERT_ITEMS = ("control", "helpfulness", "frustration")  # the default survey's items
 MAX_CONSECUTIVE_FAILURES = 5
+# Closes after which the page does not reconnect (docs/protocol.md, close codes), and
+# those that say the client itself is broken.
+FINAL_CLOSES = frozenset({Close.BAD_TOKEN, Close.EXCLUDED, Close.SUPERSEDED})
+CLIENT_FAULT_CLOSES = frozenset({Close.UNSUPPORTED, Close.TOO_LARGE})
+BACKOFF_FIRST_S = 0.25  # the page's reconnect backoff: 0.25 s doubling to 8 s, jittered
+BACKOFF_MAX_S = 8.0
+SLOW_DOWN_MS = 50  # pace after a too_fast / rate_limited whose message names no interval
+# Refused keys to slow down for and send again; answers to a hello that end the flow.
+RETRY_LATER = frozenset({ErrorCode.TOO_FAST, ErrorCode.RATE_LIMITED})
+STALE_ANSWERS = RETRY_LATER | {ErrorCode.WRITE_FAILED, ErrorCode.SEQ_GAP}
+HELLO_REFUSALS = frozenset(
+    {ErrorCode.BAD_TOKEN, ErrorCode.NOT_PLAYING, ErrorCode.EXCLUDED, ErrorCode.HELLO_FIRST}
+)
+# What a state of an unfinished study must carry (docs/protocol.md, state fields).
+PLAYING_FIELDS = ("episode", "trial", "practice", "map", "goal", "t", "x", "y", "mode", "done")
 _INPUT = {name: i for i, name in enumerate(INPUT_NAMES)}
 _MS = re.compile(r"(\d+)\s*ms")
+
+ServerFrame = Annotated[State | Step | Ack | ErrorFrame | Pong, Field(discriminator="type")]
+_SERVER_FRAME: TypeAdapter[State | Step | Ack | ErrorFrame | Pong] = TypeAdapter(ServerFrame)
 
 
 class BotError(RuntimeError):
@@ -76,6 +116,16 @@ def check_loopback(url: str) -> str:
     return url.rstrip("/")
 
 
+def close_name(code: int | None) -> str:
+    """``4409 SUPERSEDED``-style text for a close code (the protocol's name if it has one)."""
+    if code is None:
+        return "no close frame"
+    try:
+        return f"{code} {Close(code).name}"
+    except ValueError:
+        return str(code)
+
+
 @dataclass(frozen=True)
 class BotConfig:
     """What every bot of a run shares."""
@@ -96,11 +146,11 @@ class BotConfig:
 
 @dataclass
 class BotResult:
-    """What one bot did. ``steps``: distinct keys the server acknowledged (explicitly, or
-    implicitly by moving on to the next trial after a drop, ``implied_acks``);
-    ``lost_steps``: keys of finished episodes that were sent and never acknowledged;
-    ``acked_mismatch``: acks or steps for a sequence number never sent; ``rtts``: ms from
-    sending a fresh key to its ``step`` frame."""
+    """What one bot did. ``steps``: distinct keys the server acknowledged; ``lost_steps``:
+    keys of ended episodes that were sent and never acknowledged; ``acked_mismatch``:
+    acks or steps for a key never sent; ``in_flight_at_drop``: keys sent and not yet
+    acknowledged when the bot closed its socket on purpose; ``rtts``: ms from sending a
+    fresh key to its ``step`` frame."""
 
     worker_id: str
     completed: bool = False
@@ -111,10 +161,12 @@ class BotResult:
     steps: int = 0
     keys_sent: int = 0
     resent: int = 0
-    implied_acks: int = 0
+    in_flight_at_drop: int = 0
     lost_steps: int = 0
     acked_mismatch: int = 0
     too_fast: int = 0
+    rate_limited: int = 0
+    write_failed: int = 0
     drops: int = 0
     connections: int = 0
     errors: list[str] = field(default_factory=list)
@@ -124,18 +176,31 @@ class BotResult:
 
 @dataclass
 class _Episode:
+    """The bot's book of one episode: every key it sent, and what is acknowledged."""
+
     id: str
     sent: dict[int, str] = field(default_factory=dict)  # seq -> key name
     acked: int = -1  # every seq <= acked is durable
-    implied: set[int] = field(default_factory=set)
-    done: bool = False
+    done: bool = False  # a step (or the state) said the trial is over
+    user_ended: bool = False  # the simulated user was told the trial ended
+    closed: bool = False  # the server moved on: counted, never re-sent
 
-    def unacked(self) -> list[int]:
-        return sorted(q for q in self.sent if q > self.acked and q not in self.implied)
+    def pending(self) -> list[int]:
+        """The keys to keep (and re-send after a ``state``): sent, not acknowledged."""
+        return sorted(q for q in self.sent if q > self.acked)
 
 
 class _Dropped(Exception):
     """Raised inside a session to close the socket on purpose (fault injection)."""
+
+
+class _Resync(Exception):
+    """A ``state`` arrived while the bot waited for a key's answer (a failed write, an
+    unreplayable episode): start over from it."""
+
+    def __init__(self, state: State) -> None:
+        super().__init__("state")
+        self.state = state
 
 
 class Bot:
@@ -150,7 +215,8 @@ class Bot:
         self.rng = np.random.default_rng([config.seed, index])
         self.user: SimulatedUser = make_user(config.population, **config.user_params)
         self.finished = False  # the server said finished: true
-        self.episode: _Episode | None = None
+        self.episode: _Episode | None = None  # the one being played
+        self.books: dict[str, _Episode] = {}  # every episode seen, by id
         self.world: World | None = None
         self._worlds: dict[str, World] = {}
         self.x = self.y = self.mode = 0
@@ -159,6 +225,7 @@ class Bot:
         self.switched = False
         self.pace_s = config.think_ms / 1000.0
         self.last_send = -1e9
+        self.acks_seen = 0  # acks received; a reconnect backoff is reset only by an ack
         self.t0 = time.perf_counter()
         self.token = ""
         self.phase = "preview"
@@ -254,12 +321,16 @@ class Bot:
 
     # -- the websocket -------------------------------------------------------------------
     def _ws_url(self) -> str:
+        """``/ws`` with no token: the token goes in ``hello`` (URLs end up in logs)."""
         parts = urlsplit(self.url)
         scheme = "wss" if parts.scheme == "https" else "ws"
-        return f"{scheme}://{parts.netloc}{parts.path}/ws?token={self.token}"
+        return f"{scheme}://{parts.netloc}{parts.path}/ws"
 
     async def _play(self) -> None:
+        """Connections until the server says ``finished``: reconnect as the page does
+        (backoff, reset only by an ack), never after 4401, 4403 or 4409."""
         failures = 0
+        acks_at_failure = 0
         while not self.finished:
             try:
                 async with connect(
@@ -272,52 +343,68 @@ class Bot:
                 ) as ws:
                     self.result.connections += 1
                     await self._session(ws)
-                failures = 0
             except _Dropped:
                 self.result.drops += 1
                 await asyncio.sleep(self.cfg.reconnect_delay_ms / 1000.0)
-            except InvalidStatus as exc:  # refused before the upgrade (e.g. bad token)
-                raise BotError(f"websocket refused: {exc}") from None
-            except (ConnectionClosed, OSError) as exc:  # not a drop of ours: reconnect
-                failures += 1
-                self.result.errors.append(f"connection lost: {type(exc).__name__}: {exc}")
+                continue
+            except InvalidStatus as exc:  # the server accepts every upgrade (protocol.md)
+                raise BotError(f"websocket upgrade refused: {exc}") from None
+            except (ConnectionClosed, OSError) as exc:  # not a drop of ours
+                code = exc.rcvd.code if isinstance(exc, ConnectionClosed) and exc.rcvd else None
+                why = close_name(code) if isinstance(exc, ConnectionClosed) else repr(exc)
+                if code in FINAL_CLOSES or code in CLIENT_FAULT_CLOSES:
+                    raise BotError(f"the server closed the socket: {why}") from None
+                failures = 1 if self.acks_seen > acks_at_failure else failures + 1
+                acks_at_failure = self.acks_seen
+                self.result.errors.append(f"connection lost ({why}), reconnecting")
                 if failures >= MAX_CONSECUTIVE_FAILURES:
                     raise BotError(f"{failures} connections in a row failed") from None
-                await asyncio.sleep(0.05 * failures)
+                await asyncio.sleep(self._backoff(failures))
+
+    def _backoff(self, failures: int) -> float:
+        base = min(BACKOFF_MAX_S, BACKOFF_FIRST_S * 2.0 ** (failures - 1))
+        return base * float(self.rng.uniform(0.5, 1.0))
 
     async def _session(self, ws: ClientConnection) -> None:
         ep = self.episode
-        await self._send(
-            ws,
-            {
-                "type": "hello",
-                "episode": ep.id if ep else None,
-                "last_ack": ep.acked if ep else -1,
-            },
+        hello = Hello(
+            type="hello",
+            token=self.token,
+            episode=ep.id if ep else None,
+            last_ack=ep.acked if ep else -1,
+            reload=self.result.connections == 1,  # the first is a page load; drops are not
         )
+        await ws.send(hello.model_dump_json())
         state = await self._until_state(ws)
         while True:
-            self._on_state(state)
-            if self.finished:
-                return
-            ep = self.episode
-            assert ep is not None
-            for seq in ep.unacked():  # the client keeps every unacknowledged key
-                if ep.done:
-                    break
-                self.result.resent += 1
-                await self._key(ws, seq, ep.sent[seq], fresh=False)
-            while not ep.done:
-                if self.result.keys_sent >= self.cfg.max_keys:
-                    raise BotError(f"key budget of {self.cfg.max_keys} spent")
-                key = self._choose()
-                seq = max(ep.sent, default=-1) + 1
-                ep.sent[seq] = key
-                self.last_input = _INPUT[key]
-                self.result.keys_sent += 1
-                drop = self.cfg.drop_every > 0 and self.result.keys_sent % self.cfg.drop_every == 0
-                await self._key(ws, seq, key, fresh=True, drop=drop)
-            state = await self._until_state(ws)
+            try:
+                self._on_state(state)
+                if self.finished:
+                    return
+                await self._play_episode(ws)
+                state = await self._until_state(ws)  # the next trial's, after the last ack
+            except _Resync as resync:
+                state = resync.state
+
+    async def _play_episode(self, ws: ClientConnection) -> None:
+        """Re-send what the last ``state`` did not acknowledge, then play to the end."""
+        ep = self.episode
+        assert ep is not None
+        for seq in ep.pending():  # the client keeps every unacknowledged key
+            if ep.done:
+                break
+            self.result.resent += 1
+            await self._key(ws, ep, seq, fresh=False)
+        while not ep.done:
+            if self.result.keys_sent >= self.cfg.max_keys:
+                raise BotError(f"key budget of {self.cfg.max_keys} spent")
+            key = self._choose()
+            seq = max(ep.sent, default=-1) + 1
+            ep.sent[seq] = key
+            self.last_input = _INPUT[key]
+            self.result.keys_sent += 1
+            drop = self.cfg.drop_every > 0 and self.result.keys_sent % self.cfg.drop_every == 0
+            await self._key(ws, ep, seq, fresh=True, drop=drop)
 
     def _choose(self) -> str:
         assert self.world is not None
@@ -326,128 +413,197 @@ class Bot:
         return INPUT_NAMES[self.user.act(obs, self.rng)]
 
     async def _key(
-        self, ws: ClientConnection, seq: int, key: str, *, fresh: bool, drop: bool = False
+        self, ws: ClientConnection, ep: _Episode, seq: int, *, fresh: bool, drop: bool = False
     ) -> None:
-        """Send one key and read frames up to its ``step`` (re-sending it after too_fast)."""
+        """Send key ``seq`` and read frames up to its ``step`` (its ``ack`` comes later and
+        is handled by :meth:`_recv`); after ``too_fast`` or ``rate_limited``, slow down
+        and send the same key again. A ``state`` meanwhile raises :class:`_Resync`."""
         while True:
             wait = self.last_send + self.pace_s - time.perf_counter()
             if wait > 0:
                 await asyncio.sleep(wait)
             sent_at = self.last_send = time.perf_counter()
-            await self._send(
-                ws,
-                {
-                    "type": "key",
-                    "seq": seq,
-                    "key": key,
-                    # the page's Date.now(): milliseconds since 1970 (docs/data.md)
-                    "client_ms": round(time.time() * 1000.0, 3),
-                },
+            frame = KeyFrame(
+                type="key",
+                episode=ep.id,
+                seq=seq,
+                key=cast(KeyName, ep.sent[seq]),  # INPUT_NAMES are the protocol's KEYS
+                # the page's Date.now(): milliseconds since 1970 (docs/data.md)
+                client_ms=round(time.time() * 1000.0, 3),
             )
+            await ws.send(frame.model_dump_json())
             if drop:  # close before reading the answer: the key may or may not be stored
+                self.result.in_flight_at_drop += len(ep.pending())
                 await ws.close()
                 raise _Dropped
             while True:
-                frame = await self._recv(ws)
-                kind = frame.get("type")
-                if kind == "step" and frame.get("seq") == seq:
+                answer = await self._recv(ws)
+                if isinstance(answer, Step) and answer.episode == ep.id and answer.seq == seq:
                     if fresh:
                         self.result.rtts.append((time.perf_counter() - sent_at) * 1000.0)
                     return
-                if kind == "error" and frame.get("seq") == seq:
-                    if frame.get("code") == "too_fast":
-                        self.result.too_fast += 1
-                        m = _MS.search(str(frame.get("message", "")))
-                        floor = (int(m.group(1)) if m else 50) / 1000.0 + 0.002
-                        self.pace_s = max(self.pace_s, floor)
+                if isinstance(answer, State):
+                    raise _Resync(answer)
+                if isinstance(answer, ErrorFrame) and _about(answer, ep.id, seq):
+                    if answer.code in RETRY_LATER:
+                        self._slow_down(answer)
                         break  # wait, then send the same key again
-                    raise BotError(
-                        f"key {seq} refused: {frame.get('code')}: {frame.get('message')}"
-                    )
+                    if answer.code in (ErrorCode.WRITE_FAILED, ErrorCode.UNREPLAYABLE):
+                        continue  # a state follows
+                    raise BotError(f"key {seq} of episode {ep.id} refused: {_text(answer)}")
+                if isinstance(answer, ErrorFrame):
+                    self._stray(answer)
 
-    async def _until_state(self, ws: ClientConnection) -> dict[str, Any]:
+    def _slow_down(self, error: ErrorFrame) -> None:
+        """After ``too_fast`` or ``rate_limited``: keep keys at least the interval the
+        message names (e.g. "30 ms") apart, plus a little; else SLOW_DOWN_MS."""
+        m = _MS.search(error.message)
+        floor_s = (int(m.group(1)) if m else SLOW_DOWN_MS) / 1000.0 + 0.002
+        if error.code is ErrorCode.RATE_LIMITED and not m:
+            floor_s = max(floor_s, self.pace_s * 2)
+        self.pace_s = max(self.pace_s, floor_s)
+
+    async def _until_state(self, ws: ClientConnection) -> State:
         while True:
             frame = await self._recv(ws)
-            if frame.get("type") == "state":
+            if isinstance(frame, State):
                 return frame
+            if isinstance(frame, ErrorFrame):
+                if frame.code in HELLO_REFUSALS:
+                    raise BotError(f"hello refused: {_text(frame)}")
+                self._stray(frame)
 
-    async def _send(self, ws: ClientConnection, frame: dict[str, Any]) -> None:
-        await ws.send(json.dumps(frame))
-
-    async def _recv(self, ws: ClientConnection) -> dict[str, Any]:
-        """The next frame; ``step``, ``ack`` and ``error`` frames update the bot first."""
+    async def _recv(self, ws: ClientConnection) -> State | Step | Ack | ErrorFrame | Pong:
+        """The next frame, parsed by the protocol's models; ``step``, ``ack`` and
+        ``error`` frames update the bot's books first."""
         try:
             raw = await asyncio.wait_for(ws.recv(), self.cfg.answer_timeout_s)
         except TimeoutError:
             raise BotError(f"no frame within {self.cfg.answer_timeout_s:g} s") from None
-        frame = json.loads(raw)
-        if not isinstance(frame, dict):
-            raise BotError(f"the server sent a frame that is not an object: {raw!r:.200}")
-        kind = frame.get("type")
-        ep = self.episode
-        if kind == "step" and ep is not None:
-            seq = frame["seq"]
-            if seq not in ep.sent:
-                self.result.acked_mismatch += 1
-                self.result.errors.append(f"step for key {seq}, never sent (episode {ep.id})")
-                return frame
-            self.x, self.y, self.mode = frame["x"], frame["y"], "HV".index(frame["mode"])
-            self.switched = frame["action"] == "switch"
-            self.t = seq + 1
-            if frame["done"] and not ep.done:
-                ep.done = True
-                self.user.end_trial(reached=bool(frame["reached"]))
-        elif kind == "ack" and ep is not None:
-            seq = frame["seq"]
-            if seq not in ep.sent:
-                self.result.acked_mismatch += 1
-                self.result.errors.append(f"ack for key {seq}, never sent (episode {ep.id})")
-            elif seq > ep.acked:
-                ep.acked = seq
-        elif kind == "error" and frame.get("code") != "too_fast" and frame.get("seq") is None:
-            self.result.errors.append(f"error frame {frame.get('code')}: {frame.get('message')}")
+        if not isinstance(raw, str):
+            raise BotError(f"the server sent a binary frame: {raw!r:.200}")
+        try:
+            frame = _SERVER_FRAME.validate_json(raw)
+        except ValidationError as exc:
+            raise BotError(f"a server frame the protocol refuses: {raw[:200]!r}: {exc}") from None
+        if isinstance(frame, Step):
+            self._on_step(frame)
+        elif isinstance(frame, Ack):
+            self._on_ack(frame)
+        elif isinstance(frame, ErrorFrame):
+            self._on_error(frame)
         return frame
 
-    def _on_state(self, state: dict[str, Any]) -> None:
-        """A ``state`` frame: the same episode again (a reconnect), the next one, or the end."""
-        ep = self.episode
-        finished = bool(state.get("finished"))
-        new_id = "" if finished else str(state["episode"])
-        if ep is not None and ep.id != new_id:
-            self._close_episode(ep)
-        if finished:
+    def _on_step(self, step: Step) -> None:
+        book = self.books.get(step.episode)
+        if book is None or step.seq not in book.sent:
+            self.result.acked_mismatch += 1
+            self.result.errors.append(f"step for key {step.seq}, never sent ({step.episode})")
+            return
+        if book is not self.episode:
+            return  # a re-sent key of an earlier episode: nothing to show
+        self.x, self.y, self.mode = step.x, step.y, "HV".index(step.mode)
+        self.switched = step.action == "switch"
+        self.t = step.seq + 1
+        if step.done:
+            book.done = True
+            if not book.user_ended:
+                book.user_ended = True
+                self.user.end_trial(reached=step.reached)
+
+    def _on_ack(self, ack: Ack) -> None:
+        book = self.books.get(ack.episode)
+        if book is None or ack.seq not in book.sent:
+            self.result.acked_mismatch += 1
+            self.result.errors.append(f"ack for key {ack.seq}, never sent ({ack.episode})")
+            return
+        self.acks_seen += 1
+        book.acked = max(book.acked, ack.seq)
+
+    def _on_error(self, error: ErrorFrame) -> None:
+        if error.code is ErrorCode.TOO_FAST:
+            self.result.too_fast += 1
+        elif error.code is ErrorCode.RATE_LIMITED:
+            self.result.rate_limited += 1
+        elif error.code is ErrorCode.WRITE_FAILED:
+            if error.seq is None:  # the failure itself (keys refused until its state: seq)
+                self.result.write_failed += 1  # not an error of the bot: a state follows
+        elif error.seq is None and error.code not in HELLO_REFUSALS:
+            # about the connection, not one key: nobody waits for it (a refused hello is
+            # raised by _until_state; a refused key by _key)
+            self.result.errors.append(f"error frame {_text(error)}")
+
+    def _stray(self, error: ErrorFrame) -> None:
+        """An error about a key the bot is not waiting for. The bot waits for each key's
+        step or a state before the next key, so such a key was sent before a ``state``
+        that told the bot what to re-send: its ``seq_gap`` (it arrived after the server
+        rebuilt the episode) or ``write_failed`` (before) is expected; others are not."""
+        if error.seq is not None and error.code not in STALE_ANSWERS:
+            self.result.errors.append(f"error frame for key {error.seq}: {_text(error)}")
+
+    def _on_state(self, state: State) -> None:
+        """A ``state`` frame: the same episode again (a reconnect, a failed write), the
+        next one, or the end. Every other episode is over: its unacknowledged keys are
+        lost. The current one's keys up to ``acked`` are stored; the rest are re-sent."""
+        new_id = None if state.finished else state.episode
+        for book in self.books.values():
+            if book.id != new_id and not book.closed:
+                self._close_episode(book)
+        if state.finished:
             self.episode = None
             self.finished = True
             return
-        if ep is None or ep.id != new_id:
-            self.episode = _Episode(new_id)
-            rows = state["map"]["rows"]
-            name = state["map"]["name"]
+        missing = [f for f in PLAYING_FIELDS if getattr(state, f) is None]
+        if missing:
+            raise BotError(f"a state of an unfinished study without {', '.join(missing)}")
+        episode, rows = cast(str, state.episode), cast(MapInfo, state.map).rows
+        book = self.books.get(episode) or _Episode(episode)
+        if episode not in self.books:
+            self.books[episode] = book
+            name = cast(MapInfo, state.map).name
             world = self._worlds.get(name)
             if world is None:
                 world = self._worlds[name] = World(parse_map("\n".join(rows)))
             self.world = world
-            self.user.begin_trial(world, int(state["goal"]))
+            self.user.begin_trial(world, cast(int, state.goal))
             self.last_input = -1
-        self.x, self.y, self.mode = state["x"], state["y"], "HV".index(state["mode"])
-        self.t = int(state["t"])
-        if int(state["t"]) == 0:
+        elif state.acked < book.acked:
+            self.result.errors.append(
+                f"episode {book.id}: state says {state.acked} stored, after an ack of {book.acked}"
+            )
+        if state.acked >= 0 and state.acked not in book.sent:
+            self.result.acked_mismatch += 1
+            self.result.errors.append(f"state acks key {state.acked}, never sent ({book.id})")
+        book.acked = max(book.acked, state.acked)
+        book.done = bool(state.done)
+        self.episode = book
+        self.x, self.y = cast(int, state.x), cast(int, state.y)
+        self.mode = "HV".index(cast(str, state.mode))
+        self.t = cast(int, state.t)
+        if self.t == 0:
             self.switched = False
 
     def _close_episode(self, ep: _Episode) -> None:
-        if not ep.done:
-            # The server moved on although the bot never saw the last step. It only does so
-            # once a key ended the trial, and keys are applied in order; every step the bot
-            # saw was not the last (else it would not have sent another key), so the key
-            # that ended it is the last one sent, and it and every key before it are
-            # stored. Count the keys not acknowledged yet as acknowledged by moving on.
-            ep.implied.update(ep.unacked())
-            self.result.implied_acks += len(ep.implied)
-            ep.done = True
-            self.user.end_trial(reached=False)  # not seen; the bot cannot tell
-        lost = ep.unacked()
+        """The server moved on from ``ep``: count its keys, stored and lost."""
+        ep.closed = True
+        if not ep.user_ended:
+            ep.user_ended = True
+            self.user.end_trial(reached=False)  # its last step was not seen: cannot tell
+        lost = ep.pending()
         self.result.lost_steps += len(lost)
         if lost:
             self.result.errors.append(f"episode {ep.id}: keys {lost} never acknowledged")
-        self.result.steps += (ep.acked + 1) + len(ep.implied)
+        self.result.steps += ep.acked + 1
         self.result.episodes += 1
+
+
+def _about(error: ErrorFrame, episode: str, seq: int) -> bool:
+    """Whether ``error`` answers key ``seq`` of ``episode``. The bot has one key in
+    flight, so a ``too_fast`` or ``rate_limited`` naming no key is taken as about it."""
+    if error.episode not in (None, episode):
+        return False
+    return error.seq == seq or (error.seq is None and error.code in RETRY_LATER)
+
+
+def _text(error: ErrorFrame) -> str:
+    return f"{error.code.value}: {error.message}"

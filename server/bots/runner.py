@@ -34,7 +34,7 @@ def run_bots(url: str, n: int, population: str, **options: Any) -> dict[str, Any
     seconds or ``max_keys`` keys. ``drop_every`` > 0 closes each bot's socket after every
     N-th key, before its answer (fault injection). ``think_ms`` is the least time between
     two keys of a bot; a bot also slows down by itself when the server answers
-    ``too_fast``.
+    ``too_fast`` or ``rate_limited``.
     """
     return asyncio.run(run_bots_async(url, n, population, **options))
 
@@ -127,12 +127,14 @@ def summarise(results: Sequence[BotResult], seconds: float) -> dict[str, Any]:
         "steps": sum(b.steps for b in results),
         "keys_sent": keys,
         "resent": sum(b.resent for b in results),
-        "implied_acks": sum(b.implied_acks for b in results),
+        "in_flight_at_drop": sum(b.in_flight_at_drop for b in results),
         "lost_steps": sum(b.lost_steps for b in results),
         "acked_mismatch": sum(b.acked_mismatch for b in results),
         "drops": sum(b.drops for b in results),
         "connections": sum(b.connections for b in results),
         "too_fast": sum(b.too_fast for b in results),
+        "rate_limited": sum(b.rate_limited for b in results),
+        "write_failed": sum(b.write_failed for b in results),
         "errors": len(errors),
         "error_samples": errors[:ERROR_SAMPLES],
         "rtt_samples": int(rtts.size),

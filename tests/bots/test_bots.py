@@ -1,15 +1,20 @@
 """Headless bots against a real `assistlab serve` (issue 3, item 8): real HTTP, real
-websockets, the whole flow; nothing lost, also with dropped connections."""
+websockets, the whole flow on the protocol of docs/protocol.md; nothing lost, also with
+dropped connections, and every acknowledged key in the database once."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import pytest
+import sqlalchemy as sa
 
 from server.bots import check_loopback, run_bots
 from server.bots.local import free_port, local_server
+from server.db import readonly_session
+from server.study.models import Episode, Participant, Step
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 STUDY = """
@@ -22,31 +27,56 @@ practice_trials = 1
 """
 
 
-def _serve(tmp: Path, min_key_interval_ms: int | None) -> Iterator[str]:
+class Served(NamedTuple):
+    url: str
+    database_url: str
+
+
+def _serve(tmp: Path, *, fast: bool) -> Iterator[Served]:
     (tmp / "study.toml").write_text(STUDY)
     settings = {}
-    if min_key_interval_ms is not None:
-        settings["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = str(min_key_interval_ms)
-    with local_server(
-        tmp / "study.toml", f"sqlite:///{tmp / 'bots.db'}", tmp / "server.log", settings=settings
-    ) as url:
-        yield url
+    if fast:  # no floor between keys, and a frame budget no bot reaches
+        settings["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = "0"
+        settings["ASSISTLAB_MAX_FRAMES_PER_SECOND"] = "100000"
+    database_url = f"sqlite:///{tmp / 'bots.db'}"
+    log = tmp / "server.log"
+    with local_server(tmp / "study.toml", database_url, log, settings=settings) as url:
+        yield Served(url, database_url)
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
     """A server that lets bots press as fast as they like."""
-    yield from _serve(tmp_path_factory.mktemp("bots"), min_key_interval_ms=0)
+    yield from _serve(tmp_path_factory.mktemp("bots"), fast=True)
+
+
+@pytest.fixture(scope="module")
+def server(served: Served) -> str:
+    return served.url
 
 
 @pytest.fixture(scope="module")
 def default_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A server with the default settings (keys at least 30 ms apart)."""
-    yield from _serve(tmp_path_factory.mktemp("bots-default"), min_key_interval_ms=None)
+    """A server with the default settings (keys at least 30 ms apart, 50 frames/s)."""
+    for s in _serve(tmp_path_factory.mktemp("bots-default"), fast=False):
+        yield s.url
 
 
-def test_twenty_bots_play_the_whole_flow_and_lose_nothing(server: str) -> None:
-    s = run_bots(server, n=20, population="boltzmann", concurrency=10, timeout_s=60)
+def _stored(database_url: str, run_id: str) -> dict[str, Any]:
+    """The step rows of one run's bots: how many, and how many (episode, seq) twice."""
+    query = (
+        sa.select(Step.episode_id, Step.seq)
+        .join(Episode, Episode.id == Step.episode_id)
+        .join(Participant, Participant.id == Episode.participant_id)
+        .where(Participant.worker_id.like(f"bot-{run_id}-%"))
+    )
+    with readonly_session(database_url) as session:
+        rows = session.execute(query).all()
+    return {"rows": len(rows), "twice": len(rows) - len(set(rows))}
+
+
+def test_twenty_bots_play_the_whole_flow_and_lose_nothing(served: Served) -> None:
+    s = run_bots(served.url, n=20, population="boltzmann", concurrency=10, timeout_s=60)
     assert s["errors"] == 0, s["error_samples"]
     assert s["participants"] == 20
     assert s["previews_refused"] == 20
@@ -58,21 +88,27 @@ def test_twenty_bots_play_the_whole_flow_and_lose_nothing(server: str) -> None:
     assert s["resent"] == 0
     assert s["rtt_samples"] == s["keys_sent"]
     assert 0 < s["rtt_ms_p50"] <= s["rtt_ms_p99"]
+    assert (s["too_fast"], s["rate_limited"], s["write_failed"]) == (0, 0, 0)
     for name in ("participants", "completed", "episodes", "steps", "lost_steps", "errors"):
         assert isinstance(s[name], int)
+    assert _stored(served.database_url, s["run_id"]) == {"rows": s["steps"], "twice": 0}
 
 
-def test_dropped_connections_lose_nothing(server: str) -> None:
-    s = run_bots(server, n=5, population="stubborn", concurrency=5, drop_every=7, seed=1)
+def test_dropped_connections_lose_nothing(served: Served) -> None:
+    s = run_bots(served.url, n=5, population="stubborn", concurrency=5, drop_every=7, seed=1)
     assert s["errors"] == 0, s["error_samples"]
     assert s["completed"] == 5
     assert s["episodes"] == 15
     assert s["lost_steps"] == 0
     assert s["acked_mismatch"] == 0
     assert s["drops"] > 0
-    assert s["resent"] > 0
+    # each drop closed the socket right after a key, before any answer: that key (at
+    # least) was not acknowledged yet; the state after the next hello says which are
+    # stored (its acked), and the rest were re-sent
+    assert s["in_flight_at_drop"] >= s["drops"]
     assert s["connections"] == 5 + s["drops"]
-    assert s["steps"] == s["keys_sent"]  # every key sent was stored exactly once
+    assert s["steps"] == s["keys_sent"]  # every key sent was stored, and acknowledged
+    assert _stored(served.database_url, s["run_id"]) == {"rows": s["steps"], "twice": 0}
 
 
 def test_a_plug_in_population_on_the_bot_platform(server: str) -> None:
