@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -37,3 +38,37 @@ def test_benchmark_quick_run_prints_figures(script: str, needle: str, tmp_path: 
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert needle in proc.stdout
     assert json.loads(out.read_text())["quick"] is True
+
+
+FINAL_LINE = re.compile(
+    r"clients=(?P<clients>\d+) keys_per_s=(?P<keys>\d+\.\d) step_p99_ms=\d+\.\d "
+    r"ack_p99_ms=\d+\.\d lost_steps=(?P<lost>\d+) doubled_steps=(?P<doubled>\d+) "
+    r"echo_ratio=\d+\.\d{3}"
+)
+
+
+@pytest.mark.slow
+def test_load_quick_run_loses_and_doubles_nothing(tmp_path: Path) -> None:
+    """benchmarks/load.py --quick: a few clients for a few seconds against a real app
+    process and the echo server. Asserts the final line's format and that the database
+    check found no lost and no doubled key; not the timings."""
+    out = tmp_path / "load.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "load.py"), "--quick", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        check=False,
+    )
+    last = proc.stdout.rstrip("\n").rsplit("\n", 1)[-1]
+    match = FINAL_LINE.fullmatch(last)
+    assert match is not None, f"final line {last!r}\n{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
+    assert (match["lost"], match["doubled"]) == ("0", "0")
+    assert proc.returncode == 0, proc.stdout[-3000:]  # 1: lost, doubled, or no key played
+    figures = json.loads(out.read_text())
+    assert figures["quick"] is True
+    assert int(match["clients"]) == figures["plan"]["clients"]
+    for server in ("assistlab", "echo"):
+        assert figures[server]["errors"] == 0, figures[server]["error_samples"]
+    assert figures["database"]["keys_acked"] > 0
