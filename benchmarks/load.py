@@ -515,6 +515,7 @@ def main() -> int:
     seconds = args.seconds if args.seconds is not None else (4.0 if args.quick else 30.0)
     if clients < 1 or not args.rate > 0 or not seconds > 0 or args.client_procs < 1:
         p.error("--clients and --client-procs must be >= 1, --rate and --seconds > 0")
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with &
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGHUP, _terminate)
     plan = Plan(
@@ -530,6 +531,9 @@ def main() -> int:
     C.print_machine(info)
     try:
         return _run(plan, args, info)
+    except KeyboardInterrupt:
+        print("interrupted: stopping the servers and clients", file=sys.stderr)
+        return 130
     finally:
         stop_all()
 
