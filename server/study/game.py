@@ -39,6 +39,7 @@ from server.study.models import Episode, Event, Participant, new_id
 from server.study.play import (
     EngineCache,
     close_episode,
+    episode_totals,
     model_version_of,
     next_episode,
     restart_episode,
@@ -172,14 +173,28 @@ class Game:
         self.db, self.study, self.cache, self.settings = db, study, cache, settings
         self.writer, self.sockets = writer, sockets
         self.trials = study.practice_trials + study.trials_per_participant
+        self._maps: dict[str, MapInfo] = {}
 
     # --- frames out -------------------------------------------------------------------
+
+    def _map(self, name: str) -> MapInfo:
+        info = self._maps.get(name)
+        if info is None:
+            grid = self.cache.grids[name]
+            info = MapInfo(
+                name=grid.name,
+                rows=grid.to_text().splitlines(),
+                width=grid.width,
+                height=grid.height,
+                goals=[list(g) for g in grid.goals],
+            )
+            self._maps[name] = info
+        return info
 
     def state(self, conn: Conn) -> State:
         if conn.episode is None or conn.live is None:
             return State(finished=True, trials=self.trials)
         ep, live = conn.episode, conn.live
-        grid = self.cache.grids[ep.map_name]
         x, y, mode = live.world.coords(live.state)
         return State(
             finished=False,
@@ -187,13 +202,7 @@ class Game:
             episode=ep.id,
             trial=ep.trial_index,
             practice=ep.practice,
-            map=MapInfo(
-                name=grid.name,
-                rows=grid.to_text().splitlines(),
-                width=grid.width,
-                height=grid.height,
-                goals=[list(g) for g in grid.goals],
-            ),
+            map=self._map(ep.map_name),
             goal=ep.goal,
             t=live.t,
             x=x,
@@ -474,9 +483,10 @@ class Game:
         row = step_row(rec, seq=seq, condition=episode.condition, decision_us=decision_us)
         row.update(episode_id=episode.id, client_time_ms=frame.client_ms)
         ends = None
-        if rec.done:
+        if rec.done:  # the episode's outcome and totals go with its last row
             conn.ending = True
-            ends = "reached" if rec.reached else "step_limit"
+            totals = episode_totals([conn.records[i] for i in range(seq + 1)])
+            ends = {"outcome": "reached" if rec.reached else "step_limit", **totals}
         self.writer.submit(PendingStep(conn, conn.epoch, episode.id, seq, row, ends))
         return [self.step(episode.id, seq, rec, live)]
 

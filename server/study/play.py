@@ -9,7 +9,7 @@ reconnect that lands on another app process resumes at the same state.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from time import perf_counter_ns
 from typing import Any
@@ -39,6 +39,7 @@ __all__ = [
     "EngineCache",
     "Played",
     "close_episode",
+    "episode_totals",
     "finish",
     "model_version_for",
     "model_version_of",
@@ -287,6 +288,22 @@ def close_episode(session: Session, episode: Episode, outcome: str) -> Episode:
     episode.n_fights = count_fights(inputs, actions)
     session.flush()
     return episode
+
+
+def episode_totals(records: Sequence[StepRecord]) -> dict[str, Any]:
+    """An ended episode's totals from the engine's records of its keys, in order (what
+    :func:`close_episode` computes from the stored steps; the writer uses this so that a
+    trial's end costs one UPDATE)."""
+    inputs = np.array([r.input for r in records], dtype=np.intp)
+    actions = np.array([r.action for r in records], dtype=np.intp)
+    return {
+        "n_steps": len(records),
+        "n_inputs": len(records),
+        "user_cost": float(sum(r.cost for r in records)),
+        "total_time": float(sum(r.time for r in records)),
+        "n_switches": int(np.sum(actions == 1)),
+        "n_fights": count_fights(inputs, actions),
+    }
 
 
 def restart_episode(session: Session, episode: Episode) -> Episode:

@@ -24,13 +24,12 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 
-from server.study.models import Episode, Event, Participant, Step
-from server.study.play import close_episode
+from server.study.models import Episode, Event, Participant, Step, utcnow
 
 if TYPE_CHECKING:
     from server.runtime import Database
@@ -48,7 +47,7 @@ class PendingStep:
     episode_id: str
     seq: int
     row: dict[str, Any]  # the step row, episode_id and client_time_ms included
-    ends: str | None  # the episode's outcome if this key ended it
+    ends: dict[str, Any] | None  # if this key ended the episode: outcome and totals
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,11 +102,34 @@ class StepWriter:
         self.batches = 0
         self.rows = 0
         self.failures = 0
+        # Core statements on the tables (not the ORM's bulk path: a third of the cost)
         insert = postgresql.insert if db.engine.dialect.name == "postgresql" else sqlite.insert
+        step = cast(sa.Table, Step.__table__)
         self._insert_steps = (
-            insert(Step)
+            insert(step)
             .on_conflict_do_nothing(index_elements=["episode_id", "seq"])
-            .returning(Step.episode_id, Step.seq)
+            .returning(step.c.episode_id, step.c.seq)
+        )
+        self._insert_events = cast(sa.Table, Event.__table__).insert()
+        episode = cast(sa.Table, Episode.__table__)
+        self._end_episode = (
+            episode.update()
+            .where(episode.c.id == sa.bindparam("b_id"), episode.c.outcome == "running")
+            .values(
+                {
+                    name: sa.bindparam(f"b_{name}")
+                    for name in (
+                        "outcome",
+                        "ended_at",
+                        "n_steps",
+                        "n_inputs",
+                        "user_cost",
+                        "total_time",
+                        "n_switches",
+                        "n_fights",
+                    )
+                }
+            )
         )
         self._lock_for_update = db.engine.dialect.name == "postgresql"
 
@@ -183,13 +205,16 @@ class StepWriter:
                 }
                 if bad:
                     raise _Clash(bad)
-                for p in steps:
-                    if p.ends is not None and id(p.conn) not in fenced:
-                        episode = s.get(Episode, p.episode_id)
-                        if episode is not None and episode.outcome == "running":
-                            close_episode(s, episode, p.ends)
+                ends = [
+                    {"b_id": p.episode_id, "b_ended_at": utcnow()}
+                    | {f"b_{k}": v for k, v in p.ends.items()}
+                    for p in steps
+                    if p.ends is not None and id(p.conn) not in fenced
+                ]
+                if ends:
+                    s.execute(self._end_episode, ends)
                 if events:
-                    s.execute(sa.insert(Event), events)
+                    s.execute(self._insert_events, events)
                 if self.before_commit is not None:
                     self.before_commit(s)
         except _Clash as exc:

@@ -77,18 +77,31 @@ async def play_socket(websocket: WebSocket) -> None:
 async def _receive(
     ws: WebSocket, settings: Settings, conn: Conn, inbox: asyncio.Queue[object]
 ) -> None:
-    """Frames into the queue until the client goes or stays silent too long."""
+    """Frames into the queue until the client goes, or sends no ``hello`` in time, or
+    (after its hello) stays silent too long. One timeout rescheduled per frame: no task
+    per frame, as ``wait_for`` makes."""
+    loop = asyncio.get_running_loop()
+    start = last = loop.time()
     while True:
-        limit = settings.idle_timeout_seconds if conn.claim else settings.hello_timeout_seconds
+        idle = last + settings.idle_timeout_seconds
         try:
-            message = await asyncio.wait_for(ws.receive(), limit)
+            async with asyncio.timeout_at(
+                idle if conn.claim else start + settings.hello_timeout_seconds
+            ) as deadline:
+                while True:
+                    message = await ws.receive()
+                    if message["type"] == "websocket.disconnect":
+                        inbox.put_nowait(_Gone())
+                        return
+                    inbox.put_nowait(_Frame(message.get("text")))
+                    last = loop.time()
+                    if conn.claim:
+                        deadline.reschedule(last + settings.idle_timeout_seconds)
         except TimeoutError:
+            if conn.claim and loop.time() < last + settings.idle_timeout_seconds:
+                continue  # the hello deadline passed after the hello: now the idle one
             inbox.put_nowait(_Gone(timed_out=True))
             return
-        if message["type"] == "websocket.disconnect":
-            inbox.put_nowait(_Gone())
-            return
-        inbox.put_nowait(_Frame(message.get("text")))
 
 
 async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: asyncio.Queue[object]) -> None:

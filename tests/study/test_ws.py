@@ -485,7 +485,11 @@ def test_a_supersession_in_another_process_is_pushed_without_a_key(
                 started = time.monotonic()
                 assert old.close_code() == 4409
                 assert time.monotonic() - started < 5.0
-    assert "superseded" in _kinds(app_a)
+        # stored with the writer's next batch, while the app (and its engine) runs
+        deadline = time.monotonic() + 5
+        while "superseded" not in _kinds(app_a) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert "superseded" in _kinds(app_a)
 
 
 # --- refresh policies -------------------------------------------------------------------

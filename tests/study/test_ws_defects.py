@@ -104,10 +104,10 @@ def test_a_failed_batch_of_a_trials_last_key_moves_on_once_stored(tmp_path: Path
             ws.press(1, "rotate")
             nxt = ws.until("state")
             assert nxt["trial"] == first["trial"] + 1
-    with app.state.sessions() as s:
-        ended = s.get(Episode, first["episode"])
-        assert ended is not None
-        assert (ended.outcome, ended.n_steps) == ("step_limit", 2)
+        with app.state.sessions() as s:
+            ended = s.get(Episode, first["episode"])
+            assert ended is not None
+            assert (ended.outcome, ended.n_steps) == ("step_limit", 2)
 
 
 # --- tokens and claims -----------------------------------------------------------------
@@ -271,8 +271,8 @@ def test_events_are_size_capped_and_rate_limited(tmp_path: Path) -> None:
             codes = [ws.recv() for _ in range(3)]
             assert [c.get("code") for c in codes] == ["rate_limited", "rate_limited", None]
             ws.press(0, "up")  # the next batch stores the events that passed
-    assert len(_events(app, "blur")) == 3
-    assert _events(app, "focus") == []
+        assert len(_events(app, "blur")) == 3
+        assert _events(app, "focus") == []
 
 
 def test_frames_past_the_sockets_budget_are_dropped(tmp_path: Path) -> None:
