@@ -8,6 +8,7 @@ as the process: the database engine (``app.state.engine``) and background jobs.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -45,6 +46,7 @@ STATIC_DIR = ROOT / "static"
 TEMPLATES_DIR = ROOT / "templates"
 
 router = APIRouter()
+GIL_SWITCH_SECONDS = 0.0005
 
 
 class Health(BaseModel):
@@ -86,6 +88,10 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     # app processes they would race; `assistlab serve` runs them once before.
     runtime: Runtime = app.state.runtime
     settings, study = runtime.settings, runtime.study
+    # The keypress writer's thread gives up the GIL at every database call; at the
+    # default 5 ms switch interval, a busy event loop made it wait up to 5 ms to get it
+    # back each time (acks seconds late under load). docs/performance.md has the figures.
+    sys.setswitchinterval(GIL_SWITCH_SECONDS)
     db = Database(settings.database_url)
     runtime.db = db
     # The older names, for the admin routes and the tests that read them.

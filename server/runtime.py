@@ -9,6 +9,7 @@ work: one transaction, committed when the block ends, rolled back on an exceptio
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -42,6 +43,11 @@ class Database:
         self.read_engine: sa.Engine = make_engine(url, readonly=True)
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self.read_sessions: sessionmaker[Session] = session_factory(self.read_engine)
+        # SQLite has one writer at a time, and a connection waiting for its lock sleeps
+        # in SQLite's busy handler (up to 100 ms a try), so under load a unit of work
+        # could lose to the keypress writer for seconds. Writers of this process queue
+        # here instead and get the lock as soon as it is free.
+        self._write_lock = threading.Lock() if self.is_sqlite else None
 
     @property
     def is_sqlite(self) -> bool:
@@ -50,7 +56,11 @@ class Database:
     @contextmanager
     def write(self) -> Iterator[Session]:
         """One unit of work: committed when the block ends, rolled back if it raises."""
-        with self.sessions.begin() as session:
+        if self._write_lock is None:
+            with self.sessions.begin() as session:
+                yield session
+            return
+        with self._write_lock, self.sessions.begin() as session:
             yield session
 
     @contextmanager

@@ -148,7 +148,7 @@ class Conn:
 
 def _rebuild(session: Session, episode: Episode, cache: EngineCache) -> tuple[LiveEpisode, Records]:
     repo = Repository(session)
-    live = cache.live(episode, model_version_of(repo, episode))
+    live = cache.live(episode, model_version_of(repo, episode, cache))
     records: dict[int, StepRecord] = {}
     for step in repo.list_steps(episode.id):
         rec = live.step(step.key)

@@ -9,6 +9,7 @@ reconnect that lands on another app process resumes at the same state.
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from time import perf_counter_ns
@@ -33,7 +34,7 @@ from server.engine.maps import GridMap
 from server.study.config import StudyConfig
 from server.study.models import Episode, ModelVersion, Participant, utcnow
 from server.study.repository import Repository
-from server.study.service import trial_plan
+from server.study.service import TrialSpec, trial_plan
 
 __all__ = [
     "EngineCache",
@@ -67,6 +68,25 @@ class EngineCache:
         # v}), set by the hot-swap watcher (server/training/hotswap.py); None: ask the
         # database for the newest accepted ones.
         self.served: Callable[[], dict[str, int | None] | None] = lambda: None
+        # model_version rows read (they never change) and participants' trial plans
+        # (a function of the study and the participant): a trial's end reads neither
+        self.versions_read: dict[tuple[str, int], ModelVersion] = {}
+        self._plans: OrderedDict[str, list[TrialSpec]] = OrderedDict()
+
+    def plan(self, participant: Participant) -> list[TrialSpec]:
+        """:func:`trial_plan` of ``participant``, remembered (at most 10,000 of them)."""
+        key = f"{participant.id}\x00{participant.condition}"
+        with self._lock:
+            found = self._plans.get(key)
+            if found is not None:
+                self._plans.move_to_end(key)
+                return found
+        made = trial_plan(self.study, participant, maps=self._grids)
+        with self._lock:
+            self._plans[key] = made
+            while len(self._plans) > 10_000:
+                self._plans.popitem(last=False)
+        return made
 
     @property
     def grids(self) -> dict[str, GridMap]:
@@ -134,11 +154,20 @@ class EngineCache:
         return LiveEpisode(self.world(episode.map_name), episode.goal, assistant, model)
 
 
-def model_version_of(repo: Repository, episode: Episode) -> ModelVersion:
-    """The model version ``episode`` started with (LookupError if it is missing)."""
-    mv = repo.get_model_version(episode.study_id, episode.model_version or 0)
+def model_version_of(
+    repo: Repository, episode: Episode, cache: EngineCache | None = None
+) -> ModelVersion:
+    """The model version ``episode`` started with (LookupError if it is missing). A
+    version's row never changes once stored, so ``cache`` keeps the ones it has read."""
+    key = (episode.study_id, episode.model_version or 0)
+    mv = cache.versions_read.get(key) if cache is not None else None
     if mv is None:
-        raise LookupError(f"study {episode.study_id} has no model version {episode.model_version}")
+        mv = repo.get_model_version(*key)
+        if mv is None:
+            raise LookupError(f"study {key[0]} has no model version {key[1]}")
+        if cache is not None:
+            repo.session.expunge(mv)  # readable, never reloaded: the row is immutable
+            cache.versions_read[key] = mv
     return mv
 
 
@@ -179,7 +208,7 @@ def next_episode(
         return running
     # A restarted attempt does not count as played: its trial has a newer attempt.
     played = {e.trial_index for e in repo.list_episodes(participant.id) if e.outcome != "restarted"}
-    for spec in trial_plan(study, participant, maps=cache.grids):
+    for spec in cache.plan(participant):
         if spec.index in played:
             continue
         version = model_version_for(repo, study.id, spec.condition, cache.served())
