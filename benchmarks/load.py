@@ -557,13 +557,17 @@ def _run(plan: Plan, args: argparse.Namespace, info: dict[str, Any]) -> int:
             t_start = time.time()
             with server("assistlab", db_url, study, tmp, plan.pin) as srv:
                 ours_raw = run_clients(srv, plan, tmp)
-            tracebacks = (tmp / "assistlab.log").read_text(errors="replace").count("Traceback")
+            server_log = (tmp / "assistlab.log").read_text(errors="replace")
+            tracebacks = server_log.count("Traceback")
+            writer_lines = [ln for ln in server_log.splitlines() if "keypress writer:" in ln]
             db = check_database(db_url, ours_raw)
         ours = summarise("assistlab", ours_raw, plan, _t0(ours_raw, t_start))
         with server("echo", f"sqlite:///{tmp / 'echo.db'}", study, tmp, plan.pin) as srv:
             echo_raw = run_clients(srv, plan, tmp)
         echo = summarise("echo", echo_raw, plan, _t0(echo_raw, t_start))
     print_report([ours, echo], db, backend)
+    for line in writer_lines:  # the server's own account of its writer (every 10 s)
+        print("server:", line.split("keypress writer:", 1)[1].strip())
     if tracebacks:
         print(f"note: the server logged {tracebacks} traceback(s)")
     ratio = _ratio(ours["keys_per_s"], echo["keys_per_s"])

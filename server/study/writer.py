@@ -102,6 +102,8 @@ class StepWriter:
         self.batches = 0
         self.rows = 0
         self.failures = 0
+        self.busy_seconds = 0.0  # inside _store: what a saturated writer spends
+        self._reported = (time.monotonic(), 0, 0, 0.0)
         # Core statements on the tables (not the ORM's bulk path: a third of the cost)
         insert = postgresql.insert if db.engine.dialect.name == "postgresql" else sqlite.insert
         step = cast(sa.Table, Step.__table__)
@@ -109,6 +111,18 @@ class StepWriter:
             insert(step)
             .on_conflict_do_nothing(index_elements=["episode_id", "seq"])
             .returning(step.c.episode_id, step.c.seq)
+        )
+        dialect = db.engine.dialect
+        names = [c.name for c in step.columns if c.name != "id"]
+        self._columns = [
+            (c.name, c.type.dialect_impl(dialect).bind_processor(dialect))
+            for c in step.columns
+            if c.name != "id"
+        ]
+        mark = "%s" if dialect.name == "postgresql" else "?"
+        self._insert_sql = (
+            f"INSERT INTO step ({', '.join(names)}) VALUES ({', '.join([mark] * len(names))}) "
+            "ON CONFLICT (episode_id, seq) DO NOTHING"
         )
         self._insert_events = cast(sa.Table, Event.__table__).insert()
         episode = cast(sa.Table, Episode.__table__)
@@ -176,13 +190,52 @@ class StepWriter:
                     stopping = True
                     break
                 if item is _FLUSH:
-                    break
+                    # store without waiting any longer, but with what is queued already:
+                    # under a backlog, breaking here cut every batch at each trial's end
+                    deadline = 0.0
+                    continue
                 assert isinstance(item, PendingStep | PendingEvent)
                 batch.append(item)
             if batch:
+                started = time.perf_counter()
                 self._store(batch)
+                self.busy_seconds += time.perf_counter() - started
+                self._report()
 
-    def _store(self, batch: list[PendingStep | PendingEvent]) -> None:
+    def _report(self, every: float = 10.0) -> None:
+        """Every ``every`` seconds of activity: batches, rows and busy share, logged."""
+        at, batches, rows, busy = self._reported
+        now = time.monotonic()
+        if now - at < every:
+            return
+        self._reported = (now, self.batches, self.rows, self.busy_seconds)
+        n = self.batches - batches
+        logger.info(
+            "keypress writer: %d batches, %d rows (%.1f rows a batch), busy %.0f%% of %.0f s",
+            n,
+            self.rows - rows,
+            (self.rows - rows) / max(n, 1),
+            100 * (self.busy_seconds - busy) / (now - at),
+            now - at,
+        )
+
+    def _insert_fast(self, s: sa.orm.Session, rows: list[dict[str, Any]]) -> bool:
+        """Insert step rows through the driver's own ``executemany`` (SQLAlchemy's
+        per-row work was most of the writer's time); True if every row was new. On a
+        conflict the transaction must be rolled back and the slow path tells which."""
+        params = [
+            tuple(proc(row.get(name)) if proc else row.get(name) for name, proc in self._columns)
+            for row in rows
+        ]
+        cursor = s.connection().connection.dbapi_connection.cursor()  # type: ignore[union-attr]
+        try:
+            cursor.executemany(self._insert_sql, params)
+            inserted = cursor.rowcount
+        finally:
+            cursor.close()
+        return bool(inserted == len(rows))
+
+    def _store(self, batch: list[PendingStep | PendingEvent], fast: bool = True) -> None:
         steps = [
             b
             for b in batch
@@ -196,7 +249,13 @@ class StepWriter:
                 fenced = self._fence(s, list(conns.values()))
                 rows = [p.row for p in steps if id(p.conn) not in fenced]
                 stored: set[tuple[str, int]] = set()
-                if rows:
+                if rows and fast:
+                    for row in rows:
+                        row.setdefault("received_at", utcnow())
+                    if not self._insert_fast(s, rows):
+                        raise _Slow()
+                    stored = {(r["episode_id"], r["seq"]) for r in rows}
+                elif rows:
                     stored = {(e, q) for e, q in s.execute(self._insert_steps, rows)}
                 bad = {
                     id(p.conn)
@@ -217,6 +276,9 @@ class StepWriter:
                     s.execute(self._insert_events, events)
                 if self.before_commit is not None:
                     self.before_commit(s)
+        except _Slow:
+            self._store(batch, fast=False)  # rolled back: find the rows stored already
+            return
         except _Clash as exc:
             # A row stored already (the socket ran behind the database): rebuild those
             # sockets; store the rest of the batch again without them.
@@ -271,6 +333,10 @@ class StepWriter:
     def _fail(conn: Conn, reason: str) -> None:
         conn.broken = True
         conn.post(Failed(reason))
+
+
+class _Slow(Exception):
+    """The fast insert met a row stored already."""
 
 
 class _Clash(Exception):

@@ -321,3 +321,34 @@ def test_an_unreplayable_episode_is_ended_and_the_participant_moves_on(
         assert ended is not None
         assert (ended.outcome, ended.n_steps) == ("unreplayable", 2)
     assert len(_events(app, "unreplayable")) == 1
+
+
+def test_a_row_stored_already_fails_its_socket_only(tmp_path: Path, db_url: str) -> None:
+    # The fast insert (the driver's executemany) finds a conflict by its row count; the
+    # batch is rolled back and stored again through the slow path, which tells which
+    # socket ran behind the database: that one is rebuilt, the others are acknowledged.
+    app = _make_app(tmp_path, url=db_url, write_batch_ms=300.0)
+    with TestClient(app) as client:
+        ta, tb = _participant(app, "WA"), _participant(app, "WB")
+        with client.websocket_connect("/ws") as raw_a, client.websocket_connect("/ws") as raw_b:
+            a, b = Sock(raw_a, ta), Sock(raw_b, tb)
+            a.hello()
+            a.press(0, "up")
+            b.hello()
+            game = app.state.runtime.game
+            conn = next(c for c in game.sockets._live.values() if c.episode.id == a.episode)
+            mv = app.state.engines.versions_read[
+                (conn.episode.study_id, conn.episode.model_version)
+            ]
+            # as if this socket had missed that key 0 is stored
+            conn.live, conn.records, conn.expected = app.state.engines.live(conn.episode, mv), {}, 0
+            a.key(0, "up")
+            b.key(0, "up")
+            assert b.until("ack")["seq"] == 0  # the other socket's key: stored, acknowledged
+            assert a.until("step", seq=0)["seq"] == 0
+            assert a.recv()["code"] == "write_failed"
+            assert a.until("state")["acked"] == 0
+        by_episode: dict[str, list[int]] = {}
+        for e, q, _ in _stored(app):
+            by_episode.setdefault(e, []).append(q)
+        assert sorted(by_episode.values()) == [[0], [0]]
