@@ -6,8 +6,9 @@ Starts ``assistlab serve`` itself (one uvicorn process, a fresh SQLite file; and
 1, 50 and 200 concurrent bots (``--quick``: 1 and 5) through the whole flow (preview,
 join, consent, practice + 2 trials on the ``open`` map under ``timeopt`` / ``prior``,
 survey, submit). The round trip of a key is the bot's time from sending the ``key``
-frame to reading its ``step`` frame: websocket, server loop, the engine's decision and
-the step's database commit (the ``step`` is sent after the commit).
+frame to reading its ``step`` frame: websocket, server loop and the engine's decision
+(since issue 8 the ``step`` is sent before the key is stored; its ``ack`` follows the
+writer's commit: benchmarks/load.py times both).
 
 Two paces: ``human`` bots wait ``--think-ms`` (default 150 ms) between keys, about the
 fastest a person presses; ``flat-out`` bots press the next key as soon as they have the
