@@ -23,7 +23,7 @@ from __future__ import annotations
 import hmac
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from time import perf_counter_ns
 
@@ -596,7 +596,7 @@ class Game:
         self.log(conn, frame.kind, frame.data, frame.client_ms)
 
     def log(
-        self, conn: Conn, kind: str, data: dict[str, object], client_ms: float | None = None
+        self, conn: Conn, kind: str, data: Mapping[str, object], client_ms: float | None = None
     ) -> None:
         """Queue an event row of ``conn``'s participant (stored with the next batch)."""
         if conn.participant_id is None:
@@ -607,7 +607,7 @@ class Game:
                     "participant_id": conn.participant_id,
                     "episode_id": conn.episode.id if conn.episode is not None else None,
                     "kind": kind,
-                    "payload": data,
+                    "payload": dict(data),
                     "client_time_ms": client_ms,
                 }
             )

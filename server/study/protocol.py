@@ -14,10 +14,18 @@ from __future__ import annotations
 
 import math
 from enum import IntEnum, StrEnum
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import pydantic_core
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    JsonValue,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+)
 
 __all__ = [
     "CLIENT_EVENTS",
@@ -104,13 +112,27 @@ class Close(IntEnum):
 class FrameError(ValueError):
     """A refused frame: answered with an ``error`` frame of ``code``."""
 
-    def __init__(self, code: ErrorCode, message: str, **extra: Any) -> None:
+    def __init__(
+        self,
+        code: ErrorCode,
+        message: str,
+        *,
+        seq: int | None = None,
+        expected: int | None = None,
+        episode: str | None = None,
+    ) -> None:
         super().__init__(message)
         self.code = code
-        self.extra = extra
+        self.seq, self.expected, self.episode = seq, expected, episode
 
     def frame(self) -> ErrorFrame:
-        return ErrorFrame(code=self.code, message=str(self), **self.extra)
+        return ErrorFrame(
+            code=self.code,
+            message=str(self),
+            seq=self.seq,
+            expected=self.expected,
+            episode=self.episode,
+        )
 
 
 class _Frame(BaseModel):
@@ -145,12 +167,12 @@ class EventFrame(_Frame):
 
     type: Literal["event"]
     kind: ClientEvent
-    data: dict[str, Any] = Field(default_factory=dict)
+    data: dict[str, JsonValue] = Field(default_factory=dict)
     client_ms: ClientMs | None = None
 
     @field_validator("data", mode="before")
     @classmethod
-    def _plain(cls, value: Any) -> Any:
+    def _plain(cls, value: object) -> object:
         if not isinstance(value, dict):
             raise ValueError("must be a JSON object")
         return value
@@ -254,7 +276,7 @@ def encode(frame: ServerFrame) -> str:
 # --- parsing ----------------------------------------------------------------------------
 
 
-def _check_plain(value: Any, depth: int) -> None:
+def _check_plain(value: object, depth: int) -> None:
     """Standard JSON within the bounds: depth, integer size (NaN/Infinity never parse)."""
     if depth > MAX_DEPTH:
         raise FrameError(ErrorCode.BAD_JSON, f"nested deeper than {MAX_DEPTH} levels")
@@ -294,11 +316,10 @@ def parse_client_frame(raw: str) -> Hello | KeyFrame | EventFrame | Ping:
         where = ".".join(str(p) for p in err["loc"][1:]) or "frame"
         seq = obj.get("seq")
         seq = seq if isinstance(seq, int) and not isinstance(seq, bool) else None
-        extra = {"seq": seq} if kind == "key" and seq is not None else {}
         raise FrameError(
             ErrorCode.BAD_FIELD,
             f"{kind} field {where!r}: {err['msg']}{_valid(kind, where)}",
-            **extra,
+            seq=seq if kind == "key" else None,
         ) from None
 
 

@@ -24,7 +24,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, cast
 
 import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
@@ -34,6 +34,8 @@ from server.study.models import Episode, Event, Participant, Step, utcnow
 if TYPE_CHECKING:
     from server.runtime import Database
     from server.study.game import Conn
+
+Row = dict[str, object]  # column -> value, as the table's types take them
 
 __all__ = ["Failed", "Fenced", "PendingEvent", "PendingStep", "StepWriter", "Stored"]
 
@@ -46,13 +48,13 @@ class PendingStep:
     epoch: int  # the socket's epoch when the key was applied
     episode_id: str
     seq: int
-    row: dict[str, Any]  # the step row, episode_id and client_time_ms included
-    ends: dict[str, Any] | None  # if this key ended the episode: outcome and totals
+    row: Row  # the step row, episode_id and client_time_ms included
+    ends: Row | None  # if this key ended the episode: outcome and totals
 
 
 @dataclass(frozen=True, slots=True)
 class PendingEvent:
-    row: dict[str, Any]  # participant_id, episode_id, kind, payload, client_time_ms
+    row: Row  # participant_id, episode_id, kind, payload, client_time_ms
 
 
 @dataclass(frozen=True, slots=True)
@@ -219,7 +221,7 @@ class StepWriter:
             now - at,
         )
 
-    def _insert_fast(self, s: sa.orm.Session, rows: list[dict[str, Any]]) -> bool:
+    def _insert_fast(self, s: sa.orm.Session, rows: list[Row]) -> bool:
         """Insert step rows through the driver's own ``executemany`` (SQLAlchemy's
         per-row work was most of the writer's time); True if every row was new. On a
         conflict the transaction must be rolled back and the slow path tells which."""
@@ -254,7 +256,7 @@ class StepWriter:
                         row.setdefault("received_at", utcnow())
                     if not self._insert_fast(s, rows):
                         raise _Slow()
-                    stored = {(r["episode_id"], r["seq"]) for r in rows}
+                    stored = {(p.episode_id, p.seq) for p in steps if id(p.conn) not in fenced}
                 elif rows:
                     stored = {(e, q) for e, q in s.execute(self._insert_steps, rows)}
                 bad = {
