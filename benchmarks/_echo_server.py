@@ -126,7 +126,7 @@ def echo_app() -> FastAPI:
                         json.dumps({"type": "pong", "nonce": msg.get("nonce")})
                     )
         except WebSocketDisconnect:
-            pass
+            pass  # the client left: the echo is over
 
     return app
 

@@ -359,7 +359,7 @@ class LoadClient:
             async for raw in ws:
                 self._dispatch(raw, time.perf_counter())
         except ConnectionClosed:
-            pass
+            pass  # the server closed the socket: the finally below records how
         finally:
             self.closed = True
             self.wake.set()

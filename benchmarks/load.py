@@ -216,7 +216,7 @@ def _wait_healthy(url: str, proc: subprocess.Popen[bytes], log: Path, *, echo: b
                 if r.status == 200:
                     break
         except (OSError, ValueError):
-            pass
+            pass  # not up yet (refused, or a half-written answer): look again
         if time.monotonic() > deadline:
             raise RuntimeError(
                 f"no /healthz in {START_TIMEOUT_S:.0f} s:\n{log.read_text()[-3000:]}"
