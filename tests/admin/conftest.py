@@ -43,6 +43,7 @@ def make_app(tmp_path: Path, url: str) -> FastAPI:
         database_url=url,
         study_file=tmp_path / "study.toml",
         min_key_interval_ms=0,
+        max_frames_per_second=1000.0,  # keys flat out, faster than the budget a page needs
         secret_key=SECRET,
         trainer="off",  # nothing may pick up the runs these tests request
     )

@@ -251,6 +251,7 @@ def _settings(url: str, study_file: Path) -> Settings:
         database_url=url,
         study_file=study_file,
         min_key_interval_ms=0,
+        max_frames_per_second=1000.0,  # keys flat out, faster than the budget a page needs
         secret_key=SECRET,
     )
 

@@ -132,6 +132,7 @@ def console_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[st
     url = f"sqlite:///{db}"
     settings = {
         "ASSISTLAB_MIN_KEY_INTERVAL_MS": "0",
+        "ASSISTLAB_MAX_FRAMES_PER_SECOND": "1000",
         "ASSISTLAB_ENV": "test",
         "ASSISTLAB_TRAINER": "off",
     }

@@ -31,7 +31,11 @@ def client(tmp_path: Path) -> Any:
     upgrade(url)
     (tmp_path / "study.toml").write_text(STUDY)
     settings = Settings(
-        env="test", database_url=url, study_file=tmp_path / "study.toml", min_key_interval_ms=0
+        env="test",
+        database_url=url,
+        study_file=tmp_path / "study.toml",
+        min_key_interval_ms=0,
+        max_frames_per_second=1000.0,
     )
     with TestClient(create_app(settings)) as c:
         yield c

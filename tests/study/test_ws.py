@@ -50,7 +50,8 @@ def _make_app(
         study_file=tmp_path / "study.toml",
         min_key_interval_ms=min_key_interval_ms,
         secret_key="x" * 40,
-        **settings_kw,
+        # the tests press keys flat out: above the frame budget a page needs
+        **{"max_frames_per_second": 1000.0, **settings_kw},
     )
     return create_app(settings)
 

@@ -54,6 +54,7 @@ def _play(tmp: Path, population: str) -> dict[str, Any]:
     url = f"sqlite:///{tmp / 'loop.db'}"
     settings = {
         "ASSISTLAB_MIN_KEY_INTERVAL_MS": "0",
+        "ASSISTLAB_MAX_FRAMES_PER_SECOND": "1000",
         "ASSISTLAB_TRAINER_POLL_SECONDS": "0.5",
         "ASSISTLAB_MODEL_POLL_SECONDS": "0.5",
     }

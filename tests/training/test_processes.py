@@ -158,6 +158,7 @@ def test_a_new_version_reaches_two_app_processes_within_5_s(
     settings = {
         "ASSISTLAB_TRAINER": "off",
         "ASSISTLAB_MIN_KEY_INTERVAL_MS": "0",
+        "ASSISTLAB_MAX_FRAMES_PER_SECOND": "1000",
         "ASSISTLAB_MODEL_POLL_SECONDS": "30",
     }
     with (
