@@ -97,7 +97,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     # The older names, for the admin routes and the tests that read them.
     app.state.engine, app.state.sessions = db.engine, db.sessions
     app.state.read_sessions = db.read_sessions  # long or frequent reads: never SQLite's lock
-    background: list[ActiveModels | Trainer | StepWriter | Sockets] = []
+    background: list[ActiveModels | Trainer | StepWriter | Sockets | Game] = []
     if ping(db.engine)[0] and current_revision_of(db.engine) is not None:
         # the study's row and its prior model (version 0), once per database
         with db.write() as s:
@@ -122,6 +122,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         sockets.watch(db, settings.claim_poll_seconds)
         background.append(sockets)
         runtime.game = Game(db, study, runtime.engines, settings, writer, sockets)
+        background.append(runtime.game)
         if settings.trainer == "embedded":
             trainer = Trainer(
                 settings.database_url,

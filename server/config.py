@@ -105,6 +105,10 @@ class Settings(BaseSettings):
     write_batch_rows: int = Field(default=256, ge=1)
     """...or as soon as this many step rows are pending."""
 
+    game_threads: int = Field(default=4, ge=1, le=64)
+    """Threads for the game sockets' units of work (a hello, the move to the next trial,
+    a resync); few, so that they leave the GIL to the event loop that applies keys."""
+
     public_url: str | None = None
     """The URL participants reach the server at (e.g. ``https://study.example.org``),
     used for links handed to MTurk and Prolific; unset means the request's own URL."""

@@ -24,6 +24,7 @@ import hmac
 import json
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from time import perf_counter_ns
 
@@ -173,7 +174,13 @@ class Game:
         self.db, self.study, self.cache, self.settings = db, study, cache, settings
         self.writer, self.sockets = writer, sockets
         self.trials = study.practice_trials + study.trials_per_participant
+        # the units of work of the sockets (hello, the next trial, a resync)
+        self.pool = ThreadPoolExecutor(settings.game_threads, thread_name_prefix="game")
         self._maps: dict[str, MapInfo] = {}
+
+    def stop(self) -> None:
+        """Let the units of work in flight finish (the app is shutting down)."""
+        self.pool.shutdown(wait=True)
 
     # --- frames out -------------------------------------------------------------------
 

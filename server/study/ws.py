@@ -11,11 +11,13 @@ thread pool.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ParamSpec, TypeVar
 
 from fastapi import APIRouter, WebSocket
-from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
 from server.config import Settings
@@ -36,6 +38,8 @@ from server.study.protocol import (
 from server.study.writer import Failed
 
 router = APIRouter()
+P = ParamSpec("P")
+T = TypeVar("T")
 logger = logging.getLogger(__name__)
 
 
@@ -125,11 +129,11 @@ async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: asyncio.Queue[obj
                 assert item.text is not None
                 frames = await _answer(game, conn, item.text)
             elif isinstance(item, Failed):
-                frames = await run_in_threadpool(game.resync, conn)
+                frames = await _unit(game, game.resync, conn)
             else:
                 frames = game.signal(conn, item)
             if game.trial_over(conn):
-                frames += await run_in_threadpool(game.next_trial, conn)
+                frames += await _unit(game, game.next_trial, conn)
             await _send(ws, frames)
     except Closing as close:
         if not conn.closed and close.event is not None:
@@ -149,11 +153,11 @@ async def _answer(game: Game, conn: Conn, text: str) -> list[ServerFrame]:
         if isinstance(frame, KeyFrame):
             answer = game.key(conn, frame)
             if answer is None:  # a key of an earlier episode: answered from the database
-                answer = await run_in_threadpool(game.old_key, conn, frame)
+                answer = await _unit(game, game.old_key, conn, frame)
             return answer
         if isinstance(frame, Hello):
             participant_id = game.admit(conn, frame)
-            frames = await run_in_threadpool(game.hello, conn, frame, participant_id)
+            frames = await _unit(game, game.hello, conn, frame, participant_id)
             game.sockets.claimed(conn)  # on the loop: the registry is the loop's
             return frames
         if isinstance(frame, EventFrame):
@@ -162,6 +166,13 @@ async def _answer(game: Game, conn: Conn, text: str) -> list[ServerFrame]:
         return [Pong(nonce=frame.nonce)]
     except FrameError as exc:
         return [exc.frame()]
+
+
+async def _unit(game: Game, fn: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
+    """A unit of work on the game's own few threads (``game_threads``), not the 40 of
+    the default pool: every runnable thread takes GIL time from the event loop."""
+    loop = asyncio.get_running_loop()
+    return await loop.run_in_executor(game.pool, functools.partial(fn, *args, **kwargs))
 
 
 async def _send(ws: WebSocket, frames: list[ServerFrame]) -> None:

@@ -12,7 +12,7 @@ import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from server.cli import main
-from server.db import make_engine, session_factory, upgrade
+from server.db import head_revision, make_engine, session_factory, upgrade
 from server.engine import make_user
 from server.study.config import StudyConfig, demo_study
 from server.study.models import Episode, ModelVersion, Participant
@@ -183,7 +183,7 @@ def test_the_models_command_lists_and_refits(
     upgrade(url, "0001")
     with pytest.raises(SystemExit):  # an older schema
         main(["models", "list", *argv])
-    assert "is at revision 0001, this version needs 0003" in capsys.readouterr().err
+    assert f"is at revision 0001, this version needs {head_revision()}" in capsys.readouterr().err
     upgrade(url)
     with pytest.raises(SystemExit):  # the server never ran this study
         main(["models", "list", *argv])
