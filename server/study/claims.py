@@ -62,9 +62,6 @@ class Sockets:
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
 
-    def notify_claim(self, session: Session, participant_id: str) -> None:
-        notify_claim(session, participant_id)
-
     def full(self, participant_id: str, conn: Conn) -> bool:
         """Would ``conn`` be one socket too many of ``participant_id``?"""
         others = [c for c in self._open.get(participant_id, []) if c is not conn and not c.closed]
@@ -105,9 +102,6 @@ class Sockets:
             self._open.pop(pid, None)
         if self._live.get(pid) is conn:
             del self._live[pid]
-
-    def __len__(self) -> int:
-        return sum(len(g) for g in self._open.values())
 
     # --- the watch --------------------------------------------------------------------
 

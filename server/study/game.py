@@ -34,15 +34,16 @@ from server.config import Settings
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode, StepRecord
 from server.runtime import Database
 from server.study import tokens
-from server.study.claims import Lost, Sockets
+from server.study.claims import Lost, Sockets, notify_claim
 from server.study.config import StudyConfig
 from server.study.models import Episode, Event, Participant, new_id
 from server.study.play import (
     EngineCache,
+    Unreplayable,
     close_episode,
     episode_totals,
-    model_version_of,
     next_episode,
+    rebuild,
     restart_episode,
     step_row,
 )
@@ -64,7 +65,7 @@ from server.study.repository import Repository
 from server.study.service import BadTransition, advance
 from server.study.writer import Failed, Fenced, PendingEvent, PendingStep, StepWriter, Stored
 
-__all__ = ["BadToken", "Closing", "Conn", "Excluded", "Game", "Superseded", "Unreplayable"]
+__all__ = ["BadToken", "Closing", "Conn", "Excluded", "Game", "Superseded"]
 
 Records = dict[int, StepRecord]  # seq -> the engine's record of an applied key
 KEYS_INDEX = {name: i for i, name in enumerate(INPUT_NAMES)}
@@ -118,10 +119,6 @@ class Excluded(Closing):
         super().__init__(ErrorCode.EXCLUDED, EXCLUDED_MESSAGE)
 
 
-class Unreplayable(RuntimeError):
-    """An episode's stored keys do not replay to their stored states."""
-
-
 @dataclass(eq=False)
 class Conn:
     """One game socket's state. ``post`` delivers a writer or registry signal to the
@@ -145,18 +142,6 @@ class Conn:
     events: list[float] = field(default_factory=list)  # monotonic times of recent events
     budget: float = -1.0  # frames it may still send now (a token bucket; -1: full)
     budget_at: float = 0.0
-
-
-def _rebuild(session: Session, episode: Episode, cache: EngineCache) -> tuple[LiveEpisode, Records]:
-    repo = Repository(session)
-    live = cache.live(episode, model_version_of(repo, episode, cache))
-    records: dict[int, StepRecord] = {}
-    for step in repo.list_steps(episode.id):
-        rec = live.step(step.key)
-        if rec.state_after != step.state_after or rec.action != step.action:
-            raise Unreplayable(f"episode {episode.id} step {step.seq} does not replay")
-        records[step.seq] = rec
-    return live, records
 
 
 class Game:
@@ -276,7 +261,7 @@ class Game:
                 participant.socket_claims += 1
                 participant.live_socket = conn.socket_id
                 conn.claim = participant.socket_claims
-                self.sockets.notify_claim(s, participant.id)
+                notify_claim(s, participant.id)
             episode, live, records, notes = self._open(s, participant, reload=frame.reload)
             if participant.status == "abandoned":  # excluded by the refresh policy
                 conn.closed = True
@@ -328,7 +313,7 @@ class Game:
                 episode = again
             first = False
             try:
-                live, records = _rebuild(s, episode, self.cache)
+                live, records = rebuild(s, episode, self.cache)
             except Unreplayable as exc:
                 close_episode(s, episode, "unreplayable")
                 Repository(s).insert_event(
@@ -568,7 +553,7 @@ class Game:
             assert conn.episode is not None
             episode = s.get(Episode, conn.episode.id)
             assert episode is not None
-            live, records = _rebuild(s, episode, self.cache)
+            live, records = rebuild(s, episode, self.cache)
             s.expunge(episode)
         self._begin(conn, episode, live, records)
         failed = ErrorFrame(

@@ -39,6 +39,7 @@ from server.study.service import TrialSpec, trial_plan
 __all__ = [
     "EngineCache",
     "Played",
+    "Unreplayable",
     "close_episode",
     "episode_totals",
     "finish",
@@ -231,19 +232,26 @@ def next_episode(
     return None
 
 
-def rebuild(session: Session, episode: Episode, cache: EngineCache) -> tuple[LiveEpisode, int]:
-    """The episode's LiveEpisode with every stored key replayed, and the last stored seq
-    (-1 if none). Raises if a stored step does not replay to the same state (which would
-    mean the engine or the model changed under a running episode)."""
+class Unreplayable(RuntimeError):
+    """An episode's stored keys do not replay to their stored states (the engine or the
+    model changed under a running episode)."""
+
+
+def rebuild(
+    session: Session, episode: Episode, cache: EngineCache
+) -> tuple[LiveEpisode, dict[int, StepRecord]]:
+    """The episode's LiveEpisode with every stored key replayed, and the engine's record
+    of each stored key by seq (empty: none stored). :class:`Unreplayable` if a stored
+    step does not replay to the same state."""
     repo = Repository(session)
-    live = cache.live(episode, model_version_of(repo, episode))
-    last = -1
+    live = cache.live(episode, model_version_of(repo, episode, cache))
+    records: dict[int, StepRecord] = {}
     for step in repo.list_steps(episode.id):
         rec = live.step(step.key)
         if rec.state_after != step.state_after or rec.action != step.action:
-            raise RuntimeError(f"episode {episode.id} step {step.seq} does not replay")
-        last = step.seq
-    return live, last
+            raise Unreplayable(f"episode {episode.id} step {step.seq} does not replay")
+        records[step.seq] = rec
+    return live, records
 
 
 @dataclass(frozen=True)

@@ -138,8 +138,9 @@ class Game:
         self.ws.send_text(json.dumps(frame))
         sent.append(name)
         step = self._until("step")
-        while self._until("ack")["seq"] < seq:  # an ack may cover several keys
-            pass
+        acked = -1
+        while acked < seq:  # one ack may cover several keys; the step comes first
+            acked = self._until("ack")["seq"]
         self.steps.setdefault(episode, []).append(step)
         self.state.update(x=step["x"], y=step["y"], mode=step["mode"])
         if step["done"]:
