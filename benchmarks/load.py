@@ -62,7 +62,7 @@ from server.bots.local import free_port  # noqa: E402
 
 MAPS = ("open", "corridors")
 JITTER = 0.5  # each interval is uniform in (1 +- JITTER) / rate
-SETTLE_S = 1.0  # between the last join and the measured window
+SETTLE_S = 1.0  # between the last join and the measured window (--settle)
 DRAIN_S = 3.0  # after the window: the longest wait for the last acks
 ANSWER_TIMEOUT_S = 10.0  # a client gives up on a key (or a join) after this long
 START_TIMEOUT_S = 90.0  # a server or client process must be up within this
@@ -81,6 +81,7 @@ class Plan:
     rate: float
     seconds: float
     ramp_s: float
+    settle_s: float
     client_procs: int
     pin: bool
     run_id: str
@@ -91,7 +92,7 @@ class Plan:
 
     @property
     def trials(self) -> int:
-        span = self.ramp_s + SETTLE_S + self.seconds + DRAIN_S
+        span = self.ramp_s + self.settle_s + self.seconds + DRAIN_S
         return math.ceil(self.rate * (1 + JITTER) * span / MIN_KEYS_PER_TRIAL) + 5
 
 
@@ -275,7 +276,7 @@ def run_clients(srv: Server, plan: Plan, tmp: Path) -> dict[str, Any]:
             "rate": plan.rate,
             "jitter": JITTER,
             "ramp_s": plan.ramp_s,
-            "settle_s": SETTLE_S,
+            "settle_s": plan.settle_s,
             "seconds": plan.seconds,
             "drain_s": DRAIN_S,
             "answer_timeout_s": ANSWER_TIMEOUT_S,
@@ -296,7 +297,7 @@ def run_clients(srv: Server, plan: Plan, tmp: Path) -> dict[str, Any]:
             assert proc.stdin is not None
             proc.stdin.write(f"{start!r}\n".encode())
             proc.stdin.close()
-        t0 = start + plan.ramp_s + SETTLE_S
+        t0 = start + plan.ramp_s + plan.settle_s
         t1 = t0 + plan.seconds
         time.sleep(max(0.0, t0 - time.time()))
         before = usage(srv.proc.pid)
@@ -510,11 +511,25 @@ def main() -> int:
     p.add_argument("--seconds", type=float, help="measured window, s (default 30; --quick 4)")
     p.add_argument("--database-url", help="postgresql://... (a fresh database on that server)")
     p.add_argument("--client-procs", type=int, default=1, help="client processes (1)")
+    p.add_argument(
+        "--join-rate",
+        type=float,
+        default=20.0,
+        help="joins per second in the ramp before the window (20: 500 clients in 25 s)",
+    )
+    p.add_argument(
+        "--settle",
+        type=float,
+        default=SETTLE_S,
+        help=f"seconds between the ramp's last join and the window ({SETTLE_S:g})",
+    )
     args = p.parse_args()
     clients = args.clients if args.clients is not None else (4 if args.quick else 50)
     seconds = args.seconds if args.seconds is not None else (4.0 if args.quick else 30.0)
     if clients < 1 or not args.rate > 0 or not seconds > 0 or args.client_procs < 1:
         p.error("--clients and --client-procs must be >= 1, --rate and --seconds > 0")
+    if not args.join_rate > 0 or args.settle < 0:
+        p.error("--join-rate must be > 0 and --settle >= 0")
     signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with &
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGHUP, _terminate)
@@ -522,7 +537,8 @@ def main() -> int:
         clients=clients,
         rate=args.rate,
         seconds=seconds,
-        ramp_s=min(10.0, max(0.5 if args.quick else 1.0, clients / 20.0)),
+        ramp_s=max(0.5 if args.quick else 1.0, clients / args.join_rate),
+        settle_s=args.settle,
         client_procs=min(args.client_procs, clients),
         pin=not args.no_pin and (os.cpu_count() or 1) > 1,
         run_id=secrets.token_hex(4),
@@ -544,7 +560,7 @@ def _run(plan: Plan, args: argparse.Namespace, info: dict[str, Any]) -> int:
     print(
         f"load: {plan.clients} clients x {plan.rate:g} keys/s (intervals +-{JITTER:.0%}), "
         f"offered {plan.offered:g} keys/s, window {plan.seconds:g} s after a ramp of "
-        f"{plan.ramp_s:g} s + {SETTLE_S:g} s; {plan.client_procs} client process(es), "
+        f"{plan.ramp_s:g} s + {plan.settle_s:g} s; {plan.client_procs} client process(es), "
         f"one app process (--workers 1), {where}; study: {', '.join(MAPS)} under "
         f"timeopt/prior, 1 practice + {plan.trials} trials each; database {backend}",
         flush=True,

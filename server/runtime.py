@@ -28,7 +28,50 @@ if TYPE_CHECKING:
     from server.training.hotswap import ActiveModels
     from server.training.trainer import Trainer
 
-__all__ = ["Database", "Runtime"]
+__all__ = ["Database", "Runtime", "WriteLock"]
+
+
+class WriteLock:
+    """SQLite's one writer at a time, within the process, with the keypress writer first.
+
+    A plain lock is not fair: under a burst of joins (each a unit of work of a few
+    milliseconds, forty request threads queued) the keypress writer, which stores every
+    socket's keys at once, waited up to a second for each batch while one request after
+    another took the lock. Here an ``urgent`` holder (the writer) waits at most for the
+    unit of work holding the lock; the others wait while it waits, and are woken one at
+    a time (no thundering herd of request threads on each release).
+    """
+
+    def __init__(self) -> None:
+        self._mutex = threading.Lock()
+        self._urgent_turn = threading.Condition(self._mutex)
+        self._turn = threading.Condition(self._mutex)
+        self._held = False
+        self._urgent = 0  # urgent holders waiting
+
+    @contextmanager
+    def hold(self, *, urgent: bool = False) -> Iterator[None]:
+        with self._mutex:
+            if urgent:
+                self._urgent += 1
+                try:
+                    while self._held:
+                        self._urgent_turn.wait()
+                finally:
+                    self._urgent -= 1
+            else:
+                while self._held or self._urgent:
+                    self._turn.wait()
+            self._held = True
+        try:
+            yield
+        finally:
+            with self._mutex:
+                self._held = False
+                if self._urgent:
+                    self._urgent_turn.notify()
+                else:
+                    self._turn.notify()
 
 
 class Database:
@@ -47,20 +90,21 @@ class Database:
         # in SQLite's busy handler (up to 100 ms a try), so under load a unit of work
         # could lose to the keypress writer for seconds. Writers of this process queue
         # here instead and get the lock as soon as it is free.
-        self._write_lock = threading.Lock() if self.is_sqlite else None
+        self._write_lock = WriteLock() if self.is_sqlite else None
 
     @property
     def is_sqlite(self) -> bool:
         return self.engine.dialect.name == "sqlite"
 
     @contextmanager
-    def write(self) -> Iterator[Session]:
-        """One unit of work: committed when the block ends, rolled back if it raises."""
+    def write(self, *, urgent: bool = False) -> Iterator[Session]:
+        """One unit of work: committed when the block ends, rolled back if it raises.
+        ``urgent`` (the keypress writer's batches): first in the queue for SQLite's lock."""
         if self._write_lock is None:
             with self.sessions.begin() as session:
                 yield session
             return
-        with self._write_lock, self.sessions.begin() as session:
+        with self._write_lock.hold(urgent=urgent), self.sessions.begin() as session:
             yield session
 
     @contextmanager

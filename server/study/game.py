@@ -11,8 +11,12 @@ frames to send (``server/study/protocol.py``) or raises one of this module's exc
   process's :class:`~server.study.writer.StepWriter`, which stores it with everything
   else pending and reports back with :meth:`Game.stored` (the ``ack``) or a failure
   (:meth:`Game.resync`, which rebuilds from the database).
-- :meth:`Game.next_trial` (a unit of work) opens the next trial once the key that ended
-  the last one is stored.
+- The next trial opens with the key that ends the last one: :meth:`Game.key` makes its
+  episode in memory (the plan and the served model version are the process's) and the
+  writer stores it in the same transaction as that key, so the ``ack`` of the key comes
+  with the new trial's ``state`` and a trial's end costs no unit of work of its own.
+  :meth:`Game.next_trial` (a unit of work) is the way round when that cannot be done (the
+  last trial, a model version not read yet, an episode stored by another socket first).
 
 A :class:`Conn` is one socket's game state. It is only touched from the event loop, but
 for the two flags the writer sets from its thread (``broken``, read by :meth:`Game.key`).
@@ -42,9 +46,11 @@ from server.study.play import (
     Unreplayable,
     close_episode,
     episode_totals,
+    new_episode,
     next_episode,
     rebuild,
     restart_episode,
+    served_version,
     step_row,
 )
 from server.study.protocol import (
@@ -62,7 +68,7 @@ from server.study.protocol import (
     Step,
 )
 from server.study.repository import Repository
-from server.study.service import BadTransition, advance
+from server.study.service import BadTransition, TrialSpec, advance
 from server.study.writer import Failed, Fenced, PendingEvent, PendingStep, StepWriter, Stored
 
 __all__ = ["BadToken", "Closing", "Conn", "Excluded", "Game", "Superseded"]
@@ -119,6 +125,15 @@ class Excluded(Closing):
         super().__init__(ErrorCode.EXCLUDED, EXCLUDED_MESSAGE)
 
 
+@dataclass(frozen=True, slots=True)
+class Opening:
+    """The next trial's episode, made in memory when a key ends the current one; the
+    writer inserts ``episode`` with that key."""
+
+    episode: Episode  # transient (never in a session), id and columns set
+    live: LiveEpisode
+
+
 @dataclass(eq=False)
 class Conn:
     """One game socket's state. ``post`` delivers a writer or registry signal to the
@@ -137,6 +152,8 @@ class Conn:
     epoch: int = 0  # bumped by every rebuild: the writer drops rows of older epochs
     broken: bool = False  # a write of its rows failed: no key until a resync
     ending: bool = False  # the key that ends the episode is applied, not yet stored
+    upcoming: list[TrialSpec] = field(default_factory=list)  # the plan's trials still to play
+    opening: Opening | None = None  # the next trial, stored with the key that ends this one
     last_key_at: float = -1e9
     closed: bool = False  # superseded, excluded or gone: nothing more is answered
     events: list[float] = field(default_factory=list)  # monotonic times of recent events
@@ -263,6 +280,7 @@ class Game:
                 conn.claim = participant.socket_claims
                 notify_claim(s, participant.id)
             episode, live, records, notes = self._open(s, participant, reload=frame.reload)
+            upcoming = self._upcoming(s, participant, episode)
             if participant.status == "abandoned":  # excluded by the refresh policy
                 conn.closed = True
             frames += notes
@@ -289,7 +307,7 @@ class Game:
             for other in self.sockets.others(participant_id, conn):
                 other.post(Lost("excluded"))  # thread-safe: each is told on its own loop
             raise Excluded()  # after the unit of work stored the exclusion
-        self._begin(conn, episode, live, records)
+        self._begin(conn, episode, live, records, upcoming)
         return [*frames, self.state(conn)]
 
     def _open(
@@ -336,6 +354,20 @@ class Game:
             s.expunge(episode)  # readable after the unit of work, never reloaded
             return episode, live, records, notes
 
+    def _upcoming(
+        self, s: Session, participant: Participant, episode: Episode | None
+    ) -> list[TrialSpec]:
+        """The trials of the plan not played yet, after ``episode`` (none once done)."""
+        if episode is None:
+            return []
+        played = {
+            e.trial_index
+            for e in Repository(s).list_episodes(participant.id)
+            if e.outcome != "restarted"  # a restarted attempt's trial has a newer one
+        }
+        played.add(episode.trial_index)
+        return [spec for spec in self.cache.plan(participant) if spec.index not in played]
+
     def _refresh(self, s: Session, participant: Participant, episode: Episode) -> Episode | None:
         """A reload in the middle of ``episode``: ``restart_trial`` keeps it as a
         ``restarted`` attempt and opens the next; ``exclude`` ends the participant's part
@@ -369,10 +401,16 @@ class Game:
         return None
 
     def _begin(
-        self, conn: Conn, episode: Episode | None, live: LiveEpisode | None, records: Records
+        self,
+        conn: Conn,
+        episode: Episode | None,
+        live: LiveEpisode | None,
+        records: Records,
+        upcoming: list[TrialSpec],
     ) -> None:
         conn.epoch += 1  # rows of the state before are dropped by the writer
         conn.episode, conn.live, conn.records = episode, live, records
+        conn.upcoming, conn.opening = upcoming, None
         conn.stored = max(records) if records else -1
         conn.expected = conn.stored + 1
         conn.broken = conn.ending = False
@@ -410,7 +448,7 @@ class Game:
         """A signal of the writer or the claim watch that needs no database: the ack of
         stored keys, or Closing when the socket lost its claim or token."""
         if isinstance(signal, Stored):
-            return self.stored(conn, signal.episode_id, signal.seq)
+            return self.stored(conn, signal.episode_id, signal.seq, opened=signal.opened)
         if isinstance(signal, Fenced | Lost):
             if signal.reason == "excluded":
                 raise Excluded()
@@ -474,13 +512,30 @@ class Game:
         conn.expected, conn.records[seq] = seq + 1, rec
         row = step_row(rec, seq=seq, condition=episode.condition, decision_us=decision_us)
         row.update(episode_id=episode.id, client_time_ms=frame.client_ms)
-        ends = None
+        ends = opens = None
         if rec.done:  # the episode's outcome and totals go with its last row
             conn.ending = True
             totals = episode_totals([conn.records[i] for i in range(seq + 1)])
             ends = {"outcome": "reached" if rec.reached else "step_limit", **totals}
-        self.writer.submit(PendingStep(conn, conn.epoch, episode.id, seq, row, ends))
+            conn.opening = self._opening(conn)
+            if conn.opening is not None:
+                opens = conn.opening.episode
+        self.writer.submit(PendingStep(conn, conn.epoch, episode.id, seq, row, ends, opens))
         return [self.step(episode.id, seq, rec, live)]
+
+    def _opening(self, conn: Conn) -> Opening | None:
+        """The next trial's episode, made in memory (None: take the unit of work)."""
+        if not conn.upcoming or conn.participant_id is None:
+            return None  # the last trial: the participant's status changes
+        spec = conn.upcoming[0]
+        version = served_version(spec.condition, self.cache.served())
+        if version is None:
+            return None
+        mv = self.cache.versions_read.get((self.study.id, version))
+        if mv is None:
+            return None  # a version this process has not read yet: read it once
+        episode = new_episode(self.study, conn.participant_id, spec, self.cache, version)
+        return Opening(episode, self.cache.live(episode, mv))
 
     def old_key(self, conn: Conn, frame: KeyFrame) -> list[ServerFrame]:
         """A key naming another episode (re-sent after its trial ended): its stored step
@@ -521,12 +576,21 @@ class Game:
                 Ack(episode=episode.id, seq=last),
             ]
 
-    def stored(self, conn: Conn, episode_id: str, seq: int) -> list[ServerFrame]:
-        """The writer stored ``conn``'s keys of ``episode_id`` up to ``seq``: the ack."""
+    def stored(
+        self, conn: Conn, episode_id: str, seq: int, *, opened: bool = False
+    ) -> list[ServerFrame]:
+        """The writer stored ``conn``'s keys of ``episode_id`` up to ``seq``: the ack;
+        ``opened``: with the key that ended the trial, the next trial's episode (its
+        state follows the ack)."""
         if conn.episode is None or episode_id != conn.episode.id or seq <= conn.stored:
             return []
         conn.stored = seq
-        return [Ack(episode=episode_id, seq=seq)]
+        ack = Ack(episode=episode_id, seq=seq)
+        opening = conn.opening
+        if not (opened and opening is not None and self.trial_over(conn)):
+            return [ack]
+        self._begin(conn, opening.episode, opening.live, {}, conn.upcoming[1:])
+        return [ack, self.state(conn)]
 
     @staticmethod
     def trial_over(conn: Conn) -> bool:
@@ -541,7 +605,8 @@ class Game:
             if participant is None or participant.live_socket != conn.socket_id:
                 raise Superseded()
             episode, live, records, notes = self._open(s, participant, reload=False)
-        self._begin(conn, episode, live, records)
+            upcoming = self._upcoming(s, participant, episode)
+        self._begin(conn, episode, live, records, upcoming)
         return [*notes, self.state(conn)]
 
     def resync(self, conn: Conn) -> list[ServerFrame]:
@@ -555,7 +620,7 @@ class Game:
             assert episode is not None
             live, records = rebuild(s, episode, self.cache)
             s.expunge(episode)
-        self._begin(conn, episode, live, records)
+        self._begin(conn, episode, live, records, conn.upcoming)
         failed = ErrorFrame(
             code=ErrorCode.WRITE_FAILED,
             message=f"keys after {conn.stored} were not stored; re-send them",

@@ -32,7 +32,7 @@ from server.engine import (
 )
 from server.engine.maps import GridMap
 from server.study.config import StudyConfig
-from server.study.models import Episode, ModelVersion, Participant, utcnow
+from server.study.models import Episode, ModelVersion, Participant, new_id, utcnow
 from server.study.repository import Repository
 from server.study.service import TrialSpec, trial_plan
 
@@ -45,10 +45,12 @@ __all__ = [
     "finish",
     "model_version_for",
     "model_version_of",
+    "new_episode",
     "next_episode",
     "play_key",
     "rebuild",
     "restart_episode",
+    "served_version",
     "step_row",
 ]
 
@@ -184,11 +186,9 @@ def model_version_for(
     The goal belief, logged in every condition, uses the same model. ``served``: the
     versions this process has warmed and serves (the hot-swap watcher's), used instead
     of the database's newest when given."""
-    if served is not None and served.get("prior") is not None:
-        learned_served = served.get("learned")
-        if condition == "learned" and learned_served is not None:
-            return learned_served
-        return int(served["prior"])  # type: ignore[arg-type]
+    from_memory = served_version(condition, served)
+    if from_memory is not None:
+        return from_memory
     prior = repo.latest_model_version(study_id, "prior")
     if prior is None:
         raise LookupError(f"study {study_id} has no prior model version (ensure_study)")
@@ -196,6 +196,38 @@ def model_version_for(
         learned = repo.latest_model_version(study_id, "learned")
         return prior if learned is None else learned
     return prior
+
+
+def served_version(condition: str, served: dict[str, int | None] | None) -> int | None:
+    """:func:`model_version_for` from the versions this process serves, with no
+    database (None: the process serves none yet)."""
+    if served is None or served.get("prior") is None:
+        return None
+    learned = served.get("learned")
+    if condition == "learned" and learned is not None:
+        return learned
+    return served["prior"]
+
+
+def new_episode(
+    study: StudyConfig, participant_id: str, spec: TrialSpec, cache: EngineCache, version: int
+) -> Episode:
+    """The (not yet stored) episode of ``spec``'s trial, first attempt."""
+    return Episode(
+        id=new_id(),
+        participant_id=participant_id,
+        study_id=study.id,
+        trial_index=spec.index,
+        attempt=0,
+        practice=spec.practice,
+        condition=spec.condition,
+        map_name=spec.map_name,
+        map_digest=cache.grids[spec.map_name].digest(),
+        goal=spec.goal,
+        model_version=version,
+        started_at=utcnow(),
+        outcome="running",
+    )
 
 
 def next_episode(
@@ -213,17 +245,7 @@ def next_episode(
         if spec.index in played:
             continue
         version = model_version_for(repo, study.id, spec.condition, cache.served())
-        new = Episode(
-            participant_id=participant.id,
-            study_id=study.id,
-            trial_index=spec.index,
-            practice=spec.practice,
-            condition=spec.condition,
-            map_name=spec.map_name,
-            map_digest=cache.grids[spec.map_name].digest(),
-            goal=spec.goal,
-            model_version=version,
-        )
+        new = new_episode(study, participant.id, spec, cache, version)
         try:
             with session.begin_nested():  # another socket of the same participant may race
                 return repo.insert_episode(new)

@@ -50,6 +50,7 @@ class PendingStep:
     seq: int
     row: Row  # the step row, episode_id and client_time_ms included
     ends: Row | None  # if this key ended the episode: outcome and totals
+    opens: Episode | None = None  # with it, the next trial's episode to insert
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,10 +60,12 @@ class PendingEvent:
 
 @dataclass(frozen=True, slots=True)
 class Stored:
-    """``episode_id``'s keys up to ``seq`` are durable."""
+    """``episode_id``'s keys up to ``seq`` are durable (``opened``: and the next trial's
+    episode that came with the key that ended it)."""
 
     episode_id: str
     seq: int
+    opened: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +150,8 @@ class StepWriter:
                 }
             )
         )
+        self._insert_episode = insert(episode).on_conflict_do_nothing().returning(episode.c.id)
+        self._episode_columns = [(c.name, c.key) for c in episode.columns]
         self._lock_for_update = db.engine.dialect.name == "postgresql"
 
     def start(self) -> None:
@@ -247,7 +252,7 @@ class StepWriter:
         conns = {id(p.conn): p.conn for p in steps}
         fenced: dict[int, str] = {}
         try:
-            with self.db.write() as s:
+            with self.db.write(urgent=True) as s:
                 fenced = self._fence(s, list(conns.values()))
                 rows = [p.row for p in steps if id(p.conn) not in fenced]
                 stored: set[tuple[str, int]] = set()
@@ -274,6 +279,9 @@ class StepWriter:
                 ]
                 if ends:
                     s.execute(self._end_episode, ends)
+                opened = self._open_episodes(
+                    s, [p for p in steps if p.opens is not None and id(p.conn) not in fenced]
+                )
                 if events:
                     s.execute(self._insert_events, events)
                 if self.before_commit is not None:
@@ -305,10 +313,26 @@ class StepWriter:
             if id(p.conn) in fenced:
                 continue
             highest[id(p.conn)] = (p.conn, p.episode_id, p.seq)  # in submission order
-        for conn, episode_id, seq in highest.values():
-            conn.post(Stored(episode_id, seq))
+        for key, (conn, episode_id, seq) in highest.items():
+            conn.post(Stored(episode_id, seq, opened=key in opened))
         for key, reason in fenced.items():
             conns[key].post(Fenced(reason))
+
+    def _open_episodes(self, s: sa.orm.Session, steps: list[PendingStep]) -> set[int]:
+        """Insert the next trials' episodes that came with trial-ending keys; the sockets
+        whose episode is now stored. One that exists already (a trial opened by another
+        way) is skipped: that socket opens its next trial by a unit of work instead."""
+        opened: set[int] = set()
+        for p in steps:
+            assert p.opens is not None
+            row = {
+                name: value
+                for name, key in self._episode_columns
+                if (value := getattr(p.opens, key)) is not None  # the rest: column defaults
+            }
+            if s.execute(self._insert_episode, row).first() is not None:  # not skipped
+                opened.add(id(p.conn))
+        return opened
 
     def _fence(self, s: sa.orm.Session, conns: list[Conn]) -> dict[int, str]:
         """Lock the participants of ``conns`` and say which sockets lost their claim."""

@@ -21,7 +21,7 @@ from server.engine import count_fights
 from server.engine.users import resolve_population
 from server.study.config import StudyConfig
 from server.study.models import Episode, Participant, Step, new_id, utcnow
-from server.study.play import EngineCache, model_version_for, step_row
+from server.study.play import EngineCache, model_version_for, new_episode, step_row
 from server.study.repository import Repository
 from server.study.service import ensure_study, trial_plan
 
@@ -115,18 +115,7 @@ def fill_study(
             version = versions[spec.condition]
             mv = mvs[version]
             assert mv is not None
-            episode = Episode(
-                id=new_id(),
-                participant_id=person.id,
-                study_id=study.id,
-                trial_index=spec.index,
-                practice=spec.practice,
-                condition=spec.condition,
-                map_name=spec.map_name,
-                map_digest=cache.grids[spec.map_name].digest(),
-                goal=spec.goal,
-                model_version=version,
-            )
+            episode = new_episode(study, person.id, spec, cache, version)
             live = cache.live(episode, mv)
             user.begin_trial(live.world, spec.goal)
             base = int(rng.integers(2**63))

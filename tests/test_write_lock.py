@@ -1,0 +1,86 @@
+"""SQLite's one writer at a time within a process: the keypress writer goes first."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+from server.runtime import Database, WriteLock
+
+
+def _queued(lock: WriteLock, normal: int, urgent: int, timeout: float = 10.0) -> None:
+    """Wait until ``normal`` and ``urgent`` holders wait for the lock."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with lock._mutex:
+            if len(lock._turn._waiters) == normal and lock._urgent == urgent:  # type: ignore[attr-defined]
+                return
+        time.sleep(0.001)
+    raise AssertionError("the holders did not queue")
+
+
+def test_an_urgent_holder_goes_before_every_waiting_unit_of_work() -> None:
+    lock = WriteLock()
+    order: list[str] = []
+    release = threading.Event()
+
+    def hold(name: str, urgent: bool = False) -> None:
+        with lock.hold(urgent=urgent):
+            order.append(name)
+            if name == "first":
+                release.wait(10)
+
+    first = threading.Thread(target=hold, args=("first",))
+    first.start()
+    while not order:
+        time.sleep(0.001)
+    units = [threading.Thread(target=hold, args=(f"unit{i}",)) for i in range(3)]
+    for i, t in enumerate(units):
+        t.start()
+        _queued(lock, i + 1, 0)
+    writer = threading.Thread(target=hold, args=("writer", True))
+    writer.start()
+    _queued(lock, 3, 1)
+    release.set()
+    for t in [first, *units, writer]:
+        t.join(10)
+    assert order[:2] == ["first", "writer"]  # ahead of the three that queued before it
+    assert sorted(order[2:]) == ["unit0", "unit1", "unit2"]  # each once: none lost
+
+
+def test_units_of_work_wait_while_the_writer_waits(tmp_path: Path) -> None:
+    """Through Database.write: a unit that arrives while the writer waits goes after it,
+    and every unit still runs (one at a time: never two in the lock)."""
+    db = Database(f"sqlite:///{tmp_path / 'lock.db'}")
+    lock = db._write_lock
+    assert lock is not None
+    inside = {"now": 0, "most": 0}
+    order: list[str] = []
+    gate = threading.Event()
+
+    def unit(name: str, urgent: bool = False, wait: bool = False) -> None:
+        with db.write(urgent=urgent):
+            inside["now"] += 1
+            inside["most"] = max(inside["most"], inside["now"])
+            order.append(name)
+            if wait:
+                gate.wait(10)
+            inside["now"] -= 1
+
+    holder = threading.Thread(target=unit, args=("holder", False, True))
+    holder.start()
+    while not order:
+        time.sleep(0.001)
+    writer = threading.Thread(target=unit, args=("writer", True))
+    writer.start()
+    _queued(lock, 0, 1)
+    late = threading.Thread(target=unit, args=("late",))
+    late.start()
+    _queued(lock, 1, 1)
+    gate.set()
+    for t in (holder, writer, late):
+        t.join(10)
+    db.dispose()
+    assert order == ["holder", "writer", "late"]
+    assert inside["most"] == 1
