@@ -143,6 +143,7 @@ class Conn:
     post: Callable[[object], None] = field(default=lambda _signal: None)
     participant_id: str | None = None
     token_hash: str = ""
+    greeted: bool = False  # a hello arrived (its unit of work may still be running)
     claim: int = 0  # the participant's socket_claims when this socket claimed it
     episode: Episode | None = None  # detached copy of the episode being played
     live: LiveEpisode | None = None
@@ -417,6 +418,7 @@ class Game:
 
     def admit(self, conn: Conn, frame: Hello) -> str:
         """Before a hello's unit of work: the token's participant, within the cap."""
+        conn.greeted = True  # the hello deadline is met, however long the answer takes
         participant_id = self.authenticate(conn, frame.token)
         if not conn.claim and self.sockets.full(participant_id, conn):
             message = "too many open sockets of this participant"

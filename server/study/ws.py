@@ -82,15 +82,15 @@ async def _receive(
     ws: WebSocket, settings: Settings, conn: Conn, inbox: asyncio.Queue[object]
 ) -> None:
     """Frames into the queue until the client goes, or sends no ``hello`` in time, or
-    (after its hello) stays silent too long. One timeout rescheduled per frame: no task
-    per frame, as ``wait_for`` makes."""
+    (after its hello, however long its answer took) stays silent too long. One timeout
+    rescheduled per frame: no task per frame, as ``wait_for`` makes."""
     loop = asyncio.get_running_loop()
     start = last = loop.time()
     while True:
         idle = last + settings.idle_timeout_seconds
         try:
             async with asyncio.timeout_at(
-                idle if conn.claim else start + settings.hello_timeout_seconds
+                idle if conn.greeted else start + settings.hello_timeout_seconds
             ) as deadline:
                 while True:
                     message = await ws.receive()
@@ -99,10 +99,10 @@ async def _receive(
                         return
                     inbox.put_nowait(_Frame(message.get("text")))
                     last = loop.time()
-                    if conn.claim:
+                    if conn.greeted:
                         deadline.reschedule(last + settings.idle_timeout_seconds)
         except TimeoutError:
-            if conn.claim and loop.time() < last + settings.idle_timeout_seconds:
+            if conn.greeted and loop.time() < last + settings.idle_timeout_seconds:
                 continue  # the hello deadline passed after the hello: now the idle one
             inbox.put_nowait(_Gone(timed_out=True))
             return
@@ -114,7 +114,7 @@ async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: asyncio.Queue[obj
         while True:
             item = await inbox.get()
             if isinstance(item, _Gone):
-                if item.timed_out and not conn.claim:
+                if item.timed_out and not conn.greeted:
                     raise Closing(ErrorCode.HELLO_TIMEOUT, "no hello in time", Close.IDLE)
                 if item.timed_out:
                     raise Closing(None, "no frame in time", Close.IDLE)

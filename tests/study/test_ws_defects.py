@@ -230,6 +230,30 @@ def test_a_socket_that_never_says_hello_is_closed(tmp_path: Path) -> None:
         assert time.monotonic() - started < 5
 
 
+def test_a_hello_answered_after_the_hello_deadline_keeps_its_socket(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The deadline is for sending a hello, not for the server's answer: under load the
+    # hello's unit of work queued for seconds, the socket was closed with 4408 just as
+    # it was answered, and the page reconnected (another hello) into the same queue.
+    from server.study.game import Game
+
+    app = _make_app(tmp_path, hello_timeout_seconds=0.3)
+    real = Game.hello
+
+    def slow_hello(self: Game, *args: Any) -> Any:
+        time.sleep(0.8)  # the hello's unit of work waits for the database
+        return real(self, *args)
+
+    monkeypatch.setattr(Game, "hello", slow_hello)
+    with TestClient(app) as client, client.websocket_connect("/ws") as raw:
+        ws = Sock(raw, _participant(app))
+        state = ws.hello()
+        assert state["t"] == 0
+        time.sleep(0.5)  # past the hello deadline again: now only the idle one counts
+        ws.press(0, "up")
+
+
 def test_a_silent_socket_is_closed_and_a_chatty_one_is_not(tmp_path: Path) -> None:
     app = _make_app(tmp_path, idle_timeout_seconds=0.5)
     with TestClient(app) as client:
