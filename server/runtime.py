@@ -38,8 +38,10 @@ class WriteLock:
     milliseconds, forty request threads queued) the keypress writer, which stores every
     socket's keys at once, waited up to a second for each batch while one request after
     another took the lock. Here an ``urgent`` holder (the writer) waits at most for the
-    unit of work holding the lock; the others wait while it waits, and are woken one at
-    a time (no thundering herd of request threads on each release).
+    unit of work holding the lock. Units of work are not starved either: after an urgent
+    holder, a waiting unit goes before the next urgent one, so under load they take
+    turns (a batch, a unit, a batch...). Waiters are woken one at a time (no thundering
+    herd of request threads on each release).
     """
 
     def __init__(self) -> None:
@@ -48,6 +50,8 @@ class WriteLock:
         self._turn = threading.Condition(self._mutex)
         self._held = False
         self._urgent = 0  # urgent holders waiting
+        self._waiting = 0  # other holders waiting
+        self._their_turn = False  # an urgent holder just left: a waiting unit goes next
 
     @contextmanager
     def hold(self, *, urgent: bool = False) -> Iterator[None]:
@@ -55,20 +59,26 @@ class WriteLock:
             if urgent:
                 self._urgent += 1
                 try:
-                    while self._held:
+                    while self._held or self._their_turn:
                         self._urgent_turn.wait()
                 finally:
                     self._urgent -= 1
             else:
-                while self._held or self._urgent:
-                    self._turn.wait()
+                self._waiting += 1
+                try:
+                    while self._held or (self._urgent and not self._their_turn):
+                        self._turn.wait()
+                finally:
+                    self._waiting -= 1
+                self._their_turn = False
             self._held = True
         try:
             yield
         finally:
             with self._mutex:
                 self._held = False
-                if self._urgent:
+                self._their_turn = urgent and self._waiting > 0
+                if self._urgent and not self._their_turn:
                     self._urgent_turn.notify()
                 else:
                     self._turn.notify()

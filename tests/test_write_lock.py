@@ -84,3 +84,32 @@ def test_units_of_work_wait_while_the_writer_waits(tmp_path: Path) -> None:
     db.dispose()
     assert order == ["holder", "writer", "late"]
     assert inside["most"] == 1
+
+
+def test_after_the_writer_a_waiting_unit_goes_before_the_next_batch() -> None:
+    # Under load the writer always wants the lock again: units must still get turns
+    # (with the writer always first, hellos and joins waited past their clients' timeouts).
+    lock = WriteLock()
+    order: list[str] = []
+    release = threading.Event()
+
+    def hold(name: str, urgent: bool = False) -> None:
+        with lock.hold(urgent=urgent):
+            order.append(name)
+            if name == "batch0":
+                release.wait(10)
+
+    first = threading.Thread(target=hold, args=("batch0", True))
+    first.start()
+    while not order:
+        time.sleep(0.001)
+    unit = threading.Thread(target=hold, args=("unit",))
+    unit.start()
+    _queued(lock, 1, 0)
+    batch = threading.Thread(target=hold, args=("batch1", True))
+    batch.start()
+    _queued(lock, 1, 1)
+    release.set()
+    for t in (first, unit, batch):
+        t.join(10)
+    assert order == ["batch0", "unit", "batch1"]
