@@ -28,7 +28,8 @@ the servers and client processes are killed when this script ends, Ctrl-C includ
 (and, through PR_SET_PDEATHSIG, if it is killed).
 
 Usage: python benchmarks/load.py [--clients N] [--rate R] [--seconds T]
-       [--database-url URL] [--client-procs P] [--json PATH] [--quick] [--no-pin]
+       [--database-url URL] [--client-procs P] [--join-rate J] [--settle S]
+       [--json PATH] [--quick] [--no-pin]
 """
 
 from __future__ import annotations

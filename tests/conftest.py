@@ -10,6 +10,7 @@ is a run in which no test of that marker passed.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Iterator
 
 import pytest
@@ -17,9 +18,29 @@ import pytest
 from server.db import fresh_postgres_database
 
 POSTGRES_ENV = "ASSISTLAB_TEST_POSTGRES_URL"
+# A test that waits for ever (a frame that never comes: Starlette's TestClient socket
+# has no timeout) must end the run, not hang CI for its 90 minutes. pytest's
+# faulthandler_timeout (pyproject.toml) prints every thread's stack after that long;
+# a few seconds later this ends the process. No test comes near it.
+HANG_SECONDS = 600.0
 
 _REQUIRE = {"postgres": "ASSISTLAB_REQUIRE_POSTGRES", "browser": "ASSISTLAB_REQUIRE_BROWSER"}
 _ran: dict[str, int] = {}
+
+
+@pytest.fixture(autouse=True)
+def _hang_guard(request: pytest.FixtureRequest) -> Iterator[None]:
+    seconds = float(request.config.getini("faulthandler_timeout") or HANG_SECONDS) + 5.0
+    timer = threading.Timer(seconds, _end_hung_run, args=(request.node.nodeid, seconds))
+    timer.daemon = True
+    timer.start()
+    yield
+    timer.cancel()
+
+
+def _end_hung_run(test: str, seconds: float) -> None:
+    os.write(2, f"\n{test} still running after {seconds:.0f} s: ending the run\n".encode())
+    os._exit(3)
 
 
 @pytest.hookimpl(hookwrapper=True)
