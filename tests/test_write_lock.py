@@ -20,31 +20,46 @@ def _queued(lock: WriteLock, normal: int, urgent: int, timeout: float = 10.0) ->
     raise AssertionError("the holders did not queue")
 
 
+class Holders:
+    """Threads that take ``lock`` and record the order; the first holds it until
+    :meth:`release`."""
+
+    def __init__(self, lock: WriteLock, first: str, *, urgent: bool = False) -> None:
+        self.lock, self.first = lock, first
+        self.order: list[str] = []
+        self.threads: list[threading.Thread] = []
+        self._release = threading.Event()
+        self.start(first, urgent=urgent)
+        while not self.order:
+            time.sleep(0.001)
+
+    def _hold(self, name: str, urgent: bool) -> None:
+        with self.lock.hold(urgent=urgent):
+            self.order.append(name)
+            if name == self.first:
+                self._release.wait(10)
+
+    def start(self, name: str, *, urgent: bool = False) -> None:
+        thread = threading.Thread(target=self._hold, args=(name, urgent))
+        self.threads.append(thread)
+        thread.start()
+
+    def release(self) -> list[str]:
+        self._release.set()
+        for t in self.threads:
+            t.join(10)
+        return self.order
+
+
 def test_an_urgent_holder_goes_before_every_waiting_unit_of_work() -> None:
     lock = WriteLock()
-    order: list[str] = []
-    release = threading.Event()
-
-    def hold(name: str, urgent: bool = False) -> None:
-        with lock.hold(urgent=urgent):
-            order.append(name)
-            if name == "first":
-                release.wait(10)
-
-    first = threading.Thread(target=hold, args=("first",))
-    first.start()
-    while not order:
-        time.sleep(0.001)
-    units = [threading.Thread(target=hold, args=(f"unit{i}",)) for i in range(3)]
-    for i, t in enumerate(units):
-        t.start()
+    holders = Holders(lock, "first")
+    for i in range(3):
+        holders.start(f"unit{i}")
         _queued(lock, i + 1, 0)
-    writer = threading.Thread(target=hold, args=("writer", True))
-    writer.start()
+    holders.start("writer", urgent=True)
     _queued(lock, 3, 1)
-    release.set()
-    for t in [first, *units, writer]:
-        t.join(10)
+    order = holders.release()
     assert order[:2] == ["first", "writer"]  # ahead of the three that queued before it
     assert sorted(order[2:]) == ["unit0", "unit1", "unit2"]  # each once: none lost
 
@@ -90,26 +105,9 @@ def test_after_the_writer_a_waiting_unit_goes_before_the_next_batch() -> None:
     # Under load the writer always wants the lock again: units must still get turns
     # (with the writer always first, hellos and joins waited past their clients' timeouts).
     lock = WriteLock()
-    order: list[str] = []
-    release = threading.Event()
-
-    def hold(name: str, urgent: bool = False) -> None:
-        with lock.hold(urgent=urgent):
-            order.append(name)
-            if name == "batch0":
-                release.wait(10)
-
-    first = threading.Thread(target=hold, args=("batch0", True))
-    first.start()
-    while not order:
-        time.sleep(0.001)
-    unit = threading.Thread(target=hold, args=("unit",))
-    unit.start()
+    holders = Holders(lock, "batch0", urgent=True)
+    holders.start("unit")
     _queued(lock, 1, 0)
-    batch = threading.Thread(target=hold, args=("batch1", True))
-    batch.start()
+    holders.start("batch1", urgent=True)
     _queued(lock, 1, 1)
-    release.set()
-    for t in (first, unit, batch):
-        t.join(10)
-    assert order == ["batch0", "unit", "batch1"]
+    assert holders.release() == ["batch0", "unit", "batch1"]
