@@ -459,6 +459,7 @@ def print_report(rows: list[dict[str, Any]], db: dict[str, Any], backend: str) -
             "p99",
             "max",
             "cpu %",
+            "cpu ms/key",
             "rss MB",
             "client cpu %",
             "errors",
@@ -478,13 +479,14 @@ def print_report(rows: list[dict[str, Any]], db: dict[str, Any], backend: str) -
                 r["ack_ms"]["p99"],
                 r["ack_ms"]["max"],
                 r["server_cpu_pct"],
+                r["server_cpu_pct"] * 10.0 / r["keys_per_s"] if r["keys_per_s"] else math.nan,
                 r["server_rss_mb"],
                 "+".join(C.fmt(v, 0) for v in r["client_cpu_pct"]),
                 r["errors"],
             ]
             for r in rows
         ],
-        digits=[0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 0, 1, 0, 0],
+        digits=[0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 0, 2, 1, 0, 0],
     )
     print(
         f"\ndatabase check ({backend}): {db['keys_sent']:,} keys sent, {db['keys_acked']:,} "
@@ -523,6 +525,11 @@ def main() -> int:
         type=float,
         default=SETTLE_S,
         help=f"seconds between the ramp's last join and the window ({SETTLE_S:g})",
+    )
+    p.add_argument(
+        "--no-echo",
+        action="store_true",
+        help="skip the echo server's run (no ratios; for quick comparisons of the app)",
     )
     args = p.parse_args()
     clients = args.clients if args.clients is not None else (4 if args.quick else 50)
@@ -579,21 +586,25 @@ def _run(plan: Plan, args: argparse.Namespace, info: dict[str, Any]) -> int:
             writer_lines = [ln for ln in server_log.splitlines() if "keypress writer:" in ln]
             db = check_database(db_url, ours_raw)
         ours = summarise("assistlab", ours_raw, plan, _t0(ours_raw, t_start))
-        with server("echo", f"sqlite:///{tmp / 'echo.db'}", study, tmp, plan.pin) as srv:
-            echo_raw = run_clients(srv, plan, tmp)
-        echo = summarise("echo", echo_raw, plan, _t0(echo_raw, t_start))
-    print_report([ours, echo], db, backend)
+        echo: dict[str, Any] | None = None
+        if not args.no_echo:
+            with server("echo", f"sqlite:///{tmp / 'echo.db'}", study, tmp, plan.pin) as srv:
+                echo_raw = run_clients(srv, plan, tmp)
+            echo = summarise("echo", echo_raw, plan, _t0(echo_raw, t_start))
+    print_report([ours] if echo is None else [ours, echo], db, backend)
     for line in writer_lines:  # the server's own account of its writer (every 10 s)
         print("server:", line.split("keypress writer:", 1)[1].strip())
     if tracebacks:
         print(f"note: the server logged {tracebacks} traceback(s)")
-    ratio = _ratio(ours["keys_per_s"], echo["keys_per_s"])
-    step_ratio = _ratio(ours["step_ms"]["p99"], echo["step_ms"]["p99"])
-    ack_ratio = _ratio(ours["ack_ms"]["p99"], echo["ack_ms"]["p99"])
-    print(
-        f"ratios to the echo server at the same offered load: keys/s {ratio:.3f}, "
-        f"step p99 {step_ratio:.2f}, ack p99 {ack_ratio:.2f}"
-    )
+    ratio = step_ratio = ack_ratio = math.nan
+    if echo is not None:
+        ratio = _ratio(ours["keys_per_s"], echo["keys_per_s"])
+        step_ratio = _ratio(ours["step_ms"]["p99"], echo["step_ms"]["p99"])
+        ack_ratio = _ratio(ours["ack_ms"]["p99"], echo["ack_ms"]["p99"])
+        print(
+            f"ratios to the echo server at the same offered load: keys/s {ratio:.3f}, "
+            f"step p99 {step_ratio:.2f}, ack p99 {ack_ratio:.2f}"
+        )
     C.write_json(
         args.json,
         {

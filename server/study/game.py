@@ -24,6 +24,7 @@ for the two flags the writer sets from its thread (``broken``, read by :meth:`Ga
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import json
 import time
@@ -137,10 +138,14 @@ class Opening:
 @dataclass(eq=False)
 class Conn:
     """One game socket's state. ``post`` delivers a writer or registry signal to the
-    socket's own task (thread-safe); ws.py sets it."""
+    socket's own task (thread-safe); ``deliver`` does it on ``loop``'s thread (the
+    writer's acks: one callback for a batch); ws.py sets them."""
 
     socket_id: str = field(default_factory=new_id)
     post: Callable[[object], None] = field(default=lambda _signal: None)
+    # the writer's batch of acks: one callback on ``loop`` that ``deliver``s to each socket
+    loop: asyncio.AbstractEventLoop | None = None
+    deliver: Callable[[object], None] = field(default=lambda _signal: None)
     participant_id: str | None = None
     token_hash: str = ""
     greeted: bool = False  # a hello arrived (its unit of work may still be running)

@@ -18,16 +18,19 @@ failure of its socket too, never stored twice.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, cast
 
 import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine.interfaces import DBAPICursor
 
 from server.study.models import Episode, Event, Participant, Step, utcnow
 
@@ -82,6 +85,18 @@ class Fenced:
     reason: str
 
 
+# the columns a trial's last key sets on its episode (with ended_at, the writer's clock)
+_END_COLUMNS = (
+    "outcome",
+    "ended_at",
+    "n_steps",
+    "n_inputs",
+    "user_cost",
+    "total_time",
+    "n_switches",
+    "n_fights",
+)
+
 _FLUSH = object()  # wakes the writer to store what is pending at once
 _STOP = object()
 
@@ -131,28 +146,27 @@ class StepWriter:
         )
         self._insert_events = cast(sa.Table, Event.__table__).insert()
         episode = cast(sa.Table, Episode.__table__)
-        self._end_episode = (
-            episode.update()
-            .where(episode.c.id == sa.bindparam("b_id"), episode.c.outcome == "running")
-            .values(
-                {
-                    name: sa.bindparam(f"b_{name}")
-                    for name in (
-                        "outcome",
-                        "ended_at",
-                        "n_steps",
-                        "n_inputs",
-                        "user_cost",
-                        "total_time",
-                        "n_switches",
-                        "n_fights",
-                    )
-                }
-            )
-        )
         self._insert_episode = insert(episode).on_conflict_do_nothing().returning(episode.c.id)
         self._episode_columns = [(c.name, c.key) for c in episode.columns]
-        self._lock_for_update = db.engine.dialect.name == "postgresql"
+        # The fence and the trial ends in the driver's own SQL, like the step rows: through
+        # SQLAlchemy's statement cache and bind processing they were a third of the
+        # writer's time. The bind processors are the columns' own (datetimes on SQLite).
+        self._mark = mark
+        people = cast(sa.Table, Participant.__table__)
+        self._fence_sql = (
+            f"SELECT {people.c.id.name}, {people.c.live_socket.name}, "
+            f"{people.c.token_hash.name} FROM {people.name} WHERE {people.c.id.name} IN "
+        )
+        # the same row lock a hello takes: a claim commits wholly before or after a batch
+        self._fence_lock = " ORDER BY id FOR NO KEY UPDATE" if dialect.name == "postgresql" else ""
+        self._end_columns = [
+            (name, episode.c[name].type.dialect_impl(dialect).bind_processor(dialect))
+            for name in _END_COLUMNS
+        ]
+        self._end_sql = (
+            f"UPDATE {episode.name} SET {', '.join(f'{n} = {mark}' for n in _END_COLUMNS)} "
+            f"WHERE id = {mark} AND outcome = 'running'"
+        )
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="step-writer", daemon=True)
@@ -234,13 +248,21 @@ class StepWriter:
             tuple(proc(row.get(name)) if proc else row.get(name) for name, proc in self._columns)
             for row in rows
         ]
-        cursor = s.connection().connection.dbapi_connection.cursor()  # type: ignore[union-attr]
-        try:
+        with _cursor(s) as cursor:
             cursor.executemany(self._insert_sql, params)
             inserted = cursor.rowcount
-        finally:
-            cursor.close()
         return bool(inserted == len(rows))
+
+    def _end_trials(self, s: sa.orm.Session, ends: list[tuple[str, dict[str, object]]]) -> None:
+        """Each ended episode's outcome and totals (``ended_at`` now), if still running."""
+        now = utcnow()
+        params = []
+        for episode_id, values in ends:
+            values = values | {"ended_at": now}
+            row = [proc(values[n]) if proc else values[n] for n, proc in self._end_columns]
+            params.append((*row, episode_id))
+        with _cursor(s) as cursor:
+            cursor.executemany(self._end_sql, params)
 
     def _store(self, batch: list[PendingStep | PendingEvent], fast: bool = True) -> None:
         steps = [
@@ -272,13 +294,12 @@ class StepWriter:
                 if bad:
                     raise _Clash(bad)
                 ends = [
-                    {"b_id": p.episode_id, "b_ended_at": utcnow()}
-                    | {f"b_{k}": v for k, v in p.ends.items()}
+                    (p.episode_id, p.ends)
                     for p in steps
                     if p.ends is not None and id(p.conn) not in fenced
                 ]
                 if ends:
-                    s.execute(self._end_episode, ends)
+                    self._end_trials(s, ends)
                 opened = self._open_episodes(
                     s, [p for p in steps if p.opens is not None and id(p.conn) not in fenced]
                 )
@@ -313,10 +334,12 @@ class StepWriter:
             if id(p.conn) in fenced:
                 continue
             highest[id(p.conn)] = (p.conn, p.episode_id, p.seq)  # in submission order
-        for key, (conn, episode_id, seq) in highest.items():
-            conn.post(Stored(episode_id, seq, opened=key in opened))
-        for key, reason in fenced.items():
-            conns[key].post(Fenced(reason))
+        signals: list[tuple[Conn, object]] = [
+            (conn, Stored(episode_id, seq, opened=key in opened))
+            for key, (conn, episode_id, seq) in highest.items()
+        ]
+        signals += [(conns[key], Fenced(reason)) for key, reason in fenced.items()]
+        _tell(signals)
 
     def _open_episodes(self, s: sa.orm.Session, steps: list[PendingStep]) -> set[int]:
         """Insert the next trials' episodes that came with trial-ending keys; the sockets
@@ -339,13 +362,10 @@ class StepWriter:
         ids = sorted({c.participant_id for c in conns if c.participant_id is not None})
         if not ids:
             return {}
-        query = sa.select(Participant.id, Participant.live_socket, Participant.token_hash).where(
-            Participant.id.in_(ids)
-        )
-        if self._lock_for_update:
-            # the same row lock a hello takes: a claim commits wholly before or after us
-            query = query.order_by(Participant.id).with_for_update(key_share=True)
-        rows = {pid: (sock, tok) for pid, sock, tok in s.execute(query)}
+        sql = f"{self._fence_sql}({', '.join([self._mark] * len(ids))}){self._fence_lock}"
+        with _cursor(s) as cursor:
+            cursor.execute(sql, ids)
+            rows = {pid: (sock, tok) for pid, sock, tok in cursor.fetchall()}
         fenced: dict[int, str] = {}
         for c in conns:
             sock, tok = rows.get(c.participant_id or "", (None, None))
@@ -359,6 +379,37 @@ class StepWriter:
     def _fail(conn: Conn, reason: str) -> None:
         conn.broken = True
         conn.post(Failed(reason))
+
+
+@contextmanager
+def _cursor(s: sa.orm.Session) -> Iterator[DBAPICursor]:
+    """A cursor of the driver's connection that ``s``'s transaction holds."""
+    cursor = s.connection().connection.dbapi_connection.cursor()  # type: ignore[union-attr]
+    try:
+        yield cursor
+    finally:
+        cursor.close()
+
+
+def _tell(signals: list[tuple[Conn, object]]) -> None:
+    """Deliver a batch's signals: one callback per event loop for all of its sockets
+    (a socket of ws.py has ``loop`` and ``deliver``), not a wake-up per socket."""
+    by_loop: dict[int, tuple[asyncio.AbstractEventLoop, list[tuple[Conn, object]]]] = {}
+    for conn, signal in signals:
+        if conn.loop is None:
+            conn.post(signal)
+        else:
+            by_loop.setdefault(id(conn.loop), (conn.loop, []))[1].append((conn, signal))
+    for loop, items in by_loop.values():
+        try:
+            loop.call_soon_threadsafe(_deliver, items)
+        except RuntimeError:  # the loop is closed: the app is shutting down
+            logger.debug("acks of %d sockets not delivered: their loop is closed", len(items))
+
+
+def _deliver(items: list[tuple[Conn, object]]) -> None:
+    for conn, signal in items:
+        conn.deliver(signal)
 
 
 class _Slow(Exception):

@@ -66,7 +66,7 @@ async def play_socket(websocket: WebSocket) -> None:
     def post(signal: object) -> None:  # from any thread: the writer's, the watch's, ours
         loop.call_soon_threadsafe(inbox.put_nowait, signal)
 
-    conn = Conn(post=post)
+    conn = Conn(post=post, loop=loop, deliver=inbox.put_nowait)
     try:
         async with asyncio.TaskGroup() as group:
             receiver = group.create_task(_receive(websocket, runtime.settings, conn, inbox))
