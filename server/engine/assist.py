@@ -138,7 +138,8 @@ class Assistant:
         if self.condition == "direct":
             return Decision(KEEP, (0.0, 0.0))
         world = self.world
-        confident = bool(np.max(belief) >= self.confidence) and not self._history_free
+        # max of a list: exactly np.max for a few goals, without numpy's dispatch
+        confident = max(belief.tolist()) >= self.confidence and not self._history_free
         steps = self._keep_sw_steps[u * 4 + effect]
         if self.horizon == 0:
             qk = self._leaf[:, s]

@@ -82,6 +82,7 @@ class LiveEpisode:
         self.auto_switched = False
         self.last_input = -1
         self._ruled_out = np.zeros(world.n_goals, dtype=bool)
+        self._any_ruled_out = False
 
     @property
     def done(self) -> bool:
@@ -101,16 +102,17 @@ class LiveEpisode:
         w = self.world
         s = self.state
         s1, e = int(w.next_state[s, u]), int(w.effect[s, u])
-        belief_max = float(self.belief.max())
+        belief_max = max(self.belief.tolist())  # exactly belief.max(), for a few goals
         confident = belief_max >= self.predictor.features.confidence
         loglik = self.predictor.log_probs(s, self.ctx, confident)[:, u]
         g_here = int(w.goal_at[s1])
         reached = g_here == self.goal
         if g_here >= 0 and not reached:
             self._ruled_out[g_here] = True
+            self._any_ruled_out = True
         # Every later update too: once one goal is left, the clip would otherwise spread
         # 1 - MAX_BELIEF back onto the goals ruled out (they are the only "others").
-        excluded = self._ruled_out if self._ruled_out.any() else None
+        excluded = self._ruled_out if self._any_ruled_out else None
         self.belief = update_belief(self.belief, loglik, excluded=excluded)
         if reached:
             a, q = KEEP, (0.0, 0.0)

@@ -7,6 +7,7 @@ Index order: ``log_probs(...)[g, u]``; beliefs are ``b[g]``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -258,8 +259,10 @@ def clip_belief(belief: NDArray[np.float64], max_prob: float = MAX_BELIEF) -> ND
     proportion to their mass (evenly if they have none)."""
     b = np.asarray(belief, dtype=np.float64)
     G = b.size
-    top = int(np.argmax(b))
-    if G < 2 or b[top] <= max_prob:
+    # the first largest entry, as np.argmax gives it; a list is cheaper for a few goals
+    values = b.tolist()
+    top = values.index(max(values)) if G else 0
+    if G < 2 or values[top] <= max_prob:
         return b.copy()
     rest = float(b[:top].sum() + b[top + 1 :].sum())  # not 1 - b[top]: that loses digits
     if rest > 0:
@@ -284,12 +287,15 @@ def update_belief(
     ``excluded[g]``: goals ruled out (the user stood on g's cell and the episode went
     on); they get probability 0 and are never revived by the clip.
     """
-    with np.errstate(divide="ignore"):
+    if 0.0 in belief.tolist():  # log 0 = -inf, on purpose: say nothing
+        with np.errstate(divide="ignore"):
+            logb = np.log(belief) + loglik
+    else:
         logb = np.log(belief) + loglik
     if excluded is not None:
         logb = np.where(excluded, -np.inf, logb)
-    m = np.max(logb)
-    if not np.isfinite(m):  # every goal ruled out: fall back to the live ones, uniformly
+    m = max(logb.tolist())  # np.max without its dispatch (no NaN: models refuse NaN theta)
+    if not math.isfinite(m):  # every goal ruled out: fall back to the live ones, uniformly
         live = ~excluded if excluded is not None else np.ones(belief.size, bool)
         if not live.any():
             live = np.ones(belief.size, bool)

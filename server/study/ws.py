@@ -82,10 +82,11 @@ async def _receive(
     ws: WebSocket, settings: Settings, conn: Conn, inbox: asyncio.Queue[object]
 ) -> None:
     """Frames into the queue until the client goes, or sends no ``hello`` in time, or
-    (after its hello, however long its answer took) stays silent too long. One timeout
-    rescheduled per frame: no task per frame, as ``wait_for`` makes."""
+    (after its hello, however long its answer took) stays silent too long. One timeout,
+    moved at most once a second (not a task per frame, as ``wait_for`` makes, nor a
+    timer moved per frame): one that fires early is renewed from the last frame."""
     loop = asyncio.get_running_loop()
-    start = last = loop.time()
+    start = last = moved = loop.time()
     while True:
         idle = last + settings.idle_timeout_seconds
         try:
@@ -99,8 +100,9 @@ async def _receive(
                         return
                     inbox.put_nowait(_Frame(message.get("text")))
                     last = loop.time()
-                    if conn.greeted:
+                    if conn.greeted and last - moved >= 1.0:
                         deadline.reschedule(last + settings.idle_timeout_seconds)
+                        moved = last
         except TimeoutError:
             if conn.greeted and loop.time() < last + settings.idle_timeout_seconds:
                 continue  # the hello deadline passed after the hello: now the idle one
