@@ -139,7 +139,7 @@ class Assistant:
             return Decision(KEEP, (0.0, 0.0))
         world = self.world
         # max of a list: exactly np.max for a few goals, without numpy's dispatch
-        confident = max(belief.tolist()) >= self.confidence and not self._history_free
+        confident = bool(max(belief.tolist()) >= self.confidence) and not self._history_free
         steps = self._keep_sw_steps[u * 4 + effect]
         if self.horizon == 0:
             qk = self._leaf[:, s]

@@ -102,7 +102,7 @@ class LiveEpisode:
         w = self.world
         s = self.state
         s1, e = int(w.next_state[s, u]), int(w.effect[s, u])
-        belief_max = max(self.belief.tolist())  # exactly belief.max(), for a few goals
+        belief_max: float = max(self.belief.tolist())  # exactly belief.max(), for a few goals
         confident = belief_max >= self.predictor.features.confidence
         loglik = self.predictor.log_probs(s, self.ctx, confident)[:, u]
         g_here = int(w.goal_at[s1])

@@ -294,7 +294,7 @@ def update_belief(
         logb = np.log(belief) + loglik
     if excluded is not None:
         logb = np.where(excluded, -np.inf, logb)
-    m = max(logb.tolist())  # np.max without its dispatch (no NaN: models refuse NaN theta)
+    m: float = max(logb.tolist())  # np.max without its dispatch (no NaN: models refuse NaN theta)
     if not math.isfinite(m):  # every goal ruled out: fall back to the live ones, uniformly
         live = ~excluded if excluded is not None else np.ones(belief.size, bool)
         if not live.any():
