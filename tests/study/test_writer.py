@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import queue
 import threading
+import time
 
 from server.study.game import Conn
-from server.study.writer import Stored, _tell
+from server.study.writer import PendingEvent, PendingStep, StepWriter, Stored, _tell
 
 
 def test_a_batch_reaches_each_socket_on_its_loop_in_one_callback() -> None:
@@ -48,3 +50,80 @@ def test_a_closed_loop_does_not_stop_the_other_deliveries() -> None:
     alive = Conn(post=posted.append)
     _tell([(dead, Stored("e1", 1)), (alive, Stored("e2", 2))])  # must not raise
     assert posted == [Stored("e2", 2)]
+
+
+class _Recording(StepWriter):
+    """A writer whose batches are recorded instead of stored (no database)."""
+
+    def __init__(self, batch_ms: float, batch_rows: int = 256) -> None:
+        self.batch_s, self.batch_rows = batch_ms / 1000.0, batch_rows
+        self._queue = queue.SimpleQueue()
+        self._thread = None
+        self.batches = self.rows = self.failures = 0
+        self.busy_seconds = 0.0
+        self._reported = (time.monotonic(), 0, 0, 0.0)
+        self.stored: list[tuple[float, list[int]]] = []
+
+    def _store(self, batch: list[PendingStep | PendingEvent], fast: bool = True) -> None:
+        self.stored.append((time.monotonic(), [p.seq for p in batch if isinstance(p, PendingStep)]))
+
+
+def _key(seq: int, *, ends: bool = False) -> PendingStep:
+    return PendingStep(Conn(), 0, "e", seq, {}, {"outcome": "reached"} if ends else None)
+
+
+def _wait_for(writer: _Recording, n: int) -> None:
+    deadline = time.monotonic() + 5.0
+    while len(writer.stored) < n and time.monotonic() < deadline:
+        time.sleep(0.005)
+
+
+def test_keys_wait_for_the_window_and_a_trial_end_cuts_it_short() -> None:
+    writer = _Recording(batch_ms=400.0)
+    writer.start()
+    try:
+        t0 = time.monotonic()
+        for seq in range(3):
+            writer.submit(_key(seq))
+        _wait_for(writer, 1)
+        at, seqs = writer.stored[0]
+        assert seqs == [0, 1, 2]  # one batch: the keys did not wake the writer one by one
+        assert at - t0 >= 0.35  # ...and it slept through the window
+        t1 = time.monotonic()
+        writer.submit(_key(3))
+        writer.submit(_key(4, ends=True))  # a trial's last key: stored at once
+        _wait_for(writer, 2)
+        at, seqs = writer.stored[1]
+        assert seqs == [3, 4]
+        assert at - t1 < 0.3
+    finally:
+        writer.stop()
+
+
+def test_a_full_batch_and_a_flush_are_stored_at_once() -> None:
+    writer = _Recording(batch_ms=400.0, batch_rows=4)
+    writer.start()
+    try:
+        t0 = time.monotonic()
+        for seq in range(4):
+            writer.submit(_key(seq))
+        _wait_for(writer, 1)
+        assert writer.stored[0][1] == [0, 1, 2, 3]
+        assert writer.stored[0][0] - t0 < 0.3
+        t1 = time.monotonic()
+        writer.submit(_key(4))
+        writer.flush()
+        _wait_for(writer, 2)
+        assert writer.stored[1][1] == [4]
+        assert writer.stored[1][0] - t1 < 0.3
+    finally:
+        writer.stop()
+
+
+def test_stop_stores_what_is_pending() -> None:
+    writer = _Recording(batch_ms=10_000.0)
+    writer.start()
+    writer.submit(_key(0))
+    writer.submit(_key(1))
+    writer.stop()
+    assert [seqs for _, seqs in writer.stored] == [[0, 1]]
