@@ -17,6 +17,7 @@ import json
 import os
 import platform
 import sys
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -77,6 +78,17 @@ def machine_info() -> dict[str, Any]:
         "scipy": scipy.__version__,
         "platform": platform.platform(),
     }
+
+
+def speed_check() -> float:
+    """Seconds for a bare 10M-iteration Python loop: how fast this (shared, virtual)
+    machine is just now. Here it varied from 0.9 to 1.7 s within one hour, so figures
+    of runs with different speed checks are not comparable."""
+    start = time.perf_counter()
+    total = 0
+    for i in range(10_000_000):
+        total += i
+    return time.perf_counter() - start
 
 
 def print_machine(info: dict[str, Any]) -> None:

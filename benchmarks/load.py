@@ -63,7 +63,7 @@ from server.bots.local import free_port  # noqa: E402
 
 MAPS = ("open", "corridors")
 JITTER = 0.5  # each interval is uniform in (1 +- JITTER) / rate
-SETTLE_S = 1.0  # between the last join and the measured window (--settle)
+SETTLE_S = 10.0  # between the last join and the measured window (--settle)
 DRAIN_S = 3.0  # after the window: the longest wait for the last acks
 ANSWER_TIMEOUT_S = 10.0  # a client gives up on a key (or a join) after this long
 START_TIMEOUT_S = 90.0  # a server or client process must be up within this
@@ -523,8 +523,7 @@ def main() -> int:
     p.add_argument(
         "--settle",
         type=float,
-        default=SETTLE_S,
-        help=f"seconds between the ramp's last join and the window ({SETTLE_S:g})",
+        help=f"seconds between the ramp's last join and the window ({SETTLE_S:g}; --quick 1)",
     )
     p.add_argument(
         "--no-echo",
@@ -534,6 +533,8 @@ def main() -> int:
     args = p.parse_args()
     clients = args.clients if args.clients is not None else (4 if args.quick else 50)
     seconds = args.seconds if args.seconds is not None else (4.0 if args.quick else 30.0)
+    if args.settle is None:
+        args.settle = 1.0 if args.quick else SETTLE_S
     if clients < 1 or not args.rate > 0 or not seconds > 0 or args.client_procs < 1:
         p.error("--clients and --client-procs must be >= 1, --rate and --seconds > 0")
     if not args.join_rate > 0 or args.settle < 0:
@@ -552,7 +553,11 @@ def main() -> int:
         run_id=secrets.token_hex(4),
     )
     info = C.machine_info()
+    if not args.quick:
+        info["speed_check_s"] = C.speed_check()
     C.print_machine(info)
+    if "speed_check_s" in info:
+        print(f"speed check: a 10M-iteration Python loop took {info['speed_check_s']:.2f} s")
     try:
         return _run(plan, args, info)
     except KeyboardInterrupt:
@@ -596,6 +601,12 @@ def _run(plan: Plan, args: argparse.Namespace, info: dict[str, Any]) -> int:
         print("server:", line.split("keypress writer:", 1)[1].strip())
     if tracebacks:
         print(f"note: the server logged {tracebacks} traceback(s)")
+    if "speed_check_s" in info:
+        info["speed_check_end_s"] = C.speed_check()
+        print(
+            f"speed check: {info['speed_check_s']:.2f} s before the runs, "
+            f"{info['speed_check_end_s']:.2f} s after them"
+        )
     ratio = step_ratio = ack_ratio = math.nan
     if echo is not None:
         ratio = _ratio(ours["keys_per_s"], echo["keys_per_s"])
