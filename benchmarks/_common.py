@@ -81,9 +81,9 @@ def machine_info() -> dict[str, Any]:
 
 
 def speed_check() -> float:
-    """Seconds for a bare 10M-iteration Python loop: how fast this (shared, virtual)
-    machine is just now. Here it varied from 0.9 to 1.7 s within one hour, so figures
-    of runs with different speed checks are not comparable."""
+    """Seconds for a bare 10M-iteration Python loop (in a function: locals): how fast
+    this (shared, virtual) machine is just now. Here it gave 0.39 to 0.74 s within one
+    hour, so figures of runs with different speed checks are not comparable."""
     start = time.perf_counter()
     total = 0
     for i in range(10_000_000):
