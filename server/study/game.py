@@ -137,13 +137,11 @@ class Opening:
 
 @dataclass(eq=False)
 class Conn:
-    """One game socket's state. ``post`` delivers a writer or registry signal to the
-    socket's own task (thread-safe); ``deliver`` does it on ``loop``'s thread (the
-    writer's acks: one callback for a batch); ws.py sets them."""
+    """One game socket's state. ``deliver`` hands a writer or registry signal to the
+    socket's own task on ``loop``'s thread; ws.py sets both (a socket without a loop
+    gets no signals)."""
 
     socket_id: str = field(default_factory=new_id)
-    post: Callable[[object], None] = field(default=lambda _signal: None)
-    # the writer's batch of acks: one callback on ``loop`` that ``deliver``s to each socket
     loop: asyncio.AbstractEventLoop | None = None
     deliver: Callable[[object], None] = field(default=lambda _signal: None)
     participant_id: str | None = None
@@ -165,6 +163,12 @@ class Conn:
     events: list[float] = field(default_factory=list)  # monotonic times of recent events
     budget: float = -1.0  # frames it may still send now (a token bucket; -1: full)
     budget_at: float = 0.0
+
+    def post(self, signal: object) -> None:
+        """Deliver ``signal`` to the socket's task, from any thread (the writer's batch
+        of acks uses one callback for all its sockets instead: writer._tell)."""
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self.deliver, signal)
 
 
 class Game:

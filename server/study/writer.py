@@ -158,7 +158,11 @@ class StepWriter:
             f"{people.c.token_hash.name} FROM {people.name} WHERE {people.c.id.name} IN "
         )
         # the same row lock a hello takes: a claim commits wholly before or after a batch
-        self._fence_lock = " ORDER BY id FOR NO KEY UPDATE" if dialect.name == "postgresql" else ""
+        self._fence_lock = (
+            f" ORDER BY {people.c.id.name} FOR NO KEY UPDATE"
+            if dialect.name == "postgresql"
+            else ""
+        )
         self._end_columns = [
             (name, episode.c[name].type.dialect_impl(dialect).bind_processor(dialect))
             for name in _END_COLUMNS
@@ -392,13 +396,11 @@ def _cursor(s: sa.orm.Session) -> Iterator[DBAPICursor]:
 
 
 def _tell(signals: list[tuple[Conn, object]]) -> None:
-    """Deliver a batch's signals: one callback per event loop for all of its sockets
-    (a socket of ws.py has ``loop`` and ``deliver``), not a wake-up per socket."""
+    """Deliver a batch's signals: one callback per event loop for all of its sockets,
+    not a wake-up per socket (:meth:`Conn.post`'s). A socket without a loop gets none."""
     by_loop: dict[int, tuple[asyncio.AbstractEventLoop, list[tuple[Conn, object]]]] = {}
     for conn, signal in signals:
-        if conn.loop is None:
-            conn.post(signal)
-        else:
+        if conn.loop is not None:
             by_loop.setdefault(id(conn.loop), (conn.loop, []))[1].append((conn, signal))
     for loop, items in by_loop.values():
         try:

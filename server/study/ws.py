@@ -62,11 +62,7 @@ async def play_socket(websocket: WebSocket) -> None:
         return
     game, loop = runtime.game, asyncio.get_running_loop()
     inbox: asyncio.Queue[object] = asyncio.Queue()
-
-    def post(signal: object) -> None:  # from any thread: the writer's, the watch's, ours
-        loop.call_soon_threadsafe(inbox.put_nowait, signal)
-
-    conn = Conn(post=post, loop=loop, deliver=inbox.put_nowait)
+    conn = Conn(loop=loop, deliver=inbox.put_nowait)  # conn.post: from any thread
     try:
         async with asyncio.TaskGroup() as group:
             receiver = group.create_task(_receive(websocket, runtime.settings, conn, inbox))

@@ -25,18 +25,23 @@ def test_a_batch_reaches_each_socket_on_its_loop_in_one_callback() -> None:
     loop.call_soon_threadsafe = counting  # type: ignore[method-assign,assignment]
     a = Conn(loop=loop, deliver=lambda signal: got.append(("a", signal)))
     b = Conn(loop=loop, deliver=lambda signal: got.append(("b", signal)))
+    other = asyncio.new_event_loop()  # a socket on another loop: a callback of its own
     posted: list[object] = []
-    c = Conn(post=posted.append)  # no loop: told through post, as before
+    c = Conn(loop=other, deliver=posted.append)
+    nowhere = Conn()  # no loop: nothing to deliver to, and no error
     signals: list[tuple[Conn, object]] = [
         (a, Stored("e1", 3)),
         (b, Stored("e2", 7, opened=True)),
         (c, Stored("e3", 0)),
+        (nowhere, Stored("e4", 1)),
     ]
     thread = threading.Thread(target=_tell, args=(signals,))  # from the writer's thread
     thread.start()
     thread.join()
     loop.run_until_complete(asyncio.sleep(0))
+    other.run_until_complete(asyncio.sleep(0))
     loop.close()
+    other.close()
     assert callbacks == 1
     assert got == [("a", Stored("e1", 3)), ("b", Stored("e2", 7, opened=True))]
     assert posted == [Stored("e3", 0)]
@@ -45,10 +50,13 @@ def test_a_batch_reaches_each_socket_on_its_loop_in_one_callback() -> None:
 def test_a_closed_loop_does_not_stop_the_other_deliveries() -> None:
     closed = asyncio.new_event_loop()
     closed.close()
+    live = asyncio.new_event_loop()
     posted: list[object] = []
     dead = Conn(loop=closed, deliver=lambda signal: None)
-    alive = Conn(post=posted.append)
+    alive = Conn(loop=live, deliver=posted.append)
     _tell([(dead, Stored("e1", 1)), (alive, Stored("e2", 2))])  # must not raise
+    live.run_until_complete(asyncio.sleep(0))
+    live.close()
     assert posted == [Stored("e2", 2)]
 
 
