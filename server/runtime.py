@@ -118,6 +118,16 @@ class Database:
             yield session
 
     @contextmanager
+    def write_turn(self, *, urgent: bool = False) -> Iterator[None]:
+        """The process's turn to write (SQLite; nothing to wait for on PostgreSQL), for
+        a writer with a connection of its own (the keypress writer)."""
+        if self._write_lock is None:
+            yield
+            return
+        with self._write_lock.hold(urgent=urgent):
+            yield
+
+    @contextmanager
     def read(self) -> Iterator[Session]:
         """A read-only session; whatever it did is rolled back when the block ends."""
         with self.read_sessions() as session:

@@ -1,8 +1,8 @@
 """The keypress writer: group commit of every socket's step rows, fenced by the claim.
 
-One per app process, on a thread of its own. Sockets hand it rows (:meth:`submit`); it
-stores everything pending in one transaction every ``write_batch_ms``, as soon as
-``write_batch_rows`` rows are pending, or at once for a key that ends a trial. Then it
+One per app process, on a thread of its own with a database connection of its own.
+Sockets hand it rows (:meth:`submit`); it stores everything pending in one transaction
+every ``write_batch_ms``, or as soon as ``write_batch_rows`` rows are pending. Then it
 tells each socket what is durable (:class:`Stored`), and only then does the socket send
 its ``ack``. Inside the transaction it locks the rows of the participants concerned and
 keeps only the rows of sockets that still hold their participant's claim with the token
@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import queue
+import operator
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import datetime
 from typing import TYPE_CHECKING, cast
 
 import sqlalchemy as sa
@@ -97,9 +99,6 @@ _END_COLUMNS = (
     "n_fights",
 )
 
-_FLUSH = object()  # wakes the writer to store what is pending at once
-_STOP = object()
-
 
 class StepWriter:
     """Group commit on a thread of its own (start/stop with the app's lifespan)."""
@@ -110,20 +109,12 @@ class StepWriter:
         *,
         batch_ms: float = 5.0,
         batch_rows: int = 256,
-        before_commit: Callable[[sa.orm.Session], None] | None = None,
+        before_commit: Callable[[sa.Connection], None] | None = None,
     ) -> None:
         self.db = db
-        self.batch_s = batch_ms / 1000.0
-        self.batch_rows = batch_rows
-        self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
-        self._thread: threading.Thread | None = None
+        self._init_batching(batch_ms, batch_rows)
         # a test's fault injection: runs inside each batch's transaction, before commit
         self.before_commit = before_commit
-        self.batches = 0
-        self.rows = 0
-        self.failures = 0
-        self.busy_seconds = 0.0  # inside _store: what a saturated writer spends
-        self._reported = (time.monotonic(), 0, 0, 0.0)
         # Core statements on the tables (not the ORM's bulk path: a third of the cost)
         insert = postgresql.insert if db.engine.dialect.name == "postgresql" else sqlite.insert
         step = cast(sa.Table, Step.__table__)
@@ -134,11 +125,17 @@ class StepWriter:
         )
         dialect = db.engine.dialect
         names = [c.name for c in step.columns if c.name != "id"]
-        self._columns = [
-            (c.name, c.type.dialect_impl(dialect).bind_processor(dialect))
+        # A row's values in the insert's column order, at C speed; the columns whose
+        # values the driver cannot take as they are (JSON; datetimes) through their own
+        # bind processors, by position. ``received_at`` is the batch's: processed once.
+        self._values = operator.itemgetter(*names)
+        processors = {
+            c.name: proc
             for c in step.columns
-            if c.name != "id"
-        ]
+            if (proc := c.type.dialect_impl(dialect).bind_processor(dialect)) is not None
+        }
+        self._stamp = (names.index("received_at"), processors.pop("received_at", None))
+        self._processors = [(names.index(name), proc) for name, proc in processors.items()]
         mark = "%s" if dialect.name == "postgresql" else "?"
         self._insert_sql = (
             f"INSERT INTO step ({', '.join(names)}) VALUES ({', '.join([mark] * len(names))}) "
@@ -146,8 +143,22 @@ class StepWriter:
         )
         self._insert_events = cast(sa.Table, Event.__table__).insert()
         episode = cast(sa.Table, Episode.__table__)
-        self._insert_episode = insert(episode).on_conflict_do_nothing().returning(episode.c.id)
-        self._episode_columns = [(c.name, c.key) for c in episode.columns]
+        # the next trials' episodes, from the objects made in memory: each column's value,
+        # or its default where the object left it unset, through its bind processor
+        quote = dialect.identifier_preparer.quote
+        self._episode_columns = [
+            (
+                c.key,
+                c.default.arg if isinstance(c.default, sa.ColumnDefault) else None,
+                c.type.dialect_impl(dialect).bind_processor(dialect),
+            )
+            for c in episode.columns
+        ]
+        self._episode_sql = (
+            f"INSERT INTO {quote(episode.name)} "
+            f"({', '.join(quote(c.name) for c in episode.columns)}) "
+            f"VALUES ({', '.join([mark] * len(episode.columns))}) ON CONFLICT DO NOTHING"
+        )
         # The fence and the trial ends in the driver's own SQL, like the step rows: through
         # SQLAlchemy's statement cache and bind processing they were a third of the
         # writer's time. The bind processors are the columns' own (datetimes on SQLite).
@@ -172,7 +183,28 @@ class StepWriter:
             f"WHERE id = {mark} AND outcome = 'running'"
         )
 
+    def _init_batching(self, batch_ms: float, batch_rows: int) -> None:
+        """The hand-over between the sockets and the thread, its connection, the
+        counters."""
+        self.batch_s = batch_ms / 1000.0
+        self.batch_rows = batch_rows
+        # Rows wait in a deque (append and popleft are atomic) and do not wake the
+        # thread one by one: a wake-up per key made the thread runnable ~2,000 times a
+        # second, each time taking the GIL (and, on one core, the CPU) from the loop.
+        self._pending: deque[PendingStep | PendingEvent] = deque()
+        self._work = threading.Event()  # something is pending (set once, not per row)
+        self._now = threading.Event()  # store without waiting out the window
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self._conn: sa.Connection | None = None  # the thread's own, opened on first use
+        self.batches = 0
+        self.rows = 0
+        self.failures = 0
+        self.busy_seconds = 0.0  # inside _store: what a saturated writer spends
+        self._reported = (time.monotonic(), 0, 0, 0.0)
+
     def start(self) -> None:
+        self._stopping = False
         self._thread = threading.Thread(target=self._run, name="step-writer", daemon=True)
         self._thread.start()
 
@@ -180,52 +212,58 @@ class StepWriter:
         """Store what is pending, then end the thread."""
         if self._thread is None:
             return
-        self._queue.put(_STOP)
+        self._stopping = True
+        self._now.set()
+        self._work.set()
         self._thread.join(timeout)
         self._thread = None
 
     def submit(self, item: PendingStep | PendingEvent) -> None:
-        """Queue a row (thread-safe, never blocks); a trial's last key is stored at once."""
-        self._queue.put(item)
-        if isinstance(item, PendingStep) and item.ends is not None:
-            self._queue.put(_FLUSH)
+        """Queue a row (thread-safe, never blocks); a full batch is stored at once. A
+        trial's last key waits for the window like any other (cutting the window at every
+        trial's end made batches of a few rows under load: at 2,000 keys/s a trial ends
+        about every 5 ms)."""
+        self._pending.append(item)
+        if len(self._pending) >= self.batch_rows:
+            self._now.set()
+        if not self._work.is_set():
+            self._work.set()
 
     def flush(self) -> None:
-        self._queue.put(_FLUSH)
+        """Store what is pending now, without waiting out the window."""
+        self._now.set()
+        self._work.set()
 
     # --- the thread -------------------------------------------------------------------
 
     def _run(self) -> None:
-        stopping = False
-        while not stopping:
-            first = self._queue.get()
-            if first is _STOP:
-                break
+        try:
+            self._loop()
+        finally:
+            self._drop_connection(broken=False)
+
+    def _loop(self) -> None:
+        while True:
+            self._work.wait()
+            # The batch window: the rows of other sockets gather meanwhile (a trial's
+            # end, a full batch, a flush or stop cuts it short).
+            self._now.wait(self.batch_s)
+            # cleared before the rows are taken: a row that comes after sets them again
+            self._work.clear()
+            self._now.clear()
             batch: list[PendingStep | PendingEvent] = []
-            if isinstance(first, PendingStep | PendingEvent):
-                batch.append(first)
-            deadline = time.monotonic() + self.batch_s
-            while len(batch) < self.batch_rows:
-                wait = deadline - time.monotonic()
-                try:
-                    item = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if item is _STOP:
-                    stopping = True
-                    break
-                if item is _FLUSH:
-                    # store without waiting any longer, but with what is queued already:
-                    # under a backlog, breaking here cut every batch at each trial's end
-                    deadline = 0.0
-                    continue
-                assert isinstance(item, PendingStep | PendingEvent)
-                batch.append(item)
+            while self._pending and len(batch) < self.batch_rows:
+                batch.append(self._pending.popleft())
+            if self._pending:  # more than a batch: the next one at once
+                self._now.set()
+                self._work.set()
             if batch:
                 started = time.perf_counter()
                 self._store(batch)
                 self.busy_seconds += time.perf_counter() - started
                 self._report()
+            if self._stopping and not self._pending:
+                return
 
     def _report(self, every: float = 10.0) -> None:
         """Every ``every`` seconds of activity: batches, rows and busy share, logged."""
@@ -244,20 +282,45 @@ class StepWriter:
             now - at,
         )
 
-    def _insert_fast(self, s: sa.orm.Session, rows: list[Row]) -> bool:
+    def _connection(self) -> sa.Connection:
+        if self._conn is None:
+            self._conn = self.db.engine.connect()
+        return self._conn
+
+    def _drop_connection(self, *, broken: bool) -> None:
+        """Give the connection up (``broken``: after a failed batch, never reuse it; the
+        next batch opens a fresh one)."""
+        conn, self._conn = self._conn, None
+        if conn is None:
+            return
+        try:
+            if broken:
+                conn.invalidate()
+            conn.close()
+        except Exception:  # the database is gone: nothing left to give back
+            logger.debug("the writer's connection did not close cleanly", exc_info=True)
+
+    def _insert_fast(self, conn: sa.Connection, rows: list[Row], now: datetime) -> bool:
         """Insert step rows through the driver's own ``executemany`` (SQLAlchemy's
         per-row work was most of the writer's time); True if every row was new. On a
         conflict the transaction must be rolled back and the slow path tells which."""
-        params = [
-            tuple(proc(row.get(name)) if proc else row.get(name) for name, proc in self._columns)
-            for row in rows
-        ]
-        with _cursor(s) as cursor:
+        values, processors = self._values, self._processors
+        at, proc = self._stamp
+        stamp = proc(now) if proc is not None else now
+        params = []
+        for row in rows:
+            row["received_at"] = now
+            v = list(values(row))
+            for i, process in processors:
+                v[i] = process(v[i])
+            v[at] = stamp
+            params.append(v)
+        with _cursor(conn) as cursor:
             cursor.executemany(self._insert_sql, params)
             inserted = cursor.rowcount
         return bool(inserted == len(rows))
 
-    def _end_trials(self, s: sa.orm.Session, ends: list[tuple[str, dict[str, object]]]) -> None:
+    def _end_trials(self, conn: sa.Connection, ends: list[tuple[str, dict[str, object]]]) -> None:
         """Each ended episode's outcome and totals (``ended_at`` now), if still running."""
         now = utcnow()
         params = []
@@ -265,7 +328,7 @@ class StepWriter:
             values = values | {"ended_at": now}
             row = [proc(values[n]) if proc else values[n] for n, proc in self._end_columns]
             params.append((*row, episode_id))
-        with _cursor(s) as cursor:
+        with _cursor(conn) as cursor:
             cursor.executemany(self._end_sql, params)
 
     def _store(self, batch: list[PendingStep | PendingEvent], fast: bool = True) -> None:
@@ -277,36 +340,29 @@ class StepWriter:
         events = [b.row for b in batch if isinstance(b, PendingEvent)]
         conns = {id(p.conn): p.conn for p in steps}
         fenced: dict[int, str] = {}
+        kept = steps
         try:
-            with self.db.write(urgent=True) as s:
+            s = self._connection()
+            with self.db.write_turn(urgent=True), s.begin():
                 fenced = self._fence(s, list(conns.values()))
-                rows = [p.row for p in steps if id(p.conn) not in fenced]
-                stored: set[tuple[str, int]] = set()
+                if fenced:
+                    kept = [p for p in steps if id(p.conn) not in fenced]
+                rows = [p.row for p in kept]
+                now = utcnow()  # the batch's received_at: when it was stored
                 if rows and fast:
-                    for row in rows:
-                        row.setdefault("received_at", utcnow())
-                    if not self._insert_fast(s, rows):
+                    if not self._insert_fast(s, rows, now):
                         raise _Slow()
-                    stored = {(p.episode_id, p.seq) for p in steps if id(p.conn) not in fenced}
                 elif rows:
+                    for row in rows:
+                        row["received_at"] = now
                     stored = {(e, q) for e, q in s.execute(self._insert_steps, rows)}
-                bad = {
-                    id(p.conn)
-                    for p in steps
-                    if id(p.conn) not in fenced and (p.episode_id, p.seq) not in stored
-                }
-                if bad:
-                    raise _Clash(bad)
-                ends = [
-                    (p.episode_id, p.ends)
-                    for p in steps
-                    if p.ends is not None and id(p.conn) not in fenced
-                ]
+                    bad = {id(p.conn) for p in kept if (p.episode_id, p.seq) not in stored}
+                    if bad:
+                        raise _Clash(bad)
+                ends = [(p.episode_id, p.ends) for p in kept if p.ends is not None]
                 if ends:
                     self._end_trials(s, ends)
-                opened = self._open_episodes(
-                    s, [p for p in steps if p.opens is not None and id(p.conn) not in fenced]
-                )
+                opened = self._open_episodes(s, [p for p in kept if p.opens is not None])
                 if events:
                     s.execute(self._insert_events, events)
                 if self.before_commit is not None:
@@ -326,17 +382,16 @@ class StepWriter:
                 self._store(rest)
             return
         except Exception as exc:
+            self._drop_connection(broken=True)
             self.failures += 1
             logger.exception("a batch of %d keys and %d events failed", len(steps), len(events))
             for conn in conns.values():
                 self._fail(conn, f"{type(exc).__name__}")
             return
         self.batches += 1
-        self.rows += len(steps) - sum(1 for p in steps if id(p.conn) in fenced)
+        self.rows += len(kept)
         highest: dict[int, tuple[Conn, str, int]] = {}
-        for p in steps:
-            if id(p.conn) in fenced:
-                continue
+        for p in kept:
             highest[id(p.conn)] = (p.conn, p.episode_id, p.seq)  # in submission order
         signals: list[tuple[Conn, object]] = [
             (conn, Stored(episode_id, seq, opened=key in opened))
@@ -345,23 +400,28 @@ class StepWriter:
         signals += [(conns[key], Fenced(reason)) for key, reason in fenced.items()]
         _tell(signals)
 
-    def _open_episodes(self, s: sa.orm.Session, steps: list[PendingStep]) -> set[int]:
+    def _open_episodes(self, conn: sa.Connection, steps: list[PendingStep]) -> set[int]:
         """Insert the next trials' episodes that came with trial-ending keys; the sockets
         whose episode is now stored. One that exists already (a trial opened by another
         way) is skipped: that socket opens its next trial by a unit of work instead."""
         opened: set[int] = set()
-        for p in steps:
-            assert p.opens is not None
-            row = {
-                name: value
-                for name, key in self._episode_columns
-                if (value := getattr(p.opens, key)) is not None  # the rest: column defaults
-            }
-            if s.execute(self._insert_episode, row).first() is not None:  # not skipped
-                opened.add(id(p.conn))
+        if not steps:
+            return opened
+        with _cursor(conn) as cursor:
+            for p in steps:
+                assert p.opens is not None
+                values = []
+                for key, default, proc in self._episode_columns:
+                    value = getattr(p.opens, key)
+                    if value is None and default is not None:
+                        value = default(None) if callable(default) else default
+                    values.append(proc(value) if proc is not None else value)
+                cursor.execute(self._episode_sql, values)
+                if cursor.rowcount == 1:  # not skipped
+                    opened.add(id(p.conn))
         return opened
 
-    def _fence(self, s: sa.orm.Session, conns: list[Conn]) -> dict[int, str]:
+    def _fence(self, s: sa.Connection, conns: list[Conn]) -> dict[int, str]:
         """Lock the participants of ``conns`` and say which sockets lost their claim."""
         ids = sorted({c.participant_id for c in conns if c.participant_id is not None})
         if not ids:
@@ -386,9 +446,9 @@ class StepWriter:
 
 
 @contextmanager
-def _cursor(s: sa.orm.Session) -> Iterator[DBAPICursor]:
-    """A cursor of the driver's connection that ``s``'s transaction holds."""
-    cursor = s.connection().connection.dbapi_connection.cursor()  # type: ignore[union-attr]
+def _cursor(conn: sa.Connection) -> Iterator[DBAPICursor]:
+    """A cursor of the driver's connection under ``conn`` (in its transaction)."""
+    cursor = conn.connection.dbapi_connection.cursor()  # type: ignore[union-attr]
     try:
         yield cursor
     finally:

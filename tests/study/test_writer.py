@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import queue
 import threading
 import time
 
@@ -64,12 +63,7 @@ class _Recording(StepWriter):
     """A writer whose batches are recorded instead of stored (no database)."""
 
     def __init__(self, batch_ms: float, batch_rows: int = 256) -> None:
-        self.batch_s, self.batch_rows = batch_ms / 1000.0, batch_rows
-        self._queue = queue.SimpleQueue()
-        self._thread = None
-        self.batches = self.rows = self.failures = 0
-        self.busy_seconds = 0.0
-        self._reported = (time.monotonic(), 0, 0, 0.0)
+        self._init_batching(batch_ms, batch_rows)
         self.stored: list[tuple[float, list[int]]] = []
 
     def _store(self, batch: list[PendingStep | PendingEvent], fast: bool = True) -> None:
@@ -86,7 +80,7 @@ def _wait_for(writer: _Recording, n: int) -> None:
         time.sleep(0.005)
 
 
-def test_keys_wait_for_the_window_and_a_trial_end_cuts_it_short() -> None:
+def test_keys_wait_for_the_window_a_trial_end_included() -> None:
     writer = _Recording(batch_ms=400.0)
     writer.start()
     try:
@@ -99,11 +93,11 @@ def test_keys_wait_for_the_window_and_a_trial_end_cuts_it_short() -> None:
         assert at - t0 >= 0.35  # ...and it slept through the window
         t1 = time.monotonic()
         writer.submit(_key(3))
-        writer.submit(_key(4, ends=True))  # a trial's last key: stored at once
+        writer.submit(_key(4, ends=True))  # a trial's last key rides the window too
         _wait_for(writer, 2)
         at, seqs = writer.stored[1]
         assert seqs == [3, 4]
-        assert at - t1 < 0.3
+        assert at - t1 >= 0.35
     finally:
         writer.stop()
 
@@ -133,5 +127,8 @@ def test_stop_stores_what_is_pending() -> None:
     writer.start()
     writer.submit(_key(0))
     writer.submit(_key(1))
-    writer.stop()
+    thread = writer._thread
+    assert thread is not None
+    writer.stop(timeout=5.0)
     assert [seqs for _, seqs in writer.stored] == [[0, 1]]
+    assert not thread.is_alive()  # it ended, rather than waiting for work again

@@ -166,6 +166,14 @@ def test_a_second_hello_on_a_socket_never_takes_the_claim_back(
 # --- keys name their episode -----------------------------------------------------------
 
 
+def _until_stored(app: Any, n: int, timeout: float = 5.0) -> None:
+    """Wait until ``n`` steps are stored (the writer's window, a few milliseconds)."""
+    deadline = time.monotonic() + timeout
+    while len(_stored(app)) < n:
+        assert time.monotonic() < deadline, f"fewer than {n} steps stored in {timeout} s"
+        time.sleep(0.005)
+
+
 def test_a_previous_trials_key_resent_into_a_new_trial_is_answered_not_stored(
     tmp_path: Path, db_url: str
 ) -> None:
@@ -179,7 +187,8 @@ def test_a_previous_trials_key_resent_into_a_new_trial_is_answered_not_stored(
             ws = Sock(raw, token)
             first = ws.hello()
             ws.key(0, "left")
-            ws.until("step", seq=0)  # the socket drops before its ack is read
+            ws.until("step", seq=0)
+            _until_stored(app, 1)  # stored; the socket drops before its ack is read
         with client.websocket_connect("/ws") as raw:
             ws = Sock(raw, token)
             ws.send({"type": "hello", "token": token, "episode": first["episode"], "last_ack": -1})
