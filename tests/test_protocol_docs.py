@@ -600,3 +600,38 @@ def test_a_finished_state_sends_the_fields_its_row_says() -> None:
         f"{DOC_NAME} row `state`: a finished state sends {sorted(sent)}, the row says "
         f"{sorted(documented)}"
     )
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [
+        protocol.Step(
+            episode="0f" * 16,
+            seq=0,
+            effect="moved",
+            action="keep",
+            x=3,
+            y=-1,
+            mode="H",
+            done=False,
+            reached=False,
+        ),
+        protocol.Step(
+            episode="épisode",
+            seq=2**53,
+            effect="rotated",
+            action="switch",
+            x=0,
+            y=12,
+            mode="V",
+            done=True,
+            reached=True,
+        ),
+        protocol.Ack(episode="0f" * 16, seq=17),
+        protocol.Ack(episode='a"b\\c', seq=0),
+    ],
+)
+def test_the_fast_encoding_of_steps_and_acks_is_pydantic_s_text(frame: Any) -> None:
+    # encode() writes the two frames sent for every key without pydantic's serialiser;
+    # what a client receives must not change by a byte.
+    assert protocol.encode(frame) == frame.model_dump_json(exclude_none=True)

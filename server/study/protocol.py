@@ -12,6 +12,7 @@ passes can be stored on SQLite and PostgreSQL alike.
 
 from __future__ import annotations
 
+import json
 import math
 from enum import IntEnum, StrEnum
 from typing import Annotated, Literal
@@ -270,7 +271,16 @@ ServerFrame = State | Step | Ack | ErrorFrame | Pong
 
 def encode(frame: ServerFrame) -> str:
     """A server frame as the JSON text sent (``None`` fields left out)."""
+    if type(frame) in _SCALAR_FRAMES:  # a step or an ack: the same text, at C speed
+        return _dump_scalars(frame.__dict__)
     return frame.model_dump_json(exclude_none=True)
+
+
+# Frames whose every field is a str, int or bool that is never None: the two sent for
+# every key. Their text is pydantic's (fields in order, no spaces, UTF-8), which a test
+# checks.
+_SCALAR_FRAMES = frozenset({Step, Ack})
+_dump_scalars = json.JSONEncoder(ensure_ascii=False, separators=(",", ":")).encode
 
 
 # --- parsing ----------------------------------------------------------------------------
@@ -278,19 +288,23 @@ def encode(frame: ServerFrame) -> str:
 
 def _check_plain(value: object, depth: int) -> None:
     """Standard JSON within the bounds: depth, integer size (NaN/Infinity never parse)."""
-    if depth > MAX_DEPTH:
+    items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
+    if depth > MAX_DEPTH or (depth == MAX_DEPTH and items):  # its items: one level deeper
         raise FrameError(ErrorCode.BAD_JSON, f"nested deeper than {MAX_DEPTH} levels")
-    if isinstance(value, dict):
-        for item in value.values():
+    for item in items:  # a key frame's fields are scalars: checked here, no call each
+        kind = type(item)
+        if kind is str or kind is bool or item is None:
+            continue
+        if kind is int:
+            if abs(item) > MAX_INT:
+                raise FrameError(
+                    ErrorCode.BAD_JSON, f"an integer beyond ±2^53: {str(item)[:24]}..."
+                )
+        elif kind is float:
+            if not math.isfinite(item):  # e.g. 1e999
+                raise FrameError(ErrorCode.BAD_JSON, "a number beyond the range of a double")
+        else:
             _check_plain(item, depth + 1)
-    elif isinstance(value, list):
-        for item in value:
-            _check_plain(item, depth + 1)
-    elif isinstance(value, int) and not isinstance(value, bool):
-        if abs(value) > MAX_INT:
-            raise FrameError(ErrorCode.BAD_JSON, f"an integer beyond ±2^53: {str(value)[:24]}...")
-    elif isinstance(value, float) and not math.isfinite(value):  # e.g. 1e999
-        raise FrameError(ErrorCode.BAD_JSON, "a number beyond the range of a double")
 
 
 def parse_client_frame(raw: str) -> Hello | KeyFrame | EventFrame | Ping:

@@ -23,6 +23,7 @@ from starlette.websockets import WebSocketDisconnect
 from server.config import Settings
 from server.runtime import Runtime
 from server.study.game import Closing, Conn, Game
+from server.study.inbox import Inbox
 from server.study.protocol import (
     Close,
     ErrorCode,
@@ -61,8 +62,8 @@ async def play_socket(websocket: WebSocket) -> None:
         await websocket.close(code=Close.TRY_AGAIN, reason="the server is not ready")
         return
     game, loop = runtime.game, asyncio.get_running_loop()
-    inbox: asyncio.Queue[object] = asyncio.Queue()
-    conn = Conn(loop=loop, deliver=inbox.put_nowait)  # conn.post: from any thread
+    inbox = Inbox()
+    conn = Conn(loop=loop, deliver=inbox.put)  # conn.post: from any thread
     try:
         async with asyncio.TaskGroup() as group:
             receiver = group.create_task(_receive(websocket, runtime.settings, conn, inbox))
@@ -74,9 +75,7 @@ async def play_socket(websocket: WebSocket) -> None:
         game.log(conn, "disconnect", {})
 
 
-async def _receive(
-    ws: WebSocket, settings: Settings, conn: Conn, inbox: asyncio.Queue[object]
-) -> None:
+async def _receive(ws: WebSocket, settings: Settings, conn: Conn, inbox: Inbox) -> None:
     """Frames into the queue until the client goes, or sends no ``hello`` in time, or
     (after its hello, however long its answer took) stays silent too long. One timeout,
     moved at most once a second (not a task per frame, as ``wait_for`` makes, nor a
@@ -92,9 +91,9 @@ async def _receive(
                 while True:
                     message = await ws.receive()
                     if message["type"] == "websocket.disconnect":
-                        inbox.put_nowait(_Gone())
+                        inbox.put(_Gone())
                         return
-                    inbox.put_nowait(_Frame(message.get("text")))
+                    inbox.put(_Frame(message.get("text")))
                     last = loop.time()
                     if conn.greeted and last - moved >= 1.0:
                         deadline.reschedule(last + settings.idle_timeout_seconds)
@@ -102,11 +101,11 @@ async def _receive(
         except TimeoutError:
             if conn.greeted and loop.time() < last + settings.idle_timeout_seconds:
                 continue  # the hello deadline passed after the hello: now the idle one
-            inbox.put_nowait(_Gone(timed_out=True))
+            inbox.put(_Gone(timed_out=True))
             return
 
 
-async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: asyncio.Queue[object]) -> None:
+async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: Inbox) -> None:
     """Answer frames and signals in order until the socket closes."""
     try:
         while True:
