@@ -18,7 +18,10 @@ another key is *doubled*.
 The same clients, N and rate then run against a minimal FastAPI/uvicorn websocket echo
 (benchmarks/_echo_server.py: ``assistlab serve``'s own uvicorn settings, serving an app
 that answers each key with a ``step`` and an ``ack`` at once), and our keys/s and p99
-are printed as ratios to it. The last line is::
+are printed as ratios to it. The server's CPU and memory over the window come from
+``/proc/<pid>``, and ``steal %`` is the share of the server's core that the hypervisor
+gave to another guest meanwhile (``/proc/stat``). Server CPU plus steal near 100 means
+a saturated core. The last line is::
 
     clients=N keys_per_s=X step_p99_ms=Y ack_p99_ms=Z lost_steps=L doubled_steps=D echo_ratio=R
 
@@ -258,6 +261,22 @@ def usage(pid: int) -> Usage | None:
     return Usage(cpu, mem.get("VmRSS", math.nan), mem.get("VmHWM", math.nan), time.time())
 
 
+def core_ticks(core: int | None) -> tuple[int, int] | None:
+    """(stolen, all) clock ticks of ``core`` (every core: None) from /proc/stat: time the
+    hypervisor gave another guest while this one wanted the CPU (the "steal" column)."""
+    label = "cpu" if core is None else f"cpu{core}"
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        fields = line.split()
+        if fields and fields[0] == label and len(fields) > 8:
+            ticks = [int(v) for v in fields[1:9]]  # user .. steal
+            return ticks[7], sum(ticks)
+    return None
+
+
 # --- the clients ----------------------------------------------------------------------
 
 
@@ -301,9 +320,9 @@ def run_clients(srv: Server, plan: Plan, tmp: Path) -> dict[str, Any]:
         t0 = start + plan.ramp_s + plan.settle_s
         t1 = t0 + plan.seconds
         time.sleep(max(0.0, t0 - time.time()))
-        before = usage(srv.proc.pid)
+        before, stolen_before = usage(srv.proc.pid), core_ticks(1 if plan.pin else None)
         time.sleep(max(0.0, t1 - time.time()))
-        after = usage(srv.proc.pid)
+        after, stolen_after = usage(srv.proc.pid), core_ticks(1 if plan.pin else None)
         deadline = t1 + DRAIN_S + ANSWER_TIMEOUT_S + 30.0
         for proc in procs:
             try:
@@ -319,7 +338,11 @@ def run_clients(srv: Server, plan: Plan, tmp: Path) -> dict[str, Any]:
         if not out.exists():
             raise RuntimeError(f"a client process wrote nothing:\n{log.read_text()[-3000:]}")
         results.append(json.loads(out.read_text()))
-    return {"procs": results, "server_before": before, "server_after": after}
+    steal = math.nan
+    if stolen_before is not None and stolen_after is not None:
+        ticks = stolen_after[1] - stolen_before[1]
+        steal = 100.0 * (stolen_after[0] - stolen_before[0]) / ticks if ticks > 0 else math.nan
+    return {"procs": results, "server_before": before, "server_after": after, "steal": steal}
 
 
 def _wait_ready(procs: list[subprocess.Popen[bytes]], logs: list[Path]) -> None:
@@ -384,6 +407,7 @@ def summarise(kind: str, raw: dict[str, Any], plan: Plan, t0: float) -> dict[str
         "step_ms": step,
         "ack_ms": ack,
         "server_cpu_pct": cpu,
+        "server_core_steal_pct": raw["steal"],
         "server_rss_mb": rss,
         "server_peak_rss_mb": peak,
         "client_cpu_pct": [proc["cpu_pct"] for proc in raw["procs"]],
@@ -460,6 +484,7 @@ def print_report(rows: list[dict[str, Any]], db: dict[str, Any], backend: str) -
             "max",
             "cpu %",
             "cpu ms/key",
+            "steal %",
             "rss MB",
             "client cpu %",
             "errors",
@@ -480,13 +505,14 @@ def print_report(rows: list[dict[str, Any]], db: dict[str, Any], backend: str) -
                 r["ack_ms"]["max"],
                 r["server_cpu_pct"],
                 r["server_cpu_pct"] * 10.0 / r["keys_per_s"] if r["keys_per_s"] else math.nan,
+                r["server_core_steal_pct"],
                 r["server_rss_mb"],
                 "+".join(C.fmt(v, 0) for v in r["client_cpu_pct"]),
                 r["errors"],
             ]
             for r in rows
         ],
-        digits=[0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 0, 2, 1, 0, 0],
+        digits=[0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 0, 2, 0, 1, 0, 0],
     )
     print(
         f"\ndatabase check ({backend}): {db['keys_sent']:,} keys sent, {db['keys_acked']:,} "
