@@ -79,6 +79,47 @@ def test_a_failed_batch_acknowledges_nothing_resyncs_and_loses_nothing(
     assert writer.failures == 1
 
 
+@pytest.mark.postgres
+def test_the_writer_recovers_when_the_server_drops_its_connection(
+    tmp_path: Path, postgres_url: str
+) -> None:
+    # The writer keeps one connection of its own. When PostgreSQL drops it (a restart,
+    # here pg_terminate_backend of every session of the database), the next batch fails
+    # (nothing acknowledged, a resync), and the batch after it runs on a fresh one.
+    app = _make_app(tmp_path, url=postgres_url)
+    with TestClient(app) as client:
+        token = _participant(app)
+        writer = app.state.runtime.game.writer
+        with client.websocket_connect("/ws") as raw:
+            ws = Sock(raw, token)
+            ws.hello()
+            ws.press(0, "up")  # stored and acked: the writer's connection is open
+            admin = sa.create_engine(postgres_url, poolclass=sa.pool.NullPool)
+            with admin.connect() as c:
+                killed = c.execute(
+                    sa.text(
+                        "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                        "WHERE datname = current_database() AND pid <> pg_backend_pid()"
+                    )
+                ).scalar_one()
+            admin.dispose()
+            assert killed >= 1
+            ws.key(1, "up")
+            assert ws.until("step", seq=1)["seq"] == 1
+            error = ws.recv()
+            assert (error["type"], error["code"]) == ("error", "write_failed")
+            state = ws.recv()
+            assert (state["type"], state["acked"]) == ("state", 0)
+            ws.press(1, "up")  # re-sent: stored on the writer's fresh connection
+            ws.press(2, "rotate")
+        assert [(q, INPUT_NAMES[k]) for _, q, k in _stored(app)] == [
+            (0, "up"),
+            (1, "up"),
+            (2, "rotate"),
+        ]
+        assert writer.failures == 1
+
+
 def test_a_failed_batch_of_a_trials_last_key_moves_on_once_stored(tmp_path: Path) -> None:
     app = _make_app(tmp_path, extra="max_steps = 2\n")
     with TestClient(app) as client:
