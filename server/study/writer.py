@@ -188,9 +188,8 @@ class StepWriter:
         counters."""
         self.batch_s = batch_ms / 1000.0
         self.batch_rows = batch_rows
-        # Rows wait in a deque (append and popleft are atomic) and do not wake the
-        # thread one by one: a wake-up per key made the thread runnable ~2,000 times a
-        # second, each time taking the GIL (and, on one core, the CPU) from the loop.
+        # Rows wait in a deque (append and popleft are atomic) while the thread sleeps
+        # through the window: a row does not wake it (only the first of a window does).
         self._pending: deque[PendingStep | PendingEvent] = deque()
         self._work = threading.Event()  # something is pending (set once, not per row)
         self._now = threading.Event()  # store without waiting out the window
@@ -245,8 +244,8 @@ class StepWriter:
     def _loop(self) -> None:
         while True:
             self._work.wait()
-            # The batch window: the rows of other sockets gather meanwhile (a trial's
-            # end, a full batch, a flush or stop cuts it short).
+            # The batch window: the rows of other sockets gather meanwhile (a full
+            # batch, a flush or stop cuts it short).
             self._now.wait(self.batch_s)
             # cleared before the rows are taken: a row that comes after sets them again
             self._work.clear()
