@@ -110,11 +110,7 @@ class Database:
     def write(self, *, urgent: bool = False) -> Iterator[Session]:
         """One unit of work: committed when the block ends, rolled back if it raises.
         ``urgent`` (the keypress writer's batches): first in the queue for SQLite's lock."""
-        if self._write_lock is None:
-            with self.sessions.begin() as session:
-                yield session
-            return
-        with self._write_lock.hold(urgent=urgent), self.sessions.begin() as session:
+        with self.write_turn(urgent=urgent), self.sessions.begin() as session:
             yield session
 
     @contextmanager

@@ -308,7 +308,6 @@ class StepWriter:
         stamp = proc(now) if proc is not None else now
         params = []
         for row in rows:
-            row["received_at"] = now
             v = list(values(row))
             for i, process in processors:
                 v[i] = process(v[i])
@@ -348,12 +347,12 @@ class StepWriter:
                     kept = [p for p in steps if id(p.conn) not in fenced]
                 rows = [p.row for p in kept]
                 now = utcnow()  # the batch's received_at: when it was stored
+                for row in rows:
+                    row["received_at"] = now
                 if rows and fast:
                     if not self._insert_fast(s, rows, now):
                         raise _Slow()
                 elif rows:
-                    for row in rows:
-                        row["received_at"] = now
                     stored = {(e, q) for e, q in s.execute(self._insert_steps, rows)}
                     bad = {id(p.conn) for p in kept if (p.episode_id, p.seq) not in stored}
                     if bad:
