@@ -18,6 +18,9 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import pytest
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
@@ -632,6 +635,45 @@ def test_a_finished_state_sends_the_fields_its_row_says() -> None:
     ],
 )
 def test_the_fast_encoding_of_steps_and_acks_is_pydantic_s_text(frame: Any) -> None:
-    # encode() writes the two frames sent for every key without pydantic's serialiser;
-    # what a client receives must not change by a byte.
-    assert protocol.encode(frame) == frame.model_dump_json(exclude_none=True)
+    # The game writes the two frames sent for every key without a model (step_text,
+    # ack_text); what a client receives must not change by a byte.
+    fast = (
+        protocol.step_text(**frame.model_dump(exclude={"type"}))
+        if isinstance(frame, protocol.Step)
+        else protocol.ack_text(**frame.model_dump(exclude={"type"}))
+    )
+    assert protocol.encode(fast) == frame.model_dump_json(exclude_none=True)
+
+
+@hypothesis_settings(max_examples=300, deadline=None)
+@given(
+    episode=st.text(min_size=1, max_size=40),
+    seq=st.integers(0, 2**53),
+    effect=st.sampled_from(["moved", "wrong_axis", "blocked", "rotated"]),
+    action=st.sampled_from(["keep", "switch"]),
+    x=st.integers(-(2**31), 2**31),
+    y=st.integers(-(2**31), 2**31),
+    mode=st.sampled_from(["H", "V"]),
+    done=st.booleans(),
+    reached=st.booleans(),
+)
+def test_step_text_and_ack_text_are_the_models_text_for_any_fields(
+    episode: str,
+    seq: int,
+    effect: str,
+    action: str,
+    x: int,
+    y: int,
+    mode: str,
+    done: bool,
+    reached: bool,
+) -> None:
+    """Any episode id (quotes, backslashes, control characters, lone surrogates aside:
+    pydantic cannot encode those), any sequence number and coordinates."""
+    fields: dict[str, Any] = dict(
+        effect=effect, action=action, x=x, y=y, mode=mode, done=done, reached=reached
+    )
+    step = protocol.Step(episode=episode, seq=seq, **fields)
+    assert protocol.encode(protocol.step_text(episode, seq, **fields)) == step.model_dump_json()
+    ack = protocol.Ack(episode=episode, seq=seq)
+    assert protocol.encode(protocol.ack_text(episode, seq)) == ack.model_dump_json()

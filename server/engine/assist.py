@@ -37,6 +37,31 @@ Condition = Literal["direct", "timeopt", "prior", "learned"]
 _CACHE_LIMIT = 500_000
 
 
+def expected_costs(
+    belief: NDArray[np.float64],
+    keep: NDArray[np.float64],
+    switch: NDArray[np.float64],
+    switch_cost: float,
+) -> tuple[float, float]:
+    """QMDP's two expectations over goals, ``b . Q_keep`` and ``b . (c_sw + Q_switch)``.
+
+    Once per live key, for a few goals, numpy's calls cost more than the sums: below
+    eight goals they run on Python floats, products added left to right from 0.0, which
+    is to the bit what ``belief @ q`` gives there with the OpenBLAS numpy ships (a test
+    compares); from eight goals on, BLAS's blocked sum is used as it is.
+    """
+    if belief.size >= _LIST_GOALS:
+        return float(belief @ keep), float(belief @ (switch_cost + switch))
+    q_keep = q_switch = 0.0
+    for p, k, v in zip(belief.tolist(), keep.tolist(), switch.tolist(), strict=True):
+        q_keep += p * k
+        q_switch += p * (switch_cost + v)
+    return q_keep, q_switch
+
+
+_LIST_GOALS = 8
+
+
 @dataclass(frozen=True, slots=True)
 class Decision:
     """The chosen action and the belief-weighted expected cost of KEEP and SWITCH that
@@ -142,15 +167,14 @@ class Assistant:
         confident = bool(max(belief.tolist()) >= self.confidence) and not self._history_free
         steps = self._keep_sw_steps[u * 4 + effect]
         if self.horizon == 0:
-            qk = self._leaf[:, s]
-            qs = self._c_sw + self._leaf[:, world.switched[s]]
+            vk = self._leaf[:, s]
+            vs = self._leaf[:, world.switched[s]]
         else:
             ck = push_context(ctx, steps[KEEP], self.memory)
             cs = push_context(ctx, steps[SWITCH], self.memory)
-            qk = self._value(self.horizon, s, ck, confident)
-            qs = self._c_sw + self._value(self.horizon, int(world.switched[s]), cs, confident)
-        q_keep = float(belief @ qk)
-        q_switch = float(belief @ qs)
+            vk = self._value(self.horizon, s, ck, confident)
+            vs = self._value(self.horizon, int(world.switched[s]), cs, confident)
+        q_keep, q_switch = expected_costs(belief, vk, vs, self._c_sw)
         action = SWITCH if q_switch < q_keep - 1e-9 else KEEP
         return Decision(action, (q_keep, q_switch))
 

@@ -286,7 +286,79 @@ def update_belief(
 
     ``excluded[g]``: goals ruled out (the user stood on g's cell and the episode went
     on); they get probability 0 and are never revived by the clip.
+
+    This runs once per key on the live server, for a few goals, where numpy's call
+    overhead is most of the cost: below eight goals it works on Python floats, with
+    the same operations in the same order, so the result is the same to the bit (libm's
+    ``log`` and ``exp`` are the ones numpy calls on a CPU without AVX-512, and numpy sums
+    fewer than eight numbers left to right; a test compares both versions). A machine
+    where numpy has its own AVX-512 ``log`` may differ from it in the last bit either way.
     """
+    if belief.size >= _LIST_GOALS:
+        return _update_belief_arrays(belief, loglik, excluded=excluded, max_prob=max_prob)
+    log, exp, inf = math.log, math.exp, math.inf
+    logb = [
+        (log(p) if p > 0.0 else -inf if p == 0.0 else math.nan) + ll
+        for p, ll in zip(belief.tolist(), loglik.tolist(), strict=True)
+    ]
+    ex: list[bool] | None = None
+    if excluded is not None:
+        ex = excluded.tolist()
+        logb = [-inf if out else v for v, out in zip(logb, ex, strict=True)]
+    m = max(logb)
+    if not math.isfinite(m):  # every goal ruled out: the arrays' fallback
+        return _update_belief_arrays(belief, loglik, excluded=excluded, max_prob=max_prob)
+    b = [exp(v - m) for v in logb]
+    total = _fold(b)
+    b = [v / total for v in b]
+    if ex is not None and any(ex):
+        live = [i for i, out in enumerate(ex) if not out]
+        kept = _clip_list([b[i] for i in live], max_prob) if len(live) > 1 else [1.0]
+        full = [0.0] * len(b)
+        for i, v in zip(live, kept, strict=True):
+            full[i] = v
+        return np.array(full, dtype=np.float64)
+    return np.array(_clip_list(b, max_prob), dtype=np.float64)
+
+
+# Below this many goals update_belief works on lists; numpy's sum is pairwise (eight
+# accumulators) from eight numbers on, so a left-to-right sum would differ from it.
+_LIST_GOALS = 8
+
+
+def _fold(values: list[float]) -> float:
+    """``sum`` as numpy does it for fewer than eight numbers: left to right from 0.0."""
+    total = 0.0
+    for v in values:
+        total += v
+    return total
+
+
+def _clip_list(values: list[float], max_prob: float) -> list[float]:
+    """:func:`clip_belief` on a list of fewer than eight floats, to the bit."""
+    G = len(values)
+    top = values.index(max(values)) if G else 0
+    if G < 2 or values[top] <= max_prob:
+        return list(values)
+    rest = _fold(values[:top]) + _fold(values[top + 1 :])
+    if rest > 0:
+        out = [v / rest * (1.0 - max_prob) for v in values]
+        out[top] = max_prob
+        return out
+    out = [(1.0 - max_prob) / (G - 1)] * G
+    out[top] = max_prob
+    return out
+
+
+def _update_belief_arrays(
+    belief: NDArray[np.float64],
+    loglik: NDArray[np.float64],
+    *,
+    excluded: NDArray[np.bool_] | None = None,
+    max_prob: float = MAX_BELIEF,
+) -> NDArray[np.float64]:
+    """:func:`update_belief` in numpy: for eight goals or more, and the reference the
+    list version is tested against."""
     if 0.0 in belief.tolist():  # log 0 = -inf, on purpose: say nothing
         with np.errstate(divide="ignore"):
             logb = np.log(belief) + loglik

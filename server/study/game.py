@@ -64,9 +64,11 @@ from server.study.protocol import (
     Hello,
     KeyFrame,
     MapInfo,
-    ServerFrame,
+    Outgoing,
     State,
     Step,
+    ack_text,
+    step_text,
 )
 from server.study.repository import Repository
 from server.study.service import BadTransition, TrialSpec, advance
@@ -149,6 +151,10 @@ class Conn:
     greeted: bool = False  # a hello arrived (its unit of work may still be running)
     claim: int = 0  # the participant's socket_claims when this socket claimed it
     episode: Episode | None = None  # detached copy of the episode being played
+    # its id and condition as plain strings: read for every key, without the ORM's
+    # attribute machinery (set with the episode, by Game._begin)
+    episode_id: str = ""
+    condition: str = ""
     live: LiveEpisode | None = None
     expected: int = 0  # the next seq of the episode
     stored: int = -1  # the highest seq of the episode known to be stored
@@ -232,18 +238,19 @@ class Game:
         )
 
     @staticmethod
-    def step(episode_id: str, seq: int, rec: StepRecord, live: LiveEpisode) -> Step:
+    def step(episode_id: str, seq: int, rec: StepRecord, live: LiveEpisode) -> Outgoing:
+        """The ``step`` frame of an applied key, already encoded (one per key)."""
         x, y, mode = live.world.coords(rec.state_after)
-        return Step(
-            episode=episode_id,
-            seq=seq,
-            effect=EFFECT_NAMES[rec.effect],  # type: ignore[arg-type]
-            action=ACTION_NAMES[rec.action],  # type: ignore[arg-type]
-            x=x,
-            y=y,
-            mode="HV"[mode],  # type: ignore[arg-type]
-            done=rec.done,
-            reached=rec.reached,
+        return step_text(
+            episode_id,
+            seq,
+            EFFECT_NAMES[rec.effect],
+            ACTION_NAMES[rec.action],
+            x,
+            y,
+            "HV"[mode],
+            rec.done,
+            rec.reached,
         )
 
     # --- hello ------------------------------------------------------------------------
@@ -259,9 +266,9 @@ class Game:
         conn.participant_id = participant_id
         return participant_id
 
-    def hello(self, conn: Conn, frame: Hello, participant_id: str) -> list[ServerFrame]:
+    def hello(self, conn: Conn, frame: Hello, participant_id: str) -> list[Outgoing]:
         """Claim the participant for ``conn`` and rebuild its episode (a unit of work)."""
-        frames: list[ServerFrame] = []
+        frames: list[Outgoing] = []
         with self.db.write() as s:
             repo = Repository(s)
             participant = repo.lock_participant(participant_id)
@@ -322,11 +329,11 @@ class Game:
 
     def _open(
         self, s: Session, participant: Participant, *, reload: bool
-    ) -> tuple[Episode | None, LiveEpisode | None, Records, list[ServerFrame]]:
+    ) -> tuple[Episode | None, LiveEpisode | None, Records, list[Outgoing]]:
         """The episode to play, rebuilt: the running one or the next trial's (None: all
         played; the participant is then completed). A reload applies the refresh policy;
         an episode that does not replay is ended as ``unreplayable``."""
-        notes: list[ServerFrame] = []
+        notes: list[Outgoing] = []
         first = True
         while True:
             episode = next_episode(s, self.study, participant, self.cache)
@@ -420,6 +427,8 @@ class Game:
     ) -> None:
         conn.epoch += 1  # rows of the state before are dropped by the writer
         conn.episode, conn.live, conn.records = episode, live, records
+        conn.episode_id = episode.id if episode is not None else ""
+        conn.condition = episode.condition if episode is not None else ""
         conn.upcoming, conn.opening = upcoming, None
         conn.stored = max(records) if records else -1
         conn.expected = conn.stored + 1
@@ -455,7 +464,7 @@ class Game:
         conn.budget -= 1
         return True
 
-    def signal(self, conn: Conn, signal: object) -> list[ServerFrame]:
+    def signal(self, conn: Conn, signal: object) -> list[Outgoing]:
         """A signal of the writer or the claim watch that needs no database: the ack of
         stored keys, or Closing when the socket lost its claim or token."""
         if isinstance(signal, Stored):
@@ -471,7 +480,7 @@ class Game:
 
     # --- keys -------------------------------------------------------------------------
 
-    def key(self, conn: Conn, frame: KeyFrame) -> list[ServerFrame] | None:
+    def key(self, conn: Conn, frame: KeyFrame) -> list[Outgoing] | None:
         """Apply a key in memory and queue its row; the frames to send now. None: the key
         names another episode, answer it from the database (:meth:`old_key`)."""
         seq = frame.seq
@@ -479,8 +488,8 @@ class Game:
             if not conn.claim:
                 raise FrameError(ErrorCode.HELLO_FIRST, "send hello before keys", seq=seq)
             raise FrameError(ErrorCode.EPISODE_OVER, "every trial is over", seq=seq)
-        episode, live = conn.episode, conn.live
-        if frame.episode != episode.id:
+        live, episode_id = conn.live, conn.episode_id
+        if frame.episode != episode_id:
             return None
         if conn.broken:
             raise FrameError(
@@ -490,9 +499,9 @@ class Game:
             rec = conn.records.get(seq)
             if rec is None:
                 raise FrameError(ErrorCode.SEQ_REPEAT, f"key {seq} was never applied", seq=seq)
-            again: list[ServerFrame] = [self.step(episode.id, seq, rec, live)]
+            again: list[Outgoing] = [self.step(episode_id, seq, rec, live)]
             if seq <= conn.stored:
-                again.append(Ack(episode=episode.id, seq=conn.stored))
+                again.append(ack_text(episode_id, conn.stored))
             return again
         if seq > conn.expected:
             raise FrameError(
@@ -500,7 +509,7 @@ class Game:
                 f"key {seq} arrived before key {conn.expected}; re-send from {conn.expected}",
                 seq=seq,
                 expected=conn.expected,
-                episode=episode.id,
+                episode=episode_id,
             )
         if live.done:
             raise FrameError(ErrorCode.EPISODE_OVER, "the trial has ended", seq=seq)
@@ -521,8 +530,8 @@ class Game:
             raise
         decision_us = (perf_counter_ns() - t0) / 1e3
         conn.expected, conn.records[seq] = seq + 1, rec
-        row = step_row(rec, seq=seq, condition=episode.condition, decision_us=decision_us)
-        row.update(episode_id=episode.id, client_time_ms=frame.client_ms)
+        row = step_row(rec, seq=seq, condition=conn.condition, decision_us=decision_us)
+        row.update(episode_id=episode_id, client_time_ms=frame.client_ms)
         ends = opens = None
         if rec.done:  # the episode's outcome and totals go with its last row
             conn.ending = True
@@ -531,8 +540,8 @@ class Game:
             conn.opening = self._opening(conn)
             if conn.opening is not None:
                 opens = conn.opening.episode
-        self.writer.submit(PendingStep(conn, conn.epoch, episode.id, seq, row, ends, opens))
-        return [self.step(episode.id, seq, rec, live)]
+        self.writer.submit(PendingStep(conn, conn.epoch, episode_id, seq, row, ends, opens))
+        return [self.step(episode_id, seq, rec, live)]
 
     def _opening(self, conn: Conn) -> Opening | None:
         """The next trial's episode, made in memory (None: take the unit of work)."""
@@ -548,7 +557,7 @@ class Game:
         episode = new_episode(self.study, conn.participant_id, spec, self.cache, version)
         return Opening(episode, self.cache.live(episode, mv))
 
-    def old_key(self, conn: Conn, frame: KeyFrame) -> list[ServerFrame]:
+    def old_key(self, conn: Conn, frame: KeyFrame) -> list[Outgoing]:
         """A key naming another episode (re-sent after its trial ended): its stored step
         and ack, or a refusal; never applied to the current episode (a read)."""
         with self.db.read() as s:
@@ -589,14 +598,14 @@ class Game:
 
     def stored(
         self, conn: Conn, episode_id: str, seq: int, *, opened: bool = False
-    ) -> list[ServerFrame]:
+    ) -> list[Outgoing]:
         """The writer stored ``conn``'s keys of ``episode_id`` up to ``seq``: the ack;
         ``opened``: with the key that ended the trial, the next trial's episode (its
         state follows the ack)."""
-        if conn.episode is None or episode_id != conn.episode.id or seq <= conn.stored:
+        if conn.episode is None or episode_id != conn.episode_id or seq <= conn.stored:
             return []
         conn.stored = seq
-        ack = Ack(episode=episode_id, seq=seq)
+        ack = ack_text(episode_id, seq)
         opening = conn.opening
         if not (opened and opening is not None and self.trial_over(conn)):
             return [ack]
@@ -608,7 +617,7 @@ class Game:
         """The key that ended the episode is stored: time for :meth:`next_trial`."""
         return conn.ending and conn.live is not None and conn.stored == conn.live.t - 1
 
-    def next_trial(self, conn: Conn) -> list[ServerFrame]:
+    def next_trial(self, conn: Conn) -> list[Outgoing]:
         """After the key that ended a trial is stored: the next trial's state (a unit of
         work; ``conn`` must still hold the claim)."""
         with self.db.write() as s:
@@ -620,7 +629,7 @@ class Game:
         self._begin(conn, episode, live, records, upcoming)
         return [*notes, self.state(conn)]
 
-    def resync(self, conn: Conn) -> list[ServerFrame]:
+    def resync(self, conn: Conn) -> list[Outgoing]:
         """After a failed write: the state as stored (a read); the client re-sends."""
         with self.db.read() as s:
             participant = s.get(Participant, conn.participant_id or "")

@@ -318,7 +318,7 @@ def step_row(rec: StepRecord, *, seq: int, condition: str, decision_us: float) -
         "state_input": rec.state_input,
         "action": rec.action,
         "state_after": rec.state_after,
-        "belief": [float(b) for b in rec.belief],
+        "belief": rec.belief.tolist(),  # Python floats, as float(b) for each gives
         "q_keep": rec.q[0] if compared else None,
         "q_switch": rec.q[1] if compared else None,
         "cost": rec.cost,

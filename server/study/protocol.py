@@ -12,8 +12,10 @@ passes can be stored on SQLite and PostgreSQL alike.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 from typing import Annotated, Literal
 
@@ -36,6 +38,7 @@ __all__ = [
     "Ack",
     "ClientFrame",
     "Close",
+    "Encoded",
     "ErrorCode",
     "ErrorFrame",
     "EventFrame",
@@ -43,11 +46,15 @@ __all__ = [
     "Hello",
     "KeyFrame",
     "MapInfo",
+    "Outgoing",
     "Ping",
     "Pong",
     "State",
     "Step",
+    "ack_text",
+    "encode",
     "parse_client_frame",
+    "step_text",
 ]
 
 # The five inputs, in the engine's order (server/engine INPUT_NAMES).
@@ -269,18 +276,57 @@ class Pong(_Frame):
 ServerFrame = State | Step | Ack | ErrorFrame | Pong
 
 
-def encode(frame: ServerFrame) -> str:
+@dataclass(frozen=True, slots=True)
+class Encoded:
+    """A ``step`` or an ``ack`` already in its wire text: the two frames sent for every
+    key, made by :func:`step_text` and :func:`ack_text` without building a model (a
+    model costs microseconds the keypress path does not have). The text is exactly
+    that of the :class:`Step` or :class:`Ack` with the same fields, which a test checks."""
+
+    text: str
+
+
+# What the game hands the socket to send: a model, or a step or ack already encoded.
+Outgoing = ServerFrame | Encoded
+
+
+def encode(frame: Outgoing) -> str:
     """A server frame as the JSON text sent (``None`` fields left out)."""
-    if type(frame) in _SCALAR_FRAMES:  # a step or an ack: the same text, at C speed
-        return _dump_scalars(frame.__dict__)
+    if isinstance(frame, Encoded):
+        return frame.text
     return frame.model_dump_json(exclude_none=True)
 
 
-# Frames whose every field is a str, int or bool that is never None: the two sent for
-# every key. Their text is pydantic's (fields in order, no spaces, UTF-8), which a test
-# checks.
-_SCALAR_FRAMES = frozenset({Step, Ack})
-_dump_scalars = json.JSONEncoder(ensure_ascii=False, separators=(",", ":")).encode
+@functools.lru_cache(maxsize=4096)
+def _quoted(text: str) -> str:
+    """A string as pydantic writes it: JSON, UTF-8 kept (an episode id, once per
+    episode and socket rather than once per key)."""
+    return json.dumps(text, ensure_ascii=False)
+
+
+def step_text(
+    episode: str,
+    seq: int,
+    effect: str,
+    action: str,
+    x: int,
+    y: int,
+    mode: str,
+    done: bool,
+    reached: bool,
+) -> Encoded:
+    """The text of ``Step(...)`` with these fields. ``effect``, ``action`` and ``mode``
+    are one of their literals (the engine's names): plain ASCII, never escaped."""
+    return Encoded(
+        f'{{"type":"step","episode":{_quoted(episode)},"seq":{seq:d},'
+        f'"effect":"{effect}","action":"{action}","x":{x:d},"y":{y:d},"mode":"{mode}",'
+        f'"done":{"true" if done else "false"},"reached":{"true" if reached else "false"}}}'
+    )
+
+
+def ack_text(episode: str, seq: int) -> Encoded:
+    """The text of ``Ack(episode=episode, seq=seq)``."""
+    return Encoded(f'{{"type":"ack","episode":{_quoted(episode)},"seq":{seq:d}}}')
 
 
 # --- parsing ----------------------------------------------------------------------------

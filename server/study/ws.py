@@ -31,8 +31,8 @@ from server.study.protocol import (
     FrameError,
     Hello,
     KeyFrame,
+    Outgoing,
     Pong,
-    ServerFrame,
     encode,
     parse_client_frame,
 )
@@ -144,7 +144,7 @@ async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: Inbox) -> None:
         await _close(ws, Closing(None, "server error: reconnect", Close.SERVER_ERROR))
 
 
-async def _answer(game: Game, conn: Conn, text: str) -> list[ServerFrame]:
+async def _answer(game: Game, conn: Conn, text: str) -> list[Outgoing]:
     try:
         frame = parse_client_frame(text)
         if isinstance(frame, KeyFrame):
@@ -172,7 +172,7 @@ async def _unit(game: Game, fn: Callable[P, T], *args: P.args, **kwargs: P.kwarg
     return await loop.run_in_executor(game.pool, functools.partial(fn, *args, **kwargs))
 
 
-async def _send(ws: WebSocket, frames: list[ServerFrame]) -> None:
+async def _send(ws: WebSocket, frames: list[Outgoing]) -> None:
     for frame in frames:
         await ws.send_text(encode(frame))
 

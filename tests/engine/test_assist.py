@@ -7,9 +7,12 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from server.engine.assist import Assistant, Decision
+from server.engine.assist import Assistant, Decision, expected_costs
 from server.engine.features import FeatureSet, encode_step, push_context
 from server.engine.maps import MODE_H, MODE_V, load_map, parse_map
 from server.engine.predictor import UserModel
@@ -284,3 +287,26 @@ def test_assistant_on_a_bundled_map_switches_sometimes() -> None:
     acts = [a.decide(s, ctx, u, e, b).action for s, ctx, u, e, b in random_nodes(world, rng, 60, 2)]
     assert KEEP in acts
     assert SWITCH in acts
+
+
+@hypothesis_settings(max_examples=500, deadline=None)
+@given(
+    data=st.data(),
+    goals=st.integers(1, 10),
+    switch_cost=st.sampled_from([0.0, 0.5, 1.0, 2.75]),
+)
+def test_expected_costs_are_numpy_s_dot_products_to_the_bit(
+    data: st.DataObject, goals: int, switch_cost: float
+) -> None:
+    """The decision's two expectations, on lists below eight goals, are exactly
+    ``float(b @ q_keep)`` and ``float(b @ (c_sw + q_switch))``: the same decisions and
+    the same stored q values as before they left numpy."""
+    raw = data.draw(st.lists(st.floats(0.0, 1.0), min_size=goals, max_size=goals))
+    belief = np.array(raw) / (sum(raw) or 1.0)
+    costs = st.floats(0.0, 1e4, allow_subnormal=False)
+    keep = np.array(data.draw(st.lists(costs, min_size=goals, max_size=goals)))
+    switch = np.array(data.draw(st.lists(costs, min_size=goals, max_size=goals)))
+    got = expected_costs(belief, keep, switch, switch_cost)
+    want = (float(belief @ keep), float(belief @ (switch_cost + switch)))
+    assert got == want
+    assert all(type(v) is float for v in got)

@@ -3,8 +3,14 @@
 
 from __future__ import annotations
 
+import math
+
+import hypothesis
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 
 from server.engine.assist import Assistant
 from server.engine.episode import run_episode
@@ -14,6 +20,7 @@ from server.engine.predictor import (
     MAX_BELIEF,
     MaxEntPrior,
     UserModel,
+    _update_belief_arrays,
     clip_belief,
     uniform_belief,
     update_belief,
@@ -103,6 +110,37 @@ def test_update_belief_is_bayes_below_the_cap() -> None:
     out = update_belief(b, np.log(lik))
     want = b * lik / np.sum(b * lik)
     assert np.allclose(out, want)
+
+
+_PROBS = st.one_of(
+    st.just(0.0),
+    st.floats(1e-300, 1.0),
+    st.floats(0.0, 1.0, allow_subnormal=True),
+)
+_LOGLIKS = st.one_of(st.floats(-60.0, 0.0), st.just(-math.inf), st.floats(-1e-12, 0.0))
+
+
+@hypothesis_settings(max_examples=600, deadline=None)
+@given(data=st.data(), goals=st.integers(1, 9))
+def test_update_belief_on_lists_is_the_numpy_update_to_the_bit(
+    data: st.DataObject, goals: int
+) -> None:
+    """The list version (below eight goals, once per live key) returns exactly the
+    numpy version's floats: any belief (zeros included, not normalised), any
+    log-likelihood (-inf included), any exclusion, any cap."""
+    belief = np.array(data.draw(st.lists(_PROBS, min_size=goals, max_size=goals)))
+    hypothesis.assume(belief.sum() > 0)
+    loglik = np.array(data.draw(st.lists(_LOGLIKS, min_size=goals, max_size=goals)))
+    excluded = data.draw(
+        st.none() | st.lists(st.booleans(), min_size=goals, max_size=goals).map(np.array)
+    )
+    max_prob = data.draw(st.sampled_from([MAX_BELIEF, 0.5, 0.9, 1.0]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        want = _update_belief_arrays(belief, loglik, excluded=excluded, max_prob=max_prob)
+        got = update_belief(belief, loglik, excluded=excluded, max_prob=max_prob)
+    assert got.dtype == np.float64
+    assert got.shape == want.shape
+    assert got.tobytes() == want.tobytes(), (got.tolist(), want.tolist())
 
 
 def test_excluded_goals_get_zero_and_stay_zero() -> None:
