@@ -25,6 +25,13 @@ a saturated core. The last line is::
 
     clients=N keys_per_s=X step_p99_ms=Y ack_p99_ms=Z lost_steps=L doubled_steps=D echo_ratio=R
 
+``--pauses`` also puts a probe on each server's import path
+(benchmarks/_pause_probe/sitecustomize.py) and prints, for the window, the garbage
+collections by generation (count, total and longest) and the times a thread of the
+server that sleeps 5 ms at a time woke more than 10 ms late: moments when the whole
+process stood still. ``--set NAME=VALUE`` (repeatable) runs the app server (not the
+echo) with the setting ``NAME`` (docs/settings.md), e.g. ``--set write_batch_ms=10``.
+
 On Linux the servers are pinned to core 1 and the clients (and this process) to core 0
 (``--no-pin``: nothing is pinned). Everything runs on loopback and stops by itself;
 the servers and client processes are killed when this script ends, Ctrl-C included
@@ -32,7 +39,7 @@ the servers and client processes are killed when this script ends, Ctrl-C includ
 
 Usage: python benchmarks/load.py [--clients N] [--rate R] [--seconds T]
        [--database-url URL] [--client-procs P] [--join-rate J] [--settle S]
-       [--json PATH] [--quick] [--no-pin]
+       [--pauses] [--set NAME=VALUE ...] [--json PATH] [--quick] [--no-pin]
 """
 
 from __future__ import annotations
@@ -89,6 +96,8 @@ class Plan:
     client_procs: int
     pin: bool
     run_id: str
+    pauses: bool = False  # the pause probe in the servers
+    settings: tuple[tuple[str, str], ...] = ()  # --set, for the app server
 
     @property
     def offered(self) -> float:
@@ -127,14 +136,23 @@ def _die_with_parent() -> None:
 
 
 def spawn(
-    cmd: list[str], *, log: Path, core: int | None, pipes: bool = False
+    cmd: list[str],
+    *,
+    log: Path,
+    core: int | None,
+    pipes: bool = False,
+    path: tuple[Path, ...] = (),
+    extra_env: dict[str, str] | None = None,
 ) -> subprocess.Popen[bytes]:
     """A child in a session of its own (Ctrl-C reaches only this script, which then
-    stops it), on ``core`` if given, with this checkout first on its import path."""
+    stops it), on ``core`` if given, with ``path`` and this checkout first on its import
+    path and ``extra_env`` in its environment."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("ASSISTLAB_")}
     env.pop("DATABASE_URL", None)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    env.update(ASSISTLAB_WORKERS="1", ASSISTLAB_TRAINER="off")
+    env.pop("LOAD_PAUSE_LOG", None)
+    first = [str(p) for p in (*path, ROOT)]
+    env["PYTHONPATH"] = os.pathsep.join([*first, *filter(None, [env.get("PYTHONPATH")])])
+    env.update(ASSISTLAB_WORKERS="1", ASSISTLAB_TRAINER="off", **(extra_env or {}))
 
     def before_exec() -> None:
         _die_with_parent()
@@ -190,10 +208,11 @@ class Server:
     url: str
     proc: subprocess.Popen[bytes]
     log: Path
+    pauses: Path | None = None  # the pause probe's log (--pauses)
 
 
 @contextmanager
-def server(kind: str, database_url: str, study: Path, tmp: Path, pin: bool) -> Iterator[Server]:
+def server(kind: str, database_url: str, study: Path, tmp: Path, plan: Plan) -> Iterator[Server]:
     """``assistlab serve --workers 1`` (or the echo in its clothes) on a free loopback
     port; yields once ``/healthz`` answers, stops it (gracefully first) afterwards."""
     port = free_port()
@@ -201,11 +220,16 @@ def server(kind: str, database_url: str, study: Path, tmp: Path, pin: bool) -> I
     cmd = [sys.executable, *entry, "serve", "--host", "127.0.0.1", "--port", str(port)]
     cmd += ["--database-url", database_url, "--study", str(study), "--workers", "1"]
     log = tmp / f"{kind}.log"
-    proc = spawn(cmd, log=log, core=1 if pin else None)
+    env = {f"ASSISTLAB_{k.upper()}": v for k, v in plan.settings} if kind == "assistlab" else {}
+    pauses = tmp / f"{kind}-pauses.log" if plan.pauses else None
+    if pauses is not None:
+        env["LOAD_PAUSE_LOG"] = str(pauses)
+    probe = (BENCH / "_pause_probe",) if pauses is not None else ()
+    proc = spawn(cmd, log=log, core=1 if plan.pin else None, path=probe, extra_env=env)
     url = f"http://127.0.0.1:{port}"
     try:
         _wait_healthy(url, proc, log, echo=kind == "echo")
-        yield Server(kind, url, proc, log)
+        yield Server(kind, url, proc, log, pauses)
     finally:
         stop(proc)
 
@@ -342,7 +366,39 @@ def run_clients(srv: Server, plan: Plan, tmp: Path) -> dict[str, Any]:
     if stolen_before is not None and stolen_after is not None:
         ticks = stolen_after[1] - stolen_before[1]
         steal = 100.0 * (stolen_after[0] - stolen_before[0]) / ticks if ticks > 0 else math.nan
-    return {"procs": results, "server_before": before, "server_after": after, "steal": steal}
+    paused = read_pauses(srv.pauses, t0, t1) if srv.pauses is not None else None
+    return {
+        "procs": results,
+        "server_before": before,
+        "server_after": after,
+        "steal": steal,
+        "pauses": paused,
+    }
+
+
+def read_pauses(log: Path, t0: float, t1: float) -> dict[str, Any]:
+    """The pause probe's lines of the window ``[t0, t1]``: collections by generation and
+    late wake-ups (benchmarks/_pause_probe/sitecustomize.py)."""
+    gcs: dict[int, list[float]] = {0: [], 1: [], 2: []}
+    late: list[float] = []
+    lines = log.read_text().splitlines() if log.exists() else []
+    for line in lines:
+        kind, *fields = line.split()
+        if not fields or not t0 <= float(fields[0]) <= t1:
+            continue
+        if kind == "gc":
+            gcs[int(fields[1])].append(float(fields[2]))
+        elif kind == "late":
+            late.append(float(fields[1]))
+    return {
+        "probe_lines": len(lines),
+        "late_wakeups": len(late),
+        "late_max_ms": max(late, default=0.0),
+        "gc": {
+            str(g): {"n": len(v), "total_ms": sum(v), "max_ms": max(v, default=0.0)}
+            for g, v in gcs.items()
+        },
+    }
 
 
 def _wait_ready(procs: list[subprocess.Popen[bytes]], logs: list[Path]) -> None:
@@ -415,6 +471,7 @@ def summarise(kind: str, raw: dict[str, Any], plan: Plan, t0: float) -> dict[str
         **counts,
         "errors": len(errors),
         "error_samples": errors[:5],
+        "pauses": raw.get("pauses"),
     }
 
 
@@ -531,6 +588,18 @@ def print_report(rows: list[dict[str, Any]], db: dict[str, Any], backend: str) -
         )
         if r["error_samples"]:
             print(f"{r['server']} first errors: {r['error_samples']}")
+        paused = r.get("pauses")
+        if paused is not None:
+            gcs = ", ".join(
+                f"gen{g} {v['n']} ({v['total_ms']:.0f} ms, longest {v['max_ms']:.1f})"
+                for g, v in paused["gc"].items()
+            )
+            print(
+                f"{r['server']} pauses in the window: {paused['late_wakeups']} wake-ups over "
+                f"10 ms late (longest {paused['late_max_ms']:.1f} ms); collections: {gcs}"
+            )
+            if not paused["probe_lines"]:
+                print(f"{r['server']} pauses: the probe wrote nothing (a sitecustomize ahead?)")
 
 
 def main() -> int:
@@ -552,6 +621,18 @@ def main() -> int:
         help=f"seconds between the ramp's last join and the window ({SETTLE_S:g}; --quick 1)",
     )
     p.add_argument(
+        "--pauses",
+        action="store_true",
+        help="probe the servers for collections and stalls (benchmarks/_pause_probe)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a setting of the app server (docs/settings.md), e.g. write_batch_ms=10",
+    )
+    p.add_argument(
         "--no-echo",
         action="store_true",
         help="skip the echo server's run (no ratios; for quick comparisons of the app)",
@@ -565,6 +646,17 @@ def main() -> int:
         p.error("--clients and --client-procs must be >= 1, --rate and --seconds > 0")
     if not args.join_rate > 0 or args.settle < 0:
         p.error("--join-rate must be > 0 and --settle >= 0")
+    from server.config import Settings
+
+    chosen = []
+    for item in args.set:
+        name, eq, value = item.partition("=")
+        if not eq or name not in Settings.model_fields:
+            p.error(
+                f"--set wants NAME=VALUE with NAME a setting of docs/settings.md, got "
+                f"{item!r}; e.g. write_batch_ms=10, game_threads=2"
+            )
+        chosen.append((name, value))
     signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with &
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGHUP, _terminate)
@@ -577,6 +669,8 @@ def main() -> int:
         client_procs=min(args.client_procs, clients),
         pin=not args.no_pin and (os.cpu_count() or 1) > 1,
         run_id=secrets.token_hex(4),
+        pauses=args.pauses,
+        settings=tuple(chosen),
     )
     info = C.machine_info()
     if not args.quick:
@@ -610,7 +704,7 @@ def _run(plan: Plan, args: argparse.Namespace, info: dict[str, Any]) -> int:
         study.write_text(study_toml(plan))
         with _database(args.database_url, tmp) as db_url:
             t_start = time.time()
-            with server("assistlab", db_url, study, tmp, plan.pin) as srv:
+            with server("assistlab", db_url, study, tmp, plan) as srv:
                 ours_raw = run_clients(srv, plan, tmp)
             server_log = (tmp / "assistlab.log").read_text(errors="replace")
             tracebacks = server_log.count("Traceback")
@@ -619,7 +713,7 @@ def _run(plan: Plan, args: argparse.Namespace, info: dict[str, Any]) -> int:
         ours = summarise("assistlab", ours_raw, plan, _t0(ours_raw, t_start))
         echo: dict[str, Any] | None = None
         if not args.no_echo:
-            with server("echo", f"sqlite:///{tmp / 'echo.db'}", study, tmp, plan.pin) as srv:
+            with server("echo", f"sqlite:///{tmp / 'echo.db'}", study, tmp, plan) as srv:
                 echo_raw = run_clients(srv, plan, tmp)
             echo = summarise("echo", echo_raw, plan, _t0(echo_raw, t_start))
     print_report([ours] if echo is None else [ours, echo], db, backend)

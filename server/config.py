@@ -100,7 +100,7 @@ class Settings(BaseSettings):
 
     write_batch_ms: float = Field(default=5.0, gt=0, le=1000)
     """The keypress writer stores what is pending from all sockets every this many
-    milliseconds (and at once for the key that ends a trial)."""
+    milliseconds (a trial's last key included)."""
 
     write_batch_rows: int = Field(default=256, ge=1)
     """...or as soon as this many step rows are pending."""

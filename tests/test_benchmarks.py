@@ -50,11 +50,15 @@ FINAL_LINE = re.compile(
 @pytest.mark.slow
 def test_load_quick_run_loses_and_doubles_nothing(tmp_path: Path) -> None:
     """benchmarks/load.py --quick: a few clients for a few seconds against a real app
-    process and the echo server. Asserts the final line's format and that the database
-    check found no lost and no doubled key; not the timings."""
+    process and the echo server, with the pause probe and a setting. Asserts the final
+    line's format, that the database check found no lost and no doubled key, and that
+    the probe reported from both servers; not the timings."""
     out = tmp_path / "load.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "load.py"), "--quick", "--json", str(out)],
+        [
+            *(sys.executable, str(ROOT / "benchmarks" / "load.py"), "--quick", "--json", str(out)),
+            *("--pauses", "--set", "write_batch_ms=4"),
+        ],
         capture_output=True,
         text=True,
         timeout=300,
@@ -72,3 +76,9 @@ def test_load_quick_run_loses_and_doubles_nothing(tmp_path: Path) -> None:
     for server in ("assistlab", "echo"):
         assert figures[server]["errors"] == 0, figures[server]["error_samples"]
     assert figures["database"]["keys_acked"] > 0
+    assert figures["plan"]["settings"] == [["write_batch_ms", "4"]]
+    for server in ("assistlab", "echo"):  # --pauses: the probe ran in both servers
+        paused = figures[server]["pauses"]
+        assert paused["probe_lines"] >= 1
+        assert set(paused["gc"]) == {"0", "1", "2"}
+    assert "assistlab pauses in the window:" in proc.stdout
