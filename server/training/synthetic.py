@@ -10,7 +10,10 @@ it; rows are written in bulk. Participants are of platform ``bot``.
 
 from __future__ import annotations
 
+import base64
+import hashlib
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 import numpy as np
@@ -26,6 +29,12 @@ from server.study.repository import Repository
 from server.study.service import ensure_study, trial_plan
 
 __all__ = ["Filled", "fill_study"]
+
+
+def _synthetic_id(study_id: str, seed: int, index: int) -> str:
+    """A participant id like :func:`new_id`'s (22 URL-safe characters), derived, not drawn."""
+    digest = hashlib.sha256(f"assistlab.synthetic\x00{study_id}\x00{seed}\x00{index}".encode())
+    return base64.urlsafe_b64encode(digest.digest()[:16]).decode().rstrip("=")
 
 
 @dataclass(frozen=True)
@@ -51,7 +60,13 @@ def fill_study(
     """Add ``participants`` simulated, finished participants (status ``submitted``) with
     every episode and step of their plan. ``condition``: everyone's (between-subject);
     default the study's first. Episodes use the versions new episodes would get now.
-    ``platform``: theirs (``bot``; a test may make them look like MTurk workers)."""
+    ``platform``: theirs (``bot``; a test may make them look like MTurk workers).
+
+    The same ``seed`` into a study with the same number of participants gives the same
+    data: a participant's id (which seeds its plan's goals) comes from the study, the
+    seed and how many participants the study had before, and its episodes start one
+    microsecond apart in trial order. Two fills of one study must not run at once with
+    the same seed (their ids would clash)."""
     cls = resolve_population(population)
     cache = cache if cache is not None else EngineCache(study)
     condition = condition if condition is not None else study.conditions[0]
@@ -59,6 +74,7 @@ def fill_study(
     n_episodes = n_steps = 0
     with sessions.begin() as session:
         ensure_study(session, study)
+        before = session.scalar(sa.select(sa.func.count()).where(Participant.study_id == study.id))
         repo = Repository(session)
         versions = {
             cond: model_version_for(repo, study.id, cond)
@@ -88,7 +104,7 @@ def fill_study(
     for p in range(participants):
         now = utcnow()
         person = Participant(
-            id=new_id(),
+            id=_synthetic_id(study.id, seed, int(before or 0) + p),
             study_id=study.id,
             platform=platform,
             worker_id=f"synthetic-{tag}-{p}",
@@ -145,7 +161,7 @@ def fill_study(
                     "map_digest": episode.map_digest,
                     "goal": spec.goal,
                     "model_version": version,
-                    "started_at": now,
+                    "started_at": now + timedelta(microseconds=spec.index),  # trial order
                     "ended_at": utcnow(),
                     "outcome": "reached" if live.reached else "step_limit",
                     "n_steps": len(inputs),
