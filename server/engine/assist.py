@@ -46,9 +46,10 @@ def expected_costs(
     """QMDP's two expectations over goals, ``b . Q_keep`` and ``b . (c_sw + Q_switch)``.
 
     Once per live key, for a few goals, numpy's calls cost more than the sums: below
-    eight goals they run on Python floats, products added left to right from 0.0, which
-    is to the bit what ``belief @ q`` gives there with the OpenBLAS numpy ships (a test
-    compares); from eight goals on, BLAS's blocked sum is used as it is.
+    eight goals they run on Python floats, products added left to right from 0.0: to the
+    bit numpy's ``np.add.reduce(belief * q)``, and BLAS's ``belief @ q`` where BLAS does
+    not fuse multiply-adds (OpenBLAS on AVX-512 does: there they differ in the last
+    bits; a test checks both). From eight goals on, BLAS's blocked sum is used as it is.
     """
     if belief.size >= _LIST_GOALS:
         return float(belief @ keep), float(belief @ (switch_cost + switch))

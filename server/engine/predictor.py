@@ -289,10 +289,11 @@ def update_belief(
 
     This runs once per key on the live server, for a few goals, where numpy's call
     overhead is most of the cost: below eight goals it works on Python floats, with
-    the same operations in the same order, so the result is the same to the bit (libm's
-    ``log`` and ``exp`` are the ones numpy calls on a CPU without AVX-512, and numpy sums
-    fewer than eight numbers left to right; a test compares both versions). A machine
-    where numpy has its own AVX-512 ``log`` may differ from it in the last bit either way.
+    the same operations in the same order as :func:`_update_belief_arrays`, and libm's
+    ``log`` and ``exp``. Where numpy calls libm too (a CPU without AVX-512) the result
+    is the same to the bit; where numpy has its own AVX-512 ``log`` and ``exp`` the two
+    differ in the last bits (the tests check both: to the bit given the same ``log`` and
+    ``exp``, and to 1e-12 relative against numpy's own).
     """
     if belief.size >= _LIST_GOALS:
         return _update_belief_arrays(belief, loglik, excluded=excluded, max_prob=max_prob)

@@ -295,18 +295,30 @@ def test_assistant_on_a_bundled_map_switches_sometimes() -> None:
     goals=st.integers(1, 10),
     switch_cost=st.sampled_from([0.0, 0.5, 1.0, 2.75]),
 )
-def test_expected_costs_are_numpy_s_dot_products_to_the_bit(
+def test_expected_costs_are_numpy_s_sums_of_products(
     data: st.DataObject, goals: int, switch_cost: float
 ) -> None:
-    """The decision's two expectations, on lists below eight goals, are exactly
-    ``float(b @ q_keep)`` and ``float(b @ (c_sw + q_switch))``: the same decisions and
-    the same stored q values as before they left numpy."""
+    """The decision's two expectations, on lists below eight goals, are to the bit numpy's
+    elementwise products summed by numpy (``np.add.reduce(b * q)``, left to right below
+    eight numbers), on every CPU. BLAS's ``b @ q``, used from eight goals on, may fuse
+    the multiply-adds (OpenBLAS does on AVX-512 CPUs): within a few ulps of the sum's
+    magnitude of it, and the same floats from eight goals on."""
     raw = data.draw(st.lists(st.floats(0.0, 1.0), min_size=goals, max_size=goals))
     belief = np.array(raw) / (sum(raw) or 1.0)
     costs = st.floats(0.0, 1e4, allow_subnormal=False)
     keep = np.array(data.draw(st.lists(costs, min_size=goals, max_size=goals)))
     switch = np.array(data.draw(st.lists(costs, min_size=goals, max_size=goals)))
     got = expected_costs(belief, keep, switch, switch_cost)
-    want = (float(belief @ keep), float(belief @ (switch_cost + switch)))
-    assert got == want
     assert all(type(v) is float for v in got)
+    blas = (float(belief @ keep), float(belief @ (switch_cost + switch)))
+    if goals >= 8:
+        assert got == blas
+        return
+    sums = (
+        float(np.add.reduce(belief * keep)),
+        float(np.add.reduce(belief * (switch_cost + switch))),
+    )
+    assert got == sums
+    for value, q in zip(got, (keep, switch_cost + switch), strict=True):
+        scale = float(np.abs(belief * q).sum())
+        assert abs(value - float(belief @ q)) <= 4 * goals * np.finfo(float).eps * scale

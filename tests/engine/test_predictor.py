@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+from unittest import mock
 
 import hypothesis
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 from hypothesis import given
 from hypothesis import settings as hypothesis_settings
 from hypothesis import strategies as st
+from numpy.typing import NDArray
 
 from server.engine.assist import Assistant
 from server.engine.episode import run_episode
@@ -120,14 +122,21 @@ _PROBS = st.one_of(
 _LOGLIKS = st.one_of(st.floats(-60.0, 0.0), st.just(-math.inf), st.floats(-1e-12, 0.0))
 
 
-@hypothesis_settings(max_examples=600, deadline=None)
-@given(data=st.data(), goals=st.integers(1, 9))
-def test_update_belief_on_lists_is_the_numpy_update_to_the_bit(
+def _libm_log(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.log`` with libm's ``log`` (what ``math.log`` calls) for every element."""
+    inf, nan = math.inf, math.nan
+    return np.array(
+        [math.log(v) if v > 0.0 else -inf if v == 0.0 else nan for v in np.ravel(x).tolist()]
+    ).reshape(np.shape(x))
+
+
+def _libm_exp(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([math.exp(v) for v in np.ravel(x).tolist()]).reshape(np.shape(x))
+
+
+def _draw_update(
     data: st.DataObject, goals: int
-) -> None:
-    """The list version (below eight goals, once per live key) returns exactly the
-    numpy version's floats: any belief (zeros included, not normalised), any
-    log-likelihood (-inf included), any exclusion, any cap."""
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_] | None, float]:
     belief = np.array(data.draw(st.lists(_PROBS, min_size=goals, max_size=goals)))
     hypothesis.assume(belief.sum() > 0)
     loglik = np.array(data.draw(st.lists(_LOGLIKS, min_size=goals, max_size=goals)))
@@ -135,12 +144,47 @@ def test_update_belief_on_lists_is_the_numpy_update_to_the_bit(
         st.none() | st.lists(st.booleans(), min_size=goals, max_size=goals).map(np.array)
     )
     max_prob = data.draw(st.sampled_from([MAX_BELIEF, 0.5, 0.9, 1.0]))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    return belief, loglik, excluded, max_prob
+
+
+@hypothesis_settings(max_examples=600, deadline=None)
+@given(data=st.data(), goals=st.integers(1, 7))
+def test_update_belief_on_lists_is_the_numpy_update_to_the_bit_given_the_same_log_and_exp(
+    data: st.DataObject, goals: int
+) -> None:
+    """The list version (below eight goals, once per live key) does the numpy version's
+    arithmetic in the same order: with libm's log and exp inside both, the floats are
+    the same to the bit, for any belief (zeros included, not normalised), any
+    log-likelihood (-inf included), any exclusion, any cap. (numpy's own log and exp
+    are libm's on some CPUs and its own AVX-512 code on others; the next test bounds
+    that difference.)"""
+    belief, loglik, excluded, max_prob = _draw_update(data, goals)
+    with mock.patch.object(np, "log", _libm_log), mock.patch.object(np, "exp", _libm_exp):
         want = _update_belief_arrays(belief, loglik, excluded=excluded, max_prob=max_prob)
-        got = update_belief(belief, loglik, excluded=excluded, max_prob=max_prob)
+    got = update_belief(belief, loglik, excluded=excluded, max_prob=max_prob)
     assert got.dtype == np.float64
     assert got.shape == want.shape
     assert got.tobytes() == want.tobytes(), (got.tolist(), want.tolist())
+
+
+@hypothesis_settings(max_examples=600, deadline=None)
+@given(data=st.data(), goals=st.integers(1, 9))
+def test_update_belief_on_lists_is_numpy_s_own_update_to_a_few_ulps(
+    data: st.DataObject, goals: int
+) -> None:
+    """Against numpy's own log and exp, whichever this CPU gets: the same zeros, the
+    same cap, and every probability within 1e-12 relative (an ulp of a log-belief
+    near -700 is 1e-13 of the probability); from eight goals on, the same code."""
+    belief, loglik, excluded, max_prob = _draw_update(data, goals)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        want = _update_belief_arrays(belief, loglik, excluded=excluded, max_prob=max_prob)
+    got = update_belief(belief, loglik, excluded=excluded, max_prob=max_prob)
+    assert got.shape == want.shape
+    if excluded is not None:
+        assert (got[excluded] == 0.0).all() or excluded.all()
+    assert np.allclose(got, want, rtol=1e-12, atol=1e-300), (got.tolist(), want.tolist())
+    if goals >= 8:
+        assert got.tobytes() == want.tobytes()
 
 
 def test_excluded_goals_get_zero_and_stay_zero() -> None:
