@@ -667,21 +667,20 @@ def _study_database(args: argparse.Namespace, parser: _Parser) -> tuple[Settings
 
 
 def _models(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.db import make_engine, session_factory
+    from server.runtime import Database
     from server.study.repository import Repository
     from server.study.training import fit_prior
 
     settings, study = _study_database(args, parser)
-    engine = make_engine(settings.database_url)
-    try:
-        with session_factory(engine)() as session:
+    db = Database(settings.database_url)
+    try:  # the app's units of work: fit-prior writes one, the listing only reads
+        with db.write() if args.action == "fit-prior" else db.read() as session:
             repo = Repository(session)
             out: dict[str, Any]
             if args.action == "fit-prior":
                 fit = fit_prior(
                     session, study, min_steps=args.min_steps, include_bots=args.include_bots
                 )
-                session.commit()
                 out = {
                     "study": study.id,
                     "stored": fit.version is not None,
@@ -727,7 +726,7 @@ def _models(args: argparse.Namespace, parser: _Parser) -> int:
                     ],
                 }
     finally:
-        engine.dispose()
+        db.dispose()
     sys.stdout.write(json.dumps(out, indent=2) + "\n")
     return 0
 
