@@ -10,6 +10,10 @@ const page = JSON.parse(document.getElementById("page-data").textContent);
 const launch = page.launch;
 const study = page.study;
 const storeKey = `assistlab:${study.id}:${launch.assignment_id}`;
+// The survey's answers take no key until this long after it shows, and then only once
+// the worker clicks or tabs into them: the game's arrows and Space, still pressed when
+// the last trial ends, must not answer a question (docs/game.md).
+const SURVEY_PAUSE_MS = 1000;
 
 let token = null;
 let game = null;
@@ -292,9 +296,15 @@ function showSurvey() {
       button.disabled = false;
     }
   });
-  const first = form.querySelector("input, textarea");
-  if (first) first.dataset.autofocus = "";
+  // focus goes to the heading, not to the first answer (arrow keys would choose one),
+  // and the answers are inert for a moment: a click or Tab after it reaches them
+  form.inert = true;
+  form.dataset.paused = "1";
   show("survey");
+  setTimeout(() => {
+    form.inert = false;
+    delete form.dataset.paused;
+  }, SURVEY_PAUSE_MS);
 }
 
 async function finish(again, answers = {}) {

@@ -37,6 +37,7 @@ from tests.browser.test_flow import (
     _mturk_url,
     _play_trial,
     _steps,
+    keys_through_the_end_leave_the_survey_untouched,
     reload_mid_trial_resumes,
 )
 
@@ -159,6 +160,18 @@ def test_a_worker_plays_the_study_in_firefox_and_the_form_goes_to_the_sandbox(
         seqs = [seq for t, seq, _ in steps if t == trial]
         assert seqs == list(range(len(seqs))), (trial, seqs)
         assert seqs, trial
+
+
+def test_keys_through_the_end_of_the_game_leave_the_survey_untouched_in_firefox(
+    tab: Tab, server: dict[str, Any]
+) -> None:
+    tab.route(
+        r"https://workersandbox\.mturk\.com/.*",
+        "workersandbox.mturk.com",
+        lambda route: route.fulfill(200, "text/html", "<p id='mturk'>received</p>"),
+    )
+    keys_through_the_end_leave_the_survey_untouched(tab, server, "F-keys", "FA-keys")
+    _only_loopback(tab, server)
 
 
 def test_a_reload_in_firefox_resumes_the_trial(tab: Tab, server: dict[str, Any]) -> None:

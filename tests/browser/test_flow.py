@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -106,6 +107,9 @@ def _consent_and_start(page: Any, server: dict[str, Any], worker: str, assignmen
 
 def _answer_the_survey(page: Any) -> None:
     page.wait_for_selector("#screen-survey:not([hidden])")
+    # the answers take no input for a second (game keys must not answer them); a click
+    # before that is lost, as a worker's would be
+    page.wait_for_function("() => !document.querySelector('#survey-form').inert")
     for name, value in (("control", 5), ("helpfulness", 4), ("frustration", 2)):
         page.check(f"input[name='{name}'][value='{value}']")
     page.fill("textarea[name='comments']", "fine & <dandy>")
@@ -164,6 +168,57 @@ def test_a_worker_plays_the_study_and_the_form_goes_to_the_sandbox(
     steps = _steps(server["db"], "W1")
     assert [s[0] for s in steps].count(0) >= 3
     assert len(steps) == len(set((t, s) for t, s, _ in steps))
+
+
+def test_arrow_keys_pressed_through_the_end_of_the_game_leave_the_survey_untouched(
+    page: Any, server: dict[str, Any]
+) -> None:
+    page.route(
+        "https://workersandbox.mturk.com/**",
+        lambda route: route.fulfill(
+            status=200, content_type="text/html", body="<p id='mturk'>received</p>"
+        ),
+    )
+    keys_through_the_end_leave_the_survey_untouched(page, server, "W-keys", "A-keys")
+
+
+def keys_through_the_end_leave_the_survey_untouched(
+    page: Any, server: dict[str, Any], worker: str, assignment: str
+) -> None:
+    """The last trial's final key, then the game's keys held on (16 presses 250 ms apart,
+    as a worker still steering does) through the trial's end and the survey's arrival:
+    no answer is chosen, focus is on no answer, and the survey then works as usual.
+    (Shared with test_firefox.py; the caller intercepts the final POST.)"""
+    page.goto(_mturk_url(server, worker, assignment))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    page.click("#start-button")
+    assert _play_trial(page) == "next"
+    page.wait_for_function(READY_OR_SURVEY)
+    while True:  # the scored trial, up to its last key
+        page.wait_for_function(READY_OR_SURVEY)
+        d = _game(page)
+        if int(d["y"]) == int(d["goalY"]) and d["mode"] == "H":
+            if int(d["x"]) + 1 == int(d["goalX"]):
+                break
+        _press(page, _next_key(d))
+    page.keyboard.press("ArrowRight")  # reaches the goal: the game ends
+    seen = []
+    for key in ["ArrowRight", "ArrowLeft", "ArrowDown", "Space"] * 4:
+        page.keyboard.press(key)
+        seen.append(page.evaluate("() => document.body.dataset.view"))
+        time.sleep(0.25)
+    # from the game's end ("Goal reached!", then the survey 600 ms later) well into the
+    # survey: at least four presses on each side
+    assert seen[:4] == ["game"] * 4, seen
+    assert seen[-4:] == ["survey"] * 4, seen
+    checked = page.evaluate("() => document.querySelectorAll('#survey-form input:checked').length")
+    assert checked == 0
+    focused = page.evaluate("() => document.activeElement.id || document.activeElement.tagName")
+    assert focused == "survey-title"
+    _answer_the_survey(page)  # a click reaches the answers once the pause is over
+    page.wait_for_selector("#mturk")
 
 
 def test_a_reload_in_the_middle_of_a_trial_resumes_it(page: Any, server: dict[str, Any]) -> None:
