@@ -253,10 +253,17 @@ function textItem(item) {
   return wrap;
 }
 
-function showSurvey() {
+async function showSurvey() {
+  // the items this participant is asked (some only under conditions that assist)
+  let items;
+  try {
+    items = (await api("/api/me")).survey;
+  } catch (err) {
+    return message("The survey could not be loaded", err.message);
+  }
   const form = $("survey-form");
   form.replaceChildren();
-  for (const item of study.survey) {
+  for (const item of items) {
     form.append(item.kind === "likert" ? likertItem(item) : textItem(item));
   }
   const error = document.createElement("p");
@@ -272,7 +279,7 @@ function showSurvey() {
     ev.preventDefault();
     const answers = {};
     const unanswered = [];
-    for (const item of study.survey) {
+    for (const item of items) {
       if (item.kind === "likert") {
         const chosen = form.querySelector(`input[name="${item.id}"]:checked`);
         if (chosen) answers[item.id] = Number(chosen.value);

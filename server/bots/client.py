@@ -16,7 +16,8 @@ the page):
    ``state`` (a reconnect, a failed write) the keys after its ``acked`` are re-sent. With
    ``drop_every`` the socket is closed right after every N-th key, before its answer,
    and the bot reconnects with ``hello`` + ``episode`` + ``last_ack``;
-4. ``POST /api/survey`` (random Likert answers) and ``POST /api/submit`` with the MTurk
+4. ``POST /api/survey`` (random answers to the items ``GET /api/me`` lists for the
+   bot's condition) and ``POST /api/submit`` with the MTurk
    sandbox as ``turk_submit_to``; the returned ``mturk_action`` is checked.
 
 The bot is also a checker: a ``step`` or ``ack`` for a key it never sent
@@ -64,7 +65,6 @@ __all__ = ["Bot", "BotConfig", "BotError", "BotResult", "ServerFrame", "check_lo
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
 SANDBOX = "https://workersandbox.mturk.com"
 SANDBOX_ACTION = f"{SANDBOX}/mturk/externalSubmit"
-LIKERT_ITEMS = ("control", "helpfulness", "frustration")  # the default survey's items
 MAX_CONSECUTIVE_FAILURES = 5
 # Closes after which the page does not reconnect (docs/protocol.md, close codes), and
 # those that say the client itself is broken.
@@ -293,10 +293,12 @@ class Bot:
         r = await http.get("/api/me", headers=self._auth())
         if r.status_code != 200 or r.json().get("status") != "completed":
             raise BotError(f"after the trials /api/me says {r.status_code}: {r.text[:200]}")
-        answers: dict[str, str | int] = {
-            item: int(self.rng.integers(1, 8)) for item in LIKERT_ITEMS
-        }
-        answers["comments"] = f"headless bot {self.worker_id} ({self.cfg.population})"
+        answers: dict[str, str | int] = {}
+        for item in r.json()["survey"]:  # the items asked under this bot's condition
+            if item["kind"] == "likert":
+                answers[item["id"]] = int(self.rng.integers(1, int(item["scale"] or 7) + 1))
+            else:
+                answers[item["id"]] = f"headless bot {self.worker_id} ({self.cfg.population})"
         r = await http.post("/api/survey", headers=self._auth(), json={"answers": answers})
         if r.status_code != 200:
             raise BotError(f"survey answered {r.status_code}: {r.text[:200]}")

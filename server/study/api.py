@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 from server.deps import SettingsDep, StudyDep
 from server.runtime import Runtime
 from server.study.claims import notify_claim
-from server.study.config import StudyConfig
+from server.study.config import StudyConfig, SurveyItem
 from server.study.models import Participant
 from server.study.repository import Repository
 from server.study.service import AllocationError, BadTransition, advance, allocate, authenticate
@@ -92,6 +92,11 @@ class Status(BaseModel):
     status: str
 
 
+class Me(Status):
+    survey: list[SurveyItem]
+    """The survey items this participant is asked, in order (by their condition)."""
+
+
 class SurveyRequest(BaseModel):
     answers: dict[str, str | int]
 
@@ -157,17 +162,31 @@ def consent(request: Request, authorization: AuthHeader = "") -> Status:
 
 
 @router.get("/me")
-def me(request: Request, authorization: AuthHeader = "") -> Status:
+def me(request: Request, study: StudyDep, authorization: AuthHeader = "") -> Me:
     with reading(request) as session:
         participant = authorized(session, request, authorization)
-        return Status(participant=participant.id, status=participant.status)
+        return Me(
+            participant=participant.id,
+            status=participant.status,
+            survey=study.survey_for(participant.condition),
+        )
 
 
-def _check_answers(study: StudyConfig, answers: dict[str, str | int]) -> dict[str, str]:
-    items = {item.id: item for item in study.survey}
-    unknown = sorted(set(answers) - set(items))
+def _check_answers(
+    study: StudyConfig, condition: str | None, answers: dict[str, str | int]
+) -> dict[str, str]:
+    asked = {item.id: item for item in study.survey_for(condition)}
+    unknown = sorted(set(answers) - {item.id for item in study.survey})
     if unknown:
-        raise HTTPException(422, f"unknown survey items {unknown}; valid: {sorted(items)}")
+        raise HTTPException(422, f"unknown survey items {unknown}; valid: {sorted(asked)}")
+    not_asked = sorted(set(answers) - set(asked))
+    if not_asked:
+        raise HTTPException(
+            422,
+            f"survey items {not_asked} are not asked under this participant's condition "
+            f"({condition}); asked: {sorted(asked)}",
+        )
+    items = asked
     out: dict[str, str] = {}
     for key, value in answers.items():
         item = items[key]
@@ -194,8 +213,9 @@ def survey(
             raise HTTPException(
                 409, f"the survey comes after the trials (status: {participant.status})"
             )
-        answers = _check_answers(study, body.answers)
+        answers = _check_answers(study, participant.condition, body.answers)
         Repository(session).upsert_survey_answers(participant.id, answers)
+        participant.survey_items = [i.id for i in study.survey_for(participant.condition)]
         return Status(participant=participant.id, status=participant.status)
 
 
@@ -223,7 +243,8 @@ def submit(
         participant = authorized(session, request, authorization)
         answered = Repository(session).survey_answers(participant.id)
         if participant.status == "completed" and any(
-            i.kind == "likert" and i.id not in answered for i in study.survey
+            i.kind == "likert" and i.id not in answered
+            for i in study.survey_for(participant.condition)
         ):
             raise HTTPException(409, "answer the survey first")
         action = mturk_action(body.turk_submit_to) if participant.platform == "mturk" else None

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import re
 import tomllib
+from collections.abc import Collection
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
@@ -40,6 +41,9 @@ __all__ = [
     "load_study",
     "parse_study",
 ]
+
+ASSISTING_CONDITIONS = tuple(c for c in CONDITIONS if c != "direct")
+"""The conditions whose robot may switch the mode for the participant."""
 
 SLUG = r"^[a-z0-9][a-z0-9-]{1,62}$"
 DEMO_FILE = "demo.toml"
@@ -206,6 +210,11 @@ class SurveyItem(_Strict):
     scale: Literal[5, 7] | None = None
     """Number of points of a Likert item (default 7); not allowed on text items."""
 
+    conditions: list[ConditionName] | None = None
+    """Ask the item only of participants who play a scored trial under one of these
+    conditions (for example ``["timeopt", "prior", "learned"]``: those whose robot may
+    switch for them). Unset: everyone is asked."""
+
     @model_validator(mode="before")
     @classmethod
     def _likert_defaults_to_seven(cls, data: Any) -> Any:
@@ -217,7 +226,13 @@ class SurveyItem(_Strict):
     def _scale_matches_kind(self) -> Self:
         if self.kind == "text" and self.scale is not None:
             raise ValueError("scale applies only to likert items")
+        if self.conditions is not None and not self.conditions:
+            raise ValueError("conditions: name at least one condition, or leave it out")
         return self
+
+    def asked(self, played: Collection[str]) -> bool:
+        """Whether a participant whose scored trials ran under ``played`` is asked it."""
+        return self.conditions is None or any(c in played for c in self.conditions)
 
 
 def _default_survey() -> list[SurveyItem]:
@@ -227,6 +242,8 @@ def _default_survey() -> list[SurveyItem]:
         "frustration": "I felt frustrated while playing.",
     }
     items = [SurveyItem(id=k, kind="likert", prompt=p, scale=7) for k, p in likert.items()]
+    # only a condition whose robot can switch for the participant makes the question true
+    items[1] = items[1].model_copy(update={"conditions": list(ASSISTING_CONDITIONS)})
     comments = "Anything else you would like to tell us about the task?"
     return [*items, SurveyItem(id="comments", kind="text", prompt=comments)]
 
@@ -317,6 +334,13 @@ class StudyConfig(_Strict):
                 f"of the {n} conditions under design = 'within'"
             )
         return self
+
+    def survey_for(self, condition: str | None) -> list[SurveyItem]:
+        """The survey items a participant is asked, in order: ``condition`` is theirs
+        (``participant.condition``: one name, or the within-subject order comma-joined;
+        None before one is assigned: every item)."""
+        played = condition.split(",") if condition else self.conditions
+        return [item for item in self.survey if item.asked(played)]
 
     def world_config(self) -> WorldConfig:
         """The engine's world constants for this study's trials."""

@@ -253,6 +253,13 @@ class Participant(Base):
     submitted_at: Mapped[datetime | None] = mapped_column(
         UTCDateTime(), doc="survey submitted (the form went to MTurk / the code was shown)"
     )
+    survey_items: Mapped[list[str] | None] = mapped_column(
+        JSON,
+        doc="a list: the ids of the survey items the participant was asked, in order (an "
+        "item may be asked only under some conditions, docs/study-config.md); an item "
+        "asked and not answered (free text is optional) has no `survey_answer` row; NULL "
+        "until the survey is answered",
+    )
 
 
 class ModelVersion(Base):

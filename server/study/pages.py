@@ -100,7 +100,6 @@ def study_page(request: Request, study: StudyDep, templates: TemplatesDep) -> HT
                 "trials_per_participant": study.trials_per_participant,
                 "trials": study.practice_trials + study.trials_per_participant,
                 "refresh_policy": study.refresh_policy,
-                "survey": [item.model_dump(mode="json") for item in study.survey],
             },
         },
     }

@@ -148,7 +148,7 @@ def test_a_worker_plays_the_study_in_firefox_and_the_form_goes_to_the_sandbox(
     assert "assignmentId=FA1" in body
     assert form["assignmentId"] == ["FA1"]
     assert form["control"] == ["5"]
-    assert form["helpfulness"] == ["4"]
+    assert "helpfulness" not in form  # a `direct` participant is not asked about switches
     assert form["frustration"] == ["2"]
     assert form["comments"] == ["fine & <dandy>"]
     _only_loopback(tab, server)

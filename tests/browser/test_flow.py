@@ -110,7 +110,12 @@ def _answer_the_survey(page: Any) -> None:
     # the answers take no input for a second (game keys must not answer them); a click
     # before that is lost, as a worker's would be
     page.wait_for_function("() => !document.querySelector('#survey-form').inert")
-    for name, value in (("control", 5), ("helpfulness", 4), ("frustration", 2)):
+    # the study is `direct`: the item on the automatic switches is not asked
+    asked = page.evaluate("() => [...new FormData(document.querySelector('#survey-form'))]")
+    assert asked == [["comments", ""]]  # no radio chosen yet; the text box is empty
+    names = "() => [...document.querySelectorAll('#survey-form input')].map(e => e.name)"
+    assert set(page.evaluate(names)) == {"control", "frustration"}
+    for name, value in (("control", 5), ("frustration", 2)):
         page.check(f"input[name='{name}'][value='{value}']")
     page.fill("textarea[name='comments']", "fine & <dandy>")
     page.click("#survey-submit")

@@ -47,12 +47,8 @@ def test_an_mturk_link_renders_the_study_page(client: TestClient) -> None:
         "missing": [],
     }
     assert data["study"]["trials"] == 4  # the demo: 1 practice + 3 trials
-    assert [i["id"] for i in data["study"]["survey"]] == [
-        "control",
-        "helpfulness",
-        "frustration",
-        "comments",
-    ]
+    # the survey's items depend on the participant's condition: GET /api/me has them
+    assert "survey" not in data["study"]
     assert not re.search(r'id="start-button"\s+disabled', r.text)
     assert "/static/study.js" in r.text
 

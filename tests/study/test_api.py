@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -118,11 +119,7 @@ def test_the_whole_flow_ends_in_a_post_to_the_sandbox(client: TestClient) -> Non
         json={"turk_submit_to": "https://workersandbox.mturk.com"},
     )
     assert early.status_code == 409
-    ok = client.post(
-        "/api/survey",
-        headers=_auth(token),
-        json={"answers": {"control": 5, "helpfulness": 6, "frustration": 2, "comments": "fine"}},
-    )
+    ok = client.post("/api/survey", headers=_auth(token), json={"answers": _answers(client, token)})
     assert ok.status_code == 200
     evil = client.post(
         "/api/submit", headers=_auth(token), json={"turk_submit_to": "https://evil.example.com"}
@@ -143,15 +140,79 @@ def test_the_whole_flow_ends_in_a_post_to_the_sandbox(client: TestClient) -> Non
     }
 
 
+def _answers(client: TestClient, token: str) -> dict[str, Any]:
+    """An answer to every item ``GET /api/me`` says this participant is asked."""
+    me = client.get("/api/me", headers=_auth(token)).json()
+    return {i["id"]: 5 if i["kind"] == "likert" else "fine" for i in me["survey"]}
+
+
+def _condition_and_items(client: TestClient, participant: str) -> tuple[str, Any]:
+    url = client.app.state.runtime.settings.database_url  # type: ignore[attr-defined]
+    with sqlite3.connect(url.removeprefix("sqlite:///")) as db:
+        condition, items = db.execute(
+            "SELECT condition, survey_items FROM participant WHERE id = ?", (participant,)
+        ).fetchone()
+    return condition, None if items is None else json.loads(items)
+
+
+def test_an_item_with_conditions_is_asked_only_under_them(client: TestClient) -> None:
+    """The default survey asks "the automatic mode switches helped me" only under the
+    conditions that can switch: a `direct` participant is not asked it and cannot
+    answer it, a `timeopt` participant must; what was asked is stored."""
+    by_condition = {}
+    for worker in ("C1", "C2"):  # least_filled: one of each condition
+        joined = _join(client, worker=worker, assignment=f"{worker}A").json()
+        client.post("/api/consent", headers=_auth(joined["token"]))
+        _play_to_the_end(client, joined["token"])
+        condition, items = _condition_and_items(client, joined["participant"])
+        assert items is None  # nothing asked yet
+        by_condition[condition] = (joined["token"], joined["participant"])
+    assert set(by_condition) == {"direct", "timeopt"}
+    likert = {"control": 4, "frustration": 3}
+    submit = {"turk_submit_to": "https://workersandbox.mturk.com"}
+
+    token, participant = by_condition["direct"]
+    me = client.get("/api/me", headers=_auth(token)).json()
+    assert [i["id"] for i in me["survey"]] == ["control", "frustration", "comments"]
+    refused = client.post(
+        "/api/survey", headers=_auth(token), json={"answers": {**likert, "helpfulness": 7}}
+    )
+    assert refused.status_code == 422
+    assert refused.json()["detail"] == (
+        "survey items ['helpfulness'] are not asked under this participant's condition "
+        "(direct); asked: ['comments', 'control', 'frustration']"
+    )
+    assert client.post("/api/survey", headers=_auth(token), json={"answers": likert}).is_success
+    assert client.post("/api/submit", headers=_auth(token), json=submit).is_success
+    assert _condition_and_items(client, participant) == (
+        "direct",
+        ["control", "frustration", "comments"],
+    )
+
+    token, participant = by_condition["timeopt"]
+    me = client.get("/api/me", headers=_auth(token)).json()
+    assert [i["id"] for i in me["survey"]] == ["control", "helpfulness", "frustration", "comments"]
+    assert me["survey"][1]["conditions"] == ["timeopt", "prior", "learned"]
+    missing = client.post("/api/survey", headers=_auth(token), json={"answers": likert})
+    assert missing.status_code == 422
+    assert missing.json()["detail"] == "please answer ['helpfulness']"
+    early = client.post("/api/submit", headers=_auth(token), json=submit)
+    assert early.status_code == 409
+    answers = {**likert, "helpfulness": 6}
+    assert client.post("/api/survey", headers=_auth(token), json={"answers": answers}).is_success
+    assert client.post("/api/submit", headers=_auth(token), json=submit).is_success
+    assert _condition_and_items(client, participant) == (
+        "timeopt",
+        ["control", "helpfulness", "frustration", "comments"],
+    )
+
+
 def test_prolific_gets_the_completion_code(client: TestClient) -> None:
     token = _join(client, worker="P1", assignment="S1", platform="prolific").json()["token"]
     client.post("/api/consent", headers=_auth(token))
     _play_to_the_end(client, token)
-    client.post(
-        "/api/survey",
-        headers=_auth(token),
-        json={"answers": {"control": 1, "helpfulness": 1, "frustration": 1}},
-    )
+    answers = {k: v for k, v in _answers(client, token).items() if k != "comments"}
+    assert client.post("/api/survey", headers=_auth(token), json={"answers": answers}).is_success
     done = client.post("/api/submit", headers=_auth(token), json={})
     assert done.json()["completion_code"] == "C0DE"
 

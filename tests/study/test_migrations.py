@@ -39,7 +39,7 @@ from server.study.models import (
     TrainerRun,
 )
 
-HEAD = "0004"
+HEAD = "0005"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -456,8 +456,38 @@ def test_0004_refuses_a_downgrade_that_would_lose_unreplayable_episodes(
         match="cannot downgrade below 0004: 0 unreplayable episodes and 1 unreplayable events",
     ):
         downgrade(db_url, "0003")
-    assert current_revision(db_url) == HEAD
+    # PostgreSQL rolls the whole downgrade back; on SQLite 0005's step came down first.
+    assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0004")
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM event"))
     downgrade(db_url, "0003")
     assert current_revision(db_url) == "0003"
+
+
+def test_0005_refuses_a_downgrade_that_would_lose_which_survey_items_were_asked(
+    engine: sa.Engine, db_url: str
+) -> None:
+    with session_factory(engine)() as session:
+        session.add(Study(id="s", name="s", config={}))
+        session.flush()
+        session.add(
+            Participant(
+                id="p",
+                study_id="s",
+                platform="local",
+                worker_id="w",
+                assignment_id="a",
+                condition="direct",
+                survey_items=["control", "comments"],
+            )
+        )
+        session.commit()
+    with pytest.raises(RuntimeError, match="cannot downgrade below 0005: 1 participants"):
+        downgrade(db_url, "0004")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("UPDATE participant SET survey_items = NULL"))
+    downgrade(db_url, "0004")
+    assert current_revision(db_url) == "0004"
+    upgrade_again = sa.inspect(engine).get_columns("participant")
+    assert "survey_items" not in {c["name"] for c in upgrade_again}

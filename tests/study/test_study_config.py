@@ -201,3 +201,41 @@ def test_an_unknown_refresh_policy_names_the_valid_ones(tmp_path: Path) -> None:
     assert "refresh_policy" in message
     for policy in ("resume", "restart_trial", "exclude"):
         assert policy in message
+
+
+SURVEY_ITEM = '\n[[survey]]\nid = "switches"\nkind = "likert"\nprompt = "The switches helped."\n'
+
+
+def test_a_survey_item_can_be_asked_only_under_some_conditions(tmp_path: Path) -> None:
+    study = load_study(
+        write(tmp_path, MINIMAL + SURVEY_ITEM + 'conditions = ["learned", "timeopt"]\n')
+    )
+    assert study.survey[0].conditions == ["learned", "timeopt"]
+    assert study.survey_for("direct") == []
+    assert [i.id for i in study.survey_for("learned")] == ["switches"]
+    assert [i.id for i in study.survey_for("direct,learned")] == ["switches"]  # within
+    assert [i.id for i in study.survey_for(None)] == ["switches"]  # no condition yet
+    assert load_study(write(tmp_path, study.to_toml(), "again.toml")) == study
+    # the default survey: the item on the switches only where the robot can switch
+    default = load_study(write(tmp_path, MINIMAL, "default.toml"))
+    assert [i.id for i in default.survey_for("direct")] == ["control", "frustration", "comments"]
+    assert [i.id for i in default.survey_for("learned")] == [
+        "control",
+        "helpfulness",
+        "frustration",
+        "comments",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("line", "words"),
+    [
+        ('conditions = ["magic"]', "unknown condition 'magic' (valid: direct, timeopt"),
+        ("conditions = []", "conditions: name at least one condition, or leave it out"),
+        ('conditions = "learned"', "survey.0.conditions: input should be a valid list"),
+    ],
+)
+def test_a_survey_item_s_bad_conditions_are_named(tmp_path: Path, line: str, words: str) -> None:
+    message = bad(tmp_path, MINIMAL + SURVEY_ITEM + line + "\n")
+    assert message.startswith(f"{tmp_path / 'study.toml'}: survey.0"), message
+    assert words in message
