@@ -77,7 +77,7 @@ class Settings(BaseSettings):
 
     idle_timeout_seconds: float = Field(default=60.0, gt=0)
     """A game socket that sends no frame for this many seconds is closed (4408); the page
-    pings every 15 s, so only a dead client is."""
+    pings after every second without a frame, so only a dead client is."""
 
     max_frames_per_second: float = Field(default=50.0, gt=0)
     """Frames of one game socket per second, of any type (a burst of twice as many

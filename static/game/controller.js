@@ -26,6 +26,7 @@ const MODE_TEXT = {
 };
 
 const LOST = "Connection lost \u2014 reconnecting";
+const PROBLEM = "Connection problem: your keys are kept and will be sent.";
 
 function now() {
   return performance.now();
@@ -67,7 +68,7 @@ export class Game {
     this.shakeUntil = 0;
     this.flashUntil = 0;
     this.cell = 0;
-    this.timers = { wake: null, anim: null, hold: null, cue: null };
+    this.timers = { wake: null, anim: null, hold: null, cue: null, countdown: null };
 
     const saved = this.loadResume();
     this.proto = new GameProtocol({
@@ -95,6 +96,8 @@ export class Game {
       },
     });
     this.onKeyDown = this.onKeyDown.bind(this);
+    this.onOnline = () => this.proto.online();
+    this.onOffline = () => this.proto.offline();
     this.draw = this.draw.bind(this);
   }
 
@@ -102,6 +105,8 @@ export class Game {
 
   start() {
     window.addEventListener("keydown", this.onKeyDown);
+    window.addEventListener("online", this.onOnline); // the network is back: reconnect now
+    window.addEventListener("offline", this.onOffline);
     this.canvas.focus({ preventScroll: true });
     this.status("Connecting\u2026");
     this.proto.start();
@@ -112,7 +117,10 @@ export class Game {
     if (this.stopped) return;
     this.stopped = true;
     window.removeEventListener("keydown", this.onKeyDown);
+    window.removeEventListener("online", this.onOnline);
+    window.removeEventListener("offline", this.onOffline);
     clearTimeout(this.timers.wake);
+    clearTimeout(this.timers.countdown);
     this.proto.stop();
     this.closeSocket(1000);
   }
@@ -185,7 +193,14 @@ export class Game {
 
   onLink({ phase, delayMs, problem }) {
     this.link = phase;
+    this.root.dataset.link = phase;
+    clearTimeout(this.timers.countdown);
     if (this.stopped || phase === "stopped") return; // fatal() or the end says why
+    if (phase === "suspect") {
+      // no answer for a second (or the browser is offline): keys still go in the queue
+      this.status(PROBLEM);
+      return;
+    }
     if (phase === "connected") {
       if (this.view && (this.phase === "connecting" || this.phase === "reconnecting")) {
         this.setPhase("playing");
@@ -200,11 +215,20 @@ export class Game {
       this.setPhase(this.view ? "reconnecting" : "connecting");
     }
     if (phase === "reconnecting") {
-      const why = problem ? `${problem} ` : "";
-      const wait = Math.round(delayMs / 100) / 10;
-      this.status(`${why}${LOST} in ${wait} s\u2026`);
+      this.countdown(problem ? `${problem} ` : "", now() + delayMs);
     } else if (this.view) {
       this.status(`${LOST}\u2026`);
+    }
+  }
+
+  /** "... reconnecting in 2.5 s", counted down until the reconnect. */
+  countdown(why, at) {
+    const left = Math.max(0, at - now());
+    const wait = left >= 1000 ? Math.ceil(left / 1000) : Math.ceil(left / 100) / 10;
+    this.status(`${why}${LOST} in ${wait} s\u2026`);
+    if (left > 0) {
+      const next = left >= 1000 ? left - (Math.ceil(left / 1000) - 1) * 1000 : left;
+      this.timers.countdown = setTimeout(() => this.countdown(why, at), Math.max(10, next));
     }
   }
 

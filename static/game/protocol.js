@@ -16,7 +16,8 @@
 /** The five keys, in the engine's order (server/study/protocol.py KEYS). */
 export const KEYS = Object.freeze(["left", "right", "up", "down", "rotate"]);
 
-export const PING_EVERY_MS = 15000; // heartbeat; the server closes a socket silent for 60 s
+export const PING_QUIET_MS = 1000; // heartbeat: a ping when nothing came for this long
+export const SUSPECT_MS = 1000; // no frame this long after a ping or key: "connection problem"
 export const STALL_MS = 5000; // no frame this long after a ping, hello or key: stalled
 export const CONNECT_TIMEOUT_MS = 10000; // a socket that never opens counts as stalled
 export const BACKOFF_MIN_MS = 250;
@@ -46,7 +47,9 @@ const MESSAGES = {
  * The link's phases, as `hooks.link({phase, ...})` reports them:
  * - `connecting`: a socket was asked for and has not opened yet;
  * - `syncing`: `hello` sent, its `state` not here yet (keys wait);
- * - `connected`: a `state` arrived, keys flow;
+ * - `connected`: a `state` arrived, keys flow (also: frames came again after `suspect`);
+ * - `suspect`: no frame within SUSPECT_MS of a ping or key, or the browser went offline:
+ *   the socket may be dead (keys are kept); a frame brings `connected` back;
  * - `stalled`: no frame within STALL_MS of a ping, hello or key (a `reconnecting` follows);
  * - `reconnecting`: the socket is gone, the next one opens after `delayMs`;
  * - `stopped`: no more connections (finished, or a close that forbids reconnecting).
@@ -78,6 +81,7 @@ export class GameProtocol {
     this.reconnectAt = null;
     this.connectSince = null;
     this.probeAt = null; // when the oldest frame still waiting for any answer was sent
+    this.suspect = false; // reported `suspect`: no answer within SUSPECT_MS, or offline
     this.nextPingAt = null;
     this.pingNonce = 0;
     this.pings = new Map(); // nonce -> sent at
@@ -124,7 +128,7 @@ export class GameProtocol {
     this.resync = false;
     this.sendHello();
     for (const frame of this.events.splice(0)) this.sendFrame(frame);
-    this.nextPingAt = this.now() + PING_EVERY_MS;
+    this.nextPingAt = this.now() + PING_QUIET_MS;
     this.report("syncing");
     this.settle();
   }
@@ -133,6 +137,11 @@ export class GameProtocol {
   received(text) {
     if (this.link !== "open" && this.link !== "synced") return;
     this.probeAt = null; // any frame proves the connection is alive
+    this.nextPingAt = this.now() + PING_QUIET_MS;
+    if (this.suspect) {
+      this.suspect = false;
+      if (this.link === "synced") this.report("connected");
+    }
     let msg;
     try {
       msg = JSON.parse(text);
@@ -162,7 +171,13 @@ export class GameProtocol {
     } else if (this.isOpen() && this.probeAt !== null && t - this.probeAt >= STALL_MS) {
       this.stalled();
     } else if (this.isOpen()) {
-      if (this.nextPingAt !== null && t >= this.nextPingAt) this.ping();
+      // (not for a hello: its answer waits for the database, slow under load)
+      const late = this.probeAt !== null && t - this.probeAt >= SUSPECT_MS;
+      if (late && !this.suspect && this.link === "synced") {
+        this.suspect = true;
+        this.report("suspect");
+      }
+      if (this.probeAt === null && this.nextPingAt !== null && t >= this.nextPingAt) this.ping();
       this.flush();
     }
     this.settle();
@@ -175,7 +190,10 @@ export class GameProtocol {
     if (this.link === "connecting") times.push(this.connectSince + CONNECT_TIMEOUT_MS);
     if (this.isOpen()) {
       if (this.probeAt !== null) times.push(this.probeAt + STALL_MS);
-      if (this.nextPingAt !== null) times.push(this.nextPingAt);
+      if (this.probeAt !== null && !this.suspect && this.link === "synced") {
+        times.push(this.probeAt + SUSPECT_MS);
+      }
+      if (this.probeAt === null && this.nextPingAt !== null) times.push(this.nextPingAt);
       if (!this.resync) {
         for (const k of this.pending) if (k.dueAt !== null) times.push(k.dueAt);
       }
@@ -245,6 +263,7 @@ export class GameProtocol {
 
   clearTimers() {
     this.probeAt = null;
+    this.suspect = false;
     this.nextPingAt = null;
     this.reconnectAt = null;
     this.connectSince = null;
@@ -263,7 +282,27 @@ export class GameProtocol {
     if (this.pings.size > MAX_PINGS) this.pings.delete(this.pings.keys().next().value);
     this.sendFrame({ type: "ping", nonce });
     this.probe();
-    this.nextPingAt = this.now() + PING_EVERY_MS;
+    this.nextPingAt = this.now() + PING_QUIET_MS;
+  }
+
+  /**
+   * The browser says the network is back (`online`): a socket silent since is replaced,
+   * and a reconnect waiting for its backoff goes now, so play resumes at once.
+   */
+  online() {
+    if (this.isOpen() && this.probeAt !== null) this.stalled();
+    if (this.link === "waiting") this.connect();
+    this.settle();
+  }
+
+  /** The browser says the network is gone (`offline`): say so before the heartbeat does. */
+  offline() {
+    if (this.isOpen() && !this.suspect) {
+      this.suspect = true;
+      this.probe(); // a frame that still arrives clears it; none in STALL_MS: stalled
+      this.report("suspect");
+    }
+    this.settle();
   }
 
   // --- frames from the server -------------------------------------------------------------

@@ -226,6 +226,42 @@ def keys_through_the_end_leave_the_survey_untouched(
     page.wait_for_selector("#mturk")
 
 
+PROBLEM_SHOWN = """() => document.querySelector('#status-line').textContent
+    .startsWith('Connection problem')"""
+
+
+def test_three_seconds_offline_show_the_problem_and_lose_no_key(
+    page: Any, server: dict[str, Any]
+) -> None:
+    """The browser goes offline for 3 s with a key on its way: the status line says so
+    within 2 s (not "Connected"), the key is kept, and within a second of the network's
+    return the game reconnects, the key is stored once and play goes on."""
+    page.goto(_mturk_url(server, "W-off", "A-off"))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    page.click("#start-button")
+    page.wait_for_function(READY_OR_SURVEY)
+    _press(page, _next_key(_game(page)))
+    page.wait_for_function("() => document.querySelector('#game').dataset.acked === '0'")
+    page.context.set_offline(True)
+    went = time.monotonic()
+    page.keyboard.press(_next_key(_game(page)))  # key 1, into the dead link
+    page.wait_for_function(PROBLEM_SHOWN, timeout=2000)
+    assert time.monotonic() - went <= 2.0
+    time.sleep(max(0.0, 3.0 - (time.monotonic() - went)))
+    assert page.evaluate(PROBLEM_SHOWN) or "reconnecting" in page.inner_text("#status-line")
+    page.context.set_offline(False)
+    back = time.monotonic()
+    page.wait_for_function("() => document.querySelector('#game').dataset.acked === '1'")
+    assert time.monotonic() - back <= 1.5, "key 1 stored within a second or so of the return"
+    assert page.inner_text("#status-line").startswith("Connected")
+    assert _play_trial(page) == "next"  # the practice goes on to its end
+    steps = [(t, seq) for t, seq, _ in _steps(server["db"], "W-off") if t == 0]
+    assert [seq for _, seq in steps] == list(range(len(steps)))  # none lost, none doubled
+    assert len(steps) >= 3
+
+
 def test_a_reload_in_the_middle_of_a_trial_resumes_it(page: Any, server: dict[str, Any]) -> None:
     reload_mid_trial_resumes(page, server, "W2", "A2")
 

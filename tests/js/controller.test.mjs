@@ -361,3 +361,39 @@ test("finished: the survey opens after the last animation, the socket is closed"
   advance(60_000);
   assert.equal(FakeSocket.all.length, 1);
 });
+
+test("no answer for a second says so, keys kept; an answer clears it", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  // the page pings at once for the round trip; no answer comes
+  advance(999);
+  assert.notEqual(g.root.dataset.link, "suspect");
+  advance(1);
+  assert.equal(g.root.dataset.link, "suspect");
+  assert.equal(g.out.status.at(-1), "Connection problem: your keys are kept and will be sent.");
+  assert.equal(g.root.dataset.phase, "playing", "keys are still taken");
+  ws.recv({ type: "pong", nonce: ws.of("ping")[0].nonce });
+  assert.equal(g.root.dataset.link, "connected");
+  assert.equal(g.out.status.at(-1).startsWith("Connected"), true);
+});
+
+test("the wait before a reconnect is counted down in the status line", () => {
+  const g = makeGame(store);
+  g.game.start();
+  for (let i = 0; i < 4; i++) {
+    // four closes in a row, no ack between: the next wait is 1 to 2 s (2 s jittered)
+    const ws = g.socket();
+    ws.open();
+    ws.drop(1006);
+    if (i < 3) advance(1100);
+  }
+  const before = g.out.status.length;
+  advance(900);
+  const shown = g.out.status.slice(before - 1).filter((t) => t.includes("reconnecting in"));
+  const waits = shown.map((t) => Number(/in ([\d.]+) s/.exec(t)[1]));
+  assert.ok(waits.length >= 2, `the countdown moved: ${shown}`);
+  for (let i = 1; i < waits.length; i++) assert.ok(waits[i] < waits[i - 1], `${waits}`);
+});

@@ -9,7 +9,8 @@ import {
   BACKOFF_MAX_MS,
   GameProtocol,
   KEY_GAP_MS,
-  PING_EVERY_MS,
+  PING_QUIET_MS,
+  SUSPECT_MS,
   STALL_MS,
   TOO_FAST_RESEND_MS,
 } from "../../static/game/protocol.js";
@@ -511,19 +512,25 @@ test("other closes reconnect: 1000, 1006, 1011, 1013, 4408, 4429; 1003 and 1009 
   }
 });
 
-test("heartbeat: a ping every 15 s; no frame within 5 s means stalled, and a reconnect", () => {
+test("heartbeat: a ping after 1 s without a frame; no answer in 1 s is `suspect`, in 5 s stalled", () => {
   const h = harness();
   h.connect();
   const first = h.of("ping").length; // the round-trip ping after the state
   h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
-  h.advance(PING_EVERY_MS);
+  h.advance(PING_QUIET_MS - 1);
+  assert.equal(h.of("ping").length, first, "the line was quiet for less than 1 s");
+  h.advance(1);
   assert.equal(h.of("ping").length, first + 1);
   h.recv({ type: "pong", nonce: h.of("ping").at(-1).nonce });
-  h.advance(PING_EVERY_MS - 1);
-  assert.equal(h.of("ping").length, first + 1);
-  h.advance(1);
+  h.advance(PING_QUIET_MS);
   assert.equal(h.of("ping").length, first + 2);
-  h.advance(STALL_MS - 1);
+  // no answer to this one: a connection problem shown after 1 s, not yet a reconnect
+  h.advance(SUSPECT_MS - 1);
+  assert.ok(!h.hooked("link").some((l) => l[1].phase === "suspect"));
+  h.advance(1);
+  assert.equal(h.hooked("link").at(-1)[1].phase, "suspect");
+  assert.equal(h.of("ping").length, first + 2, "no second ping while one is unanswered");
+  h.advance(STALL_MS - SUSPECT_MS - 1);
   assert.equal(h.hooked("close").length, 0, "not yet stalled");
   h.advance(1);
   const phases = h.hooked("link").map((l) => l[1].phase);
@@ -534,14 +541,79 @@ test("heartbeat: a ping every 15 s; no frame within 5 s means stalled, and a rec
   assert.equal(h.hooked("open").length, 2);
 });
 
+test("a stall shows within 2 s of the last frame, idle or pressing keys", () => {
+  for (const pressing of [false, true]) {
+    const h = harness();
+    h.connect();
+    h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+    const lastFrame = h.clock.t;
+    if (pressing) {
+      h.advance(300);
+      h.p.press("right"); // its step never comes
+    }
+    let shownAt = null;
+    for (let i = 0; i < 3000 && shownAt === null; i++) {
+      h.advance(1);
+      if (h.hooked("link").some((l) => l[1].phase === "suspect")) shownAt = h.clock.t;
+    }
+    assert.ok(shownAt !== null && shownAt - lastFrame <= 2000, `${pressing}: ${shownAt}`);
+  }
+});
+
+test("frames after `suspect` bring `connected` back, and the keys kept go on", () => {
+  const h = harness();
+  h.connect();
+  h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+  h.p.press("right");
+  h.advance(SUSPECT_MS);
+  assert.equal(h.hooked("link").at(-1)[1].phase, "suspect");
+  h.recv(step("E1", 0));
+  assert.equal(h.hooked("link").at(-1)[1].phase, "connected");
+  assert.equal(h.hooked("close").length, 0);
+  assert.equal(h.of("key").length, 1);
+});
+
+test("`offline` shows the problem at once; `online` replaces a silent socket and skips the wait", () => {
+  const h = harness();
+  h.connect();
+  h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+  h.p.offline();
+  assert.equal(h.hooked("link").at(-1)[1].phase, "suspect");
+  h.p.press("right"); // kept: it goes out now and again after the next state
+  h.p.online(); // nothing came since going offline: this socket is not trusted
+  assert.equal(h.hooked("close").length, 1);
+  assert.equal(h.hooked("open").length, 2, "the reconnect went at once, not after its backoff");
+  // a waiting reconnect (the socket closed while offline) also goes at once
+  const h2 = harness();
+  h2.connect();
+  h2.p.closed(1006);
+  assert.equal(h2.p.link, "waiting");
+  h2.p.online();
+  assert.equal(h2.hooked("open").length, 2);
+  // online while the socket is fine (it answered since): nothing happens
+  const h3 = harness();
+  h3.connect();
+  h3.recv({ type: "pong", nonce: h3.of("ping")[0].nonce });
+  h3.p.online();
+  assert.equal(h3.hooked("close").length, 0);
+});
+
+test("a hello waiting for its answer is not `suspect` (it waits for the database)", () => {
+  const h = harness();
+  h.p.start();
+  h.p.opened();
+  h.advance(STALL_MS - 1);
+  assert.ok(!h.hooked("link").some((l) => l[1].phase === "suspect"));
+});
+
 test("any frame counts as a sign of life, and a pong gives the round trip", () => {
   const h = harness();
   h.connect();
   h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
-  h.advance(PING_EVERY_MS);
+  h.advance(PING_QUIET_MS);
   h.advance(STALL_MS - 10);
   h.recv({ type: "ack", episode: "E1", seq: -1 }); // not the pong, but a frame
-  h.advance(STALL_MS);
+  h.advance(10);
   assert.ok(!h.hooked("link").some((l) => l[1].phase === "stalled"));
   const h2 = harness();
   h2.connect();
