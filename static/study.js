@@ -199,6 +199,9 @@ function startGame(resumed) {
     onStatus: (text) => {
       $("status-line").textContent = text || "\u00a0";
     },
+    onDescribe: (text) => {
+      $("game-text").textContent = text;
+    },
     onFinished: () => {
       game = null;
       setTimeout(showSurvey, 600);

@@ -43,6 +43,7 @@ export class Game {
    * @param {(text: string) => void} [options.onCue]
    * @param {(text: string) => void} [options.onStatus]
    * @param {(text: string) => void} [options.onMode]
+   * @param {(text: string) => void} [options.onDescribe]  the state in words (screen readers)
    * @param {() => void} [options.onFinished]
    * @param {(message: string) => void} [options.onFatal]
    */
@@ -371,7 +372,21 @@ export class Game {
       d.trial = String(s.trial);
       d.practice = s.practice ? "1" : "0";
       d.map = s.map.name;
+      this.describe(s);
     }
+  }
+
+  /** The canvas's state in words, for a screen reader; said again only when it changes. */
+  describe(s) {
+    const [gx, gy] = s.map.goals[s.goal];
+    const mode = s.mode === "H" ? "horizontal (left and right)" : "vertical (up and down)";
+    const text =
+      `Robot at column ${s.x + 1}, row ${s.y + 1}, in ${mode} mode. ` +
+      `Your goal is number ${s.goal + 1}, at column ${gx + 1}, row ${gy + 1}.` +
+      (s.done ? " This trial is over." : "");
+    if (text === this.described) return;
+    this.described = text;
+    if (this.opt.onDescribe) this.opt.onDescribe(text);
   }
 
   updateCounter() {

@@ -4,7 +4,8 @@
 
 export const COLOURS = Object.freeze({
   fast: "#ffffff",
-  slow: "#7cc576",
+  slow: "#55a350", // 3.1:1 against fast cells' white; slow cells are hatched too
+  slowHatch: "rgba(255, 255, 255, 0.45)",
   wall: "#2f5fb8",
   grid: "#c8ccd2",
   border: "#333a44",
@@ -17,7 +18,8 @@ export const COLOURS = Object.freeze({
   blocked: "#d93025",
 });
 
-export const PAD = 30; // room for the "your goal" label above a goal on the top row
+export const PAD = 24; // room for the "your goal" label above a goal on the top row
+export const MIN_CELL = 20; // CSS pixels: a 15-row map still fits a 640-pixel-high window
 
 /** The `state` frame's map rows without comment lines (they start with `;`). */
 export function parseRows(rows) {
@@ -25,17 +27,19 @@ export function parseRows(rows) {
 }
 
 /**
- * The cell size for a map in the room there is: between 24 and 88 CSS pixels, the grid at
- * most 720 pixels wide and about as tall as the window leaves.
+ * The cell size for a map in the room there is: between 20 and 88 CSS pixels, the grid at
+ * most 720 pixels wide and as tall as the window leaves below and above it.
  */
 export function cellSize(width, height, availWidth, windowHeight) {
   const avail = Math.min(availWidth || 640, 720);
   return Math.max(
-    24,
+    MIN_CELL,
     Math.min(
       88,
       Math.floor((avail - 2 * PAD) / width),
-      Math.floor((Math.max(420, windowHeight - 280) - 2 * PAD) / height),
+      // the page above and below the grid (title, counter, cue, status, key reminder)
+      // takes about 270 px: the whole trial fits a 1024 x 640 window without scrolling
+      Math.floor((windowHeight - 270 - 2 * PAD) / height),
     ),
   );
 }
@@ -81,6 +85,7 @@ function drawCells(ctx, { map, rows, goal, cell: c }) {
       const ch = row[x] ?? ".";
       ctx.fillStyle = ch === "#" ? COLOURS.wall : ch === "~" ? COLOURS.slow : COLOURS.fast;
       ctx.fillRect(PAD + x * c, PAD + y * c, c, c);
+      if (ch === "~") hatch(ctx, PAD + x * c, PAD + y * c, c);
     }
   }
   // the participant's goal cell, tinted under the grid lines
@@ -104,6 +109,24 @@ function drawCells(ctx, { map, rows, goal, cell: c }) {
   ctx.strokeStyle = COLOURS.border;
   ctx.lineWidth = 2;
   ctx.strokeRect(PAD - 1, PAD - 1, width * c + 2, height * c + 2);
+}
+
+/** Diagonal lines across a slow cell: told apart by texture, not only by colour. */
+function hatch(ctx, x0, y0, c) {
+  ctx.save();
+  ctx.beginPath();
+  ctx.rect(x0, y0, c, c);
+  ctx.clip();
+  ctx.strokeStyle = COLOURS.slowHatch;
+  ctx.lineWidth = Math.max(1.5, c * 0.06);
+  ctx.beginPath();
+  const gap = c / 4;
+  for (let d = -c; d <= c; d += gap) {
+    ctx.moveTo(x0 + d, y0 + c);
+    ctx.lineTo(x0 + d + c, y0);
+  }
+  ctx.stroke();
+  ctx.restore();
 }
 
 /** Every goal is a numbered ring; the participant's own one is orange and thicker. */
@@ -141,8 +164,9 @@ function drawRobot(ctx, { pose, cell: c, t, shakeUntil, flashUntil }) {
   ctx.save();
   ctx.translate(rx, ry);
   ctx.rotate(pose.angle);
-  const len = c * 0.86;
-  const thick = c * 0.36;
+  // at least 60% of a cell across, 90% along: easy to find at every map size
+  const len = c * 0.9;
+  const thick = c * 0.6;
   roundRect(ctx, -len / 2, -thick / 2, len, thick, thick / 2);
   ctx.fillStyle = t < shakeUntil ? COLOURS.blocked : COLOURS.robot;
   ctx.fill();
@@ -151,10 +175,11 @@ function drawRobot(ctx, { pose, cell: c, t, shakeUntil, flashUntil }) {
   ctx.stroke();
   ctx.fillStyle = COLOURS.robotStripe;
   for (const s of [-1, 1]) {
+    // an arrow head at each end, pointing along the axis the robot moves on
     ctx.beginPath();
-    ctx.moveTo(s * (len / 2 - thick * 0.28), 0);
-    ctx.lineTo(s * (len / 2 - thick * 0.8), -thick * 0.26);
-    ctx.lineTo(s * (len / 2 - thick * 0.8), thick * 0.26);
+    ctx.moveTo(s * (len / 2 - c * 0.07), 0);
+    ctx.lineTo(s * (len / 2 - c * 0.3), -thick * 0.3);
+    ctx.lineTo(s * (len / 2 - c * 0.3), thick * 0.3);
     ctx.closePath();
     ctx.fill();
   }

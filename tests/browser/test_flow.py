@@ -149,6 +149,14 @@ def test_a_worker_plays_the_study_and_the_form_goes_to_the_sandbox(
     page.wait_for_function(READY_OR_SURVEY)
     assert _game(page)["practice"] == "1"
     assert page.inner_text("#trial-counter") == "Practice"
+    # the canvas is an image described in words, for a screen reader
+    assert page.get_attribute("#game-canvas", "role") == "img"
+    d = _game(page)
+    said = page.text_content("#game-text")
+    assert said.startswith(f"Robot at column {int(d['x']) + 1}, row {int(d['y']) + 1}, in ")
+    assert f"Your goal is number {int(d['goal']) + 1}" in said
+    _press(page, _next_key(d))
+    assert page.text_content("#game-text") != said  # it follows the robot
     assert _play_trial(page) == "next"
 
     page.wait_for_function(READY_OR_SURVEY)

@@ -15,7 +15,7 @@ import {
   poseAt,
   restPose,
 } from "../../static/game/animation.js";
-import { cellSize, parseRows } from "../../static/game/render.js";
+import { PAD, cellSize, parseRows } from "../../static/game/render.js";
 
 const ROWS = ["S.~1", ".#..", "...2"];
 
@@ -68,10 +68,15 @@ test("blocked and wrong-axis steps shake the robot and say why; a switch is expl
   assert.equal(cueFor(step({ done: true }), "H"), null, "the end of a trial says its own line");
 });
 
-test("map rows: comment lines are not rows; cells are 24 to 88 px", () => {
+test("map rows: comment lines are not rows; cells are 20 to 88 px", () => {
   assert.deepEqual(parseRows(["; a comment", "S.1", "", "..2"]), ["S.1", "..2"]);
   assert.equal(cellSize(4, 3, 640, 900), 88);
-  assert.equal(cellSize(60, 40, 640, 900), 24);
+  assert.equal(cellSize(60, 40, 640, 900), 20);
+  // the bundled maps' grids fit a 1024 x 640 window with the page around them (270 px)
+  for (const [w, h] of [[13, 11], [15, 15], [25, 25], [8, 8]]) {
+    const cell = cellSize(w, h, 768, 640);
+    if (h <= 15) assert.ok(cell * h + 2 * PAD <= 640 - 270, `${w}x${h}: ${cell}`);
+  }
   const c = cellSize(12, 8, 640, 900);
-  assert.ok(c * 12 + 60 <= 640, c);
+  assert.ok(c * 12 + 2 * PAD <= 640, c);
 });
