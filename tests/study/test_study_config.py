@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from server.engine.assist import CONDITIONS
+from server.engine.maps import SLOW
 from server.engine.world import WorldConfig
 from server.study.config import (
     Payment,
@@ -34,12 +35,13 @@ def write(tmp_path: Path, text: str, name: str = "study.toml") -> Path:
 def test_demo_study() -> None:
     demo = demo_study()
     assert demo.id == "demo"
-    assert demo.maps == ["open", "corridors"]
+    assert demo.maps == ["open", "corridors", "swamps"]  # swamps has slow cells
     assert tuple(demo.conditions) == CONDITIONS
     assert (demo.design, demo.trials_per_participant, demo.practice_trials) == ("between", 3, 1)
     assert (demo.horizon, demo.refresh_policy, demo.assignment) == (2, "resume", "least_filled")
     assert [i.id for i in demo.survey] == ["control", "helpfulness", "frustration", "comments"]
-    assert set(demo.grid_maps()) == {"open", "corridors"}
+    assert set(demo.grid_maps()) == {"open", "corridors", "swamps"}
+    assert (demo.grid_maps()["swamps"].cells == SLOW).any()
 
 
 def test_minimal_file_gets_the_defaults(tmp_path: Path) -> None:
