@@ -91,3 +91,29 @@ def test_prolific_and_local_launches() -> None:
     )
     local = launch_params({"workerId": "W", "assignmentId": "A"})
     assert (local["platform"], local["missing"]) == ("local", [])
+
+
+def _instructions_text(html: str) -> str:
+    section = re.search(r'<section id="screen-instructions".*?</section>', html, re.S)
+    assert section is not None
+    return " ".join(re.sub(r"<[^>]+>", " ", section.group(0)).split())
+
+
+def test_the_instructions_state_the_pay_and_the_bonus_rule(
+    client: TestClient, tmp_path: Path
+) -> None:
+    """The demo pays $1.50 and up to $1.00 for efficient play: the worker reads both, and
+    what the bonus counts, before starting. A study that pays nothing says nothing."""
+    text = _instructions_text(client.get("/?workerId=W1&assignmentId=A1").text)
+    assert "You are paid $1.50 for completing the task, plus a bonus of up to $1.00" in text
+    assert "practice rounds do not count" in text
+    (tmp_path / "unpaid.toml").write_text(
+        'id = "unpaid"\nname = "Unpaid"\nmaps = ["tiny"]\nconditions = ["direct"]\n'
+    )
+    url = f"sqlite:///{tmp_path / 'unpaid.db'}"
+    upgrade(url)
+    settings = Settings(env="test", database_url=url, study_file=tmp_path / "unpaid.toml")
+    with TestClient(create_app(settings)) as other:
+        html = other.get("/?workerId=W1&assignmentId=A1").text
+    assert 'id="pay-rule"' not in html
+    assert "bonus" not in _instructions_text(html)
