@@ -32,6 +32,7 @@ from server.engine.maps import GridMap, MapError, bundled_maps, load_map
 from server.engine.world import WorldConfig
 
 __all__ = [
+    "Consent",
     "Payment",
     "StudyConfig",
     "StudyConfigError",
@@ -143,6 +144,38 @@ class Payment(_Strict):
         rounded to cents."""
         saved = max(0.0, self.reference_cost - user_cost)
         return round(min(self.bonus_cap_usd, saved * self.bonus_per_point_usd), 2)
+
+
+class Consent(_Strict):
+    """What the consent page says about the study and who runs it (docs/study-config.md).
+
+    Pay comes from ``[payment]``, and the words for the worker's id and for withdrawing
+    from the platform the participant came from (MTurk, Prolific)."""
+
+    description: str = Field(
+        default=(
+            "This is a research study on how people and an assistive system share control "
+            "of a robot."
+        ),
+        min_length=1,
+        max_length=2000,
+    )
+    """What the study is about, in a sentence or two: the consent page's first words."""
+
+    minutes: int = Field(default=10, ge=1, le=240)
+    """The estimated time of the whole task, consent to survey, in minutes."""
+
+    researcher: str | None = Field(default=None, min_length=1, max_length=200)
+    """Who runs the study (a name, a lab)."""
+
+    institution: str | None = Field(default=None, min_length=1, max_length=200)
+    """The institution the study belongs to."""
+
+    contact: str | None = Field(default=None, min_length=1, max_length=200)
+    """Whom to ask about the study: an e-mail address or a web address."""
+
+    ethics: str | None = Field(default=None, min_length=1, max_length=500)
+    """The ethics approval, as the participant should read it (board, protocol number)."""
 
 
 class Training(_Strict):
@@ -304,6 +337,9 @@ class StudyConfig(_Strict):
     payment: Payment = Payment()
     """Base pay and bonus rule."""
 
+    consent: Consent = Consent()
+    """What the consent page says: the study, its duration, who runs it."""
+
     training: Training = Training()
     """The live trainer's schedule and acceptance rule (docs/trainer.md)."""
 
@@ -353,9 +389,9 @@ class StudyConfig(_Strict):
     def to_toml(self) -> str:
         """The study as a study file; ``parse_study(c.to_toml(), ...) == c``."""
         data = self.model_dump(mode="json", exclude_none=True)
-        tables = {k: data.pop(k) for k in ("payment", "training", "survey")}
+        tables = {k: data.pop(k) for k in ("payment", "consent", "training", "survey")}
         lines = [f"{k} = {_toml_value(v)}" for k, v in data.items()]
-        for name in ("payment", "training"):
+        for name in ("payment", "consent", "training"):
             lines += ["", f"[{name}]"]
             lines += [f"{k} = {_toml_value(v)}" for k, v in tables[name].items()]
         for item in tables["survey"]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from html import unescape
 from pathlib import Path
 from typing import Any
 
@@ -117,3 +118,57 @@ def test_the_instructions_state_the_pay_and_the_bonus_rule(
         html = other.get("/?workerId=W1&assignmentId=A1").text
     assert 'id="pay-rule"' not in html
     assert "bonus" not in _instructions_text(html)
+
+
+CONSENTED_STUDY = """
+id = "consent-test"
+name = "Consent test"
+maps = ["tiny"]
+conditions = ["direct"]
+
+[payment]
+base_usd = 2.0
+
+[consent]
+description = "A study of <shared> control."
+minutes = 15
+researcher = "A. Researcher, Robotics Lab"
+institution = "Example University"
+contact = "team@example.org"
+ethics = "Approved by the Example IRB, protocol 2026-0123."
+"""
+
+
+def _consent_text(html: str) -> str:
+    section = re.search(r'<section id="screen-consent".*?</section>', html, re.S)
+    assert section is not None
+    return " ".join(unescape(re.sub(r"<[^>]+>", " ", section.group(0))).split())
+
+
+def test_the_consent_page_says_what_the_study_file_says_in_the_platform_s_words(
+    client: TestClient, tmp_path: Path
+) -> None:
+    demo = _consent_text(client.get("/?workerId=W1&assignmentId=A1&hitId=H&turkSubmitTo=x").text)
+    assert "It takes about 10 minutes and pays $1.50, plus a bonus of up to $1.00" in demo
+    assert "recorded with your worker id" in demo
+    assert "by returning the HIT" in demo
+    assert "Researcher" not in demo  # the demo names nobody
+    (tmp_path / "c.toml").write_text(CONSENTED_STUDY)
+    url = f"sqlite:///{tmp_path / 'c.db'}"
+    upgrade(url)
+    settings = Settings(env="test", database_url=url, study_file=tmp_path / "c.toml")
+    with TestClient(create_app(settings)) as other:
+        html = other.get("/?PROLIFIC_PID=P1&STUDY_ID=S1&SESSION_ID=X1").text
+    text = _consent_text(html)
+    assert "A study of <shared> control." in text  # as text: escaped in the page
+    assert "&lt;shared&gt;" in html
+    assert "It takes about 15 minutes and pays $2.00." in text
+    assert "recorded with your Prolific ID" in text
+    assert "by returning the study on Prolific" in text
+    for fact in (
+        "Researcher A. Researcher, Robotics Lab",
+        "Institution Example University",
+        "Questions team@example.org",
+        "Ethics approval Approved by the Example IRB, protocol 2026-0123.",
+    ):
+        assert fact in text

@@ -241,3 +241,19 @@ def test_a_survey_item_s_bad_conditions_are_named(tmp_path: Path, line: str, wor
     message = bad(tmp_path, MINIMAL + SURVEY_ITEM + line + "\n")
     assert message.startswith(f"{tmp_path / 'study.toml'}: survey.0"), message
     assert words in message
+
+
+def test_the_consent_table_round_trips_and_names_bad_values(tmp_path: Path) -> None:
+    text = MINIMAL + '\n[consent]\nminutes = 20\nresearcher = "A. Researcher"\n'
+    study = load_study(write(tmp_path, text))
+    assert (study.consent.minutes, study.consent.researcher) == (20, "A. Researcher")
+    assert study.consent.contact is None
+    assert load_study(write(tmp_path, study.to_toml(), "again.toml")) == study
+    assert load_study(write(tmp_path, MINIMAL, "plain.toml")).consent.minutes == 10
+    for line, words in (
+        ("minutes = 0", "consent.minutes: input should be greater than or equal to 1"),
+        ('researcher = ""', "consent.researcher: string should have at least 1 character"),
+        ('email = "x@y.org"', "consent.email: unknown field"),
+    ):
+        message = bad(tmp_path, MINIMAL + f"\n[consent]\n{line}\n")
+        assert words in message, message
