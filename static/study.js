@@ -10,6 +10,11 @@ const page = JSON.parse(document.getElementById("page-data").textContent);
 const launch = page.launch;
 const study = page.study;
 const storeKey = `assistlab:${study.id}:${launch.assignment_id}`;
+// how a worker withdraws, in the words of the platform they came from
+const RETURN_IT = {
+  mturk: "Please return the HIT",
+  prolific: "Please return the study on Prolific",
+}[launch.platform] ?? "Please close this page";
 // The survey's answers take no key until this long after it shows, and then only once
 // the worker clicks or tabs into them: the game's arrows and Space, still pressed when
 // the last trial ends, must not answer a question (docs/game.md).
@@ -114,10 +119,13 @@ async function main() {
       sessionStorage.setItem(storeKey, token);
     } catch (err) {
       if (err.status === 403) {
+        // the server's reason names studies by their internal ids: not for the worker
+        console.info("assistlab: join refused:", err.message);
         return message(
           "You cannot take part in this study",
-          `${err.message}. This study is for people who have not taken part before. ` +
-            "Please return the task; thank you for your interest.",
+          "Our records show that you have already taken part in this study, or in one " +
+            "like it. It is for people who have not taken part before. " +
+            `${RETURN_IT}; thank you for your interest.`,
         );
       }
       if (err.status === 409) return message("This is a preview", err.message);
@@ -143,7 +151,7 @@ function route(status, resumed) {
       return message(
         "Your part in this study has ended",
         "The study ended your session (for example, the page was reloaded during a trial, " +
-          "which this study does not allow). Please return the task: it cannot be submitted.",
+          `which this study does not allow). ${RETURN_IT}: it cannot be submitted.`,
       );
     default:
       return message(

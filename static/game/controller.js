@@ -97,6 +97,9 @@ export class Game {
       },
     });
     this.onKeyDown = this.onKeyDown.bind(this);
+    // prefers-reduced-motion: no shake and no pulsing halo (the moves keep their timing:
+    // it is part of the task, docs/game.md)
+    this.still = Boolean(window.matchMedia?.("(prefers-reduced-motion: reduce)").matches);
     this.onOnline = () => this.proto.online();
     this.onOffline = () => this.proto.offline();
     this.draw = this.draw.bind(this);
@@ -472,6 +475,7 @@ export class Game {
       t,
       shakeUntil: this.shakeUntil,
       flashUntil: this.flashUntil,
+      still: this.still,
     });
   }
 }

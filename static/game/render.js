@@ -68,6 +68,7 @@ export function fitCanvas(canvas, ctx, map, cell, dpr = 1) {
  * @param {number} scene.t          ms, for the shake and the halo
  * @param {number} scene.shakeUntil
  * @param {number} scene.flashUntil
+ * @param {boolean} [scene.still]  prefers-reduced-motion: no shake, a steady halo
  */
 export function drawScene(ctx, scene) {
   ctx.clearRect(0, 0, ctx.canvas.width, ctx.canvas.height);
@@ -149,13 +150,13 @@ function drawGoals(ctx, { map, goal, cell: c }) {
 }
 
 /** A rounded bar with arrow heads at both ends: the axis the robot moves along. */
-function drawRobot(ctx, { pose, cell: c, t, shakeUntil, flashUntil }) {
+function drawRobot(ctx, { pose, cell: c, t, shakeUntil, flashUntil, still = false }) {
   let sx = 0;
-  if (t < shakeUntil) sx = Math.sin((shakeUntil - t) / 18) * c * 0.06;
+  if (t < shakeUntil && !still) sx = Math.sin((shakeUntil - t) / 18) * c * 0.06;
   const rx = PAD + (pose.x + 0.5) * c + sx;
   const ry = PAD + (pose.y + 0.5) * c;
   if (t < flashUntil) {
-    const pulse = 0.5 + 0.5 * Math.sin(t / 70);
+    const pulse = still ? 1 : 0.5 + 0.5 * Math.sin(t / 70);
     ctx.beginPath();
     ctx.arc(rx, ry, c * (0.44 + 0.06 * pulse), 0, 2 * Math.PI);
     ctx.fillStyle = `rgba(255, 212, 0, ${0.35 + 0.4 * pulse})`;

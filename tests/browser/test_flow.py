@@ -270,6 +270,23 @@ def test_three_seconds_offline_show_the_problem_and_lose_no_key(
     assert len(steps) >= 3
 
 
+def test_a_repeat_worker_reads_why_in_plain_words(page: Any, server: dict[str, Any]) -> None:
+    """The same worker on another assignment is refused with a page that says why in
+    the platform's words, not the server's internal reason (which names study ids)."""
+    page.goto(_mturk_url(server, "W-rep", "A-rep1"))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.goto(_mturk_url(server, "W-rep", "A-rep2"))
+    page.wait_for_selector("#screen-message:not([hidden])")
+    assert page.inner_text("#message-title") == "You cannot take part in this study"
+    text = page.inner_text("#message-text")
+    assert "already taken part in this study" in text
+    assert "Please return the HIT; thank you for your interest." in text
+    assert "browser-test" not in text  # the study's id
+    # the browser logs the refused request (403) itself: that is the expected refusal
+    assert all("403" in e for e in page.errors), page.errors
+    page.errors.clear()
+
+
 def test_a_reload_in_the_middle_of_a_trial_resumes_it(page: Any, server: dict[str, Any]) -> None:
     reload_mid_trial_resumes(page, server, "W2", "A2")
 

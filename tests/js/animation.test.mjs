@@ -15,6 +15,7 @@ import {
   poseAt,
   restPose,
 } from "../../static/game/animation.js";
+import * as renderModule from "../../static/game/render.js";
 import { PAD, cellSize, parseRows } from "../../static/game/render.js";
 
 const ROWS = ["S.~1", ".#..", "...2"];
@@ -79,4 +80,31 @@ test("map rows: comment lines are not rows; cells are 20 to 88 px", () => {
   }
   const c = cellSize(12, 8, 640, 900);
   assert.ok(c * 12 + 2 * PAD <= 640, c);
+});
+
+test("prefers-reduced-motion: a refused move does not shake the robot; a normal one does", () => {
+  const { drawScene } = renderModule;
+  const robotX = (still) => {
+    const moves = [];
+    const ctx = new Proxy(
+      { canvas: { width: 400, height: 300 }, measureText: () => ({ width: 40 }) },
+      {
+        get(target, name) {
+          if (name in target) return target[name];
+          if (name === "translate") return (x) => moves.push(x);
+          return () => {};
+        },
+        set(target, name, value) {
+          target[name] = value;
+          return true;
+        },
+      },
+    );
+    const map = { width: 4, height: 3, goals: [[3, 0]], name: "t" };
+    const scene = { map, rows: ROWS, goal: 0, pose: { x: 1, y: 0, angle: 0 }, cell: 40 };
+    drawScene(ctx, { ...scene, t: 1000, shakeUntil: 1100, flashUntil: 0, still });
+    return moves[0];
+  };
+  assert.equal(robotX(true), PAD + 1.5 * 40);
+  assert.notEqual(robotX(false), PAD + 1.5 * 40);
 });
