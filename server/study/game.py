@@ -227,6 +227,7 @@ class Game:
             episode=ep.id,
             trial=ep.trial_index,
             practice=ep.practice,
+            assisted=ep.condition != "direct",
             map=self._map(ep.map_name),
             goal=ep.goal,
             t=live.t,

@@ -226,6 +226,7 @@ class State(_Frame):
     episode: str | None = None
     trial: int | None = None  # 0-based index in the plan (practice first)
     practice: bool | None = None
+    assisted: bool | None = None  # the trial's condition may switch the mode (not direct)
     map: MapInfo | None = None
     goal: int | None = None  # 0-based index into map.goals: the participant's own goal
     t: int | None = None  # keys applied so far in this episode (= acked + 1 after hello)

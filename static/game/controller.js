@@ -27,6 +27,10 @@ const MODE_TEXT = {
 
 const LOST = "Connection lost \u2014 reconnecting";
 const PROBLEM = "Connection problem: your keys are kept and will be sent.";
+const ASSIST_INTRO =
+  "From now on the system may switch the robot\u2019s mode for you: the robot then " +
+  "flashes yellow while it turns.";
+const ASSIST_INTRO_MS = 8000;
 
 function now() {
   return performance.now();
@@ -286,7 +290,12 @@ export class Game {
     }
     if (how.newEpisode) {
       this.proto.dropQueued(); // pressed while the last trial was ending
-      this.cue(view.practice ? "Practice round: try the keys." : "");
+      if (view.practice) this.cue("Practice round: try the keys.");
+      else if (view.assisted && !this.flag("introduced")) {
+        // the first trial in which the robot may switch: said before it happens
+        this.cue(ASSIST_INTRO, ASSIST_INTRO_MS);
+        this.flag("introduced", true);
+      } else this.cue("");
     }
     const first = this.view === null;
     if (how.jump || how.newEpisode || first) {
@@ -434,6 +443,19 @@ export class Game {
       // no storage (privacy mode) or a stale value: start without
     }
     return { episode: null, acked: -1 };
+  }
+
+  /** A flag of this session kept across reloads (sessionStorage); `set` to raise it. */
+  flag(name, set = false) {
+    const key = `${this.storageKey()}:${name}`;
+    this.flags ??= new Set(); // without storage (privacy mode): kept for this page only
+    if (set) this.flags.add(name);
+    try {
+      if (set) sessionStorage.setItem(key, "1");
+      return this.flags.has(name) || sessionStorage.getItem(key) === "1";
+    } catch {
+      return this.flags.has(name);
+    }
   }
 
   saveResume(value) {

@@ -176,7 +176,7 @@ function step(episode, seq, extra = {}) {
 }
 
 function makeGame(store) {
-  const out = { status: [], fatal: [], finished: 0, counter: [] };
+  const out = { status: [], fatal: [], finished: 0, counter: [], cue: [] };
   const root = { dataset: {}, parentElement: { clientWidth: 640 } };
   const canvas = { style: {}, getContext: () => ctxStub, focus: () => {} };
   const game = new Game({
@@ -190,6 +190,7 @@ function makeGame(store) {
       out.finished += 1;
     },
     onCounter: (t) => out.counter.push(t),
+    onCue: (t) => out.cue.push(t),
   });
   const press = (key) => game.onKeyDown({ key, preventDefault: () => {} });
   return { game, root, out, press, store, socket: () => FakeSocket.all.at(-1) };
@@ -381,19 +382,51 @@ test("no answer for a second says so, keys kept; an answer clears it", () => {
 });
 
 test("the wait before a reconnect is counted down in the status line", () => {
+  const random = Math.random;
+  Math.random = () => 0.5; // the backoff's jitter, fixed: the 4th wait is 2 s x 0.75
+  try {
+    const g = makeGame(store);
+    g.game.start();
+    for (let i = 0; i < 4; i++) {
+      // four closes in a row, no ack between: the waits are 0.19, 0.38, 0.75, 1.5 s
+      const ws = g.socket();
+      ws.open();
+      ws.drop(1006);
+      if (i < 3) advance(1100);
+    }
+    const before = g.out.status.length;
+    const sockets = FakeSocket.all.length;
+    advance(1600); // the whole wait, and the reconnect
+    assert.equal(FakeSocket.all.length, sockets + 1, "reconnected after the wait");
+    const shown = g.out.status.slice(before - 1).filter((t) => t.includes("reconnecting in"));
+    const waits = shown.map((t) => Number(/in ([\d.]+) s/.exec(t)[1]));
+    assert.deepEqual(waits, [2, 1], `${shown}`); // then "reconnecting…" as it connects
+  } finally {
+    Math.random = random;
+  }
+});
+
+test("the first assisted trial is announced once, before any switch; practice and direct are not", () => {
   const g = makeGame(store);
   g.game.start();
-  for (let i = 0; i < 4; i++) {
-    // four closes in a row, no ack between: the next wait is 1 to 2 s (2 s jittered)
-    const ws = g.socket();
-    ws.open();
-    ws.drop(1006);
-    if (i < 3) advance(1100);
-  }
-  const before = g.out.status.length;
-  advance(900);
-  const shown = g.out.status.slice(before - 1).filter((t) => t.includes("reconnecting in"));
-  const waits = shown.map((t) => Number(/in ([\d.]+) s/.exec(t)[1]));
-  assert.ok(waits.length >= 2, `the countdown moved: ${shown}`);
-  for (let i = 1; i < waits.length; i++) assert.ok(waits[i] < waits[i - 1], `${waits}`);
+  const ws = g.socket();
+  ws.open();
+  const intro = /^From now on the system may switch the robot\u2019s mode for you/;
+  ws.recv(state("E0", 0, { trials: 4, assisted: false }));
+  assert.ok(!g.out.cue.some((t) => intro.test(t)), "practice");
+  ws.recv(state("E1", 0, { trial: 1, trials: 4, practice: false, assisted: false }));
+  assert.ok(!g.out.cue.some((t) => intro.test(t)), "a direct trial");
+  advance(2000);
+  ws.recv(state("E2", 0, { trial: 2, trials: 4, practice: false, assisted: true }));
+  advance(2000);
+  assert.equal(g.out.cue.filter((t) => intro.test(t)).length, 1);
+  ws.recv(state("E3", 0, { trial: 3, trials: 4, practice: false, assisted: true }));
+  advance(2000);
+  assert.equal(g.out.cue.filter((t) => intro.test(t)).length, 1, "said once");
+  // a reload (a new page on the same sessionStorage) does not say it again
+  const again = makeGame(store);
+  again.game.start();
+  again.socket().open();
+  again.socket().recv(state("E3", 0, { trial: 3, trials: 4, practice: false, assisted: true }));
+  assert.ok(!again.out.cue.some((t) => intro.test(t)));
 });
