@@ -186,10 +186,9 @@ def _check_answers(
             f"survey items {not_asked} are not asked under this participant's condition "
             f"({condition}); asked: {sorted(asked)}",
         )
-    items = asked
     out: dict[str, str] = {}
     for key, value in answers.items():
-        item = items[key]
+        item = asked[key]
         if item.kind == "likert":
             scale = item.scale or 7
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= scale:
@@ -197,7 +196,7 @@ def _check_answers(
         elif len(str(value)) > 2000:
             raise HTTPException(422, f"{key}: at most 2000 characters")
         out[key] = str(value)
-    missing = sorted(i for i, item in items.items() if item.kind == "likert" and i not in out)
+    missing = sorted(i for i, item in asked.items() if item.kind == "likert" and i not in out)
     if missing:
         raise HTTPException(422, f"please answer {missing}")
     return out

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
+from typing import Any
 
 import pytest
 import sqlalchemy as sa
@@ -432,9 +433,8 @@ def test_0003_refuses_a_downgrade_that_would_lose_the_trainer_log(
     assert current_revision(db_url) == "0002"
 
 
-def test_0004_refuses_a_downgrade_that_would_lose_unreplayable_episodes(
-    engine: sa.Engine, db_url: str
-) -> None:
+def _study_with_participant(engine: sa.Engine, **participant: Any) -> None:
+    """Study ``s`` with participant ``p`` (``participant``: more of its columns)."""
     with session_factory(engine)() as session:
         session.add(Study(id="s", name="s", config={}))
         session.flush()
@@ -446,9 +446,17 @@ def test_0004_refuses_a_downgrade_that_would_lose_unreplayable_episodes(
                 worker_id="w",
                 assignment_id="a",
                 condition="direct",
+                **participant,
             )
         )
-        session.flush()
+        session.commit()
+
+
+def test_0004_refuses_a_downgrade_that_would_lose_unreplayable_episodes(
+    engine: sa.Engine, db_url: str
+) -> None:
+    _study_with_participant(engine)
+    with session_factory(engine)() as session:
         session.add(Event(participant_id="p", kind="unreplayable", payload={}))
         session.commit()
     with pytest.raises(
@@ -467,21 +475,7 @@ def test_0004_refuses_a_downgrade_that_would_lose_unreplayable_episodes(
 def test_0005_refuses_a_downgrade_that_would_lose_which_survey_items_were_asked(
     engine: sa.Engine, db_url: str
 ) -> None:
-    with session_factory(engine)() as session:
-        session.add(Study(id="s", name="s", config={}))
-        session.flush()
-        session.add(
-            Participant(
-                id="p",
-                study_id="s",
-                platform="local",
-                worker_id="w",
-                assignment_id="a",
-                condition="direct",
-                survey_items=["control", "comments"],
-            )
-        )
-        session.commit()
+    _study_with_participant(engine, survey_items=["control", "comments"])
     with pytest.raises(RuntimeError, match="cannot downgrade below 0005: 1 participants"):
         downgrade(db_url, "0004")
     assert current_revision(db_url) == HEAD
