@@ -33,7 +33,7 @@ from server.admin.schemas import (
 )
 from server.deps import SettingsDep, StudyDep
 from server.engine import CONDITIONS
-from server.study.api import transaction
+from server.study.api import reading, transaction
 from server.study.models import (
     EPISODE_OUTCOMES,
     PARTICIPANT_STATUSES,
@@ -59,7 +59,7 @@ def _work(request: Request, *, write: bool = False) -> Iterator[Session]:
             with transaction(request) as session:
                 yield session
         else:
-            with request.app.state.read_sessions.begin() as session:
+            with reading(request) as session:
                 yield session
     except service.NotFound as exc:
         raise HTTPException(404, str(exc)) from exc

@@ -137,11 +137,12 @@ def _authenticate(request: Request) -> Principal:
 
     # A read-only transaction (no SQLite write lock per admin request); a token's
     # once-a-minute last_used_at goes through a short write of its own.
-    state = request.app.state
+    from server.study.api import reading, transaction
+
     header = request.headers.get("authorization")
-    with state.read_sessions.begin() as session:
+    with reading(request) as session:
         if header:
-            with state.sessions.begin() as writer:
+            with transaction(request) as writer:
                 principal = principal_from_bearer(session, header, touch=writer)
         else:
             principal = principal_from_session(session, request)

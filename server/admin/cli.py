@@ -75,20 +75,20 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from server.db import make_engine, session_factory
+    from server.runtime import Database
 
     own: argparse.ArgumentParser = args.admin_parser
     url = _settings(args, own, database_url=args.database_url).database_url
     _require_migrated(url, own)
-    engine = make_engine(url)
+    db = Database(url)
     try:
-        with session_factory(engine).begin() as session:
+        with db.write() as session:  # the app's unit of work
             args.admin_handler(session, args, own)
     except SQLAlchemyError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         own.error(f"database error on {url}: {type(exc).__name__}: {first}")
     finally:
-        engine.dispose()
+        db.dispose()
     return 0
 
 

@@ -25,6 +25,7 @@ from starlette.concurrency import run_in_threadpool
 from server.admin.auth import Principal, ReadDep
 from server.admin.sessions import COOKIE_NAME, SESSION_LIFETIME, close_session, sign_in
 from server.engine.assist import CONDITIONS
+from server.study.api import transaction
 from server.study.models import EPISODE_OUTCOMES, PARTICIPANT_STATUSES, PLATFORMS
 
 __all__ = ["LOGIN_CSRF_COOKIE", "router"]
@@ -171,7 +172,7 @@ async def login(request: Request) -> Response:
     address = request.client.host if request.client else "unknown"
 
     def attempt() -> Any:
-        with request.app.state.sessions.begin() as session:
+        with transaction(request) as session:
             return sign_in(session, username, form.get("password", ""), address)
 
     result = await run_in_threadpool(attempt)
@@ -222,7 +223,7 @@ async def logout(request: Request, principal: ReadDep) -> Response:
         raise HTTPException(403, "missing or wrong CSRF token: reload the page and retry")
 
     def end() -> None:
-        with request.app.state.sessions.begin() as session:
+        with transaction(request) as session:
             close_session(session, request.cookies.get(COOKIE_NAME))
 
     await run_in_threadpool(end)

@@ -67,21 +67,21 @@ def _check_write_token(url: str, token: str | None, parser: _Parser) -> str:
     from fastapi import HTTPException
 
     from server.admin.auth import principal_from_bearer
-    from server.db import make_engine, session_factory
+    from server.runtime import Database
 
     if not token:
         parser.error(
             f"--raw-worker-ids needs a write-scope API token: --token TOKEN or {TOKEN_ENV} "
             "(assistlab admin create-token)"
         )
-    engine = make_engine(url)
+    db = Database(url)
     try:
-        with session_factory(engine).begin() as session:  # records the token's use
+        with db.write() as session:  # records the token's use
             principal = principal_from_bearer(session, f"Bearer {token}")
     except HTTPException as exc:
         parser.error(f"--raw-worker-ids: {exc.detail}")
     finally:
-        engine.dispose()
+        db.dispose()
     if principal is None:  # not reached: a non-empty header gives a principal or raises
         parser.error("--raw-worker-ids: the token was not accepted")
     if not principal.can_write:
