@@ -31,9 +31,8 @@ from server.admin.schemas import (
     Summary,
     TrainRequested,
 )
-from server.deps import SettingsDep, StudyDep
+from server.deps import SettingsDep, StudyDep, reading, transaction
 from server.engine import CONDITIONS
-from server.study.api import reading, transaction
 from server.study.models import (
     EPISODE_OUTCOMES,
     PARTICIPANT_STATUSES,

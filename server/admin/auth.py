@@ -27,6 +27,7 @@ import sqlalchemy as sa
 from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import Session
 
+from server.deps import reading, transaction
 from server.study.models import TOKEN_SCOPES, ApiToken, utcnow
 
 __all__ = [
@@ -137,8 +138,6 @@ def _authenticate(request: Request) -> Principal:
 
     # A read-only transaction (no SQLite write lock per admin request); a token's
     # once-a-minute last_used_at goes through a short write of its own.
-    from server.study.api import reading, transaction
-
     header = request.headers.get("authorization")
     with reading(request) as session:
         if header:

@@ -24,8 +24,8 @@ from starlette.concurrency import run_in_threadpool
 
 from server.admin.auth import Principal, ReadDep
 from server.admin.sessions import COOKIE_NAME, SESSION_LIFETIME, close_session, sign_in
+from server.deps import transaction
 from server.engine.assist import CONDITIONS
-from server.study.api import transaction
 from server.study.models import EPISODE_OUTCOMES, PARTICIPANT_STATUSES, PLATFORMS
 
 __all__ = ["LOGIN_CSRF_COOKIE", "router"]

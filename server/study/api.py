@@ -7,8 +7,6 @@ transaction, and serialise; the session is bound by the bearer token.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
@@ -16,8 +14,7 @@ from fastapi import APIRouter, Header, HTTPException, Request
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
-from server.deps import SettingsDep, StudyDep
-from server.runtime import Runtime
+from server.deps import SettingsDep, StudyDep, reading, transaction
 from server.study.claims import notify_claim
 from server.study.config import StudyConfig, SurveyItem
 from server.study.models import Participant
@@ -31,30 +28,6 @@ PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
 # Only MTurk's own hosts may receive the final form (turkSubmitTo comes from the query
 # string, so anything else would let a link post a worker's assignment elsewhere).
 MTURK_HOSTS = ("www.mturk.com", "workersandbox.mturk.com")
-
-
-@contextmanager
-def transaction(request: Request) -> Iterator[Session]:
-    """One unit of work (server/runtime.py), committed when the block ends (rolled back
-    on an exception).
-
-    Deliberately a block inside the route, not a yield dependency: a dependency's
-    teardown runs in another hop through the thread pool, and with the pool full of
-    requests waiting for SQLite's write lock, the lock holder could not get a thread to
-    commit (50 bots deadlocked a server that way). It also commits before the response
-    is sent, so a client acting at once on a 201 finds its row.
-    """
-    runtime: Runtime = request.app.state.runtime
-    with runtime.database().write() as session:
-        yield session
-
-
-@contextmanager
-def reading(request: Request) -> Iterator[Session]:
-    """A read (never SQLite's write lock: a status check does not queue behind keys)."""
-    runtime: Runtime = request.app.state.runtime
-    with runtime.database().read() as session:
-        yield session
 
 
 def authorized(session: Session, request: Request, authorization: str) -> Participant:

@@ -74,6 +74,7 @@ export class Game {
     this.flashUntil = 0;
     this.cell = 0;
     this.timers = { wake: null, anim: null, hold: null, cue: null, countdown: null };
+    this.flags = new Set(); // flag(): also kept here, for a page without sessionStorage
 
     const saved = this.loadResume();
     this.proto = new GameProtocol({
@@ -235,7 +236,7 @@ export class Game {
     const wait = left >= 1000 ? Math.ceil(left / 1000) : Math.ceil(left / 100) / 10;
     this.status(`${why}${LOST} in ${wait} s\u2026`);
     if (left > 0) {
-      const next = left >= 1000 ? left - (Math.ceil(left / 1000) - 1) * 1000 : left;
+      const next = left >= 1000 ? left % 1000 || 1000 : left; // to the next whole second
       this.timers.countdown = setTimeout(() => this.countdown(why, at), Math.max(10, next));
     }
   }
@@ -448,7 +449,6 @@ export class Game {
   /** A flag of this session kept across reloads (sessionStorage); `set` to raise it. */
   flag(name, set = false) {
     const key = `${this.storageKey()}:${name}`;
-    this.flags ??= new Set(); // without storage (privacy mode): kept for this page only
     if (set) this.flags.add(name);
     try {
       if (set) sessionStorage.setItem(key, "1");
