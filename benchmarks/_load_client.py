@@ -67,6 +67,7 @@ FINAL_CLOSES = frozenset(
 )
 MAX_RECONNECTS = 5
 RETRY_PAUSE_S = 0.05  # after too_fast / rate_limited, before sending the same key again
+LOG_BATCH_S = 0.25  # --input-log: keydowns gathered this long per ``inputs`` frame, as the page
 CLOSE_TIMEOUT_S = 2.0  # our close: the longest wait for the server to end the connection
 
 
@@ -442,6 +443,11 @@ class LoadClient:
         self.rate = float(spec["rate"])
         self.jitter = float(spec["jitter"])
         self.timeout = float(spec["answer_timeout_s"])
+        # --input-log: every fresh key is also a keydown of the page's input log, sent
+        # in ``inputs`` frames every LOG_BATCH_S (docs/protocol.md, "The input log")
+        self.input_log = bool(spec.get("input_log", False))
+        self.log_waiting: list[tuple[str, int, int, float]] = []  # episode, n, key, ms
+        self.log_at = 0.0
         self.worker_id = f"load-{spec['run_id']}-{index}"
         self.participant = ""
         self.token = ""
@@ -478,6 +484,8 @@ class LoadClient:
                 "mismatch",
                 "client_lost",
                 "connections",
+                "inputs_sent",
+                "logged",
             ),
             0,
         )
@@ -577,6 +585,8 @@ class LoadClient:
                 seq, fresh = max(book.keys, default=-1) + 1, True
                 book.keys[seq] = self._choose()
             self._send_key(ws, book, seq, fresh)
+            if self.input_log and time.perf_counter() >= self.log_at:
+                self._send_log(ws)
             await self._wait(f"an answer to key {seq}")
             if self.retry:
                 self.retry = False
@@ -596,15 +606,18 @@ class LoadClient:
 
     def _send_key(self, ws: WebSocket, book: Book, seq: int, fresh: bool) -> None:
         wall = time.time()
+        ms = round(wall * 1000.0, 3)
         frame = b"".join(
             (
                 book.prefix,
                 str(seq).encode(),
                 _KEY_NAMES[book.keys[seq]],
-                repr(round(wall * 1000.0, 3)).encode(),
-                b"}",
+                repr(ms).encode(),
+                b',"press":%d}' % seq if self.input_log else b"}",
             )
         )
+        if self.input_log and fresh:
+            self.log_waiting.append((book.id, seq, book.keys[seq], ms))
         self.woken = False
         self.waiting = (book.id, seq)
         now = time.perf_counter()
@@ -618,6 +631,27 @@ class LoadClient:
             self.counts["resent"] += 1
         self.next_at = now + self._interval()
         ws.send_text(frame)
+
+    def _send_log(self, ws: WebSocket) -> None:
+        """The keydowns gathered, as the page sends them: one ``inputs`` frame per run
+        of consecutive numbers of one episode (here the fresh keys, ``n`` = ``seq``)."""
+        self.log_at = time.perf_counter() + LOG_BATCH_S
+        waiting, self.log_waiting = self.log_waiting, []
+        runs: list[list[tuple[str, int, int, float]]] = []
+        for item in waiting:
+            last = runs[-1][-1] if runs else None
+            if last and last[0] == item[0] and last[1] + 1 == item[1] and len(runs[-1]) < 32:
+                runs[-1].append(item)
+            else:
+                runs.append([item])
+        for run in runs:
+            keys = [
+                {"key": KEYS[k], "client_ms": ms, "repeat": False, "outcome": "sent"}
+                for _, _, k, ms in run
+            ]
+            frame = {"type": "inputs", "episode": run[0][0], "first": run[0][1], "keys": keys}
+            ws.send_text(json.dumps(frame, separators=(",", ":")).encode())
+            self.counts["inputs_sent"] += 1
 
     def _wake(self) -> None:
         self.woken = True
@@ -668,6 +702,8 @@ class LoadClient:
                 self._on_state(frame)
             elif kind == "error":
                 self._on_error(frame)
+            elif kind == "logged":
+                self.counts["logged"] += 1
             elif kind != "pong":
                 raise ValueError(f"unknown frame type {kind!r}")
         except (ValueError, KeyError, TypeError, IndexError) as exc:

@@ -97,6 +97,7 @@ class Plan:
     pin: bool
     run_id: str
     pauses: bool = False  # the pause probe in the servers
+    input_log: bool = False  # clients also send the page's input log (``inputs``)
     settings: tuple[tuple[str, str], ...] = ()  # --set, for the app server
 
     @property
@@ -319,6 +320,7 @@ def run_clients(srv: Server, plan: Plan, tmp: Path) -> dict[str, Any]:
             "run_id": f"{plan.run_id}-{srv.kind}",
             "rate": plan.rate,
             "jitter": JITTER,
+            "input_log": plan.input_log,
             "ramp_s": plan.ramp_s,
             "settle_s": plan.settle_s,
             "seconds": plan.seconds,
@@ -451,6 +453,8 @@ def summarise(kind: str, raw: dict[str, Any], plan: Plan, t0: float) -> dict[str
             "mismatch",
             "client_lost",
             "unacked_at_end",
+            "inputs_sent",
+            "logged",
         )
     }
     return {
@@ -480,7 +484,7 @@ def check_database(database_url: str, raw: dict[str, Any]) -> dict[str, Any]:
     import sqlalchemy as sa
 
     from server.db import readonly_session
-    from server.study.models import Episode, Step
+    from server.study.models import Episode, Keydown, Step
 
     clients = [c for proc in raw["procs"] for c in proc["clients"]]
     participants = [c["participant"] for c in clients if c["participant"]]
@@ -501,6 +505,15 @@ def check_database(database_url: str, raw: dict[str, Any]) -> dict[str, Any]:
             )
             for episode, seq, key in session.execute(query):
                 stored.setdefault((episode, seq), []).append(key)
+        keydowns = 0
+        for i in range(0, len(participants), 500):
+            count = (
+                sa.select(sa.func.count())
+                .select_from(Keydown)
+                .join(Episode, Episode.id == Keydown.episode_id)
+                .where(Episode.participant_id.in_(participants[i : i + 500]))
+            )
+            keydowns += int(session.scalar(count) or 0)
     acked_keys = [k for k in sent if k[1] <= acked.get(k[0], -1)]
     lost = sum(1 for k in acked_keys if k not in stored)
     twice = sum(len(keys) - 1 for keys in stored.values())
@@ -516,6 +529,7 @@ def check_database(database_url: str, raw: dict[str, Any]) -> dict[str, Any]:
         "stored_twice": twice,
         "stored_not_sent": not_sent,
         "stored_other_key": other_key,
+        "keydowns_stored": keydowns,  # --input-log: the page's log, one per fresh key
     }
 
 
@@ -576,14 +590,16 @@ def print_report(rows: list[dict[str, Any]], db: dict[str, Any], backend: str) -
         f"acked, {db['rows_stored']:,} rows stored; lost {db['lost']} (acked, not stored); "
         f"doubled {db['doubled']} ({db['stored_twice']} stored twice, {db['stored_not_sent']} "
         f"not sent in that episode, {db['stored_other_key']} another key); "
-        f"{db['stored_not_acked']} stored but not acked at the end"
+        f"{db['stored_not_acked']} stored but not acked at the end; "
+        f"{db['keydowns_stored']:,} keydowns of the input log stored"
     )
     for r in rows:
         print(
             f"{r['server']} protocol: resent {r['resent']}, too_fast {r['too_fast']}, "
             f"rate_limited {r['rate_limited']}, write_failed {r['write_failed']}, "
             f"mismatched {r['mismatch']}, reconnects {r['reconnects']}, "
-            f"unacked at the end {r['unacked_at_end']}, server RSS peak "
+            f"unacked at the end {r['unacked_at_end']}, inputs frames sent {r['inputs_sent']} "
+            f"(logged {r['logged']}), server RSS peak "
             f"{C.fmt(r['server_peak_rss_mb'])} MB"
         )
         if r["error_samples"]:
@@ -633,6 +649,12 @@ def main() -> int:
         help="a setting of the app server (docs/settings.md), e.g. write_batch_ms=10",
     )
     p.add_argument(
+        "--input-log",
+        action="store_true",
+        help="clients also send the page's input log: every key a keydown, in an inputs "
+        "frame every 250 ms, as the study page does (docs/protocol.md)",
+    )
+    p.add_argument(
         "--no-echo",
         action="store_true",
         help="skip the echo server's run (no ratios; for quick comparisons of the app)",
@@ -670,6 +692,7 @@ def main() -> int:
         pin=not args.no_pin and (os.cpu_count() or 1) > 1,
         run_id=secrets.token_hex(4),
         pauses=args.pauses,
+        input_log=args.input_log,
         settings=tuple(chosen),
     )
     info = C.machine_info()

@@ -153,6 +153,8 @@ function route(status, resumed) {
         "The study ended your session (for example, the page was reloaded during a trial, " +
           `which this study does not allow). ${RETURN_IT}: it cannot be submitted.`,
       );
+    case "screened_out":
+      return screenedOut();
     default:
       return message(
         "This session has ended",
@@ -181,11 +183,107 @@ function showConsent() {
   show("consent");
 }
 
-function showInstructions() {
+async function showInstructions() {
+  let me;
+  try {
+    me = await api("/api/me");
+  } catch (err) {
+    return message("Something went wrong", err.message);
+  }
+  // nothing about an assistant for a participant whose robot is never switched
+  $("assist-note").hidden = !me.assisted;
+  $("assist-control").hidden = !me.assisted;
   const button = $("start-button");
   button.dataset.autofocus = "";
-  button.addEventListener("click", () => startGame(false), { once: true });
+  const check = me.comprehension;
+  button.onclick = () => {
+    button.onclick = null; // one start, however many clicks
+    return check && !check.passed ? showCheck(check) : startGame(false);
+  };
   show("instructions");
+}
+
+/** The controls check ([attention] comprehension_tries): graded by the server. */
+function showCheck(check) {
+  const form = $("check-form");
+  form.replaceChildren();
+  check.questions.forEach((q) => {
+    const set = document.createElement("fieldset");
+    set.dataset.question = q.id;
+    const legend = document.createElement("legend");
+    const note = document.createElement("span");
+    note.className = "wrong-note";
+    note.hidden = true;
+    note.textContent = " (not right: try again)";
+    legend.append(q.prompt, note);
+    set.append(legend);
+    q.choices.forEach((text, i) => {
+      const label = document.createElement("label");
+      const input = document.createElement("input");
+      input.type = "radio";
+      input.name = q.id;
+      input.value = String(i);
+      label.append(input, ` ${text}`);
+      set.append(label);
+    });
+    form.append(set);
+  });
+  const again = document.createElement("button");
+  again.type = "button";
+  again.textContent = "Read the instructions again";
+  again.addEventListener("click", () => showInstructions());
+  const submit = document.createElement("button");
+  submit.type = "submit";
+  submit.id = "check-submit";
+  submit.textContent = "Check my answers";
+  const row = document.createElement("p");
+  row.append(submit, " ", again);
+  form.append(row);
+  const error = $("check-error");
+  error.textContent = `You have ${plural(check.tries_left, "try", "tries")}.`;
+  form.onsubmit = async (ev) => {
+    ev.preventDefault();
+    const answers = {};
+    for (const q of check.questions) {
+      const chosen = form.querySelector(`input[name="${q.id}"]:checked`);
+      if (chosen) answers[q.id] = Number(chosen.value);
+    }
+    submit.disabled = true;
+    let result;
+    try {
+      result = await api("/api/comprehension", { method: "POST", body: { answers } });
+    } catch (err) {
+      error.textContent = err.message;
+      submit.disabled = false;
+      return;
+    }
+    if (result.passed) return startGame(false);
+    if (result.status === "screened_out") return screenedOut();
+    for (const set of form.querySelectorAll("fieldset")) {
+      const wrong = result.wrong.includes(set.dataset.question);
+      set.classList.toggle("wrong", wrong);
+      set.querySelector(".wrong-note").hidden = !wrong; // said in words, not by colour alone
+    }
+    const n = result.wrong.length;
+    error.textContent =
+      `Not quite: ${plural(n, "answer is", "answers are")} not right (marked). ` +
+      `Read the controls again if you like; you have ${plural(result.tries_left, "try", "tries")} left.`;
+    submit.disabled = false;
+  };
+  show("check");
+}
+
+function plural(n, one, many) {
+  return `${n} ${n === 1 ? one : many}`;
+}
+
+function screenedOut() {
+  return message(
+    "Thank you for your interest",
+    "The answers to the controls check were not right, so this task ends here: the " +
+      `game needs the controls to be clear. ${RETURN_IT}; it cannot be submitted. ` +
+      "Thank you for your time.",
+  );
 }
 
 function startGame(resumed) {
@@ -210,14 +308,65 @@ function startGame(resumed) {
     onDescribe: (text) => {
       $("game-text").textContent = text;
     },
+    payment: study.payment,
+    idle: {
+      promptSeconds: study.attention.idle_prompt_seconds,
+      timeoutMinutes: study.attention.idle_timeout_minutes,
+    },
+    onBreak: showBreak,
+    onIdle: (shown) => {
+      $("idle-prompt").hidden = !shown;
+    },
+    onIdleTimeout: idleTimeout,
     onFinished: () => {
       game = null;
-      setTimeout(showSurvey, 600);
+      showSurvey();
     },
     onFatal: (text) => message("The game stopped", text),
   });
   if (resumed) game.logEvent("reload", { resumed: true });
   game.start();
+}
+
+/** A trial's end screen over the grid (null: hide it). */
+function showBreak(info) {
+  const box = $("trial-end");
+  if (!info) {
+    box.hidden = true;
+    return;
+  }
+  $("trial-end-title").textContent = info.title;
+  $("trial-end-lines").replaceChildren(
+    ...info.lines.map((text) => {
+      const p = document.createElement("p");
+      p.textContent = text;
+      return p;
+    }),
+  );
+  const button = $("trial-end-button");
+  button.textContent = info.button;
+  button.disabled = !info.ready;
+  button.onclick = () => game && game.proceed();
+  $("trial-end-hint").textContent = info.hint;
+  box.hidden = false;
+}
+
+/** No key for the study's idle timeout: the part ends (the server stores abandoned). */
+async function idleTimeout() {
+  const minutes = study.attention.idle_timeout_minutes;
+  const idle = game ? game.idleSeconds() : minutes * 60;
+  if (game) game.stop();
+  game = null;
+  try {
+    await api("/api/abandon", { method: "POST", body: { reason: "idle", idle_s: idle } });
+  } catch (err) {
+    console.warn("assistlab: abandon:", err.message);
+  }
+  message(
+    "Your part in this study has ended",
+    `The game saw no key for ${minutes} minute${minutes === 1 ? "" : "s"}, so the study ` +
+      `ended your session. ${RETURN_IT}: it cannot be submitted.`,
+  );
 }
 
 function likertItem(item) {

@@ -23,6 +23,7 @@ from server.admin.repository import MAX_LIMIT, EpisodeFilter, ParticipantFilter
 from server.admin.schemas import (
     EpisodeDetail,
     EpisodePage,
+    KeydownList,
     ModelList,
     ParticipantDetail,
     ParticipantPage,
@@ -196,6 +197,15 @@ def get_episode_steps(
     """The episode's step rows as stored."""
     with _work(request) as session:
         return service.episode_steps(session, study.id, episode_id)
+
+
+@router.get("/episodes/{episode_id}/keydowns")
+def get_episode_keydowns(
+    principal: ReadDep, episode_id: str, request: Request, study: StudyDep
+) -> KeydownList:
+    """The episode's input log as stored: every game key the page saw."""
+    with _work(request) as session:
+        return service.episode_keydowns(session, study.id, episode_id)
 
 
 @router.get("/models")

@@ -61,6 +61,7 @@ EXPORTED_TABLES = (
     "model_version",
     "episode",
     "step",
+    "keydown",
     "event",
     "survey_answer",
     "trainer_run",

@@ -20,6 +20,7 @@ from server.study.models import (
     PARTICIPANT_STATUSES,
     Episode,
     Event,
+    Keydown,
     ModelVersion,
     Participant,
     Step,
@@ -214,6 +215,10 @@ class AdminRepository:
 
     def steps(self, episode_id: str) -> Sequence[Step]:
         query = sa.select(Step).where(Step.episode_id == episode_id).order_by(Step.seq)
+        return self.session.scalars(query).all()
+
+    def keydowns(self, episode_id: str) -> Sequence[Keydown]:
+        query = sa.select(Keydown).where(Keydown.episode_id == episode_id).order_by(Keydown.n)
         return self.session.scalars(query).all()
 
     # --- models -----------------------------------------------------------------------

@@ -150,6 +150,7 @@ class StepOut(_Columns):
     time: float
     decision_us: float
     client_time_ms: float | None
+    press: int | None
     received_at: datetime
 
 
@@ -252,6 +253,24 @@ class EpisodeDetail(EpisodeOut):
 
 class StepList(BaseModel):
     items: list[StepOut]
+
+
+class KeydownOut(_Columns):
+    """A ``keydown`` row (the page's input log), as stored."""
+
+    id: int
+    episode_id: str
+    n: int
+    key: int
+    repeat: bool
+    outcome: str
+    reason: str | None
+    client_time_ms: float | None
+    received_at: datetime
+
+
+class KeydownList(BaseModel):
+    items: list[KeydownOut]
 
 
 class ActiveVersions(BaseModel):

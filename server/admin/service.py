@@ -21,6 +21,8 @@ from server.admin.schemas import (
     EpisodeOut,
     EpisodePage,
     EventOut,
+    KeydownList,
+    KeydownOut,
     MapOut,
     ModeLetter,
     ModelList,
@@ -226,6 +228,13 @@ def episode_steps(session: Session, study_id: str, episode_id: str) -> StepList:
     if repo.episode(episode_id) is None:
         raise NotFound(f"no episode {episode_id!r} in study {study_id!r}")
     return StepList(items=[StepOut.model_validate(s) for s in repo.steps(episode_id)])
+
+
+def episode_keydowns(session: Session, study_id: str, episode_id: str) -> KeydownList:
+    repo = AdminRepository(session, study_id)
+    if repo.episode(episode_id) is None:
+        raise NotFound(f"no episode {episode_id!r} in study {study_id!r}")
+    return KeydownList(items=[KeydownOut.model_validate(k) for k in repo.keydowns(episode_id)])
 
 
 def list_models(session: Session, study_id: str) -> ModelList:

@@ -15,7 +15,9 @@ from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
 from server.deps import SettingsDep, StudyDep, reading, transaction
+from server.study import attention
 from server.study.claims import notify_claim
+from server.study.comprehension import QUESTIONS, Question
 from server.study.config import StudyConfig, SurveyItem
 from server.study.models import Participant
 from server.study.repository import Repository
@@ -65,9 +67,52 @@ class Status(BaseModel):
     status: str
 
 
+class Check(BaseModel):
+    """The controls check: its questions and where the participant stands."""
+
+    questions: list[Question]
+    tries: int
+    tries_left: int
+    passed: bool
+
+
+def _check(state: attention.CheckState | None) -> Check | None:
+    if state is None:
+        return None
+    return Check(
+        questions=list(QUESTIONS),
+        tries=state.tries,
+        tries_left=state.tries_left,
+        passed=state.passed,
+    )
+
+
 class Me(Status):
     survey: list[SurveyItem]
     """The survey items this participant is asked, in order (by their condition)."""
+    assisted: bool
+    """The participant's condition may switch the robot's mode for them (not ``direct``)."""
+    comprehension: Check | None = None
+    """The controls check after the instructions; null when the study has none."""
+
+
+class CheckRequest(BaseModel):
+    answers: dict[str, int]
+    """Question id -> the index of the chosen answer (from 0)."""
+
+
+class CheckResult(BaseModel):
+    passed: bool
+    wrong: list[str]
+    """The ids of the questions answered wrongly (or not at all)."""
+    tries_left: int
+    status: str
+    """``screened_out`` after the last wrong try."""
+
+
+class AbandonRequest(BaseModel):
+    reason: Literal["idle"]
+    idle_s: float = Field(default=0.0, ge=0, le=1e7)
 
 
 class SurveyRequest(BaseModel):
@@ -142,7 +187,48 @@ def me(request: Request, study: StudyDep, authorization: AuthHeader = "") -> Me:
             participant=participant.id,
             status=participant.status,
             survey=study.survey_for(participant.condition),
+            assisted=any(c != "direct" for c in (participant.condition or "").split(",")),
+            comprehension=_check(attention.check_state(session, study, participant)),
         )
+
+
+@router.post("/comprehension")
+def check(
+    body: CheckRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
+) -> CheckResult:
+    """Grade one try of the controls check; the last wrong try ends the participant's
+    part (``screened_out``). Each try is stored as an event ``comprehension``."""
+    if study.attention.comprehension_tries == 0:
+        raise HTTPException(404, "this study has no controls check")
+    with transaction(request) as session:
+        participant = authorized(session, request, authorization)
+        try:
+            graded, left = attention.answer_check(session, study, participant, body.answers)
+        except attention.NotNow as exc:
+            raise HTTPException(409, str(exc)) from exc
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from exc
+        return CheckResult(
+            passed=graded.passed, wrong=graded.wrong, tries_left=left, status=participant.status
+        )
+
+
+@router.post("/abandon")
+def abandon(
+    body: AbandonRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
+) -> Status:
+    """The page ends the participant's part after the study's idle timeout: the running
+    trial ends ``abandoned`` and the participant becomes ``abandoned``."""
+    if study.attention.idle_timeout_minutes == 0:
+        raise HTTPException(404, "this study has no idle timeout")
+    with transaction(request) as session:
+        participant = authorized(session, request, authorization)
+        try:
+            attention.abandon_idle(session, participant, body.idle_s)
+        except attention.NotNow as exc:
+            raise HTTPException(409, str(exc)) from exc
+        notify_claim(session, participant.id)  # its game socket stores nothing more
+        return Status(participant=participant.id, status=participant.status)
 
 
 def _check_answers(

@@ -178,6 +178,50 @@ class Consent(_Strict):
     """The ethics approval, as the participant should read it (board, protocol number)."""
 
 
+class Instructions(_Strict):
+    """What the instructions page says beyond the bundled text (docs/study-config.md)."""
+
+    extras: str = Field(default="", max_length=4000)
+    """More instructions, shown after the controls: plain text, paragraphs separated by
+    a blank line (no HTML: it is escaped)."""
+
+
+class Attention(_Strict):
+    """Optional checks of the participant's attention (docs/study-config.md); all off by
+    default."""
+
+    comprehension_tries: int = Field(default=0, ge=0, le=10)
+    """A check of the controls after the instructions (three questions): how many tries a
+    participant has to answer all three right before the task ends politely and the
+    participant becomes ``screened_out``. 0: no check."""
+
+    idle_prompt_seconds: int = Field(default=0, ge=0, le=3600)
+    """Seconds without a key, mid-trial or on a trial's end screen, before the page asks
+    "Are you still there?" (any key answers it). 0: never asks."""
+
+    idle_timeout_minutes: float = Field(default=0.0, ge=0, le=240)
+    """Minutes without a key after which the participant's part ends (``abandoned``):
+    counted from the last key, so at least ``idle_prompt_seconds`` later. 0: never.
+    Needs ``idle_prompt_seconds`` (the worker is asked first)."""
+
+    @model_validator(mode="after")
+    def _prompt_before_timeout(self) -> Self:
+        if self.idle_timeout_minutes > 0 and self.idle_prompt_seconds == 0:
+            raise ValueError(
+                "idle_timeout_minutes needs idle_prompt_seconds: the worker is asked "
+                "'are you still there?' before the part ends"
+            )
+        if (
+            self.idle_timeout_minutes > 0
+            and self.idle_timeout_minutes * 60 <= self.idle_prompt_seconds
+        ):
+            raise ValueError(
+                f"idle_timeout_minutes ({self.idle_timeout_minutes}) must be later than "
+                f"idle_prompt_seconds ({self.idle_prompt_seconds} s)"
+            )
+        return self
+
+
 class Training(_Strict):
     """When the live trainer fits a new user model (one DAgger iteration, docs/trainer.md)
     and when it lets the new model serve.
@@ -339,6 +383,10 @@ class StudyConfig(_Strict):
 
     consent: Consent = Consent()
     """What the consent page says: the study, its duration, who runs it."""
+    instructions: Instructions = Instructions()
+    """More instructions from the study, after the bundled ones."""
+    attention: Attention = Attention()
+    """The controls check and the idle prompt (both off by default)."""
 
     training: Training = Training()
     """The live trainer's schedule and acceptance rule (docs/trainer.md)."""
@@ -389,9 +437,10 @@ class StudyConfig(_Strict):
     def to_toml(self) -> str:
         """The study as a study file; ``parse_study(c.to_toml(), ...) == c``."""
         data = self.model_dump(mode="json", exclude_none=True)
-        tables = {k: data.pop(k) for k in ("payment", "consent", "training", "survey")}
+        names = ("payment", "consent", "instructions", "attention", "training")
+        tables = {k: data.pop(k) for k in (*names, "survey")}
         lines = [f"{k} = {_toml_value(v)}" for k, v in data.items()]
-        for name in ("payment", "consent", "training"):
+        for name in names:
             lines += ["", f"[{name}]"]
             lines += [f"{k} = {_toml_value(v)}" for k, v in tables[name].items()]
         for item in tables["survey"]:

@@ -39,6 +39,7 @@ from server.config import Settings
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode, StepRecord
 from server.runtime import Database
 from server.study import tokens
+from server.study.attention import check_passed
 from server.study.claims import Lost, Sockets, notify_claim
 from server.study.config import StudyConfig
 from server.study.models import Episode, Event, Participant, new_id
@@ -62,17 +63,29 @@ from server.study.protocol import (
     EventFrame,
     FrameError,
     Hello,
+    Inputs,
     KeyFrame,
+    Logged,
     MapInfo,
     Outgoing,
     State,
     Step,
+    TrialEnd,
     ack_text,
     step_text,
 )
 from server.study.repository import Repository
 from server.study.service import BadTransition, TrialSpec, advance
-from server.study.writer import Failed, Fenced, PendingEvent, PendingStep, StepWriter, Stored
+from server.study.writer import (
+    Failed,
+    Fenced,
+    PendingEvent,
+    PendingKeydowns,
+    PendingStep,
+    StepWriter,
+    Stored,
+)
+from server.study.writer import Logged as LogStored
 
 __all__ = ["BadToken", "Closing", "Conn", "Excluded", "Game", "Superseded"]
 
@@ -165,6 +178,10 @@ class Conn:
     upcoming: list[TrialSpec] = field(default_factory=list)  # the plan's trials still to play
     opening: Opening | None = None  # the next trial, stored with the key that ends this one
     last_key_at: float = -1e9
+    presses: int = 0  # the next keydown number of the episode known here (input log)
+    known: set[str] = field(default_factory=set)  # episodes of the participant seen here
+    ended: TrialEnd | None = None  # the trial whose last key was applied last
+    scored_cost: float = 0.0  # the user cost of the participant's ended scored trials
     closed: bool = False  # superseded, excluded or gone: nothing more is answered
     events: list[float] = field(default_factory=list)  # monotonic times of recent events
     budget: float = -1.0  # frames it may still send now (a token bucket; -1: full)
@@ -218,7 +235,9 @@ class Game:
 
     def state(self, conn: Conn) -> State:
         if conn.episode is None or conn.live is None:
-            return State(finished=True, trials=self.trials)
+            return State(
+                finished=True, trials=self.trials, ended=conn.ended, scored_cost=conn.scored_cost
+            )
         ep, live = conn.episode, conn.live
         x, y, mode = live.world.coords(live.state)
         return State(
@@ -236,6 +255,9 @@ class Game:
             mode="HV"[mode],  # type: ignore[arg-type]
             done=live.done,
             acked=conn.stored,
+            presses=conn.presses,
+            ended=conn.ended,
+            scored_cost=conn.scored_cost,
         )
 
     @staticmethod
@@ -282,6 +304,11 @@ class Game:
             if conn.claim and participant.live_socket != conn.socket_id:
                 raise Superseded()  # a re-hello never takes the claim back from a newer socket
             conn.participant_id, conn.token_hash = participant.id, participant.token_hash or ""
+            if participant.status == "consented" and not check_passed(s, self.study, participant):
+                raise FrameError(
+                    ErrorCode.NOT_PLAYING,
+                    "answer the controls check first (POST /api/comprehension)",
+                )
             if participant.status == "consented":
                 try:
                     advance(s, participant, "started")
@@ -299,6 +326,8 @@ class Game:
                 notify_claim(s, participant.id)
             episode, live, records, notes = self._open(s, participant, reload=frame.reload)
             upcoming = self._upcoming(s, participant, episode)
+            conn.ended, conn.scored_cost = None, repo.scored_cost(participant.id)
+            presses = repo.next_press(episode.id) if episode is not None else 0
             if participant.status == "abandoned":  # excluded by the refresh policy
                 conn.closed = True
             frames += notes
@@ -326,6 +355,7 @@ class Game:
                 other.post(Lost("excluded"))  # thread-safe: each is told on its own loop
             raise Excluded()  # after the unit of work stored the exclusion
         self._begin(conn, episode, live, records, upcoming)
+        conn.presses = max(conn.presses, presses)
         return [*frames, self.state(conn)]
 
     def _open(
@@ -434,6 +464,9 @@ class Game:
         conn.stored = max(records) if records else -1
         conn.expected = conn.stored + 1
         conn.broken = conn.ending = False
+        if episode is not None and episode.id not in conn.known:
+            conn.known.add(episode.id)
+            conn.presses = 0  # a new episode's input log starts at 0 (a hello reads it)
 
     def admit(self, conn: Conn, frame: Hello) -> str:
         """Before a hello's unit of work: the token's participant, within the cap."""
@@ -470,6 +503,8 @@ class Game:
         stored keys, or Closing when the socket lost its claim or token."""
         if isinstance(signal, Stored):
             return self.stored(conn, signal.episode_id, signal.seq, opened=signal.opened)
+        if isinstance(signal, LogStored):
+            return [Logged(episode=signal.episode_id, first=signal.first, last=signal.last)]
         if isinstance(signal, Fenced | Lost):
             if signal.reason == "excluded":
                 raise Excluded()
@@ -532,17 +567,37 @@ class Game:
         decision_us = (perf_counter_ns() - t0) / 1e3
         conn.expected, conn.records[seq] = seq + 1, rec
         row = step_row(rec, seq=seq, condition=conn.condition, decision_us=decision_us)
-        row.update(episode_id=episode_id, client_time_ms=frame.client_ms)
+        row.update(episode_id=episode_id, client_time_ms=frame.client_ms, press=frame.press)
+        if frame.press is not None and frame.press >= conn.presses:
+            conn.presses = frame.press + 1
         ends = opens = None
         if rec.done:  # the episode's outcome and totals go with its last row
             conn.ending = True
             totals = episode_totals([conn.records[i] for i in range(seq + 1)])
             ends = {"outcome": "reached" if rec.reached else "step_limit", **totals}
+            conn.ended = self._ended(conn, rec.reached, totals)
             conn.opening = self._opening(conn)
             if conn.opening is not None:
                 opens = conn.opening.episode
         self.writer.submit(PendingStep(conn, conn.epoch, episode_id, seq, row, ends, opens))
         return [self.step(episode_id, seq, rec, live)]
+
+    @staticmethod
+    def _ended(conn: Conn, reached: bool, totals: Mapping[str, object]) -> TrialEnd:
+        """The figures of the trial that just ended, for the next state (the page's
+        end-of-trial screen); a scored trial's cost joins the participant's total."""
+        assert conn.episode is not None
+        cost = float(totals["user_cost"])  # type: ignore[arg-type]
+        if not conn.episode.practice:
+            conn.scored_cost += cost
+        return TrialEnd(
+            trial=conn.episode.trial_index,
+            practice=conn.episode.practice,
+            reached=reached,
+            keys=int(totals["n_inputs"]),  # type: ignore[call-overload]
+            time=float(totals["total_time"]),  # type: ignore[arg-type]
+            cost=cost,
+        )
 
     def _opening(self, conn: Conn) -> Opening | None:
         """The next trial's episode, made in memory (None: take the unit of work)."""
@@ -562,13 +617,7 @@ class Game:
         """A key naming another episode (re-sent after its trial ended): its stored step
         and ack, or a refusal; never applied to the current episode (a read)."""
         with self.db.read() as s:
-            episode = s.get(Episode, frame.episode)
-            if episode is None or episode.participant_id != conn.participant_id:
-                raise FrameError(
-                    ErrorCode.UNKNOWN_EPISODE,
-                    f"episode {frame.episode[:64]!r} is not one of this participant's",
-                    seq=frame.seq,
-                )
+            episode = _own_episode(s, conn, frame.episode, seq=frame.seq)
             steps = Repository(s).list_steps(episode.id)
             hit = next((st for st in steps if st.seq == frame.seq), None)
             if hit is None:
@@ -642,6 +691,7 @@ class Game:
             live, records = rebuild(s, episode, self.cache)
             s.expunge(episode)
         self._begin(conn, episode, live, records, conn.upcoming)
+        conn.ended = None
         failed = ErrorFrame(
             code=ErrorCode.WRITE_FAILED,
             message=f"keys after {conn.stored} were not stored; re-send them",
@@ -673,6 +723,45 @@ class Game:
         conn.events.append(now)
         self.log(conn, frame.kind, frame.data, frame.client_ms)
 
+    # --- the input log ----------------------------------------------------------------
+
+    def inputs(self, conn: Conn, frame: Inputs) -> bool:
+        """Queue keydowns of the page's input log for storage (their ``logged`` follows
+        from the writer). False: the episode is not one this socket has seen, so
+        :meth:`check_episode` must read whether it is the participant's first."""
+        if not conn.claim:
+            raise FrameError(ErrorCode.HELLO_FIRST, "send hello before inputs")
+        if frame.episode not in conn.known:
+            return False
+        self._log_keydowns(conn, frame)
+        return True
+
+    def check_episode(self, conn: Conn, frame: Inputs) -> None:
+        """An input log of an episode this socket has not played (sent again after a
+        reload, say): stored if the episode is the participant's (a read)."""
+        with self.db.read() as s:
+            _own_episode(s, conn, frame.episode, episode=frame.episode)
+        conn.known.add(frame.episode)
+        self._log_keydowns(conn, frame)
+
+    def _log_keydowns(self, conn: Conn, frame: Inputs) -> None:
+        last = frame.first + len(frame.keys) - 1
+        if frame.episode == conn.episode_id and last >= conn.presses:
+            conn.presses = last + 1
+        rows: list[dict[str, object]] = [
+            {
+                "episode_id": frame.episode,
+                "n": frame.first + i,
+                "key": KEYS_INDEX[k.key],
+                "repeat": k.repeat,
+                "outcome": k.outcome,
+                "reason": k.reason,
+                "client_time_ms": k.client_ms,
+            }
+            for i, k in enumerate(frame.keys)
+        ]
+        self.writer.submit(PendingKeydowns(conn, frame.episode, frame.first, last, rows))
+
     def log(
         self, conn: Conn, kind: str, data: Mapping[str, object], client_ms: float | None = None
     ) -> None:
@@ -690,3 +779,16 @@ class Game:
                 }
             )
         )
+
+
+def _own_episode(s: Session, conn: Conn, episode_id: str, **error: str | int) -> Episode:
+    """The episode ``episode_id`` if it is ``conn``'s participant's; else the frame that
+    named it is refused (``unknown_episode``, with ``error``'s seq or episode)."""
+    episode = s.get(Episode, episode_id)
+    if episode is None or episode.participant_id != conn.participant_id:
+        raise FrameError(
+            ErrorCode.UNKNOWN_EPISODE,
+            f"episode {episode_id[:64]!r} is not one of this participant's",
+            **error,  # type: ignore[arg-type]
+        )
+    return episode

@@ -62,6 +62,7 @@ PARTICIPANT_STATUSES = (
     "approved",
     "rejected",
     "bonused",
+    "screened_out",
 )
 # ``restarted``: replaced by a new attempt after a reload (refresh_policy restart_trial);
 # ``excluded``: the participant was excluded by a reload during it (refresh_policy exclude).
@@ -97,6 +98,20 @@ EVENT_KINDS = (
     "exclude",
     "superseded",
     "unreplayable",
+    "comprehension",
+    "idle",
+)
+# What the page did with a keydown (the ``keydown`` table, docs/game.md "Every keydown").
+KEYDOWN_OUTCOMES = ("sent", "queued", "ignored")
+KEYDOWN_REASONS = (
+    "moving",  # queued: the robot is moving or the last key's answer is on its way
+    "offline",  # queued: the connection is down or not answered (the key is kept)
+    "queue_full",  # ignored: as many keys wait as the page queues
+    "repeat",  # ignored: the keyboard's auto-repeat while a key is in flight
+    "trial_over",  # ignored: the trial on screen is over (its end screen shows)
+    "not_started",  # ignored: no trial on screen yet
+    "paused",  # ignored: a message waits for the worker (are you still there?)
+    "stopped",  # ignored: the game stopped (finished, or an error it cannot recover from)
 )
 
 # MTurk's WorkerId, AssignmentId and HITId are at most 64 characters, Prolific's ids 24.
@@ -219,7 +234,8 @@ class Participant(Base):
         String(16),
         default="allocated",
         doc="`allocated`, `consented`, `started`, `completed`, `submitted`, `returned`, "
-        "`abandoned`, `approved`, `rejected`, `bonused`",
+        "`abandoned`, `approved`, `rejected`, `bonused`, `screened_out` (failed the "
+        "comprehension check)",
     )
     token_hash: Mapped[str | None] = mapped_column(
         String(128),
@@ -541,8 +557,60 @@ class Step(Base):
         doc="the page's clock when the key was pressed (`Date.now()`)",
         info={"unit": "milliseconds since 1970, worker's clock"},
     )
+    press: Mapped[int | None] = mapped_column(
+        Integer,
+        doc="the `n` of the keydown (table `keydown`, same episode) that this key is: "
+        "NULL from a client that keeps no input log (the bundled bots)",
+    )
     received_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, doc="when the server stored the key"
+    )
+
+
+class Keydown(Base):
+    """Every game key the worker pressed, as the page saw it: sent, queued or ignored."""
+
+    __tablename__ = "keydown"
+    __table_args__ = (
+        UniqueConstraint("episode_id", "n"),
+        CheckConstraint(_in("outcome", KEYDOWN_OUTCOMES), name="outcome"),
+        CheckConstraint(f"reason IS NULL OR {_in('reason', KEYDOWN_REASONS)}", name="reason"),
+    )
+
+    id: Mapped[int] = mapped_column(
+        BIG_ID, primary_key=True, autoincrement=True, doc="row id (insertion order)"
+    )
+    episode_id: Mapped[str] = mapped_column(
+        ForeignKey("episode.id", ondelete="CASCADE"),
+        doc="the episode on screen when the key went down",
+    )
+    n: Mapped[int] = mapped_column(
+        Integer,
+        doc="the keydown's number in its episode, 0, 1, 2, ... (a step's `press` names it)",
+    )
+    key: Mapped[int] = mapped_column(
+        Integer, doc="the key (0 left, 1 right, 2 up, 3 down, 4 rotate), as in `step.key`"
+    )
+    repeat: Mapped[bool] = mapped_column(
+        Boolean, doc="the keyboard's auto-repeat of a held key (`KeyboardEvent.repeat`)"
+    )
+    outcome: Mapped[str] = mapped_column(
+        String(8),
+        doc="`sent` (went to the server at once), `queued` (waited for the robot or the "
+        "connection, then went out unless the trial ended first) or `ignored` (never sent)",
+    )
+    reason: Mapped[str | None] = mapped_column(
+        String(16),
+        doc="why it was queued or ignored: `moving`, `offline` (queued); `queue_full`, "
+        "`repeat`, `trial_over`, `not_started`, `paused`, `stopped` (ignored); NULL when sent",
+    )
+    client_time_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the page's clock when the key went down (`Date.now()`)",
+        info={"unit": "milliseconds since 1970, worker's clock"},
+    )
+    received_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the server stored it"
     )
 
 
@@ -569,7 +637,8 @@ class Event(Base):
         String(16),
         doc="from the page: `focus`, `blur`, `visibility`, `resize`, `reload`, `error`; from "
         "the server: `disconnect`, `reconnect`, `restart`, `exclude`, `superseded`, "
-        "`unreplayable` "
+        "`unreplayable`; `comprehension`, `idle` (from the page, with the study's "
+        "attention options) "
         "(docs/data.md says what each means and what its payload holds)",
     )
     payload: Mapped[dict[str, Any]] = mapped_column(

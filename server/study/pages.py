@@ -100,6 +100,8 @@ def study_page(request: Request, study: StudyDep, templates: TemplatesDep) -> HT
                 "trials_per_participant": study.trials_per_participant,
                 "trials": study.practice_trials + study.trials_per_participant,
                 "refresh_policy": study.refresh_policy,
+                "payment": study.payment.model_dump(),
+                "attention": study.attention.model_dump(),
             },
         },
     }

@@ -28,6 +28,7 @@ from pydantic import (
     TypeAdapter,
     ValidationError,
     field_validator,
+    model_validator,
 )
 
 __all__ = [
@@ -44,13 +45,16 @@ __all__ = [
     "EventFrame",
     "FrameError",
     "Hello",
+    "Inputs",
     "KeyFrame",
+    "Logged",
     "MapInfo",
     "Outgoing",
     "Ping",
     "Pong",
     "State",
     "Step",
+    "TrialEnd",
     "ack_text",
     "encode",
     "parse_client_frame",
@@ -61,8 +65,16 @@ __all__ = [
 KEYS = ("left", "right", "up", "down", "rotate")
 KeyName = Literal["left", "right", "up", "down", "rotate"]
 # The event kinds a client may send (the server adds disconnect, reconnect, restart, ...).
-CLIENT_EVENTS = ("focus", "blur", "resize", "visibility", "reload", "error")
-ClientEvent = Literal["focus", "blur", "resize", "visibility", "reload", "error"]
+CLIENT_EVENTS = (
+    "focus",
+    "blur",
+    "resize",
+    "visibility",
+    "reload",
+    "error",
+    "idle",
+)
+ClientEvent = Literal["focus", "blur", "resize", "visibility", "reload", "error", "idle"]
 
 MAX_DEPTH = 8  # levels of nesting in a frame (the frame object itself is level 1)
 MAX_INT = 2**53  # |integer| anywhere in a frame: what a JavaScript number holds exactly
@@ -70,6 +82,24 @@ MAX_SEQ = 1_000_000  # far above any episode's step limit
 MAX_ID = 64  # characters of an episode id
 MAX_TOKEN = 512  # characters of a session token
 MAX_CLIENT_MS = 1e15  # |client_ms|: Date.now() is about 1.8e12
+MAX_INPUTS = 32  # keydowns in one ``inputs`` frame (32 of the longest: 3.3 kB)
+MAX_KEYDOWNS = 100_000  # keydowns of one episode's input log (n from 0 to this - 1)
+# What the page did with a keydown, and why (docs/game.md, "Every keydown")
+KEYDOWN_OUTCOMES = ("sent", "queued", "ignored")
+KeydownOutcome = Literal["sent", "queued", "ignored"]
+KEYDOWN_REASONS = (
+    "moving",
+    "offline",
+    "queue_full",
+    "repeat",
+    "trial_over",
+    "not_started",
+    "paused",
+    "stopped",
+)
+KeydownReason = Literal[
+    "moving", "offline", "queue_full", "repeat", "trial_over", "not_started", "paused", "stopped"
+]
 
 Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
 ClientMs = Annotated[float, Field(ge=-MAX_CLIENT_MS, le=MAX_CLIENT_MS, allow_inf_nan=False)]
@@ -168,6 +198,50 @@ class KeyFrame(_Frame):
     seq: Seq
     key: KeyName
     client_ms: ClientMs | None = None
+    press: Seq | None = None  # the keydown's ``n`` in the page's input log (``inputs``)
+
+
+class Keydown(_Frame):
+    """One keydown of the page's input log: the key, when, and what the page did."""
+
+    key: KeyName
+    client_ms: ClientMs | None = None
+    repeat: bool = False
+    outcome: KeydownOutcome
+    reason: KeydownReason | None = None
+
+    @model_validator(mode="after")
+    def _reason_fits(self) -> Keydown:
+        allowed = _REASONS_OF[self.outcome]
+        if self.reason not in allowed:
+            valid = ", ".join("null" if r is None else r for r in allowed)
+            raise ValueError(
+                f"reason {self.reason!r} does not fit outcome {self.outcome!r}; valid: {valid}"
+            )
+        return self
+
+
+_REASONS_OF: dict[str, tuple[str | None, ...]] = {
+    "sent": (None,),
+    "queued": ("moving", "offline"),
+    "ignored": ("queue_full", "repeat", "trial_over", "not_started", "paused", "stopped"),
+}
+
+
+class Inputs(_Frame):
+    """Keydowns ``first``, ``first + 1``, ... of ``episode``'s input log, in order;
+    answered by ``logged`` once stored (a repeated one is stored once)."""
+
+    type: Literal["inputs"]
+    episode: EpisodeId
+    first: int = Field(ge=0, lt=MAX_KEYDOWNS)
+    keys: list[Keydown] = Field(min_length=1, max_length=MAX_INPUTS)
+
+    @model_validator(mode="after")
+    def _within_the_log(self) -> Inputs:
+        if self.first + len(self.keys) > MAX_KEYDOWNS:
+            raise ValueError(f"an episode's input log holds at most {MAX_KEYDOWNS} keydowns")
+        return self
 
 
 class EventFrame(_Frame):
@@ -200,9 +274,9 @@ class Ping(_Frame):
         return value
 
 
-ClientFrame = Annotated[Hello | KeyFrame | EventFrame | Ping, Field(discriminator="type")]
+ClientFrame = Annotated[Hello | KeyFrame | Inputs | EventFrame | Ping, Field(discriminator="type")]
 _CLIENT = TypeAdapter(ClientFrame)
-CLIENT_TYPES = ("hello", "key", "event", "ping")
+CLIENT_TYPES = ("hello", "key", "inputs", "event", "ping")
 
 
 # --- server to client -------------------------------------------------------------------
@@ -214,6 +288,17 @@ class MapInfo(_Frame):
     width: int
     height: int
     goals: list[list[int]]  # [x, y] of each goal, x from the left, y from the top
+
+
+class TrialEnd(_Frame):
+    """How the trial that just ended went (the figures the bonus rule counts)."""
+
+    trial: int  # its 0-based index in the plan
+    practice: bool
+    reached: bool  # the goal was reached (else the step limit ended it)
+    keys: int  # keys applied
+    time: float  # the moves' time (a fast cell 1, a slow cell 3, a rotation 1)
+    cost: float  # the user cost: what the bonus counts
 
 
 class State(_Frame):
@@ -235,6 +320,9 @@ class State(_Frame):
     mode: Literal["H", "V"] | None = None
     done: bool | None = None
     acked: int = -1  # the highest stored seq of ``episode`` (-1: none); re-send the rest
+    presses: int | None = None  # the next keydown number of ``episode`` the server knows
+    ended: TrialEnd | None = None  # the trial that just ended (not after a hello)
+    scored_cost: float | None = None  # the user cost of the scored trials played so far
 
 
 class Step(_Frame):
@@ -260,6 +348,15 @@ class Ack(_Frame):
     seq: int
 
 
+class Logged(_Frame):
+    """Keydowns ``first`` to ``last`` of ``episode``'s input log are stored."""
+
+    type: Literal["logged"] = "logged"
+    episode: str
+    first: int
+    last: int
+
+
 class ErrorFrame(_Frame):
     type: Literal["error"] = "error"
     code: ErrorCode
@@ -274,7 +371,7 @@ class Pong(_Frame):
     nonce: int | str | None = None
 
 
-ServerFrame = State | Step | Ack | ErrorFrame | Pong
+ServerFrame = State | Step | Ack | Logged | ErrorFrame | Pong
 
 
 @dataclass(frozen=True, slots=True)
@@ -354,7 +451,7 @@ def _check_plain(value: object, depth: int) -> None:
             _check_plain(item, depth + 1)
 
 
-def parse_client_frame(raw: str) -> Hello | KeyFrame | EventFrame | Ping:
+def parse_client_frame(raw: str) -> Hello | KeyFrame | Inputs | EventFrame | Ping:
     """One client frame from its text; :class:`FrameError` says what is wrong and what is
     valid. Never raises anything else (a deep frame is a ``bad_json``, not a crash)."""
     try:
@@ -389,4 +486,10 @@ def _valid(kind: str, where: str) -> str:
         return f" (valid: {', '.join(KEYS)})"
     if where == "kind":
         return f" (valid: {', '.join(CLIENT_EVENTS)})"
+    if where.endswith(".key"):
+        return f" (valid: {', '.join(KEYS)})"
+    if where.endswith(".outcome"):
+        return f" (valid: {', '.join(KEYDOWN_OUTCOMES)})"
+    if where.endswith(".reason"):
+        return f" (valid: {', '.join(KEYDOWN_REASONS)}, or null)"
     return ""

@@ -23,6 +23,7 @@ from server.study.config import StudyConfig
 from server.study.models import (
     Episode,
     Event,
+    Keydown,
     ModelVersion,
     Participant,
     Step,
@@ -34,7 +35,7 @@ from server.study.models import (
 __all__ = ["ENDED_EARLY", "Repository", "StepInsert"]
 
 # Participants who left before finishing: they do not hold a condition slot.
-ENDED_EARLY = ("returned", "abandoned")
+ENDED_EARLY = ("returned", "abandoned", "screened_out")
 # Row locks are FOR NO KEY UPDATE on PostgreSQL: they serialise the writers that take
 # them, but not a foreign-key check (KEY SHARE) of a child row being inserted. A plain
 # FOR UPDATE on the study row deadlocked a re-join (study locked, then the participant
@@ -279,6 +280,33 @@ class Repository:
         query = sa.select(sa.func.max(Step.seq)).where(Step.episode_id == episode_id)
         value = self.session.scalar(query)
         return -1 if value is None else int(value)
+
+    def next_press(self, episode_id: str) -> int:
+        """The next keydown number of the episode's input log: one past the highest
+        stored keydown or step ``press`` (0: none)."""
+        logged = sa.select(sa.func.max(Keydown.n)).where(Keydown.episode_id == episode_id)
+        pressed = sa.select(sa.func.max(Step.press)).where(Step.episode_id == episode_id)
+        values = [self.session.scalar(logged), self.session.scalar(pressed)]
+        return max([-1] + [int(v) for v in values if v is not None]) + 1
+
+    def scored_cost(self, participant_id: str) -> float:
+        """The user cost of the participant's ended scored trials (the bonus counts it;
+        a restarted or abandoned attempt is not counted)."""
+        query = sa.select(sa.func.sum(Episode.user_cost)).where(
+            Episode.participant_id == participant_id,
+            Episode.practice.is_(False),
+            Episode.outcome.in_(("reached", "step_limit")),
+        )
+        return float(self.session.scalar(query) or 0.0)
+
+    def comprehension_attempts(self, participant_id: str) -> list[dict[str, object]]:
+        """The payloads of the participant's controls-check answers, oldest first."""
+        query = (
+            sa.select(Event.payload)
+            .where(Event.participant_id == participant_id, Event.kind == "comprehension")
+            .order_by(Event.id)
+        )
+        return [dict(p) for p in self.session.scalars(query)]
 
     def count_steps(self, episode_id: str) -> int:
         query = sa.select(sa.func.count()).select_from(Step).where(Step.episode_id == episode_id)

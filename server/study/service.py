@@ -45,17 +45,21 @@ PRACTICE_CONDITION = "direct"
 
 # Allowed moves: the happy path, leaving early from any live status, and the
 # researcher's decision on a submission (a bonus usually follows an approval).
+# a participant may leave (``returned``, ``abandoned``) at any step before submitting; only
+# the controls check, between consent and the game, screens one out (``screened_out``)
+_LEAVE = ("returned", "abandoned")
 ALLOWED: Mapping[str, tuple[str, ...]] = {
-    "allocated": ("consented", *ENDED_EARLY),
-    "consented": ("started", *ENDED_EARLY),
-    "started": ("completed", *ENDED_EARLY),
-    "completed": ("submitted", *ENDED_EARLY),
+    "allocated": ("consented", *_LEAVE),
+    "consented": ("started", *_LEAVE, "screened_out"),
+    "started": ("completed", *_LEAVE),
+    "completed": ("submitted", *_LEAVE),
     "submitted": ("approved", "rejected", "bonused"),
     "approved": ("bonused",),
     "rejected": (),
     "bonused": (),
     "returned": (),
     "abandoned": (),
+    "screened_out": (),
 }
 # The timestamp column each status sets when it is entered.
 _TIMESTAMP = {

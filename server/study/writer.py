@@ -34,7 +34,7 @@ import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine.interfaces import DBAPICursor
 
-from server.study.models import Episode, Event, Participant, Step, utcnow
+from server.study.models import Episode, Event, Keydown, Participant, Step, utcnow
 
 if TYPE_CHECKING:
     from server.runtime import Database
@@ -42,7 +42,16 @@ if TYPE_CHECKING:
 
 Row = dict[str, object]  # column -> value, as the table's types take them
 
-__all__ = ["Failed", "Fenced", "PendingEvent", "PendingStep", "StepWriter", "Stored"]
+__all__ = [
+    "Failed",
+    "Fenced",
+    "Logged",
+    "PendingEvent",
+    "PendingKeydowns",
+    "PendingStep",
+    "StepWriter",
+    "Stored",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +70,26 @@ class PendingStep:
 @dataclass(frozen=True, slots=True)
 class PendingEvent:
     row: Row  # participant_id, episode_id, kind, payload, client_time_ms
+
+
+@dataclass(frozen=True, slots=True)
+class PendingKeydowns:
+    """Keydowns ``first`` to ``last`` of an episode's input log, from ``conn``'s page."""
+
+    conn: Conn
+    episode_id: str
+    first: int
+    last: int
+    rows: list[Row]  # episode_id, n, key, repeat, outcome, reason, client_time_ms
+
+
+@dataclass(frozen=True, slots=True)
+class Logged:
+    """Keydowns ``first`` to ``last`` of ``episode_id`` are durable."""
+
+    episode_id: str
+    first: int
+    last: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,6 +171,10 @@ class StepWriter:
             "ON CONFLICT (episode_id, seq) DO NOTHING"
         )
         self._insert_events = cast(sa.Table, Event.__table__).insert()
+        # a keydown sent again (after a reconnect or a reload) is stored once
+        self._insert_keydowns = insert(cast(sa.Table, Keydown.__table__)).on_conflict_do_nothing(
+            index_elements=["episode_id", "n"]
+        )
         episode = cast(sa.Table, Episode.__table__)
         # the next trials' episodes, from the objects made in memory: each column's value,
         # or its default where the object left it unset, through its bind processor
@@ -190,7 +223,7 @@ class StepWriter:
         self.batch_rows = batch_rows
         # Rows wait in a deque (append and popleft are atomic) while the thread sleeps
         # through the window: a row does not wake it (only the first of a window does).
-        self._pending: deque[PendingStep | PendingEvent] = deque()
+        self._pending: deque[PendingStep | PendingEvent | PendingKeydowns] = deque()
         self._work = threading.Event()  # something is pending (set once, not per row)
         self._now = threading.Event()  # store without waiting out the window
         self._stopping = False
@@ -217,7 +250,7 @@ class StepWriter:
         self._thread.join(timeout)
         self._thread = None
 
-    def submit(self, item: PendingStep | PendingEvent) -> None:
+    def submit(self, item: PendingStep | PendingEvent | PendingKeydowns) -> None:
         """Queue a row (thread-safe, never blocks); a full batch is stored at once. A
         trial's last key waits for the window like any other (cutting the window at every
         trial's end made batches of a few rows under load: at 2,000 keys/s a trial ends
@@ -250,7 +283,7 @@ class StepWriter:
             # cleared before the rows are taken: a row that comes after sets them again
             self._work.clear()
             self._now.clear()
-            batch: list[PendingStep | PendingEvent] = []
+            batch: list[PendingStep | PendingEvent | PendingKeydowns] = []
             while self._pending and len(batch) < self.batch_rows:
                 batch.append(self._pending.popleft())
             if self._pending:  # more than a batch: the next one at once
@@ -329,13 +362,16 @@ class StepWriter:
         with _cursor(conn) as cursor:
             cursor.executemany(self._end_sql, params)
 
-    def _store(self, batch: list[PendingStep | PendingEvent], fast: bool = True) -> None:
+    def _store(
+        self, batch: list[PendingStep | PendingEvent | PendingKeydowns], fast: bool = True
+    ) -> None:
         steps = [
             b
             for b in batch
             if isinstance(b, PendingStep) and b.epoch == b.conn.epoch and not b.conn.broken
         ]
         events = [b.row for b in batch if isinstance(b, PendingEvent)]
+        logs = [b for b in batch if isinstance(b, PendingKeydowns)]
         conns = {id(p.conn): p.conn for p in steps}
         fenced: dict[int, str] = {}
         kept = steps
@@ -363,6 +399,11 @@ class StepWriter:
                 opened = self._open_episodes(s, [p for p in kept if p.opens is not None])
                 if events:
                     s.execute(self._insert_events, events)
+                if logs:
+                    s.execute(
+                        self._insert_keydowns,
+                        [row | {"received_at": now} for b in logs for row in b.rows],
+                    )
                 if self.before_commit is not None:
                     self.before_commit(s)
         except _Slow:
@@ -382,7 +423,12 @@ class StepWriter:
         except Exception as exc:
             self._drop_connection(broken=True)
             self.failures += 1
-            logger.exception("a batch of %d keys and %d events failed", len(steps), len(events))
+            logger.exception(
+                "a batch of %d keys, %d events and %d keydown logs failed",
+                len(steps),
+                len(events),
+                len(logs),
+            )
             for conn in conns.values():
                 self._fail(conn, f"{type(exc).__name__}")
             return
@@ -396,6 +442,7 @@ class StepWriter:
             for key, (conn, episode_id, seq) in highest.items()
         ]
         signals += [(conns[key], Fenced(reason)) for key, reason in fenced.items()]
+        signals += [(b.conn, Logged(b.episode_id, b.first, b.last)) for b in logs]
         _tell(signals)
 
     def _open_episodes(self, conn: sa.Connection, steps: list[PendingStep]) -> set[int]:

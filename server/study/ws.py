@@ -30,6 +30,7 @@ from server.study.protocol import (
     EventFrame,
     FrameError,
     Hello,
+    Inputs,
     KeyFrame,
     Outgoing,
     Pong,
@@ -160,6 +161,10 @@ async def _answer(game: Game, conn: Conn, text: str) -> list[Outgoing]:
         if isinstance(frame, EventFrame):
             game.event(conn, frame)
             return []
+        if isinstance(frame, Inputs):
+            if not game.inputs(conn, frame):  # an episode this socket has not seen
+                await _unit(game, game.check_episode, conn, frame)
+            return []  # ``logged`` follows from the writer
         return [Pong(nonce=frame.nonce)]
     except FrameError as exc:
         return [exc.frame()]

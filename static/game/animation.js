@@ -9,7 +9,7 @@ export const ROTATE_MS = 160; // the participant's own rotation
 export const SWITCH_MS = 550; // an automatic switch by the system: slow enough to notice
 export const SHAKE_MS = 220; // a blocked move or a key along the wrong axis
 export const FLASH_AFTER_MS = 400; // the switch's halo stays a little after the turn
-export const BETWEEN_TRIALS_MS = 1300; // "goal reached" before the next trial appears
+export const BREAK_MIN_MS = 1000; // a trial's end screen takes no "go on" for this long
 
 export function easeInOut(u) {
   return u < 0.5 ? 2 * u * u : 1 - (-2 * u + 2) ** 2 / 2;

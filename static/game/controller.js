@@ -5,9 +5,11 @@
 // Steps and states are shown in the order they arrived, one at a time: a step animates,
 // and the step or state after it waits (`display`). While anything is on screen or
 // waiting, the protocol holds fresh keys back (`setViewBusy`), so one key is in flight
-// and at most one more waits (docs/game.md, "Timing").
+// and at most three more wait (docs/game.md, "Keys"). Every game key pressed is logged
+// (the protocol's input log), kept in sessionStorage until the server has stored it.
+// After a trial's last step its end screen (`onBreak`) waits for Enter or a click.
 
-import { BETWEEN_TRIALS_MS, cueFor, planStep, poseAt, restPose } from "./animation.js";
+import { BREAK_MIN_MS, cueFor, planStep, poseAt, restPose } from "./animation.js";
 import { GameProtocol } from "./protocol.js";
 import { cellSize, drawScene, fitCanvas, parseRows } from "./render.js";
 
@@ -36,6 +38,21 @@ function now() {
   return performance.now();
 }
 
+/** A figure as the end screens show it: whole, or with one decimal. */
+function fmt(x) {
+  return Number.isInteger(x) ? String(x) : x.toFixed(1);
+}
+
+function plural(n, word) {
+  return `${n} ${word}${n === 1 ? "" : "s"}`;
+}
+
+/** The bonus of `[payment]` for a total user cost (server/study/config.py Payment.bonus_usd). */
+export function bonusUsd(pay, cost) {
+  const saved = Math.max(0, pay.reference_cost - cost);
+  return Math.round(Math.min(pay.bonus_cap_usd, saved * pay.bonus_per_point_usd) * 100) / 100;
+}
+
 export class Game {
   /**
    * @param {object} options
@@ -48,6 +65,12 @@ export class Game {
    * @param {(text: string) => void} [options.onStatus]
    * @param {(text: string) => void} [options.onMode]
    * @param {(text: string) => void} [options.onDescribe]  the state in words (screen readers)
+   * @param {(info: object|null) => void} [options.onBreak]  a trial's end screen (null: hide)
+   * @param {{base_usd: number, bonus_per_point_usd: number, bonus_cap_usd: number,
+   *   reference_cost: number}} [options.payment]  the study's pay rule (the end screens)
+   * @param {{promptSeconds?: number, timeoutMinutes?: number}} [options.idle]
+   * @param {(shown: boolean) => void} [options.onIdle]  "are you still there?" (false: hide)
+   * @param {() => void} [options.onIdleTimeout]  no key for `timeoutMinutes`: the part ends
    * @param {() => void} [options.onFinished]
    * @param {(message: string) => void} [options.onFatal]
    */
@@ -67,13 +90,15 @@ export class Game {
     this.robot = restPose(0, 0, "H"); // drawn position (cells) and angle (rad) at rest
     this.anim = null; // the step being animated
     this.display = []; // steps and states waiting for the animation: {kind, ...}
-    this.holdUntil = 0; // "goal reached" shows until then
+    this.pause = null; // a trial's end screen: {episode, trial, practice, reached, ready}
+    this.idlePrompt = false; // "are you still there?" shows
+    this.lastInputAt = now();
     this.viewBusy = false;
     this.stepsShown = 0;
     this.shakeUntil = 0;
     this.flashUntil = 0;
     this.cell = 0;
-    this.timers = { wake: null, anim: null, hold: null, cue: null, countdown: null };
+    this.timers = { wake: null, anim: null, hold: null, cue: null, countdown: null, idle: null };
     this.flags = new Set(); // flag(): also kept here, for a page without sessionStorage
 
     const saved = this.loadResume();
@@ -84,6 +109,7 @@ export class Game {
       wallMs: () => Date.now(),
       episode: saved.episode,
       lastAck: saved.acked,
+      log: this.loadLog(),
       reload: true, // a new Game is a (re)loaded page
       hooks: {
         open: () => this.openSocket(),
@@ -92,6 +118,7 @@ export class Game {
         state: (view, how) => this.enqueue({ kind: "state", view, how }),
         step: (step) => this.enqueue({ kind: "step", step }),
         ack: (episode, seq) => this.onAck(episode, seq),
+        log: (kept) => this.saveLog(kept),
         link: (info) => this.onLink(info),
         rtt: (ms) => this.onRtt(ms),
         fatal: (message) => this.fatal(message),
@@ -107,6 +134,7 @@ export class Game {
     this.still = Boolean(window.matchMedia?.("(prefers-reduced-motion: reduce)").matches);
     this.onOnline = () => this.proto.online();
     this.onOffline = () => this.proto.offline();
+    this.onPageHide = () => this.proto.flushLog(true); // a closing tab sends what it can
     this.draw = this.draw.bind(this);
   }
 
@@ -116,7 +144,9 @@ export class Game {
     window.addEventListener("keydown", this.onKeyDown);
     window.addEventListener("online", this.onOnline); // the network is back: reconnect now
     window.addEventListener("offline", this.onOffline);
+    window.addEventListener("pagehide", this.onPageHide);
     this.canvas.focus({ preventScroll: true });
+    this.watchIdle();
     this.status("Connecting\u2026");
     this.proto.start();
     requestAnimationFrame(this.draw);
@@ -128,8 +158,10 @@ export class Game {
     window.removeEventListener("keydown", this.onKeyDown);
     window.removeEventListener("online", this.onOnline);
     window.removeEventListener("offline", this.onOffline);
+    window.removeEventListener("pagehide", this.onPageHide);
     clearTimeout(this.timers.wake);
     clearTimeout(this.timers.countdown);
+    clearTimeout(this.timers.idle);
     this.proto.stop();
     this.closeSocket(1000);
   }
@@ -255,12 +287,13 @@ export class Game {
 
   enqueue(item) {
     this.display.push(item);
+    if (this.pause) this.showBreak(); // the next trial's state: the figures of this one
     this.drain();
   }
 
   /** Show what waits, one item at a time: a step animates before the next item shows. */
   drain() {
-    while (!this.anim && now() >= this.holdUntil && this.display.length && !this.stopped) {
+    while (!this.anim && !this.pause && this.display.length && !this.stopped) {
       const item = this.display.shift();
       if (item.kind === "state") this.applyState(item.view, item.how);
       else this.animateStep(item.step);
@@ -268,9 +301,9 @@ export class Game {
     this.syncBusy();
   }
 
-  /** Fresh keys wait while a step animates, "goal reached" shows, or something waits. */
+  /** Fresh keys wait while a step animates, an end screen shows, or something waits. */
   syncBusy() {
-    const busy = this.anim !== null || now() < this.holdUntil || this.display.length > 0;
+    const busy = this.anim !== null || this.pause !== null || this.display.length > 0;
     if (busy !== this.viewBusy) {
       this.viewBusy = busy;
       this.proto.setViewBusy(busy);
@@ -335,25 +368,168 @@ export class Game {
     this.anim = null;
     this.robot = restPose(step.x, step.y, step.mode);
     this.stepsShown += 1;
-    if (step.done) {
-      this.holdUntil = now() + BETWEEN_TRIALS_MS;
-      if (this.phase !== "stopped") this.setPhase("between");
-      this.cue(step.reached ? "Goal reached!" : "This trial is over.");
-      clearTimeout(this.timers.hold);
-      this.timers.hold = setTimeout(() => this.drain(), BETWEEN_TRIALS_MS + 5);
-    }
+    if (step.done) this.openBreak(step);
     this.drain();
+  }
+
+  // --- a trial's end screen ----------------------------------------------------------
+
+  /** The trial on screen is over: its end screen, until Enter or a click (`proceed`). */
+  openBreak(step) {
+    const s = this.view;
+    this.pause = {
+      episode: s.episode,
+      trial: s.trial,
+      practice: s.practice,
+      reached: step.reached,
+      ready: false,
+    };
+    if (this.phase !== "stopped") this.setPhase("between");
+    this.cue(step.reached ? "Goal reached!" : "This trial is over.");
+    clearTimeout(this.timers.hold);
+    this.timers.hold = setTimeout(() => {
+      if (!this.pause) return;
+      this.pause.ready = true;
+      this.showBreak();
+    }, BREAK_MIN_MS);
+    this.showBreak();
+  }
+
+  /** What the end screen says: the trial's figures (from the next state), the pay rule. */
+  showBreak() {
+    const b = this.pause;
+    if (!b || !this.opt.onBreak) return;
+    const next = this.display.find((item) => item.kind === "state")?.view;
+    const p = this.opt.practiceTrials ?? 0;
+    const n = (next?.trials ?? this.view?.trials ?? 0) - p;
+    const title = b.practice
+      ? p > 1
+        ? `Practice round ${b.trial + 1} of ${p} done`
+        : "Practice round done"
+      : `Trial ${b.trial - p + 1} of ${n} done`;
+    const lines = [b.reached ? "Goal reached!" : "This trial is over: it reached its step limit."];
+    const ended = next?.ended?.trial === b.trial ? next.ended : null;
+    if (ended) {
+      lines.push(
+        `This ${b.practice ? "round" : "trial"}: ${plural(ended.keys, "key")} and ` +
+          `${fmt(ended.time)} time units of moves: ${fmt(ended.cost)} points.`,
+      );
+    }
+    lines.push(...this.payLines(b, next, n));
+    const finished = Boolean(next?.finished);
+    const ready = b.ready && next !== undefined;
+    let upcoming = "Loading the next trial…";
+    if (finished) upcoming = "All trials done. A few questions follow.";
+    else if (next) {
+      upcoming = next.practice
+        ? `Next: practice round ${next.trial + 1} of ${p}.`
+        : `Next: trial ${next.trial - p + 1} of ${n}${b.practice ? " (this one counts)" : ""}.`;
+    }
+    lines.push(upcoming);
+    this.opt.onBreak({
+      title,
+      lines,
+      button: finished ? "Continue to the questions" : "Start the next trial",
+      ready,
+      hint: ready ? "Press Enter or click the button to go on." : "",
+    });
+  }
+
+  /** The bonus lines of an end screen (none when the study pays no bonus). */
+  payLines(b, next, n) {
+    const pay = this.opt.payment;
+    if (!pay || !(pay.bonus_cap_usd > 0 && pay.bonus_per_point_usd > 0)) return [];
+    if (b.practice) return ["Practice rounds do not count towards your bonus."];
+    const rule =
+      `The bonus pays $${pay.bonus_per_point_usd.toFixed(2)} for every point under ` +
+      `${fmt(pay.reference_cost)} over all ${n} trials, up to $${pay.bonus_cap_usd.toFixed(2)}.`;
+    const total = next?.scored_cost;
+    if (typeof total !== "number") return [rule];
+    if (next.finished) {
+      return [
+        `All ${n} trials: ${fmt(total)} points. Your bonus: ` +
+          `$${bonusUsd(pay, total).toFixed(2)}, paid once your work is approved.`,
+      ];
+    }
+    return [`Scored trials so far: ${fmt(total)} points. ${rule}`];
+  }
+
+  /** Enter or the end screen's button: the next trial (or the end) shows. */
+  proceed() {
+    if (!this.pause || !this.pause.ready) return;
+    if (!this.display.some((item) => item.kind === "state")) return;
+    this.pause = null;
+    clearTimeout(this.timers.hold);
+    this.lastInputAt = now();
+    if (this.opt.onBreak) this.opt.onBreak(null);
+    this.canvas.focus({ preventScroll: true });
+    this.drain();
+  }
+
+  // --- "are you still there?" ------------------------------------------------------
+
+  /** With the study's idle options: a prompt after `promptSeconds` without a key, and the
+   * end of the part after `timeoutMinutes` (both counted only while connected). */
+  watchIdle() {
+    const idle = this.opt.idle ?? {};
+    if (!(idle.promptSeconds > 0)) return;
+    const check = () => {
+      if (this.stopped) return;
+      const t = now();
+      const counting = this.link === "connected" && (this.phase === "playing" || this.phase === "between");
+      if (!counting && !this.idlePrompt) this.lastInputAt = t; // waiting is not idling
+      const quiet = t - this.lastInputAt;
+      if (!this.idlePrompt && counting && quiet >= idle.promptSeconds * 1000) {
+        this.idlePrompt = true;
+        this.logEvent("idle", { phase: "prompt", idle_s: Math.round(quiet / 1000) });
+        if (this.opt.onIdle) this.opt.onIdle(true);
+      }
+      if (this.idlePrompt && idle.timeoutMinutes > 0 && quiet >= idle.timeoutMinutes * 60000) {
+        this.logEvent("idle", { phase: "timeout", idle_s: Math.round(quiet / 1000) });
+        if (this.opt.onIdleTimeout) this.opt.onIdleTimeout();
+        return;
+      }
+      this.timers.idle = setTimeout(check, 500);
+    };
+    this.timers.idle = setTimeout(check, 500);
+  }
+
+  /** Seconds since the last key (the idle timeout's count). */
+  idleSeconds() {
+    return Math.round((now() - this.lastInputAt) / 1000);
+  }
+
+  /** A key or click while "are you still there?" shows: the worker is back. */
+  back() {
+    const quiet = now() - this.lastInputAt;
+    this.lastInputAt = now();
+    if (!this.idlePrompt) return false;
+    this.idlePrompt = false;
+    this.logEvent("idle", { phase: "back", idle_s: Math.round(quiet / 1000) });
+    if (this.opt.onIdle) this.opt.onIdle(false);
+    return true;
   }
 
   // --- keys --------------------------------------------------------------------------
 
   onKeyDown(ev) {
+    if (ev.altKey || ev.ctrlKey || ev.metaKey) return; // the browser's
+    const wasAway = this.back();
+    if (ev.key === "Enter" && this.pause) {
+      ev.preventDefault();
+      if (!wasAway) this.proceed();
+      return;
+    }
     const name = KEY_NAMES[ev.key] ?? (ev.code === "Space" ? "rotate" : undefined);
-    if (name === undefined || ev.altKey || ev.ctrlKey || ev.metaKey) return;
+    if (name === undefined) return;
     ev.preventDefault(); // the arrows and space must not scroll the page
-    if (this.phase !== "playing" && this.phase !== "reconnecting") return;
-    if (!this.view || this.view.done) return; // the trial on screen is over: a stray key
-    this.proto.press(name);
+    // every game key is logged: what the page did with it, and why (docs/data.md)
+    let block = null;
+    if (wasAway) block = "paused"; // it answered "are you still there?"
+    else if (this.pause || this.view?.done || this.phase === "between") block = "trial_over";
+    else if (this.phase === "stopped" || this.phase === "finished") block = "stopped";
+    else if (!this.view) block = "not_started";
+    this.proto.keydown(name, { repeat: ev.repeat, block, episode: this.view?.episode ?? null });
   }
 
   // --- page text and data attributes -------------------------------------------------
@@ -458,6 +634,27 @@ export class Game {
     }
   }
 
+  logKey() {
+    return `${this.storageKey().replace(/:resume$/, "")}:log`;
+  }
+
+  /** The input log kept over a reload: keydowns the server has not stored yet. */
+  loadLog() {
+    try {
+      return JSON.parse(sessionStorage.getItem(this.logKey()) ?? "null") ?? undefined;
+    } catch {
+      return undefined;
+    }
+  }
+
+  saveLog(kept) {
+    try {
+      sessionStorage.setItem(this.logKey(), JSON.stringify(kept));
+    } catch {
+      // no storage: the log lives as long as the page
+    }
+  }
+
   saveResume(value) {
     try {
       sessionStorage.setItem(this.storageKey(), JSON.stringify(value));
@@ -469,6 +666,7 @@ export class Game {
   clearResume() {
     try {
       sessionStorage.removeItem(this.storageKey());
+      sessionStorage.removeItem(this.logKey());
     } catch {
       // nothing stored
     }

@@ -10,8 +10,8 @@
 //   call `tick()` at time `at`).
 //
 // The page calls `start()`, then `opened()`, `received(text)` and `closed(code)` for its
-// socket, `press(key)` for a key, `logEvent(kind, data)`, `setViewBusy(busy)` while it
-// animates, and `tick()` when woken.
+// socket, `keydown(key, ...)` for every game key pressed, `logEvent(kind, data)`,
+// `setViewBusy(busy)` while it animates, and `tick()` when woken.
 
 /** The five keys, in the engine's order (server/study/protocol.py KEYS). */
 export const KEYS = Object.freeze(["left", "right", "up", "down", "rotate"]);
@@ -26,6 +26,15 @@ export const TOO_FAST_RESEND_MS = 60; // the server's min_key_interval_ms is 30 
 export const RATE_LIMITED_RESEND_MS = 1000; // the socket's frame budget refills per second
 export const KEY_GAP_MS = 40; // between re-sent keys: each is a fresh key to the server
 export const MAX_QUEUED_EVENTS = 50;
+// The key policy (docs/game.md, "Keys"): one key in flight, at most this many waiting
+export const MAX_QUEUED_KEYS = 3;
+// The input log (docs/protocol.md, "The input log")
+export const LOG_BATCH_MS = 250; // keydowns gather this long before an `inputs` frame
+export const LOG_RESEND_MS = 3000; // an `inputs` frame not `logged` by then goes again
+export const LOG_FRAME_KEYS = 32; // keydowns in one `inputs` frame (the server's limit)
+export const LOG_KEPT = 2000; // unacknowledged keydowns kept (the oldest go beyond)
+export const LOG_EPISODES = 8; // episodes whose keydown count is remembered
+export const LOG_MAX_N = 100000; // an episode's log holds keydowns 0 to this - 1 (the server's)
 export const MAX_PINGS = 20; // ping nonces remembered for the round-trip time
 
 /** Close codes after which the page must not reconnect (docs/protocol.md). */
@@ -65,6 +74,7 @@ export class GameProtocol {
    * @param {string|null} [o.episode]        the episode this page played before a reload
    * @param {number} [o.lastAck]             its last acknowledged seq
    * @param {boolean} [o.reload]             the page was (re)loaded: true until a `state`
+   * @param {{entries?: object[], counts?: object}} [o.log] the input log kept over a reload
    * @param {object} [o.hooks]
    */
   constructor(o) {
@@ -95,7 +105,17 @@ export class GameProtocol {
     this.shown = -1; // the highest seq of this.episode whose effect is in this.view
     this.nextSeq = 0;
     this.pending = []; // {episode, seq, key, client_ms, stepped, dueAt}: not yet acked
-    this.queued = null; // one key pressed while busy
+    this.queue = []; // {key, press}: keys pressed while busy, sent in order (MAX_QUEUED_KEYS)
+    // the input log: keydowns not yet `logged` ({episode, n, key, client_ms, repeat,
+    // outcome, reason, sentAt}), each episode's next keydown number, and keydowns
+    // pressed before any episode was known
+    const saved = o.log ?? {};
+    this.log = Array.isArray(saved.entries)
+      ? saved.entries.filter((e) => e && typeof e.episode === "string").map((e) => ({ ...e, sentAt: null }))
+      : [];
+    this.counts = new Map(Object.entries(saved.counts ?? {}).filter(([, v]) => Number.isInteger(v)));
+    this.early = [];
+    this.logDueAt = this.log.length ? 0 : null;
     this.resync = false; // a write failed: keys wait for the state that follows
     this.viewBusy = false; // the page is animating or holding: no fresh key goes out
     this.finished = false;
@@ -113,6 +133,7 @@ export class GameProtocol {
   /** Stop for good (the page is done with the game): close, never reconnect. */
   stop() {
     if (this.link === "stopped") return;
+    this.flushLog(true); // what is still unsent: the server stores it before the close
     const hadSocket = this.link === "open" || this.link === "synced" || this.link === "connecting";
     this.link = "stopped";
     this.clearTimers();
@@ -179,6 +200,7 @@ export class GameProtocol {
       }
       if (this.probeAt === null && this.nextPingAt !== null && t >= this.nextPingAt) this.ping();
       this.flush();
+      if (this.logDueAt !== null && t >= this.logDueAt) this.flushLog();
     }
     this.settle();
   }
@@ -197,6 +219,7 @@ export class GameProtocol {
       if (!this.resync) {
         for (const k of this.pending) if (k.dueAt !== null) times.push(k.dueAt);
       }
+      if (this.link === "synced") times.push(this.logDueAt);
     }
     const due = times.filter((x) => x !== null && x !== undefined);
     return due.length ? Math.min(...due) : null;
@@ -315,6 +338,8 @@ export class GameProtocol {
         return this.onStep(msg);
       case "ack":
         return this.onAck(msg);
+      case "logged":
+        return this.onLogged(msg);
       case "error":
         return this.onError(msg);
       case "pong":
@@ -328,20 +353,29 @@ export class GameProtocol {
     this.freshPage = false;
     this.resync = false;
     if (msg.finished) {
+      // the socket stays open for the input log until the page stops the game
       this.finished = true;
       this.pending = [];
-      this.queued = null;
+      this.queue = [];
+      this.view = { ...msg };
+      this.link = "synced";
+      this.resendLog();
       this.call("state", { ...msg }, { jump: true, newEpisode: true });
-      this.stop();
+      this.report("connected");
       return;
     }
     const newEpisode = msg.episode !== this.episode;
     if (newEpisode) {
       // the keys of another trial never go into this one, not even renumbered
       this.pending = this.pending.filter((k) => k.episode === msg.episode);
-      this.queued = null;
+      this.queue = [];
       this.episode = msg.episode;
       this.shown = -1;
+    }
+    if (Number.isInteger(msg.presses)) this.countFrom(msg.episode, msg.presses);
+    if (this.early.length) {
+      // keys pressed before any trial showed belong to the first one
+      for (const e of this.early.splice(0)) this.record(msg.episode, e.key, e.repeat, e.outcome, e.reason, e.client_ms);
     }
     const acked = Number.isInteger(msg.acked) ? msg.acked : -1;
     this.acked = acked;
@@ -368,11 +402,12 @@ export class GameProtocol {
     }
     const last = this.pending.length ? this.pending[this.pending.length - 1].seq : -1;
     this.nextSeq = Math.max(t, last + 1);
-    if (this.view.done) this.queued = null;
+    if (this.view.done) this.queue = [];
     const first = this.link === "open";
     this.link = "synced";
     if (first) this.ping(); // the round trip, shown in the status line
     this.schedule(acked + 1, this.now());
+    this.resendLog();
     this.call("state", { ...this.view }, { jump, newEpisode });
     this.call("ack", this.episode, this.acked);
     this.report("connected");
@@ -390,7 +425,7 @@ export class GameProtocol {
     this.shown = msg.seq;
     const { x, y, mode, done } = msg;
     this.view = { ...this.view, x, y, mode, done, t: msg.seq + 1 };
-    if (msg.done) this.queued = null; // a key pressed for a trial that is over
+    if (msg.done) this.queue = []; // keys pressed for a trial that is over
     this.call("step", { ...msg });
     this.pump();
   }
@@ -500,26 +535,43 @@ export class GameProtocol {
   // --- keys ------------------------------------------------------------------------------
 
   /**
-   * A keypress. Returns `sent` (numbered and sent, or scheduled), `queued` (it goes out
-   * after the key in flight: at most one waits) or `ignored`.
+   * A game key went down. It is logged (the input log) and returns what became of it:
+   * `sent` (numbered and sent, or scheduled), `queued` (it goes out after the key in
+   * flight, in order: at most MAX_QUEUED_KEYS wait; never an auto-repeat) or `ignored`.
+   *
+   * @param {string} key one of KEYS
+   * @param {object} [o]
+   * @param {boolean} [o.repeat]      the keyboard's auto-repeat (KeyboardEvent.repeat)
+   * @param {string|null} [o.block]   the page's reason to ignore it (`trial_over`,
+   *   `paused`, ...): logged, never sent
+   * @param {string|null} [o.episode] the episode on screen (default: the protocol's)
    */
-  press(key) {
-    const result = this.accept(key);
+  keydown(key, { repeat = false, block = null, episode = null } = {}) {
+    if (!KEYS.includes(key)) return "ignored"; // not a game key: not logged either
+    const [outcome, reason] = this.decide(repeat, block);
+    const press = this.record(episode ?? this.episode, key, repeat, outcome, reason, this.wallMs());
+    if (outcome === "queued") this.queue.push({ key, press });
+    else if (outcome === "sent") this.pressNow(key, press);
     this.settle();
-    return result;
+    return outcome;
   }
 
-  accept(key) {
-    if (!KEYS.includes(key) || this.link === "stopped" || this.link === "idle") return "ignored";
-    // nothing shown yet, or the trial shown is over: a key here is a stray one
-    if (this.finished || this.view === null || this.view.done) return "ignored";
-    if (this.busy()) {
-      if (this.queued !== null) return "ignored";
-      this.queued = key;
-      return "queued";
-    }
-    this.pressNow(key);
-    return "sent";
+  /** The same as keydown(key): a fresh key, not a repeat, on the episode shown. */
+  press(key) {
+    return this.keydown(key);
+  }
+
+  /** [outcome, reason] of a keydown now (docs/data.md, `keydown`). */
+  decide(repeat, block) {
+    if (block) return ["ignored", block];
+    if (this.link === "stopped" || this.finished) return ["ignored", "stopped"];
+    if (this.view === null) return ["ignored", "not_started"];
+    if (this.view.done) return ["ignored", "trial_over"];
+    if (!this.busy() && this.queue.length === 0) return ["sent", null];
+    if (repeat) return ["ignored", "repeat"]; // holding a key never piles up moves
+    if (this.queue.length >= MAX_QUEUED_KEYS) return ["ignored", "queue_full"];
+    const offline = this.link !== "synced" || this.suspect || this.resync;
+    return ["queued", offline ? "offline" : "moving"];
   }
 
   /** A fresh key cannot go out now: not synced, a key in flight, or the page is busy. */
@@ -541,7 +593,7 @@ export class GameProtocol {
 
   /** `ready`: a key pressed now would be sent at once. */
   ready() {
-    return !this.busy() && this.queued === null;
+    return !this.busy() && this.queue.length === 0;
   }
 
   /** The page animates (or holds a trial's end): fresh keys wait until it is done. */
@@ -552,20 +604,21 @@ export class GameProtocol {
   }
 
   /**
-   * Forget the key waiting to go out. The page calls it when it shows a new trial: a key
-   * pressed while the last one was ending belongs to neither.
+   * Forget the keys waiting to go out. The page calls it when it shows a new trial: a key
+   * pressed while the last one was ending belongs to neither (its keydown stays logged).
    */
   dropQueued() {
-    this.queued = null;
+    this.queue = [];
     this.settle();
   }
 
-  pressNow(key) {
+  pressNow(key, press = null) {
     const k = {
       episode: this.episode,
       seq: this.nextSeq,
       key,
       client_ms: this.wallMs(),
+      press,
       stepped: false,
       dueAt: null,
     };
@@ -576,14 +629,13 @@ export class GameProtocol {
 
   /** After an answer or the page's animation: the queued key, if it may go now. */
   pump() {
-    if (this.queued === null || this.busy()) return;
+    if (this.queue.length === 0 || this.busy()) return;
     if (this.view === null || this.view.done) {
-      this.queued = null;
+      this.queue = [];
       return;
     }
-    const key = this.queued;
-    this.queued = null;
-    this.pressNow(key);
+    const { key, press } = this.queue.shift();
+    this.pressNow(key, press);
   }
 
   /**
@@ -611,15 +663,106 @@ export class GameProtocol {
       if (k.dueAt === null) continue;
       if (k.dueAt > t) break; // order: a later key never overtakes this one
       k.dueAt = null;
-      this.sendFrame({
-        type: "key",
-        episode: k.episode,
-        seq: k.seq,
-        key: k.key,
-        client_ms: k.client_ms,
-      });
+      const frame = { type: "key", episode: k.episode, seq: k.seq, key: k.key, client_ms: k.client_ms };
+      if (k.press !== null && k.press !== undefined) frame.press = k.press;
+      this.sendFrame(frame);
       this.probe();
     }
+  }
+
+  // --- the input log -----------------------------------------------------------------------
+
+  /** Start `episode`'s keydown numbers at `from` at least (the state's `presses`). */
+  countFrom(episode, from) {
+    if ((this.counts.get(episode) ?? 0) < from) this.counts.set(episode, from);
+  }
+
+  /** Log a keydown under `episode`; its number (null: no episode known yet, kept aside). */
+  record(episode, key, repeat, outcome, reason, clientMs) {
+    const entry = { key, client_ms: clientMs, repeat: Boolean(repeat), outcome, reason };
+    if (typeof episode !== "string") {
+      if (this.early.length < MAX_QUEUED_EVENTS) this.early.push(entry);
+      return null;
+    }
+    const n = this.counts.get(episode) ?? 0;
+    this.counts.delete(episode); // re-inserted: the most recent episodes are kept
+    this.counts.set(episode, n + 1);
+    while (this.counts.size > LOG_EPISODES) this.counts.delete(this.counts.keys().next().value);
+    if (n >= LOG_MAX_N) return null; // beyond what the server stores: not logged
+    this.log.push({ episode, n, ...entry, sentAt: null });
+    if (this.log.length > LOG_KEPT) {
+      this.log.splice(0, this.log.length - LOG_KEPT);
+      this.call("warn", `input log: more than ${LOG_KEPT} keydowns unacknowledged; the oldest dropped`);
+    }
+    const batch = this.now() + LOG_BATCH_MS; // (a later re-send time is moved up)
+    if (this.logDueAt === null || this.logDueAt > batch) this.logDueAt = batch;
+    this.saveLog();
+    return n;
+  }
+
+  /** Every unacknowledged keydown goes again (a new connection's state, a failed write). */
+  resendLog() {
+    for (const e of this.log) e.sentAt = null;
+    this.flushLog(true);
+  }
+
+  /**
+   * Send the keydowns due (`now`: also those whose batch window is still open) in
+   * `inputs` frames of consecutive numbers of one episode; then wake for the next batch
+   * or re-send.
+   */
+  flushLog(now = false) {
+    const open = this.link === "synced";
+    const t = this.now();
+    if (open && (now || (this.logDueAt !== null && t >= this.logDueAt))) {
+      const due = this.log.filter((e) => e.sentAt === null || t - e.sentAt >= LOG_RESEND_MS);
+      let i = 0;
+      while (i < due.length) {
+        const run = [due[i]];
+        while (
+          i + run.length < due.length &&
+          run.length < LOG_FRAME_KEYS &&
+          due[i + run.length].episode === run[0].episode &&
+          due[i + run.length].n === run[run.length - 1].n + 1
+        ) {
+          run.push(due[i + run.length]);
+        }
+        i += run.length;
+        this.sendFrame({
+          type: "inputs",
+          episode: run[0].episode,
+          first: run[0].n,
+          keys: run.map(({ key, client_ms, repeat, outcome, reason }) => ({
+            key,
+            client_ms,
+            repeat,
+            outcome,
+            reason,
+          })),
+        });
+        for (const e of run) e.sentAt = t;
+      }
+    }
+    const waiting = this.log.filter((e) => e.sentAt === null).length;
+    const oldest = this.log.reduce((m, e) => (e.sentAt === null ? m : Math.min(m, e.sentAt)), Infinity);
+    if (waiting) this.logDueAt = open ? t + LOG_BATCH_MS : 0;
+    else this.logDueAt = Number.isFinite(oldest) ? oldest + LOG_RESEND_MS : null;
+  }
+
+  onLogged(msg) {
+    if (!Number.isInteger(msg.first) || !Number.isInteger(msg.last)) return;
+    const before = this.log.length;
+    this.log = this.log.filter((e) => !(e.episode === msg.episode && e.n >= msg.first && e.n <= msg.last));
+    if (this.log.length !== before) {
+      this.saveLog();
+      this.flushLog(); // the next re-send time
+    }
+  }
+
+  /** What the page keeps over a reload (hook `log`): the unacknowledged keydowns, the counts. */
+  saveLog() {
+    const entries = this.log.map(({ sentAt, ...e }) => e);
+    this.call("log", { entries, counts: Object.fromEntries(this.counts) });
   }
 
   // --- events ----------------------------------------------------------------------------

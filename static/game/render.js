@@ -4,13 +4,15 @@
 
 export const COLOURS = Object.freeze({
   fast: "#ffffff",
-  slow: "#55a350", // 3.1:1 against fast cells' white; slow cells are hatched too
+  // each of white, slow green and wall blue >= 3:1 from the others, also under simulated
+  // protanopia and deuteranopia (tests/test_palette.py); slow cells are hatched too
+  slow: "#4f9c4a",
   slowHatch: "rgba(255, 255, 255, 0.45)",
-  wall: "#2f5fb8",
+  wall: "#1a3670",
   grid: "#c8ccd2",
   border: "#333a44",
   ring: "#7a828e",
-  goal: "#e8710a",
+  goal: "#a04a00", // dark orange: ring and digit >= 4.4:1 on goalFill, label text 5.4:1
   goalFill: "#fde3c8",
   robot: "#23272e",
   robotStripe: "#f2f2f2",

@@ -19,6 +19,7 @@ from server.study.models import (
     PARTICIPANT_STATUSES,
     Base,
     Episode,
+    Keydown,
     ModelVersion,
     Participant,
     Step,
@@ -444,6 +445,32 @@ def test_raw_steps_are_the_stored_rows(
             assert item[name] == getattr(row, name), name
         assert datetime.fromisoformat(item["received_at"]) == row.received_at
     assert [item["key"] for item in items] == [2, 0]  # up, left
+
+
+def test_an_episode_s_input_log_is_listed_as_stored(
+    app: FastAPI, client: TestClient, played: Played, read_headers: dict[str, str]
+) -> None:
+    with app.state.sessions() as s:
+        for n, (outcome, reason) in enumerate([("sent", None), ("ignored", "queue_full")]):
+            s.add(
+                Keydown(
+                    episode_id=played.trial2,
+                    n=n,
+                    key=2,
+                    repeat=False,
+                    outcome=outcome,
+                    reason=reason,
+                )
+            )
+        s.commit()
+    items = _get(client, f"/admin/api/episodes/{played.trial2}/keydowns", read_headers)["items"]
+    assert [(i["n"], i["outcome"], i["reason"]) for i in items] == [
+        (0, "sent", None),
+        (1, "ignored", "queue_full"),
+    ]
+    assert set(items[0]) == _columns("keydown")
+    missing = client.get("/admin/api/episodes/nope/keydowns", headers=read_headers)
+    assert missing.status_code == 404
 
 
 def test_an_episode_on_a_map_the_study_lost_replays_without_positions(

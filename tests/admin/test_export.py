@@ -43,6 +43,7 @@ from server.study.models import (
     Base,
     Episode,
     Event,
+    Keydown,
     ModelVersion,
     Participant,
     Step,
@@ -125,14 +126,21 @@ def _play(client: TestClient, token: str, rng: np.random.Generator, drop_after: 
                 while True:
                     key = KEYS[int(rng.integers(len(KEYS)))]
                     frame = {"type": "key", "episode": episode, "seq": seq, "key": key}
-                    ws.send_text(json.dumps({**frame, "client_ms": 1.7e12 + seq * 50.0}))
+                    ms = 1.7e12 + seq * 50.0
+                    ws.send_text(json.dumps({**frame, "client_ms": ms, "press": seq}))
                     step = _until(ws, "step")
                     acked = _until(ws, "ack")["seq"]
+                    if step["done"]:
+                        state = _until(ws, "state")
+                    # the page's input log: this key as a keydown (stored, then logged)
+                    down = {"key": key, "client_ms": ms, "outcome": "sent"}
+                    log = {"type": "inputs", "episode": episode, "first": seq, "keys": [down]}
+                    ws.send_text(json.dumps(log))
+                    _until(ws, "logged")
                     keys += 1
                     seq += 1
                     if step["done"]:
                         acked = -1
-                        state = _until(ws, "state")
                         break
                     if keys == drop_after:
                         dropped = True
@@ -228,6 +236,7 @@ def _other_study(session: Any) -> None:
                 time=1.0,
                 decision_us=1.0,
             ),
+            Keydown(episode_id=ep.id, n=0, key=0, repeat=False, outcome="sent"),
             Event(participant_id=p.id, episode_id=ep.id, kind="blur", payload={}),
             SurveyAnswer(participant_id=p.id, item="control", value="1"),
             TrainerRun(study_id=OTHER_ID, trigger="minutes", status="skipped"),
@@ -320,7 +329,7 @@ def _db_rows(url: str, table: str, *, raw: bool) -> list[dict[str, Any]]:
             return row["id"] == STUDY_ID
         if "study_id" in row:
             return row["study_id"] == STUDY_ID
-        if table == "step":
+        if table in ("step", "keydown"):
             return row["episode_id"] in eps
         return row["participant_id"] in parts
 
@@ -547,7 +556,7 @@ def test_the_command_writes_every_table_the_codebook_and_a_true_manifest(
         out = tmp_path / f"out-{fmt}"
         assert _export(filled, out, "--format", fmt) == 0
         _check_directory(out, fmt, filled, raw=False)
-    assert "exported 8 tables" in capsys.readouterr().out
+    assert "exported 9 tables" in capsys.readouterr().out
 
     # raw ids: a write-scope token by --token or ASSISTLAB_ADMIN_TOKEN
     monkeypatch.setenv("ASSISTLAB_ADMIN_TOKEN", filled.write)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,28 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
         yield {"url": url, "db": db, "log": tmp / "server.log"}
 
 
+ATTENTION = """
+[attention]
+comprehension_tries = 2
+idle_prompt_seconds = 3
+idle_timeout_minutes = 0.1
+"""
+
+
+@pytest.fixture(scope="module")
+def attentive(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """``assistlab serve`` with the study's attention options on: a controls check
+    with two tries, "are you still there?" after 3 s without a key, the end at 6 s."""
+    tmp = tmp_path_factory.mktemp("attention")
+    (tmp / "study.toml").write_text(STUDY + ATTENTION)
+    db = tmp / "a.db"
+    settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_ENV": "test"}
+    with local_server(
+        tmp / "study.toml", f"sqlite:///{db}", tmp / "server.log", settings=settings
+    ) as url:
+        yield {"url": url, "db": db, "log": tmp / "server.log"}
+
+
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     """Debian's Chromium under Playwright; skips if the package or the binary is missing."""
@@ -72,7 +95,15 @@ def browser() -> Iterator[Any]:
 @pytest.fixture
 def page(browser: Any) -> Iterator[Any]:
     """A fresh browser context and page; fails the test on any script error."""
-    context = browser.new_context(viewport={"width": 1000, "height": 900})
+    with watched_page(browser, {"width": 1000, "height": 900}) as pg:
+        yield pg
+
+
+@contextmanager
+def watched_page(browser: Any, viewport: dict[str, int]) -> Iterator[Any]:
+    """A fresh context and page at ``viewport``; any script error, console error or
+    warning fails the test (``pg.errors``: a test may take out what it expects)."""
+    context = browser.new_context(viewport=viewport)
     pg = context.new_page()
     pg.set_default_timeout(15_000)
     errors: list[str] = []

@@ -40,6 +40,7 @@ from tests.browser.test_flow import (
     keys_through_the_end_leave_the_survey_untouched,
     reload_mid_trial_resumes,
 )
+from tests.browser.test_keys_and_attention import four_taps_are_four_logged_keydowns
 
 SUBMIT = "https://workersandbox.mturk.com/mturk/externalSubmit"
 # the key pressed -> the input the server stores (INPUT_NAMES[step.key])
@@ -155,7 +156,10 @@ def test_a_worker_plays_the_study_in_firefox_and_the_form_goes_to_the_sandbox(
 
     # one step row per key pressed, in order: none lost, none doubled, none reordered
     steps = _steps(server["db"], "F1")
-    assert [INPUT_NAMES[key] for _, _, key in steps] == [GAME_KEY[k] for k in pressed]
+    # (Enter goes on from a trial's end screen: not a game key)
+    assert [INPUT_NAMES[key] for _, _, key in steps] == [
+        GAME_KEY[k] for k in pressed if k != "Enter"
+    ]
     for trial in (0, 1):
         seqs = [seq for t, seq, _ in steps if t == trial]
         assert seqs == list(range(len(seqs))), (trial, seqs)
@@ -179,3 +183,15 @@ def test_a_reload_in_firefox_resumes_the_trial(tab: Tab, server: dict[str, Any])
     its token in sessionStorage and rejoins the episode where it was."""
     reload_mid_trial_resumes(tab, server, "F2", "FA2")
     _only_loopback(tab, server)
+
+
+def test_four_taps_70_ms_apart_are_four_logged_keydowns_in_firefox(
+    tab: Tab, server: dict[str, Any]
+) -> None:
+    tab.goto(_mturk_url(server, "W-ff-taps", "A-ff-taps"))
+    tab.wait_for_selector("#screen-consent:not([hidden])")
+    tab.click("#consent-check")
+    tab.click("#consent-button")
+    tab.wait_for_selector("#screen-instructions:not([hidden])")
+    tab.click("#start-button")
+    four_taps_are_four_logged_keydowns(tab, server, "W-ff-taps")

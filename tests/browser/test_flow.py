@@ -28,7 +28,11 @@ SANDBOX = "https%3A%2F%2Fworkersandbox.mturk.com"
 SCREENSHOT = os.environ.get("ASSISTLAB_GAME_SCREENSHOT")
 
 READY_OR_SURVEY = """() => document.body.dataset.view === 'survey'
-    || document.querySelector('#game').dataset.ready === '1'"""
+    || document.querySelector('#game').dataset.ready === '1'
+    || (!document.querySelector('#trial-end').hidden
+        && !document.querySelector('#trial-end-button').disabled)"""
+BREAK_READY = """() => !document.querySelector('#trial-end').hidden
+    && !document.querySelector('#trial-end-button').disabled"""
 
 
 def _mturk_url(server: dict[str, Any], worker: str, assignment: str) -> str:
@@ -62,15 +66,21 @@ def _press(page: Any, key: str) -> None:
     )
 
 
-def _play_trial(page: Any, keys: int | None = None) -> str:
+def _play_trial(page: Any, keys: int | None = None, go_on: bool = True) -> str:
     """Play the current trial to its goal (or only ``keys`` keys); returns ``next`` when
-    the next trial shows, ``survey`` after the last one, ``paused`` after ``keys``."""
+    the next trial shows, ``survey`` after the last one, ``paused`` after ``keys``, and
+    ``break`` on the trial's end screen when not ``go_on``."""
     page.wait_for_function(READY_OR_SURVEY)
     episode = _game(page)["episode"]
     for pressed in range(40):
         page.wait_for_function(READY_OR_SURVEY)
         if page.evaluate("document.body.dataset.view") == "survey":
             return "survey"
+        if page.evaluate(BREAK_READY):
+            if not go_on:
+                return "break"
+            last = _go_on(page)
+            return "survey" if last else "next"
         d = _game(page)
         if d["episode"] != episode:
             return "next"
@@ -78,6 +88,16 @@ def _play_trial(page: Any, keys: int | None = None) -> str:
             return "paused"
         _press(page, _next_key(d))
     raise AssertionError(f"the goal was not reached: {_game(page)}")
+
+
+def _go_on(page: Any) -> bool:
+    """On a trial's end screen, press Enter once it takes it; True if it was the last
+    trial's (the survey follows)."""
+    page.wait_for_function(BREAK_READY)
+    last = "questions" in page.inner_text("#trial-end-button")
+    page.keyboard.press("Enter")
+    page.wait_for_function("() => document.querySelector('#trial-end').hidden")
+    return last
 
 
 def _consent_with_the_keyboard(page: Any) -> None:
@@ -218,13 +238,17 @@ def keys_through_the_end_leave_the_survey_untouched(
         _press(page, _next_key(d))
     page.keyboard.press("ArrowRight")  # reaches the goal: the game ends
     seen = []
-    for key in ["ArrowRight", "ArrowLeft", "ArrowDown", "Space"] * 4:
+    keys = ["ArrowRight", "ArrowLeft", "ArrowDown", "Space"] * 2
+    for key in keys:  # on the last trial's end screen: arrows and Space do not go on
         page.keyboard.press(key)
         seen.append(page.evaluate("() => document.body.dataset.view"))
         time.sleep(0.25)
-    # from the game's end ("Goal reached!", then the survey 600 ms later) well into the
-    # survey: at least four presses on each side
-    assert seen[:4] == ["game"] * 4, seen
+    assert seen == ["game"] * len(keys), seen
+    assert _go_on(page), "the last end screen leads to the survey"
+    for key in keys:  # and on into the survey's first seconds
+        page.keyboard.press(key)
+        seen.append(page.evaluate("() => document.body.dataset.view"))
+        time.sleep(0.25)
     assert seen[-4:] == ["survey"] * 4, seen
     checked = page.evaluate("() => document.querySelectorAll('#survey-form input:checked').length")
     assert checked == 0

@@ -175,8 +175,17 @@ function step(episode, seq, extra = {}) {
   };
 }
 
-function makeGame(store) {
-  const out = { status: [], fatal: [], finished: 0, counter: [], cue: [] };
+function makeGame(store, extra = {}) {
+  const out = {
+    status: [],
+    fatal: [],
+    finished: 0,
+    counter: [],
+    cue: [],
+    breaks: [],
+    idle: [],
+    timeouts: 0,
+  };
   const root = { dataset: {}, parentElement: { clientWidth: 640 } };
   const canvas = { style: {}, getContext: () => ctxStub, focus: () => {} };
   const game = new Game({
@@ -191,8 +200,15 @@ function makeGame(store) {
     },
     onCounter: (t) => out.counter.push(t),
     onCue: (t) => out.cue.push(t),
+    onBreak: (info) => out.breaks.push(info),
+    onIdle: (shown) => out.idle.push(shown),
+    onIdleTimeout: () => {
+      out.timeouts += 1;
+    },
+    payment: { base_usd: 1.5, bonus_per_point_usd: 0.01, bonus_cap_usd: 1, reference_cost: 180 },
+    ...extra,
   });
-  const press = (key) => game.onKeyDown({ key, preventDefault: () => {} });
+  const press = (key, o = {}) => game.onKeyDown({ key, preventDefault: () => {}, ...o });
   return { game, root, out, press, store, socket: () => FakeSocket.all.at(-1) };
 }
 
@@ -262,14 +278,146 @@ test("the end of a trial: no key meanwhile goes into the next one", () => {
   g.press("ArrowRight"); // still on screen: the end of E1
   advance(200);
   assert.equal(g.root.dataset.phase, "between");
-  g.press("ArrowDown"); // "Goal reached!"
+  g.press("ArrowDown"); // on the end screen
+  g.press("Enter"); // too early: the end screen takes no "go on" for a second
   assert.equal(g.root.dataset.episode, "E1");
   advance(1400);
+  assert.equal(g.root.dataset.episode, "E1", "the end screen waits for the worker");
+  g.press("Enter");
   assert.equal(g.root.dataset.episode, "E2");
   assert.equal(g.root.dataset.phase, "playing");
   assert.equal(g.root.dataset.ready, "1");
   assert.deepEqual(g.out.counter.at(-1), "Trial 1 of 1");
   assert.deepEqual(ws.of("key").map((k) => [k.episode, k.seq]), [["E1", 0]]);
+  // every one of those keys is in E1's input log, with what became of it
+  advance(300);
+  const logged = ws.of("inputs").flatMap((f) => f.keys.map((k) => [f.episode, k.outcome, k.reason]));
+  assert.deepEqual(logged, [
+    ["E1", "sent", null],
+    ["E1", "ignored", "trial_over"],
+    ["E1", "ignored", "trial_over"],
+    ["E1", "ignored", "trial_over"],
+  ]);
+});
+
+test("a trial's end screen: its figures from the next state, the bonus rule, Enter to go on", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1", 0, { trial: 1, practice: false, trials: 3 }));
+  g.press("ArrowRight");
+  ws.recv(step("E1", 0, { done: true, reached: true }));
+  advance(300);
+  let shown = g.out.breaks.at(-1);
+  assert.equal(shown.title, "Trial 1 of 2 done");
+  assert.equal(shown.ready, false, "no next state yet, and the pause is not over");
+  const ended = { trial: 1, practice: false, reached: true, keys: 12, time: 16, cost: 28 };
+  ws.recv({ type: "ack", episode: "E1", seq: 0 });
+  ws.recv(state("E2", 0, { trial: 2, practice: false, trials: 3, ended, scored_cost: 28 }));
+  shown = g.out.breaks.at(-1);
+  assert.ok(shown.lines.includes("This trial: 12 keys and 16 time units of moves: 28 points."));
+  assert.ok(shown.lines.some((l) => l.startsWith("Scored trials so far: 28 points.")));
+  assert.ok(shown.lines.some((l) => l.includes("$0.01 for every point under 180 over all 2 trials")));
+  assert.ok(shown.lines.includes("Next: trial 2 of 2."));
+  advance(1000);
+  assert.equal(g.out.breaks.at(-1).ready, true);
+  assert.equal(g.out.breaks.at(-1).hint, "Press Enter or click the button to go on.");
+  g.game.proceed(); // the button
+  assert.equal(g.out.breaks.at(-1), null);
+  assert.equal(g.root.dataset.episode, "E2");
+  assert.equal(g.root.dataset.phase, "playing");
+});
+
+test("four taps 70 ms apart: four keydowns logged, four moves", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  const rows = ["S.....", "......"];
+  ws.recv(state("E1", 0, { map: { ...state("E1").map, rows, width: 6, height: 2 } }));
+  let answered = 0;
+  const serve = () => {
+    // a server that answers each new key with its step at once (moves are 140 ms on screen)
+    for (const k of ws.of("key").slice(answered)) ws.recv(step("E1", k.seq));
+    answered = ws.of("key").length;
+  };
+  for (let i = 0; i < 4; i++) {
+    g.press("ArrowRight");
+    serve();
+    advance(70);
+    serve();
+  }
+  for (let t = 0; t < 1000; t += 10) {
+    advance(10);
+    serve();
+  }
+  assert.deepEqual(
+    ws.of("key").map((k) => [k.seq, k.press]),
+    [
+      [0, 0],
+      [1, 1],
+      [2, 2],
+      [3, 3],
+    ],
+  );
+  const logged = ws.of("inputs").flatMap((f) => f.keys.map((k) => [k.outcome, k.reason]));
+  assert.deepEqual(logged, [
+    ["sent", null],
+    ["queued", "moving"],
+    ["queued", "moving"],
+    ["queued", "moving"],
+  ]);
+});
+
+test("an auto-repeated key never piles up moves", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  g.press("ArrowRight");
+  g.press("ArrowRight", { repeat: true });
+  g.press("ArrowRight", { repeat: true });
+  advance(300);
+  const logged = ws.of("inputs").flatMap((f) => f.keys.map((k) => [k.repeat, k.outcome, k.reason]));
+  assert.deepEqual(logged, [[false, "sent", null], [true, "ignored", "repeat"], [true, "ignored", "repeat"]]);
+});
+
+test("are you still there: a prompt after the study's seconds, a key answers it, then the end", () => {
+  const g = makeGame(store, { idle: { promptSeconds: 30, timeoutMinutes: 2 } });
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  let answered = 0;
+  const wait = (ms) => {
+    // a server that answers every ping at once
+    for (let t = 0; t < ms; t += 100) {
+      advance(100);
+      for (const f of ws.of("ping").slice(answered)) ws.recv({ type: "pong", nonce: f.nonce });
+      answered = ws.of("ping").length;
+    }
+  };
+  wait(29_000);
+  assert.deepEqual(g.out.idle, []);
+  wait(1500);
+  assert.deepEqual(g.out.idle, [true]);
+  g.press("ArrowRight"); // answers the prompt: logged as paused, not sent
+  assert.deepEqual(g.out.idle, [true, false]);
+  assert.equal(ws.of("key").length, 0);
+  const events = ws.of("event").map((e) => [e.kind, e.data.phase]);
+  assert.deepEqual(events, [["idle", "prompt"], ["idle", "back"]]);
+  wait(119_000);
+  assert.equal(g.out.timeouts, 0, "two minutes from the last key, not from the prompt");
+  wait(1500);
+  assert.equal(g.out.timeouts, 1);
+  assert.deepEqual(ws.of("event").at(-1).data.phase, "timeout");
+  // (not acknowledged here, so sent again every few seconds: one keydown, n = 0)
+  const logged = new Map(
+    ws.of("inputs").flatMap((f) => f.keys.map((k, i) => [`${f.episode}:${f.first + i}`, k.reason])),
+  );
+  assert.deepEqual([...logged], [["E1:0", "paused"]]);
 });
 
 test("a dropped socket reconnects with backoff and says so; the hello says reload: false", () => {
@@ -354,9 +502,12 @@ test("finished: the survey opens after the last animation, the socket is closed"
   ws.recv(step("E1", 0, { done: true, reached: true }));
   ws.recv({ type: "ack", episode: "E1", seq: 0 });
   ws.recv({ type: "state", finished: true, trials: 2, acked: -1 });
-  assert.equal(ws.closedWith, 1000);
   assert.equal(g.out.finished, 0, "not before the goal is seen reached");
   advance(2000);
+  assert.equal(g.out.finished, 0, "the last end screen waits for the worker");
+  assert.equal(g.out.breaks.at(-1).button, "Continue to the questions");
+  g.press("Enter");
+  assert.equal(ws.closedWith, 1000);
   assert.equal(g.out.finished, 1);
   assert.equal(g.root.dataset.phase, "finished");
   advance(60_000);

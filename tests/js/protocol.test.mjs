@@ -9,6 +9,9 @@ import {
   BACKOFF_MAX_MS,
   GameProtocol,
   KEY_GAP_MS,
+  LOG_BATCH_MS,
+  LOG_RESEND_MS,
+  MAX_QUEUED_KEYS,
   PING_QUIET_MS,
   SUSPECT_MS,
   STALL_MS,
@@ -72,7 +75,19 @@ function harness(options = {}) {
     (...args) =>
       log.push([name, ...args]);
   const hooks = {};
-  const names = ["open", "close", "state", "step", "ack", "link", "fatal", "warn", "rtt", "notice"];
+  const names = [
+    "open",
+    "close",
+    "state",
+    "step",
+    "ack",
+    "link",
+    "fatal",
+    "warn",
+    "rtt",
+    "notice",
+    "log",
+  ];
   for (const name of names) hooks[name] = record(name);
   const p = new GameProtocol({
     token: "tok-123",
@@ -82,6 +97,7 @@ function harness(options = {}) {
     random: options.random ?? (() => 1),
     episode: options.episode ?? null,
     lastAck: options.lastAck ?? -1,
+    log: options.log,
     reload: options.reload ?? true,
     hooks,
   });
@@ -172,8 +188,17 @@ test("keys before the first state are ignored; then numbered from its t, with th
   assert.equal(h.of("key").length, 0);
   assert.equal(h.p.press("right"), "sent");
   assert.deepEqual(h.of("key"), [
-    { type: "key", episode: "E1", seq: 3, key: "right", client_ms: 1_700_000_001_000 },
+    { type: "key", episode: "E1", seq: 3, key: "right", client_ms: 1_700_000_001_000, press: 1 },
   ]);
+  // the stray key is logged with the first episode, before the one that was sent
+  h.advance(LOG_BATCH_MS);
+  assert.deepEqual(
+    h.of("inputs").flatMap((f) => f.keys.map((k, i) => [f.episode, f.first + i, k.outcome, k.reason])),
+    [
+      ["E1", 0, "ignored", "not_started"],
+      ["E1", 1, "sent", null],
+    ],
+  );
 });
 
 test("a key pressed while reconnecting waits for the state of the same episode", () => {
@@ -181,26 +206,55 @@ test("a key pressed while reconnecting waits for the state of the same episode",
   h.connect();
   h.p.closed(1006);
   assert.equal(h.p.press("down"), "queued");
-  assert.equal(h.p.press("up"), "ignored", "only one waits");
+  assert.equal(h.p.press("up"), "queued", "kept: they go when the connection is back");
+  assert.equal(h.p.press("up"), "queued");
+  assert.equal(h.p.press("left"), "ignored", `at most ${MAX_QUEUED_KEYS} wait`);
   h.advance(1000);
   h.p.opened();
   assert.equal(h.of("key").length, 0, "not before the state");
   h.recv(state("E1", 0));
   assert.deepEqual(h.of("key").map((k) => [k.episode, k.seq, k.key]), [["E1", 0, "down"]]);
+  for (const seq of [0, 1]) h.recv(step("E1", seq));
+  assert.deepEqual(h.of("key").map((k) => [k.seq, k.key, k.press]), [
+    [0, "down", 0],
+    [1, "up", 1],
+    [2, "up", 2],
+  ]);
+  const reasons = h.of("inputs").flatMap((f) => f.keys.map((k) => [k.outcome, k.reason]));
+  assert.deepEqual(reasons, [
+    ["queued", "offline"],
+    ["queued", "offline"],
+    ["queued", "offline"],
+    ["ignored", "queue_full"],
+  ]);
 });
 
-test("keys are kept until acknowledged; one in flight, one queued, the rest ignored", () => {
+test("keys are kept until acknowledged; one in flight, three queued, the rest ignored", () => {
   const h = harness();
   h.connect();
   assert.equal(h.p.press("right"), "sent");
   assert.equal(h.p.press("down"), "queued");
-  assert.equal(h.p.press("up"), "ignored");
+  assert.equal(h.p.keydown("up", { repeat: true }), "ignored", "an auto-repeat never waits");
+  assert.equal(h.p.press("up"), "queued");
+  assert.equal(h.p.press("left"), "queued");
+  assert.equal(h.p.press("up"), "ignored", "three wait already");
   assert.equal(h.p.press("jump"), "ignored", "not a key of the game");
   assert.deepEqual(h.of("key").map((k) => k.seq), [0]);
   h.recv(step("E1", 0));
   // the queued key goes as soon as the step is in (the page is not animating)
   assert.deepEqual(h.of("key").map((k) => [k.seq, k.key]), [[0, "right"], [1, "down"]]);
   assert.deepEqual(h.p.pending.map((k) => k.seq), [0, 1], "both kept: none acked");
+  h.advance(LOG_BATCH_MS);
+  const logged = h.of("inputs").flatMap((f) => f.keys.map((k) => [k.key, k.outcome, k.reason]));
+  assert.deepEqual(logged, [
+    ["right", "sent", null],
+    ["down", "queued", "moving"],
+    ["up", "ignored", "repeat"],
+    ["up", "queued", "moving"],
+    ["left", "queued", "moving"],
+    ["up", "ignored", "queue_full"],
+  ]);
+  h.p.queue = []; // the rest of this test is about the two keys sent
   h.recv(step("E1", 1));
   h.recv({ type: "ack", episode: "E1", seq: 0 });
   assert.deepEqual(h.p.pending.map((k) => k.seq), [1]);
@@ -292,7 +346,7 @@ test("a state for a new episode drops the other episodes' keys and the queued ke
   const from = h.sent.length;
   h.recv(state("E2", 0, { trial: 1 }));
   assert.deepEqual(h.p.pending, []);
-  assert.equal(h.p.queued, null);
+  assert.deepEqual(h.p.queue, []);
   assert.deepEqual(h.of("key", from), [], "nothing of E1 goes into E2");
   assert.equal(h.p.press("up"), "sent");
   assert.deepEqual(h.of("key", from).map((k) => [k.episode, k.seq, k.key]), [["E2", 0, "up"]]);
@@ -640,10 +694,22 @@ test("a hello with no answer within 5 s counts as a stall", () => {
   assert.ok(h.hooked("link").some((l) => l[1].phase === "stalled"));
 });
 
-test("a finished state stops: the socket is closed and never reopened", () => {
+test("a finished state stops when the page stops: the log goes first, never reopened", () => {
   const h = harness();
   h.connect();
+  h.p.press("right");
+  h.recv(step("E1", 0, { done: true, reached: true }));
   h.recv({ type: "state", finished: true, trials: 2, acked: -1 });
+  assert.equal(h.p.link, "synced", "open for the input log until the page is done");
+  assert.equal(h.p.keydown("left", { block: "trial_over", episode: "E1" }), "ignored");
+  assert.equal(h.p.press("left"), "ignored");
+  assert.deepEqual(h.hooked("close"), []);
+  h.p.stop();
+  const keys = h.of("inputs").flatMap((f) => f.keys.map((k) => [f.episode, k.outcome, k.reason]));
+  assert.deepEqual(keys.slice(-2), [
+    ["E1", "ignored", "trial_over"],
+    ["E1", "ignored", "stopped"],
+  ]);
   assert.equal(h.p.link, "stopped");
   assert.deepEqual(h.hooked("close"), [["close", 1000]]);
   h.p.closed(1000);
@@ -705,4 +771,55 @@ test("not_playing stops the game with the server's message", () => {
   h.p.closed(1000);
   h.advance(60_000);
   assert.equal(h.hooked("open").length, 1);
+});
+
+test("the input log: batched, numbered per episode, re-sent until logged, kept for a reload", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.p.press("right"); // queued
+  assert.equal(h.of("inputs").length, 0, "a batch gathers first");
+  h.advance(LOG_BATCH_MS);
+  const [frame] = h.of("inputs");
+  assert.deepEqual([frame.episode, frame.first, frame.keys.length], ["E1", 0, 2]);
+  // not logged: sent again after LOG_RESEND_MS
+  h.advance(LOG_RESEND_MS);
+  assert.equal(h.of("inputs").length, 2);
+  h.recv({ type: "logged", episode: "E1", first: 0, last: 1 });
+  assert.deepEqual(h.p.log, []);
+  h.advance(LOG_RESEND_MS * 2);
+  assert.equal(h.of("inputs").length, 2, "nothing more once logged");
+  // what a reload keeps: the unacknowledged keydowns and the counts
+  h.p.keydown("up", { block: "paused" });
+  const kept = h.hooked("log").at(-1)[1];
+  assert.deepEqual(kept.counts, { E1: 3 });
+  assert.deepEqual(
+    kept.entries.map((e) => [e.episode, e.n, e.key, e.outcome, e.reason]),
+    [["E1", 2, "up", "ignored", "paused"]],
+  );
+  // a new page with that: it sends them after its first state, and counts on from 3
+  const again = harness({ log: kept });
+  again.connect();
+  assert.deepEqual(
+    again.of("inputs").map((f) => [f.episode, f.first, f.keys.length]),
+    [["E1", 2, 1]],
+  );
+  again.p.press("down");
+  assert.equal(again.of("key").at(-1).press, 3);
+});
+
+test("a new connection re-sends what was not logged; a state's presses raise the count", () => {
+  const h = harness();
+  h.connect();
+  h.p.press("right");
+  h.advance(LOG_BATCH_MS);
+  assert.equal(h.of("inputs").length, 1);
+  h.p.closed(1006);
+  h.advance(1000);
+  h.p.opened();
+  h.recv(state("E1", 1, { presses: 5 }));
+  assert.deepEqual(h.of("inputs").map((f) => f.first), [0, 0], "sent again on the new socket");
+  h.recv(step("E1", 0)); // the re-sent key's step is not needed: a fresh key now
+  h.p.press("down");
+  assert.equal(h.of("key").at(-1).press, 5, "from the server's count (another tab logged some)");
 });

@@ -32,6 +32,7 @@ from server.study.models import (
     Base,
     Episode,
     Event,
+    Keydown,
     ModelVersion,
     Participant,
     Step,
@@ -40,7 +41,7 @@ from server.study.models import (
     TrainerRun,
 )
 
-HEAD = "0005"
+HEAD = "0006"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -49,6 +50,7 @@ TABLES = TABLES_0001 | {
     "researcher",
     "admin_session",
     "login_attempt",
+    "keydown",
 }
 
 
@@ -464,7 +466,7 @@ def test_0004_refuses_a_downgrade_that_would_lose_unreplayable_episodes(
         match="cannot downgrade below 0004: 0 unreplayable episodes and 1 unreplayable events",
     ):
         downgrade(db_url, "0003")
-    # PostgreSQL rolls the whole downgrade back; on SQLite 0005's step came down first.
+    # PostgreSQL rolls the whole downgrade back; on SQLite 0006's and 0005's came down.
     assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0004")
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM event"))
@@ -478,10 +480,50 @@ def test_0005_refuses_a_downgrade_that_would_lose_which_survey_items_were_asked(
     _study_with_participant(engine, survey_items=["control", "comments"])
     with pytest.raises(RuntimeError, match="cannot downgrade below 0005: 1 participants"):
         downgrade(db_url, "0004")
-    assert current_revision(db_url) == HEAD
+    # PostgreSQL rolls the whole downgrade back; on SQLite 0006's step came down first.
+    assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0005")
     with engine.begin() as conn:
         conn.execute(sa.text("UPDATE participant SET survey_items = NULL"))
     downgrade(db_url, "0004")
     assert current_revision(db_url) == "0004"
     upgrade_again = sa.inspect(engine).get_columns("participant")
     assert "survey_items" not in {c["name"] for c in upgrade_again}
+
+
+def test_0006_refuses_a_downgrade_that_would_lose_the_input_log(
+    engine: sa.Engine, db_url: str
+) -> None:
+    _study_with_participant(engine, status="screened_out")
+    with session_factory(engine)() as session:
+        session.add(
+            Episode(
+                id="e",
+                participant_id="p",
+                study_id="s",
+                trial_index=0,
+                map_name="tiny",
+                goal=0,
+                condition="direct",
+                practice=False,
+                map_digest="d",
+            )
+        )
+        session.flush()
+        session.add(Keydown(episode_id="e", n=0, key=1, repeat=False, outcome="sent"))
+        session.add(Event(participant_id="p", kind="idle", payload={"phase": "prompt"}))
+        session.commit()
+    with pytest.raises(
+        RuntimeError,
+        match="cannot downgrade below 0006: 1 keydown rows, 0 steps with a press, 1 "
+        "comprehension or idle events and 1 screened-out participants",
+    ):
+        downgrade(db_url, "0005")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("DELETE FROM keydown"))
+        conn.execute(sa.text("DELETE FROM event"))
+        conn.execute(sa.text("UPDATE participant SET status = 'abandoned'"))
+    downgrade(db_url, "0005")
+    assert current_revision(db_url) == "0005"
+    assert "keydown" not in sa.inspect(engine).get_table_names()
+    assert "press" not in {c["name"] for c in sa.inspect(engine).get_columns("step")}

@@ -1,0 +1,189 @@
+"""The input log, the controls check and the idle prompt in a real headless Chromium
+(issue 9, Must show); the input log's test runs in Firefox too (test_firefox.py).
+
+A study like conftest.py's (the map ``tiny``, one practice and one scored trial in
+``direct``) with the attention options on: a controls check with two tries, "are you
+still there?" after 3 s without a key and the end of the part after 6 s.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.browser.test_flow import READY_OR_SURVEY, _game, _mturk_url
+
+pytestmark = pytest.mark.browser
+
+RIGHT = {"lying": 0, "space": 1, "slow": 1}  # server/study/comprehension.py
+
+
+def _rows(db: Path, sql: str, *args: object) -> list[tuple[Any, ...]]:
+    with sqlite3.connect(db) as conn:
+        return [tuple(r) for r in conn.execute(sql, args).fetchall()]
+
+
+def _logged(db: Path, worker: str, trial: int) -> list[tuple[int, int, str, str | None]]:
+    return _rows(
+        db,
+        "SELECT k.n, k.key, k.outcome, k.reason FROM keydown k JOIN episode e ON"
+        " k.episode_id = e.id JOIN participant p ON e.participant_id = p.id"
+        " WHERE p.worker_id = ? AND e.trial_index = ? ORDER BY k.n",
+        worker,
+        trial,
+    )
+
+
+def _pressed(db: Path, worker: str, trial: int) -> list[tuple[int, int, int | None]]:
+    return _rows(
+        db,
+        "SELECT s.seq, s.key, s.press FROM step s JOIN episode e ON s.episode_id = e.id"
+        " JOIN participant p ON e.participant_id = p.id"
+        " WHERE p.worker_id = ? AND e.trial_index = ? ORDER BY s.seq",
+        worker,
+        trial,
+    )
+
+
+def four_taps_are_four_logged_keydowns(page: Any, server: dict[str, Any], worker: str) -> None:
+    """Four arrow taps 70 ms apart into the practice round: four keydowns are stored, and
+    the steps that name them plus the keydowns ignored are all four, each once; the
+    stored inputs are the keys pressed, in order. (Shared with test_firefox.py: ``page``
+    is a Playwright page or a BiDi tab.)"""
+    page.wait_for_function(READY_OR_SURVEY)
+    assert _game(page)["x"] == "0"
+    taps = ["ArrowLeft", "ArrowRight", "ArrowLeft", "ArrowRight"]  # tiny: none ends the trial
+    for key in taps:
+        page.keyboard.press(key)
+        time.sleep(0.07)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        logged = _logged(server["db"], worker, 0)
+        steps = _pressed(server["db"], worker, 0)
+        if len(logged) == 4 and len(steps) + sum(o == "ignored" for _, _, o, _ in logged) == 4:
+            break
+        time.sleep(0.1)
+    assert [n for n, *_ in logged] == [0, 1, 2, 3], logged
+    applied = {press for _, _, press in steps}
+    ignored = {n for n, _, outcome, _ in logged if outcome == "ignored"}
+    assert applied.isdisjoint(ignored)
+    assert applied | ignored == {0, 1, 2, 3}, (logged, steps)
+    assert logged[0][2] == "sent"
+    # the policy: one in flight, three may wait, so a burst of four is all played
+    assert ignored == set(), logged
+    assert [key for _, key, _ in steps] == [0, 1, 0, 1]  # left, right, left, right
+    assert [press for _, _, press in steps] == [0, 1, 2, 3]
+
+
+def _start(page: Any, server: dict[str, Any], worker: str) -> None:
+    page.goto(_mturk_url(server, worker, f"A-{worker}"))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    page.wait_for_selector("#screen-instructions:not([hidden])")
+
+
+def _answer(page: Any, answers: dict[str, int]) -> None:
+    for question, choice in answers.items():
+        page.check(f"#check-form input[name='{question}'][value='{choice}']")
+    page.click("#check-submit")
+
+
+def test_four_taps_70_ms_apart_are_four_logged_keydowns(page: Any, server: dict[str, Any]) -> None:
+    page.goto(_mturk_url(server, "W-taps", "A-taps"))
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    # a direct participant reads nothing about an assistant
+    page.wait_for_selector("#screen-instructions:not([hidden])")
+    assert not page.is_visible("#assist-note")
+    assert not page.is_visible("#assist-control")
+    page.click("#start-button")
+    four_taps_are_four_logged_keydowns(page, server, "W-taps")
+
+
+def test_the_controls_check_lets_a_second_try_pass(page: Any, attentive: dict[str, Any]) -> None:
+    _start(page, attentive, "W-check")
+    page.click("#start-button")
+    page.wait_for_selector("#screen-check:not([hidden])")
+    assert page.inner_text("#check-error") == "You have 2 tries."
+    _answer(page, {**RIGHT, "space": 0})  # one wrong
+    page.wait_for_function(
+        "() => document.querySelector('#check-error').textContent.startsWith('Not quite')"
+    )
+    assert "1 answer is not right" in page.inner_text("#check-error")
+    assert "1 try left" in page.inner_text("#check-error")
+    wrong = page.eval_on_selector_all(
+        "#check-form fieldset.wrong", "es => es.map(e => e.dataset.question)"
+    )
+    assert wrong == ["space"]
+    _answer(page, RIGHT)
+    page.wait_for_selector("#screen-game:not([hidden])")
+    page.wait_for_function(READY_OR_SURVEY)
+    events = _rows(
+        attentive["db"],
+        "SELECT e.kind, e.payload FROM event e JOIN participant p ON e.participant_id = p.id"
+        " WHERE p.worker_id = ? AND e.kind = 'comprehension' ORDER BY e.id",
+        "W-check",
+    )
+    assert len(events) == 2
+    assert '"passed": false' in events[0][1] or '"passed":false' in events[0][1]
+
+
+def test_the_controls_check_ends_the_task_politely_after_its_tries(
+    page: Any, attentive: dict[str, Any]
+) -> None:
+    _start(page, attentive, "W-fail")
+    page.click("#start-button")
+    page.wait_for_selector("#screen-check:not([hidden])")
+    for _ in range(2):
+        _answer(page, {"lying": 1, "space": 1, "slow": 1})
+        time.sleep(0.3)
+    page.wait_for_selector("#screen-message:not([hidden])")
+    assert page.inner_text("#message-title") == "Thank you for your interest"
+    assert "Please return the HIT" in page.inner_text("#message-text")
+    status = _rows(attentive["db"], "SELECT status FROM participant WHERE worker_id = ?", "W-fail")
+    assert status == [("screened_out",)]
+    # the game cannot be reached around it, not even by a reload
+    page.reload()
+    page.wait_for_selector("#screen-message:not([hidden])")
+    assert page.inner_text("#message-title") == "Thank you for your interest"
+
+
+def test_idle_prompt_and_timeout_behave_as_configured(page: Any, attentive: dict[str, Any]) -> None:
+    _start(page, attentive, "W-idle")
+    page.click("#start-button")
+    page.wait_for_selector("#screen-check:not([hidden])")
+    _answer(page, RIGHT)
+    page.wait_for_function(READY_OR_SURVEY)
+    assert page.is_hidden("#idle-prompt")
+    page.wait_for_selector("#idle-prompt:not([hidden])", timeout=5000)  # after 3 s
+    page.keyboard.press("ArrowRight")  # answers the prompt: not a move
+    page.wait_for_selector("#idle-prompt", state="hidden")
+    assert _game(page)["steps"] == "0"
+    # no key again: the prompt, then the end of the part 6 s after the last key
+    page.wait_for_selector("#screen-message:not([hidden])", timeout=12000)
+    assert page.inner_text("#message-title") == "Your part in this study has ended"
+    assert "saw no key for 0.1 minute" in page.inner_text("#message-text")
+    assert _rows(
+        attentive["db"], "SELECT status FROM participant WHERE worker_id = ?", "W-idle"
+    ) == [("abandoned",)]
+    phases = _rows(
+        attentive["db"],
+        "SELECT json_extract(e.payload, '$.phase') FROM event e JOIN participant p"
+        " ON e.participant_id = p.id WHERE p.worker_id = ? AND e.kind = 'idle' ORDER BY e.id",
+        "W-idle",
+    )
+    assert [p for (p,) in phases] == ["prompt", "back", "prompt", "timeout", "abandoned"]
+    outcomes = _rows(
+        attentive["db"],
+        "SELECT e.outcome FROM episode e JOIN participant p ON e.participant_id = p.id"
+        " WHERE p.worker_id = ?",
+        "W-idle",
+    )
+    assert outcomes == [("abandoned",)]
+    assert _logged(attentive["db"], "W-idle", 0) == [(0, 1, "ignored", "paused")]
