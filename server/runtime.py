@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.pool import ConnectionPoolEntry
 
 from server.config import Settings
 from server.db import make_engine, session_factory
@@ -101,6 +102,11 @@ class Database:
         # could lose to the keypress writer for seconds. Writers of this process queue
         # here instead and get the lock as soon as it is free.
         self._write_lock = WriteLock() if self.is_sqlite else None
+        # Set by dispose(): from then on a connection is closed as it is given back.
+        self._disposed = False
+        for engine in (self.engine, self.read_engine):
+            # on the engine: the listener moves to the pool each dispose() recreates
+            sa.event.listen(engine, "checkin", self._close_once_disposed)
 
     @property
     def is_sqlite(self) -> bool:
@@ -130,8 +136,22 @@ class Database:
             yield session
 
     def dispose(self) -> None:
+        """Close the pools' connections, and from now on every connection as it is given
+        back: one checked out at this moment (a unit of work still running, the thread of
+        a background job that outlived its join) or taken afterwards (the pools
+        ``Engine.dispose`` recreates: a read of what the app stored, after it stopped).
+
+        ``Engine.dispose`` alone closes only the connections in its pool: the others went
+        back to the old pool, or stayed in the new one, open until the garbage collector
+        found it (psycopg's "Connection ... was deleted while still open" ResourceWarning,
+        in whichever later test that happened to be)."""
+        self._disposed = True
         self.engine.dispose()
         self.read_engine.dispose()
+
+    def _close_once_disposed(self, _dbapi_connection: object, entry: ConnectionPoolEntry) -> None:
+        if self._disposed:
+            entry.close()  # the entry stays in its pool, without a connection
 
 
 @dataclass

@@ -118,6 +118,8 @@ class Trainer:
         self.engine = engine if engine is not None else make_engine(database_url)
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self._pool: cf.Executor | None = None
+        # held to start a fit and by stop() to take the pool: no fit starts after stop()
+        self._pool_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -155,14 +157,18 @@ class Trainer:
 
     def stop(self) -> None:
         self._stop.set()
-        if self._pool is not None:
-            if isinstance(self._pool, cf.ProcessPoolExecutor):
+        with self._pool_lock:
+            # A fit starting now (its lease just taken) sees the stop; one started
+            # before is in this pool and ended here, so the trainer thread ends too.
+            pool = self._pool
+        if pool is not None:
+            if isinstance(pool, cf.ProcessPoolExecutor):
                 # A fit in progress is only lost work (its run is marked failed, its
                 # lease freed); end the child now and join it, so that its queues'
                 # semaphores are released.
-                for child in list(getattr(self._pool, "_processes", {}).values()):
+                for child in list(getattr(pool, "_processes", {}).values()):
                     child.terminate()
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            pool.shutdown(wait=True, cancel_futures=True)
         if self._thread is not None:
             self._thread.join(timeout=5)
         if self._owns_engine:
@@ -295,9 +301,18 @@ class Trainer:
             return isinstance(result, sa.CursorResult) and result.rowcount == 1
 
     def _run(self, run_id: int) -> TrainerRun:
-        future = self._executor().submit(
-            fit_job, self.database_url, self.study.model_dump(mode="json")
-        )
+        with self._pool_lock:
+            # Checked under the lock stop() takes the pool with: a pool made after it
+            # had looked would fit on (its child and this thread outliving the app, and
+            # the thread using the app's engine after the app disposed of it).
+            stopped = self._stop.is_set()
+            if not stopped:
+                future = self._executor().submit(
+                    fit_job, self.database_url, self.study.model_dump(mode="json")
+                )
+        if stopped:
+            why = "the trainer was stopped before the fit began (the process shut down)"
+            return self._finish(run_id, None, RuntimeError(why))
         while True:
             try:
                 outcome = future.result(timeout=self.lease_seconds / 3)

@@ -184,6 +184,38 @@ def test_a_failed_fit_is_recorded_and_the_active_version_keeps_serving(
         assert lease.holder is None
 
 
+def test_a_stopped_trainer_starts_no_fit(
+    db_url: str, engine: sa.Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The app stops between a tick's lease and its fit: a fit started then ran on after
+    # stop() had looked for the pool (its child process and the trainer thread outliving
+    # the app, the thread using the app's engine after the app disposed of it).
+    study = loop_study()
+    sessions = session_factory(engine)
+    fill_study(sessions, study, participants=4, population="stubborn")
+    fits: list[object] = []
+
+    def fit_job(*args: object) -> object:
+        fits.append(args)
+        raise AssertionError("a fit started after the trainer was stopped")
+
+    monkeypatch.setattr(trainer_module, "fit_job", fit_job)
+    trainer = _trainer(db_url, engine, study)
+    trainer.stop()
+    run = trainer.tick()  # the tick the trainer thread was in as the app stopped
+    assert run is not None
+    assert run.status == "failed"
+    assert run.reason == (
+        "RuntimeError: the trainer was stopped before the fit began (the process shut down)"
+    )
+    assert fits == []
+    assert trainer._pool is None  # nothing left running for stop() to end
+    with sessions() as s:
+        lease = s.get(TrainerLease, study.id)
+        assert lease is not None
+        assert lease.holder is None
+
+
 def test_a_rejected_version_is_kept_but_never_served(db_url: str, engine: sa.Engine) -> None:
     # The prior stays version 0 (beta = 1), so a tilt is what makes a model good here.
     study = loop_study(refit_prior=False)
