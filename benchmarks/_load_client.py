@@ -67,7 +67,7 @@ FINAL_CLOSES = frozenset(
 )
 MAX_RECONNECTS = 5
 RETRY_PAUSE_S = 0.05  # after too_fast / rate_limited, before sending the same key again
-LOG_BATCH_S = 0.25  # --input-log: keydowns gathered this long per ``inputs`` frame, as the page
+LOG_BATCH_S = 1.0  # --input-log: keydowns gathered this long per ``inputs`` frame, as the page
 CLOSE_TIMEOUT_S = 2.0  # our close: the longest wait for the server to end the connection
 
 

@@ -652,7 +652,7 @@ def main() -> int:
         "--input-log",
         action="store_true",
         help="clients also send the page's input log: every key a keydown, in an inputs "
-        "frame every 250 ms, as the study page does (docs/protocol.md)",
+        "frame every second, as the study page does (docs/protocol.md)",
     )
     p.add_argument(
         "--no-echo",

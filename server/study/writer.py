@@ -171,9 +171,18 @@ class StepWriter:
             "ON CONFLICT (episode_id, seq) DO NOTHING"
         )
         self._insert_events = cast(sa.Table, Event.__table__).insert()
-        # a keydown sent again (after a reconnect or a reload) is stored once
-        self._insert_keydowns = insert(cast(sa.Table, Keydown.__table__)).on_conflict_do_nothing(
-            index_elements=["episode_id", "n"]
+        # The input log's rows, through the driver's executemany like the steps'; a
+        # keydown sent again (after a reconnect or a reload) is stored once
+        keydown = cast(sa.Table, Keydown.__table__)
+        kd_names = [c.name for c in keydown.columns if c.name != "id"]
+        self._kd_values = operator.itemgetter(*kd_names)
+        self._kd_stamp = kd_names.index("received_at")
+        self._kd_stamp_proc = keydown.c.received_at.type.dialect_impl(dialect).bind_processor(
+            dialect
+        )
+        self._kd_sql = (
+            f"INSERT INTO keydown ({', '.join(kd_names)}) "
+            f"VALUES ({', '.join([mark] * len(kd_names))}) ON CONFLICT (episode_id, n) DO NOTHING"
         )
         episode = cast(sa.Table, Episode.__table__)
         # the next trials' episodes, from the objects made in memory: each column's value,
@@ -351,6 +360,19 @@ class StepWriter:
             inserted = cursor.rowcount
         return bool(inserted == len(rows))
 
+    def _insert_keydowns(self, conn: sa.Connection, rows: list[Row], now: datetime) -> None:
+        """The input log's rows (already validated: plain ints, strings, bools, floats)."""
+        proc = self._kd_stamp_proc
+        stamp = proc(now) if proc is not None else now
+        at, values = self._kd_stamp, self._kd_values
+        params = []
+        for row in rows:
+            v = list(values(row | {"received_at": None}))
+            v[at] = stamp
+            params.append(v)
+        with _cursor(conn) as cursor:
+            cursor.executemany(self._kd_sql, params)
+
     def _end_trials(self, conn: sa.Connection, ends: list[tuple[str, dict[str, object]]]) -> None:
         """Each ended episode's outcome and totals (``ended_at`` now), if still running."""
         now = utcnow()
@@ -400,10 +422,7 @@ class StepWriter:
                 if events:
                     s.execute(self._insert_events, events)
                 if logs:
-                    s.execute(
-                        self._insert_keydowns,
-                        [row | {"received_at": now} for b in logs for row in b.rows],
-                    )
+                    self._insert_keydowns(s, [row for b in logs for row in b.rows], now)
                 if self.before_commit is not None:
                     self.before_commit(s)
         except _Slow:

@@ -29,7 +29,7 @@ export const MAX_QUEUED_EVENTS = 50;
 // The key policy (docs/game.md, "Keys"): one key in flight, at most this many waiting
 export const MAX_QUEUED_KEYS = 3;
 // The input log (docs/protocol.md, "The input log")
-export const LOG_BATCH_MS = 250; // keydowns gather this long before an `inputs` frame
+export const LOG_BATCH_MS = 1000; // keydowns gather this long before an `inputs` frame
 export const LOG_RESEND_MS = 3000; // an `inputs` frame not `logged` by then goes again
 export const LOG_FRAME_KEYS = 32; // keydowns in one `inputs` frame (the server's limit)
 export const LOG_KEPT = 2000; // unacknowledged keydowns kept (the oldest go beyond)

@@ -290,7 +290,7 @@ test("the end of a trial: no key meanwhile goes into the next one", () => {
   assert.deepEqual(g.out.counter.at(-1), "Trial 1 of 1");
   assert.deepEqual(ws.of("key").map((k) => [k.episode, k.seq]), [["E1", 0]]);
   // every one of those keys is in E1's input log, with what became of it
-  advance(300);
+  advance(1100); // the input log's batch (LOG_BATCH_MS)
   const logged = ws.of("inputs").flatMap((f) => f.keys.map((k) => [f.episode, k.outcome, k.reason]));
   assert.deepEqual(logged, [
     ["E1", "sent", null],
@@ -379,7 +379,7 @@ test("an auto-repeated key never piles up moves", () => {
   g.press("ArrowRight");
   g.press("ArrowRight", { repeat: true });
   g.press("ArrowRight", { repeat: true });
-  advance(300);
+  advance(1100); // the input log's batch (LOG_BATCH_MS)
   const logged = ws.of("inputs").flatMap((f) => f.keys.map((k) => [k.repeat, k.outcome, k.reason]));
   assert.deepEqual(logged, [[false, "sent", null], [true, "ignored", "repeat"], [true, "ignored", "repeat"]]);
 });
