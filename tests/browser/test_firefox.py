@@ -40,7 +40,12 @@ from tests.browser.test_flow import (
     keys_through_the_end_leave_the_survey_untouched,
     reload_mid_trial_resumes,
 )
-from tests.browser.test_keys_and_attention import four_taps_are_four_logged_keydowns
+from tests.browser.test_keys_and_attention import (
+    controls_check_ends_the_task_politely,
+    controls_check_lets_a_second_try_pass,
+    four_taps_are_four_logged_keydowns,
+    idle_prompt_and_timeout_behave_as_configured,
+)
 
 SUBMIT = "https://workersandbox.mturk.com/mturk/externalSubmit"
 # the key pressed -> the input the server stores (INPUT_NAMES[step.key])
@@ -195,3 +200,21 @@ def test_four_taps_70_ms_apart_are_four_logged_keydowns_in_firefox(
     tab.wait_for_selector("#screen-instructions:not([hidden])")
     tab.click("#start-button")
     four_taps_are_four_logged_keydowns(tab, server, "W-ff-taps")
+
+
+def test_the_controls_check_lets_a_second_try_pass_in_firefox(
+    tab: Tab, attentive: dict[str, Any]
+) -> None:
+    controls_check_lets_a_second_try_pass(tab, attentive, "W-ff-check")
+
+
+def test_the_controls_check_ends_the_task_politely_in_firefox(
+    tab: Tab, attentive: dict[str, Any]
+) -> None:
+    controls_check_ends_the_task_politely(tab, attentive, "W-ff-fail")
+
+
+def test_idle_prompt_and_timeout_behave_as_configured_in_firefox(
+    tab: Tab, attentive: dict[str, Any]
+) -> None:
+    idle_prompt_and_timeout_behave_as_configured(tab, attentive, "W-ff-idle")

@@ -106,8 +106,21 @@ def test_four_taps_70_ms_apart_are_four_logged_keydowns(page: Any, server: dict[
     four_taps_are_four_logged_keydowns(page, server, "W-taps")
 
 
-def test_the_controls_check_lets_a_second_try_pass(page: Any, attentive: dict[str, Any]) -> None:
-    _start(page, attentive, "W-check")
+def _within(page: Any, source: str, seconds: float) -> None:
+    """``wait_for_function`` with a timeout in seconds (Playwright counts in ms, the
+    Firefox harness of _bidi.py in seconds)."""
+    bidi = type(page).__name__ == "Tab"
+    page.wait_for_function(source, timeout=seconds if bidi else seconds * 1000)
+
+
+def _shown(selector: str) -> str:
+    return f"() => !document.querySelector({selector!r}).hidden"
+
+
+def controls_check_lets_a_second_try_pass(page: Any, server: dict[str, Any], worker: str) -> None:
+    """One wrong answer: marked, in words too, with the tries left; then all right: the
+    game starts. Two tries stored. (Shared with test_firefox.py.)"""
+    _start(page, server, worker)
     page.click("#start-button")
     page.wait_for_selector("#screen-check:not([hidden])")
     assert page.inner_text("#check-error") == "You have 2 tries."
@@ -117,73 +130,95 @@ def test_the_controls_check_lets_a_second_try_pass(page: Any, attentive: dict[st
     )
     assert "1 answer is not right" in page.inner_text("#check-error")
     assert "1 try left" in page.inner_text("#check-error")
-    wrong = page.eval_on_selector_all(
-        "#check-form fieldset.wrong", "es => es.map(e => e.dataset.question)"
+    wrong = page.evaluate(
+        "() => [...document.querySelectorAll('#check-form fieldset.wrong')]"
+        ".map(e => e.dataset.question)"
     )
     assert wrong == ["space"]
+    assert "(not right: try again)" in page.inner_text("fieldset[data-question='space'] legend")
     _answer(page, RIGHT)
     page.wait_for_selector("#screen-game:not([hidden])")
     page.wait_for_function(READY_OR_SURVEY)
     events = _rows(
-        attentive["db"],
-        "SELECT e.kind, e.payload FROM event e JOIN participant p ON e.participant_id = p.id"
-        " WHERE p.worker_id = ? AND e.kind = 'comprehension' ORDER BY e.id",
-        "W-check",
+        server["db"],
+        "SELECT json_extract(e.payload, '$.passed') FROM event e JOIN participant p"
+        " ON e.participant_id = p.id WHERE p.worker_id = ? AND e.kind = 'comprehension'"
+        " ORDER BY e.id",
+        worker,
     )
-    assert len(events) == 2
-    assert '"passed": false' in events[0][1] or '"passed":false' in events[0][1]
+    assert [passed for (passed,) in events] == [0, 1]
 
 
-def test_the_controls_check_ends_the_task_politely_after_its_tries(
-    page: Any, attentive: dict[str, Any]
-) -> None:
-    _start(page, attentive, "W-fail")
+def controls_check_ends_the_task_politely(page: Any, server: dict[str, Any], worker: str) -> None:
+    """Two wrong tries: the polite end, ``screened_out``; a reload does not get round it.
+    (Shared with test_firefox.py.)"""
+    _start(page, server, worker)
     page.click("#start-button")
     page.wait_for_selector("#screen-check:not([hidden])")
-    for _ in range(2):
-        _answer(page, {"lying": 1, "space": 1, "slow": 1})
-        time.sleep(0.3)
+    _answer(page, {"lying": 1, "space": 1, "slow": 1})
+    page.wait_for_function(
+        "() => document.querySelector('#check-error').textContent.includes('1 try left')"
+    )
+    _answer(page, {"lying": 1, "space": 1, "slow": 1})
     page.wait_for_selector("#screen-message:not([hidden])")
     assert page.inner_text("#message-title") == "Thank you for your interest"
     assert "Please return the HIT" in page.inner_text("#message-text")
-    status = _rows(attentive["db"], "SELECT status FROM participant WHERE worker_id = ?", "W-fail")
+    status = _rows(server["db"], "SELECT status FROM participant WHERE worker_id = ?", worker)
     assert status == [("screened_out",)]
-    # the game cannot be reached around it, not even by a reload
     page.reload()
     page.wait_for_selector("#screen-message:not([hidden])")
     assert page.inner_text("#message-title") == "Thank you for your interest"
 
 
-def test_idle_prompt_and_timeout_behave_as_configured(page: Any, attentive: dict[str, Any]) -> None:
-    _start(page, attentive, "W-idle")
+def idle_prompt_and_timeout_behave_as_configured(
+    page: Any, server: dict[str, Any], worker: str
+) -> None:
+    """ "Are you still there?" after 3 s without a key; a key answers it without moving
+    the robot; 6 s after that key the part ends (abandoned), with its events and the key
+    logged as ``paused``. (Shared with test_firefox.py.)"""
+    _start(page, server, worker)
     page.click("#start-button")
     page.wait_for_selector("#screen-check:not([hidden])")
     _answer(page, RIGHT)
     page.wait_for_function(READY_OR_SURVEY)
-    assert page.is_hidden("#idle-prompt")
-    page.wait_for_selector("#idle-prompt:not([hidden])", timeout=5000)  # after 3 s
+    assert not page.evaluate(_shown("#idle-prompt"))
+    _within(page, _shown("#idle-prompt"), 5)  # after 3 s
     page.keyboard.press("ArrowRight")  # answers the prompt: not a move
-    page.wait_for_selector("#idle-prompt", state="hidden")
+    _within(page, f"() => !({_shown('#idle-prompt')})()", 2)
     assert _game(page)["steps"] == "0"
     # no key again: the prompt, then the end of the part 6 s after the last key
-    page.wait_for_selector("#screen-message:not([hidden])", timeout=12000)
+    _within(page, _shown("#screen-message"), 12)
     assert page.inner_text("#message-title") == "Your part in this study has ended"
     assert "saw no key for 0.1 minute" in page.inner_text("#message-text")
-    assert _rows(
-        attentive["db"], "SELECT status FROM participant WHERE worker_id = ?", "W-idle"
-    ) == [("abandoned",)]
+    db = server["db"]
+    status = _rows(db, "SELECT status FROM participant WHERE worker_id = ?", worker)
+    assert status == [("abandoned",)]
     phases = _rows(
-        attentive["db"],
+        db,
         "SELECT json_extract(e.payload, '$.phase') FROM event e JOIN participant p"
         " ON e.participant_id = p.id WHERE p.worker_id = ? AND e.kind = 'idle' ORDER BY e.id",
-        "W-idle",
+        worker,
     )
     assert [p for (p,) in phases] == ["prompt", "back", "prompt", "timeout", "abandoned"]
     outcomes = _rows(
-        attentive["db"],
+        db,
         "SELECT e.outcome FROM episode e JOIN participant p ON e.participant_id = p.id"
         " WHERE p.worker_id = ?",
-        "W-idle",
+        worker,
     )
     assert outcomes == [("abandoned",)]
-    assert _logged(attentive["db"], "W-idle", 0) == [(0, 1, "ignored", "paused")]
+    assert _logged(db, worker, 0) == [(0, 1, "ignored", "paused")]
+
+
+def test_the_controls_check_lets_a_second_try_pass(page: Any, attentive: dict[str, Any]) -> None:
+    controls_check_lets_a_second_try_pass(page, attentive, "W-check")
+
+
+def test_the_controls_check_ends_the_task_politely_after_its_tries(
+    page: Any, attentive: dict[str, Any]
+) -> None:
+    controls_check_ends_the_task_politely(page, attentive, "W-fail")
+
+
+def test_idle_prompt_and_timeout_behave_as_configured(page: Any, attentive: dict[str, Any]) -> None:
+    idle_prompt_and_timeout_behave_as_configured(page, attentive, "W-idle")
