@@ -9,12 +9,14 @@ as the process: the database engine (``app.state.engine``) and background jobs.
 from __future__ import annotations
 
 import sys
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
+import jinja2
 from fastapi import APIRouter, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
@@ -29,6 +31,7 @@ from server.config import Settings, get_settings
 from server.db import current_revision_of, ping
 from server.deps import StudyDep
 from server.runtime import Database, Runtime
+from server.security import JoinLimiter, RequestGuard, SecurityHeaders, validation_error
 from server.study.api import router as api_router
 from server.study.claims import Sockets
 from server.study.config import StudyConfig, demo_study, load_study
@@ -77,6 +80,20 @@ def healthz(request: Request, study: StudyDep) -> JSONResponse:
     return JSONResponse(body.model_dump(), status_code=200 if ok else 503)
 
 
+def asset_url(public_url: str | None) -> Callable[..., str]:
+    """The templates' ``url_for``: a path from the root (``/static/study.js``), never
+    built from the request's ``Host`` header (which a client chooses); under
+    ``public_url``, that URL's origin and path in front."""
+    prefix = (public_url or "").rstrip("/")
+
+    @jinja2.pass_context
+    def url_for(context: dict[str, Any], name: str, /, **path_params: Any) -> str:
+        request: Request = context["request"]
+        return prefix + str(request.app.url_path_for(name, **path_params))
+
+    return url_for
+
+
 def load_configured_study(settings: Settings) -> StudyConfig:
     """The study ``settings`` name: its file, or the bundled demo when it names none."""
     return demo_study() if settings.study_file is None else load_study(settings.study_file)
@@ -92,7 +109,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     # default 5 ms switch interval, a busy event loop made it wait up to 5 ms to get it
     # back each time (acks seconds late under load). docs/performance.md has the figures.
     sys.setswitchinterval(GIL_SWITCH_SECONDS)
-    db = Database(settings.database_url)
+    db = Database(settings.database_url, synchronous=settings.sqlite_synchronous)
     runtime.db = db
     # The older names, for the admin routes and the tests that read them.
     app.state.engine, app.state.sessions = db.engine, db.sessions
@@ -150,14 +167,34 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app; raises StudyConfigError for a bad study file, before it starts."""
     settings = settings if settings is not None else get_settings()
     study = load_configured_study(settings)
-    app = FastAPI(title="assistlab", version=__version__, lifespan=lifespan)
+    # No Swagger UI or ReDoc (they load scripts from a CDN onto the study's origin, which
+    # the content security policy forbids); the schema itself only outside production.
+    app = FastAPI(
+        title="assistlab",
+        version=__version__,
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None if settings.env == "production" else "/openapi.json",
+    )
+    app.add_exception_handler(RequestValidationError, validation_error)
+    app.add_middleware(
+        RequestGuard,
+        max_body_bytes=settings.max_body_bytes,
+        body_timeout_seconds=settings.body_timeout_seconds,
+    )
+    app.add_middleware(SecurityHeaders)  # the outermost: the guard's answers get them too
+    app.state.join_limiter = (
+        None if settings.join_rate_limit == "off" else JoinLimiter(settings.join_rate_limit)
+    )
     # Set here, not in the lifespan, so they are there even before start-up runs.
     app.state.settings = settings
     app.state.study = study
     app.state.engine = None
     app.state.models = None  # the hot-swap watcher (server/training/hotswap.py), at start-up
     app.state.trainer = None  # the embedded trainer, unless settings.trainer is "off"
-    app.state.templates = Jinja2Templates(directory=TEMPLATES_DIR)
+    app.state.templates = templates = Jinja2Templates(directory=TEMPLATES_DIR)
+    templates.env.globals["url_for"] = asset_url(settings.public_url)
     app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
     app.state.runtime = Runtime(settings, study, app.state.engines)
     app.include_router(router)

@@ -540,6 +540,7 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
     import uvicorn
 
     from server.app import create_app
+    from server.config import PLACEHOLDER_SECRET
 
     logging_config = _logging_config()
     from server.study.config import StudyConfigError
@@ -558,6 +559,12 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
     except StudyConfigError as exc:
         parser.error(str(exc))
     _migrate(settings.database_url, parser)
+    if settings.secret_key == PLACEHOLDER_SECRET:
+        sys.stderr.write(
+            f"assistlab: warning: the secret key is the placeholder {PLACEHOLDER_SECRET!r}: "
+            "anyone who knows it can forge session tokens; set ASSISTLAB_SECRET_KEY (it is "
+            "refused in production)\n"
+        )
     sys.stderr.write(
         f"assistlab: study {app.state.study.id} on {settings.database_url}, "
         f"http://{settings.host}:{settings.port}/\n"
@@ -568,12 +575,15 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
     websocket_options: dict[str, Any] = {
         "ws_max_size": 4 * settings.max_frame_bytes,
         "ws_per_message_deflate": False,
+        **_limits(settings),
     }
     if settings.workers > 1:
         # Several processes import the app themselves: hand them the settings by env.
         for key, value in (
             ("DATABASE_URL", settings.database_url),
             ("STUDY_FILE", settings.study_file),
+            ("HEADER_TIMEOUT_SECONDS", settings.header_timeout_seconds),
+            ("MAX_HEADER_BYTES", settings.max_header_bytes),
         ):
             if value is not None:
                 os.environ[f"ASSISTLAB_{key}"] = str(value)
@@ -597,6 +607,36 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
             **websocket_options,
         )
     return 0
+
+
+def _limits(settings: Any) -> dict[str, Any]:
+    """uvicorn's options for the limits in ``settings`` (docs/settings.md, "Limits"):
+    the guarded HTTP protocol (a deadline and a cap for request heads), the keep-alive
+    timeout and the concurrency cap; the open-file limit raised to its hard limit so
+    that the cap, not the file table, is what a flood of connections meets."""
+    import resource
+
+    from server.security import GuardedHttpTools
+
+    GuardedHttpTools.configure(settings.header_timeout_seconds, settings.max_header_bytes)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = hard if hard != resource.RLIM_INFINITY else max(soft, 65536)
+    if soft != resource.RLIM_INFINITY and soft < want:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
+            soft = want
+        except (ValueError, OSError):
+            pass
+    if soft != resource.RLIM_INFINITY and settings.limit_concurrency > soft - 64:
+        sys.stderr.write(
+            f"assistlab: warning: limit_concurrency {settings.limit_concurrency} is above "
+            f"the open-file limit {soft} less a margin: raise `ulimit -n`\n"
+        )
+    return {
+        "http": GuardedHttpTools,
+        "timeout_keep_alive": settings.keep_alive_seconds,
+        "limit_concurrency": settings.limit_concurrency,
+    }
 
 
 def _bots(args: argparse.Namespace, parser: _Parser) -> int:

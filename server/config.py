@@ -19,6 +19,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 ENV_PREFIX = "ASSISTLAB_"
 PLACEHOLDER_SECRET = "change-me"
 MIN_SECRET_LENGTH = 32
+# a random 32-character key has about 24 different characters; 'a' * 32 has one
+MIN_SECRET_DISTINCT = 12
 
 
 class Settings(BaseSettings):
@@ -47,8 +49,8 @@ class Settings(BaseSettings):
     ``DATABASE_URL`` when both are set."""
 
     secret_key: str = Field(default=PLACEHOLDER_SECRET, repr=False)
-    """Key that signs participant session tokens. Must be at least 32 characters and not
-    the placeholder in production; e.g. ``python -c "import secrets;
+    """Key that signs participant session tokens. In production: at least 32 characters,
+    12 of them different, and not the placeholder; e.g. ``python -c "import secrets;
     print(secrets.token_urlsafe(48))"``."""
 
     study_file: Path | None = None
@@ -110,8 +112,43 @@ class Settings(BaseSettings):
     a resync); few, so that they leave the GIL to the event loop that applies keys."""
 
     public_url: str | None = None
-    """The URL participants reach the server at (e.g. ``https://study.example.org``),
-    used for links handed to MTurk and Prolific; unset means the request's own URL."""
+    """The URL participants reach the server at (e.g. ``https://study.example.org``):
+    the pages' scripts and styles load from it when set, from root-relative paths
+    otherwise (never from the request's ``Host`` header)."""
+
+    # --- limits (docs/settings.md, "Limits") ---
+    join_rate_limit: str = "30/minute;300/hour"
+    """Joins (``POST /api/join``) one client address may make, per app process, as
+    ``limits`` rate strings separated by ``;`` (``N/second|minute|hour|day``); past it
+    429 with ``Retry-After``. ``off`` turns it off (the bots' and benchmarks' servers)."""
+
+    max_body_bytes: int = Field(default=65536, ge=1024)
+    """Largest HTTP request body, in bytes; a larger one is refused with 413, unread
+    when it declares its length."""
+
+    body_timeout_seconds: float = Field(default=10.0, gt=0)
+    """A request body that has not fully arrived this many seconds after its head gets
+    408."""
+
+    header_timeout_seconds: float = Field(default=10.0, gt=0)
+    """A connection that has not sent a whole request head this many seconds after it
+    opened (or after its last response) is closed with 408."""
+
+    max_header_bytes: int = Field(default=16384, ge=1024)
+    """Largest request head (request line and headers), in bytes; past it 431 and close."""
+
+    keep_alive_seconds: float = Field(default=5.0, gt=0)
+    """An idle keep-alive connection is closed after this many seconds."""
+
+    limit_concurrency: int = Field(default=2000, ge=1)
+    """Open connections and running requests of one app process (game sockets count);
+    past it new requests get 503. Keep it below the process's open-file limit, which
+    ``assistlab serve`` raises to its hard limit at start."""
+
+    sqlite_synchronous: Literal["normal", "full"] = "normal"
+    """SQLite's ``synchronous`` pragma (WAL mode): ``full`` makes every acknowledged key
+    survive a power cut or an OS crash; ``normal`` survives a crash of the server
+    process but may lose the last acknowledged keys to a power cut (faster commits)."""
 
     trainer: Literal["embedded", "off"] = "embedded"
     """``embedded``: every app process runs the live trainer's scheduler (a lease lets one
@@ -141,6 +178,22 @@ class Settings(BaseSettings):
             )
         return url
 
+    @field_validator("join_rate_limit")
+    @classmethod
+    def _rate(cls, value: str) -> str:
+        if value.strip().lower() == "off":
+            return "off"
+        from limits import parse_many
+
+        try:
+            parse_many(value)
+        except ValueError:
+            raise ValueError(
+                f"join_rate_limit {value!r} is not a rate: write e.g. '30/minute' or "
+                "'30/minute;300/hour', or 'off'"
+            ) from None
+        return value
+
     @model_validator(mode="after")
     def _refuse_placeholder_secret(self) -> Self:
         if self.env == "production":
@@ -154,6 +207,13 @@ class Settings(BaseSettings):
                 raise ValueError(
                     f"{ENV_PREFIX}SECRET_KEY is {len(self.secret_key)} characters; production "
                     f"needs at least {MIN_SECRET_LENGTH}"
+                )
+            if len(set(self.secret_key)) < MIN_SECRET_DISTINCT or self.secret_key.strip() == "":
+                raise ValueError(
+                    f"{ENV_PREFIX}SECRET_KEY has only {len(set(self.secret_key))} different "
+                    f"characters: it does not look random (production needs at least "
+                    f'{MIN_SECRET_DISTINCT}); make one with python -c "import secrets; '
+                    'print(secrets.token_urlsafe(48))"'
                 )
         return self
 

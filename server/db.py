@@ -36,19 +36,23 @@ def normalize_url(url: str | URL) -> URL:
     return parsed
 
 
-def _set_sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
-    # Transactions are begun explicitly (_sqlite_begin), not by the driver.
-    dbapi_connection.isolation_level = None
-    cursor = dbapi_connection.cursor()
-    try:
-        # WAL: readers never block the writer; NORMAL is durable across application
-        # crashes in WAL mode (a power cut may lose the last commits, never corrupt).
-        cursor.execute("PRAGMA journal_mode=WAL")
-        cursor.execute("PRAGMA foreign_keys=ON")
-        cursor.execute("PRAGMA synchronous=NORMAL")
-        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
-    finally:
-        cursor.close()
+def _sqlite_pragmas(synchronous: str) -> Any:
+    def set_pragmas(dbapi_connection: Any, _record: Any) -> None:
+        # Transactions are begun explicitly (_sqlite_begin), not by the driver.
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        try:
+            # WAL: readers never block the writer. synchronous NORMAL is durable across
+            # crashes of the process (a power cut may lose the last commits, never
+            # corrupt); FULL syncs every commit, so a power cut loses nothing acknowledged.
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.execute(f"PRAGMA synchronous={synchronous.upper()}")
+            cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        finally:
+            cursor.close()
+
+    return set_pragmas
 
 
 def _sqlite_begin(conn: sa.Connection) -> None:
@@ -64,14 +68,19 @@ def _sqlite_begin_read(conn: sa.Connection) -> None:
     conn.exec_driver_sql("BEGIN DEFERRED")
 
 
-def make_engine(url: str | URL, *, readonly: bool = False, **kwargs: Any) -> sa.Engine:
+def make_engine(
+    url: str | URL, *, readonly: bool = False, synchronous: str = "normal", **kwargs: Any
+) -> sa.Engine:
     """An engine for ``url``; extra keyword arguments go to :func:`sqlalchemy.create_engine`.
 
     ``readonly``: for long reads that must not hold up writers (the trainer's data, an
     export). On SQLite its transactions begin DEFERRED, so they read a WAL snapshot
     without taking the write lock; on PostgreSQL its sessions are read-only (a write
-    fails).
+    fails). ``synchronous``: SQLite's pragma, ``normal`` or ``full`` (the setting
+    ``sqlite_synchronous``).
     """
+    if synchronous not in ("normal", "full"):
+        raise ValueError(f"synchronous must be 'normal' or 'full', got {synchronous!r}")
     parsed = normalize_url(url)
     if "pool_size" not in kwargs and "poolclass" not in kwargs:
         # websocket handlers and requests run in a thread pool of 40: let them all hold
@@ -80,7 +89,7 @@ def make_engine(url: str | URL, *, readonly: bool = False, **kwargs: Any) -> sa.
     if parsed.get_backend_name() == "sqlite":
         connect_args = {"check_same_thread": False, **kwargs.pop("connect_args", {})}
         engine = sa.create_engine(parsed, connect_args=connect_args, **kwargs)
-        sa.event.listen(engine, "connect", _set_sqlite_pragmas)
+        sa.event.listen(engine, "connect", _sqlite_pragmas(synchronous))
         sa.event.listen(engine, "begin", _sqlite_begin_read if readonly else _sqlite_begin)
         return engine
     kwargs.setdefault("pool_pre_ping", True)

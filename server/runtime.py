@@ -91,9 +91,9 @@ class Database:
     reads (DEFERRED on SQLite: a WAL snapshot that never waits for a writer; read-only
     sessions on PostgreSQL)."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, *, synchronous: str = "normal") -> None:
         self.url = url
-        self.engine: sa.Engine = make_engine(url)
+        self.engine: sa.Engine = make_engine(url, synchronous=synchronous)
         self.read_engine: sa.Engine = make_engine(url, readonly=True)
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self.read_sessions: sessionmaker[Session] = session_factory(self.read_engine)

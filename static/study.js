@@ -103,21 +103,13 @@ async function main() {
   }
   if (!token) {
     try {
-      const joined = await api("/api/join", {
-        method: "POST",
-        body: {
-          platform: launch.platform,
-          worker_id: launch.worker_id,
-          assignment_id: launch.assignment_id,
-          hit_id: launch.hit_id,
-          external_session_id: launch.external_session_id,
-        },
-      });
+      const joined = await join();
       token = joined.token;
       status = joined.status;
       resumed = joined.resumed;
       sessionStorage.setItem(storeKey, token);
     } catch (err) {
+      if (err.status === 409 && err.message.includes("recovery code")) return askRecovery(err);
       if (err.status === 403) {
         // the server's reason names studies by their internal ids: not for the worker
         console.info("assistlab: join refused:", err.message);
@@ -133,6 +125,86 @@ async function main() {
     }
   }
   route(status, resumed);
+}
+
+// --- proof of a join again (docs/participants.md, "Joining again") ----------------------
+// The first join of an attempt answers with a resume key; the page keeps it in
+// localStorage (it outlives the tab, unlike the session token) under the worker id, and
+// every later join sends the keys it holds for that worker: the server resumes the
+// attempt, or recognises a repeat, only for a browser that can prove it.
+
+function workerKey() {
+  const id = (launch.worker_id ?? "").trim();
+  const normal = { mturk: id.toUpperCase(), prolific: id.toLowerCase() }[launch.platform] ?? id;
+  return `assistlab:resume:${launch.platform}:${normal}`;
+}
+
+function resumeKeys() {
+  try {
+    const keys = JSON.parse(localStorage.getItem(workerKey()) ?? "[]");
+    return Array.isArray(keys) ? keys.filter((k) => typeof k === "string").slice(-16) : [];
+  } catch {
+    return []; // storage off or unreadable: the join goes without proof
+  }
+}
+
+function keepResumeKey(key) {
+  if (!key) return;
+  try {
+    const keys = resumeKeys().filter((k) => k !== key);
+    keys.push(key);
+    localStorage.setItem(workerKey(), JSON.stringify(keys.slice(-16)));
+  } catch {
+    // storage off: a reload still resumes from sessionStorage's token
+  }
+}
+
+async function join(extraKey) {
+  const keys = resumeKeys();
+  if (extraKey) keys.push(extraKey);
+  const joined = await api("/api/join", {
+    method: "POST",
+    body: {
+      platform: launch.platform,
+      worker_id: launch.worker_id,
+      assignment_id: launch.assignment_id,
+      hit_id: launch.hit_id,
+      external_session_id: launch.external_session_id,
+      resume_keys: keys.slice(-16),
+    },
+  });
+  keepResumeKey(joined.resume_key);
+  if (extraKey) keepResumeKey(extraKey);
+  return joined;
+}
+
+/** The attempt was started in a browser that kept its key: ask for a recovery code. */
+function askRecovery(err) {
+  const form = $("recovery-form");
+  const input = $("recovery-code");
+  const error = $("recovery-error");
+  $("recovery-text").textContent = err.message;
+  input.dataset.autofocus = "";
+  form.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    const code = input.value.trim();
+    if (!code) {
+      error.textContent = "Please enter the code the researcher sent you.";
+      return;
+    }
+    error.textContent = "";
+    try {
+      const joined = await join(code);
+      token = joined.token;
+      sessionStorage.setItem(storeKey, token);
+      route(joined.status, joined.resumed);
+    } catch (again) {
+      error.textContent =
+        again.status === 409 ? "That code does not fit this task: check it and try again." :
+        again.message;
+    }
+  });
+  show("recovery");
 }
 
 function route(status, resumed) {
@@ -457,7 +529,7 @@ async function showSurvey() {
     error.textContent = "";
     try {
       await api("/api/survey", { method: "POST", body: { answers } });
-      await finish(false, answers);
+      await finish(false);
     } catch (err) {
       error.textContent = err.message;
       button.disabled = false;
@@ -474,7 +546,7 @@ async function showSurvey() {
   }, SURVEY_PAUSE_MS);
 }
 
-async function finish(again, answers = {}) {
+async function finish(again) {
   let done;
   try {
     done = await api("/api/submit", {
@@ -485,7 +557,7 @@ async function finish(again, answers = {}) {
     return message("Your work could not be submitted", err.message);
   }
   if (done.mturk_action) {
-    const post = () => postToMturk(done.mturk_action, done.assignment_id, answers);
+    const post = () => postToMturk(done.mturk_action, done.assignment_id);
     if (again) {
       $("done-text").textContent =
         "Your work is saved. If Mechanical Turk did not register it, send it again:";
@@ -518,7 +590,7 @@ async function finish(again, answers = {}) {
 }
 
 /** MTurk's external question ends with a form POSTed to externalSubmit. */
-function postToMturk(action, assignmentId, answers) {
+function postToMturk(action, assignmentId) {
   const form = document.createElement("form");
   form.method = "POST";
   form.action = action;
@@ -529,9 +601,10 @@ function postToMturk(action, assignmentId, answers) {
     input.value = String(value);
     form.append(input);
   };
+  // the assignment and a flag only: the answers stay on the study's server (MTurk would
+  // put every field, free text included, in the requester's results file)
   add("assignmentId", assignmentId);
-  for (const [name, value] of Object.entries(answers)) add(name, value);
-  if (Object.keys(answers).length === 0) add("completed", "1"); // MTurk wants a field
+  add("completed", "1"); // MTurk wants at least one field besides the assignment
   document.body.append(form);
   sessionStorage.removeItem(storeKey);
   form.submit();

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 
 from server.config import PLACEHOLDER_SECRET, Settings, get_settings
 
-STRONG_KEY = "k" * 32
+STRONG_KEY = "kq3-Vb9_Zx1pLm7Nw5Rt2Hy8Jd4Gf6Sc0"  # 32 characters, 32 different
 
 
 @pytest.fixture(autouse=True)
@@ -63,7 +63,7 @@ def test_constructor_overrides_env(monkeypatch: pytest.MonkeyPatch) -> None:
     assert Settings(database_url="sqlite:///arg.db").database_url == "sqlite:///arg.db"
 
 
-@pytest.mark.parametrize("key", [PLACEHOLDER_SECRET, "x" * 31])
+@pytest.mark.parametrize("key", [PLACEHOLDER_SECRET, "x" * 31, " " * 32, "a" * 32, "ab" * 40])
 def test_weak_secret_refused_in_production(key: str) -> None:
     with pytest.raises(ValidationError, match="ASSISTLAB_SECRET_KEY") as info:
         Settings(env="production", secret_key=key)

@@ -18,7 +18,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from sqlalchemy.orm import Session
 
 from server.admin import service
-from server.admin.auth import ReadDep, WriteDep
+from server.admin.auth import ADMIN_ERRORS, ReadDep, WriteDep
 from server.admin.repository import MAX_LIMIT, EpisodeFilter, ParticipantFilter
 from server.admin.schemas import (
     EpisodeDetail,
@@ -43,7 +43,7 @@ from server.study.models import (
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/admin/api", tags=["admin"])
+router = APIRouter(prefix="/admin/api", tags=["admin"], responses=ADMIN_ERRORS)
 
 Limit = Annotated[int, Query(ge=1, le=MAX_LIMIT, description=f"page size, 1 to {MAX_LIMIT}")]
 Offset = Annotated[int, Query(ge=0, description="rows to skip")]

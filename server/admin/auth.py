@@ -21,7 +21,7 @@ import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import sqlalchemy as sa
 from fastapi import Depends, HTTPException, Request
@@ -30,7 +30,14 @@ from sqlalchemy.orm import Session
 from server.deps import reading, transaction
 from server.study.models import TOKEN_SCOPES, ApiToken, utcnow
 
+# What every /admin/api route may answer before it runs (listed in the OpenAPI schema).
+ADMIN_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"description": "no credentials, or an unknown or revoked token"},
+    403: {"description": "a read token on a write route (or a missing CSRF token)"},
+}
+
 __all__ = [
+    "ADMIN_ERRORS",
     "TOKEN_PREFIX",
     "Principal",
     "ReadDep",

@@ -4,6 +4,7 @@
     assistlab admin list-tokens | revoke-token ID
     assistlab admin create-user USERNAME [--scope read|write] [--password-stdin]
     assistlab admin list-users | disable-user USERNAME
+    assistlab admin recovery-code --worker ID --assignment ID [--study ID]
 
 Each works on an existing database migrated to head (``--database-url``); every error
 is one line and exit status 2.
@@ -69,6 +70,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     action("list-users", _list_users, "list the researcher accounts")
     disable = action("disable-user", _disable_user, "disable a researcher account")
     disable.add_argument("username", metavar="USERNAME")
+    recovery = action(
+        "recovery-code",
+        _recovery_code,
+        "print a new resume key for a worker who changed browsers (docs/participants.md)",
+    )
+    recovery.add_argument("--worker", required=True, help="the worker id (as on the platform)")
+    recovery.add_argument("--assignment", required=True, help="the assignment (or session) id")
+    recovery.add_argument("--study", help="the study id (needed if the attempt is in several)")
     return admin
 
 
@@ -187,3 +196,53 @@ def _disable_user(session: Session, args: argparse.Namespace, p: argparse.Argume
     except LookupError as exc:
         p.error(f"{exc}: see `assistlab admin list-users`")
     sys.stdout.write(f"researcher {user.username!r} disabled at {_when(user.disabled_at)}\n")
+
+
+def _recovery_code(session: Session, args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    import sqlalchemy as sa
+
+    from server.study import identity
+    from server.study.models import Participant
+    from server.study.repository import ENDED_EARLY
+
+    def spellings(value: str) -> set[str]:
+        v = value.strip()
+        return {v, v.upper(), v.lower()}
+
+    query = sa.select(Participant).where(
+        Participant.worker_id.in_(spellings(args.worker)),
+        Participant.assignment_id.in_(spellings(args.assignment)),
+    )
+    if args.study:
+        query = query.where(Participant.study_id == args.study)
+    found = []
+    for row in session.scalars(query):
+        try:
+            same = (
+                identity.normalise(row.platform, "worker id", args.worker) == row.worker_id
+                and identity.normalise(row.platform, "assignment id", args.assignment)
+                == row.assignment_id
+            )
+        except identity.IdError as exc:
+            p.error(str(exc))
+        if same:
+            found.append(row)
+    if not found:
+        p.error(
+            f"no participant with worker {args.worker!r} and assignment {args.assignment!r}"
+            + (f" in study {args.study!r}" if args.study else "")
+        )
+    if len(found) > 1:
+        studies = ", ".join(sorted(r.study_id for r in found))
+        p.error(f"that attempt is in several studies ({studies}): say which with --study")
+    participant = found[0]
+    if participant.status in ENDED_EARLY:
+        p.error(f"participant {participant.id} has left the study ({participant.status})")
+    key = identity.new_resume_key()
+    participant.resume_hash = identity.key_hash(key)
+    sys.stdout.write(key + "\n")
+    sys.stderr.write(
+        f"recovery code for participant {participant.id} of study {participant.study_id!r}"
+        f" ({participant.status}): send it to the worker, who enters it on the page; "
+        "earlier keys no longer work\n"
+    )

@@ -79,6 +79,8 @@ NEVER_EXPORTED_COLUMNS = {
         "with no analytic use",
         "live_socket": "the id of the game socket open at this moment: server state with "
         "no analytic use",
+        "resume_hash": "a hash of the key that lets the participant's browser join again: "
+        "a credential with no analytic use",
     }
 }
 # Ids that name the worker on the platform (MTurk, Prolific): pseudonymised by default.

@@ -13,13 +13,13 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import StreamingResponse
 
-from server.admin.auth import ReadDep
+from server.admin.auth import ADMIN_ERRORS, ReadDep
 from server.admin.export import UnknownExport, export_codebook, parse_export_name, stream_export
 from server.admin.results import study_results
 from server.db import readonly_session
 from server.deps import SettingsDep, StudyDep
 
-router = APIRouter(prefix="/admin/api", tags=["admin"])
+router = APIRouter(prefix="/admin/api", tags=["admin"], responses=ADMIN_ERRORS)
 
 MEDIA_TYPES = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson; charset=utf-8"}
 

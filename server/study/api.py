@@ -15,16 +15,30 @@ from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
 from server.deps import SettingsDep, StudyDep, reading, transaction
-from server.study import attention
+from server.study import attention, identity
 from server.study.claims import notify_claim
 from server.study.comprehension import QUESTIONS, Question
 from server.study.config import StudyConfig, SurveyItem
 from server.study.models import Participant
 from server.study.repository import Repository
-from server.study.service import AllocationError, BadTransition, advance, allocate, authenticate
+from server.study.service import (
+    AllocationError,
+    BadTransition,
+    NeedsProof,
+    PlatformRefused,
+    RepeatWorker,
+    advance,
+    allocate,
+    authenticate,
+)
 from server.study.tokens import TokenError
 
 router = APIRouter(prefix="/api")
+
+Responses = dict[int | str, dict[str, Any]]
+_401: Responses = {401: {"description": "no session token, or a bad, expired or retired one"}}
+_409: Responses = {409: {"description": "not now: the participant's status does not allow it"}}
+_404: Responses = {404: {"description": "the study has this turned off"}}
 
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
 # Only MTurk's own hosts may receive the final form (turkSubmitTo comes from the query
@@ -48,10 +62,14 @@ AuthHeader = Annotated[str, Header(alias="Authorization")]
 
 class JoinRequest(BaseModel):
     platform: Literal["mturk", "prolific", "local", "bot"]
+    """``local`` and ``bot`` only when the server does not run in production."""
     worker_id: str = Field(min_length=1, max_length=64)
     assignment_id: str = Field(min_length=1, max_length=64)
     hit_id: str | None = Field(default=None, max_length=64)
     external_session_id: str | None = Field(default=None, max_length=64)
+    resume_keys: list[Annotated[str, Field(max_length=64)]] = Field(default=[], max_length=16)
+    """The resume keys this browser holds for the worker id (from earlier joins' answers,
+    or a recovery code): the proof a join again needs (docs/participants.md)."""
 
 
 class Joined(BaseModel):
@@ -60,6 +78,12 @@ class Joined(BaseModel):
     status: str
     resumed: bool
     trials: int
+    worker_id: str
+    """The worker id as the server normalised it (MTurk: trimmed, upper-case)."""
+    assignment_id: str
+    resume_key: str | None = None
+    """A new attempt's resume key: keep it (the page keeps it in localStorage) and send
+    it in ``resume_keys`` to join this attempt again; given once, never on a resume."""
 
 
 class Status(BaseModel):
@@ -131,10 +155,27 @@ class Submitted(BaseModel):
     redirect: str | None = None
 
 
-@router.post("/join", status_code=201)
+JOIN_ERRORS: dict[int | str, dict[str, Any]] = {
+    403: {"description": "a repeat worker proven by a resume key, or a refused platform"},
+    409: {"description": "a preview, or a join again without the attempt's resume key"},
+    422: {"description": "a malformed id or request"},
+    429: {"description": "too many joins from this address (docs/settings.md)"},
+}
+
+
+@router.post("/join", status_code=201, responses=JOIN_ERRORS)
 def join(body: JoinRequest, request: Request, study: StudyDep, settings: SettingsDep) -> Joined:
-    """Allocate (or resume) a place; a preview cannot start, a repeat worker is refused."""
-    if body.assignment_id == PREVIEW_ASSIGNMENT:
+    """Allocate (or resume, with proof) a place; a preview cannot start, a proven repeat
+    worker is refused (docs/participants.md)."""
+    limiter = request.app.state.join_limiter
+    wait = limiter.hit(request.client.host if request.client else "") if limiter else None
+    if wait is not None:
+        raise HTTPException(
+            429,
+            f"too many joins from this address: try again in {wait:.0f} s",
+            headers={"Retry-After": str(int(wait + 0.999))},
+        )
+    if body.assignment_id.strip().upper() == PREVIEW_ASSIGNMENT:
         raise HTTPException(409, "this is a preview: accept the HIT to start the task")
     try:
         with transaction(request) as session:
@@ -147,11 +188,19 @@ def join(body: JoinRequest, request: Request, study: StudyDep, settings: Setting
                 hit_id=body.hit_id,
                 external_session_id=body.external_session_id,
                 secret=settings.secret_key,
+                resume_keys=body.resume_keys,
+                development=settings.env != "production",
             )
             if alloc.resumed:  # the old token is retired: its game sockets must close
                 notify_claim(session, alloc.participant.id)
-    except AllocationError as exc:
+    except NeedsProof as exc:
+        raise HTTPException(409, str(exc)) from exc
+    except PlatformRefused as exc:
         raise HTTPException(403, str(exc)) from exc
+    except RepeatWorker as exc:
+        raise HTTPException(403, str(exc)) from exc
+    except AllocationError as exc:
+        raise HTTPException(422, str(exc)) from exc
     p = alloc.participant
     return Joined(
         token=alloc.token,
@@ -159,6 +208,9 @@ def join(body: JoinRequest, request: Request, study: StudyDep, settings: Setting
         status=p.status,
         resumed=alloc.resumed,
         trials=study.practice_trials + study.trials_per_participant,
+        worker_id=p.worker_id,
+        assignment_id=p.assignment_id,
+        resume_key=alloc.resume_key,
     )
 
 
@@ -170,7 +222,7 @@ def _move(session: Session, participant: Participant, to: str) -> Status:
     return Status(participant=participant.id, status=participant.status)
 
 
-@router.post("/consent")
+@router.post("/consent", responses={**_401, **_409})
 def consent(request: Request, authorization: AuthHeader = "") -> Status:
     with transaction(request) as session:
         participant = authorized(session, request, authorization)
@@ -179,7 +231,7 @@ def consent(request: Request, authorization: AuthHeader = "") -> Status:
         return _move(session, participant, "consented")
 
 
-@router.get("/me")
+@router.get("/me", responses=_401)
 def me(request: Request, study: StudyDep, authorization: AuthHeader = "") -> Me:
     with reading(request) as session:
         participant = authorized(session, request, authorization)
@@ -192,7 +244,7 @@ def me(request: Request, study: StudyDep, authorization: AuthHeader = "") -> Me:
         )
 
 
-@router.post("/comprehension")
+@router.post("/comprehension", responses={**_401, **_404, **_409})
 def check(
     body: CheckRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
 ) -> CheckResult:
@@ -213,7 +265,7 @@ def check(
         )
 
 
-@router.post("/abandon")
+@router.post("/abandon", responses={**_401, **_404, **_409})
 def abandon(
     body: AbandonRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
 ) -> Status:
@@ -261,7 +313,7 @@ def _check_answers(
     return out
 
 
-@router.post("/survey")
+@router.post("/survey", responses={**_401, **_409})
 def survey(
     body: SurveyRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
 ) -> Status:
@@ -291,9 +343,13 @@ def mturk_action(turk_submit_to: str | None) -> str:
     return f"https://{parts.hostname}/mturk/externalSubmit"
 
 
-@router.post("/submit")
+@router.post("/submit", responses={**_401, **_409})
 def submit(
-    body: SubmitRequest, request: Request, study: StudyDep, authorization: AuthHeader = ""
+    body: SubmitRequest,
+    request: Request,
+    study: StudyDep,
+    settings: SettingsDep,
+    authorization: AuthHeader = "",
 ) -> Submitted:
     """Mark the work submitted and say where the final form goes (MTurk) or which code /
     redirect ends it (Prolific, local)."""
@@ -311,8 +367,15 @@ def submit(
         out: dict[str, Any] = {"status": participant.status}
         if participant.platform == "mturk":
             out.update(mturk_action=action, assignment_id=participant.assignment_id)
-        else:
+        elif participant.platform == "prolific":
+            # Prolific checks the study's own code (the one set on Prolific)
             out.update(
                 completion_code=study.completion_code, redirect=study.prolific_completion_url
             )
+        else:  # a code of the participant's own, which the researcher can check
+            if participant.completion_code is None:
+                participant.completion_code = identity.completion_code(
+                    participant.id, settings.secret_key
+                )
+            out.update(completion_code=participant.completion_code)
     return Submitted(**out)

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from datetime import datetime, timedelta
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from server.study.comprehension import Graded, grade
 from server.study.config import StudyConfig
-from server.study.models import Episode, Event, Participant
+from server.study.models import Episode, Event, Participant, Step, utcnow
 from server.study.play import close_episode
 from server.study.repository import Repository
 from server.study.service import advance
@@ -97,6 +98,12 @@ def abandon_idle(session: Session, participant: Participant, idle_s: float) -> N
         raise NotNow(
             f"only a participant playing the trials can be idle (status: {participant.status})"
         )
+    _end_part(session, participant, {"phase": "abandoned", "idle_s": idle_s})
+
+
+def _end_part(session: Session, participant: Participant, payload: dict[str, object]) -> None:
+    """The running trial ends ``abandoned``, an event ``idle`` with ``payload`` says why,
+    and the participant is ``abandoned`` (its game socket's claim is cleared)."""
     running = session.scalars(
         sa.select(Episode).where(
             Episode.participant_id == participant.id, Episode.outcome == "running"
@@ -109,8 +116,54 @@ def abandon_idle(session: Session, participant: Participant, idle_s: float) -> N
             participant_id=participant.id,
             episode_id=running[0].id if running else None,
             kind="idle",
-            payload={"phase": "abandoned", "idle_s": idle_s},
+            payload=payload,
         )
     )
     participant.live_socket = None
     advance(session, participant, "abandoned")
+
+
+# Statuses that hold a condition slot while the trials are still ahead or under way.
+STALE_STATUSES = ("allocated", "consented", "started")
+
+
+def abandon_stale(
+    session: Session, study: StudyConfig, *, now: datetime | None = None, limit: int = 500
+) -> list[str]:
+    """Mark ``abandoned`` every participant of ``study`` not yet through the trials
+    whose last activity (a change of its row, a stored key, an event) is older than
+    ``study.stale_after_minutes``; their running trials end ``abandoned`` and an event
+    ``idle`` (``phase: stale``) records why. Frees their condition slots (the
+    least-filled count leaves out who left early). Returns their ids, at most ``limit``
+    a call (the trainer's scheduler calls it every minute)."""
+    minutes = study.stale_after_minutes
+    if minutes <= 0:
+        return []
+    cutoff = (now or utcnow()) - timedelta(minutes=minutes)
+    last_step = (
+        sa.select(sa.func.max(Step.received_at))
+        .join(Episode, Episode.id == Step.episode_id)
+        .where(Episode.participant_id == Participant.id)
+        .scalar_subquery()
+    )
+    last_event = (
+        sa.select(sa.func.max(Event.created_at))
+        .where(Event.participant_id == Participant.id)
+        .scalar_subquery()
+    )
+    stale = session.scalars(
+        sa.select(Participant)
+        .where(
+            Participant.study_id == study.id,
+            Participant.status.in_(STALE_STATUSES),
+            Participant.updated_at < cutoff,
+            sa.or_(last_step.is_(None), last_step < cutoff),
+            sa.or_(last_event.is_(None), last_event < cutoff),
+        )
+        .order_by(Participant.updated_at)
+        .limit(limit)
+        .with_for_update(skip_locked=True, key_share=True)
+    ).all()
+    for participant in stale:
+        _end_part(session, participant, {"phase": "stale", "after_minutes": minutes})
+    return [p.id for p in stale]

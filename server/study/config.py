@@ -378,6 +378,18 @@ class StudyConfig(_Strict):
     """Ids of other studies whose workers are refused; a worker who already took part in
     this study is refused anyway."""
 
+    repeat_workers: Literal["admit", "refuse"] = "admit"
+    """A worker id that took part before (here or in ``excluded_studies``) joining under
+    a new assignment *without* that attempt's resume key: ``admit`` gives it a place of
+    its own, marked ``repeat_of`` (the answer tells nothing about the earlier attempt to
+    someone who merely typed the id); ``refuse`` refuses it as a proven repeat is refused
+    (which tells anyone who types a worker id whether it took part)."""
+
+    stale_after_minutes: float = Field(default=120.0, ge=0)
+    """A participant not yet through the trials (allocated, consented, started) with no
+    activity for this many minutes is marked ``abandoned`` and frees its condition slot
+    (checked by the trainer's scheduler); 0 never does."""
+
     payment: Payment = Payment()
     """Base pay and bonus rule."""
 

@@ -195,7 +195,9 @@ class Participant(Base):
 
     __tablename__ = "participant"
     __table_args__ = (
-        UniqueConstraint("study_id", "worker_id"),
+        # One row per attempt: a worker who joins again under a new assignment without
+        # the first attempt's resume key gets a row of its own, marked ``repeat_of``.
+        UniqueConstraint("study_id", "worker_id", "assignment_id"),
         CheckConstraint(_in("status", PARTICIPANT_STATUSES), name="status"),
         CheckConstraint(_in("platform", PLATFORMS), name="platform"),
         # Repeat-worker checks look a worker up across studies.
@@ -241,6 +243,22 @@ class Participant(Base):
         String(128),
         doc="SHA-256 of the current session token (the token itself is never stored); a "
         "newer token retires the older one; never exported",
+    )
+    resume_hash: Mapped[str | None] = mapped_column(
+        String(64),
+        doc="SHA-256 of the participant's resume key (the page keeps the key; a join again "
+        "must present it, docs/participants.md); never exported",
+    )
+    repeat_of: Mapped[str | None] = mapped_column(
+        String(32),
+        doc="id of an earlier participant with the same worker id, in this study or one it "
+        "excludes, that this join could not prove to be its own (a repeat worker in a new "
+        "browser, or someone who typed the worker's id first); NULL for a first attempt",
+    )
+    completion_code: Mapped[str | None] = mapped_column(
+        String(32),
+        doc="the participant's own completion code, shown at the end (platforms other than "
+        "MTurk and Prolific); NULL until submitted",
     )
     # The id of the participant's live game socket: keys from any other are refused (4409).
     live_socket: Mapped[str | None] = mapped_column(

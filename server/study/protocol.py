@@ -435,9 +435,17 @@ def _check_plain(value: object, depth: int) -> None:
     items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
     if depth > MAX_DEPTH or (depth == MAX_DEPTH and items):  # its items: one level deeper
         raise FrameError(ErrorCode.BAD_JSON, f"nested deeper than {MAX_DEPTH} levels")
+    if isinstance(value, dict):
+        for name in value:
+            if "\x00" in name:
+                raise FrameError(ErrorCode.BAD_JSON, "a field name with a NUL character")
     for item in items:  # a key frame's fields are scalars: checked here, no call each
         kind = type(item)
-        if kind is str or kind is bool or item is None:
+        if kind is str:
+            if "\x00" in item:  # PostgreSQL cannot store it, and no field needs it
+                raise FrameError(ErrorCode.BAD_JSON, "text with a NUL character (\\u0000)")
+            continue
+        if kind is bool or item is None:
             continue
         if kind is int:
             if abs(item) > MAX_INT:

@@ -157,22 +157,24 @@ class Repository:
             Participant, participant_id, with_for_update=_NO_KEY, populate_existing=True
         )
 
-    def find_participant(self, study_id: str, worker_id: str) -> Participant | None:
+    def find_attempt(self, study_id: str, worker_id: str, assignment_id: str) -> Participant | None:
+        """The participant of ``worker_id`` under ``assignment_id`` in the study."""
         query = sa.select(Participant).where(
-            Participant.study_id == study_id, Participant.worker_id == worker_id
+            Participant.study_id == study_id,
+            Participant.worker_id == worker_id,
+            Participant.assignment_id == assignment_id,
         )
         return self.session.scalars(query).one_or_none()
 
-    def worker_seen_in(self, study_ids: Iterable[str], worker_id: str) -> str | None:
-        """The first of ``study_ids`` (in their order) that ``worker_id`` took part in."""
+    def attempts_of(self, worker_id: str, study_ids: Iterable[str]) -> list[Participant]:
+        """Every participant of ``worker_id`` in ``study_ids``, earliest first."""
         ids = list(study_ids)
-        if not ids:
-            return None
-        query = sa.select(Participant.study_id).where(
-            Participant.worker_id == worker_id, Participant.study_id.in_(ids)
+        query = (
+            sa.select(Participant)
+            .where(Participant.worker_id == worker_id, Participant.study_id.in_(ids))
+            .order_by(Participant.created_at, Participant.id)
         )
-        seen = set(self.session.scalars(query))
-        return next((s for s in ids if s in seen), None)
+        return list(self.session.scalars(query))
 
     def count_by_condition(self, study_id: str) -> dict[str, int]:
         """Participants per stored ``condition`` value, not counting those who left early."""

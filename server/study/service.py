@@ -18,9 +18,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.engine.maps import GridMap
-from server.study import tokens
+from server.study import identity, tokens
 from server.study.config import StudyConfig
-from server.study.models import EXTERNAL_ID, Participant, Study, utcnow
+from server.study.models import Participant, Study, utcnow
 from server.study.repository import ENDED_EARLY, Repository
 
 __all__ = [
@@ -29,6 +29,8 @@ __all__ = [
     "Allocation",
     "AllocationError",
     "BadTransition",
+    "NeedsProof",
+    "PlatformRefused",
     "RepeatWorker",
     "TrialSpec",
     "advance",
@@ -100,6 +102,8 @@ class Allocation:
     participant: Participant
     token: str
     resumed: bool
+    resume_key: str | None = None
+    """The attempt's new resume key (a first join, or a recovery); None on a resume."""
 
 
 @dataclass(frozen=True)
@@ -132,14 +136,6 @@ def ensure_study(session: Session, study: StudyConfig) -> Study:
 # --- allocation ------------------------------------------------------------------------
 
 
-def _check_external_id(name: str, value: str | None, *, required: bool) -> None:
-    limit = EXTERNAL_ID.length or 64
-    if required and not value:
-        raise AllocationError(f"{name} is missing")
-    if value is not None and len(value) > limit:
-        raise AllocationError(f"{name} is longer than {limit} characters")
-
-
 def condition_orders(conditions: Sequence[str]) -> list[tuple[str, ...]]:
     """The rows of a Williams Latin square over ``conditions``: each condition appears
     once in every position and follows every other equally often (n rows for even n,
@@ -165,23 +161,28 @@ def _choose_condition(repo: Repository, study: StudyConfig) -> str:
     return min(options, key=lambda option: (counts.get(option, 0), options.index(option)))
 
 
-def _resume(
-    repo: Repository, participant: Participant, assignment_id: str, secret: str
-) -> Allocation:
-    if participant.assignment_id != assignment_id:
-        raise RepeatWorker(
-            f"worker already took part in study {participant.study_id!r} "
-            "(under another assignment)",
-            study_id=participant.study_id,
-        )
+class NeedsProof(AllocationError):
+    """A join of an existing attempt that did not present its resume key."""
+
+
+class PlatformRefused(AllocationError):
+    """A platform this server does not take links from (``local``/``bot`` in production)."""
+
+
+def _resume(repo: Repository, participant: Participant, secret: str) -> Allocation:
     if participant.status in ENDED_EARLY:
         raise RepeatWorker(
-            f"worker already left study {participant.study_id!r} ({participant.status})",
+            f"your part in study {participant.study_id!r} has ended ({participant.status})",
             study_id=participant.study_id,
         )
     token = tokens.issue(participant.id, secret)
     repo.set_token_hash(participant, tokens.token_hash(token))  # retires older tokens
     return Allocation(participant=participant, token=token, resumed=True)
+
+
+def _proven(participant: Participant, hashes: set[str]) -> bool:
+    stored = participant.resume_hash
+    return stored is not None and any(hmac.compare_digest(stored, h) for h in hashes)
 
 
 def allocate(
@@ -194,53 +195,83 @@ def allocate(
     hit_id: str | None,
     external_session_id: str | None,
     secret: str,
+    resume_keys: Sequence[str] = (),
+    development: bool = True,
 ) -> Allocation:
-    """Give ``worker_id`` a place in ``study``, or hand back the place they have.
+    """Give ``worker_id`` a place in ``study``, or hand back the place they have
+    (docs/participants.md, "Joining again").
 
-    Raises :class:`RepeatWorker` if the worker took part in this study under another
-    assignment (or left it early), or in any of ``study.excluded_studies``;
-    :class:`AllocationError` for a preview or a missing / too long id.
+    Ids are normalised per platform first (:func:`identity.normalise`). The same worker
+    and assignment again resumes that attempt only with its resume key among
+    ``resume_keys`` (:class:`NeedsProof` otherwise). A worker who took part before (in
+    this study or one of ``study.excluded_studies``) under another assignment is refused
+    (:class:`RepeatWorker`) when a key proves it; without one, ``study.repeat_workers``
+    decides: ``admit`` gives a new place marked ``repeat_of``. :class:`PlatformRefused`
+    for ``local``/``bot`` unless ``development``; :class:`AllocationError` for a preview
+    or a bad id. A new place's :attr:`Allocation.resume_key` is set (once: only its hash
+    is stored).
     """
-    if assignment_id == PREVIEW_ASSIGNMENT:
+    if not development and platform in identity.DEVELOPMENT_PLATFORMS:
+        raise PlatformRefused(
+            f"platform {platform!r} is for development and tests; this server takes "
+            "mturk and prolific links"
+        )
+    try:
+        worker = identity.normalise(platform, "worker id", worker_id)
+        assignment = identity.normalise(platform, "assignment id", assignment_id)
+        hit = identity.normalise(platform, "HIT id", hit_id)
+        session_id = identity.normalise(platform, "session id", external_session_id)
+    except identity.IdError as exc:
+        raise AllocationError(str(exc)) from exc
+    if worker is None or assignment is None:
+        raise AllocationError("worker id and assignment id are required")
+    if assignment.upper() == PREVIEW_ASSIGNMENT:
         raise AllocationError("a HIT preview cannot start the study: accept the HIT first")
-    _check_external_id("worker id", worker_id, required=True)
-    _check_external_id("assignment id", assignment_id, required=True)
-    _check_external_id("HIT id", hit_id, required=False)
-    _check_external_id("session id", external_session_id, required=False)
+    hashes = {h for h in map(identity.key_hash, resume_keys[: identity.MAX_KEYS]) if h}
     repo = Repository(session)
     # One allocation at a time per study: least-filled counts must see every earlier one.
     if repo.lock_study(study.id) is None:
         raise LookupError(f"study {study.id!r} is not in the database: call ensure_study first")
 
-    existing = repo.find_participant(study.id, worker_id)
+    existing = repo.find_attempt(study.id, worker, assignment)
     if existing is not None:
-        return _resume(repo, existing, assignment_id, secret)
-    seen = repo.worker_seen_in(study.excluded_studies, worker_id)
-    if seen is not None:
-        raise RepeatWorker(
-            f"worker already took part in study {seen!r}, which study {study.id!r} excludes",
-            study_id=seen,
-        )
+        if not _proven(existing, hashes):
+            raise NeedsProof(
+                "this assignment was started in another browser (or this browser's data "
+                "was cleared): go on in that browser, or ask the researcher for a "
+                "recovery code and enter it here"
+            )
+        return _resume(repo, existing, secret)
+    earlier = repo.attempts_of(worker, [study.id, *study.excluded_studies])
+    proven = [p for p in earlier if _proven(p, hashes)]
+    if proven or (earlier and study.repeat_workers == "refuse"):
+        seen = (proven or earlier)[0].study_id
+        where = "this study" if seen == study.id else f"study {seen!r}, which it excludes"
+        raise RepeatWorker(f"worker already took part in {where}", study_id=seen)
 
+    key = identity.new_resume_key()
     participant = Participant(
         study_id=study.id,
         platform=platform,
-        worker_id=worker_id,
-        assignment_id=assignment_id,
-        hit_id=hit_id,
-        external_session_id=external_session_id,
+        worker_id=worker,
+        assignment_id=assignment,
+        hit_id=hit,
+        external_session_id=session_id,
         condition=_choose_condition(repo, study),
         status="allocated",
+        resume_hash=identity.key_hash(key),
+        repeat_of=earlier[0].id if earlier else None,
     )
     if not repo.insert_participant(participant):
-        # Another request for the same worker committed first (a double click, two tabs).
-        winner = repo.find_participant(study.id, worker_id)
-        if winner is None:
-            raise AllocationError(f"could not allocate worker in study {study.id!r}; try again")
-        return _resume(repo, winner, assignment_id, secret)
+        # Another request for the same attempt committed first (a double click, two tabs):
+        # the key it was handed is the one that proves it, not ours.
+        raise NeedsProof(
+            "this assignment was just started by another request (a second tab or a double "
+            "click): reload the page"
+        )
     token = tokens.issue(participant.id, secret)
     repo.set_token_hash(participant, tokens.token_hash(token))
-    return Allocation(participant=participant, token=token, resumed=False)
+    return Allocation(participant=participant, token=token, resumed=False, resume_key=key)
 
 
 def authenticate(

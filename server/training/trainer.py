@@ -27,6 +27,7 @@ import multiprocessing
 import os
 import socket
 import threading
+import time
 import traceback
 from dataclasses import dataclass, replace
 from datetime import timedelta
@@ -66,6 +67,7 @@ def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
     return replace(fit_iteration(data, study), data_read_at=read_at)
 
 
+STALE_SWEEP_SECONDS = 60.0  # how often the scheduler looks for stale participants
 FIT_NICE = 10  # the fit's priority below the app's: on a busy core keypresses come first
 
 
@@ -175,12 +177,33 @@ class Trainer:
             self.engine.dispose()
 
     def serve_forever(self) -> None:
+        last_sweep = float("-inf")
         while not self._stop.is_set():
+            if time.monotonic() - last_sweep >= STALE_SWEEP_SECONDS:
+                last_sweep = time.monotonic()
+                try:
+                    self.sweep_stale()
+                except Exception:
+                    logger.exception("trainer: the sweep of stale participants failed")
             try:
                 self.tick()
             except Exception:  # a database that is away: log, wait, try again
                 logger.exception("trainer tick failed")
             self._stop.wait(self.poll_seconds)
+
+    def sweep_stale(self) -> list[str]:
+        """Mark the study's stale participants ``abandoned`` (study file:
+        ``stale_after_minutes``), freeing their condition slots; returns their ids."""
+        from server.study.attention import abandon_stale
+        from server.study.claims import notify_claim
+
+        with self.sessions.begin() as session:
+            ids = abandon_stale(session, self.study)
+            for participant_id in ids:  # a socket still open somewhere stores no more
+                notify_claim(session, participant_id)
+        if ids:
+            logger.info("trainer: %d stale participants marked abandoned", len(ids))
+        return ids
 
     # --- one look ---------------------------------------------------------------------
 

@@ -189,7 +189,8 @@ def test_participants_are_listed_newest_first_with_pseudonyms(
     assert (body["limit"], body["offset"]) == (100, 0)
     items = body["items"]
     assert [p["id"] for p in items] == [played.w3, played.w2, played.w1]
-    for p, worker in zip(items, ("W3", "W2", "W1"), strict=True):
+    # W2 joined on Prolific, whose ids are stored lower-case (docs/participants.md)
+    for p, worker in zip(items, ("W3", "w2", "W1"), strict=True):
         assert p["worker_pseudonym"] == pseudonymise(SECRET, STUDY_ID, worker)
         assert "worker_id" not in p  # read scope: never the raw id
         # no field holds the raw id (a substring test of the whole item was flaky: the
@@ -228,7 +229,7 @@ def test_write_scope_sees_raw_worker_ids(
     client: TestClient, played: Played, write_headers: dict[str, str]
 ) -> None:
     items = _get(client, "/admin/api/participants", write_headers)["items"]
-    assert [p["worker_id"] for p in items] == ["W3", "W2", "W1"]
+    assert [p["worker_id"] for p in items] == ["W3", "w2", "W1"]  # Prolific's lower-case
     detail = _get(client, f"/admin/api/participants/{played.w1}", write_headers)
     assert (detail["worker_id"], detail["assignment_id"]) == ("W1", "A-W1")
 

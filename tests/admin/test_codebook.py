@@ -130,6 +130,7 @@ def test_the_export_codebook_lists_every_exported_column_and_what_is_left_out() 
     assert set(book["never_exported"]["columns"]) == {
         "participant.token_hash",
         "participant.live_socket",
+        "participant.resume_hash",
     }
     assert all(why for why in book["never_exported"]["tables"].values())
     raw = export_codebook(pseudonymised=False)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -151,12 +152,19 @@ def test_a_worker_plays_the_study_in_firefox_and_the_form_goes_to_the_sandbox(
     assert posted[0].headers["content-type"] == "application/x-www-form-urlencoded"
     body = tab.request_body(posted[0])
     form = parse_qs(body)
-    assert "assignmentId=FA1" in body
-    assert form["assignmentId"] == ["FA1"]
-    assert form["control"] == ["5"]
-    assert "helpfulness" not in form  # a `direct` participant is not asked about switches
-    assert form["frustration"] == ["2"]
-    assert form["comments"] == ["fine & <dandy>"]
+    # the assignment and a flag only: the answers stay here (issue 10)
+    assert form == {"assignmentId": ["FA1"], "completed": ["1"]}
+    with sqlite3.connect(server["db"]) as conn:
+        answers = dict(
+            conn.execute(
+                "SELECT a.item, a.value FROM survey_answer a JOIN participant p"
+                " ON a.participant_id = p.id WHERE p.worker_id = 'F1'"
+            ).fetchall()
+        )
+    assert answers["control"] == "5"
+    assert "helpfulness" not in answers  # a `direct` participant is not asked about switches
+    assert answers["frustration"] == "2"
+    assert answers["comments"] == "fine & <dandy>"
     _only_loopback(tab, server)
 
     # one step row per key pressed, in order: none lost, none doubled, none reordered

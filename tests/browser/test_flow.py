@@ -141,11 +141,23 @@ def _answer_the_survey(page: Any) -> None:
     page.click("#survey-submit")
 
 
+def _answers(db: Path, worker: str) -> dict[str, str]:
+    """The survey answers stored for ``worker`` (some of them: those the test gave)."""
+    with sqlite3.connect(db) as conn:
+        rows = conn.execute(
+            "SELECT a.item, a.value FROM survey_answer a JOIN participant p"
+            " ON a.participant_id = p.id WHERE upper(p.worker_id) = upper(?)",
+            (worker,),
+        ).fetchall()
+    stored = dict(rows)
+    return {k: stored[k] for k in ("control", "comments") if k in stored}
+
+
 def _steps(db: Path, worker: str) -> list[tuple[int, int, int]]:
     with sqlite3.connect(db) as conn:
         rows = conn.execute(
             "SELECT e.trial_index, s.seq, s.key FROM step s JOIN episode e ON s.episode_id = e.id"
-            " JOIN participant p ON e.participant_id = p.id WHERE p.worker_id = ?"
+            " JOIN participant p ON e.participant_id = p.id WHERE upper(p.worker_id) = upper(?)"
             " ORDER BY e.trial_index, s.seq",
             (worker,),
         ).fetchall()
@@ -193,10 +205,9 @@ def test_a_worker_plays_the_study_and_the_form_goes_to_the_sandbox(
     assert posted[0]["url"] == "https://workersandbox.mturk.com/mturk/externalSubmit"
     assert posted[0]["method"] == "POST"
     form = parse_qs(posted[0]["body"])
-    assert "assignmentId=A1" in posted[0]["body"]
-    assert form["assignmentId"] == ["A1"]
-    assert form["control"] == ["5"]
-    assert form["comments"] == ["fine & <dandy>"]
+    # the assignment and a flag only: the answers stay here (issue 10)
+    assert form == {"assignmentId": ["A1"], "completed": ["1"]}
+    assert _answers(server["db"], "W1") == {"control": "5", "comments": "fine & <dandy>"}
     # every key pressed is one step row: none lost, none doubled
     steps = _steps(server["db"], "W1")
     assert [s[0] for s in steps].count(0) >= 3
@@ -342,7 +353,7 @@ def reload_mid_trial_resumes(
     with sqlite3.connect(server["db"]) as conn:
         events = conn.execute(
             "SELECT ev.kind, ev.payload FROM event ev JOIN participant p"
-            " ON ev.participant_id = p.id WHERE p.worker_id = ?",
+            " ON ev.participant_id = p.id WHERE upper(p.worker_id) = upper(?)",
             (worker,),
         ).fetchall()
     assert {"reload", "reconnect", "disconnect"} <= {kind for kind, _ in events}

@@ -32,7 +32,7 @@ def _logged(db: Path, worker: str, trial: int) -> list[tuple[int, int, str, str 
         db,
         "SELECT k.n, k.key, k.outcome, k.reason FROM keydown k JOIN episode e ON"
         " k.episode_id = e.id JOIN participant p ON e.participant_id = p.id"
-        " WHERE p.worker_id = ? AND e.trial_index = ? ORDER BY k.n",
+        " WHERE upper(p.worker_id) = upper(?) AND e.trial_index = ? ORDER BY k.n",
         worker,
         trial,
     )
@@ -43,7 +43,7 @@ def _pressed(db: Path, worker: str, trial: int) -> list[tuple[int, int, int | No
         db,
         "SELECT s.seq, s.key, s.press FROM step s JOIN episode e ON s.episode_id = e.id"
         " JOIN participant p ON e.participant_id = p.id"
-        " WHERE p.worker_id = ? AND e.trial_index = ? ORDER BY s.seq",
+        " WHERE upper(p.worker_id) = upper(?) AND e.trial_index = ? ORDER BY s.seq",
         worker,
         trial,
     )
@@ -142,7 +142,8 @@ def controls_check_lets_a_second_try_pass(page: Any, server: dict[str, Any], wor
     events = _rows(
         server["db"],
         "SELECT json_extract(e.payload, '$.passed') FROM event e JOIN participant p"
-        " ON e.participant_id = p.id WHERE p.worker_id = ? AND e.kind = 'comprehension'"
+        " ON e.participant_id = p.id WHERE upper(p.worker_id) = upper(?)"
+        " AND e.kind = 'comprehension'"
         " ORDER BY e.id",
         worker,
     )
@@ -163,7 +164,9 @@ def controls_check_ends_the_task_politely(page: Any, server: dict[str, Any], wor
     page.wait_for_selector("#screen-message:not([hidden])")
     assert page.inner_text("#message-title") == "Thank you for your interest"
     assert "Please return the HIT" in page.inner_text("#message-text")
-    status = _rows(server["db"], "SELECT status FROM participant WHERE worker_id = ?", worker)
+    status = _rows(
+        server["db"], "SELECT status FROM participant WHERE upper(worker_id) = upper(?)", worker
+    )
     assert status == [("screened_out",)]
     page.reload()
     page.wait_for_selector("#screen-message:not([hidden])")
@@ -191,19 +194,20 @@ def idle_prompt_and_timeout_behave_as_configured(
     assert page.inner_text("#message-title") == "Your part in this study has ended"
     assert "saw no key for 0.1 minute" in page.inner_text("#message-text")
     db = server["db"]
-    status = _rows(db, "SELECT status FROM participant WHERE worker_id = ?", worker)
+    status = _rows(db, "SELECT status FROM participant WHERE upper(worker_id) = upper(?)", worker)
     assert status == [("abandoned",)]
     phases = _rows(
         db,
         "SELECT json_extract(e.payload, '$.phase') FROM event e JOIN participant p"
-        " ON e.participant_id = p.id WHERE p.worker_id = ? AND e.kind = 'idle' ORDER BY e.id",
+        " ON e.participant_id = p.id WHERE upper(p.worker_id) = upper(?)"
+        " AND e.kind = 'idle' ORDER BY e.id",
         worker,
     )
     assert [p for (p,) in phases] == ["prompt", "back", "prompt", "timeout", "abandoned"]
     outcomes = _rows(
         db,
         "SELECT e.outcome FROM episode e JOIN participant p ON e.participant_id = p.id"
-        " WHERE p.worker_id = ?",
+        " WHERE upper(p.worker_id) = upper(?)",
         worker,
     )
     assert outcomes == [("abandoned",)]

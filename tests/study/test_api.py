@@ -96,13 +96,21 @@ def test_a_preview_cannot_start(client: TestClient) -> None:
 def test_repeat_worker_is_refused_and_a_returning_one_resumes(client: TestClient) -> None:
     first = _join(client)
     assert first.status_code == 201
-    again = _join(client)
+    assert _join(client).status_code == 409  # the two ids alone do not resume it
+    key = first.json()["resume_key"]
+    again = client.post(
+        "/api/join",
+        json={"platform": "mturk", "worker_id": "W1", "assignment_id": "A1", "resume_keys": [key]},
+    )
     assert again.status_code == 201
     assert again.json()["resumed"] is True
     assert again.json()["participant"] == first.json()["participant"]
-    other = _join(client, assignment="A2")
+    other = client.post(
+        "/api/join",
+        json={"platform": "mturk", "worker_id": "W1", "assignment_id": "A2", "resume_keys": [key]},
+    )
     assert other.status_code == 403
-    assert "api-test" in other.json()["detail"]
+    assert "already took part in this study" in other.json()["detail"]
 
 
 def test_the_whole_flow_ends_in_a_post_to_the_sandbox(client: TestClient) -> None:

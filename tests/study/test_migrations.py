@@ -41,7 +41,7 @@ from server.study.models import (
     TrainerRun,
 )
 
-HEAD = "0006"
+HEAD = "0007"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -518,7 +518,8 @@ def test_0006_refuses_a_downgrade_that_would_lose_the_input_log(
         "comprehension or idle events and 1 screened-out participants",
     ):
         downgrade(db_url, "0005")
-    assert current_revision(db_url) == HEAD
+    # PostgreSQL rolls the whole downgrade back; on SQLite 0007's came down.
+    assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0006")
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM keydown"))
         conn.execute(sa.text("DELETE FROM event"))
@@ -527,3 +528,60 @@ def test_0006_refuses_a_downgrade_that_would_lose_the_input_log(
     assert current_revision(db_url) == "0005"
     assert "keydown" not in sa.inspect(engine).get_table_names()
     assert "press" not in {c["name"] for c in sa.inspect(engine).get_columns("step")}
+
+
+def _sql(url: str, statement: str, params: dict[str, Any] | None = None) -> list[Any]:
+    """One statement in a transaction of its own, on an engine disposed afterwards."""
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            result = conn.execute(sa.text(statement), params or {})
+            return [tuple(r) for r in result] if result.returns_rows else []
+    finally:
+        engine.dispose()
+
+
+def _insert_0006_participant(
+    url: str, pid: str, platform: str, worker: str, assignment: str
+) -> None:
+    _sql(
+        url,
+        "INSERT INTO participant (id, study_id, platform, worker_id, assignment_id, hit_id,"
+        " status, socket_claims, created_at, updated_at) VALUES (:id, 's', :platform, :w, :a,"
+        " ' hit1 ', 'allocated', 0, :t, :t)",
+        {"id": pid, "platform": platform, "w": worker, "a": assignment, "t": datetime.now(UTC)},
+    )
+
+
+def test_0007_normalises_the_stored_ids_and_refuses_collisions(db_url: str) -> None:
+    upgrade(db_url, "0006")
+    _sql(
+        db_url,
+        "INSERT INTO study (id, name, config, created_at) VALUES ('s', 's', '{}', :t)",
+        {"t": datetime.now(UTC)},
+    )
+    _insert_0006_participant(db_url, "p1", "mturk", " a1b2 ", "asg1")
+    _insert_0006_participant(db_url, "p2", "prolific", "ABCDEF", "SESS")
+    _insert_0006_participant(db_url, "p3", "local", " Local ", "A")
+    upgrade(db_url)
+    rows = _sql(db_url, "SELECT id, worker_id, assignment_id, hit_id FROM participant ORDER BY id")
+    assert rows == [
+        ("p1", "A1B2", "ASG1", "HIT1"),
+        ("p2", "abcdef", "sess", "hit1"),
+        ("p3", "Local", "A", "hit1"),
+    ]
+    downgrade(db_url, "0006")
+    # the same worker in two spellings: the later row becomes its second attempt
+    _insert_0006_participant(db_url, "p4", "mturk", "A1b2", "other")
+    upgrade(db_url)
+    assert _sql(db_url, "SELECT repeat_of FROM participant WHERE id = 'p4'") == [("p1",)]
+    # two attempts of one worker cannot be taken below 0007
+    with pytest.raises(RuntimeError, match="cannot downgrade below 0007: 1 workers"):
+        downgrade(db_url, "0006")
+    _sql(db_url, "DELETE FROM participant WHERE id = 'p4'")
+    downgrade(db_url, "0006")
+    # the same attempt in two spellings: the upgrade stops and names them
+    _insert_0006_participant(db_url, "p5", "mturk", "a1b2", "ASG1")
+    with pytest.raises(RuntimeError, match="participants p1 and p5 of study 's' are the same"):
+        upgrade(db_url)
+    assert current_revision(db_url) == "0006"

@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict
 from datetime import UTC, datetime
 from itertools import pairwise
@@ -31,6 +32,7 @@ from server.study.service import (
     Allocation,
     AllocationError,
     BadTransition,
+    NeedsProof,
     RepeatWorker,
     advance,
     allocate,
@@ -50,7 +52,11 @@ def study() -> StudyConfig:
 
 
 def _allocate(
-    session: Session, study: StudyConfig, worker: str, assignment: str | None = None
+    session: Session,
+    study: StudyConfig,
+    worker: str,
+    assignment: str | None = None,
+    keys: Sequence[str | None] = (),
 ) -> Allocation:
     allocation = allocate(
         session,
@@ -61,6 +67,7 @@ def _allocate(
         hit_id="H1",
         external_session_id=None,
         secret=SECRET,
+        resume_keys=[k for k in keys if k],
     )
     session.commit()
     return allocation
@@ -108,7 +115,7 @@ def test_only_the_hash_of_the_newest_token_is_stored(session: Session, study: St
     assert first.participant.token_hash == tokens.token_hash(first.token)
     assert first.token not in (first.participant.token_hash or "")
     assert authenticate(session, first.token, SECRET).id == first.participant.id
-    second = _allocate(session, study, "W1")
+    second = _allocate(session, study, "W1", keys=[first.resume_key])
     assert authenticate(session, second.token, SECRET).id == first.participant.id
     with pytest.raises(tokens.TokenError, match="replaced"):
         authenticate(session, first.token, SECRET)
@@ -135,7 +142,11 @@ def test_ensure_study_inserts_the_prior_once(session: Session, study: StudyConfi
 def test_same_assignment_resumes(session: Session, study: StudyConfig) -> None:
     first = _allocate(session, study, "W1", "A1")
     session.expunge_all()
-    again = _allocate(session, study, "W1", "A1")
+    with pytest.raises(NeedsProof, match="started in another browser"):
+        _allocate(session, study, "W1", "A1")  # the two ids alone are no proof
+    session.rollback()
+    again = _allocate(session, study, "W1", "A1", keys=[first.resume_key])
+    assert again.resume_key is None
     assert (first.resumed, again.resumed) == (False, True)
     assert again.participant.id == first.participant.id
     assert again.token != first.token
@@ -145,20 +156,26 @@ def test_same_assignment_resumes(session: Session, study: StudyConfig) -> None:
 
 
 def test_repeat_worker_in_the_same_study_is_refused(session: Session, study: StudyConfig) -> None:
-    _allocate(session, study, "W1", "A1")
-    with pytest.raises(RepeatWorker, match="study 'demo'.*another assignment") as info:
-        _allocate(session, study, "W1", "A2")
+    first = _allocate(session, study, "W1", "A1")
+    with pytest.raises(RepeatWorker, match="already took part in this study") as info:
+        _allocate(session, study, "w1 ", "A2", keys=[first.resume_key])
     assert info.value.study_id == "demo"
+    session.rollback()
+    # without the key: a place of its own, marked as a possible repeat (admit, the default)
+    blind = _allocate(session, study, "W1", "A2")
+    assert blind.participant.repeat_of == first.participant.id
 
 
 def test_worker_of_an_excluded_study_is_refused(session: Session, study: StudyConfig) -> None:
     pilot = study.model_copy(update={"id": "pilot"})
     ensure_study(session, pilot)
-    _allocate(session, pilot, "W1")
+    key = _allocate(session, pilot, "W1").resume_key
     main = study.model_copy(update={"id": "main", "excluded_studies": ["other", "pilot"]})
     ensure_study(session, main)
-    with pytest.raises(RepeatWorker, match="study 'pilot', which study 'main' excludes"):
-        _allocate(session, main, "W1")
+    session.commit()
+    with pytest.raises(RepeatWorker, match="study 'pilot', which it excludes"):
+        _allocate(session, main, "W1", keys=[key])
+    session.rollback()
     assert _allocate(session, main, "W2").resumed is False  # others are welcome
     # Excluding is one-way: a worker of main may still take the pilot.
     assert _allocate(session, pilot, "W2").resumed is False
@@ -168,15 +185,16 @@ def test_a_worker_who_left_cannot_resume(session: Session, study: StudyConfig) -
     allocation = _allocate(session, study, "W1", "A1")
     advance(session, allocation.participant, "returned")
     session.commit()
-    with pytest.raises(RepeatWorker, match="left study 'demo' \\(returned\\)"):
-        _allocate(session, study, "W1", "A1")
+    with pytest.raises(RepeatWorker, match="part in study 'demo' has ended \\(returned\\)"):
+        _allocate(session, study, "W1", "A1", keys=[allocation.resume_key])
 
 
 @pytest.mark.parametrize(
     ("worker", "assignment", "message"),
     [
         ("W1", "ASSIGNMENT_ID_NOT_AVAILABLE", "preview"),
-        ("", "A1", "worker id is missing"),
+        ("", "A1", "worker id is empty"),
+        ("W 1", "A1", "printable ASCII"),
         ("W" * 65, "A1", "worker id is longer than 64"),
     ],
 )
@@ -392,19 +410,23 @@ def test_trial_plan_is_the_same_in_another_process(study: StudyConfig) -> None:
     assert json.loads(out.stdout) == plan
 
 
-def test_a_lost_allocation_race_resumes_the_winner(
+def test_a_lost_allocation_race_asks_for_a_reload(
     session: Session, study: StudyConfig, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    winner = _allocate(session, study, "W1", "A1").participant
+    """Two first joins of one attempt at once (a double click): the loser's insert
+    conflicts, and since only the winner was handed the resume key, the loser is told
+    to reload (the page then finds the winner's key in its storage)."""
+    _allocate(session, study, "W1", "A1")
     lookups = iter([None])  # the first lookup misses the row, as a concurrent request would
-    real = Repository.find_participant
+    real = Repository.find_attempt
 
-    def racing(self: Repository, study_id: str, worker_id: str) -> Participant | None:
-        return next(lookups, real(self, study_id, worker_id))
+    def racing(self: Repository, study_id: str, worker_id: str, assignment: str) -> Any:
+        return next(lookups, real(self, study_id, worker_id, assignment))
 
-    monkeypatch.setattr(Repository, "find_participant", racing)
-    again = _allocate(session, study, "W1", "A1")
-    assert (again.resumed, again.participant.id) == (True, winner.id)
+    monkeypatch.setattr(Repository, "find_attempt", racing)
+    with pytest.raises(NeedsProof, match="reload the page"):
+        _allocate(session, study, "W1", "A1")
+    session.rollback()
     assert session.scalar(sa.select(sa.func.count()).select_from(Participant)) == 1
 
 
@@ -470,7 +492,8 @@ def test_a_rejoin_and_a_hello_of_one_worker_at_once_do_not_deadlock(postgres_url
     try:
         with factory() as s:
             ensure_study(s, study)
-            participant = _allocate(s, study, "W").participant
+            first = _allocate(s, study, "W")
+            participant = first.participant
             advance(s, participant, "consented")
             advance(s, participant, "started")
             s.commit()
@@ -485,7 +508,7 @@ def test_a_rejoin_and_a_hello_of_one_worker_at_once_do_not_deadlock(postgres_url
                     joined.set()
                     locked.wait(timeout=10)
                     time.sleep(0.2)  # the hello is now waiting on the study row
-                    _allocate(s, study, "W")
+                    _allocate(s, study, "W", keys=[first.resume_key])
                 outcome["join"] = "ok"
             except Exception as exc:  # reported by the assertion below
                 outcome["join"] = f"{type(exc).__name__}: {exc}"

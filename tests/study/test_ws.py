@@ -20,6 +20,7 @@ from server.config import Settings
 from server.db import upgrade
 from server.engine import INPUT_NAMES, make_user
 from server.engine.users import Observation
+from server.study import identity
 from server.study.models import Episode, Event, Participant, Step
 from server.study.service import advance, allocate
 from tests.study.wsclient import Sock
@@ -591,12 +592,16 @@ def test_exclude_restarts_practice_and_ends_the_part_on_a_scored_trial(
             assert participant.live_socket is None
         assert scored["trial"] == 1
         assert "exclude" in _kinds(app)
-        response = client.post(
-            "/api/join",
-            json={"platform": "mturk", "worker_id": "W1", "assignment_id": "A-W1", "hit_id": "H"},
-        )
+        join = {"platform": "mturk", "worker_id": "W1", "assignment_id": "A-W1", "hit_id": "H"}
+        # the same browser (its key, set here as a recovery code would): refused for good
+        with app.state.sessions() as s:
+            p = s.query(Participant).one()
+            p.resume_hash = identity.key_hash("k" * 43)
+            s.commit()
+        response = client.post("/api/join", json={**join, "resume_keys": ["k" * 43]})
         assert response.status_code == 403
         assert "abandoned" in response.json()["detail"]
+        assert client.post("/api/join", json=join).status_code == 409  # no proof: nothing
 
 
 def test_a_reload_flag_that_is_not_a_boolean_is_refused(app: Any, client: TestClient) -> None:

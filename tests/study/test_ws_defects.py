@@ -160,13 +160,15 @@ def test_a_socket_whose_token_a_rejoin_retired_stores_nothing_more(
     app = _make_app(tmp_path, url=db_url, claim_poll_seconds=0.2)
     join = {"platform": "mturk", "worker_id": "W9", "assignment_id": "A9", "hit_id": "H"}
     with TestClient(app) as client:
-        token = client.post("/api/join", json=join).json()["token"]
+        joined = client.post("/api/join", json=join).json()
+        token = joined["token"]
         client.post("/api/consent", headers={"Authorization": f"Bearer {token}"})
         with client.websocket_connect("/ws") as raw:
             ws = Sock(raw, token)
             ws.hello()
             ws.press(0, "up")
-            again = client.post("/api/join", json=join)  # a resume elsewhere: a new token
+            # a resume elsewhere (a recovery code, or the same browser's key): a new token
+            again = client.post("/api/join", json={**join, "resume_keys": [joined["resume_key"]]})
             assert again.json()["resumed"] is True
             ws.key(1, "up")
             codes = []
