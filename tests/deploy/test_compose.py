@@ -411,3 +411,81 @@ def test_the_locks_satisfy_pyproject_and_agree() -> None:
             f"{name}: runtime.lock {version}, test.lock {test.get(name)}"
         )
     assert Version(runtime["starlette"]) >= Version("0.49.1")  # CVE-2025-62727
+
+
+# --- nginx itself, where it is installed -------------------------------------------
+
+
+def nginx_binary() -> str:
+    """nginx to check the configuration with: ``ASSISTLAB_TEST_NGINX`` or the one on
+    PATH (Debian's package: ``apt-get install nginx``; skips without one)."""
+    import os
+    import shutil
+
+    found = os.environ.get("ASSISTLAB_TEST_NGINX") or shutil.which("nginx")
+    if not found:
+        pytest.skip("nginx is not installed (set ASSISTLAB_TEST_NGINX to a binary)")
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (the test makes a certificate with it)")
+    return found
+
+
+def local_nginx_config(tmp_path: Path, nginx: str, upstream: str, http: int, https: int) -> Path:
+    """deploy/nginx.conf as nginx on this machine can load it: the certificate, mime
+    types, temporary files and ports under ``tmp_path``, ``upstream`` for ``app:8000``.
+    Everything else (every limit, header and location) is the file itself."""
+    import subprocess
+
+    version = subprocess.run([nginx, "-v"], capture_output=True, text=True).stderr
+    major_minor = tuple(int(n) for n in re.findall(r"nginx/(\d+)\.(\d+)", version)[0])
+    certs = tmp_path / "certs"
+    certs.mkdir()
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1"]
+        + ["-subj", "/CN=localhost", "-keyout", str(certs / "privkey.pem")]
+        + ["-out", str(certs / "fullchain.pem")],
+        check=True,
+        capture_output=True,
+    )
+    mime = Path(nginx).resolve().parents[2] / "etc" / "nginx" / "mime.types"
+    if not mime.is_file():
+        mime = Path("/etc/nginx/mime.types")
+    text = NGINX.read_text()
+    replacements = {
+        "/etc/nginx/certs/": f"{certs}/",
+        "/etc/nginx/mime.types": str(mime) if mime.is_file() else str(tmp_path / "mime.types"),
+        "pid /tmp/nginx.pid;": f"pid {tmp_path / 'nginx.pid'};",
+        "server app:8000;": f"server {upstream};",
+        "listen 80 default_server;": f"listen 127.0.0.1:{http} default_server;",
+        "listen 443 ssl default_server;": f"listen 127.0.0.1:{https} ssl default_server;",
+        "http {\n": "http {\n"
+        + "".join(
+            f"    {kind}_temp_path {tmp_path / kind};\n"
+            for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
+        ),
+    }
+    if major_minor < (1, 25):  # `http2 on;` is 1.25.1's; the image's nginx is newer
+        replacements["http2 on;"] = ""
+    for old, new in replacements.items():
+        assert old in text, f"deploy/nginx.conf no longer has {old!r}"
+        text = text.replace(old, new)
+    if not mime.is_file():
+        (tmp_path / "mime.types").write_text("types { text/html html; }\n")
+    config = tmp_path / "nginx.conf"
+    config.write_text(text)
+    return config
+
+
+def test_nginx_accepts_the_configuration(tmp_path: Path) -> None:
+    import subprocess
+
+    nginx = nginx_binary()
+    config = local_nginx_config(tmp_path, nginx, "127.0.0.1:9", 8080, 8443)
+    done = subprocess.run(
+        [nginx, "-t", "-p", str(tmp_path), "-c", str(config), "-e", "/dev/stderr"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "syntax is ok" in done.stderr
