@@ -18,6 +18,9 @@ x-assistlab: &assistlab
 services:
   postgres:
     image: postgres:16.6-bookworm
+    # each app process may hold up to 80 connections at peak (two pools of 10 + 30
+    # overflow, server/db.py): 4 processes, the trainer and headroom exceed the default 100
+    command: ["postgres", "-c", "max_connections=400"]
     env_file: deploy/env # POSTGRES_USER, POSTGRES_PASSWORD, POSTGRES_DB
     volumes:
       - pgdata:/var/lib/postgresql/data

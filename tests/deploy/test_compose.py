@@ -489,3 +489,18 @@ def test_nginx_accepts_the_configuration(tmp_path: Path) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert "syntax is ok" in done.stderr
+
+
+def test_uvicorn_reads_forwarded_allow_ips_from_the_environment(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The compose file hands the trusted proxies to uvicorn by FORWARDED_ALLOW_IPS,
+    which uvicorn's Config reads when `assistlab serve` passes no value of its own."""
+    from uvicorn.config import Config
+
+    value = service_environment(load_compose()["services"]["app"])["FORWARDED_ALLOW_IPS"]
+    monkeypatch.setenv("FORWARDED_ALLOW_IPS", value)
+    assert Config(app="server.app:create_app", factory=True).forwarded_allow_ips == value
+    monkeypatch.delenv("FORWARDED_ALLOW_IPS")
+    default = Config(app="server.app:create_app", factory=True).forwarded_allow_ips
+    assert value not in default, "the default would not trust nginx's container address"
