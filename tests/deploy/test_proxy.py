@@ -21,7 +21,7 @@ import httpx2
 import pytest
 from websockets.sync.client import connect
 
-from tests.deploy.test_compose import local_nginx_config, nginx_binary
+from tests.deploy.test_compose import load_compose, local_nginx_config, nginx_binary
 from tests.test_serve import _free_port
 
 
@@ -37,7 +37,8 @@ def _wait(url: str, deadline: float) -> httpx2.Response:
 
 @pytest.fixture
 def proxied(tmp_path: Path) -> Iterator[str]:
-    """The HTTPS base URL of nginx in front of ``assistlab serve`` (the demo study)."""
+    """The HTTPS base URL of nginx in front of ``assistlab serve`` (the demo study).
+    Also runs the compose file's health check of the app against it."""
     nginx = nginx_binary()
     app_port, http, https = _free_port(), _free_port(), _free_port()
     config = local_nginx_config(tmp_path, nginx, f"127.0.0.1:{app_port}", http, https)
@@ -61,6 +62,14 @@ def proxied(tmp_path: Path) -> Iterator[str]:
     try:
         deadline = time.monotonic() + 30
         _wait(f"http://127.0.0.1:{app_port}/healthz", deadline)
+        check = load_compose()["services"]["app"]["healthcheck"]["test"]
+        assert check[:3] == ["CMD", "python", "-c"]
+        code = check[3].replace("127.0.0.1:8000", f"127.0.0.1:{app_port}")
+        assert code != check[3]
+        run = [sys.executable, "-c", code]
+        assert subprocess.run(run, timeout=10).returncode == 0  # healthy
+        bad = [sys.executable, "-c", code.replace("/healthz", "/nonexistent")]
+        assert subprocess.run(bad, capture_output=True, timeout=10).returncode != 0
         _wait(f"http://127.0.0.1:{http}/nginx-health", deadline)
         redirect = httpx2.get(f"http://127.0.0.1:{http}/healthz", timeout=5)
         assert redirect.status_code == 301  # plain HTTP only redirects to HTTPS
