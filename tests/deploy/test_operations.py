@@ -188,3 +188,38 @@ def test_the_compose_commands_use_the_tested_options() -> None:
         used = next(line for line in compose.splitlines() if f"sh -c '{tool}" in line)
         for option in options:
             assert option in used.split(), f"the compose {tool} command lacks {option}"
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["db", "backup", "x.db", "--database-url", "postgresql://u:pw@h/d"], "pg_dump"),
+        (["db", "restore", "x.db", "--database-url", "postgresql://u:pw@h/d"], "pg_restore"),
+        (["db", "backup"], "needs a PATH"),
+        (["db", "upgrade", "x.db"], "takes no PATH"),
+        (["db", "backup", "exists.db"], "exists: choose a new PATH or pass --overwrite"),
+        (["db", "restore", "missing.db"], "no backup file"),
+    ],
+)
+def test_db_backup_and_restore_errors_are_one_line(
+    argv: list[str],
+    needle: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from server.cli import main
+    from server.db import upgrade
+
+    monkeypatch.chdir(tmp_path)
+    for variable in ("DATABASE_URL", "ASSISTLAB_DATABASE_URL"):
+        monkeypatch.delenv(variable, raising=False)
+    upgrade("sqlite:///assistlab.db")
+    (tmp_path / "exists.db").write_bytes(b"")
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert needle in err[0]
+    assert "pw" not in err[0]
