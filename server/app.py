@@ -94,6 +94,30 @@ def asset_url(public_url: str | None) -> Callable[..., str]:
     return url_for
 
 
+def study_openapi(app: FastAPI, study: StudyConfig) -> dict[str, Any]:
+    """FastAPI's schema, with the survey's answers as this study asks them: one property
+    per item (a Likert rating from 1 to its scale, or text of at most 2,000 characters)
+    and no others, so that a client (or schemathesis) sees the real item ids."""
+    if app.openapi_schema is None:
+        schema = FastAPI.openapi(app)
+        answers = schema["components"]["schemas"]["SurveyRequest"]["properties"]["answers"]
+        answers.pop("additionalProperties", None)
+        answers["properties"] = {
+            item.id: (
+                {"type": "integer", "minimum": 1, "maximum": item.scale or 7}
+                if item.kind == "likert"
+                else {"type": "string", "maxLength": 2000}
+            )
+            for item in study.survey
+        }
+        answers["additionalProperties"] = False
+        answers["description"] = (
+            "item id -> answer; the items asked depend on the participant's condition "
+            "(GET /api/me lists them)"
+        )
+    return app.openapi_schema or schema
+
+
 def load_configured_study(settings: Settings) -> StudyConfig:
     """The study ``settings`` name: its file, or the bundled demo when it names none."""
     return demo_study() if settings.study_file is None else load_study(settings.study_file)
@@ -177,6 +201,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
         openapi_url=None if settings.env == "production" else "/openapi.json",
     )
+    app.openapi = lambda: study_openapi(app, study)  # type: ignore[method-assign]
     app.add_exception_handler(RequestValidationError, validation_error)
     app.add_middleware(
         RequestGuard,

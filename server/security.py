@@ -112,11 +112,16 @@ def _walk(value: Any, where: str) -> None:
 
 
 def check_json(body: bytes) -> None:
-    """:class:`BadInput` if ``body``, parsed as JSON, holds a non-finite number, a NUL or
-    a lone surrogate; malformed JSON is left to the route (FastAPI's own 422)."""
+    """:class:`BadInput` if ``body`` is not UTF-8, or, parsed as JSON, holds a non-finite
+    number, a NUL or a lone surrogate; malformed JSON is left to the route (FastAPI's
+    own 422)."""
     try:
-        data = json.loads(body, parse_constant=_reject_constant)
-    except (json.JSONDecodeError, UnicodeDecodeError):
+        text = body.decode("utf-8")
+    except UnicodeDecodeError:
+        raise BadInput("the JSON body is not UTF-8 text") from None
+    try:
+        data = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError:
         return
     _walk(data, "the body")
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from datetime import UTC, datetime
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from sqlalchemy.orm import Session
@@ -45,6 +45,9 @@ __all__ = ["router"]
 
 router = APIRouter(prefix="/admin/api", tags=["admin"], responses=ADMIN_ERRORS)
 
+NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    404: {"description": "no such participant or episode in the served study"}
+}
 Limit = Annotated[int, Query(ge=1, le=MAX_LIMIT, description=f"page size, 1 to {MAX_LIMIT}")]
 Offset = Annotated[int, Query(ge=0, description="rows to skip")]
 
@@ -150,7 +153,7 @@ def get_participants(
         )
 
 
-@router.get("/participants/{participant_id}")
+@router.get("/participants/{participant_id}", responses=NOT_FOUND)
 def get_participant(
     principal: ReadDep,
     participant_id: str,
@@ -181,7 +184,7 @@ def get_episodes(
         return service.list_episodes(session, study.id, f)
 
 
-@router.get("/episodes/{episode_id}")
+@router.get("/episodes/{episode_id}", responses=NOT_FOUND)
 def get_episode(
     principal: ReadDep, episode_id: str, request: Request, study: StudyDep
 ) -> EpisodeDetail:
@@ -190,7 +193,7 @@ def get_episode(
         return service.episode_detail(session, study.id, episode_id, request.app.state.engines)
 
 
-@router.get("/episodes/{episode_id}/steps")
+@router.get("/episodes/{episode_id}/steps", responses=NOT_FOUND)
 def get_episode_steps(
     principal: ReadDep, episode_id: str, request: Request, study: StudyDep
 ) -> StepList:
@@ -199,7 +202,7 @@ def get_episode_steps(
         return service.episode_steps(session, study.id, episode_id)
 
 
-@router.get("/episodes/{episode_id}/keydowns")
+@router.get("/episodes/{episode_id}/keydowns", responses=NOT_FOUND)
 def get_episode_keydowns(
     principal: ReadDep, episode_id: str, request: Request, study: StudyDep
 ) -> KeydownList:

@@ -24,7 +24,11 @@ router = APIRouter(prefix="/admin/api", tags=["admin"], responses=ADMIN_ERRORS)
 MEDIA_TYPES = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson; charset=utf-8"}
 
 
-@router.get("/export/{filename}", response_class=StreamingResponse)
+@router.get(
+    "/export/{filename}",
+    response_class=StreamingResponse,
+    responses={404: {"description": "not TABLE.FORMAT of an exported table and format"}},
+)
 def export_table(
     filename: str,
     principal: ReadDep,

@@ -77,7 +77,11 @@ def launch_params(query: dict[str, str]) -> dict[str, Any]:
     return {"platform": platform, **ids, "turk_submit_to": get("turkSubmitTo"), "missing": missing}
 
 
-@router.get("/", response_class=HTMLResponse)
+@router.get(
+    "/",
+    response_class=HTMLResponse,
+    responses={400: {"description": "ids missing or too long: a page that names them"}},
+)
 def study_page(request: Request, study: StudyDep, templates: TemplatesDep) -> HTMLResponse:
     """The study page; 400 with a page naming the parameters when ids are missing."""
     launch = launch_params(dict(request.query_params))

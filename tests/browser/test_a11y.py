@@ -17,7 +17,10 @@ module takes about a minute.
 
 from __future__ import annotations
 
+import re
 import sqlite3
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -68,7 +71,15 @@ class Audit:
     def check(self, name: str) -> None:
         """axe on the page as it is now (injected once per document)."""
         if not self.page.evaluate("() => typeof window.axe === 'object'"):
-            self.page.add_script_tag(path=str(AXE))
+            # from the page's own origin (answered here, never by the server): the
+            # content security policy allows no inline script, which path= would make
+            if not getattr(self, "_routed", False):
+                self.page.route(
+                    "**/__axe-test__/axe.min.js",
+                    lambda route: route.fulfill(path=str(AXE), content_type="text/javascript"),
+                )
+                self._routed = True
+            self.page.add_script_tag(url="/__axe-test__/axe.min.js")
         result = self.page.evaluate("() => axe.run(document, {resultTypes: ['violations']})")
         self.pages.append(name)
         for v in result["violations"]:
@@ -144,6 +155,19 @@ def _survey_ready(page: Any) -> None:
     page.wait_for_function(
         "() => getComputedStyle(document.querySelector('#survey-form')).opacity === '1'"
     )
+
+
+def _recovery_code(server: dict[str, Any], worker: str, assignment: str) -> str:
+    """``assistlab admin recovery-code`` for the attempt, as a researcher runs it."""
+    out = subprocess.run(
+        [
+            sys.executable, "-m", "server.cli", "admin", "recovery-code",
+            "--database-url", f"sqlite:///{server['db']}",
+            "--worker", worker, "--assignment", assignment,
+        ],
+        capture_output=True, text=True, check=True, timeout=60,
+    )  # fmt: skip
+    return out.stdout.strip()
 
 
 def _a_submitted_bot(url: str, run_id: str) -> str:
@@ -225,13 +249,25 @@ def test_the_participant_s_pages_have_no_serious_violations(
             assert response.status == 400
         audit.check("400 (link missing its ids)")
 
-        # the done page with the completion code (Prolific's and a local link's): a
-        # participant who has submitted opens the link again (a bot played the study)
+        # a participant who has submitted (a bot played the study) opens the link in this
+        # browser, which never held the attempt's resume key: asked for a recovery code
         done = submitted_worker
-        page.goto(f"{server['url']}/?workerId={done}&assignmentId={done}-A")
+        with _expected(page, 409):
+            page.goto(f"{server['url']}/?workerId={done}&assignmentId={done}-A")
+            page.wait_for_selector("#screen-recovery:not([hidden])")
+        audit.check("recovery (started in another browser)")
+        with _expected(page, 409):  # a wrong code: said so, and the form stays
+            page.fill("#recovery-code", "x" * 43)
+            page.click("#recovery-form button")
+            page.wait_for_function("() => document.querySelector('#recovery-error').textContent")
+        assert "does not fit" in page.inner_text("#recovery-error")
+        # the researcher's code moves the attempt here: the done page with the
+        # participant's own completion code (a local link's; Prolific's is the study's)
+        page.fill("#recovery-code", _recovery_code(server, done, f"{done}-A"))
+        page.click("#recovery-form button")
         page.wait_for_selector("#screen-done:not([hidden])")
         page.wait_for_selector("#done-code-line:not([hidden])")
-        assert page.inner_text("#done-code") == "BROWSER-OK"
+        assert re.fullmatch(r"[2-9A-HJKMNP-Z]{12}", page.inner_text("#done-code"))
         audit.check("done (completion code)")
 
         audit.assert_clean()
