@@ -12,22 +12,22 @@ import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Literal
 
 from fastapi import APIRouter, FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
-from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from server import __version__
 from server.admin.api import router as admin_api_router
+from server.admin.auth import ReadDep
 from server.admin.console import router as console_router
 from server.admin.export_api import router as export_router
 from server.config import Settings, get_settings
 from server.db import current_revision_of, ping
 from server.deps import StudyDep
+from server.observability import Health, exposition, health_response, install
 from server.runtime import Database, Runtime
 from server.study.api import router as api_router
 from server.study.claims import Sockets
@@ -49,32 +49,36 @@ router = APIRouter()
 GIL_SWITCH_SECONDS = 0.0005
 
 
-class Health(BaseModel):
-    status: Literal["ok", "unavailable"]
-    study: str
-    version: str
-    database: str
-    # The model versions this process hands to new episodes (server/training/hotswap.py);
-    # null before its first look at the database.
-    models: dict[str, int | None] | None = None
-
-
-@router.get("/healthz", responses={503: {"model": Health}})
+@router.get(
+    "/healthz",
+    response_model=None,
+    responses={
+        200: {"model": Health, "description": "up; details only with an admin credential"},
+        401: {"description": "a bearer token that is unknown or revoked"},
+        503: {"model": Health, "description": "the database does not answer or refuses writes"},
+    },
+)
 def healthz(request: Request, study: StudyDep) -> JSONResponse:
-    """The process is up, serving ``study`` with ``models``, and its database answers
-    (503 if not)."""
-    runtime: Runtime = request.app.state.runtime
-    # the read engine: on SQLite a health check never queues for the writers' lock
-    ok, detail = ping(runtime.db.read_engine if runtime.db is not None else None)
-    watcher = request.app.state.models
-    body = Health(
-        status="ok" if ok else "unavailable",
-        study=study.id,
-        version=__version__,
-        database=detail,
-        models=watcher.versions() if watcher is not None else None,
-    )
-    return JSONResponse(body.model_dump(), status_code=200 if ok else 503)
+    """``{"status": "ok"}`` if the database answers a read and takes a write (503 and
+    ``unavailable`` if not); with an admin credential also the study, version, database
+    (its URL without the password, each check's result and timing) and served ``models``
+    (docs/monitoring.md)."""
+    return health_response(request, study)
+
+
+@router.get(
+    "/metrics",
+    response_class=Response,
+    responses={
+        200: {"content": {"text/plain": {}}, "description": "Prometheus' text format"},
+        401: {"description": "no admin credential, or a wrong one"},
+    },
+)
+def metrics(_principal: ReadDep) -> Response:
+    """Prometheus metrics of every app process (docs/monitoring.md); needs an admin
+    credential (scope read is enough)."""
+    body, content_type = exposition()
+    return Response(body, media_type=content_type)
 
 
 def load_configured_study(settings: Settings) -> StudyConfig:
@@ -160,6 +164,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.templates = Jinja2Templates(directory=TEMPLATES_DIR)
     app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
     app.state.runtime = Runtime(settings, study, app.state.engines)
+    install(app)  # access timing, log filters and secrets, the health check (observability)
     app.include_router(router)
     app.include_router(ws_router)
     app.include_router(api_router)

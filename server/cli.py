@@ -465,34 +465,25 @@ def _migrate(url: str, parser: _Parser) -> None:
     from sqlalchemy.exc import SQLAlchemyError
 
     from server.db import upgrade
+    from server.observability import hide_password, scrub
 
     try:
         upgrade(url)
     except (SQLAlchemyError, OSError, ValueError, ImportError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         parser.error(
-            f"cannot migrate the database at {url}: {type(exc).__name__}: "
-            f"{str(exc).splitlines()[0]}"
+            f"cannot migrate the database at {hide_password(url)}: {type(exc).__name__}: "
+            f"{scrub(first)}"
         )
 
 
-def _logging_config() -> dict[str, Any]:
+def _logging_config(log_format: str = "text") -> dict[str, Any]:
     """uvicorn's logging, plus the app's own loggers (``server.*``: the trainer, the
-    model watcher) on the same stderr handler, at INFO."""
-    import copy
+    model watcher) on the same stderr handler, at INFO; as text or JSON, paths without
+    their query strings, passwords hidden (server/observability.py)."""
+    from server.observability import logging_config
 
-    from uvicorn.config import LOGGING_CONFIG
-
-    config: dict[str, Any] = copy.deepcopy(LOGGING_CONFIG)
-    config["formatters"]["app"] = {
-        "format": "%(asctime)s %(levelname)s %(name)s: %(message)s",
-    }
-    config["handlers"]["app"] = {
-        "formatter": "app",
-        "class": "logging.StreamHandler",
-        "stream": "ext://sys.stderr",
-    }
-    config["loggers"]["server"] = {"handlers": ["app"], "level": "INFO", "propagate": False}
-    return config
+    return logging_config("json" if log_format == "json" else "text")
 
 
 def _missing_sqlite_file(url: str) -> str | None:
@@ -520,18 +511,20 @@ def _require_migrated(url: str, parser: argparse.ArgumentParser) -> None:
     For commands that read or change a study's database but must not create one (an
     SQLite URL to a missing file would otherwise make an empty file)."""
     from server.db import current_revision, head_revision
+    from server.observability import hide_password, scrub
 
     _existing_sqlite_file(url, parser)
+    shown = hide_password(url)
     try:
         revision = current_revision(url)
     except Exception as exc:  # a bad URL or a server that does not answer
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        parser.error(f"cannot open the database {url}: {type(exc).__name__}: {first}")
+        parser.error(f"cannot open the database {shown}: {type(exc).__name__}: {scrub(first)}")
     if revision is None:
-        parser.error(f"the database {url} has no tables: run `assistlab db upgrade` first")
+        parser.error(f"the database {shown} has no tables: run `assistlab db upgrade` first")
     if revision != head_revision():
         parser.error(
-            f"the database {url} is at revision {revision}, this version needs "
+            f"the database {shown} is at revision {revision}, this version needs "
             f"{head_revision()}: run `assistlab db upgrade` first"
         )
 
@@ -540,8 +533,7 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
     import uvicorn
 
     from server.app import create_app
-
-    logging_config = _logging_config()
+    from server.observability import hide_password, prepare_metrics_dir
     from server.study.config import StudyConfigError
 
     settings = _settings(
@@ -557,11 +549,15 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
         app = create_app(settings)
     except StudyConfigError as exc:
         parser.error(str(exc))
+    logging_config = _logging_config(settings.log_format)
     _migrate(settings.database_url, parser)
     sys.stderr.write(
-        f"assistlab: study {app.state.study.id} on {settings.database_url}, "
+        f"assistlab: study {app.state.study.id} on {hide_password(settings.database_url)}, "
         f"http://{settings.host}:{settings.port}/\n"
     )
+    # Several processes: metrics in files of one directory, so that a scrape of any of
+    # them sees all (prometheus-client's multiprocess mode; docs/monitoring.md).
+    prepare_metrics_dir(settings.workers)
     # The websocket layer's own frame cap (4x the protocol's, so a frame just above
     # max_frame_bytes still gets the documented too_large error) and no per-message
     # compression: a 15 KB compressed frame must not inflate to 15 MiB in memory.
@@ -574,6 +570,7 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
         for key, value in (
             ("DATABASE_URL", settings.database_url),
             ("STUDY_FILE", settings.study_file),
+            ("LOG_FORMAT", settings.log_format),
         ):
             if value is not None:
                 os.environ[f"ASSISTLAB_{key}"] = str(value)
@@ -637,6 +634,7 @@ def _open_study_database(url: str, study: Any, parser: _Parser) -> None:
     """Exit with one line unless ``url`` is an existing database migrated to head that
     holds ``study`` (a command must not create an empty SQLite file by opening it)."""
     from server.db import make_engine, session_factory
+    from server.observability import hide_password
     from server.study.repository import Repository
 
     _require_migrated(url, parser)
@@ -647,7 +645,10 @@ def _open_study_database(url: str, study: Any, parser: _Parser) -> None:
     finally:
         engine.dispose()
     if missing:
-        parser.error(f"study {study.id!r} is not in {url}: start `assistlab serve` with it once")
+        parser.error(
+            f"study {study.id!r} is not in {hide_password(url)}: start `assistlab serve` "
+            "with it once"
+        )
 
 
 def _study_database(args: argparse.Namespace, parser: _Parser) -> tuple[Settings, StudyConfig]:

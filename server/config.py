@@ -129,6 +129,13 @@ class Settings(BaseSettings):
     """How often an app process checks for a newly activated model version (PostgreSQL
     also notifies at once); a new version serves within this plus its warm-up."""
 
+    # --- logs and metrics
+    log_format: Literal["text", "json"] = "text"
+    """How ``assistlab serve`` writes its logs: ``text`` (uvicorn's lines) or ``json``
+    (one object a line: time, level, logger, message; access lines also method, path,
+    status, duration_ms, client). Paths never carry their query string
+    (docs/monitoring.md)."""
+
     @field_validator("database_url")
     @classmethod
     def _supported_database(cls, url: str) -> str:

@@ -86,7 +86,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             args.admin_handler(session, args, own)
     except SQLAlchemyError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        own.error(f"database error on {url}: {type(exc).__name__}: {first}")
+        from server.observability import hide_password, scrub
+
+        own.error(f"database error on {hide_password(url)}: {type(exc).__name__}: {scrub(first)}")
     finally:
         db.dispose()
     return 0

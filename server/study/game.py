@@ -28,6 +28,7 @@ import asyncio
 import hmac
 import json
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from sqlalchemy.orm import Session
 
 from server.config import Settings
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode, StepRecord
+from server.observability import KEYS_APPLIED
 from server.runtime import Database
 from server.study import tokens
 from server.study.attention import check_passed
@@ -186,6 +188,13 @@ class Conn:
     events: list[float] = field(default_factory=list)  # monotonic times of recent events
     budget: float = -1.0  # frames it may still send now (a token bucket; -1: full)
     budget_at: float = 0.0
+    # the ack latency metric (server/observability.py): the frame being answered arrived
+    # at ``arrived`` (perf_counter; ws.py sets it), applied keys wait in ``unacked`` as
+    # (seq, arrival) for their ack, and ``acking`` holds the arrivals of keys whose ack
+    # is about to be sent
+    arrived: float = 0.0
+    unacked: deque[tuple[int, float]] = field(default_factory=deque)
+    acking: list[float] = field(default_factory=list)
 
     def post(self, signal: object) -> None:
         """Deliver ``signal`` to the socket's task, from any thread (the writer's batch
@@ -457,6 +466,7 @@ class Game:
         upcoming: list[TrialSpec],
     ) -> None:
         conn.epoch += 1  # rows of the state before are dropped by the writer
+        conn.unacked.clear()  # keys not stored are re-sent (and timed) again
         conn.episode, conn.live, conn.records = episode, live, records
         conn.episode_id = episode.id if episode is not None else ""
         conn.condition = episode.condition if episode is not None else ""
@@ -566,6 +576,8 @@ class Game:
             raise
         decision_us = (perf_counter_ns() - t0) / 1e3
         conn.expected, conn.records[seq] = seq + 1, rec
+        KEYS_APPLIED.inc()
+        conn.unacked.append((seq, conn.arrived or time.perf_counter()))
         row = step_row(rec, seq=seq, condition=conn.condition, decision_us=decision_us)
         row.update(episode_id=episode_id, client_time_ms=frame.client_ms, press=frame.press)
         if frame.press is not None and frame.press >= conn.presses:
@@ -655,6 +667,9 @@ class Game:
         if conn.episode is None or episode_id != conn.episode_id or seq <= conn.stored:
             return []
         conn.stored = seq
+        unacked = conn.unacked
+        while unacked and unacked[0][0] <= seq:
+            conn.acking.append(unacked.popleft()[1])
         ack = ack_text(episode_id, seq)
         opening = conn.opening
         if not (opened and opening is not None and self.trial_over(conn)):

@@ -34,6 +34,14 @@ import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine.interfaces import DBAPICursor
 
+from server.observability import (
+    EVENT_ROWS,
+    KEYDOWN_ROWS,
+    STEP_ROWS,
+    WRITER_BATCH_ROWS,
+    WRITER_BATCH_SECONDS,
+    WRITER_FAILURES,
+)
 from server.study.models import Episode, Event, Keydown, Participant, Step, utcnow
 
 if TYPE_CHECKING:
@@ -301,7 +309,9 @@ class StepWriter:
             if batch:
                 started = time.perf_counter()
                 self._store(batch)
-                self.busy_seconds += time.perf_counter() - started
+                took = time.perf_counter() - started
+                self.busy_seconds += took
+                WRITER_BATCH_SECONDS.observe(took)
                 self._report()
             if self._stopping and not self._pending:
                 return
@@ -442,6 +452,7 @@ class StepWriter:
         except Exception as exc:
             self._drop_connection(broken=True)
             self.failures += 1
+            WRITER_FAILURES.inc()
             logger.exception(
                 "a batch of %d keys, %d events and %d keydown logs failed",
                 len(steps),
@@ -453,6 +464,13 @@ class StepWriter:
             return
         self.batches += 1
         self.rows += len(kept)
+        n_keydowns = sum(len(b.rows) for b in logs)
+        WRITER_BATCH_ROWS.observe(len(kept) + len(events) + n_keydowns)
+        STEP_ROWS.inc(len(kept))
+        if events:
+            EVENT_ROWS.inc(len(events))
+        if n_keydowns:
+            KEYDOWN_ROWS.inc(n_keydowns)
         highest: dict[int, tuple[Conn, str, int]] = {}
         for p in kept:
             highest[id(p.conn)] = (p.conn, p.episode_id, p.seq)  # in submission order

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ParamSpec, TypeVar
@@ -21,6 +22,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
 from server.config import Settings
+from server.observability import GAME_SOCKETS, observe_acks
 from server.runtime import Runtime
 from server.study.game import Closing, Conn, Game
 from server.study.inbox import Inbox
@@ -48,6 +50,7 @@ logger = logging.getLogger(__name__)
 @dataclass(frozen=True, slots=True)
 class _Frame:
     text: str | None  # None: a binary frame
+    at: float = 0.0  # when it arrived (perf_counter): the ack latency metric
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,12 +68,14 @@ async def play_socket(websocket: WebSocket) -> None:
     game, loop = runtime.game, asyncio.get_running_loop()
     inbox = Inbox()
     conn = Conn(loop=loop, deliver=inbox.put)  # conn.post: from any thread
+    GAME_SOCKETS.inc()
     try:
         async with asyncio.TaskGroup() as group:
             receiver = group.create_task(_receive(websocket, runtime.settings, conn, inbox))
             await _serve(websocket, game, conn, inbox)
             receiver.cancel()
     finally:
+        GAME_SOCKETS.dec()
         conn.closed = True
         game.sockets.remove(conn)
         game.log(conn, "disconnect", {})
@@ -94,7 +99,7 @@ async def _receive(ws: WebSocket, settings: Settings, conn: Conn, inbox: Inbox) 
                     if message["type"] == "websocket.disconnect":
                         inbox.put(_Gone())
                         return
-                    inbox.put(_Frame(message.get("text")))
+                    inbox.put(_Frame(message.get("text"), time.perf_counter()))
                     last = loop.time()
                     if conn.greeted and last - moved >= 1.0:
                         deadline.reschedule(last + settings.idle_timeout_seconds)
@@ -125,6 +130,7 @@ async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: Inbox) -> None:
                     await _send(ws, [item.frame()])
                     continue
                 assert item.text is not None
+                conn.arrived = item.at
                 frames = await _answer(game, conn, item.text)
             elif isinstance(item, Failed):
                 frames = await _unit(game, game.resync, conn)
@@ -133,6 +139,8 @@ async def _serve(ws: WebSocket, game: Game, conn: Conn, inbox: Inbox) -> None:
             if game.trial_over(conn):
                 frames += await _unit(game, game.next_trial, conn)
             await _send(ws, frames)
+            if conn.acking:  # the acks of these keys are sent
+                observe_acks(conn.acking)
     except Closing as close:
         if not conn.closed and close.event is not None:
             game.log(conn, close.event, {})

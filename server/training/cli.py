@@ -53,9 +53,11 @@ def _run_json(run: Any) -> dict[str, Any]:
 
 def run(args: argparse.Namespace, parser: Any) -> int:
     from server.cli import _study_database
+    from server.observability import configure_logging, hide_password
     from server.training.trainer import Trainer
 
     settings, study = _study_database(args, parser)
+    configure_logging(settings.log_format)  # the trainer's runs, as `serve` logs them
     trainer = Trainer(
         settings.database_url,
         study,
@@ -75,7 +77,7 @@ def run(args: argparse.Namespace, parser: Any) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: done.set())
         sys.stderr.write(
-            f"assistlab trainer: study {study.id} on {settings.database_url.split('@')[-1]}, "
+            f"assistlab trainer: study {study.id} on {hide_password(settings.database_url)}, "
             f"looking every {settings.trainer_poll_seconds:g} s as {trainer.holder}\n"
         )
         trainer.start()

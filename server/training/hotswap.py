@@ -18,6 +18,7 @@ from collections.abc import Callable
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from server.observability import set_model_versions
 from server.study.config import StudyConfig
 from server.study.models import ModelVersion
 from server.study.play import EngineCache
@@ -97,6 +98,7 @@ class ActiveModels:
                 if found[kind] is None:
                     self._versions[kind] = None
             served = dict(self._versions)
+        set_model_versions(served)  # the assistlab_model_version gauge
         # Keep what is served and, per kind, what was served before its last swap
         # (episodes that started under it are still running); older versions' objects
         # are dropped, so a long study's fits do not pile up in memory.

@@ -37,6 +37,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from server.db import make_engine, session_factory
+from server.observability import TRAINER_RUNS
 from server.study.config import StudyConfig
 from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
 from server.study.repository import Repository
@@ -362,6 +363,7 @@ class Trainer:
         if run.status == "accepted":
             self._notify()
         logger.info("trainer run %s %s: %s", run.id, run.status, run.reason)
+        TRAINER_RUNS.labels(outcome=run.status).inc()
         return run
 
     def _store(self, session: Session, run: TrainerRun, outcome: FitOutcome) -> None:
