@@ -313,9 +313,13 @@ def part_swap(tmp: Path, size: int, pin: bool) -> dict[str, Any]:
             assert mv is not None
             assert mv.activated_at is not None
             activated = mv.activated_at
+        from server.admin.auth import create_token  # /healthz tells admins the versions
+
+        with session_factory(engine).begin() as s:
+            admin = {"Authorization": f"Bearer {create_token(s, 'bench-trainer', 'read')[1]}"}
         while (served_at is None or first_at is None) and time.monotonic() < deadline:
             if served_at is None:
-                models = httpx2.get(f"{base}/healthz", timeout=5).json()["models"]
+                models = httpx2.get(f"{base}/healthz", headers=admin, timeout=5).json()["models"]
                 if models["learned"] == new:
                     served_at = datetime.now(activated.tzinfo)
             if first_at is None:

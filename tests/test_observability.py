@@ -207,8 +207,7 @@ def test_healthz_is_unavailable_when_postgres_refuses_inserts(
     finally:
         with admin.connect() as conn:
             conn.exec_driver_sql(
-                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                f"WHERE usename = '{role}'"
+                f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE usename = '{role}'"
             )
             conn.exec_driver_sql(f'REVOKE ALL ON ALL TABLES IN SCHEMA public FROM "{role}"')
             conn.exec_driver_sql(f'REVOKE ALL ON ALL SEQUENCES IN SCHEMA public FROM "{role}"')
@@ -319,4 +318,3 @@ def test_passwords_and_secrets_are_scrubbed() -> None:
     assert "pa55word" not in scrub(f"cannot connect to {url}")
     register_secret("a-registered-secret")
     assert scrub("the key is a-registered-secret.") == "the key is ***."
-

@@ -68,7 +68,8 @@ def _play_one(base: str, worker: str) -> list[str]:
         ws.send(json.dumps({"type": "hello", "token": token}))
         state = json.loads(ws.recv(timeout=10))
         for seq, key in enumerate(["up", "right", "rotate"]):
-            ws.send(json.dumps({"type": "key", "episode": state["episode"], "seq": seq, "key": key}))
+            frame = {"type": "key", "episode": state["episode"], "seq": seq, "key": key}
+            ws.send(json.dumps(frame))
             while json.loads(ws.recv(timeout=10)).get("type") != "ack":
                 pass
     return [worker, f"ASSIGN-{worker}", f"HIT-{worker}", token]

@@ -39,6 +39,14 @@ def test_db_upgrade_then_current(tmp_path: Path, capsys: pytest.CaptureFixture[s
         (["serve", "--database-url", "mysql://u:pw@host/db"], "unsupported database URL"),
         (["serve", "--port", "70000"], "port"),
         (["db", "upgrade", "--database-url", "sqlite:////proc/none/x.db"], "cannot migrate"),
+        (
+            ["db", "upgrade", "--database-url", "postgresql://u:pw-s3cret@127.0.0.1:1/x"],
+            "cannot migrate the database at postgresql://u:***@127.0.0.1:1/x",
+        ),
+        (
+            ["models", "list", "--database-url", "postgresql://u:pw-s3cret@127.0.0.1:1/x"],
+            "cannot open the database postgresql://u:***@127.0.0.1:1/x",
+        ),
     ],
 )
 def test_bad_settings_are_one_line(
@@ -88,13 +96,7 @@ def test_serve_starts_on_sqlite_with_no_other_service(tmp_path: Path) -> None:
                 body = r.json()
             except httpx2.HTTPError:
                 time.sleep(0.2)
-        assert body == {
-            "status": "ok",
-            "study": "demo",
-            "version": body["version"],
-            "database": "ok",
-            "models": {"prior": 0, "learned": None},
-        }
+        assert body == {"status": "ok"}  # the details need an admin token (test_observability)
         assert (tmp_path / "assistlab.db").exists()  # the embedded default
     finally:
         proc.terminate()

@@ -117,8 +117,22 @@ include_bots = true
 """
 
 
-def _served(base: str) -> dict[str, Any]:
-    models: dict[str, Any] = httpx2.get(f"{base}/healthz", timeout=5).json()["models"]
+def _admin(url: str) -> dict[str, str]:
+    """An admin API token's header: /healthz tells the served versions only to admins."""
+    from server.admin.auth import create_token
+
+    engine = make_engine(url)
+    try:
+        with session_factory(engine).begin() as session:
+            _, token = create_token(session, "processes-test", "read")
+    finally:
+        engine.dispose()
+    return {"Authorization": f"Bearer {token}"}
+
+
+def _served(base: str, admin: dict[str, str]) -> dict[str, Any]:
+    r = httpx2.get(f"{base}/healthz", headers=admin, timeout=5)
+    models: dict[str, Any] = r.json()["models"]
     return models
 
 
@@ -165,8 +179,9 @@ def test_a_new_version_reaches_two_app_processes_within_5_s(
         local_server(study_file, postgres_url, tmp_path / "a.log", settings=settings) as a,
         local_server(study_file, postgres_url, tmp_path / "b.log", settings=settings) as b,
     ):
-        assert _served(a)["learned"] is None
-        assert _served(b)["learned"] is None
+        admin = _admin(postgres_url)
+        assert _served(a, admin)["learned"] is None
+        assert _served(b, admin)["learned"] is None
         # A participant starts a trial on process A: it runs on version 0.
         token = _join(a, "swap-worker")
         ws_url = a.replace("http://", "ws://") + "/ws"
@@ -190,7 +205,7 @@ def test_a_new_version_reaches_two_app_processes_within_5_s(
                 seen: dict[str, float] = {}
                 while len(seen) < 2 and time.monotonic() - committed < 10:
                     for name, base in (("a", a), ("b", b)):
-                        if name not in seen and _served(base)["learned"] == new:
+                        if name not in seen and _served(base, admin)["learned"] == new:
                             seen[name] = time.monotonic() - committed
                     time.sleep(0.05)
                 assert set(seen) == {"a", "b"}, seen
