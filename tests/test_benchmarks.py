@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
         ("bench_roundtrip.py", "keypress round trip"),
         ("bench_trainer.py", "hot-swap delay"),
         ("bench_export.py", "rows/s"),
+        ("bench_metrics.py", "per-key metric cost"),
     ],
 )
 def test_benchmark_quick_run_prints_figures(script: str, needle: str, tmp_path: Path) -> None:
