@@ -35,6 +35,21 @@ FAST = {
 }
 
 
+def _console_cookie(url: str) -> str:
+    """The session cookie of a new researcher account (as /admin/login sets it)."""
+    from server.admin.sessions import open_session
+    from server.admin.users import create_user
+
+    engine = make_engine(url, poolclass=sa.pool.NullPool)
+    try:
+        with session_factory(engine).begin() as session:
+            user = create_user(session, "obs-researcher", "a long enough password", scope="read")
+            _, cookie = open_session(session, user)
+    finally:
+        engine.dispose()
+    return cookie
+
+
 def _admin_token(url: str) -> str:
     engine = make_engine(url, poolclass=sa.pool.NullPool)
     try:
@@ -87,6 +102,7 @@ def test_serve_logs_paths_without_query_strings_or_tokens(tmp_path: Path) -> Non
     upgrade(url)
     (tmp_path / "study.toml").write_text(STUDY)
     admin = _admin_token(url)
+    cookie = _console_cookie(url)
     log = tmp_path / "server.log"
     with local_server(tmp_path / "study.toml", url, log, settings=FAST) as base:
         secrets = _play_one(base, "WORKERSECRET1")
@@ -97,8 +113,13 @@ def test_serve_logs_paths_without_query_strings_or_tokens(tmp_path: Path) -> Non
         assert r.status_code == 200
         export = httpx2.get(f"{base}/admin/api/export/event.csv", headers=headers, timeout=30)
         assert export.status_code == 200
+        jar = {"assistlab_admin": cookie}
+        console = httpx2.get(f"{base}/admin/participants?status=started", cookies=jar, timeout=10)
+        assert console.status_code == 200
+        assert httpx2.get(f"{base}/admin/api/summary", cookies=jar, timeout=10).status_code == 200
     text = log.read_text()
-    _assert_clean(text, [*secrets, admin])
+    _assert_clean(text, [*secrets, admin, cookie])
+    assert '"GET /admin/participants HTTP/1.1" 200' in text
     assert '"GET / HTTP/1.1" 200' in text  # the page request, without its query string
     assert '"GET /admin/api/participants HTTP/1.1" 200' in text
     assert '"WebSocket /ws" [accepted]' in text
