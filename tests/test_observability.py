@@ -318,3 +318,49 @@ def test_passwords_and_secrets_are_scrubbed() -> None:
     assert "pa55word" not in scrub(f"cannot connect to {url}")
     register_secret("a-registered-secret")
     assert scrub("the key is a-registered-secret.") == "the key is ***."
+
+
+def test_json_lines_scrub_tracebacks_too() -> None:
+    try:
+        raise RuntimeError("could not connect to postgresql://app:tr4ceback-pw@db/x")
+    except RuntimeError:
+        import sys
+
+        record = logging.LogRecord(
+            "server.x",
+            logging.ERROR,
+            __file__,
+            1,
+            "failed on %s",
+            ("sqlite:///a.db",),
+            sys.exc_info(),
+        )
+    line = json.loads(JsonFormatter().format(record))
+    assert line["message"] == "failed on sqlite:///a.db"
+    assert "tr4ceback-pw" not in line["exc_info"]
+    assert "postgresql://app:***@db/x" in line["exc_info"]
+
+
+def test_serve_prepares_the_multiprocess_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    from server.observability import MULTIPROC_ENV, prepare_metrics_dir
+
+    monkeypatch.delenv(MULTIPROC_ENV, raising=False)
+    assert prepare_metrics_dir(1) is None  # one process, no variable: values in memory
+    made = prepare_metrics_dir(3)
+    assert made is not None
+    assert os.environ[MULTIPROC_ENV] == made
+    assert Path(made).is_dir()
+    # a directory of the operator's: a previous run's files go, this process's stay
+    given = tmp_path / "metrics"
+    given.mkdir()
+    (given / "counter_999999.db").write_bytes(b"old")
+    (given / "gauge_livesum_999998.db").write_bytes(b"old")
+    (given / f"counter_{os.getpid()}.db").write_bytes(b"mine")
+    (given / "notes.txt").write_text("kept")
+    monkeypatch.setenv(MULTIPROC_ENV, str(given))
+    assert prepare_metrics_dir(2) == str(given)
+    assert sorted(p.name for p in given.iterdir()) == [f"counter_{os.getpid()}.db", "notes.txt"]
