@@ -49,7 +49,9 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {
     404: {"description": "no such participant or episode in the served study"}
 }
 Limit = Annotated[int, Query(ge=1, le=MAX_LIMIT, description=f"page size, 1 to {MAX_LIMIT}")]
-Offset = Annotated[int, Query(ge=0, description="rows to skip")]
+# bounded: a database integer is 64 bits (SQLite refused 2^70 with an OverflowError, a 500)
+MAX_INT = 2**31 - 1
+Offset = Annotated[int, Query(ge=0, le=MAX_INT, description=f"rows to skip, 0 to {MAX_INT}")]
 
 
 @contextmanager
@@ -115,7 +117,7 @@ def episode_filter(
     participant: Annotated[str | None, Query(description="a participant id")] = None,
     condition: str | None = None,
     outcome: str | None = None,
-    model_version: Annotated[int | None, Query(ge=0)] = None,
+    model_version: Annotated[int | None, Query(ge=0, le=MAX_INT)] = None,
     practice: bool | None = None,
     limit: Limit = 100,
     offset: Offset = 0,

@@ -120,6 +120,7 @@ def _participant_token(client: TestClient, status: str) -> str:
     deadline=None,
     suppress_health_check=list(HealthCheck),
     derandomize=True,
+    database=None,  # the same cases on every run and machine
 )
 def test_no_route_answers_5xx_or_an_undocumented_status(
     case: Any, running: TestClient, admin_token: str
