@@ -153,7 +153,13 @@ def spawn(
     env.pop("LOAD_PAUSE_LOG", None)
     first = [str(p) for p in (*path, ROOT)]
     env["PYTHONPATH"] = os.pathsep.join([*first, *filter(None, [env.get("PYTHONPATH")])])
-    env.update(ASSISTLAB_WORKERS="1", ASSISTLAB_TRAINER="off", **(extra_env or {}))
+    # every client joins from 127.0.0.1: the per-address join limit would refuse them
+    env.update(
+        ASSISTLAB_WORKERS="1",
+        ASSISTLAB_TRAINER="off",
+        ASSISTLAB_JOIN_RATE_LIMIT="off",
+        **(extra_env or {}),
+    )
 
     def before_exec() -> None:
         _die_with_parent()

@@ -183,7 +183,7 @@ function askRecovery(err) {
   const form = $("recovery-form");
   const input = $("recovery-code");
   const error = $("recovery-error");
-  $("recovery-text").textContent = err.message;
+  console.info("assistlab: join needs proof:", err.message);
   input.dataset.autofocus = "";
   form.addEventListener("submit", async (event) => {
     event.preventDefault();
