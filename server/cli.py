@@ -78,6 +78,21 @@ def _positive(name: str) -> Any:
     return _integer(name, 1)
 
 
+def _positive_float(name: str) -> Any:
+    """An argparse type: a finite number > 0, with an error that says so."""
+
+    def conv(v: str) -> float:
+        try:
+            x = float(v)
+        except ValueError:
+            x = float("nan")
+        if not 0 < x < float("inf"):
+            raise argparse.ArgumentTypeError(f"{name} must be a number > 0, got {v!r}")
+        return x
+
+    return conv
+
+
 def _database_url_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--database-url",
@@ -298,6 +313,14 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
     )
     bots.add_argument(
         "--seed", type=_integer("--seed", 0), default=0, help="random seed (default: 0)"
+    )
+    bots.add_argument(
+        "--outage-seconds",
+        type=_positive_float("--outage-seconds"),
+        default=30.0,
+        metavar="S",
+        help="how long each bot retries a server that cannot answer (refused or lost "
+        "connections, HTTP 5xx, failed writes) before it gives up (default: 30)",
     )
     extra = {
         name: importlib.import_module(module).add_parser(sub)
@@ -611,6 +634,7 @@ def _bots(args: argparse.Namespace, parser: _Parser) -> int:
             drop_every=args.drop_every,
             seed=args.seed,
             platform=args.platform,
+            outage_s=args.outage_seconds,
         )
     except ValueError as exc:
         parser.error(str(exc).splitlines()[0])

@@ -65,13 +65,17 @@ __all__ = ["Bot", "BotConfig", "BotError", "BotResult", "ServerFrame", "check_lo
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
 SANDBOX = "https://workersandbox.mturk.com"
 SANDBOX_ACTION = f"{SANDBOX}/mturk/externalSubmit"
-MAX_CONSECUTIVE_FAILURES = 5
+# How long a bot rides out a server that cannot answer (refused or lost connections,
+# HTTP 5xx, failed writes) before it gives up: counted from the first failure after the
+# last sign of progress (an ack, an HTTP answer), BotConfig.outage_s.
+OUTAGE_S = 30.0
+MAX_INCIDENTS = 20  # transient failures kept, as text, per bot (all are counted)
 # Closes after which the page does not reconnect (docs/protocol.md, close codes), and
 # those that say the client itself is broken.
 FINAL_CLOSES = frozenset({Close.BAD_TOKEN, Close.EXCLUDED, Close.SUPERSEDED})
 CLIENT_FAULT_CLOSES = frozenset({Close.UNSUPPORTED, Close.TOO_LARGE})
 BACKOFF_FIRST_S = 0.25  # the page's reconnect backoff: 0.25 s doubling to 8 s, jittered
-BACKOFF_MAX_S = 8.0
+BACKOFF_MAX_S = 8.0  # the default cap, BotConfig.backoff_max_s
 SLOW_DOWN_MS = 50  # pace after a too_fast / rate_limited whose message names no interval
 # Refused keys to slow down for and send again; answers to a hello that end the flow.
 RETRY_LATER = frozenset({ErrorCode.TOO_FAST, ErrorCode.RATE_LIMITED})
@@ -142,6 +146,8 @@ class BotConfig:
     timeout_s: float = 120.0  # wall-clock limit of one bot
     max_keys: int = 5000  # key budget of one bot (fresh keys, re-sent ones not counted)
     answer_timeout_s: float = 30.0  # the longest wait for one frame
+    outage_s: float = OUTAGE_S  # how long to retry a server that cannot answer
+    backoff_max_s: float = BACKOFF_MAX_S  # the cap of the retries' exponential backoff
 
 
 @dataclass
@@ -150,9 +156,19 @@ class BotResult:
     keys of ended episodes that were sent and never acknowledged; ``acked_mismatch``:
     acks or steps for a key never sent; ``in_flight_at_drop``: keys sent and not yet
     acknowledged when the bot closed its socket on purpose; ``rtts``: ms from sending a
-    fresh key to its ``step`` frame."""
+    fresh key to its ``step`` frame.
+
+    Fault accounting (docs/bots.md): ``key_frames`` counts every key frame written
+    (first sends, ``resent`` ones, and the same key again after ``too_fast``);
+    ``acked_keys`` the distinct keys acknowledged, of every episode; ``sent_seqs`` and
+    ``acked_seqs`` list them per episode id; ``reconnects`` the websocket connections
+    opened again after the server closed one or refused it, ``http_retries`` the HTTP
+    calls sent again, ``close_codes`` the server's closes by code, ``incidents`` the
+    first few such transient failures as text and ``longest_outage_s`` the longest time
+    from a failure to the next progress."""
 
     worker_id: str
+    participant: str | None = None  # the participant id the join answered with
     completed: bool = False
     preview_checked: bool = False
     joined: bool = False
@@ -172,6 +188,15 @@ class BotResult:
     errors: list[str] = field(default_factory=list)
     rtts: list[float] = field(default_factory=list)
     seconds: float = 0.0
+    key_frames: int = 0
+    acked_keys: int = 0
+    reconnects: int = 0
+    http_retries: int = 0
+    close_codes: dict[str, int] = field(default_factory=dict)
+    incidents: list[str] = field(default_factory=list)
+    longest_outage_s: float = 0.0
+    sent_seqs: dict[str, list[int]] = field(default_factory=dict)
+    acked_seqs: dict[str, list[int]] = field(default_factory=dict)
 
 
 @dataclass
@@ -226,6 +251,9 @@ class Bot:
         self.pace_s = config.think_ms / 1000.0
         self.last_send = -1e9
         self.acks_seen = 0  # acks received; a reconnect backoff is reset only by an ack
+        self.outage_since: float | None = None  # the first failure since the last progress
+        self.failures = 0  # failures since the last progress: the backoff's exponent
+        self.write_failed_pending = False  # a write_failed came: pause before re-sending
         self.t0 = time.perf_counter()
         self.token = ""
         self.phase = "preview"
@@ -234,8 +262,14 @@ class Bot:
     async def run(self) -> BotResult:
         try:
             async with asyncio.timeout(self.cfg.timeout_s):
+                # No keep-alive: every call gets a connection of its own, so a call is never
+                # sent on a pooled connection that a killed or restarted server left
+                # behind (a join whose answer is lost that way may have been stored).
                 async with httpx2.AsyncClient(
-                    base_url=self.url, timeout=self.cfg.answer_timeout_s, trust_env=False
+                    base_url=self.url,
+                    timeout=self.cfg.answer_timeout_s,
+                    trust_env=False,
+                    limits=httpx2.Limits(max_keepalive_connections=0),
                 ) as http:
                     await self._preview(http)
                     self.phase = "join"
@@ -252,13 +286,67 @@ class Bot:
             self.result.errors.append(f"{self.phase}: {type(exc).__name__}: {exc}")
         self.result.completed = self.result.submitted
         self.result.seconds = time.perf_counter() - self.t0
+        for book in self.books.values():
+            self.result.sent_seqs[book.id] = sorted(book.sent)
+            # an ack of seq covers every key of the episode up to seq
+            self.result.acked_seqs[book.id] = [q for q in sorted(book.sent) if q <= book.acked]
+        self.result.acked_keys = sum(len(v) for v in self.result.acked_seqs.values())
         return self.result
 
+    # -- riding out a server that cannot answer ------------------------------------------
+    def _progress(self) -> None:
+        """The server answered as it should: the outage (if any) is over."""
+        if self.outage_since is not None:
+            self.result.longest_outage_s = max(
+                self.result.longest_outage_s, time.perf_counter() - self.outage_since
+            )
+        self.outage_since = None
+        self.failures = 0
+
+    async def _failed(self, what: str) -> None:
+        """A transient failure (``what``): wait the backoff, or raise :class:`BotError`
+        once the server has been failing for longer than ``outage_s``."""
+        now = time.perf_counter()
+        if self.outage_since is None:
+            self.outage_since = now
+        self.failures += 1
+        lasted = now - self.outage_since
+        if len(self.result.incidents) < MAX_INCIDENTS:
+            self.result.incidents.append(f"{now - self.t0:.2f} s {self.phase}: {what}")
+        if lasted > self.cfg.outage_s:
+            raise BotError(
+                f"{self.phase}: the server failed for {lasted:.1f} s (outage_s "
+                f"{self.cfg.outage_s:g}), {self.failures} tries; last: {what}"
+            )
+        await asyncio.sleep(self._backoff(self.failures))
+
+    async def _call(
+        self, http: httpx2.AsyncClient, method: str, path: str, **kwargs: Any
+    ) -> httpx2.Response:
+        """One HTTP call, sent again (capped exponential backoff, for up to ``outage_s``)
+        while the server cannot answer it: a connection refused or lost, a timeout, a
+        5xx. Only calls that are safe to repeat come here (docs/bots.md); a join is
+        repeated as it was, and what a repeat answers is checked by the caller."""
+        while True:
+            try:
+                r = await http.request(method, path, **kwargs)
+            except httpx2.TransportError as exc:
+                what = f"{method} {path}: {type(exc).__name__}: {exc}"
+            else:
+                if r.status_code < 500:
+                    self._progress()
+                    return r
+                what = f"{method} {path}: {r.status_code} {r.text[:120]}"
+            await self._failed(what)
+            self.result.http_retries += 1
+
     async def _preview(self, http: httpx2.AsyncClient) -> None:
-        r = await http.get("/healthz")
+        r = await self._call(http, "GET", "/healthz")  # 503 while the database is down
         if r.status_code != 200 or r.json().get("status") != "ok":
             raise BotError(f"/healthz answered {r.status_code}: {r.text[:200]}")
-        r = await http.post(
+        r = await self._call(  # a preview is refused whatever happened before: safe
+            http,
+            "POST",
             "/api/join",
             json={
                 "platform": self.cfg.platform,
@@ -272,7 +360,15 @@ class Bot:
         self.result.preview_checked = True
 
     async def _join(self, http: httpx2.AsyncClient) -> None:
-        r = await http.post(
+        """Join once; the token is then kept for the whole flow (never a second join:
+        a re-join must prove it is the same client). The one repeat is a join whose
+        answer never came (a connection lost, a 5xx): it is sent again as it was. If the
+        first one was stored after all, the server may refuse the repeat (409, 403): an
+        error of this bot, reported as such."""
+        retries = self.result.http_retries
+        r = await self._call(
+            http,
+            "POST",
             "/api/join",
             json={
                 "platform": self.cfg.platform,
@@ -281,16 +377,30 @@ class Bot:
                 "hit_id": f"bot-{self.cfg.run_id}-HIT",
             },
         )
+        repeated = self.result.http_retries > retries
         if r.status_code != 201:
+            if repeated and r.status_code in (403, 409):
+                raise BotError(
+                    f"join: a repeat of a join whose answer was lost was refused with "
+                    f"{r.status_code} ({r.text[:200]}): the first may have taken the place, "
+                    "and the bot has no token to prove it is the same worker"
+                )
             raise BotError(f"join answered {r.status_code}: {r.text[:200]}")
-        self.token = r.json()["token"]
+        body = r.json()
+        self.token = body["token"]
+        self.result.participant = body.get("participant")
         self.result.joined = True
-        r = await http.post("/api/consent", headers=self._auth())
+        if repeated and body.get("resumed"):
+            self.result.incidents.append("join: the repeated join resumed the place")
+        # consenting twice is harmless (docs/api.md): safe to repeat
+        r = await self._call(http, "POST", "/api/consent", headers=self._auth())
         if r.status_code != 200 or r.json().get("status") != "consented":
             raise BotError(f"consent answered {r.status_code}: {r.text[:200]}")
 
     async def _finish(self, http: httpx2.AsyncClient) -> None:
-        r = await http.get("/api/me", headers=self._auth())
+        # /api/me reads; the survey is an upsert while the status is completed; a submit
+        # repeated answers as the first (docs/api.md): all three are safe to repeat
+        r = await self._call(http, "GET", "/api/me", headers=self._auth())
         if r.status_code != 200 or r.json().get("status") != "completed":
             raise BotError(f"after the trials /api/me says {r.status_code}: {r.text[:200]}")
         answers: dict[str, str | int] = {}
@@ -299,13 +409,15 @@ class Bot:
                 answers[item["id"]] = int(self.rng.integers(1, int(item["scale"] or 7) + 1))
             else:
                 answers[item["id"]] = f"headless bot {self.worker_id} ({self.cfg.population})"
-        r = await http.post("/api/survey", headers=self._auth(), json={"answers": answers})
+        r = await self._call(
+            http, "POST", "/api/survey", headers=self._auth(), json={"answers": answers}
+        )
         if r.status_code != 200:
             raise BotError(f"survey answered {r.status_code}: {r.text[:200]}")
         body: dict[str, Any] = {}
         if self.cfg.platform == "mturk":
             body["turk_submit_to"] = SANDBOX
-        r = await http.post("/api/submit", headers=self._auth(), json=body)
+        r = await self._call(http, "POST", "/api/submit", headers=self._auth(), json=body)
         if r.status_code != 200:
             raise BotError(f"submit answered {r.status_code}: {r.text[:200]}")
         out = r.json()
@@ -330,9 +442,8 @@ class Bot:
 
     async def _play(self) -> None:
         """Connections until the server says ``finished``: reconnect as the page does
-        (backoff, reset only by an ack), never after 4401, 4403 or 4409."""
-        failures = 0
-        acks_at_failure = 0
+        (capped exponential backoff, reset only by an ack), never after 4401, 4403 or
+        4409, and give up once the server has failed for longer than ``outage_s``."""
         while not self.finished:
             try:
                 async with connect(
@@ -350,21 +461,29 @@ class Bot:
                 await asyncio.sleep(self.cfg.reconnect_delay_ms / 1000.0)
                 continue
             except InvalidStatus as exc:  # the server accepts every upgrade (protocol.md)
-                raise BotError(f"websocket upgrade refused: {exc}") from None
-            except (ConnectionClosed, OSError) as exc:  # not a drop of ours
-                code = exc.rcvd.code if isinstance(exc, ConnectionClosed) and exc.rcvd else None
-                why = close_name(code) if isinstance(exc, ConnectionClosed) else repr(exc)
-                if code in FINAL_CLOSES or code in CLIENT_FAULT_CLOSES:
-                    raise BotError(f"the server closed the socket: {why}") from None
-                failures = 1 if self.acks_seen > acks_at_failure else failures + 1
-                acks_at_failure = self.acks_seen
-                self.result.errors.append(f"connection lost ({why}), reconnecting")
-                if failures >= MAX_CONSECUTIVE_FAILURES:
-                    raise BotError(f"{failures} connections in a row failed") from None
-                await asyncio.sleep(self._backoff(failures))
+                if exc.response.status_code < 500:
+                    raise BotError(f"websocket upgrade refused: {exc}") from None
+                kind = why = f"upgrade answered {exc.response.status_code}"
+            except (ConnectionClosed, OSError, InvalidHandshake, TimeoutError) as exc:
+                # not a drop of ours: a close by the server, a refused or lost connection,
+                # a handshake cut short, no handshake answer within answer_timeout_s
+                if isinstance(exc, ConnectionClosed):
+                    code = exc.rcvd.code if exc.rcvd else None
+                    why = close_name(code)
+                    if code in FINAL_CLOSES or code in CLIENT_FAULT_CLOSES:
+                        raise BotError(f"the server closed the socket: {why}") from None
+                    kind = f"close {why}"
+                else:
+                    kind = f"connect failed: {type(exc).__name__}"
+                    why = f"{kind}: {exc}" if str(exc) else kind
+            else:
+                continue  # the session ended with finished: true
+            self.result.close_codes[kind] = self.result.close_codes.get(kind, 0) + 1
+            await self._failed(f"connection lost ({why}), reconnecting")
+            self.result.reconnects += 1
 
     def _backoff(self, failures: int) -> float:
-        base = min(BACKOFF_MAX_S, BACKOFF_FIRST_S * 2.0 ** (failures - 1))
+        base = min(self.cfg.backoff_max_s, BACKOFF_FIRST_S * 2.0 ** (failures - 1))
         return base * float(self.rng.uniform(0.5, 1.0))
 
     async def _session(self, ws: ClientConnection) -> None:
@@ -377,6 +496,7 @@ class Bot:
             reload=self.result.connections == 1,  # the first is a page load; drops are not
         )
         await ws.send(hello.model_dump_json())
+        self.write_failed_pending = False  # the state to come says what is stored
         state = await self._until_state(ws)
         while True:
             try:
@@ -387,6 +507,9 @@ class Bot:
                 state = await self._until_state(ws)  # the next trial's, after the last ack
             except _Resync as resync:
                 state = resync.state
+            if self.write_failed_pending:  # a failed write: wait before re-sending
+                self.write_failed_pending = False
+                await self._failed("write_failed, re-sending after the state")
 
     async def _play_episode(self, ws: ClientConnection) -> None:
         """Re-send what the last ``state`` did not acknowledge, then play to the end."""
@@ -434,6 +557,7 @@ class Bot:
                 client_ms=round(time.time() * 1000.0, 3),
             )
             await ws.send(frame.model_dump_json())
+            self.result.key_frames += 1
             if drop:  # close before reading the answer: the key may or may not be stored
                 self.result.in_flight_at_drop += len(ep.pending())
                 await ws.close()
@@ -521,6 +645,7 @@ class Bot:
             return
         self.acks_seen += 1
         book.acked = max(book.acked, ack.seq)
+        self._progress()  # a key is stored: the server works
 
     def _on_error(self, error: ErrorFrame) -> None:
         if error.code is ErrorCode.TOO_FAST:
@@ -530,6 +655,7 @@ class Bot:
         elif error.code is ErrorCode.WRITE_FAILED:
             if error.seq is None:  # the failure itself (keys refused until its state: seq)
                 self.result.write_failed += 1  # not an error of the bot: a state follows
+                self.write_failed_pending = True
         elif error.seq is None and error.code not in HELLO_REFUSALS:
             # about the connection, not one key: nobody waits for it (a refused hello is
             # raised by _until_state; a refused key by _key)

@@ -20,6 +20,11 @@ from pathlib import Path
 __all__ = ["free_port", "local_server"]
 
 ROOT = Path(__file__).resolve().parents[2]
+# Settings every local server gets (``settings`` may override them). The per-address
+# limit on ``POST /api/join`` would refuse the bots, which all join from 127.0.0.1; an
+# ``ASSISTLAB_*`` variable that no setting reads is ignored, so this is harmless where
+# the limit does not exist yet.
+TEST_SETTINGS = {"ASSISTLAB_JOIN_RATE_LIMIT": "off"}
 
 
 def free_port() -> int:
@@ -42,7 +47,8 @@ def local_server(
     """``assistlab serve`` on a free loopback port; yields its URL (``http://127.0.0.1:P``).
 
     The child gets this environment without any ``ASSISTLAB_*`` or ``DATABASE_URL``
-    variable, plus ``settings`` (e.g. ``{"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0"}``).
+    variable, plus :data:`TEST_SETTINGS` and ``settings`` (e.g.
+    ``{"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0"}``).
     Raises RuntimeError with the end of the server's log if it does not come up.
     """
     port = free_port()
@@ -51,6 +57,7 @@ def local_server(
         for k, v in os.environ.items()
         if not k.startswith("ASSISTLAB_") and k != "DATABASE_URL"
     }
+    env.update(TEST_SETTINGS)
     env.update(settings or {})
     cmd = [
         sys.executable,

@@ -17,11 +17,12 @@ import numpy as np
 
 from server.engine.users import resolve_population
 
-from .client import Bot, BotConfig, BotResult, check_loopback
+from .client import BACKOFF_MAX_S, OUTAGE_S, Bot, BotConfig, BotResult, check_loopback
 
 __all__ = ["run_bots", "run_bots_async", "summarise"]
 
 ERROR_SAMPLES = 5
+INCIDENT_SAMPLES = 10
 
 
 def run_bots(url: str, n: int, population: str, **options: Any) -> dict[str, Any]:
@@ -29,12 +30,15 @@ def run_bots(url: str, n: int, population: str, **options: Any) -> dict[str, Any
 
     ``options`` are :func:`run_bots_async`'s keyword arguments (concurrency, user_params,
     seed, drop_every, timeout_s, max_keys, think_ms, reconnect_delay_ms, platform,
-    run_id). ValueError (before any traffic) for a URL that is not on this machine, an
-    unknown population or bad parameters. Every bot stops by itself after ``timeout_s``
-    seconds or ``max_keys`` keys. ``drop_every`` > 0 closes each bot's socket after every
-    N-th key, before its answer (fault injection). ``think_ms`` is the least time between
-    two keys of a bot; a bot also slows down by itself when the server answers
-    ``too_fast`` or ``rate_limited``.
+    run_id, outage_s, backoff_max_s). ValueError (before any traffic) for a URL that is
+    not on this machine, an unknown population or bad parameters. Every bot stops by
+    itself after ``timeout_s`` seconds or ``max_keys`` keys. ``drop_every`` > 0 closes
+    each bot's socket after every N-th key, before its answer (fault injection).
+    ``think_ms`` is the least time between two keys of a bot; a bot also slows down by
+    itself when the server answers ``too_fast`` or ``rate_limited``. A bot rides out a
+    server that cannot answer (refused or lost connections, HTTP 5xx, failed writes) for
+    up to ``outage_s`` seconds, retrying with an exponential backoff capped at
+    ``backoff_max_s``.
     """
     return asyncio.run(run_bots_async(url, n, population, **options))
 
@@ -54,6 +58,8 @@ async def run_bots_async(
     reconnect_delay_ms: float = 50.0,
     platform: str = "mturk",
     run_id: str | None = None,
+    outage_s: float = OUTAGE_S,
+    backoff_max_s: float = BACKOFF_MAX_S,
 ) -> dict[str, Any]:
     """:func:`run_bots` inside a running event loop."""
     url = check_loopback(url)
@@ -65,8 +71,13 @@ async def run_bots_async(
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    if not timeout_s > 0:
-        raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+    for name, seconds in (
+        ("timeout_s", timeout_s),
+        ("outage_s", outage_s),
+        ("backoff_max_s", backoff_max_s),
+    ):
+        if isinstance(seconds, bool) or not isinstance(seconds, int | float) or not seconds > 0:
+            raise ValueError(f"{name} must be a number > 0, got {seconds!r}")
     for name, ms in (("think_ms", think_ms), ("reconnect_delay_ms", reconnect_delay_ms)):
         if isinstance(ms, bool) or not isinstance(ms, int | float) or not ms >= 0:
             raise ValueError(f"{name} must be a number >= 0, got {ms!r}")
@@ -86,6 +97,8 @@ async def run_bots_async(
         reconnect_delay_ms=reconnect_delay_ms,
         timeout_s=timeout_s,
         max_keys=max_keys,
+        outage_s=float(outage_s),
+        backoff_max_s=float(backoff_max_s),
     )
     gate = asyncio.Semaphore(concurrency)
 
@@ -105,6 +118,8 @@ async def run_bots_async(
         concurrency=concurrency,
         drop_every=drop_every,
         seed=seed,
+        outage_s=outage_s,
+        backoff_max_s=backoff_max_s,
     )
     return summary
 
@@ -117,7 +132,12 @@ def summarise(results: Sequence[BotResult], seconds: float) -> dict[str, Any]:
         return round(float(np.percentile(rtts, q)), 3) if rtts.size else None
 
     errors = [f"{b.worker_id}: {e}" for b in results for e in b.errors]
+    incidents = [f"{b.worker_id}: {e}" for b in results for e in b.incidents]
     keys = sum(b.keys_sent for b in results)
+    closes: dict[str, int] = {}
+    for b in results:
+        for code, count in b.close_codes.items():
+            closes[code] = closes.get(code, 0) + count
     return {
         "participants": sum(1 for b in results if b.joined),
         "previews_refused": sum(1 for b in results if b.preview_checked),
@@ -144,4 +164,36 @@ def summarise(results: Sequence[BotResult], seconds: float) -> dict[str, Any]:
         "rtt_ms_max": round(float(rtts.max()), 3) if rtts.size else None,
         "keys_per_s": round(keys / seconds, 1) if seconds > 0 else None,
         "seconds": round(seconds, 3),
+        "key_frames": sum(b.key_frames for b in results),
+        "acked_keys": sum(b.acked_keys for b in results),
+        "reconnects": sum(b.reconnects for b in results),
+        "http_retries": sum(b.http_retries for b in results),
+        "close_codes": dict(sorted(closes.items())),
+        "longest_outage_s": round(max((b.longest_outage_s for b in results), default=0.0), 3),
+        "incident_samples": incidents[:INCIDENT_SAMPLES],
+        "per_bot": [_per_bot(b) for b in results],
+    }
+
+
+def _per_bot(b: BotResult) -> dict[str, Any]:
+    """One bot's counts and, per episode id, the seqs it sent and those acknowledged."""
+    return {
+        "worker_id": b.worker_id,
+        "participant": b.participant,
+        "completed": b.completed,
+        "keys_sent": b.keys_sent,
+        "resent": b.resent,
+        "key_frames": b.key_frames,
+        "acked_keys": b.acked_keys,
+        "steps": b.steps,
+        "reconnects": b.reconnects,
+        "http_retries": b.http_retries,
+        "write_failed": b.write_failed,
+        "close_codes": dict(sorted(b.close_codes.items())),
+        "longest_outage_s": round(b.longest_outage_s, 3),
+        "errors": list(b.errors),
+        "incidents": list(b.incidents),
+        "episodes": {
+            ep: {"sent": b.sent_seqs[ep], "acked": b.acked_seqs.get(ep, [])} for ep in b.sent_seqs
+        },
     }

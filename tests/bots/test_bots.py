@@ -92,6 +92,15 @@ def test_twenty_bots_play_the_whole_flow_and_lose_nothing(served: Served) -> Non
     for name in ("participants", "completed", "episodes", "steps", "lost_steps", "errors"):
         assert isinstance(s[name], int)
     assert _stored(served.database_url, s["run_id"]) == {"rows": s["steps"], "twice": 0}
+    # nothing to ride out: no retry, no reconnect; every key frame a first send
+    assert (s["reconnects"], s["http_retries"], s["close_codes"]) == (0, 0, {})
+    assert s["key_frames"] == s["keys_sent"] == s["acked_keys"]
+    for bot in s["per_bot"]:
+        assert bot["participant"]
+        assert bot["completed"]
+        assert len(bot["episodes"]) == 3
+        for seqs in bot["episodes"].values():
+            assert seqs["sent"] == seqs["acked"] == list(range(len(seqs["sent"])))
 
 
 def test_dropped_connections_lose_nothing(served: Served) -> None:
@@ -167,10 +176,14 @@ def test_bad_population_or_parameters_fail_before_any_traffic() -> None:
 
 
 def test_an_unreachable_server_is_an_error_not_a_hang() -> None:
-    s = run_bots(f"http://127.0.0.1:{free_port()}", n=2, population="boltzmann", timeout_s=10)
+    url = f"http://127.0.0.1:{free_port()}"
+    s = run_bots(url, n=2, population="boltzmann", timeout_s=10, outage_s=1, backoff_max_s=0.2)
     assert s["completed"] == 0
     assert s["errors"] == 2
+    assert all("outage_s 1" in e and "ConnectError" in e for e in s["error_samples"])
     assert s["participants"] == 0
+    assert s["http_retries"] >= 2 * 3  # /healthz, retried for a second each
+    assert s["seconds"] < 5
 
 
 @pytest.mark.postgres

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -332,15 +333,24 @@ def test_no_reconnect_after_a_final_close(monkeypatch: pytest.MonkeyPatch, code:
     assert bot.result.connections == 1
 
 
-def test_a_server_fault_close_reconnects_with_backoff(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_server_fault_close_reconnects_with_backoff_until_the_outage_limit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     server = FakeServer()
     server.close_with = Close.SERVER_ERROR
-    monkeypatch.setattr(bot_client, "BACKOFF_FIRST_S", 0.001)
-    bot, error = _play(monkeypatch, server)
+    monkeypatch.setattr(bot_client, "BACKOFF_FIRST_S", 0.01)
+    t0 = time.perf_counter()
+    bot, error = _play(monkeypatch, server, outage_s=0.5, backoff_max_s=0.04)
+    seconds = time.perf_counter() - t0
     assert isinstance(error, BotError)
-    assert "in a row" in str(error)
-    assert len(server.hellos) == bot_client.MAX_CONSECUTIVE_FAILURES
-    assert all("SERVER_ERROR" in e for e in bot.result.errors[:-1])
+    assert "outage_s 0.5" in str(error)
+    assert 0.5 <= seconds < 5
+    r = bot.result
+    # every close was ridden out until the limit: reconnects, not errors
+    assert len(server.hellos) == r.connections == r.reconnects + 1 > 5
+    assert r.close_codes == {"close 1011 SERVER_ERROR": r.reconnects + 1}
+    assert r.errors == []
+    assert all("SERVER_ERROR" in e for e in r.incidents)
 
 
 def test_a_step_or_ack_for_a_key_never_sent_is_counted(monkeypatch: pytest.MonkeyPatch) -> None:
