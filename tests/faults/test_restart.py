@@ -1,0 +1,50 @@
+"""Fault (b): the whole server killed (SIGKILL) and started again while bots play
+(SQLite). docs/faults.md."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from server.bots.local import ServerProcess
+
+from .conftest import SETTINGS, BotsThread, check_database, check_summary, wait_for_steps
+
+DOWN_S = 3.0
+
+
+@pytest.mark.fault
+def test_the_server_killed_and_restarted_on_sqlite(tmp_path: Path, study_file: Path) -> None:
+    """``kill -9`` of ``assistlab serve`` (one process, SQLite in WAL mode) after the
+    bots stored their first 150 steps; the same command on the same port 3 s later.
+
+    Observed: every open socket ends without a close frame (the bots' close_codes
+    ``close no close frame``, one per bot still playing); reconnects meanwhile fail with
+    ``ConnectionRefusedError`` and, for a bot between trials or in its survey, HTTP calls
+    with ``ConnectError`` until the new process listens (about 1 s after it is started).
+    The new process replays each running episode from the database: the keys committed
+    before the kill come back in the hello's ``state.acked`` (acknowledged then, if their
+    ``ack`` was lost with the process), the rest are re-sent and stored once.
+    """
+    database_url = f"sqlite:///{tmp_path / 'faults.db'}"
+    server = ServerProcess(study_file, database_url, tmp_path / "server.log", settings=SETTINGS)
+    url = server.start()
+    try:
+        bots = BotsThread(url)
+        wait_for_steps(database_url, bots)
+        server.kill()  # SIGKILL: no shutdown, no last write, no close frames
+        time.sleep(DOWN_S)
+        assert bots.running()
+        server.start()
+        s = bots.result()
+    finally:
+        server.stop()
+    check_summary(s)
+    assert s["reconnects"] > 0, s["close_codes"]
+    assert s["longest_outage_s"] >= DOWN_S * 0.5
+    assert s["close_codes"].get("close no close frame", 0) > 0, s["close_codes"]
+    check_database(s, database_url)
+    log = (tmp_path / "server.log").read_text()
+    assert log.count("Started server process") == 2
