@@ -112,17 +112,15 @@ def wait_until(what: str, predicate: Callable[[], bool], timeout_s: float = 30.0
 
 def wait_for_steps(database_url: str, bots: BotsThread, n: int = 150) -> None:
     """Until the bots have stored ``n`` steps: the fault then hits them mid-play."""
-    wait_until(
-        f"{n} steps stored", lambda: not bots.running() or step_count(database_url) >= n, 30
-    )
+    wait_until(f"{n} steps stored", lambda: not bots.running() or step_count(database_url) >= n, 30)
     assert bots.running(), "the bots finished before the fault"
 
 
-def check_summary(s: dict[str, Any]) -> None:
+def check_summary(s: dict[str, Any], episodes: int = EPISODES) -> None:
     """Every bot rode the fault out and finished; nothing lost, nothing unexplained."""
     assert s["errors"] == 0, s["error_samples"]
     assert (s["participants"], s["completed"]) == (N_BOTS, N_BOTS), s["error_samples"]
-    assert s["episodes"] == EPISODES
+    assert s["episodes"] == episodes
     assert (s["lost_steps"], s["acked_mismatch"]) == (0, 0)
     # every key sent (once as a first send) was in the end acknowledged
     assert s["steps"] == s["acked_keys"] == s["keys_sent"] > 0
