@@ -183,8 +183,15 @@ class PostgresRole:
     admin: sa.Engine  # autocommit, on the server URL's database
 
     def sql(self, statement: str) -> None:
-        with self.admin.connect() as conn:
-            conn.exec_driver_sql(statement)
+        """``statement`` as the superuser, in the test's database (autocommit)."""
+        engine = make_engine(
+            self.admin_url, isolation_level="AUTOCOMMIT", poolclass=sa.pool.NullPool
+        )
+        try:
+            with engine.connect() as conn:
+                conn.exec_driver_sql(statement)
+        finally:
+            engine.dispose()
 
     def app_backends(self) -> int:
         with self.admin.connect() as conn:
