@@ -24,6 +24,13 @@ The bot is also a checker: a ``step`` or ``ack`` for a key it never sent
 (``acked_mismatch``) and a key of an ended trial never acknowledged (``lost_steps``) are
 counted, and so is every frame the protocol module refuses to parse.
 
+A bot rides out a server that cannot answer for a while (docs/bots.md, "Riding out an
+outage"): refused or lost connections, closes other than the final ones, HTTP 5xx and
+failed writes are retried with a capped exponential backoff for up to ``outage_s``
+seconds; every HTTP call it makes is safe to repeat, and the join is sent once (again
+only if its answer never came). ``BotResult`` lists per episode the seqs sent and
+acknowledged, so a test can compare them with the database after a fault.
+
 Every bot stops by itself: a wall-clock limit (``timeout_s``) and a key budget
 (``max_keys``). Only loopback servers are allowed (:func:`check_loopback`).
 """
