@@ -54,11 +54,13 @@ def test_connections_terminated_and_logins_refused(
         wait_for_steps(postgres_role.admin_url, bots)
         role = postgres_role.role
         postgres_role.sql(f'ALTER ROLE "{role}" NOLOGIN')
-        postgres_role.sql(
-            "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-            f"WHERE usename = '{role}' AND pid <> pg_backend_pid()"
-        )
-        time.sleep(FAULT_S)
+        for _ in range(2):  # again after 0.5 s: a login that passed just before NOLOGIN
+            postgres_role.sql(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                f"WHERE usename = '{role}' AND pid <> pg_backend_pid()"
+            )
+            time.sleep(0.5)
+        time.sleep(FAULT_S - 1.0)
         assert postgres_role.app_backends() == 0  # no login got through meanwhile
         assert bots.running()
         postgres_role.sql(f'ALTER ROLE "{role}" LOGIN')

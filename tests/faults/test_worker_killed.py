@@ -29,6 +29,11 @@ SHORT_STUDY = STUDY.replace("trials_per_participant = 4", "trials_per_participan
 STARTED = re.compile(r"Started server process \[(\d+)\]")
 
 
+def _serving(log: Path) -> list[int]:
+    """The app processes that logged "Started server process" and are still alive."""
+    return [int(p) for p in STARTED.findall(log.read_text()) if Path(f"/proc/{p}").exists()]
+
+
 def _established_on(port: int) -> set[str]:
     """Socket inodes of the TCP connections accepted on ``port`` (IPv4, ESTABLISHED)."""
     inodes = set()
@@ -82,8 +87,8 @@ def test_one_of_two_app_processes_killed(tmp_path: Path, postgres_role: Postgres
     server = ServerProcess(study_file, postgres_role.url, log, settings=settings)
     url = server.start()
     try:
-        wait_until("two app processes", lambda: len(STARTED.findall(log.read_text())) == 2)
-        workers = [int(p) for p in STARTED.findall(log.read_text())]
+        wait_until("two app processes", lambda: len(_serving(log)) >= 2)
+        workers = _serving(log)
         bots = BotsThread(url)
         wait_for_steps(postgres_role.admin_url, bots)
         live = _established_on(server.port)
