@@ -48,3 +48,31 @@ def test_the_server_killed_and_restarted_on_sqlite(tmp_path: Path, study_file: P
     check_database(s, database_url)
     log = (tmp_path / "server.log").read_text()
     assert log.count("Started server process") == 2
+
+
+@pytest.mark.fault
+def test_the_server_not_up_yet_when_the_bots_arrive(tmp_path: Path, study_file: Path) -> None:
+    """The bots start against a port nothing listens on yet; ``assistlab serve`` is
+    started there 2 s later (the HTTP side of an outage: every bot is in its preview).
+
+    Observed: each bot's ``GET /healthz`` fails with ``ConnectError`` (connection
+    refused) and is retried with the backoff (9 to 13 times a bot, 56 to 76 in all: 2 s
+    before the start and 4 to 5 s more while the server imports and migrates on a loaded
+    machine) until the server answers; then the whole flow goes through.
+    """
+    database_url = f"sqlite:///{tmp_path / 'faults.db'}"
+    server = ServerProcess(study_file, database_url, tmp_path / "server.log", settings=SETTINGS)
+    bots = BotsThread(server.url)
+    try:
+        time.sleep(2.0)
+        assert bots.running()
+        server.start()
+        s = bots.result()
+    finally:
+        server.stop()
+    check_summary(s)
+    assert s["http_retries"] >= 6  # at least one retry per bot
+    assert all(b["http_retries"] >= 1 for b in s["per_bot"])
+    assert all("GET /healthz: ConnectError" in b["incidents"][0] for b in s["per_bot"])
+    assert s["reconnects"] == 0
+    check_database(s, database_url)
