@@ -21,9 +21,11 @@ def test_the_server_killed_and_restarted_on_sqlite(tmp_path: Path, study_file: P
     bots stored their first 150 steps; the same command on the same port 3 s later.
 
     Observed: every open socket ends without a close frame (the bots' close_codes
-    ``close no close frame``, one per bot still playing); reconnects meanwhile fail with
-    ``ConnectionRefusedError`` and, for a bot between trials or in its survey, HTTP calls
-    with ``ConnectError`` until the new process listens (about 1 s after it is started).
+    ``close no close frame``, one per bot: all 6 were playing); reconnects meanwhile fail
+    with ``ConnectionRefusedError`` (52 to 73 in all) until the new process listens,
+    4 to 6 s after it is started on a loaded machine (longest outage 7 to 9 s). No bot
+    was in an HTTP call at the kill in these runs (http_retries 0; the HTTP side is
+    test_the_server_not_up_yet_when_the_bots_arrive and test_lost_answers.py).
     The new process replays each running episode from the database: the keys committed
     before the kill come back in the hello's ``state.acked`` (acknowledged then, if their
     ``ack`` was lost with the process), the rest are re-sent and stored once.
