@@ -13,6 +13,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+import httpx2
 import pytest
 from websockets.exceptions import ConnectionClosedError
 from websockets.frames import Close as CloseFrame
@@ -367,3 +368,68 @@ def test_a_step_or_ack_for_a_key_never_sent_is_counted(monkeypatch: pytest.Monke
     bot, _ = _play(monkeypatch, server)
     assert bot.result.acked_mismatch == 1
     assert any("never sent" in e for e in bot.result.errors)
+
+
+def _http_bot(
+    monkeypatch: pytest.MonkeyPatch, handler: Callable[[httpx2.Request], httpx2.Response]
+) -> Bot:
+    """A bot whose HTTP calls go to ``handler`` (no server), quickly retried."""
+    real = httpx2.AsyncClient
+
+    def client(**kwargs: Any) -> httpx2.AsyncClient:
+        kwargs.pop("limits", None)
+        return real(transport=httpx2.MockTransport(handler), **kwargs)
+
+    monkeypatch.setattr(httpx2, "AsyncClient", client)
+    monkeypatch.setattr(bot_client, "BACKOFF_FIRST_S", 0.01)
+    return Bot(BotConfig(url="http://127.0.0.1:9", outage_s=2.0, backoff_max_s=0.05), 0)
+
+
+def test_a_repeated_join_that_is_refused_is_reported_not_raised(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The join's answer is lost (the server stored the place); the repeat is refused as
+    a server that wants proof of a re-join would: the bot ends with an error that says
+    so, and no exception escapes."""
+    joins: list[str] = []
+
+    def handler(request: httpx2.Request) -> httpx2.Response:
+        if request.url.path == "/healthz":
+            return httpx2.Response(200, json={"status": "ok"})
+        body = json.loads(request.content)
+        if body["assignment_id"] == bot_client.PREVIEW_ASSIGNMENT:
+            return httpx2.Response(409, json={"detail": "this is a preview"})
+        joins.append(body["worker_id"])
+        if len(joins) == 1:
+            raise httpx2.ReadError("the answer was lost", request=request)
+        return httpx2.Response(409, json={"detail": "a re-join must present the old token"})
+
+    bot = _http_bot(monkeypatch, handler)
+    r = asyncio.run(bot.run())
+    assert len(joins) == 2  # the same join, sent again once
+    assert (r.joined, r.completed, r.http_retries) == (False, False, 1)
+    assert len(r.errors) == 1
+    assert "a repeat of a join whose answer was lost was refused with 409" in r.errors[0]
+    assert "present the old token" in r.errors[0]
+
+
+def test_http_5xx_and_connection_errors_are_retried_until_the_outage_limit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    calls: list[str] = []
+
+    def handler(request: httpx2.Request) -> httpx2.Response:
+        calls.append(request.url.path)
+        if len(calls) % 2:
+            raise httpx2.ConnectError("refused", request=request)
+        return httpx2.Response(503, json={"status": "unavailable"})
+
+    bot = _http_bot(monkeypatch, handler)
+    t0 = time.perf_counter()
+    r = asyncio.run(bot.run())
+    assert 2.0 <= time.perf_counter() - t0 < 10
+    assert set(calls) == {"/healthz"}
+    assert r.http_retries == len(calls) - 1 > 5
+    assert len(r.errors) == 1
+    assert "outage_s 2" in r.errors[0]
+    assert "503" in r.errors[0] or "ConnectError" in r.errors[0]
