@@ -263,6 +263,7 @@ class Bot:
         self.write_failed_pending = False  # a write_failed came: pause before re-sending
         self.t0 = time.perf_counter()
         self.token = ""
+        self.assignment_id = f"{self.worker_id}-A"  # as sent; then as the join answers it
         self.phase = "preview"
 
     # -- the whole flow ----------------------------------------------------------------
@@ -380,7 +381,7 @@ class Bot:
             json={
                 "platform": self.cfg.platform,
                 "worker_id": self.worker_id,
-                "assignment_id": f"{self.worker_id}-A",
+                "assignment_id": self.assignment_id,
                 "hit_id": f"bot-{self.cfg.run_id}-HIT",
             },
         )
@@ -390,12 +391,15 @@ class Bot:
                 raise BotError(
                     f"join: a repeat of a join whose answer was lost was refused with "
                     f"{r.status_code} ({r.text[:200]}): the first may have taken the place, "
-                    "and the bot has no token to prove it is the same worker"
+                    "and the bot has no token or resume key to prove it is the same worker"
                 )
             raise BotError(f"join answered {r.status_code}: {r.text[:200]}")
         body = r.json()
         self.token = body["token"]
         self.result.participant = body.get("participant")
+        # the server may normalise the MTurk ids (trimmed, upper-case) and then names them
+        # in its answer: the submit's assignment id is checked against that
+        self.assignment_id = body.get("assignment_id") or self.assignment_id
         self.result.joined = True
         if repeated and body.get("resumed"):
             self.result.incidents.append("join: the repeated join resumed the place")
@@ -432,7 +436,7 @@ class Bot:
             raise BotError(f"submit left the status at {out.get('status')!r}")
         if self.cfg.platform == "mturk" and (
             out.get("mturk_action") != SANDBOX_ACTION
-            or out.get("assignment_id") != f"{self.worker_id}-A"
+            or out.get("assignment_id") != self.assignment_id
         ):
             raise BotError(f"submit gave the wrong form target: {out}")
         self.result.submitted = True

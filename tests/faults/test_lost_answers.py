@@ -98,13 +98,17 @@ def test_a_join_answered_into_the_void(
     monkeypatch: pytest.MonkeyPatch, served: tuple[str, str]
 ) -> None:
     """Both joins' first answers lost (the preview's and the real one's, after the
-    server stored the place): the bot sends the same join again right away. Today the
-    server resumes the place (201, ``resumed: true``, a new token; the lost one is
-    retired) and the bot goes on with the new token. Once a re-join must prove it is the
-    same client, the repeat is refused (409 or 403): then the bot must end with an
-    error that says so, not a crash, and no other bot may suffer."""
+    server stored the place): the bot sends the same join again right away.
+
+    Observed: a server that resumes a place only with its resume key (main with the
+    deploy branch's "a re-join must prove itself", in a trial merge) refuses the repeat
+    with 409 ("this assignment was started in another browser ..."): each bot ends with
+    an error that says so, not a crash. The server this branch started from resumed the
+    place on the ids (201, ``resumed: true``, a new token; the lost one retired) and the
+    bots went on with the new token and finished. Either is accepted, nothing else."""
     url, database_url = served
     s, lost = _lossy_bots(monkeypatch, url, {"/api/join"})
+    print("lost:", lost, "errors:", s["error_samples"])
     assert len(lost) == N * 2  # each bot's preview and join
     assert s["http_retries"] == N * 2
     if s["errors"] == 0:  # the server resumed the place
