@@ -625,6 +625,11 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
             host=settings.host,
             port=settings.port,
             workers=settings.workers,
+            # uvicorn's supervisor restarts a worker that does not answer its health
+            # check within this; its default (5 s) is shorter than a worker's start-up
+            # (importing the app: about 7 s on a loaded 2-core machine), so workers were
+            # killed while they started and two took up to 35 s to serve
+            timeout_worker_healthcheck=WORKER_HEALTHCHECK_S,
             log_level="info",
             log_config=logging_config,
             **websocket_options,
@@ -639,6 +644,9 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
             **websocket_options,
         )
     return 0
+
+
+WORKER_HEALTHCHECK_S = 30
 
 
 def _limits(settings: Any) -> dict[str, Any]:

@@ -159,6 +159,31 @@ function keepResumeKey(key) {
   }
 }
 
+/** 32 random bytes, URL-safe base64: a resume key. */
+function randomKey() {
+  const bytes = crypto.getRandomValues(new Uint8Array(32));
+  return btoa(String.fromCharCode(...bytes))
+    .replace(/\+/g, "-")
+    .replace(/\//g, "_")
+    .replace(/=+$/, "");
+}
+
+/** The key this page proposes for a new place under this assignment: kept before the
+ * join is sent, so a join repeated after a lost answer (a reload) proves itself. */
+function proposedKey() {
+  const name = `${workerKey()}:${(launch.assignment_id ?? "").trim()}:proposed`;
+  try {
+    let key = localStorage.getItem(name);
+    if (!key) {
+      key = randomKey();
+      localStorage.setItem(name, key);
+    }
+    return key;
+  } catch {
+    return randomKey(); // storage off: good for this page only
+  }
+}
+
 async function join(extraKey) {
   const keys = resumeKeys();
   if (extraKey) keys.push(extraKey);
@@ -170,7 +195,8 @@ async function join(extraKey) {
       assignment_id: launch.assignment_id,
       hit_id: launch.hit_id,
       external_session_id: launch.external_session_id,
-      resume_keys: keys.slice(-16),
+      resume_keys: keys.slice(-15),
+      new_key: proposedKey(),
     },
   });
   keepResumeKey(joined.resume_key);

@@ -40,6 +40,7 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import re
+import secrets
 import time
 from dataclasses import dataclass, field
 from typing import Annotated, Any, cast
@@ -243,6 +244,8 @@ class Bot:
         self.url = check_loopback(config.url)
         self.index = index
         self.worker_id = f"bot-{config.run_id}-{index}"
+        # the resume key this bot proposes at its join (docs/participants.md)
+        self.resume_key = secrets.token_urlsafe(32)
         self.result = BotResult(self.worker_id)
         self.rng = np.random.default_rng([config.seed, index])
         self.user: SimulatedUser = make_user(config.population, **config.user_params)
@@ -370,9 +373,11 @@ class Bot:
     async def _join(self, http: httpx2.AsyncClient) -> None:
         """Join once; the token is then kept for the whole flow (never a second join:
         a re-join must prove it is the same client). The one repeat is a join whose
-        answer never came (a connection lost, a 5xx): it is sent again as it was. If the
-        first one was stored after all, the server may refuse the repeat (409, 403): an
-        error of this bot, reported as such."""
+        answer never came (a connection lost, a 5xx): it is sent again as it was, with
+        the resume key the bot proposed (``new_key``, made before the first send, as the
+        study page does), so that if the first one was stored after all, the repeat
+        proves itself and resumes the place. A refusal (409, 403) is an error of this
+        bot, reported as such."""
         retries = self.result.http_retries
         r = await self._call(
             http,
@@ -383,6 +388,8 @@ class Bot:
                 "worker_id": self.worker_id,
                 "assignment_id": self.assignment_id,
                 "hit_id": f"bot-{self.cfg.run_id}-HIT",
+                "new_key": self.resume_key,
+                "resume_keys": [self.resume_key],
             },
         )
         repeated = self.result.http_retries > retries

@@ -70,6 +70,10 @@ class JoinRequest(BaseModel):
     resume_keys: list[Annotated[str, Field(max_length=64)]] = Field(default=[], max_length=16)
     """The resume keys this browser holds for the worker id (from earlier joins' answers,
     or a recovery code): the proof a join again needs (docs/participants.md)."""
+    new_key: str | None = Field(default=None, max_length=64)
+    """A resume key this client proposes for a new place (20 to 64 URL-safe base64
+    characters, random): kept by the client before it joins, so that a join repeated
+    after a lost answer proves itself; the server makes one when it is absent."""
 
 
 class Joined(BaseModel):
@@ -82,8 +86,9 @@ class Joined(BaseModel):
     """The worker id as the server normalised it (MTurk: trimmed, upper-case)."""
     assignment_id: str
     resume_key: str | None = None
-    """A new attempt's resume key: keep it (the page keeps it in localStorage) and send
-    it in ``resume_keys`` to join this attempt again; given once, never on a resume."""
+    """A new attempt's resume key (the client's ``new_key`` when it proposed one): keep it
+    (the page keeps it in localStorage) and send it in ``resume_keys`` to join this
+    attempt again; given once, never on a resume."""
 
 
 class Status(BaseModel):
@@ -189,6 +194,7 @@ def join(body: JoinRequest, request: Request, study: StudyDep, settings: Setting
                 external_session_id=body.external_session_id,
                 secret=settings.secret_key,
                 resume_keys=body.resume_keys,
+                new_key=body.new_key,
                 development=settings.env != "production",
             )
             if alloc.resumed:  # the old token is retired: its game sockets must close

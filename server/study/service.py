@@ -196,6 +196,7 @@ def allocate(
     external_session_id: str | None,
     secret: str,
     resume_keys: Sequence[str] = (),
+    new_key: str | None = None,
     development: bool = True,
 ) -> Allocation:
     """Give ``worker_id`` a place in ``study``, or hand back the place they have
@@ -209,7 +210,8 @@ def allocate(
     decides: ``admit`` gives a new place marked ``repeat_of``. :class:`PlatformRefused`
     for ``local``/``bot`` unless ``development``; :class:`AllocationError` for a preview
     or a bad id. A new place's :attr:`Allocation.resume_key` is set (once: only its hash
-    is stored).
+    is stored): ``new_key`` when the client proposed one (it keeps it before it joins,
+    so that a join repeated after a lost answer proves itself), else a fresh one.
     """
     if not development and platform in identity.DEVELOPMENT_PLATFORMS:
         raise PlatformRefused(
@@ -227,7 +229,14 @@ def allocate(
         raise AllocationError("worker id and assignment id are required")
     if assignment.upper() == PREVIEW_ASSIGNMENT:
         raise AllocationError("a HIT preview cannot start the study: accept the HIT first")
+    proposed = identity.key_hash(new_key) if new_key is not None else None
+    if new_key is not None and proposed is None:
+        raise AllocationError(
+            "new_key must be 20 to 64 characters of URL-safe base64 (A-Z, a-z, 0-9, - and _)"
+        )
     hashes = {h for h in map(identity.key_hash, resume_keys[: identity.MAX_KEYS]) if h}
+    if proposed is not None:
+        hashes.add(proposed)
     repo = Repository(session)
     # One allocation at a time per study: least-filled counts must see every earlier one.
     if repo.lock_study(study.id) is None:
@@ -242,14 +251,18 @@ def allocate(
                 "recovery code and enter it here"
             )
         return _resume(repo, existing, secret)
-    earlier = repo.attempts_of(worker, [study.id, *study.excluded_studies])
+    earlier = [  # other attempts (this one's row, if a concurrent join made it, is not)
+        p
+        for p in repo.attempts_of(worker, [study.id, *study.excluded_studies])
+        if (p.study_id, p.assignment_id) != (study.id, assignment)
+    ]
     proven = [p for p in earlier if _proven(p, hashes)]
     if proven or (earlier and study.repeat_workers == "refuse"):
         seen = (proven or earlier)[0].study_id
         where = "this study" if seen == study.id else f"study {seen!r}, which it excludes"
         raise RepeatWorker(f"worker already took part in {where}", study_id=seen)
 
-    key = identity.new_resume_key()
+    key = new_key if new_key is not None else identity.new_resume_key()
     participant = Participant(
         study_id=study.id,
         platform=platform,
@@ -264,7 +277,10 @@ def allocate(
     )
     if not repo.insert_participant(participant):
         # Another request for the same attempt committed first (a double click, two tabs):
-        # the key it was handed is the one that proves it, not ours.
+        # it resumes if it proves the winner (the page proposes one key per attempt)
+        winner = repo.find_attempt(study.id, worker, assignment)
+        if winner is not None and _proven(winner, hashes):
+            return _resume(repo, winner, secret)
         raise NeedsProof(
             "this assignment was just started by another request (a second tab or a double "
             "click): reload the page"

@@ -100,22 +100,18 @@ def test_a_join_answered_into_the_void(
     """Both joins' first answers lost (the preview's and the real one's, after the
     server stored the place): the bot sends the same join again right away.
 
-    Observed: a server that resumes a place only with its resume key (main with the
-    deploy branch's "a re-join must prove itself", in a trial merge) refuses the repeat
-    with 409 ("this assignment was started in another browser ..."): each bot ends with
-    an error that says so, not a crash. The server this branch started from resumed the
-    place on the ids (201, ``resumed: true``, a new token; the lost one retired) and the
-    bots went on with the new token and finished. Either is accepted, nothing else."""
+    The join carries the resume key the bot proposed before its first send
+    (``new_key``, as the study page does), so the server resumes the place it stored
+    for the lost answer (201, ``resumed: true``, a new token; the lost one retired) and
+    every bot goes on and finishes. (Before the page and the bots proposed their key, a
+    server that resumes a place only with its key refused the repeat with 409.)"""
     url, database_url = served
     s, lost = _lossy_bots(monkeypatch, url, {"/api/join"})
     print("lost:", lost, "errors:", s["error_samples"])
     assert len(lost) == N * 2  # each bot's preview and join
     assert s["http_retries"] == N * 2
-    if s["errors"] == 0:  # the server resumed the place
-        assert s["completed"] == N
-        for bot in s["per_bot"]:
-            assert "join: the repeated join resumed the place" in bot["incidents"]
-        check_database(s, database_url)
-    else:  # the server refused the repeat: reported as such
-        assert s["errors"] == N
-        assert all("a repeat of a join whose answer was lost" in e for e in s["error_samples"])
+    assert s["errors"] == 0, s["error_samples"]
+    assert s["completed"] == N
+    for bot in s["per_bot"]:
+        assert "join: the repeated join resumed the place" in bot["incidents"]
+    check_database(s, database_url)

@@ -291,3 +291,27 @@ def test_a_recovery_code_moves_the_attempt_to_a_new_browser(
     with pytest.raises(SystemExit):
         main([*argv, "--worker", "NOBODY", "--assignment", "assign1"])
     assert "no participant with worker 'NOBODY'" in capsys.readouterr().err
+
+
+def test_a_join_repeated_after_a_lost_answer_proves_itself_with_its_proposed_key(
+    client: TestClient,
+) -> None:
+    """The page (and the bots) propose the new place's key before the first send: a join
+    whose answer was lost, sent again, resumes the place it made."""
+    key = "p" * 20 + "-proposed_key-0123456789"
+    body = {"platform": "mturk", "worker_id": "A1LOST", "assignment_id": "A1", "new_key": key}
+    first = client.post("/api/join", json=body)
+    assert first.status_code == 201
+    assert first.json()["resume_key"] == key  # the proposed one, not another
+    again = client.post("/api/join", json=body)  # as if the first answer never came
+    assert again.status_code == 201, again.text
+    assert again.json()["resumed"] is True
+    assert again.json()["participant"] == first.json()["participant"]
+    # a proposal is no key to anyone else's place
+    other = client.post("/api/join", json={**body, "worker_id": "A1OTHER"})
+    assert other.status_code == 201
+    assert other.json()["participant"] != first.json()["participant"]
+    assert _join(client, worker="A1OTHER", assignment="A1", keys=[key]).status_code == 201
+    bad = client.post("/api/join", json={**body, "new_key": "short"})
+    assert bad.status_code == 422
+    assert "new_key must be 20 to 64 characters" in bad.json()["detail"]

@@ -416,7 +416,7 @@ def test_a_lost_allocation_race_asks_for_a_reload(
     """Two first joins of one attempt at once (a double click): the loser's insert
     conflicts, and since only the winner was handed the resume key, the loser is told
     to reload (the page then finds the winner's key in its storage)."""
-    _allocate(session, study, "W1", "A1")
+    winner = _allocate(session, study, "W1", "A1")
     lookups = iter([None])  # the first lookup misses the row, as a concurrent request would
     real = Repository.find_attempt
 
@@ -428,6 +428,10 @@ def test_a_lost_allocation_race_asks_for_a_reload(
         _allocate(session, study, "W1", "A1")
     session.rollback()
     assert session.scalar(sa.select(sa.func.count()).select_from(Participant)) == 1
+    # the page proposes one key per attempt: a loser that holds the winner's resumes it
+    lookups = iter([None])
+    again = _allocate(session, study, "W1", "A1", keys=[winner.resume_key])
+    assert (again.resumed, again.participant.id) == (True, winner.participant.id)
 
 
 def test_a_burst_of_simultaneous_joins_is_still_balanced(
