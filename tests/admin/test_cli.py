@@ -242,7 +242,7 @@ def test_every_admin_action_and_option_is_documented() -> None:
     actions = _actions(commands["admin"])
     assert set(actions) == {
         "create-token", "list-tokens", "revoke-token", "create-user", "list-users",
-        "disable-user",
+        "disable-user", "recovery-code",
     }  # fmt: skip
     for name, parser in actions.items():
         assert f"`assistlab admin {name}" in section, name
