@@ -169,7 +169,12 @@ def test_two_workers_log_json_and_one_scrape_counts_every_key(
     startup = [li for li in lines if li.startswith("assistlab: study")]
     assert len(startup) == 1
     assert "***" in startup[0]
-    parsed = [json.loads(li) for li in lines if not li.startswith("assistlab: study")]
+    # serve's own lines before the log starts: the start-up line, and in development the
+    # warning that the secret key is the placeholder (this server runs with it)
+    plain = [li for li in lines if li.startswith("assistlab: ")]
+    assert len(plain) == 2
+    assert plain[0].startswith("assistlab: warning: the secret key is the placeholder")
+    parsed = [json.loads(li) for li in lines if not li.startswith("assistlab: ")]
     assert all({"time", "level", "logger", "message"} <= set(p) for p in parsed)
     access = [p for p in parsed if p.get("path") is not None]
     page = [p for p in access if p["path"] == "/" and p["method"] == "GET"]
