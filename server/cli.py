@@ -676,6 +676,7 @@ def _limits(settings: Any) -> dict[str, Any]:
         "http": GuardedHttpTools,
         "timeout_keep_alive": settings.keep_alive_seconds,
         "limit_concurrency": settings.limit_concurrency,
+        "server_header": False,  # no `server: uvicorn` to tell a scanner what runs here
     }
 
 

@@ -180,6 +180,7 @@ def test_a_huge_request_head_gets_431(real_server: int) -> None:
     assert _raw(real_server, head).startswith(b"HTTP/1.1 431")
     ok = _raw(real_server, b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
     assert ok.startswith(b"HTTP/1.1 200"), ok[:200]
+    assert b"\r\nserver:" not in ok.lower()  # uvicorn's server header is off
 
 
 def test_a_validation_error_never_echoes_the_input(app_client: TestClient) -> None:
