@@ -203,7 +203,12 @@ def idle_prompt_and_timeout_behave_as_configured(
         " AND e.kind = 'idle' ORDER BY e.id",
         worker,
     )
-    assert [p for (p,) in phases] == ["prompt", "back", "prompt", "timeout", "abandoned"]
+    # the page's own events come over the game socket, in order; `abandoned` is stored
+    # by POST /api/abandon, sent at the same moment as the socket's `timeout`, and the
+    # two channels commit in either order (Firefox's run had `abandoned` first, by id)
+    got = [p for (p,) in phases]
+    assert got[:3] == ["prompt", "back", "prompt"], got
+    assert sorted(got[3:]) == ["abandoned", "timeout"], got
     outcomes = _rows(
         db,
         "SELECT e.outcome FROM episode e JOIN participant p ON e.participant_id = p.id"
