@@ -72,6 +72,9 @@ NEVER_EXPORTED_TABLES = {
     "researcher": "the console's accounts and their password hashes",
     "admin_session": "hashes of signed-in console sessions and their CSRF tokens",
     "login_attempt": "researchers' sign-in attempts: user names and network addresses",
+    "payment": "the payment ledger: accounting under raw worker ids (the console and "
+    "`assistlab mturk|prolific ledger` show it)",
+    "posting": "the HITs and Prolific studies posted: the platforms' own records",
 }
 NEVER_EXPORTED_COLUMNS = {
     "participant": {

@@ -32,8 +32,12 @@ from server.engine.maps import GridMap, MapError, bundled_maps, load_map
 from server.engine.world import WorldConfig
 
 __all__ = [
+    "REJECT_RULES",
     "Consent",
+    "Mturk",
     "Payment",
+    "Prolific",
+    "Review",
     "StudyConfig",
     "StudyConfigError",
     "SurveyItem",
@@ -139,6 +143,12 @@ class Payment(_Strict):
     reference_cost: float = Field(default=0.0, ge=0)
     """Total cost over the scored trials at which the bonus starts."""
 
+    spend_cap_usd: float | None = Field(default=None, gt=0)
+    """Most the study may commit on a recruiting platform, fees included: the rewards of
+    every HIT or Prolific study posted plus every bonus in the ledger, counted per
+    environment (MTurk's sandbox, live MTurk, Prolific). A spending command that would
+    pass it refuses; unset, live spending refuses too (the sandbox is unlimited)."""
+
     def bonus_usd(self, user_cost: float) -> float:
         """The bonus for a participant whose scored trials cost ``user_cost`` in total,
         rounded to cents."""
@@ -220,6 +230,106 @@ class Attention(_Strict):
                 f"idle_prompt_seconds ({self.idle_prompt_seconds} s)"
             )
         return self
+
+
+class Mturk(_Strict):
+    """The HIT ``assistlab mturk create-hit`` posts (docs/requester.md); its reward is
+    ``[payment] base_usd``. Each field can be overridden on the command line."""
+
+    title: str | None = Field(default=None, min_length=1, max_length=128)
+    """The HIT's title as workers see it in the list (unset: the study's ``name``)."""
+
+    description: str | None = Field(default=None, min_length=1, max_length=2000)
+    """The HIT's description (unset: ``[consent] description``)."""
+
+    keywords: list[Annotated[str, Field(min_length=1, max_length=40)]] = Field(
+        default_factory=lambda: ["game", "robot", "research"]
+    )
+    """Search keywords of the HIT."""
+
+    assignments: int = Field(default=9, ge=1, le=1_000_000)
+    """Assignments (participants) per HIT. 10 or more doubles MTurk's fee on the reward
+    (20% to 40%), so the default stays at 9: post several HITs instead."""
+
+    lifetime_hours: float = Field(default=72.0, gt=0, le=365 * 24)
+    """How long the HIT can be found and accepted, in hours."""
+
+    duration_minutes: int = Field(default=60, ge=1, le=365 * 24 * 60)
+    """How long a worker has from accepting the HIT to submitting it, in minutes (MTurk's
+    AssignmentDurationInSeconds); keep it well above ``[consent] minutes``."""
+
+    auto_approve_days: float = Field(default=3.0, ge=0, le=30)
+    """Days after a submission at which MTurk approves it by itself (and pays the
+    reward) if the researcher has not (MTurk's AutoApprovalDelayInSeconds)."""
+
+    min_approval_rate: int | None = Field(default=95, ge=0, le=100)
+    """Only workers whose approval rate is at least this (percent); unset: anyone."""
+
+    min_approved_hits: int | None = Field(default=100, ge=0)
+    """Only workers with at least this many approved HITs; unset: anyone."""
+
+    locales: list[Annotated[str, Field(pattern=r"^[A-Z]{2}(-[A-Z0-9]{1,3})?$")]] = Field(
+        default_factory=lambda: ["US"]
+    )
+    """Countries (ISO 3166 codes, ``US``; a subdivision as ``US-NY``) workers must be in;
+    empty: anywhere."""
+
+    frame_height: int = Field(default=0, ge=0, le=10_000)
+    """The ExternalQuestion's frame height in pixels (0: the whole window)."""
+
+
+class Prolific(_Strict):
+    """The Prolific study ``assistlab prolific create-study`` makes (docs/requester.md);
+    its reward is ``[payment] base_usd`` and its estimated time ``[consent] minutes``."""
+
+    title: str | None = Field(default=None, min_length=1, max_length=120)
+    """The study's title on Prolific (unset: the study's ``name``)."""
+
+    description: str | None = Field(default=None, min_length=1, max_length=2000)
+    """What Prolific shows before participants take part (unset: ``[consent] description``)."""
+
+    places: int = Field(default=20, ge=1, le=100_000)
+    """Participants the Prolific study takes (``total_available_places``)."""
+
+    devices: list[Literal["desktop", "tablet", "mobile"]] = Field(
+        default_factory=lambda: ["desktop"], min_length=1
+    )
+    """Devices allowed; the game needs a keyboard, so ``desktop`` only by default."""
+
+    fee_rate: float = Field(default=1 / 3, ge=0, le=2)
+    """Prolific's service fee as a fraction of what participants are paid (rewards and
+    bonuses); 1/3 is the academic rate at the time of writing. Check your account's rate:
+    it only feeds the spend cap and the cost estimates, Prolific charges what it charges."""
+
+
+REJECT_RULES = ("unknown", "not_completed", "screened_out")
+
+
+class Review(_Strict):
+    """Which submissions ``reject`` may reject (docs/requester.md). None by default:
+    rejecting harms a worker's record, so a study names every rule it applies."""
+
+    reject: list[Literal["unknown", "not_completed", "screened_out"]] = []
+    """Rules that mark a submission for rejection: ``unknown`` (submitted on the platform
+    but no participant here has that assignment), ``not_completed`` (the participant here
+    never finished the trials), ``screened_out`` (failed the controls check)."""
+
+    reason: str = Field(
+        default=(
+            "The task was not completed: the study's records show the trials were not "
+            "played to the end."
+        ),
+        min_length=1,
+        max_length=1024,
+    )
+    """The reason the worker reads with a rejection (``reject --reason`` overrides it)."""
+
+    bonus_reason: str = Field(
+        default="A bonus for efficient play in the robot game. Thank you for taking part!",
+        min_length=1,
+        max_length=1024,
+    )
+    """The message the worker reads with a bonus."""
 
 
 class Training(_Strict):
@@ -393,6 +503,15 @@ class StudyConfig(_Strict):
     payment: Payment = Payment()
     """Base pay and bonus rule."""
 
+    mturk: Mturk = Mturk()
+    """The HIT ``assistlab mturk create-hit`` posts."""
+
+    prolific: Prolific = Prolific()
+    """The Prolific study ``assistlab prolific create-study`` makes."""
+
+    review: Review = Review()
+    """Which submissions may be rejected, and what rejected and bonused workers read."""
+
     consent: Consent = Consent()
     """What the consent page says: the study, its duration, who runs it."""
     instructions: Instructions = Instructions()
@@ -449,7 +568,10 @@ class StudyConfig(_Strict):
     def to_toml(self) -> str:
         """The study as a study file; ``parse_study(c.to_toml(), ...) == c``."""
         data = self.model_dump(mode="json", exclude_none=True)
-        names = ("payment", "consent", "instructions", "attention", "training")
+        names = (
+            "payment", "mturk", "prolific", "review", "consent", "instructions", "attention",
+            "training",
+        )
         tables = {k: data.pop(k) for k in (*names, "survey")}
         lines = [f"{k} = {_toml_value(v)}" for k, v in data.items()]
         for name in names:

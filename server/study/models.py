@@ -114,6 +114,19 @@ KEYDOWN_REASONS = (
     "stopped",  # ignored: the game stopped (finished, or an error it cannot recover from)
 )
 
+# The requester side (docs/requester.md): where money is spent, and in which
+# environment of the platform (MTurk's sandbox spends nothing; Prolific has only ``live``).
+PAY_PLATFORMS = ("mturk", "prolific")
+ENVIRONMENTS = ("sandbox", "live")
+# A ledger row is written ``pending`` before the platform is asked to pay, and becomes
+# ``paid`` from its answer; ``cancelled`` only by a researcher, for a row that never paid.
+PAYMENT_KINDS = ("bonus",)
+PAYMENT_STATUSES = ("pending", "paid", "cancelled")
+# What a study posted on a platform: an MTurk HIT, the MTurk qualification that marks the
+# study's workers, or a Prolific study.
+POSTING_KINDS = ("hit", "qualification", "study")
+POSTING_STATUSES = ("pending", "created", "expired")
+
 # MTurk's WorkerId, AssignmentId and HITId are at most 64 characters, Prolific's ids 24.
 # PostgreSQL enforces the length and SQLite does not: validate lengths at the edge.
 EXTERNAL_ID = String(64)
@@ -856,4 +869,122 @@ class LoginAttempt(Base):
     succeeded: Mapped[bool] = mapped_column(Boolean, doc="whether it signed in")
     created_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, doc="when it was tried"
+    )
+
+
+class Payment(Base):
+    """The payment ledger: one row per bonus, written ``pending`` with its request token
+    before the platform is asked to pay, and marked ``paid`` from the answer, so a crash
+    at any point is retried with the same token and nothing is paid twice
+    (docs/requester.md)."""
+
+    __tablename__ = "payment"
+    __table_args__ = (
+        UniqueConstraint("participant_id", "kind", "environment"),
+        CheckConstraint(_in("platform", PAY_PLATFORMS), name="platform"),
+        CheckConstraint(_in("environment", ENVIRONMENTS), name="environment"),
+        CheckConstraint(_in("kind", PAYMENT_KINDS), name="kind"),
+        CheckConstraint(_in("status", PAYMENT_STATUSES), name="status"),
+        CheckConstraint("amount_cents > 0 AND fee_cents >= 0", name="amount"),
+        Index(None, "study_id", "status"),
+    )
+
+    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True, doc="row id")
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), doc="the study")
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participant.id"), doc="the participant paid"
+    )
+    platform: Mapped[str] = mapped_column(String(16), doc="`mturk` or `prolific`")
+    environment: Mapped[str] = mapped_column(
+        String(8), doc="`sandbox` (MTurk's sandbox: no real money) or `live`"
+    )
+    kind: Mapped[str] = mapped_column(String(16), default="bonus", doc="`bonus`")
+    worker_id: Mapped[str] = mapped_column(EXTERNAL_ID, doc="the platform's worker id paid")
+    assignment_id: Mapped[str] = mapped_column(
+        EXTERNAL_ID, doc="the assignment (MTurk) or submission (Prolific) paid for"
+    )
+    amount_cents: Mapped[int] = mapped_column(
+        Integer, doc="what the worker gets", info={"unit": "US cents"}
+    )
+    fee_cents: Mapped[int] = mapped_column(
+        Integer, doc="the platform's fee on it, as estimated when written", info={"unit": "US cents"}
+    )
+    token: Mapped[str] = mapped_column(
+        String(64),
+        unique=True,
+        doc="the request token sent with every attempt (MTurk's UniqueRequestToken): the "
+        "platform refuses a second payment under it",
+    )
+    status: Mapped[str] = mapped_column(
+        String(16), default="pending", doc="`pending`, `paid` or `cancelled`"
+    )
+    attempts: Mapped[int] = mapped_column(
+        Integer, default=0, doc="requests sent to the platform for it so far"
+    )
+    reason: Mapped[str] = mapped_column(Text, doc="the message the worker reads with it")
+    rule: Mapped[dict[str, Any]] = mapped_column(
+        JSON,
+        doc="how the amount was computed: the `[payment]` rule's figures and the "
+        "participant's scored cost",
+    )
+    external_id: Mapped[str | None] = mapped_column(
+        EXTERNAL_ID, doc="the platform's id of the payment, where it gives one (Prolific)"
+    )
+    error: Mapped[str | None] = mapped_column(Text, doc="the last failed attempt's error")
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the row was written"
+    )
+    sent_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="when the last request was about to be sent"
+    )
+    paid_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="when the platform's answer confirmed it"
+    )
+
+
+class Posting(Base):
+    """What a study posted on a platform: an MTurk HIT, the MTurk qualification that marks
+    its workers, or a Prolific study. A HIT or Prolific study commits its rewards (and
+    fees) against the spend cap; the row is written ``pending`` with its token first."""
+
+    __tablename__ = "posting"
+    __table_args__ = (
+        UniqueConstraint("platform", "environment", "external_id"),
+        CheckConstraint(_in("platform", PAY_PLATFORMS), name="platform"),
+        CheckConstraint(_in("environment", ENVIRONMENTS), name="environment"),
+        CheckConstraint(_in("kind", POSTING_KINDS), name="kind"),
+        CheckConstraint(_in("status", POSTING_STATUSES), name="status"),
+        Index(None, "study_id", "platform", "environment"),
+    )
+
+    id: Mapped[int] = mapped_column(BIG_ID, primary_key=True, autoincrement=True, doc="row id")
+    study_id: Mapped[str] = mapped_column(ForeignKey("study.id"), doc="the study")
+    platform: Mapped[str] = mapped_column(String(16), doc="`mturk` or `prolific`")
+    environment: Mapped[str] = mapped_column(String(8), doc="`sandbox` or `live`")
+    kind: Mapped[str] = mapped_column(
+        String(16), doc="`hit`, `qualification` (MTurk) or `study` (Prolific)"
+    )
+    external_id: Mapped[str | None] = mapped_column(
+        EXTERNAL_ID, doc="the platform's id (HITId, QualificationTypeId, Prolific study id)"
+    )
+    token: Mapped[str | None] = mapped_column(
+        String(64), unique=True, doc="the request token of its creation"
+    )
+    status: Mapped[str] = mapped_column(
+        String(16), default="pending", doc="`pending` (asked for), `created` or `expired`"
+    )
+    committed_cents: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        doc="rewards and fees it can cost at most (0 for a qualification)",
+        info={"unit": "US cents"},
+    )
+    details: Mapped[dict[str, Any]] = mapped_column(
+        JSON, doc="what was asked for: reward, places, title, lifetime, URL"
+    )
+    created_at: Mapped[datetime] = mapped_column(
+        UTCDateTime(), default=utcnow, doc="when the row was written"
+    )
+    expires_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime(), doc="when the platform stops offering it"
     )

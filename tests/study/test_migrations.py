@@ -41,7 +41,7 @@ from server.study.models import (
     TrainerRun,
 )
 
-HEAD = "0007"
+HEAD = "0008"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
