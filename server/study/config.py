@@ -278,6 +278,9 @@ class Mturk(_Strict):
     """The ExternalQuestion's frame height in pixels (0: the whole window)."""
 
 
+Device = Literal["desktop", "tablet", "mobile"]
+
+
 class Prolific(_Strict):
     """The Prolific study ``assistlab prolific create-study`` makes (docs/requester.md);
     its reward is ``[payment] base_usd`` and its estimated time ``[consent] minutes``."""
@@ -291,9 +294,7 @@ class Prolific(_Strict):
     places: int = Field(default=20, ge=1, le=100_000)
     """Participants the Prolific study takes (``total_available_places``)."""
 
-    devices: list[Literal["desktop", "tablet", "mobile"]] = Field(
-        default_factory=lambda: ["desktop"], min_length=1
-    )
+    devices: list[Device] = Field(default_factory=lambda: list[Device](["desktop"]), min_length=1)
     """Devices allowed; the game needs a keyboard, so ``desktop`` only by default."""
 
     fee_rate: float = Field(default=1 / 3, ge=0, le=2)
@@ -569,7 +570,13 @@ class StudyConfig(_Strict):
         """The study as a study file; ``parse_study(c.to_toml(), ...) == c``."""
         data = self.model_dump(mode="json", exclude_none=True)
         names = (
-            "payment", "mturk", "prolific", "review", "consent", "instructions", "attention",
+            "payment",
+            "mturk",
+            "prolific",
+            "review",
+            "consent",
+            "instructions",
+            "attention",
             "training",
         )
         tables = {k: data.pop(k) for k in (*names, "survey")}

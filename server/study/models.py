@@ -907,7 +907,9 @@ class Payment(Base):
         Integer, doc="what the worker gets", info={"unit": "US cents"}
     )
     fee_cents: Mapped[int] = mapped_column(
-        Integer, doc="the platform's fee on it, as estimated when written", info={"unit": "US cents"}
+        Integer,
+        doc="the platform's fee on it, as estimated when written",
+        info={"unit": "US cents"},
     )
     token: Mapped[str] = mapped_column(
         String(64),
