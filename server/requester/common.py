@@ -9,8 +9,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from server.report import text_table
-
 __all__ = ["confirm", "plan_text", "write_json"]
 
 
@@ -49,12 +47,9 @@ def plan_text(plan: dict[str, Any], *, dry_run: bool) -> str:
     env = plan["environment"]
     actions = plan["actions"]
     lines.append(f"{plan['verb']} ({env}): {head} {len(actions)} action(s)")
-    if actions:
-        keys = [k for k in actions[0] if k != "action"]
-        for a in actions[1:]:
-            keys += [k for k in a if k not in keys and k != "action"]
-        rows = [[str(a.get("action"))] + [_cell(a.get(k)) for k in keys] for a in actions]
-        lines += ["  " + line for line in text_table(["action", *keys], rows)]
+    for a in actions:
+        rest = ", ".join(f"{k} {_cell(v)}" for k, v in a.items() if k != "action")
+        lines.append(f"  {a.get('action')}: {rest}" if rest else f"  {a.get('action')}")
     if plan.get("spend_usd"):
         lines.append(f"new spending against the cap: ${plan['spend_usd']:.2f} (fees included)")
     if plan.get("pays_usd"):
@@ -67,7 +62,8 @@ def plan_text(plan: dict[str, Any], *, dry_run: bool) -> str:
     if done and not dry_run:
         lines.append(f"done: {len(done)}")
         for d in done:
-            lines.append("  " + ", ".join(f"{k}={_cell(v)}" for k, v in d.items()))
+            rest = ", ".join(f"{k} {_cell(v)}" for k, v in d.items() if k != "action")
+            lines.append(f"  {d.get('action', 'done')}: {rest}")
     return "\n".join(lines) + "\n"
 
 
