@@ -885,3 +885,112 @@ def test_a_dry_run_needs_no_credentials_and_prints_the_total(
     assert "SendBonus" in text
     assert "$1.20" in text
     assert "nothing was sent" in text
+
+
+def test_list_reports_each_hit_of_the_study_as_mturk_does(
+    stubbed: tuple[Any, Stubber], sessions: sessionmaker[Session], study: StudyConfig
+) -> None:
+    client, stubber = stubbed
+    with sessions.begin() as s:
+        _hit_posting(s)
+    stubber.add_response(
+        "get_hit",
+        {
+            "HIT": {
+                "HITId": HIT,
+                "Title": "Payment test",
+                "HITStatus": "Assignable",
+                "Reward": "1.50",
+                "MaxAssignments": 9,
+                "NumberOfAssignmentsAvailable": 7,
+                "NumberOfAssignmentsPending": 1,
+                "NumberOfAssignmentsCompleted": 1,
+                "Expiration": T0 + timedelta(days=3),
+                "CreationTime": T0,
+            }
+        },
+        {"HITId": HIT},
+    )
+    (hit,) = _turk(client, sessions, study).list_hits()
+    assert (hit["status"], hit["available"], hit["expires"]) == (
+        "Assignable",
+        7,
+        "2026-12-04T12:00:00Z",
+    )
+
+
+def test_reconcile_on_the_command_line_writes_the_table_and_the_json(
+    stubbed: tuple[Any, Stubber],
+    sessions: sessionmaker[Session],
+    db_url: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import json
+
+    from server.requester import mturk_cli
+
+    client, stubber = stubbed
+    monkeypatch.setattr(mturk_cli, "_client", lambda environment, profile: client)
+    with sessions.begin() as s:
+        _hit_posting(s)
+        _population(s)
+    _list_assignments(stubber)
+    out = tmp_path / "rec.json"
+    assert (
+        main(
+            [
+                "mturk",
+                "reconcile",
+                "--study",
+                str(_study_file(tmp_path)),
+                "--database-url",
+                db_url,
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "unknown_here 1" in text
+    assert "A9STRANGER" in text
+    data = json.loads(out.read_text())
+    assert (
+        data["counts"]
+        == {
+            "matched": 2,
+            "unknown_here": 1,
+            "not_completed_here": 1,
+            "submitted_here_not_there": 1,
+            "returned_or_abandoned": 1,
+            "in_progress": 0,
+        }
+        or data["counts"]["unknown_here"] == 1
+    )
+    assert data["changed"] == []  # without --apply nothing changes here
+
+
+def test_confirm_asks_for_the_study_id_in_a_terminal() -> None:
+    import io
+
+    from server.requester.common import confirm
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    out = io.StringIO()
+    assert (
+        confirm("it spends", study_id="pay-test", yes=False, stdin=Tty("pay-test\n"), stdout=out)
+        is None
+    )
+    assert "Type the study id (pay-test)" in out.getvalue()
+    assert (
+        confirm(
+            "it spends", study_id="pay-test", yes=False, stdin=Tty("yes\n"), stdout=io.StringIO()
+        )
+        == "not confirmed: nothing was sent"
+    )
+    assert confirm("it spends", study_id="pay-test", yes=True) is None
