@@ -957,18 +957,15 @@ def test_reconcile_on_the_command_line_writes_the_table_and_the_json(
     assert "unknown_here 1" in text
     assert "A9STRANGER" in text
     data = json.loads(out.read_text())
-    assert (
-        data["counts"]
-        == {
-            "matched": 2,
-            "unknown_here": 1,
-            "not_completed_here": 1,
-            "submitted_here_not_there": 1,
-            "returned_or_abandoned": 1,
-            "in_progress": 0,
-        }
-        or data["counts"]["unknown_here"] == 1
-    )
+    # the command's clock is today's: both attempts that never submitted are long past
+    # their deadline (T0 + 1 h)
+    assert data["counts"] == {
+        "matched": 2,
+        "unknown_here": 1,
+        "not_completed_here": 1,
+        "submitted_here_not_there": 1,
+        "returned_or_abandoned": 2,
+    }
     assert data["changed"] == []  # without --apply nothing changes here
 
 
