@@ -126,6 +126,16 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
+    # Refuse rather than forget a payment: a ledger that loses its rows pays twice.
+    bind = op.get_bind()
+    payments = bind.execute(sa.text("SELECT count(*) FROM payment")).scalar()
+    postings = bind.execute(sa.text("SELECT count(*) FROM posting")).scalar()
+    if payments or postings:
+        raise RuntimeError(
+            f"cannot downgrade below 0008: {payments} payment rows and {postings} postings "
+            "exist; the ledger is what keeps a bonus from being paid twice (revision 0007 "
+            "has no place for it)"
+        )
     with op.batch_alter_table("payment", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_payment_study_id_status"))
 

@@ -35,6 +35,8 @@ from server.study.models import (
     Keydown,
     ModelVersion,
     Participant,
+    Payment,
+    Posting,
     Step,
     Study,
     SurveyAnswer,
@@ -51,6 +53,8 @@ TABLES = TABLES_0001 | {
     "admin_session",
     "login_attempt",
     "keydown",
+    "payment",
+    "posting",
 }
 
 
@@ -585,3 +589,49 @@ def test_0007_normalises_the_stored_ids_and_refuses_collisions(db_url: str) -> N
     with pytest.raises(RuntimeError, match="participants p1 and p5 of study 's' are the same"):
         upgrade(db_url)
     assert current_revision(db_url) == "0006"
+
+
+def test_0008_refuses_a_downgrade_that_would_lose_the_payment_ledger(
+    engine: sa.Engine, db_url: str
+) -> None:
+    _study_with_participant(engine, status="approved")
+    with session_factory(engine)() as session:
+        session.add(
+            Payment(
+                study_id="s",
+                participant_id="p",
+                platform="mturk",
+                environment="sandbox",
+                worker_id="W",
+                assignment_id="A",
+                amount_cents=100,
+                fee_cents=20,
+                token="assistlab-t",
+                reason="r",
+                rule={},
+            )
+        )
+        session.add(
+            Posting(
+                study_id="s",
+                platform="mturk",
+                environment="sandbox",
+                kind="hit",
+                external_id="H",
+                status="created",
+                committed_cents=1620,
+                details={},
+            )
+        )
+        session.commit()
+    with pytest.raises(
+        RuntimeError, match="cannot downgrade below 0008: 1 payment rows and 1 postings"
+    ):
+        downgrade(db_url, "0007")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("DELETE FROM payment"))
+        conn.execute(sa.text("DELETE FROM posting"))
+    downgrade(db_url, "0007")
+    assert current_revision(db_url) == "0007"
+    assert {"payment", "posting"}.isdisjoint(sa.inspect(engine).get_table_names())
