@@ -300,6 +300,28 @@ class Mturk:
             exc.plan = plan  # type: ignore[attr-defined]
             raise
 
+    def balance(self) -> dict[str, Any]:
+        """The requester account's balance (the sandbox always reports $10,000)."""
+        answer = self._call("get_account_balance")
+        return {
+            "environment": self.environment,
+            "available_usd": answer.get("AvailableBalance"),
+            "on_hold_usd": answer.get("OnHoldBalance"),
+        }
+
+    def _check_balance(self, needed_cents: int) -> None:
+        """Live only: refuse before anything is sent when the account cannot pay
+        ``needed_cents`` (MTurk would refuse each request on its own, half way through)."""
+        if self.environment != "live" or needed_cents <= 0:
+            return
+        available = cents(self.balance()["available_usd"] or "0")
+        if available < needed_cents:
+            raise ledger.Refused(
+                f"the MTurk account has ${dollars(available)} available and this needs "
+                f"${dollars(needed_cents)} (fees included): add funds on "
+                "requester.mturk.com first. Nothing was sent."
+            )
+
     def _postings(self, session: Session, kind: str) -> list[Posting]:
         return list(
             session.scalars(
@@ -539,6 +561,7 @@ class Mturk:
             )
         if dry_run:
             return plan
+        self._check_balance(plan.spend_cents)
         self.block(dry_run=False)
         qual_id = self._qualification_id()
         with self.sessions() as session, session.begin():
@@ -926,6 +949,7 @@ class Mturk:
             self._check(session, plan, f"{len(new)} new bonus(es)")
         if dry_run:
             return plan
+        self._check_balance(plan.moves_cents)
         reason = self.study.review.bonus_reason
         with self.sessions() as session, session.begin():
             self._check(session, plan, f"{len(new)} new bonus(es)")

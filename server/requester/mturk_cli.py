@@ -137,6 +137,7 @@ def add_parser(sub: Any) -> _Parser:
         "deadline returned",
     )
     verb("ledger", "the study's payment ledger (this environment)")
+    verb("balance", "the requester account's available balance")
     approve = verb("approve", "approve the submissions of participants who finished")
     approve.add_argument("--feedback", metavar="TEXT", help="a message the workers read")
     reject = verb("reject", "reject the submissions the study's [review] rules mark")
@@ -257,6 +258,12 @@ def _dispatch(
             data = [ledger.payment_dict(r) for r in rows]
             summary = ledger.ledger_summary(rows)
         return {"payments": data, "summary": summary, "_text": _format_ledger(data, summary)}
+    if verb == "balance":
+        b = turk.balance()
+        text = f"MTurk {b['environment']}: ${b['available_usd']} available"
+        if b["on_hold_usd"]:
+            text += f", ${b['on_hold_usd']} on hold"
+        return {**b, "_text": text + "\n"}
     if verb == "approve":
         return dict(turk.approve(dry_run=dry_run, feedback=args.feedback).as_dict())
     if verb == "reject":

@@ -991,3 +991,15 @@ def test_confirm_asks_for_the_study_id_in_a_terminal() -> None:
         == "not confirmed: nothing was sent"
     )
     assert confirm("it spends", study_id="pay-test", yes=True) is None
+
+
+def test_live_spending_is_refused_before_any_write_when_the_balance_is_short(
+    stubbed: tuple[Any, Stubber], sessions: sessionmaker[Session], study: StudyConfig
+) -> None:
+    client, stubber = stubbed
+    stubber.add_response("get_account_balance", {"AvailableBalance": "10.00"}, {})
+    turk = Mturk(client, sessions, study, "live")
+    with pytest.raises(ledger.Refused, match=r"\$10\.00 available and this needs \$16\.20"):
+        turk.create_hit(hit_spec(study, URL), dry_run=False)
+    with sessions() as s:
+        assert s.scalar(sa.select(sa.func.count()).select_from(Posting)) == 0
