@@ -120,6 +120,7 @@ COMMAND_MODULES: dict[str, str] = {
     "export": "server.admin.export_cli",
     "results": "server.admin.results_cli",
     "mturk": "server.requester.mturk_cli",
+    "rehearse": "server.requester.rehearse_cli",
 }
 
 
