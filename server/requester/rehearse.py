@@ -593,7 +593,12 @@ def costs(
     }
 
 
-def _notes(study: StudyConfig, results: Mapping[str, Any], wall: Mapping[str, Any]) -> list[str]:
+def _notes(
+    study: StudyConfig,
+    results: Mapping[str, Any],
+    wall: Mapping[str, Any],
+    cost: Mapping[str, Mapping[str, Any]] | None = None,
+) -> list[str]:
     notes = []
     if study.training.include_bots:
         notes.append("the study file already trains on bots ([training] include_bots = true)")
@@ -624,6 +629,18 @@ def _notes(study: StudyConfig, results: Mapping[str, Any], wall: Mapping[str, An
             f"({wall['minutes_per_participant']:.1f} min) is over [consent] minutes "
             f"({wall['consent_minutes']}): the consent page promises less than it takes"
         )
+    cap = study.payment.spend_cap_usd
+    for platform, c in (cost or {}).items():
+        if cap is None:
+            notes.append(
+                f"{platform}: [payment] spend_cap_usd is unset, so `assistlab {platform}` "
+                "will refuse to spend real money: set it above the total"
+            )
+        elif c["total_cents"] > round(cap * 100):
+            notes.append(
+                f"warning: {platform}'s estimated total ${c['total_usd']:.2f} is over "
+                f"[payment] spend_cap_usd (${cap:.2f}): the cap would stop the study early"
+            )
     return notes
 
 
@@ -673,11 +690,11 @@ def assemble(
         "results": results,
         "conditions": per_round(results, study.conditions),
         "wall_time": wall,
-        "cost": costs(study, bonuses, options.platforms),
+        "cost": (cost := costs(study, bonuses, options.platforms)),
         "bonuses_usd": bonuses,
         "paid_participants": len(paid),
         "per_participant": [dict(p) for p in people],
-        "notes": _notes(study, results, wall),
+        "notes": _notes(study, results, wall, cost),
         "bots": bots,
     }
 

@@ -362,6 +362,22 @@ def test_notes_say_what_the_rehearsal_changed_and_what_went_wrong() -> None:
     assert "EXCEEDED" in format_rehearsal(report)
     idle = _report(_study(), people, rows=[_row(0, "learned", 3.0, 30.0)], accepted=0)
     assert "accepted no learned version" in " ".join(idle["notes"])
+    assert "spend_cap_usd is unset" in " ".join(idle["notes"])
+
+
+def test_a_total_over_the_spend_cap_is_flagged() -> None:
+    people = [_person(i, 40, 1.0) for i in range(10)]  # MTurk: 10 x (1.50 + 0.30 + 1.20)
+    study = _study()
+    tight = study.model_copy(
+        update={"payment": study.payment.model_copy(update={"spend_cap_usd": 29.99})}
+    )
+    notes = " ".join(_report(tight, people)["notes"])
+    assert "mturk's estimated total $" in notes
+    assert "over [payment] spend_cap_usd ($29.99)" in notes
+    roomy = study.model_copy(
+        update={"payment": study.payment.model_copy(update={"spend_cap_usd": 1000.0})}
+    )
+    assert "spend_cap" not in " ".join(_report(roomy, people)["notes"])
 
 
 def test_the_rehearsal_copy_trains_on_bots_and_keeps_relative_maps(tmp_path: Path) -> None:
