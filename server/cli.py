@@ -119,6 +119,7 @@ COMMAND_MODULES: dict[str, str] = {
     "admin": "server.admin.cli",
     "export": "server.admin.export_cli",
     "results": "server.admin.results_cli",
+    "prolific": "server.requester.prolific_cli",
 }
 
 
