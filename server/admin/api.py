@@ -27,6 +27,7 @@ from server.admin.schemas import (
     ModelList,
     ParticipantDetail,
     ParticipantPage,
+    PaymentPage,
     RunList,
     StepList,
     Summary,
@@ -35,8 +36,11 @@ from server.admin.schemas import (
 from server.deps import SettingsDep, StudyDep, reading, transaction
 from server.engine import CONDITIONS
 from server.study.models import (
+    ENVIRONMENTS,
     EPISODE_OUTCOMES,
     PARTICIPANT_STATUSES,
+    PAY_PLATFORMS,
+    PAYMENT_STATUSES,
     PLATFORMS,
     TRAINER_RUN_STATUSES,
 )
@@ -232,6 +236,29 @@ def get_trainer_runs(
     run_status = _choice("status", status, TRAINER_RUN_STATUSES)
     with _work(request) as session:
         return service.list_runs(session, study.id, status=run_status, limit=limit)
+
+
+@router.get("/payments")
+def get_payments(
+    principal: ReadDep,
+    request: Request,
+    study: StudyDep,
+    settings: SettingsDep,
+    platform: Annotated[str | None, Query(description="mturk or prolific")] = None,
+    environment: Annotated[str | None, Query(description="sandbox or live")] = None,
+    status: Annotated[str | None, Query(description="pending, paid or cancelled")] = None,
+) -> PaymentPage:
+    """The payment ledger (bonuses), oldest first, with its totals; raw worker and
+    assignment ids for write scope only."""
+    f = {
+        "platform": _choice("platform", platform, PAY_PLATFORMS),
+        "environment": _choice("environment", environment, ENVIRONMENTS),
+        "status": _choice("status", status, PAYMENT_STATUSES),
+    }
+    with _work(request) as session:
+        return service.list_payments(
+            session, study.id, **f, secret_key=settings.secret_key, raw=principal.can_write
+        )
 
 
 @router.post("/train", status_code=202)

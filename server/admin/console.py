@@ -26,7 +26,14 @@ from server.admin.auth import Principal, ReadDep
 from server.admin.sessions import COOKIE_NAME, SESSION_LIFETIME, close_session, sign_in
 from server.deps import transaction
 from server.engine.assist import CONDITIONS
-from server.study.models import EPISODE_OUTCOMES, PARTICIPANT_STATUSES, PLATFORMS
+from server.study.models import (
+    ENVIRONMENTS,
+    EPISODE_OUTCOMES,
+    PARTICIPANT_STATUSES,
+    PAY_PLATFORMS,
+    PAYMENT_STATUSES,
+    PLATFORMS,
+)
 
 __all__ = ["LOGIN_CSRF_COOKIE", "router"]
 
@@ -38,6 +45,7 @@ PAGES = (  # the nav bar: path, label, page name
     ("/admin/episodes", "Episodes", "episodes"),
     ("/admin/models", "Models", "models"),
     ("/admin/curves", "Learning curves", "curves"),
+    ("/admin/payments", "Payments", "payments"),
 )
 
 
@@ -242,6 +250,9 @@ def _choices(request: Request) -> dict[str, Any]:
         "outcomes": EPISODE_OUTCOMES,
         "conditions": CONDITIONS,
         "study_conditions": request.app.state.study.conditions,
+        "pay_platforms": PAY_PLATFORMS,
+        "environments": ENVIRONMENTS,
+        "payment_statuses": PAYMENT_STATUSES,
     }
 
 
@@ -261,6 +272,7 @@ router.add_api_route(
 router.add_api_route("/episodes", _page("episodes", "admin/episodes.html"), methods=["GET"])
 router.add_api_route("/models", _page("models", "admin/models.html"), methods=["GET"])
 router.add_api_route("/curves", _page("curves", "admin/curves.html"), methods=["GET"])
+router.add_api_route("/payments", _page("payments", "admin/payments.html"), methods=["GET"])
 
 
 @router.get("/episodes/{episode_id}", response_class=HTMLResponse)

@@ -27,6 +27,9 @@ __all__ = [
     "ParticipantDetail",
     "ParticipantItem",
     "ParticipantPage",
+    "PaymentOut",
+    "PaymentPage",
+    "PaymentTotals",
     "PlayingOut",
     "ReplayStep",
     "RunList",
@@ -320,3 +323,49 @@ class Summary(BaseModel):
     episodes: EpisodeCounts
     active_versions: ActiveVersions
     last_run: TrainerRunOut | None
+
+
+class PaymentOut(BaseModel):
+    """A ``payment`` row of the ledger (docs/data.md): a worker by pseudonym, and the raw
+    ``worker_id`` and ``assignment_id`` for a write-scope principal only."""
+
+    id: int
+    participant_id: str
+    platform: str
+    environment: str
+    kind: str
+    worker_pseudonym: str
+    worker_id: str | None = Field(default=None, exclude_if=_hidden_when_none)
+    assignment_id: str | None = Field(default=None, exclude_if=_hidden_when_none)
+    amount_cents: int
+    fee_cents: int
+    status: str
+    attempts: int
+    token: str
+    reason: str
+    external_id: str | None
+    error: str | None
+    created_at: datetime
+    sent_at: datetime | None
+    paid_at: datetime | None
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def uncertain(self) -> bool:
+        """Sent to be paid and never confirmed: check the platform before paying again."""
+        return self.status == "pending" and self.sent_at is not None and self.paid_at is None
+
+
+class PaymentTotals(BaseModel):
+    rows: int
+    amount_cents: int
+    fee_cents: int
+
+
+class PaymentPage(BaseModel):
+    """The ledger's rows (oldest first) and their totals: ``summary`` by
+    ``"platform/environment"`` and status, ``totals`` by status over all of them."""
+
+    items: list[PaymentOut]
+    summary: dict[str, dict[str, PaymentTotals]]
+    totals: dict[str, PaymentTotals]

@@ -30,6 +30,9 @@ from server.admin.schemas import (
     ParticipantDetail,
     ParticipantItem,
     ParticipantPage,
+    PaymentOut,
+    PaymentPage,
+    PaymentTotals,
     PlayingOut,
     Position,
     ReplayStep,
@@ -42,6 +45,7 @@ from server.admin.schemas import (
 )
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, World
 from server.engine.maps import MODE_NAMES
+from server.requester import ledger
 from server.study.config import StudyConfig
 from server.study.models import Participant, utcnow
 from server.study.play import EngineCache
@@ -57,6 +61,7 @@ __all__ = [
     "list_participants",
     "list_runs",
     "list_models",
+    "list_payments",
     "participant_detail",
     "request_training",
     "summary",
@@ -255,4 +260,63 @@ def request_training(session: Session, study_id: str, *, requested_by: str) -> T
     run = runs.request_fit(session, study_id, requested_by=requested_by)
     return TrainRequested(
         run=run.id, status=run.status, requested_at=run.requested_at, requested_by=run.requested_by
+    )
+
+
+def list_payments(
+    session: Session,
+    study_id: str,
+    *,
+    platform: str | None,
+    environment: str | None,
+    status: str | None,
+    secret_key: str,
+    raw: bool,
+) -> PaymentPage:
+    """The study's payment ledger, oldest first, filtered, with its totals (read only:
+    the requester commands write it, docs/prolific.md)."""
+    rows = ledger.ledger_rows(session, study_id, platform=platform, environment=environment)
+    if status is not None:
+        rows = [r for r in rows if r.status == status]
+    items = []
+    for r in rows:
+        fields: dict[str, Any] = {
+            c: getattr(r, c)
+            for c in (
+                "id",
+                "participant_id",
+                "platform",
+                "environment",
+                "kind",
+                "amount_cents",
+                "fee_cents",
+                "status",
+                "attempts",
+                "token",
+                "reason",
+                "external_id",
+                "error",
+                "created_at",
+                "sent_at",
+                "paid_at",
+            )
+        }
+        fields["worker_pseudonym"] = pseudonymise(secret_key, r.study_id, r.worker_id)
+        if raw:  # write scope only, as in the participant list
+            fields.update(worker_id=r.worker_id, assignment_id=r.assignment_id)
+        items.append(PaymentOut.model_validate(fields))
+    summary = ledger.ledger_summary(rows)
+    totals: dict[str, dict[str, int]] = {}
+    for by_status in summary.values():
+        for state, t in by_status.items():
+            acc = totals.setdefault(state, {"rows": 0, "amount_cents": 0, "fee_cents": 0})
+            for k in acc:
+                acc[k] += t[k]
+    return PaymentPage(
+        items=items,
+        summary={
+            where: {state: PaymentTotals(**t) for state, t in by.items()}
+            for where, by in summary.items()
+        },
+        totals={state: PaymentTotals(**t) for state, t in totals.items()},
     )

@@ -42,6 +42,7 @@ PAGES = (
     "/admin/episodes/some-episode",
     "/admin/models",
     "/admin/curves",
+    "/admin/payments",
 )
 
 
