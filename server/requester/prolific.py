@@ -102,6 +102,8 @@ MAX_PAGES = 500
 # compared after normalising case, "_" and "-" to spaces ("TIMED-OUT" -> "TIMED OUT").
 SUBMITTED = ("AWAITING REVIEW", "APPROVED", "REJECTED", "PARTIALLY APPROVED")
 AWAITING = "AWAITING REVIEW"
+# Who approve may approve: finished here and not rejected here.
+APPROVABLE = ("completed", "submitted", "approved", "bonused")
 
 
 class ProlificError(Refused):
@@ -747,7 +749,7 @@ def plan_approve(session: Session, study: StudyConfig, client: ProlificClient) -
     for row, sub, p in _categorise(session, study, client):
         if sub is None or sub.status != AWAITING:
             continue
-        if row.category == "matched" and p is not None and p.status in FINISHED_STATUSES:
+        if row.category == "matched" and p is not None and p.status in APPROVABLE:
             items.append(ReviewItem(sub.id, sub.prolific_study, sub.worker, p, None))
         else:
             skipped.append(row)
@@ -823,7 +825,8 @@ def _review(
         session.commit()
         result.done.append(item)
         if progress is not None:
-            progress(f"{plan.action.lower()}d {item.submission} ({item.worker})")
+            done = "approved" if plan.action == "APPROVE" else "rejected"
+            progress(f"{done} {item.submission} ({item.worker})")
     return result
 
 
@@ -862,6 +865,7 @@ class BonusPlan:
     resume: list[Payment]  # pending rows to set up and/or pay (nothing was sent to pay)
     uncertain: list[Payment]  # pay was sent, no answer recorded: never paid again here
     no_bonus: list[Participant]  # approved, but the rule gives them nothing
+    no_study: list[Participant]  # approved, but without a Prolific STUDY_ID to pay under
     new_cents: int  # amounts and fees of the new rows
     total_after_cents: int
 
@@ -883,9 +887,12 @@ def plan_bonus(session: Session, study: StudyConfig) -> BonusPlan:
     pending = [r for r in rows if r.status == "pending"]
     uncertain = [r for r in pending if r.sent_at is not None and r.paid_at is None]
     resume = [r for r in pending if r.sent_at is None]
-    new, none = [], []
+    new, none, no_study = [], [], []
     for p in _participants(session, study.id):
         if p.status not in ledger.BONUS_STATUSES or p.id in paid_for:
+            continue
+        if not p.hit_id:
+            no_study.append(p)
             continue
         due = ledger.bonus_due(session, study, p, platform=PLATFORM)
         if due.amount_cents <= 0:
@@ -901,7 +908,7 @@ def plan_bonus(session: Session, study: StudyConfig) -> BonusPlan:
         new_cents=new_cents,
         what=f"bonuses for {len(new)} participant{'s' if len(new) != 1 else ''}",
     )
-    return BonusPlan(new, resume, uncertain, none, new_cents, total)
+    return BonusPlan(new, resume, uncertain, none, no_study, new_cents, total)
 
 
 @dataclass

@@ -450,6 +450,11 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
             sys.stdout.write(format_table(("", "participant", "worker", "bonus", "fee"), lines))
         if plan.no_bonus:
             _say(f"{len(plan.no_bonus)} approved participant(s) earned no bonus")
+        for p in plan.no_study:
+            _say(
+                f"skipped: participant {p.id} ({p.worker_id}) has no Prolific STUDY_ID here, "
+                "so no bonus can be set up for it"
+            )
         for r in plan.uncertain:
             _say(
                 f"uncertain: payment {r.id} ({_usd(r.amount_cents)} to {r.worker_id}, Prolific "

@@ -34,7 +34,13 @@ from server.bots.local import local_server
 from server.bots.runner import run_bots
 from server.db import make_engine, session_factory
 from tests.browser.conftest import watched_page
-from tests.browser.test_console import PASSWORD, USER, _add_learned_version, _bots
+from tests.browser.test_console import (
+    PASSWORD,
+    USER,
+    _add_learned_version,
+    _add_payments,
+    _bots,
+)
 from tests.browser.test_console import STUDY as CONSOLE_STUDY
 from tests.browser.test_flow import (
     READY_OR_SURVEY,
@@ -301,6 +307,7 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
             engine.dispose()
         _bots(base, 3, seed=1)
         _add_learned_version(url, 1, 1)
+        _add_payments(url)
         yield {"url": base, "db": db}
 
 
@@ -364,6 +371,7 @@ def test_the_console_s_pages_have_no_serious_violations(
             "/admin/episodes",
             "/admin/models",
             "/admin/curves",
+            "/admin/payments",
         ], links  # a new page in the nav bar: check it below too
 
         for path in ("participants", "episodes"):
@@ -401,6 +409,11 @@ def test_the_console_s_pages_have_no_serious_violations(
         page.goto(f"{base}/admin/curves")
         page.wait_for_function("() => document.body.dataset.loaded === '1'")
         audit.check("console learning curves")
+
+        page.goto(f"{base}/admin/payments")
+        page.wait_for_function("() => document.querySelector('#payments').dataset.loaded === '1'")
+        assert page.locator("#payments tbody tr").count() == 3
+        audit.check("console payments")
 
         # an account of scope read: its bar carries a "read only" badge
         page.click("#sign-out")

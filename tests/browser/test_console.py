@@ -30,7 +30,8 @@ from server.admin.users import create_user
 from server.bots.local import local_server
 from server.bots.runner import run_bots
 from server.db import make_engine, session_factory
-from server.study.models import ModelVersion, utcnow
+from server.requester.ledger import request_token
+from server.study.models import ModelVersion, Participant, Payment, utcnow
 from tests.browser._bidi import Tab
 from tests.browser.test_firefox import firefox, tab  # noqa: F401  (fixtures)
 
@@ -98,6 +99,71 @@ def _add_learned_version(url: str, version: int, dagger_round: int) -> None:
                     activated_at=utcnow(),
                 )
             )
+    finally:
+        engine.dispose()
+
+
+def _add_payments(url: str, study_id: str = "console-test") -> list[int]:
+    """Ledger rows for the first three participants, as the requester commands leave
+    them: one bonus paid on Prolific, one sent and never confirmed (uncertain), one
+    pending in MTurk's sandbox after a refusal."""
+    engine = make_engine(url)
+    now = utcnow()
+    kinds: list[dict[str, Any]] = [
+        {
+            "platform": "prolific",
+            "environment": "live",
+            "status": "paid",
+            "attempts": 1,
+            "sent_at": now,
+            "paid_at": now,
+            "external_id": "6571f0c2bb1e4d0a9f3e2d11",
+        },
+        {
+            "platform": "prolific",
+            "environment": "live",
+            "status": "pending",
+            "attempts": 1,
+            "sent_at": now,
+            "external_id": "6571f0c2bb1e4d0a9f3e2d12",
+            "error": "no answer from Prolific (POST .../pay/): ReadTimeout",
+        },
+        {
+            "platform": "mturk",
+            "environment": "sandbox",
+            "status": "pending",
+            "attempts": 1,
+            "error": "MTurk refused SendBonus: insufficient funds",
+        },
+    ]
+    try:
+        with session_factory(engine).begin() as s:
+            people = (
+                s.query(Participant)
+                .filter_by(study_id=study_id)
+                .order_by(Participant.created_at)
+                .limit(len(kinds))
+                .all()
+            )
+            rows = []
+            for i, (p, kind) in enumerate(zip(people, kinds, strict=False)):
+                row = Payment(
+                    study_id=study_id,
+                    participant_id=p.id,
+                    kind="bonus",
+                    worker_id=p.worker_id,
+                    assignment_id=p.assignment_id,
+                    amount_cents=85 + 15 * i,
+                    fee_cents=28 + 5 * i,
+                    token=request_token(study_id, p.id, "bonus", kind["environment"]),
+                    reason="A bonus for efficient play in the robot game.",
+                    rule={"bonus_usd": (85 + 15 * i) / 100},
+                    **kind,
+                )
+                s.add(row)
+                rows.append(row)
+            s.flush()
+            return [r.id for r in rows]
     finally:
         engine.dispose()
 
@@ -512,3 +578,29 @@ def test_firefox_signs_in_watches_live_and_steps_a_replay(
         ).fetchone()[0]
     assert signed >= 1
     assert n_steps >= 2
+
+
+def test_the_payments_page_shows_the_ledger_and_its_totals(
+    page: Any, console_server: dict[str, Any], shots: Path
+) -> None:
+    ids = _add_payments(console_server["database_url"])
+    _sign_in(page, console_server, "/admin/payments")
+    page.wait_for_function("() => document.querySelector('#payments').dataset.loaded === '1'")
+    assert page.locator("#payments tbody tr").count() == len(ids) == 3
+    assert page.inner_text("#tile-paid") == "$0.85"
+    assert page.inner_text("#tile-pending") == "$2.15"
+    assert page.inner_text("#tile-uncertain") == "1"
+    uncertain = page.locator(f"#payments tr[data-payment='{ids[1]}']")
+    assert "uncertain" in uncertain.inner_text()
+    assert "ReadTimeout" in uncertain.inner_text()
+    assert page.locator("#payment-summary tbody tr").count() == 3
+    assert page.get_attribute("nav a[aria-current='page']", "href") == "/admin/payments"
+    page.screenshot(path=str(shots / "console-payments.png"), full_page=True)
+    page.select_option("#payment-filters select[name=platform]", "mturk")
+    page.click("#payment-filters button[type=submit]")
+    page.wait_for_function(
+        "() => document.querySelector('#payments').dataset.loaded === '1'"
+        " && document.querySelector('#payments').dataset.count === '1'"
+    )
+    assert page.url.endswith("/admin/payments?platform=mturk")
+    assert page.inner_text("#tile-paid") == "$0.00"
