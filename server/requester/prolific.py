@@ -219,11 +219,15 @@ class ProlificClient:
                 next_url = None
         return out
 
-    # https://docs.prolific.com/api-reference/studies/create-study (a draft study)
+    # A draft study: POST studies/ (the guide https://docs.prolific.com/documentation/core-concepts/reviewing-submissions-and-rewards);
+    # the fields as https://docs.prolific.com/api-reference/studies/get-study lists them,
+    # completion_codes as Prolific's own CLI sends them (github.com/prolific-oss/cli,
+    # model/study.go: code, code_type, actions)
     def create_study(self, body: dict[str, Any]) -> dict[str, Any]:
         return dict(self.request("POST", "studies/", json=body))
 
-    # https://docs.prolific.com/api-reference/studies (list all studies)
+    # https://docs.prolific.com/api-reference/studies ("list all studies"); whether each
+    # result carries internal_name is not documented there: _find_draft copes
     def list_studies(self) -> list[dict[str, Any]]:
         return self._pages("studies/")
 
@@ -231,13 +235,15 @@ class ProlificClient:
     def get_study(self, study_id: str) -> dict[str, Any]:
         return dict(self.request("GET", f"studies/{study_id}/"))
 
-    # https://docs.prolific.com/api-reference/studies/publish-study (a transition)
+    # POST studies/{id}/transition/ (the guide above; action PUBLISH as Prolific's CLI
+    # sends it, model/study.go TransitionStudyPublish)
     def publish_study(self, study_id: str) -> dict[str, Any]:
         return dict(
             self.request("POST", f"studies/{study_id}/transition/", json={"action": "PUBLISH"})
         )
 
-    # https://docs.prolific.com/api-reference/studies/get-study-submissions
+    # https://docs.prolific.com/api-reference/studies/get-study-submissions (paged with
+    # limit/offset as Prolific's CLI does, client/client.go GetSubmissions)
     def list_submissions(self, study_id: str) -> list[dict[str, Any]]:
         return self._pages(f"studies/{study_id}/submissions/")
 
@@ -662,7 +668,7 @@ def _categorise(
             note=note,
         )
         out.append((row, sub, p))
-    listed = set(ids)
+    listed = {i.lower() for i in ids}
     for p in participants:
         if p.id in seen or (p.hit_id or "").lower() not in listed:
             continue
@@ -949,7 +955,12 @@ def _pay(
         session.commit()
         # A set-up pays nothing: one whose answer was lost is never paid, so setting up
         # again after a crash here is safe.
-        answer = client.create_bonus(prolific_study, _bonus_csv(row))
+        try:
+            answer = client.create_bonus(prolific_study, _bonus_csv(row))
+        except ProlificError as exc:
+            row.error = str(exc)  # nothing was set up that could pay: a rerun tries again
+            session.commit()
+            raise
         if not answer.get("id"):
             raise ProlificError(f"Prolific set the bonus up but gave no id: {answer}")
         row.external_id = str(answer["id"])

@@ -100,7 +100,8 @@ REJECTION_CATEGORIES = {
     "OTHER",
 }
 # POST /api/v1/studies/: each field we send and its type
-# (https://docs.prolific.com/api-reference/studies/create-study)
+# (https://docs.prolific.com/api-reference/studies/get-study lists them; Prolific's CLI,
+# github.com/prolific-oss/cli model/study.go, sends the same)
 STUDY_FIELDS: dict[str, type | tuple[type, ...]] = {
     "name": str,
     "internal_name": str,
@@ -957,3 +958,26 @@ def test_ledger_prints_the_rows_and_totals(
         "amount_cents": 100,
         "fee_cents": 33,
     }
+
+
+def test_bonus_skips_a_participant_without_a_prolific_study_id(
+    env: Env, capsys: pytest.CaptureFixture[str]
+) -> None:
+    seed_posting(env)
+    with env.session() as s:
+        p = Participant(
+            study_id=env.study.id,
+            platform="prolific",
+            worker_id="aa01",
+            assignment_id="se01",
+            hit_id=None,
+            external_session_id="se01",
+            condition="timeopt",
+            status="approved",
+        )
+        s.add(p)
+        s.commit()
+    assert run(env, "bonus", "--yes") == 0
+    assert "has no Prolific STUDY_ID" in capsys.readouterr().out
+    assert env.fake.calls == []
+    assert env.rows(Payment) == []
