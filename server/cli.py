@@ -121,6 +121,7 @@ COMMAND_MODULES: dict[str, str] = {
     "results": "server.admin.results_cli",
     "mturk": "server.requester.mturk_cli",
     "rehearse": "server.requester.rehearse_cli",
+    "prolific": "server.requester.prolific_cli",
 }
 
 
