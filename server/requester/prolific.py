@@ -614,13 +614,57 @@ class _Sub:
         return _status(self.data.get("status"))
 
 
+class SnapshotClient:
+    """Prolific's submissions as the last real read stored them on each study's
+    ``posting`` row (``details["snapshot"]``): what dry runs plan from, so that a dry run
+    sends no request at all. Anything else it is asked is refused."""
+
+    def __init__(self, session: Session, study_id: str) -> None:
+        self.snapshots: dict[str, list[dict[str, Any]]] = {}
+        self.taken_at: list[str] = []
+        for posting in _postings(session, study_id):
+            if posting.external_id:
+                self.snapshots[str(posting.external_id)] = list(posting.details.get("snapshot", []))
+                if posting.details.get("snapshot_at"):
+                    self.taken_at.append(str(posting.details["snapshot_at"]))
+
+    @property
+    def as_of(self) -> str | None:
+        """When the oldest of the snapshots was taken (None: never)."""
+        return min(self.taken_at) if self.taken_at else None
+
+    def list_submissions(self, study_id: str) -> list[dict[str, Any]]:
+        return self.snapshots.get(study_id, [])
+
+    def __getattr__(self, name: str) -> Any:
+        raise Refused(f"a dry run sends no request to Prolific (it was asked for {name})")
+
+
+def _store_snapshot(
+    session: Session, study_id: str, listed: dict[str, list[dict[str, Any]]]
+) -> None:
+    """Keep what Prolific listed on each study's posting, for later dry runs."""
+    now = utcnow().isoformat().replace("+00:00", "Z")
+    for posting in _postings(session, study_id):
+        if posting.external_id in listed:
+            posting.details = {
+                **posting.details,
+                "snapshot": listed[str(posting.external_id)],
+                "snapshot_at": now,
+            }
+    session.commit()
+
+
 def _categorise(
-    session: Session, study: StudyConfig, client: ProlificClient
+    session: Session, study: StudyConfig, client: ProlificClient | SnapshotClient
 ) -> list[tuple[ReconcileRow, _Sub | None, Participant | None]]:
     ids = _created_ids(session, study.id)
     participants = _participants(session, study.id)
     session.commit()  # no transaction open while Prolific answers
-    subs = [_Sub(pid, s) for pid in ids for s in client.list_submissions(pid)]
+    fetched = {pid: client.list_submissions(pid) for pid in ids}
+    if not isinstance(client, SnapshotClient):
+        _store_snapshot(session, study.id, fetched)
+    subs = [_Sub(pid, s) for pid in ids for s in fetched[pid]]
     by_key: dict[tuple[str, str], Participant] = {}
     for each in participants:
         by_key.setdefault(
@@ -747,7 +791,9 @@ def _reward(session: Session, study: StudyConfig) -> int:
     return cents(study.payment.base_usd)
 
 
-def plan_approve(session: Session, study: StudyConfig, client: ProlificClient) -> ReviewPlan:
+def plan_approve(
+    session: Session, study: StudyConfig, client: ProlificClient | SnapshotClient
+) -> ReviewPlan:
     """The submissions awaiting review on Prolific whose participant here played the
     trials to the end. Reads Prolific's submissions; changes nothing."""
     reward = _reward(session, study)
@@ -763,7 +809,11 @@ def plan_approve(session: Session, study: StudyConfig, client: ProlificClient) -
 
 
 def plan_reject(
-    session: Session, study: StudyConfig, client: ProlificClient, *, reason: str | None = None
+    session: Session,
+    study: StudyConfig,
+    client: ProlificClient | SnapshotClient,
+    *,
+    reason: str | None = None,
 ) -> ReviewPlan:
     """The submissions awaiting review that a ``[review] reject`` rule marks, with the
     message Prolific sends the participant. Refuses without a rule (none is applied by

@@ -334,8 +334,24 @@ def _reconcile(args: argparse.Namespace, parser: _Parser) -> int:
 
 def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
     from server.requester import prolific
-    from server.requester.report import format_table
 
+    if args.dry_run:
+        # plan from what the last reconcile (or approve, reject) read: no request at all
+        with _database(args, parser) as (session, study):
+            snapshot = prolific.SnapshotClient(session, study.id)
+            if action == "approve":
+                plan = prolific.plan_approve(session, study, snapshot)
+            else:
+                plan = prolific.plan_reject(session, study, snapshot, reason=args.reason)
+            as_of = snapshot.as_of
+            _say(
+                f"dry run: Prolific's submissions as read at {as_of} (run `assistlab prolific "
+                "reconcile` for a fresh read)"
+                if as_of
+                else "dry run: Prolific's submissions were never read here: run `assistlab "
+                "prolific reconcile` first (a dry run sends no request)"
+            )
+            return _show_review(plan, action, dry_run=True)
     with _database(args, parser) as (session, study), _client(args) as client:
         if action == "approve":
             plan = prolific.plan_approve(session, study, client)
@@ -345,33 +361,8 @@ def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
         if not plan.items:
             _say(f"nothing to {action}")
             return 0
-        sys.stdout.write(
-            format_table(
-                ("submission", "worker", "participant", "here", "rule"),
-                (
-                    (
-                        i.submission,
-                        i.worker,
-                        i.participant.id if i.participant else None,
-                        i.participant.status if i.participant else None,
-                        i.rule,
-                    )
-                    for i in plan.items
-                ),
-            )
-        )
+        _show_review(plan, action, dry_run=False)
         n = len(plan.items)
-        if action == "approve":
-            _say(
-                f"approving {n} submission{'s' if n != 1 else ''} pays "
-                f"{_usd(n * plan.reward_cents)} in rewards (committed when the study was "
-                "created, so already counted against the spend cap)"
-            )
-        else:
-            _say(f"message to each participant: {plan.message}")
-        if args.dry_run:
-            _say("dry run: nothing sent, nothing written")
-            return 0
         if not _confirm(
             args,
             parser,
@@ -385,6 +376,42 @@ def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
         for note in result.notes:
             _say(f"note: {note}")
         _say(f"{verb}ed {len(result.done)} submission{'s' if len(result.done) != 1 else ''}")
+    return 0
+
+
+def _show_review(plan: Any, action: str, *, dry_run: bool) -> int:
+    """Print a review plan (the submissions, the money or the message); 0."""
+    from server.requester.report import format_table
+
+    if not plan.items:
+        _say(f"nothing to {action}")
+        return 0
+    sys.stdout.write(
+        format_table(
+            ("submission", "worker", "participant", "here", "rule"),
+            (
+                (
+                    i.submission,
+                    i.worker,
+                    i.participant.id if i.participant else None,
+                    i.participant.status if i.participant else None,
+                    i.rule,
+                )
+                for i in plan.items
+            ),
+        )
+    )
+    n = len(plan.items)
+    if action == "approve":
+        _say(
+            f"approving {n} submission{'s' if n != 1 else ''} pays "
+            f"{_usd(n * plan.reward_cents)} in rewards (committed when the study was "
+            "created, so already counted against the spend cap)"
+        )
+    else:
+        _say(f"message to each participant: {plan.message}")
+    if dry_run:
+        _say("dry run: nothing sent, nothing written")
     return 0
 
 

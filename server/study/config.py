@@ -317,13 +317,14 @@ class Review(_Strict):
 
     reason: str = Field(
         default=(
-            "The task was not completed: the study's records show the trials were not "
-            "played to the end."
+            "The task was not completed: the study's records show that the game's trials "
+            "were not played to the end, so the work cannot be accepted."
         ),
         min_length=1,
         max_length=1024,
     )
-    """The reason the worker reads with a rejection (``reject --reason`` overrides it)."""
+    """The reason the worker reads with a rejection (``reject --reason`` overrides it);
+    Prolific takes no message under 100 characters."""
 
     bonus_reason: str = Field(
         default="A bonus for efficient play in the robot game. Thank you for taking part!",

@@ -688,9 +688,19 @@ def test_approve_approves_those_who_finished(
     reviewed: tuple[Env, dict[str, str]], capsys: pytest.CaptureFixture[str]
 ) -> None:
     env, ids = reviewed
+    # a dry run sends no request at all: before any read it has nothing to plan from
     assert run(env, "approve", "--dry-run") == 0
-    assert env.fake.writes() == []  # a dry run only reads
-    assert "$4.00 in rewards" in capsys.readouterr().out
+    assert env.fake.calls == []
+    assert "run `assistlab prolific reconcile` first" in capsys.readouterr().out
+    # reconcile reads Prolific's submissions and keeps them: the dry run plans from that
+    assert run(env, "reconcile") == 0
+    reads = len(env.fake.calls)
+    capsys.readouterr()
+    assert run(env, "approve", "--dry-run") == 0
+    assert len(env.fake.calls) == reads
+    out = capsys.readouterr().out
+    assert "$4.00 in rewards" in out
+    assert "submissions as read at" in out
     assert run(env, "approve", "--yes") == 0
     writes = env.fake.writes()
     assert [(c.path, c.body) for c in writes] == [
