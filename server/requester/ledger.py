@@ -44,7 +44,6 @@ __all__ = [
     "ledger_rows",
     "ledger_summary",
     "mark_paid",
-    "payment_dict",
     "payment_for",
     "pending_payment",
     "request_token",
@@ -257,32 +256,3 @@ def ledger_summary(rows: Sequence[Payment]) -> dict[str, Any]:
         s["amount_cents"] += r.amount_cents
         s["fee_cents"] += r.fee_cents
     return out
-
-
-def payment_dict(row: Payment) -> dict[str, Any]:
-    """A ledger row as JSON-ready values (amounts in dollars as strings, as paid)."""
-
-    def iso(v: datetime | None) -> str | None:
-        return None if v is None else v.isoformat().replace("+00:00", "Z")
-
-    return {
-        "id": row.id,
-        "participant_id": row.participant_id,
-        "platform": row.platform,
-        "environment": row.environment,
-        "kind": row.kind,
-        "worker_id": row.worker_id,
-        "assignment_id": row.assignment_id,
-        "amount_usd": dollars(row.amount_cents),
-        "fee_usd": dollars(row.fee_cents),
-        "status": row.status,
-        "attempts": row.attempts,
-        "token": row.token,
-        "external_id": row.external_id,
-        "reason": row.reason,
-        "rule": row.rule,
-        "error": row.error,
-        "created_at": iso(row.created_at),
-        "sent_at": iso(row.sent_at),
-        "paid_at": iso(row.paid_at),
-    }

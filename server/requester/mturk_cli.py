@@ -226,6 +226,7 @@ def _dispatch(
 ) -> dict[str, Any]:
     from server.requester import ledger
     from server.requester.mturk import hit_spec
+    from server.requester.report import format_ledger, format_summary, ledger_json
 
     if verb == "create-hit":
         spec = hit_spec(
@@ -255,9 +256,9 @@ def _dispatch(
             rows = ledger.ledger_rows(
                 session, study.id, platform="mturk", environment=turk.environment
             )
-            data = [ledger.payment_dict(r) for r in rows]
             summary = ledger.ledger_summary(rows)
-        return {"payments": data, "summary": summary, "_text": _format_ledger(data, summary)}
+            text = format_ledger(rows) + format_summary(summary)
+            return {**ledger_json(rows, summary), "_text": text}
     if verb == "balance":
         b = turk.balance()
         text = f"MTurk {b['environment']}: ${b['available_usd']} available"
@@ -347,33 +348,3 @@ def _format_reconcile(rec: dict[str, Any]) -> str:
     for c in rec["changed"]:
         text += f"changed {c['participant_id']}: {c['from']} -> {c['to']}\n"
     return text
-
-
-def _format_ledger(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
-    from server.report import text_table
-
-    if not rows:
-        return "the ledger is empty: no bonus was written yet\n"
-    cols = ("status", "id", "worker", "assignment", "bonus", "fee", "attempts", "paid at", "error")
-    table = [
-        [
-            r["status"],
-            str(r["id"]),
-            r["worker_id"],
-            r["assignment_id"],
-            r["amount_usd"],
-            r["fee_usd"],
-            str(r["attempts"]),
-            r["paid_at"] or "",
-            r["error"] or "",
-        ]
-        for r in rows
-    ]
-    lines = text_table(cols, table)
-    for key, by in summary.items():
-        for status, s in sorted(by.items()):
-            lines.append(
-                f"{key} {status}: {s['rows']} row(s), ${s['amount_cents'] / 100:.2f} "
-                f"+ ${s['fee_cents'] / 100:.2f} fees"
-            )
-    return "\n".join(lines) + "\n"

@@ -1003,3 +1003,43 @@ def test_live_spending_is_refused_before_any_write_when_the_balance_is_short(
         turk.create_hit(hit_spec(study, URL), dry_run=False)
     with sessions() as s:
         assert s.scalar(sa.select(sa.func.count()).select_from(Posting)) == 0
+
+
+def test_the_ledger_command_lists_the_rows_and_totals(
+    stubbed: tuple[Any, Stubber],
+    sessions: sessionmaker[Session],
+    study: StudyConfig,
+    db_url: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import json
+
+    client, stubber = stubbed
+    pid = _approved(sessions)
+    _send_bonus(stubber, ledger.request_token("pay-test", pid, "bonus", "sandbox"))
+    _turk(client, sessions, study).bonus(dry_run=False)
+    out = tmp_path / "ledger.json"
+    assert (
+        main(
+            [
+                "mturk",
+                "ledger",
+                "--study",
+                str(_study_file(tmp_path)),
+                "--database-url",
+                db_url,
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "A1MATCHED" in text
+    assert "mturk/sandbox  paid" in text
+    data = json.loads(out.read_text())
+    assert [(r["status"], r["amount_cents"], r["fee_cents"]) for r in data["rows"]] == [
+        ("paid", 100, 20)
+    ]
+    assert data["summary"]["mturk/sandbox"]["paid"]["rows"] == 1
