@@ -352,8 +352,15 @@ class PaymentOut(BaseModel):
     @computed_field  # type: ignore[prop-decorator]
     @property
     def uncertain(self) -> bool:
-        """Sent to be paid and never confirmed: check the platform before paying again."""
-        return self.status == "pending" and self.sent_at is not None and self.paid_at is None
+        """A Prolific bonus sent to be paid and never confirmed: check the platform before
+        paying again. (An MTurk row like it is not: the next ``assistlab mturk bonus``
+        resends it under the same UniqueRequestToken, which MTurk pays only once.)"""
+        return (
+            self.platform == "prolific"
+            and self.status == "pending"
+            and self.sent_at is not None
+            and self.paid_at is None
+        )
 
 
 class PaymentTotals(BaseModel):

@@ -59,6 +59,8 @@ def _ledger(app: FastAPI, client: TestClient) -> dict[str, str]:
         environment="sandbox",
         amount_cents=50,
         fee_cents=10,
+        attempts=1,
+        sent_at=now,
     )
     return {"a": a, "b": b, "c": c}
 
@@ -80,7 +82,8 @@ def test_read_scope_sees_the_ledger_with_pseudonyms_and_totals(
     assert first["uncertain"] is False
     assert items[1]["uncertain"] is True
     assert items[1]["error"] == "ReadTimeout"
-    assert items[2]["uncertain"] is False  # pending, never sent
+    # sent and unconfirmed too, but on MTurk: the next run resends it under its token
+    assert items[2]["uncertain"] is False
     assert data["summary"] == {
         "prolific/live": {
             "paid": {"rows": 1, "amount_cents": 100, "fee_cents": 33},
