@@ -819,6 +819,7 @@ class Mturk:
         there = self._snapshot_or_fetch(dry_run)
         plan = self._review_plan("approve", there)
         if dry_run:
+            plan.notes.append(self._snapshot_note())
             return plan
         for action in plan.actions:
             params: dict[str, Any] = {"AssignmentId": action["assignment_id"]}
@@ -842,7 +843,7 @@ class Mturk:
         plan = self._review_plan("reject", there)
         text = reason or self.study.review.reason
         if dry_run:
-            plan.notes.append(f"workers would read: {text!r}")
+            plan.notes += [self._snapshot_note(), f"workers would read: {text!r}"]
             return plan
         for action in plan.actions:
             params = {"AssignmentId": action["assignment_id"], "RequesterFeedback": text}
@@ -851,6 +852,23 @@ class Mturk:
                 self._record_decision(action["participant_id"], "rejected")
             plan.done.append({**action, "outcome": outcome})
         return plan
+
+    def _snapshot_note(self) -> str:
+        with self.sessions() as session:
+            times = [
+                str(p.details["reconciled_at"])
+                for p in self._postings(session, "hit")
+                if p.details.get("reconciled_at")
+            ]
+        if not times:
+            return (
+                "MTurk's assignments were never read here: run `assistlab mturk reconcile` "
+                "first (a dry run sends no request)"
+            )
+        return (
+            f"planned from MTurk's assignments as read at {min(times)} (`assistlab mturk "
+            "reconcile` reads them afresh)"
+        )
 
     def _snapshot_or_fetch(self, dry_run: bool) -> dict[str, dict[str, Any]]:
         if not dry_run:

@@ -448,6 +448,13 @@ def test_reconcile_sorts_every_assignment_and_participant_into_its_category(
         snapshot = s.scalar(sa.select(Posting).where(Posting.kind == "hit"))
         assert snapshot is not None
         assert set(snapshot.details["snapshot"]) == {"ASG1", "ASG9", "ASG3", "ASG6"}
+    # the dry runs of approve and reject plan from it, with no request (none is stubbed)
+    turk = _turk(client, sessions, study)
+    approve = turk.approve(dry_run=True)
+    assert [a["assignment_id"] for a in approve.actions] == ["ASG1"]
+    assert "planned from MTurk's assignments as read at" in approve.notes[0]
+    reject = turk.reject(dry_run=True)
+    assert sorted(a["assignment_id"] for a in reject.actions) == ["ASG3", "ASG9"]
 
 
 # --- approve, reject --------------------------------------------------------------------
@@ -762,6 +769,7 @@ def test_every_dry_run_makes_no_request_and_changes_nothing(
     assert [a["action"] for a in plans[0].actions][-1] == "CreateHIT"
     assert plans[4].actions[0]["bonus_usd"] == "1.00"
     assert plans[5].actions == [{"action": "UpdateExpirationForHIT", "hit_id": HIT}]
+    assert "never read here: run `assistlab mturk reconcile` first" in plans[2].notes[0]
     with sessions() as s:
         assert s.scalar(sa.select(sa.func.count()).select_from(Payment)) == 0
         assert s.scalar(sa.select(sa.func.count()).select_from(Posting)) == 1
