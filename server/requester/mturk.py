@@ -960,8 +960,9 @@ class Mturk:
         counted (``attempts``, ``sent_at``) before it goes out; the answer marks the row
         ``paid``. A pending row is sent again with the same token, which MTurk refuses to
         pay twice: that refusal, confirmed by ListBonusPayments, marks it paid. MTurk
-        keeps a token 24 hours, so a row last sent more than ``stale_after`` ago is first
-        looked up with ListBonusPayments and only sent if MTurk has no such bonus."""
+        keeps a token 24 hours, so a row never sent from this ledger, or last sent more
+        than ``stale_after`` ago, is first looked up with ListBonusPayments and only sent
+        if MTurk has no such bonus for the assignment."""
         plan, new, _ = self.bonus_plan()
         with self.sessions() as session:
             self._check(session, plan, f"{len(new)} new bonus(es)")
@@ -1005,7 +1006,11 @@ class Mturk:
             "bonus_usd": dollars(row.amount_cents),
             "token": row.token,
         }
-        if row.sent_at is not None and self.now() - row.sent_at > stale_after:
+        # The token protects a resend for 24 hours. A row never sent from this ledger may
+        # still have been paid (a database restored from an older backup, a bonus paid by
+        # hand), and one sent long ago is past its token's life: for both, MTurk's own
+        # list of the assignment's bonuses is asked first.
+        if row.sent_at is None or self.now() - row.sent_at > stale_after:
             if self._bonus_on_mturk(row):
                 self._mark(payment_id, paid=True, note=None)
                 return {**result, "outcome": "paid already (found by ListBonusPayments)"}
@@ -1023,8 +1028,8 @@ class Mturk:
             )
         except _client_errors() as exc:
             code, message = _error_code(exc)
-            if row.attempts > 0 or row.sent_at is not None:
-                # a retry: MTurk refuses a token it has paid under; make sure it is that
+            if row.sent_at is not None:
+                # a resend: MTurk refuses a token it has paid under; make sure it is that
                 if self._bonus_on_mturk(row):
                     self._mark(payment_id, paid=True, note=None)
                     return {**result, "outcome": "paid already (MTurk knew the token)"}

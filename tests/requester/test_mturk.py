@@ -583,6 +583,7 @@ def test_bonus_is_computed_from_the_rule_and_the_stored_trials_and_paid_once(
     client, stubber = stubbed
     pid = _approved(sessions)
     token = ledger.request_token("pay-test", pid, "bonus", "sandbox")
+    _list_bonuses(stubber, paid=False)  # MTurk has no bonus for the assignment yet
     _send_bonus(stubber, token)
     turk = _turk(client, sessions, study)
     plan = turk.bonus(dry_run=False)
@@ -613,6 +614,7 @@ def test_a_crash_after_the_bonus_request_is_retried_with_the_same_token_and_pays
     client, stubber = stubbed
     pid = _approved(sessions)
     token = ledger.request_token("pay-test", pid, "bonus", "sandbox")
+    _list_bonuses(stubber, paid=False)
     _send_bonus(stubber, token)  # MTurk pays...
 
     def crash(*args: Any, **kwargs: Any) -> None:
@@ -651,6 +653,7 @@ def test_a_request_that_never_reached_mturk_is_sent_again_and_paid(
     client, stubber = stubbed
     pid = _approved(sessions)
     token = ledger.request_token("pay-test", pid, "bonus", "sandbox")
+    _list_bonuses(stubber, paid=False)
     stubber.add_client_error(
         "send_bonus",
         "ServiceUnavailable",
@@ -688,6 +691,7 @@ def test_a_pending_bonus_older_than_the_tokens_life_is_looked_up_not_resent(
     client, stubber = stubbed
     pid = _approved(sessions)
     token = ledger.request_token("pay-test", pid, "bonus", "sandbox")
+    _list_bonuses(stubber, paid=False)
     _send_bonus(stubber, token)
     monkeypatch.setattr(ledger, "mark_paid", lambda *a, **k: (_ for _ in ()).throw(Crash()))
     with pytest.raises(Crash):
@@ -1025,6 +1029,7 @@ def test_the_ledger_command_lists_the_rows_and_totals(
 
     client, stubber = stubbed
     pid = _approved(sessions)
+    _list_bonuses(stubber, paid=False)
     _send_bonus(stubber, ledger.request_token("pay-test", pid, "bonus", "sandbox"))
     _turk(client, sessions, study).bonus(dry_run=False)
     out = tmp_path / "ledger.json"
@@ -1051,3 +1056,21 @@ def test_the_ledger_command_lists_the_rows_and_totals(
         ("paid", 100, 20)
     ]
     assert data["summary"]["mturk/sandbox"]["paid"]["rows"] == 1
+
+
+def test_a_bonus_the_ledger_forgot_is_found_on_mturk_and_not_paid_again(
+    stubbed: tuple[Any, Stubber], sessions: sessionmaker[Session], study: StudyConfig
+) -> None:
+    """A database restored from a backup older than the payment: the participant is
+    ``approved`` again and the ledger has no row. MTurk's list of the assignment's bonuses
+    is asked before the first send, and the bonus there marks the new row paid."""
+    client, stubber = stubbed
+    pid = _approved(sessions)
+    _list_bonuses(stubber, paid=True)  # and no send_bonus is stubbed
+    plan = _turk(client, sessions, study).bonus(dry_run=False)
+    assert [d["outcome"] for d in plan.done] == ["paid already (found by ListBonusPayments)"]
+    with sessions() as s:
+        row = s.scalar(sa.select(Payment))
+        assert row is not None
+        assert (row.status, row.attempts) == ("paid", 0)
+        assert s.get_one(Participant, pid).status == "bonused"

@@ -150,6 +150,11 @@ def test_bots_through_a_hit_are_reconciled_approved_and_paid_their_stored_bonus(
                 order = [p.assignment_id for p in joined]
             for a in sorted(owed, key=order.index):  # the ledger pays in joining order
                 stubber.add_response(
+                    "list_bonus_payments",
+                    {"BonusPayments": []},
+                    {"AssignmentId": a, "MaxResults": 100},
+                )
+                stubber.add_response(
                     "send_bonus",
                     {},
                     {
