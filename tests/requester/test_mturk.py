@@ -1074,3 +1074,21 @@ def test_a_bonus_the_ledger_forgot_is_found_on_mturk_and_not_paid_again(
         assert row is not None
         assert (row.status, row.attempts) == ("paid", 0)
         assert s.get_one(Participant, pid).status == "bonused"
+
+
+def test_the_stubbed_client_validates_requests_against_mturks_model(
+    stubbed: tuple[Any, Stubber],
+) -> None:
+    """What makes the tests above worth something: a request with a wrong name or type
+    fails against MTurk's API model before any stubbed answer is handed out."""
+    from botocore.exceptions import ParamValidationError
+
+    client, stubber = stubbed
+    stubber.add_response("send_bonus", {}, None)
+    with pytest.raises(ParamValidationError, match="BonusAmount"):
+        client.send_bonus(WorkerId="W", BonusAmount=1.0, AssignmentId="A", Reason="r")
+    with pytest.raises(ParamValidationError, match="UniqueToken"):
+        client.send_bonus(
+            WorkerId="W", BonusAmount="1.00", AssignmentId="A", Reason="r", UniqueToken="t"
+        )
+    client.send_bonus(WorkerId="W", BonusAmount="1.00", AssignmentId="A", Reason="r")
