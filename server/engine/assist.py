@@ -20,7 +20,6 @@ from numpy.typing import NDArray
 
 from .features import (
     ContextInfo,
-    all_context_infos,
     context_info,
     encode_step,
     push_context,
@@ -125,9 +124,11 @@ class Assistant:
             confidence = model.features.confidence if model is not None else 0.6
         self.confidence = confidence
         self._c_sw = world.config.switch_cost
-        self._cache: dict[tuple[int, int, ContextInfo | int, bool], NDArray[np.float64]] = {}
+        self._cache: dict[tuple[int, int, object, bool], NDArray[np.float64]] = {}
         # p_me ignores the history: one cache entry per state instead of per context.
         self._history_free = model is None or model.is_prior
+        # context code -> what decides a rollout from it (BoundFeatures.rollout_key)
+        self._rkeys: dict[int, object] = {}
         self._keep_sw_steps = [
             [encode_step(u, e, a) for a in (KEEP, SWITCH)]
             for u in range(N_INPUTS)
@@ -148,9 +149,8 @@ class Assistant:
             else:
                 model.warm()
                 bound = model.bound_features
-                for info in all_context_infos(model.memory):
-                    for conf in (False, True):
-                        self._v1_table(bound.history_key(info, conf), info, conf)
+                for info, conf in bound.histories():
+                    self._v1_table(bound.history_key(info, conf), info, conf)
 
     # -- public -----------------------------------------------------------------------
     def decide(
@@ -186,9 +186,19 @@ class Assistant:
     def _value(self, h: int, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
         """Per-goal expected cost from the moment after a robot action left the robot in
         ``s`` with history ``ctx``, rolling out ``h`` more user inputs."""
-        # The next history's ContextInfo depends only on this one and the step pushed, so
-        # the value is a function of the info: key on it, not on the raw context.
-        key = (h, s, 0 if self._history_free else context_info(ctx), confident)
+        # The next history's rollout key depends only on this one and the step pushed, and
+        # it decides what the features see, so the value is a function of it: key on it,
+        # not on the raw context (histories that differ only further back than any
+        # feature reads share an entry).
+        if self._history_free:
+            rkey: object = 0
+        else:
+            rkey = self._rkeys.get(ctx)
+            if rkey is None:
+                assert self.model is not None
+                rkey = self.model.bound_features.rollout_key(context_info(ctx))
+                self._rkeys[ctx] = rkey
+        key = (h, s, rkey, confident)
         cached = self._cache.get(key)
         if cached is not None:
             return cached

@@ -38,8 +38,12 @@ __all__ = [
     "FeatureView",
     "BoundFeatures",
     "HISTORY_FIELDS",
+    "MAX_MEMORY",
+    "STEP_FIELDS",
+    "all_context_codes",
     "all_context_infos",
     "context_info",
+    "lag_field",
     "encode_step",
     "push_context",
     "register_feature",
@@ -61,9 +65,52 @@ def push_context(ctx: int, step: int, memory: int) -> int:
     return int((ctx * _BASE + step) % int(_BASE**memory))
 
 
+STEP_FIELDS: tuple[str, ...] = ("u", "effect", "action")
+MAX_MEMORY = 3
+_NO_STEP: tuple[int, int, int] = (-1, -1, KEEP)
+_ANY = frozenset(
+    (
+        "last_u",
+        "last_effect",
+        "last_action",
+        "pending",
+        "since",
+        "n_steps",
+        "confident",
+        *(f"{f}@{j}" for j in range(1, MAX_MEMORY + 1) for f in STEP_FIELDS),
+    )
+)
+_ALIASES = {"last_u": "u@1", "last_effect": "effect@1", "last_action": "action@1"}
+
+
+def lag_field(name: str, j: int) -> str:
+    """The name under which a feature declares that it reads step field ``name`` (one of
+    :data:`STEP_FIELDS`) ``j`` steps back, e.g. ``lag_field("u", 2) == "u@2"``."""
+    field = f"{name}@{j}"
+    _parse_lag(field)
+    return field
+
+
+def _parse_lag(field: str) -> tuple[str, int] | None:
+    """``("u", 2)`` for ``"u@2"``; None for a field without a lag; ValueError if bad."""
+    if "@" not in field:
+        return None
+    name, _, lag = field.partition("@")
+    if name not in STEP_FIELDS or not lag.isdigit() or not 1 <= int(lag) <= MAX_MEMORY:
+        raise ValueError(
+            f"bad history field {field!r}: a lagged field is NAME@J with NAME in "
+            f"{STEP_FIELDS} and J in 1..{MAX_MEMORY}"
+        )
+    return name, int(lag)
+
+
 @dataclass(frozen=True, slots=True)
 class ContextInfo:
-    """What the last k steps say. ``pending``: an automatic switch is in memory and the
+    """What the last k steps say. ``steps``: every remembered step as (input, effect,
+    robot action), most recent first; :meth:`u`, :meth:`effect` and :meth:`action` read
+    the one ``j`` steps back (j = 1 is the last step; ``-1``, ``-1`` and ``KEEP`` when
+    the history has fewer than j steps, as ``last_u``, ``last_effect`` and
+    ``last_action`` do for j = 1). ``pending``: an automatic switch is in memory and the
     user has not rotated since; ``since``: inputs the user has made after it (0 = the
     switch came right after the last input)."""
 
@@ -73,9 +120,35 @@ class ContextInfo:
     pending: bool
     since: int
     n_steps: int
+    steps: tuple[tuple[int, int, int], ...] = ()
+
+    def step(self, j: int) -> tuple[int, int, int]:
+        """``(input, effect, action)`` j steps back (j >= 1)."""
+        if j < 1:
+            raise ValueError(f"a lag is 1 or more, got {j}")
+        return self.steps[j - 1] if j <= len(self.steps) else _NO_STEP
+
+    def u(self, j: int) -> int:
+        """The user's input j steps back, -1 if there is none."""
+        return self.step(j)[0]
+
+    def effect(self, j: int) -> int:
+        """What the input j steps back did, -1 if there is none."""
+        return self.step(j)[1]
+
+    def action(self, j: int) -> int:
+        """The robot's action after the input j steps back (KEEP if there is none)."""
+        return self.step(j)[2]
+
+    def field(self, name: str) -> object:
+        """A history field by its declared name: ``"pending"``, ``"last_u"``, ``"u@2"``..."""
+        lag = _parse_lag(name)
+        if lag is None:
+            return getattr(self, name)
+        return self.step(lag[1])[STEP_FIELDS.index(lag[0])]
 
 
-@lru_cache(maxsize=65536)
+@lru_cache(maxsize=1 << 17)
 def context_info(ctx: int) -> ContextInfo:
     steps: list[tuple[int, int, int]] = []
     code = ctx
@@ -95,20 +168,27 @@ def context_info(ctx: int) -> ContextInfo:
     if steps:
         lu, le, la = steps[0]
     else:
-        lu, le, la = -1, -1, KEEP
-    return ContextInfo(lu, le, la, pending, since, len(steps))
+        lu, le, la = _NO_STEP
+    return ContextInfo(lu, le, la, pending, since, len(steps), tuple(steps))
 
 
 @lru_cache(maxsize=4)
-def all_context_infos(memory: int) -> tuple[ContextInfo, ...]:
-    """Every distinct :class:`ContextInfo` of histories of up to ``memory`` steps."""
+def all_context_codes(memory: int) -> tuple[int, ...]:
+    """Every context code of histories of up to ``memory`` steps, sorted."""
     steps = [encode_step(u, e, a) for u in range(N_INPUTS) for e in range(4) for a in (0, 1)]
     codes = {0}
     frontier = {0}
     for _ in range(memory):
         frontier = {push_context(c, st, memory) for c in frontier for st in steps}
         codes |= frontier
-    return tuple(dict.fromkeys(context_info(c) for c in sorted(codes)))
+    return tuple(sorted(codes))
+
+
+@lru_cache(maxsize=4)
+def all_context_infos(memory: int) -> tuple[ContextInfo, ...]:
+    """Every distinct :class:`ContextInfo` of histories of up to ``memory`` steps (one
+    per history: the info holds every remembered step)."""
+    return tuple(dict.fromkeys(context_info(c) for c in all_context_codes(memory)))
 
 
 class FeatureView:
@@ -150,10 +230,12 @@ FeatureFn = Callable[[FeatureView], Any]
 
 @dataclass(frozen=True)
 class Feature:
-    """A registered feature. ``uses``: the :class:`ContextInfo` fields it reads, plus
-    ``"confident"`` if it reads that; None means "any" (the safe default for features
-    loaded as ``module:function``). A model keeps one table per distinct value of the
-    fields its features use, so declaring them keeps models small and fast."""
+    """A registered feature. ``uses``: the :class:`ContextInfo` fields it reads (see
+    :data:`HISTORY_FIELDS`), a remembered step's field with its lag (``"u@2"``: the
+    input two steps back; ``"effect@j"``, ``"action@j"``), plus ``"confident"`` if it
+    reads that; None means "any" (the safe default for features loaded as
+    ``module:function``). A model keeps one table per distinct value of the fields its
+    features use, so declaring them keeps models small and fast."""
 
     name: str
     fn: FeatureFn
@@ -175,15 +257,29 @@ HISTORY_FIELDS: tuple[str, ...] = (
 )
 
 
+def _check_uses(uses: tuple[str, ...]) -> None:
+    bad = []
+    for f in uses:
+        try:
+            if _parse_lag(f) is None and f not in HISTORY_FIELDS:
+                bad.append(f)
+        except ValueError:
+            bad.append(f)
+    if bad:
+        raise ValueError(
+            f"unknown history fields {sorted(bad)}; valid: {HISTORY_FIELDS}, or NAME@J "
+            f"(NAME in {STEP_FIELDS}, J in 1..{MAX_MEMORY}: that field J steps back)"
+        )
+
+
 def register_feature(
     name: str, doc: str, *, uses: tuple[str, ...] | None = None
 ) -> Callable[[FeatureFn], FeatureFn]:
     """Decorator: add a feature to the registry under ``name``. ``uses`` names the
-    history fields it reads (see :data:`HISTORY_FIELDS`); None means any."""
+    history fields it reads (see :data:`HISTORY_FIELDS`, and ``"u@j"``, ``"effect@j"``,
+    ``"action@j"`` for a remembered step j steps back); None means any."""
     if uses is not None:
-        bad = set(uses) - set(HISTORY_FIELDS)
-        if bad:
-            raise ValueError(f"unknown history fields {sorted(bad)}; valid: {HISTORY_FIELDS}")
+        _check_uses(tuple(uses))
 
     def deco(fn: FeatureFn) -> FeatureFn:
         if name in FEATURES:
@@ -333,7 +429,13 @@ class FeatureSet:
         if len(set(self.names)) != len(self.names):
             raise ValueError(f"duplicate feature names in {self.names}")
         for n in self.names:
-            _resolve(n)
+            uses = _resolve(n).uses
+            deep = [f for f in uses or () if (lag := _parse_lag(f)) and lag[1] > self.memory]
+            if deep:
+                raise ValueError(
+                    f"feature {n!r} reads {sorted(deep)}, further back than the memory "
+                    f"k = {self.memory}"
+                )
 
     @property
     def size(self) -> int:
@@ -371,16 +473,58 @@ class BoundFeatures:
         self._goals = world.n_goals
         used: set[str] = set()
         for n in spec.names:
-            u = _resolve(n).uses
-            used |= set(HISTORY_FIELDS) if u is None else set(u)
-        self.fields = tuple(f for f in HISTORY_FIELDS if f in used)
-        self._info_fields = tuple(f for f in self.fields if f != "confident")
+            declared = _resolve(n).uses
+            # None: any field, and every remembered step
+            u: frozenset[str] = _ANY if declared is None else declared
+            used |= {_ALIASES.get(f, f) for f in u}
+        lagged = sorted(
+            (lag[1], STEP_FIELDS.index(lag[0]))
+            for f in used
+            if (lag := _parse_lag(f)) is not None and lag[1] <= spec.memory
+        )
+        plain = tuple(f for f in HISTORY_FIELDS if f in used and f != "confident")
+        #: the fields these features read, ``"confident"`` last if they read it
+        self.fields = (
+            *plain,
+            *(f"{STEP_FIELDS[i]}@{j}" for j, i in lagged),
+            *(("confident",) if "confident" in used else ()),
+        )
+        self._plain = plain
+        self._lagged = tuple((j - 1, i) for j, i in lagged)
         self._uses_conf = "confident" in used
+        # The rollout keys its cache on the steps back to the deepest lag read (at least
+        # the last) and on pending, since and n_steps: pushing a step onto a history gives
+        # a key that depends on the old key and the step only, and the key decides every
+        # history key these features see further down the rollout.
+        self.max_lag = max([1, *(j for j, _ in lagged)])
+        self._histories: tuple[tuple[ContextInfo, bool], ...] | None = None
 
     def history_key(self, info: ContextInfo, confident: bool) -> tuple[object, ...]:
         """The part of the history these features can see: equal keys, equal features."""
-        key = tuple(getattr(info, f) for f in self._info_fields)
-        return (*key, bool(confident)) if self._uses_conf else key
+        key = [getattr(info, f) for f in self._plain]
+        steps = info.steps
+        for j, i in self._lagged:
+            key.append(steps[j][i] if j < len(steps) else _NO_STEP[i])
+        if self._uses_conf:
+            key.append(bool(confident))
+        return tuple(key)
+
+    def rollout_key(self, info: ContextInfo) -> tuple[object, ...]:
+        """What decides a rollout from this history (without ``confident``): pending,
+        since, n_steps and the steps back to the deepest lag these features read."""
+        return (info.pending, info.since, info.n_steps, info.steps[: self.max_lag])
+
+    def histories(self) -> tuple[tuple[ContextInfo, bool], ...]:
+        """One (info, confident) per distinct :meth:`history_key` over every history of
+        up to k steps: what a model needs a table for."""
+        if self._histories is None:
+            seen: dict[tuple[object, ...], tuple[ContextInfo, bool]] = {}
+            for c in all_context_codes(self.memory):
+                info = context_info(c)
+                for conf in (False, True):
+                    seen.setdefault(self.history_key(info, conf), (info, conf))
+            self._histories = tuple(seen.values())
+        return self._histories
 
     def compute_states(
         self, states: ArrayLike, info: ContextInfo, confident: bool

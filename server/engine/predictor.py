@@ -18,7 +18,6 @@ from .features import (
     BoundFeatures,
     ContextInfo,
     FeatureSet,
-    all_context_infos,
     context_info,
 )
 from .values import (
@@ -159,8 +158,10 @@ class UserModel:
 
     ``log_probs(s, ctx, confident)`` returns a read-only ``(G, 5)`` array of
     log-probabilities; with ``theta`` None (or all zero) it is exactly p_me. Features see
-    the history only through its :class:`ContextInfo`, so the model is a table over all
-    states per (ContextInfo, confident), built on first use: that makes rollouts cheap.
+    the history only through the fields of its :class:`ContextInfo` they declare
+    (:meth:`BoundFeatures.history_key`), so the model is a table over all states per
+    distinct history key, built on first use and shared by every history with that key:
+    that makes rollouts cheap. ``tables_built`` counts the tables built.
     """
 
     def __init__(
@@ -190,6 +191,7 @@ class UserModel:
         self._prior_t: NDArray[np.float64] | None = None
         self._takeover = takeover
         self._tables: dict[tuple[object, ...], NDArray[np.float64]] = {}
+        self.tables_built = 0
 
     @property
     def bound_features(self) -> BoundFeatures:
@@ -205,8 +207,8 @@ class UserModel:
         return row
 
     def table(self, info: ContextInfo, confident: bool) -> NDArray[np.float64]:
-        """``log p[s, g, u]`` over all states for one decoded history: features see the
-        history only through ``info``, so this is built once per (info, confident)."""
+        """``log p[s, g, u]`` over all states for one decoded history: built once per
+        history key (the fields of ``info`` and ``confident`` the features read)."""
         bound = self.bound_features
         key = bound.history_key(info, confident)
         out = self._tables.get(key)
@@ -216,6 +218,7 @@ class UserModel:
             m = z.max(axis=2, keepdims=True)
             out = z - (m + np.log(np.exp(z - m).sum(axis=2, keepdims=True)))
             out.flags.writeable = False
+            self.tables_built += 1
             if len(self._tables) >= _TABLE_LIMIT:
                 self._tables.clear()
             self._tables[key] = out
@@ -227,9 +230,8 @@ class UserModel:
         participant's keypress pays for it). Returns the number of tables."""
         if self.is_prior:
             return 0
-        for info in all_context_infos(self.memory):
-            for conf in (False, True):
-                self.table(info, conf)
+        for info, conf in self.bound_features.histories():
+            self.table(info, conf)
         return len(self._tables)
 
     @property
