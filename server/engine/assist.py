@@ -12,6 +12,7 @@ frozen at the root), so per-node goal vectors are cached.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -26,9 +27,9 @@ from .features import (
 )
 from .predictor import UserModel
 from .values import Takeover, expected_to_go, takeover_values
-from .world import KEEP, N_INPUTS, SWITCH, World
+from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
 
-__all__ = ["CONDITIONS", "HEURISTICS", "Assistant", "Decision"]
+__all__ = ["CONDITIONS", "HEURISTICS", "Assistant", "Decision", "RuleAwareOracle"]
 
 CONDITIONS = ("direct", "timeopt", "prior", "learned")
 HEURISTICS = ("takeover", "soft")
@@ -253,3 +254,44 @@ class Assistant:
                 self._v1.clear()
             self._v1[hkey] = v1
         return v1
+
+
+class RuleAwareOracle:
+    """A calibration policy that knows a population's fight rule (not a study condition).
+
+    ``rule(recent)`` is the probability that the user undoes an automatic switch that
+    came after its inputs ``recent`` (this trial's, most recent first: the input just
+    made, then the ones in ``ctx``), e.g. :meth:`OwnerUser.fight_rate`. The oracle takes
+    time-optimal switching (``timeopt``) and prices in the fight: a switch undone with
+    probability rho costs ``rho (c_sw + c(ROTATE) + Q_keep) + (1 - rho) Q_switch``, and
+    it switches only where that is below ``Q_keep``. ``ctx`` holds ``memory`` steps, so
+    the rule sees up to ``memory + 1`` inputs back (the default 2: 3 inputs)."""
+
+    model: UserModel | None = None
+
+    def __init__(
+        self,
+        world: World,
+        rule: Callable[[Sequence[int]], float],
+        *,
+        memory: int = 2,
+        takeover: Takeover | None = None,
+        condition: str = "oracle",
+    ) -> None:
+        self.world = world
+        self.rule = rule
+        self.memory = memory
+        self.condition = condition
+        self._timeopt = Assistant(world, "timeopt", takeover=takeover)
+        self._c_sw = world.config.switch_cost
+
+    def decide(
+        self, s: int, ctx: int, u: int, effect: int, belief: NDArray[np.float64]
+    ) -> Decision:
+        q_keep, q_switch = self._timeopt.decide(s, ctx, u, effect, belief).q
+        info = context_info(ctx)
+        rho = float(self.rule([u, *(info.u(j) for j in range(1, info.n_steps + 1))]))
+        undo = self._c_sw + float(self.world.cost[int(self.world.switched[s]), ROTATE])
+        q_sw = (1.0 - rho) * q_switch + rho * (q_keep + undo)
+        action = SWITCH if q_sw < q_keep - 1e-9 else KEEP
+        return Decision(action, (q_keep, q_sw))

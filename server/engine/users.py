@@ -16,6 +16,7 @@ Plug in your own class as ``"module:Class"``.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -33,6 +34,7 @@ __all__ = [
     "ConfusedUser",
     "ContextualUser",
     "Observation",
+    "OwnerUser",
     "SimulatedUser",
     "StubbornUser",
     "make_user",
@@ -235,9 +237,61 @@ class ContextualUser(SimulatedUser):
         return super().act(obs, rng)
 
 
+class OwnerUser(SimulatedUser):
+    """Keeps a mode it chose itself: it undoes an automatic switch with probability
+    ``rho_own`` when it pressed ROTATE itself within its last ``window`` inputs (the
+    input the switch followed is 1 back; with the default window 3 the rotation may lie
+    2 or 3 inputs back), and with ``rho_ok`` otherwise. The last input alone does not
+    tell: a model must see 2 and 3 steps back. :class:`OwnerOracle` knows the rule."""
+
+    name = "owner"
+
+    def __init__(
+        self,
+        *,
+        beta: float = 3.0,
+        rho_own: float = 0.9,
+        rho_ok: float = 0.05,
+        window: int = 3,
+    ) -> None:
+        super().__init__(beta=beta)
+        self.rho_own = _real("rho_own", rho_own, 0.0, 1.0)
+        self.rho_ok = _real("rho_ok", rho_ok, 0.0, 1.0)
+        if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 3:
+            raise ValueError(f"window must be 1, 2 or 3, got {window!r}")
+        self.window = window
+        self._inputs: list[int] = []
+
+    def begin_trial(self, world: World, goal: int) -> None:
+        super().begin_trial(world, goal)
+        self._inputs = []
+
+    def fight_rate(self, recent: Sequence[int]) -> float:
+        """The probability of undoing a switch that came after ``recent`` (the user's
+        inputs this trial, most recent first: ``recent[0]`` is the one the switch
+        followed)."""
+        own = any(u == ROTATE for u in recent[: self.window])
+        return self.rho_own if own else self.rho_ok
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> int:
+        if obs.auto_switched and rng.random() < self.fight_rate(self._inputs[::-1]):
+            u = ROTATE
+        else:
+            u = super().act(obs, rng)
+        self._inputs.append(u)
+        return u
+
+
 POPULATIONS: dict[str, type[SimulatedUser]] = {
     cls.name: cls
-    for cls in (BoltzmannUser, StubbornUser, AdaptiveUser, ConfusedUser, ContextualUser)
+    for cls in (
+        BoltzmannUser,
+        StubbornUser,
+        AdaptiveUser,
+        ConfusedUser,
+        ContextualUser,
+        OwnerUser,
+    )
 }
 
 

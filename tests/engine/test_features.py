@@ -257,3 +257,153 @@ def test_feature_set_rejects_duplicates_and_bad_confidence() -> None:
             FeatureSet(confidence=c)
     assert FeatureSet().names == DEFAULT_FEATURES
     assert FeatureSet().size == len(DEFAULT_FEATURES)
+
+
+# -- every remembered step (issue 12) ----------------------------------------------------
+
+
+def _input_two_back(view: FeatureView) -> NDArray[np.float64]:
+    """u is the input the user made two steps back."""
+    u2 = view.info.u(2)
+    return np.eye(5)[u2][None, None, :] if u2 >= 0 else np.zeros((1, 1, 5))
+
+
+def _with_feature(name: str, uses: tuple[str, ...]) -> None:
+    FEATURES.pop(name, None)
+    register_feature(name, "u is the input two steps back", uses=uses)(_input_two_back)
+
+
+def test_context_info_exposes_every_remembered_step() -> None:
+    steps = [(ROTATE, ROTATED, KEEP), (UP, WRONG_AXIS, KEEP), (RIGHT, MOVED, SWITCH)]
+    info = context_info(ctx_of(steps, 3))
+    assert info.steps == tuple(reversed(steps))  # most recent first
+    assert [info.u(j) for j in (1, 2, 3)] == [RIGHT, UP, ROTATE]
+    assert [info.effect(j) for j in (1, 2, 3)] == [MOVED, WRONG_AXIS, ROTATED]
+    assert [info.action(j) for j in (1, 2, 3)] == [SWITCH, KEEP, KEEP]
+    assert (info.last_u, info.last_effect, info.last_action) == info.step(1)
+    assert info.field("u@3") == ROTATE
+    assert info.field("pending") is True
+    # fewer steps than the lag: as last_* say of an empty history
+    short = context_info(ctx_of(steps[-1:], 3))
+    assert (short.u(2), short.effect(2), short.action(2)) == (-1, -1, KEEP)
+    with pytest.raises(ValueError, match="lag"):
+        info.step(0)
+
+
+def test_a_feature_reading_the_input_two_steps_back_gets_it_right() -> None:
+    name = "test_features_input_two_back"
+    _with_feature(name, ("u@2",))
+    try:
+        world = World(parse_map(MAP))
+        prior = soft_values(world, beta=2.0)
+        fs = FeatureSet(names=("repeat", name), memory=3)
+        bound = fs.bind(world, prior, takeover_values(world))
+        assert bound.fields == ("u@1", "u@2")  # repeat reads last_u, the same as u@1
+        s = world.state(1, 1, MODE_H)
+        hist = [(LEFT, MOVED, KEEP), (ROTATE, ROTATED, KEEP), (UP, WRONG_AXIS, SWITCH)]
+        F = bound.compute(s, ctx_of(hist, 3), False)  # (G, U, K)
+        assert np.array_equal(F[0, :, 0], np.eye(5)[UP])  # repeat: the last input
+        assert np.array_equal(F[0, :, 1], np.eye(5)[ROTATE])  # two back
+        # one step more: ROTATE moves to three back, UP to two back
+        F2 = bound.compute(s, ctx_of([*hist, (RIGHT, MOVED, KEEP)], 3), False)
+        assert np.array_equal(F2[0, :, 1], np.eye(5)[UP])
+        # a one-step history has no input two back
+        assert not bound.compute(s, ctx_of(hist[-1:], 3), False)[..., 1].any()
+        # a model tilts by it: theta on the feature raises ROTATE after that history
+        model = UserModel(world, prior, features=fs, theta=[0.0, 2.0])
+        lp = model.log_probs(s, ctx_of(hist, 3), False)
+        assert np.all(lp[:, ROTATE] > prior.log_policy[:, s, ROTATE] + 1.0)
+        # reading further back than the memory is refused
+        with pytest.raises(ValueError, match="further back than the memory"):
+            FeatureSet(names=(name,), memory=1)
+    finally:
+        FEATURES.pop(name, None)
+    with pytest.raises(ValueError, match="unknown history fields"):
+        register_feature("test_features_bad_lag", "x", uses=("u@4",))
+    with pytest.raises(ValueError, match="unknown history fields"):
+        register_feature("test_features_bad_lag", "x", uses=("mode@1",))
+
+
+def test_histories_that_differ_only_where_no_feature_reads_share_one_table() -> None:
+    from server.engine.assist import Assistant
+
+    name = "test_features_input_two_back_shared"
+    _with_feature(name, ("u@2",))
+    try:
+        world = World(parse_map(MAP))
+        prior = soft_values(world, beta=2.0)
+        fs = FeatureSet(names=("fight", name), memory=3)
+        model = UserModel(world, prior, features=fs, theta=[1.0, 2.0])
+        tail = [(ROTATE, ROTATED, KEEP), (RIGHT, MOVED, SWITCH)]
+        a = ctx_of([(LEFT, MOVED, KEEP), *tail], 3)
+        b = ctx_of([(UP, WRONG_AXIS, KEEP), *tail], 3)  # differs 3 steps back only
+        c = ctx_of([(LEFT, MOVED, KEEP), (DOWN, MOVED, KEEP), tail[1]], 3)  # 2 back
+        ta = model.table(context_info(a), False)
+        assert model.table(context_info(b), False) is ta
+        assert model.tables_built == 1
+        assert model.table(context_info(c), False) is not ta
+        assert model.tables_built == 2
+        # the effect 2 back and the action 2 back are not read either
+        d = ctx_of([(LEFT, MOVED, KEEP), (ROTATE, ROTATED, SWITCH), tail[1]], 3)
+        assert model.table(context_info(d), False) is ta
+        # warm builds one table per distinct key: pending x u@2 (6 values), not per history
+        n = model.warm()
+        assert n == len(model.bound_features.histories()) == model.tables_built
+        assert n <= 2 * 6
+        # the rollout cache shares too, and stays exact: a fresh assistant agrees
+        s = world.state(1, 1, MODE_H)
+        belief = np.array([1.0])
+        shared = Assistant(world, "learned", model=model, horizon=3)
+        qa = shared.decide(s, a, RIGHT, MOVED, belief).q
+        size = len(shared._cache)
+        qb = shared.decide(s, b, RIGHT, MOVED, belief).q
+        assert len(shared._cache) == size  # b's rollout was all cache hits
+        fresh = Assistant(world, "learned", model=model, horizon=3)
+        assert fresh.decide(s, b, RIGHT, MOVED, belief).q == qb == qa
+    finally:
+        FEATURES.pop(name, None)
+
+
+@pytest.mark.parametrize("uses", [("pending",), ("u@2", "since"), ("effect@3", "action@2"), None])
+def test_rollout_keys_are_closed_under_a_push_and_decide_the_history_key(
+    uses: tuple[str, ...] | None,
+) -> None:
+    """Equal rollout keys stay equal after any step is pushed and give equal history
+    keys: so caching the rollout on them is exact."""
+    name = "test_features_rollout_key_probe"
+    FEATURES.pop(name, None)
+    register_feature(name, "probe", uses=uses)(_input_two_back)
+    try:
+        world = World(parse_map(MAP))
+        bound = FeatureSet(names=(name,), memory=3).bind(
+            world, soft_values(world, beta=2.0), takeover_values(world)
+        )
+        from server.engine.features import all_context_codes
+
+        codes = all_context_codes(3)
+        rng = np.random.default_rng(0)
+        pick = rng.choice(len(codes), 400, replace=False)
+        groups: dict[object, list[int]] = {}
+        for c in (codes[i] for i in pick):
+            groups.setdefault(bound.rollout_key(context_info(c)), []).append(c)
+        for c in codes[:2000]:  # add histories that collide with the sample
+            k = bound.rollout_key(context_info(c))
+            if k in groups:
+                groups[k].append(c)
+        steps = [encode_step(u, e, a) for u in range(5) for e in range(4) for a in (0, 1)]
+        pairs = 0
+        for members in groups.values():
+            for x in members[1:4]:
+                y = members[0]
+                pairs += 1
+                for conf in (False, True):
+                    assert bound.history_key(context_info(x), conf) == bound.history_key(
+                        context_info(y), conf
+                    )
+                for st in steps[::3]:
+                    assert bound.rollout_key(
+                        context_info(push_context(x, st, 3))
+                    ) == bound.rollout_key(context_info(push_context(y, st, 3)))
+        assert pairs > 0 or uses is None
+    finally:
+        FEATURES.pop(name, None)

@@ -16,6 +16,7 @@ from server.engine.users import (
     ConfusedUser,
     ContextualUser,
     Observation,
+    OwnerUser,
     SimulatedUser,
     StubbornUser,
     make_user,
@@ -253,3 +254,77 @@ def test_boltzmann_user_samples_its_own_p_me() -> None:
     n = 5000
     counts = np.bincount([user.act(obs, rng) for _ in range(n)], minlength=5) / n
     assert np.max(np.abs(counts - p)) < 4 * np.sqrt(0.25 / n)
+
+
+def _owner_rate(user: OwnerUser, history: list[int], obs: Observation, n: int, seed: int) -> float:
+    """ROTATE rate of the owner's next input after its own inputs ``history`` (oldest
+    first) and the observation ``obs``."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        user._inputs = list(history)
+        out.append(user.act(obs, rng) == ROTATE)
+    return float(np.mean(out))
+
+
+def test_owner_fights_a_switch_after_its_own_rotation_two_or_three_inputs_back() -> None:
+    world = World(parse_map(L_CORRIDOR))
+    user = OwnerUser(rho_own=1.0, rho_ok=0.0)
+    user.begin_trial(world, 0)
+    # the rule on hand-built histories (most recent first: recent[0] preceded the switch)
+    assert user.fight_rate([RIGHT, ROTATE, RIGHT]) == 1.0  # 2 back
+    assert user.fight_rate([RIGHT, RIGHT, ROTATE]) == 1.0  # 3 back
+    assert user.fight_rate([ROTATE]) == 1.0  # 1 back
+    assert user.fight_rate([RIGHT, RIGHT, RIGHT, ROTATE]) == 0.0  # 4 back: forgotten
+    assert user.fight_rate([]) == 0.0
+    assert OwnerUser(window=2, rho_ok=0.0).fight_rate([RIGHT, RIGHT, ROTATE]) == 0.0
+    # and in act: a good switch at the corner, which boltzmann would hardly undo
+    corner = obs_at(world, world.state(3, 0, MODE_V), switched=True)
+    p_rot = float(user.policy(corner)[ROTATE])
+    assert p_rot < 0.05
+    assert _owner_rate(user, [ROTATE, RIGHT, RIGHT], corner, 100, 0) == 1.0  # 3 back
+    assert _owner_rate(user, [RIGHT, ROTATE, RIGHT], corner, 100, 1) == 1.0  # 2 back
+    assert _owner_rate(user, [ROTATE, RIGHT, RIGHT, RIGHT], corner, 2000, 2) < p_rot + 0.02
+    # no switch: the rule plays no part
+    quiet = obs_at(world, corner.state, switched=False)
+    assert _owner_rate(user, [RIGHT, ROTATE, RIGHT], quiet, 2000, 3) < 0.05
+    # it remembers its own inputs within a trial, and forgets them at the next
+    user._inputs = []
+    user.act(obs_at(world, corner.state, switched=False), np.random.default_rng(4))
+    assert len(user._inputs) == 1
+    user.end_trial(reached=False)
+    user.begin_trial(world, 0)
+    assert user._inputs == []
+    with pytest.raises(ValueError, match="window"):
+        OwnerUser(window=4)
+
+
+def test_the_rule_aware_oracle_switches_only_where_the_owner_accepts() -> None:
+    from server.engine.assist import RuleAwareOracle
+    from server.engine.features import encode_step, push_context
+    from server.engine.world import KEEP, MOVED, ROTATED
+
+    world = World(load_map("maze"))
+    timeopt = Assistant(world, "timeopt")
+    oracle = RuleAwareOracle(world, OwnerUser().fight_rate)
+    never = RuleAwareOracle(world, lambda recent: 0.0)
+    b = np.full(world.n_goals, 1.0 / world.n_goals)
+    own = push_context(0, encode_step(ROTATE, ROTATED, KEEP), 2)
+    seen = 0
+    for s in range(world.n_states):
+        for u in (LEFT, RIGHT):
+            if world.effect[s, u] != MOVED:  # moves only
+                continue
+            s1 = int(world.next_state[s, u])
+            if world.goal_at[s1] >= 0:
+                continue
+            t = timeopt.decide(s1, 0, u, MOVED, b)
+            # a rule that never fights is timeopt
+            assert never.decide(s1, 0, u, MOVED, b).action == t.action
+            if t.action == SWITCH:
+                seen += 1
+                # its own rotation one step before (2 back): fought with 0.9, so no switch
+                assert oracle.decide(s1, own, u, MOVED, b).action != SWITCH
+                # nothing of its own in memory: fought with 0.05, still worth it
+                assert oracle.decide(s1, 0, u, MOVED, b).action == SWITCH
+    assert seen > 0
