@@ -445,6 +445,39 @@ class FeatureSet:
         return BoundFeatures(self, world, prior, takeover)
 
 
+def _key(
+    info: ContextInfo,
+    confident: bool,
+    plain: tuple[str, ...],
+    lagged: tuple[tuple[int, int], ...],
+    uses_conf: bool,
+) -> tuple[object, ...]:
+    key = [getattr(info, f) for f in plain]
+    steps = info.steps
+    for j, i in lagged:
+        key.append(steps[j][i] if j < len(steps) else _NO_STEP[i])
+    if uses_conf:
+        key.append(bool(confident))
+    return tuple(key)
+
+
+@lru_cache(maxsize=64)
+def _histories(
+    memory: int,
+    plain: tuple[str, ...],
+    lagged: tuple[tuple[int, int], ...],
+    uses_conf: bool,
+) -> tuple[tuple[ContextInfo, bool], ...]:
+    """A representative (info, confident) per distinct history key (shared by every
+    model whose features read the same fields: DAgger's rounds, the trainer's swaps)."""
+    seen: dict[tuple[object, ...], tuple[ContextInfo, bool]] = {}
+    for c in all_context_codes(memory):
+        info = context_info(c)
+        for conf in (False, True):
+            seen.setdefault(_key(info, conf, plain, lagged, uses_conf), (info, conf))
+    return tuple(seen.values())
+
+
 class BoundFeatures:
     """A feature set bound to one map and prior.
 
@@ -501,13 +534,7 @@ class BoundFeatures:
 
     def history_key(self, info: ContextInfo, confident: bool) -> tuple[object, ...]:
         """The part of the history these features can see: equal keys, equal features."""
-        key = [getattr(info, f) for f in self._plain]
-        steps = info.steps
-        for j, i in self._lagged:
-            key.append(steps[j][i] if j < len(steps) else _NO_STEP[i])
-        if self._uses_conf:
-            key.append(bool(confident))
-        return tuple(key)
+        return _key(info, confident, self._plain, self._lagged, self._uses_conf)
 
     def rollout_key(self, info: ContextInfo) -> tuple[object, ...]:
         """What decides a rollout from this history (without ``confident``): pending,
@@ -518,12 +545,7 @@ class BoundFeatures:
         """One (info, confident) per distinct :meth:`history_key` over every history of
         up to k steps: what a model needs a table for."""
         if self._histories is None:
-            seen: dict[tuple[object, ...], tuple[ContextInfo, bool]] = {}
-            for c in all_context_codes(self.memory):
-                info = context_info(c)
-                for conf in (False, True):
-                    seen.setdefault(self.history_key(info, conf), (info, conf))
-            self._histories = tuple(seen.values())
+            self._histories = _histories(self.memory, self._plain, self._lagged, self._uses_conf)
         return self._histories
 
     def compute_states(
