@@ -12,6 +12,7 @@ frozen at the root), so per-node goal vectors are cached.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -20,16 +21,15 @@ from numpy.typing import NDArray
 
 from .features import (
     ContextInfo,
-    all_context_infos,
     context_info,
     encode_step,
     push_context,
 )
 from .predictor import UserModel
 from .values import Takeover, expected_to_go, takeover_values
-from .world import KEEP, N_INPUTS, SWITCH, World
+from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
 
-__all__ = ["CONDITIONS", "HEURISTICS", "Assistant", "Decision"]
+__all__ = ["CONDITIONS", "HEURISTICS", "Assistant", "Decision", "RuleAwareOracle"]
 
 CONDITIONS = ("direct", "timeopt", "prior", "learned")
 HEURISTICS = ("takeover", "soft")
@@ -125,9 +125,11 @@ class Assistant:
             confidence = model.features.confidence if model is not None else 0.6
         self.confidence = confidence
         self._c_sw = world.config.switch_cost
-        self._cache: dict[tuple[int, int, ContextInfo | int, bool], NDArray[np.float64]] = {}
+        self._cache: dict[tuple[int, int, object, bool], NDArray[np.float64]] = {}
         # p_me ignores the history: one cache entry per state instead of per context.
         self._history_free = model is None or model.is_prior
+        # context code -> what decides a rollout from it (BoundFeatures.rollout_key)
+        self._rkeys: dict[int, object] = {}
         self._keep_sw_steps = [
             [encode_step(u, e, a) for a in (KEEP, SWITCH)]
             for u in range(N_INPUTS)
@@ -148,9 +150,8 @@ class Assistant:
             else:
                 model.warm()
                 bound = model.bound_features
-                for info in all_context_infos(model.memory):
-                    for conf in (False, True):
-                        self._v1_table(bound.history_key(info, conf), info, conf)
+                for info, conf in bound.histories():
+                    self._v1_table(bound.history_key(info, conf), info, conf)
 
     # -- public -----------------------------------------------------------------------
     def decide(
@@ -186,9 +187,19 @@ class Assistant:
     def _value(self, h: int, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
         """Per-goal expected cost from the moment after a robot action left the robot in
         ``s`` with history ``ctx``, rolling out ``h`` more user inputs."""
-        # The next history's ContextInfo depends only on this one and the step pushed, so
-        # the value is a function of the info: key on it, not on the raw context.
-        key = (h, s, 0 if self._history_free else context_info(ctx), confident)
+        # The next history's rollout key depends only on this one and the step pushed, and
+        # it decides what the features see, so the value is a function of it: key on it,
+        # not on the raw context (histories that differ only further back than any
+        # feature reads share an entry).
+        if self._history_free:
+            rkey: object = 0
+        else:
+            rkey = self._rkeys.get(ctx)
+            if rkey is None:
+                assert self.model is not None
+                rkey = self.model.bound_features.rollout_key(context_info(ctx))
+                self._rkeys[ctx] = rkey
+        key = (h, s, rkey, confident)
         cached = self._cache.get(key)
         if cached is not None:
             return cached
@@ -243,3 +254,44 @@ class Assistant:
                 self._v1.clear()
             self._v1[hkey] = v1
         return v1
+
+
+class RuleAwareOracle:
+    """A calibration policy that knows a population's fight rule (not a study condition).
+
+    ``rule(recent)`` is the probability that the user undoes an automatic switch that
+    came after its inputs ``recent`` (this trial's, most recent first: the input just
+    made, then the ones in ``ctx``), e.g. :meth:`OwnerUser.fight_rate`. The oracle takes
+    time-optimal switching (``timeopt``) and prices in the fight: a switch undone with
+    probability rho costs ``rho (c_sw + c(ROTATE) + Q_keep) + (1 - rho) Q_switch``, and
+    it switches only where that is below ``Q_keep``. ``ctx`` holds ``memory`` steps, so
+    the rule sees up to ``memory + 1`` inputs back (the default 2: 3 inputs)."""
+
+    model: UserModel | None = None
+
+    def __init__(
+        self,
+        world: World,
+        rule: Callable[[Sequence[int]], float],
+        *,
+        memory: int = 2,
+        takeover: Takeover | None = None,
+        condition: str = "oracle",
+    ) -> None:
+        self.world = world
+        self.rule = rule
+        self.memory = memory
+        self.condition = condition
+        self._timeopt = Assistant(world, "timeopt", takeover=takeover)
+        self._c_sw = world.config.switch_cost
+
+    def decide(
+        self, s: int, ctx: int, u: int, effect: int, belief: NDArray[np.float64]
+    ) -> Decision:
+        q_keep, q_switch = self._timeopt.decide(s, ctx, u, effect, belief).q
+        info = context_info(ctx)
+        rho = float(self.rule([u, *(info.u(j) for j in range(1, info.n_steps + 1))]))
+        undo = self._c_sw + float(self.world.cost[int(self.world.switched[s]), ROTATE])
+        q_sw = (1.0 - rho) * q_switch + rho * (q_keep + undo)
+        action = SWITCH if q_sw < q_keep - 1e-9 else KEEP
+        return Decision(action, (q_keep, q_sw))
