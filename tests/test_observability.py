@@ -89,6 +89,29 @@ def _samples(text: str) -> dict[str, float]:
     return out
 
 
+WRITER_METRICS = ("assistlab_writer_", "assistlab_keys_applied_total", "assistlab_ack_latency")
+
+
+def _settled(client: TestClient, headers: dict[str, str]) -> dict[str, float]:
+    """``/metrics`` once the writers are between batches. The registry is the process's:
+    a writer (this app's, or one of a test before it still storing its last rows) counts
+    a batch in several metrics one after the other, so a scrape in the middle of that
+    sees the batch in some and not yet in others. Two scrapes alike, 50 ms apart, are
+    between batches."""
+
+    def writer_part(sample: dict[str, float]) -> dict[str, float]:
+        return {k: v for k, v in sample.items() if k.startswith(WRITER_METRICS)}
+
+    last = _samples(client.get("/metrics", headers=headers).text)
+    for _ in range(100):
+        time.sleep(0.05)
+        now = _samples(client.get("/metrics", headers=headers).text)
+        if writer_part(now) == writer_part(last):
+            return now
+        last = now
+    raise AssertionError("the writer metrics did not settle in 5 s")
+
+
 def _value(name: str, labels: dict[str, str] | None = None) -> float:
     return REGISTRY.get_sample_value(name, labels or {}) or 0.0
 
@@ -239,7 +262,7 @@ def test_metrics_count_every_key_played(any_client: TestClient) -> None:
     client = any_client
     app: Any = client.app
     headers = {"Authorization": f"Bearer {_token(app)}"}
-    before = _samples(client.get("/metrics", headers=headers).text)
+    before = _settled(client, headers)
     played = 0
     for n in range(2):
         token = _participant(app, f"M{n}")
@@ -250,7 +273,7 @@ def test_metrics_count_every_key_played(any_client: TestClient) -> None:
             for seq, key in enumerate(["up", "rotate", "right", "up", "down"]):
                 sock.press(seq, key)
                 played += 1
-    after = _samples(client.get("/metrics", headers=headers).text)
+    after = _settled(client, headers)
 
     def delta(name: str) -> float:
         return after.get(name, 0.0) - before.get(name, 0.0)
