@@ -135,21 +135,18 @@ def _say(text: str = "") -> None:
     sys.stdout.flush()
 
 
-def _confirm(args: argparse.Namespace, parser: _Parser, question: str) -> bool:
-    """True to go on: ``--yes``, or a "y" typed at the prompt. In a shell that cannot
+def _confirm(args: argparse.Namespace, parser: _Parser, question: str, study_id: str) -> bool:
+    """True to go on: ``--yes``, or the study id typed at the prompt (as ``assistlab
+    mturk --live`` asks: :func:`server.requester.common.confirm`). In a shell that cannot
     answer (stdin is not a terminal) without ``--yes``: exit 2."""
-    if args.yes:
+    from server.requester.common import confirm
+
+    refused = confirm(question.rstrip("?"), study_id=study_id, yes=args.yes)
+    if refused is None:
         return True
     if not sys.stdin.isatty():
-        parser.error(
-            f"{question.rstrip('?')}: not without confirmation, and this shell cannot answer "
-            "(stdin is not a terminal): add --yes, or run it with --dry-run first"
-        )
-    try:
-        answer = input(f"{question} [y/N] ")
-    except EOFError:
-        answer = ""
-    return answer.strip().lower() in ("y", "yes")
+        parser.error(refused)
+    return False
 
 
 @contextmanager
@@ -257,7 +254,10 @@ def _create_study(args: argparse.Namespace, parser: _Parser) -> int:
             return 0
         what = "Publish" if args.publish else "Create"
         if not _confirm(
-            args, parser, f"{what} it on Prolific, committing {_usd(plan.committed_cents)}?"
+            args,
+            parser,
+            f"{what} it on Prolific, committing {_usd(plan.committed_cents)}?",
+            study.id,
         ):
             _say("nothing done")
             return 1
@@ -367,6 +367,7 @@ def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
             args,
             parser,
             f"{action.capitalize()} {n} submission{'s' if n != 1 else ''} on Prolific?",
+            study.id,
         ):
             _say("nothing done")
             return 1
@@ -451,6 +452,7 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
                 parser,
                 "Pay it again? Only if Prolific's dashboard shows it was NOT paid, "
                 "or it is paid twice",
+                study.id,
             ):
                 _say("nothing done")
                 return 1
@@ -501,7 +503,10 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
             _say("dry run: nothing sent, nothing written")
             return 0
         if not _confirm(
-            args, parser, f"Pay {len(lines)} bonus(es) on Prolific, {_usd(plan.total_cents)}?"
+            args,
+            parser,
+            f"Pay {len(lines)} bonus(es) on Prolific, {_usd(plan.total_cents)}?",
+            study.id,
         ):
             _say("nothing done")
             return 1

@@ -556,11 +556,11 @@ def test_an_interactive_no_does_nothing(env: Env, monkeypatch: pytest.MonkeyPatc
         def isatty(self) -> bool:
             return True
 
-    monkeypatch.setattr("sys.stdin", Terminal("n\n"))
+    monkeypatch.setattr("sys.stdin", Terminal("y\n"))  # only the study id goes on
     assert run(env, "create-study", "--url", "https://s.example.org/") == 1
     assert env.fake.calls == []
     assert env.rows(Posting) == []
-    monkeypatch.setattr("sys.stdin", Terminal("y\n"))
+    monkeypatch.setattr("sys.stdin", Terminal(f"{env.study.id}\n"))
     assert run(env, "create-study", "--url", "https://s.example.org/") == 0
     assert len(env.fake.writes()) == 1
 
