@@ -39,6 +39,7 @@ __all__ = [
     "Refused",
     "SpendCapExceeded",
     "bonus_due",
+    "cancel",
     "check_spend",
     "environment_spend_cents",
     "ledger_rows",
@@ -256,3 +257,24 @@ def ledger_summary(rows: Sequence[Payment]) -> dict[str, Any]:
         s["amount_cents"] += r.amount_cents
         s["fee_cents"] += r.fee_cents
     return out
+
+
+def cancel(session: Session, study_id: str, platform: str, payment_id: int) -> Payment:
+    """Mark ledger row ``payment_id`` ``cancelled`` (flushed, not committed): a bonus the
+    researcher decided not to pay. Only a ``pending`` row that was never sent to be paid
+    (``sent_at`` unset) may be: one that was sent may have been paid, and the platform's
+    own records must settle that first. A cancelled row stays (its participant's one bonus
+    row), so no later run writes or sends that bonus again."""
+    row = session.get(Payment, payment_id)
+    if row is None or row.study_id != study_id or row.platform != platform:
+        raise Refused(f"no {platform} payment {payment_id} in study {study_id!r}")
+    if row.status != "pending":
+        raise Refused(f"payment {payment_id} is {row.status}: only a pending one can be cancelled")
+    if row.sent_at is not None:
+        raise Refused(
+            f"payment {payment_id} was sent to be paid ({row.attempts} attempt(s)) and may have "
+            "been paid: it cannot be cancelled. Run the bonus command again to settle it"
+        )
+    row.status = "cancelled"
+    session.flush()
+    return row

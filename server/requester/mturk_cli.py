@@ -144,7 +144,14 @@ def add_parser(sub: Any) -> _Parser:
     reject.add_argument(
         "--reason", metavar="TEXT", help="what workers read (default: [review] reason)"
     )
-    verb("bonus", "pay every approved participant's bonus through the ledger")
+    bonus = verb("bonus", "pay every approved participant's bonus through the ledger")
+    bonus.add_argument(
+        "--cancel",
+        type=_positive("--cancel"),
+        metavar="PAYMENT_ID",
+        help="instead: cancel a pending bonus that was never sent (from `ledger`); no later "
+        "run pays it",
+    )
     verb("expire", "stop offering the study's HITs (all, or those named by --hit)")
     return mturk
 
@@ -225,6 +232,7 @@ def _dispatch(
     turk: Any, verb: str, args: argparse.Namespace, study: Any, dry_run: bool
 ) -> dict[str, Any]:
     from server.requester import ledger
+    from server.requester.cost import dollars
     from server.requester.mturk import hit_spec
     from server.requester.report import format_ledger, format_summary, ledger_json
 
@@ -269,6 +277,23 @@ def _dispatch(
         return dict(turk.approve(dry_run=dry_run, feedback=args.feedback).as_dict())
     if verb == "reject":
         return dict(turk.reject(dry_run=dry_run, reason=args.reason).as_dict())
+    if verb == "bonus" and args.cancel is not None:
+        with turk.sessions() as session:
+            row = ledger.cancel(session, study.id, "mturk", args.cancel)
+            if row.environment != turk.environment:
+                raise ledger.Refused(
+                    f"payment {row.id} is in the {row.environment}, not the {turk.environment}"
+                    f"{'' if row.environment == 'sandbox' else ': add --live'}"
+                )
+            if dry_run:
+                session.rollback()
+            else:
+                session.commit()
+            text = (
+                f"{'dry run: would cancel' if dry_run else 'cancelled'} payment {row.id}: "
+                f"${dollars(row.amount_cents)} to {row.worker_id}\n"
+            )
+        return {"cancelled": row.id, "dry_run": dry_run, "_text": text}
     if verb == "bonus":
         return dict(turk.bonus(dry_run=dry_run).as_dict())
     if verb == "expire":

@@ -5,7 +5,7 @@
     assistlab prolific reconcile [--json PATH] [--apply]
     assistlab prolific approve [--dry-run] [--yes]
     assistlab prolific reject [--reason TEXT] [--dry-run] [--yes]
-    assistlab prolific bonus [--dry-run] [--yes] [--confirm-paid ID | --resend ID]
+    assistlab prolific bonus [--dry-run] [--yes] [--confirm-paid ID | --resend ID | --cancel ID]
     assistlab prolific ledger [--json PATH]
 
 Each works on the study's existing database (``--database-url``, ``--study``) and
@@ -124,6 +124,12 @@ def add_parser(sub: Any) -> _Parser:
         type=_positive("--resend"),
         metavar="PAYMENT_ID",
         help="pay an uncertain payment again (after seeing on Prolific that it was not paid)",
+    )
+    which.add_argument(
+        "--cancel",
+        type=_positive("--cancel"),
+        metavar="PAYMENT_ID",
+        help="cancel a pending bonus that was never sent to be paid; no later run pays it",
     )
     led = action("ledger", "print the study's Prolific payments and their totals", api=False)
     led.add_argument("--json", type=Path, metavar="PATH", help="also write the ledger as JSON")
@@ -429,6 +435,17 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
     from server.requester.report import format_table
 
     with _database(args, parser) as (session, study):
+        if args.cancel is not None:
+            from server.requester import ledger
+
+            row = ledger.cancel(session, study.id, "prolific", args.cancel)
+            if args.dry_run:
+                session.rollback()
+                _say(f"dry run: would cancel payment {row.id} ({_usd(row.amount_cents)})")
+                return 0
+            session.commit()
+            _say(f"payment {row.id} cancelled ({_usd(row.amount_cents)} to {row.worker_id})")
+            return 0
         if args.confirm_paid is not None:
             if args.dry_run:
                 row = prolific.plan_resend(session, study, args.confirm_paid)

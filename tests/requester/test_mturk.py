@@ -1092,3 +1092,48 @@ def test_the_stubbed_client_validates_requests_against_mturks_model(
             WorkerId="W", BonusAmount="1.00", AssignmentId="A", Reason="r", UniqueToken="t"
         )
     client.send_bonus(WorkerId="W", BonusAmount="1.00", AssignmentId="A", Reason="r")
+
+
+def test_a_bonus_never_sent_can_be_cancelled_and_is_then_never_paid(
+    stubbed: tuple[Any, Stubber],
+    sessions: sessionmaker[Session],
+    study: StudyConfig,
+    db_url: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    client, stubber = stubbed
+    pid = _approved(sessions)
+    # a row written, then the run stopped before the first send (the listing failed)
+    stubber.add_client_error("list_bonus_payments", "ServiceUnavailable", "down", 503)
+    with pytest.raises(ledger.Refused, match="ServiceUnavailable"):
+        _turk(client, sessions, study).bonus(dry_run=False)
+    with sessions() as s:
+        row = s.scalar(sa.select(Payment))
+        assert row is not None
+        assert (row.status, row.sent_at) == ("pending", None)
+        payment_id = row.id
+    study_file = str(_study_file(tmp_path))
+    base = ["mturk", "bonus", "--study", study_file, "--database-url", db_url]
+    assert main([*base, "--cancel", str(payment_id), "--dry-run"]) == 0
+    assert "would cancel" in capsys.readouterr().out
+    with sessions() as s:
+        assert s.get_one(Payment, payment_id).status == "pending"
+    assert main([*base, "--cancel", str(payment_id)]) == 0
+    with sessions() as s:
+        assert s.get_one(Payment, payment_id).status == "cancelled"
+        assert s.get_one(Participant, pid).status == "approved"
+        # the cap no longer counts it
+        assert ledger.environment_spend_cents(s, "pay-test", "mturk", "sandbox") == 1620
+    # no later run writes or sends it again (nothing is stubbed)
+    again = _turk(client, sessions, study).bonus(dry_run=False)
+    assert again.actions == []
+    assert again.done == []
+    # a row that was sent may have been paid: it cannot be cancelled
+    with sessions.begin() as s:
+        s.get_one(Payment, payment_id).status = "pending"
+        s.get_one(Payment, payment_id).sent_at = T0
+    with pytest.raises(SystemExit):
+        main([*base, "--cancel", str(payment_id)])
+    assert "may have been paid" in capsys.readouterr().err

@@ -28,7 +28,7 @@ from server.cli import main
 from server.db import make_engine, session_factory, upgrade
 from server.requester import ledger, prolific, prolific_cli
 from server.study.config import StudyConfig, load_study
-from server.study.models import Participant, Payment, Posting
+from server.study.models import Participant, Payment, Posting, utcnow
 from server.study.pages import launch_params
 from server.study.service import ensure_study
 from tests.study.conftest import db_url  # noqa: F401  (fixture)
@@ -991,3 +991,32 @@ def test_bonus_skips_a_participant_without_a_prolific_study_id(
     assert "has no Prolific STUDY_ID" in capsys.readouterr().out
     assert env.fake.calls == []
     assert env.rows(Payment) == []
+
+
+def test_a_bonus_never_sent_can_be_cancelled_and_an_uncertain_one_cannot(
+    approved: tuple[Env, str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    env, pid = approved
+    with env.session() as s:
+        p = s.get(Participant, pid)
+        assert p is not None
+        due = ledger.bonus_due(s, env.study, p, platform="prolific")
+        row = ledger.pending_payment(
+            s, env.study, due, platform="prolific", environment="live", reason="thanks"
+        )
+        s.commit()
+        payment_id = row.id
+    assert run(env, "bonus", "--cancel", str(payment_id), "--dry-run") == 0
+    assert payment(env).status == "pending"
+    assert run(env, "bonus", "--cancel", str(payment_id)) == 0
+    assert payment(env).status == "cancelled"
+    assert run(env, "bonus", "--yes") == 0  # nothing owed: the cancelled row stays
+    assert env.fake.paid == {}
+    with env.session() as s:
+        row = s.get_one(Payment, payment_id)
+        row.status, row.sent_at = "pending", utcnow()  # as if its pay request went out
+        s.commit()
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        run(env, "bonus", "--cancel", str(payment_id))
+    assert "may have been paid" in capsys.readouterr().err
