@@ -12,6 +12,7 @@ frozen at the root), so per-node goal vectors are cached.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -142,7 +143,9 @@ class Assistant:
         after = np.minimum(self._leaf[:, nxt], self._c_sw + self._leaf[:, world.switched[nxt]])
         after = np.where(world.goal_mask[:, nxt], 0.0, after)  # (G, S, U)
         self._A1 = np.ascontiguousarray(world.cost[:, None, :] + after.transpose(1, 0, 2))
-        self._v1: dict[object, NDArray[np.float64]] = {}
+        # one V1 table (S x G) per visible history, as many as the model keeps tables
+        self._v1: OrderedDict[object, NDArray[np.float64]] = OrderedDict()
+        self._v1_limit = model.max_tables if model is not None else 1
         if warm and model is not None and condition in ("prior", "learned"):
             # every table before the first keypress: ~30 ms on the maze
             if model.is_prior:
@@ -150,7 +153,7 @@ class Assistant:
             else:
                 model.warm()
                 bound = model.bound_features
-                for info, conf in bound.histories():
+                for info, conf in bound.histories()[: model.max_tables]:
                     self._v1_table(bound.history_key(info, conf), info, conf)
 
     # -- public -----------------------------------------------------------------------
@@ -242,7 +245,9 @@ class Assistant:
     ) -> NDArray[np.float64]:
         """``V1[s, g]`` for one visible history (``None``: p_me, which has none)."""
         v1 = self._v1.get(hkey)
-        if v1 is None:
+        if v1 is not None:
+            self._v1.move_to_end(hkey)
+        else:
             assert self.model is not None
             if hkey is None:
                 logp = np.asarray(self.model.prior.log_policy).transpose(1, 0, 2)
@@ -250,8 +255,8 @@ class Assistant:
                 assert info is not None
                 logp = self.model.table(info, confident)
             v1 = np.ascontiguousarray((np.exp(logp) * self._A1).sum(axis=2))
-            if len(self._v1) >= _CACHE_LIMIT:
-                self._v1.clear()
+            if len(self._v1) >= self._v1_limit:
+                self._v1.popitem(last=False)
             self._v1[hkey] = v1
         return v1
 

@@ -17,7 +17,7 @@ log-probabilities are one table over all states per (ContextInfo, confident).
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
@@ -25,13 +25,26 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .maps import SLOW
+from .maps import FAST, SLOW
 from .values import SoftValues, Takeover
-from .world import KEEP, N_INPUTS, ROTATE, SWITCH, WRONG_AXIS, World
+from .world import (
+    ACTION_NAMES,
+    EFFECT_NAMES,
+    INPUT_NAMES,
+    KEEP,
+    N_INPUTS,
+    ROTATE,
+    SWITCH,
+    WRONG_AXIS,
+    World,
+)
 
 __all__ = [
     "DEFAULT_FEATURES",
+    "FAMILIES",
     "FEATURES",
+    "Family",
+    "FamilyParam",
     "ContextInfo",
     "Feature",
     "FeatureSet",
@@ -45,7 +58,10 @@ __all__ = [
     "context_info",
     "lag_field",
     "encode_step",
+    "expand_features",
+    "parse_feature_list",
     "push_context",
+    "register_family",
     "register_feature",
 ]
 
@@ -213,7 +229,7 @@ class FeatureTables:
     best[s, g, u]: u is a most likely input of p_me at s for goal g; wasted[s, u]: u is a
     key along the other axis; slow[s]; mode_good[s, g]: s's mode is a best mode for g;
     turn[s, g]: moves before the optimal path for g in s's mode needs a switch;
-    switched[s]: s with its mode toggled. ``n_goals`` = G.
+    switched[s]: s with its mode toggled; cell[s]: FAST / SLOW. ``n_goals`` = G.
     """
 
     n_goals: int
@@ -223,9 +239,12 @@ class FeatureTables:
     mode_good: NDArray[np.bool_]
     turn: NDArray[np.int16]
     switched: NDArray[np.intp]
+    cell: NDArray[np.int8]
 
 
 FeatureFn = Callable[[FeatureView], Any]
+#: ``key(info, confident)``: everything of the history a feature's value depends on
+HistoryKeyFn = Callable[["ContextInfo", bool], Hashable]
 
 
 @dataclass(frozen=True)
@@ -235,12 +254,20 @@ class Feature:
     input two steps back; ``"effect@j"``, ``"action@j"``), plus ``"confident"`` if it
     reads that; None means "any" (the safe default for features loaded as
     ``module:function``). A model keeps one table per distinct value of the fields its
-    features use, so declaring them keeps models small and fast."""
+    features use, so declaring them keeps models small and fast.
+
+    ``key``, optional: a function of ``(info, confident)`` returning everything of the
+    history the feature's value depends on (equal keys must give equal values). A
+    feature with a key is keyed on it instead of on the values of its ``uses`` fields,
+    which then only say how far back it reads (the rollout cache needs that). Families
+    give their members keys: ``fight_x_u[j=2,u=rotate]`` is keyed on "pending and the
+    input two back was ROTATE", two values instead of the 2 x 6 of its fields."""
 
     name: str
     fn: FeatureFn
     doc: str
     uses: frozenset[str] | None = None
+    key: HistoryKeyFn | None = None
 
 
 FEATURES: dict[str, Feature] = {}
@@ -380,6 +407,278 @@ def _f_accept(v: FeatureView) -> NDArray[np.float64]:
     return _f_best(v) if v.info.pending else _ZERO
 
 
+# -- families ----------------------------------------------------------------------------
+#
+# A family is a feature written once with parameters: ``fight_x_u[j=2,u=rotate]`` is
+# "fight, when the user's input two steps back was ROTATE". Each parameter has a finite
+# list of values, so a family is also the set of all its members: ``fight_x_u`` alone
+# means every (j, u) with j up to the memory k, ``fight_x_u[u=rotate]`` every j for that
+# input, ``fight_x_u[j=1..2]`` a range of lags. Members are ordinary features (the
+# learner, the tables and the rollout cache see no difference) named canonically with
+# every parameter in the family's order; they are keyed on the predicate they test, so a
+# member adds at most two history keys, not one per value of the fields it reads.
+
+
+@dataclass(frozen=True)
+class FamilyParam:
+    """One parameter of a family: its ``name``, its ``values`` (what a name may say) and,
+    for a parameter that counts steps back, ``offset``: a value ``v`` needs memory
+    ``k >= v + offset`` (a lag j: offset 0; inputs since a switch: 1). Expanding a family
+    keeps the values the memory allows."""
+
+    name: str
+    values: tuple[str, ...]
+    offset: int | None = None
+
+    def allowed(self, value: str, memory: int) -> bool:
+        return self.offset is None or int(value) + self.offset <= memory
+
+
+@dataclass(frozen=True)
+class Family:
+    """A registered feature family: ``make(**params)`` builds the member for one value of
+    each parameter (as strings, from :attr:`FamilyParam.values`)."""
+
+    name: str
+    doc: str
+    params: tuple[FamilyParam, ...]
+    make: Callable[..., Feature]
+
+    def member_name(self, values: dict[str, str]) -> str:
+        inner = ",".join(f"{p.name}={values[p.name]}" for p in self.params)
+        return f"{self.name}[{inner}]"
+
+    def members(self, memory: int, fixed: dict[str, tuple[str, ...]] | None = None) -> list[str]:
+        """Canonical member names: every combination of the values in ``fixed`` (a
+        parameter left out takes all its values; lags at most ``memory``)."""
+        fixed = fixed or {}
+        combos: list[dict[str, str]] = [{}]
+        for p in self.params:
+            vals = fixed.get(p.name)
+            if vals is None:
+                vals = tuple(v for v in p.values if p.allowed(v, memory))
+            combos = [{**c, p.name: v} for c in combos for v in vals]
+        return [self.member_name(c) for c in combos]
+
+
+FAMILIES: dict[str, Family] = {}
+
+
+def register_family(family: Family) -> Family:
+    """Add a family to the registry (its name must not clash with a feature's)."""
+    if family.name in FAMILIES or family.name in FEATURES:
+        raise ValueError(f"feature family {family.name!r} is already registered")
+    if not family.params:
+        raise ValueError(f"family {family.name!r} has no parameters; register a feature")
+    FAMILIES[family.name] = family
+    return family
+
+
+_LAGS = tuple(str(j) for j in range(1, MAX_MEMORY + 1))
+_INPUT_VALUES = INPUT_NAMES
+_EFFECT_VALUES = EFFECT_NAMES
+_ACTION_VALUES = ACTION_NAMES
+_CELL_VALUES = ("fast", "slow")
+
+
+def _lagged_fight(field: str, names: tuple[str, ...]) -> Callable[..., Feature]:
+    idx = STEP_FIELDS.index(field)
+    label = {"u": "input", "effect": "effect", "action": "robot action"}[field]
+
+    def make(j: str, **value: str) -> Feature:
+        lag, want = int(j), names.index(value[field])
+        fam = f"fight_x_{field}"
+
+        def hit(info: ContextInfo) -> bool:
+            return info.pending and info.step(lag)[idx] == want
+
+        def fn(v: FeatureView) -> NDArray[np.float64]:
+            return _ROT if hit(v.info) else _ZERO
+
+        def key(info: ContextInfo, confident: bool) -> bool:
+            return hit(info)
+
+        name = f"{fam}[j={j},{field}={value[field]}]"
+        doc = f"fight, when the {label} {j} step(s) back was {value[field]}"
+        return Feature(name, fn, doc, frozenset(("pending", f"{field}@{lag}")), key)
+
+    return make
+
+
+for _field, _names, _what in (
+    ("u", _INPUT_VALUES, "the user's input"),
+    ("effect", _EFFECT_VALUES, "what the input did"),
+    ("action", _ACTION_VALUES, "the robot's action after the input"),
+):
+    register_family(
+        Family(
+            f"fight_x_{_field}",
+            f"fight (ROTATE while an automatic switch is pending), when {_what} j steps "
+            f"back was {_field}",
+            (FamilyParam("j", _LAGS, offset=0), FamilyParam(_field, _names)),
+            _lagged_fight(_field, _names),
+        )
+    )
+
+
+def _make_fight_x_since(n: str) -> Feature:
+    since = int(n)
+
+    def hit(info: ContextInfo) -> bool:
+        return info.pending and info.since == since
+
+    def fn(v: FeatureView) -> NDArray[np.float64]:
+        return _ROT if hit(v.info) else _ZERO
+
+    return Feature(
+        f"fight_x_since[n={n}]",
+        fn,
+        f"fight, when the pending switch came {n} input(s) before the last one",
+        frozenset(("pending", "since")),
+        lambda info, confident: hit(info),
+    )
+
+
+register_family(
+    Family(
+        "fight_x_since",
+        "fight, when the pending switch came n inputs before the last one (n = 0: right after it)",
+        (FamilyParam("n", tuple(str(n) for n in range(MAX_MEMORY)), offset=1),),
+        _make_fight_x_since,
+    )
+)
+
+
+def _make_fight_x_cell(cell: str) -> Feature:
+    code = {"fast": FAST, "slow": SLOW}[cell]
+
+    def fn(v: FeatureView) -> NDArray[np.float64]:
+        if not v.info.pending:
+            return _ZERO
+        out: NDArray[np.float64] = _ROT * (v.tables.cell[v.s] == code)[:, None, None]
+        return out
+
+    return Feature(
+        f"fight_x_cell[cell={cell}]",
+        fn,
+        f"fight, on a {cell} cell",
+        frozenset(("pending",)),
+        lambda info, confident: info.pending,
+    )
+
+
+register_family(
+    Family(
+        "fight_x_cell",
+        "fight, on a cell of the given type (fast or slow)",
+        (FamilyParam("cell", _CELL_VALUES),),
+        _make_fight_x_cell,
+    )
+)
+
+
+def parse_feature_list(spec: str) -> list[str]:
+    """``"rotate,fight_x_u[j=1..3,u=rotate],lab:f"`` -> its items: split on commas
+    outside square brackets, blanks stripped. ValueError on an empty item or an
+    unbalanced bracket."""
+    items: list[str] = []
+    depth, cur = 0, list[str]()
+    for ch in spec:
+        if ch == "[":
+            depth += 1
+        elif ch == "]":
+            depth -= 1
+            if depth < 0:
+                raise ValueError(f"unbalanced ']' in feature list {spec!r}")
+        if ch == "," and depth == 0:
+            items.append("".join(cur).strip())
+            cur = []
+        else:
+            cur.append(ch)
+    if depth:
+        raise ValueError(f"unbalanced '[' in feature list {spec!r}")
+    items.append("".join(cur).strip())
+    if any(not it for it in items):
+        raise ValueError(f"empty item in feature list {spec!r} (two commas, or one at an end)")
+    return items
+
+
+def _parse_member(name: str) -> tuple[Family, dict[str, tuple[str, ...]]] | None:
+    """``fight_x_u[j=1..2,u=rotate]`` -> (family, {"j": ("1", "2"), "u": ("rotate",)});
+    a bare family name -> (family, {}); None if ``name`` names no family."""
+    base, br, rest = name.partition("[")
+    fam = FAMILIES.get(base.strip())
+    if fam is None:
+        return None
+    if not br:
+        return fam, {}
+    if not rest.endswith("]"):
+        raise ValueError(f"feature {name!r}: parameters go in [...] at the end")
+    params = {p.name: p for p in fam.params}
+    fixed: dict[str, tuple[str, ...]] = {}
+    for part in filter(None, (x.strip() for x in rest[:-1].split(","))):
+        key, eq, val = part.partition("=")
+        key, val = key.strip(), val.strip()
+        p = params.get(key)
+        if not eq or p is None:
+            raise ValueError(
+                f"feature {name!r}: {part!r} is not PARAM=VALUE with PARAM one of "
+                f"{', '.join(params)}"
+            )
+        if key in fixed:
+            raise ValueError(f"feature {name!r}: {key} is given twice")
+        if p.offset is not None and ".." in val:
+            lo, _, hi = val.partition("..")
+            if not (lo.isdigit() and hi.isdigit()):
+                raise ValueError(f"feature {name!r}: {key}={val} is not a range A..B")
+            vals = tuple(str(v) for v in range(int(lo), int(hi) + 1))
+        else:
+            vals = (val,)
+        bad = [v for v in vals if v not in p.values]
+        if bad or not vals:
+            raise ValueError(f"feature {name!r}: {key} may be {', '.join(p.values)}, got {val!r}")
+        fixed[key] = vals
+    return fam, fixed
+
+
+def expand_features(names: Sequence[str], memory: int) -> tuple[str, ...]:
+    """Canonical feature names for a researcher's list: each item is a registered
+    feature, ``default`` (:data:`DEFAULT_FEATURES`), a family (every member, lags up to
+    ``memory``), a family with some parameters (``fight_x_u[u=rotate]``,
+    ``fight_x_u[j=1..2,u=rotate]``) or ``module:function``. Duplicates are dropped (the
+    first stays). ValueError naming what is valid for anything else."""
+    out: dict[str, None] = {}
+    for raw in names:
+        name = raw.strip()
+        if name == "default":
+            out.update(dict.fromkeys(DEFAULT_FEATURES))
+            continue
+        parsed = _parse_member(name)
+        if parsed is not None:
+            fam, fixed = parsed
+            deep = [
+                f"{p.name}={v}"
+                for p in fam.params
+                for v in fixed.get(p.name, ())
+                if not p.allowed(v, memory)
+            ]
+            if deep:
+                raise ValueError(
+                    f"feature {name!r}: {', '.join(deep)} reads further back than the "
+                    f"memory k = {memory}"
+                )
+            members = fam.members(memory, fixed)
+            if not members:
+                raise ValueError(f"feature family {name!r} has no member at memory k = {memory}")
+            out.update(dict.fromkeys(members))
+            continue
+        _resolve(name)  # a feature, module:function, or a clear error
+        out[name] = None
+    if not out:
+        raise ValueError("no features given")
+    return tuple(out)
+
+
 DEFAULT_FEATURES: tuple[str, ...] = (
     "rotate",
     "wasted",
@@ -395,9 +694,30 @@ DEFAULT_FEATURES: tuple[str, ...] = (
 )
 
 
+@lru_cache(maxsize=1024)
+def _member(name: str) -> Feature | None:
+    """The family member a canonical name (every parameter, one value each) names."""
+    parsed = _parse_member(name)
+    if parsed is None:
+        return None
+    fam, fixed = parsed
+    if set(fixed) != {p.name for p in fam.params} or any(len(v) != 1 for v in fixed.values()):
+        raise ValueError(
+            f"{name!r} names several features of family {fam.name!r}: a feature set "
+            f"lists its members one by one (expand_features does it)"
+        )
+    canonical = fam.member_name({k: v[0] for k, v in fixed.items()})
+    if canonical != name:
+        raise ValueError(f"feature {name!r}: write it as {canonical!r}")
+    return fam.make(**{k: v[0] for k, v in fixed.items()})
+
+
 def _resolve(name: str) -> Feature:
     if name in FEATURES:
         return FEATURES[name]
+    member = _member(name)
+    if member is not None:
+        return member
     if ":" in name:
         module, _, attr = name.partition(":")
         try:
@@ -410,7 +730,12 @@ def _resolve(name: str) -> Feature:
             return Feature(name, obj, (obj.__doc__ or "").strip())
         raise ValueError(f"feature {name!r} is not callable")
     valid = ", ".join(sorted(FEATURES))
-    raise ValueError(f"unknown feature {name!r}; valid: {valid}, or module:function")
+    fams = ", ".join(
+        f"{f.name}[{','.join(p.name + '=' for p in f.params)}...]" for f in FAMILIES.values()
+    )
+    raise ValueError(
+        f"unknown feature {name!r}; valid: {valid}; families {fams}; or module:function"
+    )
 
 
 @dataclass(frozen=True)
@@ -467,14 +792,19 @@ def _histories(
     plain: tuple[str, ...],
     lagged: tuple[tuple[int, int], ...],
     uses_conf: bool,
+    keyed: tuple[HistoryKeyFn, ...] = (),
 ) -> tuple[tuple[ContextInfo, bool], ...]:
     """A representative (info, confident) per distinct history key (shared by every
-    model whose features read the same fields: DAgger's rounds, the trainer's swaps)."""
+    model whose features read the same fields: DAgger's rounds, the trainer's swaps),
+    the shortest histories first."""
     seen: dict[tuple[object, ...], tuple[ContextInfo, bool]] = {}
     for c in all_context_codes(memory):
         info = context_info(c)
         for conf in (False, True):
-            seen.setdefault(_key(info, conf, plain, lagged, uses_conf), (info, conf))
+            key = _key(info, conf, plain, lagged, uses_conf)
+            if keyed:
+                key = (*key, *(k(info, conf) for k in keyed))
+            seen.setdefault(key, (info, conf))
     return tuple(seen.values())
 
 
@@ -501,22 +831,30 @@ class BoundFeatures:
             mode_good=np.ascontiguousarray(takeover.mode_good.T),
             turn=np.ascontiguousarray(takeover.turn.T),
             switched=world.switched,
+            cell=world.cell_type,
         )
         self.n_states = world.n_states
         self._goals = world.n_goals
-        used: set[str] = set()
+        used: set[str] = set()  # fields the features without a key read
+        reach: set[str] = set()  # fields any feature reads (how far back, for rollouts)
+        keyed: list[HistoryKeyFn] = []
         for n in spec.names:
-            declared = _resolve(n).uses
+            feat = _resolve(n)
             # None: any field, and every remembered step
-            u: frozenset[str] = _ANY if declared is None else declared
-            used |= {_ALIASES.get(f, f) for f in u}
+            u: frozenset[str] = _ANY if feat.uses is None else feat.uses
+            fields = {_ALIASES.get(f, f) for f in u}
+            reach |= fields
+            if feat.key is not None:
+                keyed.append(feat.key)
+            else:
+                used |= fields
         lagged = sorted(
             (lag[1], STEP_FIELDS.index(lag[0]))
             for f in used
             if (lag := _parse_lag(f)) is not None and lag[1] <= spec.memory
         )
         plain = tuple(f for f in HISTORY_FIELDS if f in used and f != "confident")
-        #: the fields these features read, ``"confident"`` last if they read it
+        #: the fields the features without a key read, ``"confident"`` last if they read it
         self.fields = (
             *plain,
             *(f"{STEP_FIELDS[i]}@{j}" for j, i in lagged),
@@ -525,27 +863,48 @@ class BoundFeatures:
         self._plain = plain
         self._lagged = tuple((j - 1, i) for j, i in lagged)
         self._uses_conf = "confident" in used
-        # The rollout keys its cache on the steps back to the deepest lag read (at least
-        # the last) and on pending, since and n_steps: pushing a step onto a history gives
-        # a key that depends on the old key and the step only, and the key decides every
-        # history key these features see further down the rollout.
-        self.max_lag = max([1, *(j for j, _ in lagged)])
+        self._keyed = tuple(keyed)
+        # The rollout keys its cache on pending, since and n_steps (which a push updates
+        # from their old values and the step alone) and on the remembered steps, each
+        # projected on what is read of it now or will be after later pushes: the step j
+        # back keeps the fields read at lags j and deeper. So pushing a step gives a key
+        # that depends on the old key and the step only, and the key decides every history
+        # key these features see further down the rollout.
+        reads = [
+            (lag[1], STEP_FIELDS.index(lag[0]))
+            for f in reach
+            if (lag := _parse_lag(f)) is not None and lag[1] <= spec.memory
+        ]
+        self.max_lag = max([0, *(j for j, _ in reads)])
+        self._project = tuple(
+            tuple(sorted({i for j, i in reads if j >= pos})) for pos in range(1, self.max_lag + 1)
+        )
         self._histories: tuple[tuple[ContextInfo, bool], ...] | None = None
 
     def history_key(self, info: ContextInfo, confident: bool) -> tuple[object, ...]:
         """The part of the history these features can see: equal keys, equal features."""
-        return _key(info, confident, self._plain, self._lagged, self._uses_conf)
+        key = _key(info, confident, self._plain, self._lagged, self._uses_conf)
+        if self._keyed:
+            return (*key, *(k(info, confident) for k in self._keyed))
+        return key
 
     def rollout_key(self, info: ContextInfo) -> tuple[object, ...]:
         """What decides a rollout from this history (without ``confident``): pending,
-        since, n_steps and the steps back to the deepest lag these features read."""
-        return (info.pending, info.since, info.n_steps, info.steps[: self.max_lag])
+        since, n_steps and, of each step back to the deepest lag these features read, the
+        fields read of it now or after later pushes."""
+        steps = info.steps
+        proj = tuple(
+            tuple(steps[pos][i] for i in idx) for pos, idx in enumerate(self._project[: len(steps)])
+        )
+        return (info.pending, info.since, info.n_steps, proj)
 
     def histories(self) -> tuple[tuple[ContextInfo, bool], ...]:
         """One (info, confident) per distinct :meth:`history_key` over every history of
         up to k steps: what a model needs a table for."""
         if self._histories is None:
-            self._histories = _histories(self.memory, self._plain, self._lagged, self._uses_conf)
+            self._histories = _histories(
+                self.memory, self._plain, self._lagged, self._uses_conf, self._keyed
+            )
         return self._histories
 
     def compute_states(

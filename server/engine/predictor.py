@@ -8,6 +8,7 @@ Index order: ``log_probs(...)[g, u]``; beliefs are ``b[g]``.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,6 +33,7 @@ from .world import INPUT_NAMES, World
 
 __all__ = [
     "MAX_BELIEF",
+    "MAX_TABLES",
     "MaxEntPrior",
     "UserModel",
     "clip_belief",
@@ -40,7 +42,10 @@ __all__ = [
 ]
 
 MAX_BELIEF = 0.99
-_TABLE_LIMIT = 2_000  # (history, confident) tables of S x G x 5 each
+#: default bound on a model's log-probability tables (S x G x 5 floats each: 250 kB on
+#: the maze); docs/performance.md gives the memory per model
+MAX_TABLES = 256
+_KEY_LIMIT = 200_000  # (context, confident) -> history key entries
 
 
 class MaxEntPrior:
@@ -161,7 +166,9 @@ class UserModel:
     the history only through the fields of its :class:`ContextInfo` they declare
     (:meth:`BoundFeatures.history_key`), so the model is a table over all states per
     distinct history key, built on first use and shared by every history with that key:
-    that makes rollouts cheap. ``tables_built`` counts the tables built.
+    that makes rollouts cheap. Tables are built on first use and kept in an LRU cache of
+    at most ``max_tables`` (the least recently used goes first); ``tables_built`` counts
+    the tables built, evictions included.
     """
 
     def __init__(
@@ -173,8 +180,12 @@ class UserModel:
         theta: ArrayLike | None = None,
         version: int = 0,
         takeover: Takeover | None = None,
+        max_tables: int = MAX_TABLES,
     ) -> None:
+        if max_tables < 1:
+            raise ValueError(f"max_tables must be >= 1, got {max_tables}")
         self.world = world
+        self.max_tables = max_tables
         self.prior = prior
         self.features = features if features is not None else FeatureSet()
         self.memory = self.features.memory
@@ -190,7 +201,9 @@ class UserModel:
         self._bound: BoundFeatures | None = None
         self._prior_t: NDArray[np.float64] | None = None
         self._takeover = takeover
-        self._tables: dict[tuple[object, ...], NDArray[np.float64]] = {}
+        self._tables: OrderedDict[tuple[object, ...], NDArray[np.float64]] = OrderedDict()
+        # (context code, confident) -> its history key: what the features compute once
+        self._keys: dict[tuple[int, bool], tuple[object, ...]] = {}
         self.tables_built = 0
 
     @property
@@ -203,36 +216,61 @@ class UserModel:
     def log_probs(self, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
         if self.is_prior:
             return self.prior.log_policy[:, s, :]
-        row: NDArray[np.float64] = self.table(context_info(ctx), confident)[s]
+        hkey = self._keys.get((ctx, confident))
+        if hkey is not None:
+            t = self._tables.get(hkey)
+            if t is not None:
+                self._tables.move_to_end(hkey)
+                row: NDArray[np.float64] = t[s]
+                return row
+        info = context_info(ctx)
+        if hkey is None:
+            if len(self._keys) >= _KEY_LIMIT:
+                self._keys.clear()
+            hkey = self._keys[(ctx, confident)] = self.bound_features.history_key(info, confident)
+        row = self._table(hkey, info, confident)[s]
         return row
 
     def table(self, info: ContextInfo, confident: bool) -> NDArray[np.float64]:
         """``log p[s, g, u]`` over all states for one decoded history: built once per
         history key (the fields of ``info`` and ``confident`` the features read)."""
-        bound = self.bound_features
-        key = bound.history_key(info, confident)
+        return self._table(self.bound_features.history_key(info, confident), info, confident)
+
+    def _table(
+        self, key: tuple[object, ...], info: ContextInfo, confident: bool
+    ) -> NDArray[np.float64]:
         out = self._tables.get(key)
-        if out is None:
+        if out is not None:
+            self._tables.move_to_end(key)
+        else:
+            bound = self.bound_features
             tilt = bound.tilt_states(np.arange(bound.n_states), info, confident, self.theta)
             z = self._prior_sgu + tilt
             m = z.max(axis=2, keepdims=True)
             out = z - (m + np.log(np.exp(z - m).sum(axis=2, keepdims=True)))
             out.flags.writeable = False
             self.tables_built += 1
-            if len(self._tables) >= _TABLE_LIMIT:
-                self._tables.clear()
+            if len(self._tables) >= self.max_tables:
+                self._tables.popitem(last=False)
             self._tables[key] = out
         return out
 
     def warm(self) -> int:
-        """Build every table now: all histories of up to k steps, both values of
-        ``confident`` (the trainer calls this before a hot swap, so that no
-        participant's keypress pays for it). Returns the number of tables."""
+        """Build the tables now: one per distinct history key over all histories of up to
+        k steps and both values of ``confident``, shortest histories first, at most
+        ``max_tables`` (the trainer calls this before a hot swap, so that no participant's
+        keypress pays for it; past the bound the rest are built when first used).
+        Returns the number of tables held."""
         if self.is_prior:
             return 0
-        for info, conf in self.bound_features.histories():
+        for info, conf in self.bound_features.histories()[: self.max_tables]:
             self.table(info, conf)
         return len(self._tables)
+
+    @property
+    def table_bytes(self) -> int:
+        """Bytes one table takes (S x G x 5 float64)."""
+        return self.world.n_states * self.world.n_goals * 5 * 8
 
     @property
     def _prior_sgu(self) -> NDArray[np.float64]:
@@ -249,6 +287,7 @@ class UserModel:
             theta=theta,
             version=version,
             takeover=self._takeover,
+            max_tables=self.max_tables,
         )
 
 
