@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 import numpy as np
 
 from server.engine.assist import CONDITIONS, HEURISTICS
-from server.engine.features import FeatureSet
+from server.engine.features import DEFAULT_MEMORY, FeatureSet
 from server.engine.maps import MapError, bundled_maps, load_map
 from server.engine.users import POPULATIONS, Observation, resolve_population
 from server.engine.world import INPUT_NAMES, World, WorldConfig
@@ -197,7 +197,7 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         "--memory",
         type=int,
         choices=(1, 2, 3),
-        default=2,
+        default=DEFAULT_MEMORY,
         metavar="K",
         help="feature memory k in steps, 1..3 (default: %(default)s)",
     )

@@ -13,6 +13,10 @@ from server.engine.assist import CONDITIONS
 
 __all__ = ["conditions_in", "format_table", "markdown_report", "plot_costs", "validate_result"]
 
+#: what a simulate JSON may hold: the study conditions and ``simulate --oracle``'s
+#: rule-aware calibration policy
+REPORTED = (*CONDITIONS, "oracle")
+
 
 _ROW_KEYS = (
     "round",
@@ -45,7 +49,7 @@ def validate_result(data: object) -> str | None:
     for key in ("name", "width", "height", "goals"):
         if key not in mp:
             return f"no 'meta.map.{key}'"
-    conds = [c for c in CONDITIONS if c in data]
+    conds = [c for c in REPORTED if c in data]
     if not conds:
         return f"no condition ({', '.join(CONDITIONS)})"
     for c in conds:
@@ -59,7 +63,7 @@ def validate_result(data: object) -> str | None:
 
 
 def conditions_in(result: dict[str, Any]) -> list[str]:
-    return [c for c in CONDITIONS if c in result]
+    return [c for c in REPORTED if c in result]
 
 
 def format_table(result: dict[str, Any]) -> str:
@@ -201,32 +205,63 @@ def _cell(row: dict[str, Any]) -> str:
     return f"{row['user_cost_mean']:.1f} [{lo:.1f}, {hi:.1f}]"
 
 
+def _features_label(features: dict[str, Any]) -> str:
+    """The feature set in a few words: how many plain features, then each family with
+    the number of its members (``11 + fight_x_u x3``)."""
+    names = features.get("names")
+    if names is None:
+        return ""
+    plain = [n for n in names if "[" not in n]
+    fams: dict[str, int] = {}
+    for n in names:
+        if "[" in n:
+            fams[n.partition("[")[0]] = fams.get(n.partition("[")[0], 0) + 1
+    return " + ".join([str(len(plain)), *(f"{f} x{c}" for f, c in fams.items())])
+
+
 def markdown_report(results: Sequence[tuple[Path, dict[str, Any]]]) -> str:
-    """Summary of the last round of each run, then each run's rounds, as Markdown."""
-    conds = list(CONDITIONS)
+    """Summary of the last round of each run, then each run's rounds, as Markdown.
+
+    With an ``oracle`` run among them (``simulate --oracle``) the summary gets its column
+    and "oracle gain": the share of the oracle's gain over the better baseline (``direct``
+    or ``timeopt``, whichever costs less) that ``learned`` captures."""
+    conds = [c for c in REPORTED if any(c in res for _, res in results)]
+    oracle = "oracle" in conds
     out = [
-        "| population | map | setup | "
+        "| population | map | setup | features | "
         + " | ".join(conds)
-        + " | learned / direct | learned / timeopt | learned fights |",
-        "|---|---|---|" + "---|" * (len(conds) + 3),
+        + " | learned - direct (paired) | learned / direct | learned / timeopt"
+        + (" | oracle gain" if oracle else "")
+        + " | learned fights |",
+        "|---|---|---|---|" + "---|" * (len(conds) + 4 + oracle),
     ]
     for _path, res in results:
         cfg = res["meta"]["config"]
         last = {c: res[c][-1] for c in conds if c in res}
         cells = [(_cell(last[c]) if c in last else "") for c in conds]
-        ratio_d = ratio_t = fights = ""
+        ratio_d = ratio_t = fights = paired = gain = ""
         if "learned" in last:
             lc = last["learned"]["user_cost_mean"]
             fights = f"{last['learned']['fights_mean']:.2f}"
+            pd = last["learned"].get("paired_vs_direct")
+            if pd is not None:
+                paired = f"{pd['mean']:+.1f} [{pd['ci95'][0]:+.1f}, {pd['ci95'][1]:+.1f}]"
             if "direct" in last:
                 ratio_d = f"{lc / last['direct']['user_cost_mean']:.3f}"
             if "timeopt" in last:
                 ratio_t = f"{lc / last['timeopt']['user_cost_mean']:.3f}"
+            base = [last[c]["user_cost_mean"] for c in ("direct", "timeopt") if c in last]
+            if "oracle" in last and base:
+                room = min(base) - last["oracle"]["user_cost_mean"]
+                gain = f"{(min(base) - lc) / room:.0%}" if room > 0 else "no gain to take"
         setup = f"H={cfg['horizon']}, k={cfg['features']['memory']}, {cfg['heuristic']}"
         out.append(
             f"| {cfg['population']} | {res['meta']['map']['name']} | {setup} | "
+            f"{_features_label(cfg['features'])} | "
             + " | ".join(cells)
-            + f" | {ratio_d} | {ratio_t} | {fights} |"
+            + f" | {paired} | {ratio_d} | {ratio_t}"
+            + (f" | {gain}" if oracle else "")
+            + f" | {fights} |"
         )
     out.append("")
     for path, res in results:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .assist import Assistant
+from .assist import Assistant, RuleAwareOracle
 from .predictor import UserModel
 from .world import ROTATE, SWITCH, World
 
@@ -103,7 +103,7 @@ def run_episode(
     world: World,
     user: object,
     goal: int,
-    assistant: Assistant,
+    assistant: Assistant | RuleAwareOracle,
     predictor: UserModel,
     rng: np.random.Generator,
     *,

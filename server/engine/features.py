@@ -41,6 +41,7 @@ from .world import (
 
 __all__ = [
     "DEFAULT_FEATURES",
+    "DEFAULT_MEMORY",
     "FAMILIES",
     "FEATURES",
     "Family",
@@ -56,6 +57,7 @@ __all__ = [
     "all_context_codes",
     "all_context_infos",
     "context_info",
+    "default_features",
     "lag_field",
     "encode_step",
     "expand_features",
@@ -643,15 +645,15 @@ def _parse_member(name: str) -> tuple[Family, dict[str, tuple[str, ...]]] | None
 
 def expand_features(names: Sequence[str], memory: int) -> tuple[str, ...]:
     """Canonical feature names for a researcher's list: each item is a registered
-    feature, ``default`` (:data:`DEFAULT_FEATURES`), a family (every member, lags up to
-    ``memory``), a family with some parameters (``fight_x_u[u=rotate]``,
+    feature, ``default`` (:func:`default_features` at ``memory``), a family (every
+    member, lags up to ``memory``), a family with some parameters (``fight_x_u[u=rotate]``,
     ``fight_x_u[j=1..2,u=rotate]``) or ``module:function``. Duplicates are dropped (the
     first stays). ValueError naming what is valid for anything else."""
     out: dict[str, None] = {}
     for raw in names:
         name = raw.strip()
         if name == "default":
-            out.update(dict.fromkeys(DEFAULT_FEATURES))
+            out.update(dict.fromkeys(default_features(memory)))
             continue
         parsed = _parse_member(name)
         if parsed is not None:
@@ -679,7 +681,10 @@ def expand_features(names: Sequence[str], memory: int) -> tuple[str, ...]:
     return tuple(out)
 
 
-DEFAULT_FEATURES: tuple[str, ...] = (
+#: the default memory k: the owner population's rule needs three steps (docs/results.md)
+DEFAULT_MEMORY = 3
+
+_PLAIN_DEFAULTS: tuple[str, ...] = (
     "rotate",
     "wasted",
     "best_move",
@@ -692,6 +697,18 @@ DEFAULT_FEATURES: tuple[str, ...] = (
     "confusion",
     "accept_best",
 )
+
+
+def default_features(memory: int = DEFAULT_MEMORY) -> tuple[str, ...]:
+    """The default feature set at memory k: the eleven features of the paper's
+    experiment and ``fight_x_u[u=rotate]`` (fight, when the user rotated by hand j
+    inputs back) for every j <= k. Chosen on the runs in docs/results.md."""
+    lags = tuple(f"fight_x_u[j={j},u=rotate]" for j in range(1, memory + 1))
+    return (*_PLAIN_DEFAULTS, *lags)
+
+
+#: :func:`default_features` at the default memory
+DEFAULT_FEATURES: tuple[str, ...] = default_features(DEFAULT_MEMORY)
 
 
 @lru_cache(maxsize=1024)
@@ -731,7 +748,7 @@ def _resolve(name: str) -> Feature:
         raise ValueError(f"feature {name!r} is not callable")
     valid = ", ".join(sorted(FEATURES))
     fams = ", ".join(
-        f"{f.name}[{','.join(p.name + '=' for p in f.params)}...]" for f in FAMILIES.values()
+        f"{f.name}[{','.join(p.name + '=...' for p in f.params)}]" for f in FAMILIES.values()
     )
     raise ValueError(
         f"unknown feature {name!r}; valid: {valid}; families {fams}; or module:function"
@@ -740,15 +757,18 @@ def _resolve(name: str) -> Feature:
 
 @dataclass(frozen=True)
 class FeatureSet:
-    """Which features, the memory k (1..3) and the confidence threshold."""
+    """Which features, the memory k (1..3) and the confidence threshold. ``names``
+    left out: :func:`default_features` at that memory."""
 
-    names: tuple[str, ...] = DEFAULT_FEATURES
-    memory: int = 2
+    names: tuple[str, ...] = ()
+    memory: int = DEFAULT_MEMORY
     confidence: float = 0.6
 
     def __post_init__(self) -> None:
         if not 1 <= self.memory <= 3:
             raise ValueError(f"feature memory k must be 1, 2 or 3, got {self.memory}")
+        if not self.names:
+            object.__setattr__(self, "names", default_features(self.memory))
         if not 0.0 < self.confidence < 1.0:
             raise ValueError(f"confidence threshold must be in (0, 1), got {self.confidence}")
         if len(set(self.names)) != len(self.names):

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .assist import Assistant
+from .assist import Assistant, RuleAwareOracle
 from .features import encode_step, push_context
 from .predictor import UserModel, uniform_belief, update_belief
 from .users import Observation
@@ -57,7 +57,7 @@ class LiveEpisode:
         self,
         world: World,
         goal: int,
-        assistant: Assistant,
+        assistant: Assistant | RuleAwareOracle,
         predictor: UserModel,
         *,
         max_steps: int | None = None,

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
-from .assist import CONDITIONS, Assistant
+from .assist import CONDITIONS, Assistant, RuleAwareOracle
 from .dagger import Dagger
 from .episode import EpisodeLog, run_episode
 from .features import FeatureSet
@@ -50,6 +50,10 @@ class SimulationConfig:
     practice_episodes: int = 40
     features: FeatureSet = field(default_factory=FeatureSet)
     world: WorldConfig = field(default_factory=WorldConfig)
+    oracle: bool = False
+    """Also play ``oracle`` each round: :class:`RuleAwareOracle` with the population's own
+    fight rule (its ``fight_rate(recent)``), to calibrate what knowing the rule is
+    worth. Not a study condition."""
 
     def __post_init__(self) -> None:
         for n in ("rounds", "episodes", "trials_per_participant"):
@@ -62,7 +66,12 @@ class SimulationConfig:
         bad = [c for c in self.conditions if c not in CONDITIONS]
         if bad or not self.conditions:
             raise ValueError(f"unknown conditions {bad}; valid: {', '.join(CONDITIONS)}")
-        resolve_population(self.population)
+        cls = resolve_population(self.population)
+        if self.oracle and not callable(getattr(cls, "fight_rate", None)):
+            raise ValueError(
+                f"population {self.population!r} has no fight_rate(recent) rule, so there is "
+                f"no rule-aware oracle for it (owner has one)"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -112,7 +121,7 @@ def _rng(seed: int, *path: int) -> np.random.Generator:
 def _play(
     world: World,
     cfg: SimulationConfig,
-    assistant: Assistant,
+    assistant: Assistant | RuleAwareOracle,
     predictor: UserModel,
     stream: int,
     round_: int,
@@ -141,7 +150,9 @@ def _play(
 def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> dict[str, Any]:
     grid: GridMap = load_map(cfg.map)
     world = World(grid, cfg.world)
-    total = cfg.rounds * len(cfg.conditions) + (1 if cfg.practice_episodes else 0)
+    cls = resolve_population(cfg.population)
+    n_cond = len(cfg.conditions) + (1 if cfg.oracle else 0)
+    total = cfg.rounds * n_cond + (1 if cfg.practice_episodes else 0)
     done = 0
 
     def tick(label: str) -> None:
@@ -168,15 +179,21 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
         fitter.fit(world, [], [], [])
     prior_model = UserModel(world, fitter.values_, features=cfg.features)
     dagger = Dagger(prior_model)
-    results: dict[str, list[dict[str, Any]]] = {c: [] for c in cfg.conditions}
+    conditions = (*cfg.conditions, *(("oracle",) if cfg.oracle else ()))
+    results: dict[str, list[dict[str, Any]]] = {c: [] for c in conditions}
     next_id = 1_000_000
     for r in range(cfg.rounds):
         played: dict[str, list[EpisodeLog]] = {}
-        for cond in cfg.conditions:
+        for cond in conditions:
             model = dagger.model if cond == "learned" else prior_model
-            assistant = Assistant(
-                world, cond, model=model, horizon=cfg.horizon, heuristic=cfg.heuristic
-            )
+            assistant: Assistant | RuleAwareOracle
+            if cond == "oracle":
+                rule = cls(**cfg.user_params).fight_rate  # type: ignore[attr-defined]
+                assistant = RuleAwareOracle(world, rule, memory=cfg.features.memory)
+            else:
+                assistant = Assistant(
+                    world, cond, model=model, horizon=cfg.horizon, heuristic=cfg.heuristic
+                )
             logs = _play(world, cfg, assistant, model, 2, r, cfg.episodes, next_id)
             next_id += len(logs)
             row: dict[str, Any] = {"round": r, **summarise(logs), "model_version": model.version}

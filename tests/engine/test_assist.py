@@ -220,11 +220,15 @@ def test_decide_equals_brute_force_expectimax(horizon: int, kind: str) -> None:
         assert d.action == (SWITCH if want[1] < want[0] - 1e-9 else KEEP)
     # the history matters to a tilted model: the same node with another context differs
     if kind == "random_theta":
-        s, _, u, e, b = random_nodes(world, rng, 1, model.memory)[0]
+        # (at some of a few nodes: next to a goal a pending switch may not matter)
         with_switch = push_context(0, encode_step(RIGHT, MOVED, SWITCH), model.memory)
-        q0 = assistant.decide(s, 0, u, e, b).q
-        q1 = assistant.decide(s, with_switch, u, e, b).q
-        assert not np.allclose(q0, q1)
+        differ = [
+            not np.allclose(
+                assistant.decide(s, 0, u, e, b).q, assistant.decide(s, with_switch, u, e, b).q
+            )
+            for s, _, u, e, b in random_nodes(world, rng, 5, model.memory)
+        ]
+        assert any(differ)
 
 
 def test_soft_heuristic_equals_brute_force_with_the_expected_cost_leaf() -> None:

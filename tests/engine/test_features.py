@@ -238,8 +238,9 @@ def test_module_function_names_resolve() -> None:
 def test_unknown_feature_names_list_the_valid_ones() -> None:
     with pytest.raises(ValueError, match="unknown feature 'nope'") as err:
         FeatureSet(names=("rotate", "nope"))
-    for valid in DEFAULT_FEATURES:
-        assert valid in str(err.value)
+    for valid in DEFAULT_FEATURES:  # a plain name, or its family with its parameters
+        assert valid.partition("[")[0] in str(err.value)
+    assert "fight_x_u[j=...,u=...]" in str(err.value)
     assert "module:function" in str(err.value)
 
 

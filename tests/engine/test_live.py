@@ -16,13 +16,16 @@ from server.engine import (
     run_episode,
     soft_values,
 )
+from server.engine.features import DEFAULT_FEATURES
 from server.engine.world import ROTATE, SWITCH
 
 
 @pytest.fixture(scope="module")
 def setup() -> tuple[World, UserModel, Assistant]:
     world = World(load_map("corridors"))
-    model = UserModel(world, soft_values(world, beta=3.0), theta=np.linspace(-1, 1, 11))
+    model = UserModel(
+        world, soft_values(world, beta=3.0), theta=np.linspace(-1, 1, len(DEFAULT_FEATURES))
+    )
     return world, model, Assistant(world, "learned", model=model, horizon=2)
 
 

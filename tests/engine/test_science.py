@@ -128,3 +128,35 @@ def test_same_seed_same_numbers() -> None:
         )
     )
     assert other != run_simulation(cfg)
+
+
+@pytest.fixture(scope="module")
+def owner() -> dict[str, Any]:
+    """The issue-12 population: its fights depend on its inputs 2 and 3 steps back; the
+    rule-aware oracle plays beside the conditions, with no option beyond the defaults."""
+    return run_simulation(
+        SimulationConfig(
+            population="owner", map="maze", rounds=ROUNDS, episodes=EPISODES, oracle=True
+        )
+    )
+
+
+def test_owner_learned_takes_most_of_the_oracle_s_gain_with_the_defaults(
+    owner: dict[str, Any],
+) -> None:
+    base = min(_last(owner, "direct"), _last(owner, "timeopt"))
+    gain = base - _last(owner, "oracle")
+    assert gain > 0  # knowing the rule is worth something here
+    assert base - _last(owner, "learned") >= 0.5 * gain
+    paired = owner["learned"][-1]["paired_vs_direct"]["ci95"]
+    assert paired[1] < 0  # learned beats direct on the same participants and dice
+    # it did not learn "never switch": it switches where the owner accepts it
+    learned, timeopt = owner["learned"][-1], owner["timeopt"][-1]
+    assert learned["switches_mean"] > 3.0
+    assert learned["fights_mean"] / learned["switches_mean"] < 0.2
+    assert timeopt["fights_mean"] / timeopt["switches_mean"] > 0.5
+
+
+def test_the_oracle_needs_a_population_with_a_rule() -> None:
+    with pytest.raises(ValueError, match="no fight_rate"):
+        SimulationConfig(population="stubborn", oracle=True)
