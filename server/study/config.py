@@ -28,6 +28,7 @@ from pydantic import (
 )
 
 from server.engine.assist import CONDITIONS
+from server.engine.features import DEFAULT_MEMORY
 from server.engine.maps import GridMap, MapError, bundled_maps, load_map
 from server.engine.world import WorldConfig
 
@@ -471,7 +472,7 @@ class StudyConfig(_Strict):
     horizon: int = Field(default=2, ge=0, le=3)
     """Look-ahead of the assistant's QMDP selection, in steps (0..3)."""
 
-    feature_memory: int = Field(default=2, ge=1, le=3)
+    feature_memory: int = Field(default=DEFAULT_MEMORY, ge=1, le=3)
     """Memory k of the learned user model's features (1..3)."""
 
     assignment: Literal["least_filled"] = "least_filled"

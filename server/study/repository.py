@@ -17,7 +17,7 @@ import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from server.engine.features import DEFAULT_FEATURES
+from server.engine.features import default_features
 from server.engine.world import WorldConfig
 from server.study.config import StudyConfig
 from server.study.models import (
@@ -86,9 +86,9 @@ class Repository:
             ModelVersion(
                 study_id=config.id,
                 version=0,
-                features=list(DEFAULT_FEATURES),
+                features=list(default_features(config.feature_memory)),
                 memory=config.feature_memory,
-                theta=[0.0] * len(DEFAULT_FEATURES),
+                theta=[0.0] * len(default_features(config.feature_memory)),
                 lambda_=0.0,
                 prior={"beta": 1.0, "w_time": world.w_time, "w_input": world.w_input},
                 n_steps=0,

@@ -26,6 +26,7 @@ import numpy as np
 from server.engine import FeatureSet, UserModel, World, soft_values
 from server.engine.dagger import build_tilt_data
 from server.engine.episode import EpisodeLog
+from server.engine.features import default_features
 from server.engine.learn import MinCrossEntropy, TiltData, nll
 from server.engine.predictor import MaxEntPrior
 from server.study.config import StudyConfig
@@ -170,7 +171,7 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
             f"episodes: beta {prior.beta:.3f}, w_time {prior.w_time:.3f}"
         )
     base = data.base
-    names = tuple(base.features if base is not None else FeatureSet().names)
+    names = tuple(base.features if base is not None else default_features(study.feature_memory))
     memory = base.memory if base is not None else study.feature_memory
     fs = FeatureSet(names=tuple(names), memory=memory)
     tr = study.training

@@ -2,7 +2,8 @@
 
 ``assistlab serve`` on a fresh SQLite file, with the embedded trainer fitting every 10
 learned episodes and counting bots; ``assistlab bots`` in its own process plays 60
-participants of the ``learned`` condition through the real protocol. The trainer must
+participants of the ``learned`` condition through the real protocol, in three waves that
+each wait for the trainer to fit on the one before. The trainer must
 make at least 3 versions, later episodes must record them, and with stubborn users the
 fights must fall below half and the cost fall, as in ``simulate``. With Boltzmann users
 (the prior is right) the learned model must change nothing that matters: its cost,
@@ -14,6 +15,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +29,9 @@ from server.engine import Assistant, FeatureSet, UserModel, World, soft_values
 from server.engine.episode import run_episode
 from server.engine.maps import load_map
 from server.engine.users import resolve_population
-from server.study.models import Episode, ModelVersion, TrainerRun
+from server.requester.rehearse import _wait_for_trainer
+from server.study.config import load_study
+from server.study.models import Episode, ModelVersion, TrainerRun, utcnow
 
 pytestmark = pytest.mark.slow
 
@@ -49,8 +53,13 @@ include_bots = true
 
 
 def _play(tmp: Path, population: str) -> dict[str, Any]:
+    """60 participants in 3 waves of 20; after each wave, wait until the trainer has
+    fitted on it (as ``assistlab rehearse`` does). Without the waits the number of
+    versions made would depend on how fast the bots play against how fast the trainer
+    fits on this machine."""
     study_file = tmp / "study.toml"
     study_file.write_text(STUDY)
+    study = load_study(study_file)
     url = f"sqlite:///{tmp / 'loop.db'}"
     settings = {
         "ASSISTLAB_MIN_KEY_INTERVAL_MS": "0",
@@ -58,37 +67,40 @@ def _play(tmp: Path, population: str) -> dict[str, Any]:
         "ASSISTLAB_TRAINER_POLL_SECONDS": "0.5",
         "ASSISTLAB_MODEL_POLL_SECONDS": "0.5",
     }
+    summaries = []
     with local_server(study_file, url, tmp / "server.log", settings=settings) as base:
-        bots = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "server.cli",
-                "bots",
-                "--url",
-                base,
-                "--n",
-                "60",
-                "--population",
-                population,
-                "--platform",
-                "bot",
-                "--concurrency",
-                "6",
-                "--seed",
-                "7",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=600,
-            check=False,
-        )
-    assert bots.returncode == 0, bots.stdout + bots.stderr
-    summary = json.loads(bots.stdout)
-    assert summary["completed"] == 60
-    assert summary["lost_steps"] == 0
-    return {"url": url, "summary": summary}
+        for wave in range(3):
+            bots = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "server.cli",
+                    "bots",
+                    "--url",
+                    base,
+                    "--n",
+                    "20",
+                    "--population",
+                    population,
+                    "--platform",
+                    "bot",
+                    "--concurrency",
+                    "6",
+                    "--seed",
+                    str(7 + wave),
+                ],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=600,
+                check=False,
+            )
+            assert bots.returncode == 0, bots.stdout + bots.stderr
+            summaries.append(json.loads(bots.stdout))
+            _wait_for_trainer(url, study, utcnow(), time.monotonic() + 120, 0.2)
+    assert sum(s["completed"] for s in summaries) == 60
+    assert sum(s["lost_steps"] for s in summaries) == 0
+    return {"url": url, "summaries": summaries}
 
 
 def _per_version(
