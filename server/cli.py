@@ -194,6 +194,12 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         help="cost-to-go after the rollout (default: %(default)s)",
     )
     sim.add_argument(
+        "--oracle",
+        action="store_true",
+        help="also play the rule-aware oracle each round (a population with a "
+        "fight_rate(recent) rule, such as owner): what knowing the rule is worth",
+    )
+    sim.add_argument(
         "--memory",
         type=int,
         choices=(1, 2, 3),
@@ -428,6 +434,11 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
         parser.error(
             f"unknown condition(s) {', '.join(bad) or '(none)'}; valid: {', '.join(CONDITIONS)}"
         )
+    if args.oracle and not callable(getattr(cls, "fight_rate", None)):
+        parser.error(
+            f"--oracle: population {args.population!r} has no fight_rate(recent) rule to "
+            f"give the oracle (owner has one; docs/users.md)"
+        )
     _check_output(args.json, "--json", parser)
     _check_output(args.plot, "--plot", parser)
     practice = args.episodes if args.practice_episodes is None else args.practice_episodes
@@ -440,6 +451,7 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
         trials_per_participant=args.trials_per_participant,
         horizon=args.horizon,
         heuristic=args.heuristic,
+        oracle=args.oracle,
         seed=args.seed,
         conditions=conditions,
         practice_episodes=practice,

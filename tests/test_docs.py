@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from server.cli import _build_parser
-from server.engine.features import DEFAULT_FEATURES
+from server.engine.features import DEFAULT_FEATURES, FAMILIES
 from server.engine.maps import bundled_maps
 from server.engine.users import POPULATIONS
 
@@ -31,7 +31,12 @@ def test_every_population_feature_and_map_is_documented() -> None:
         assert f"| `{name}` |" in users, name
     engine = (DOCS / "engine.md").read_text()
     for name in DEFAULT_FEATURES:
-        assert f"| `{name}` |" in engine, name
+        if "[" in name:  # a family's member: its family's row
+            assert f"| `{name.partition('[')[0]}[" in engine, name
+        else:
+            assert f"| `{name}` |" in engine, name
+    for family in FAMILIES:
+        assert f"| `{family}[" in engine, family
     maps = (DOCS / "maps.md").read_text()
     for name in bundled_maps():
         assert f"`{name}`" in maps, name

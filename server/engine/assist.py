@@ -146,6 +146,11 @@ class Assistant:
         # one V1 table (S x G) per visible history, as many as the model keeps tables
         self._v1: OrderedDict[object, NDArray[np.float64]] = OrderedDict()
         self._v1_limit = model.max_tables if model is not None else 1
+        # per-state rows as lists, for the height-2 loop (cheaper than numpy scalars)
+        self._nxt: list[list[int]] = world.next_state.tolist()
+        self._eff: list[list[int]] = world.effect.tolist()
+        self._sw: list[int] = world.switched.tolist()
+        self._mod = 64**self.memory
         if warm and model is not None and condition in ("prior", "learned"):
             # every table before the first keypress: ~30 ms on the maze
             if model.is_prior:
@@ -212,15 +217,56 @@ class Assistant:
             if self._history_free:
                 row: NDArray[np.float64] = self._v1_table(None)[s]
             else:
-                info = context_info(ctx)
-                hkey = self.model.bound_features.history_key(info, confident)
-                row = self._v1_table(hkey, info, confident)[s]
+                hkey = self.model.history_key_of(ctx, confident)
+                v1 = self._v1.get(hkey)
+                if v1 is None:
+                    v1 = self._v1_table(hkey, context_info(ctx), confident)
+                row = v1[s]
             self._cache[key] = row
             return row
         p = np.exp(self.model.log_probs(s, ctx, confident))  # (G, U)
         nxt = world.next_state[s]  # (U,)
         cost = world.cost[s]  # (U,)
+        if h == 2 and not self._history_free:
+            # the children are height-1 nodes: one row of a V1 table each, read directly
+            # (no rollout-cache entry per child); the same numbers as the general path
+            mem_mod, row_of = self._mod, self._v1_row
+            nxt_l, eff_l, sw_l = self._nxt[s], self._eff[s], self._sw
+            keep_rows, switch_rows = [], []
+            for u in range(N_INPUTS):
+                su = nxt_l[u]
+                steps = self._keep_sw_steps[u * 4 + eff_l[u]]
+                keep_rows.append(row_of(su, (ctx * 64 + steps[KEEP]) % mem_mod, confident))
+                switch_rows.append(
+                    row_of(sw_l[su], (ctx * 64 + steps[SWITCH]) % mem_mod, confident)
+                )
+            after = np.minimum(np.array(keep_rows), self._c_sw + np.array(switch_rows)).T
+        else:
+            after = self._children(h, s, ctx, confident)
+        after = np.where(world.goal_mask[:, nxt], 0.0, after)
+        out: NDArray[np.float64] = (p * (cost[None, :] + after)).sum(axis=1)
+        if len(self._cache) >= _CACHE_LIMIT:
+            self._cache.clear()
+        self._cache[key] = out
+        return out
+
+    def _v1_row(self, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
+        """``V1[s, g]`` of history ``ctx``: a height-1 node's value."""
+        assert self.model is not None
+        hkey = self.model.history_key_of(ctx, confident)
+        v1 = self._v1.get(hkey)
+        if v1 is None:
+            v1 = self._v1_table(hkey, context_info(ctx), confident)
+        else:
+            self._v1.move_to_end(hkey)
+        row: NDArray[np.float64] = v1[s]
+        return row
+
+    def _children(self, h: int, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:
+        """``after[g, u]``: the best of KEEP and SWITCH after each input u from ``s``."""
+        world = self.world
         after = np.empty((world.n_goals, N_INPUTS))
+        nxt = world.next_state[s]
         eff = world.effect[s]
         for u in range(N_INPUTS):
             su = int(nxt[u])
@@ -233,12 +279,7 @@ class Assistant:
                 confident,
             )
             after[:, u] = np.minimum(vk, self._c_sw + vs)
-        after = np.where(world.goal_mask[:, nxt], 0.0, after)
-        out: NDArray[np.float64] = (p * (cost[None, :] + after)).sum(axis=1)
-        if len(self._cache) >= _CACHE_LIMIT:
-            self._cache.clear()
-        self._cache[key] = out
-        return out
+        return after
 
     def _v1_table(
         self, hkey: object, info: ContextInfo | None = None, confident: bool = False

@@ -84,6 +84,11 @@ def push_context(ctx: int, step: int, memory: int) -> int:
 
 
 STEP_FIELDS: tuple[str, ...] = ("u", "effect", "action")
+_STEP_VALUES: dict[str, tuple[str, ...]] = {
+    "u": INPUT_NAMES,
+    "effect": EFFECT_NAMES,
+    "action": ACTION_NAMES,
+}
 MAX_MEMORY = 3
 _NO_STEP: tuple[int, int, int] = (-1, -1, KEEP)
 _ANY = frozenset(
@@ -110,16 +115,32 @@ def lag_field(name: str, j: int) -> str:
 
 
 def _parse_lag(field: str) -> tuple[str, int] | None:
-    """``("u", 2)`` for ``"u@2"``; None for a field without a lag; ValueError if bad."""
+    """``("u", 2)`` for ``"u@2"`` (and for ``"u@2=rotate"``); None for a field without a
+    lag; ValueError if bad."""
+    read = _parse_read(field)
+    return None if read is None else (read[0], read[1])
+
+
+def _parse_read(field: str) -> tuple[str, int, int | None] | None:
+    """``("u", 2, None)`` for ``"u@2"`` (the whole input two back), ``("u", 2, ROTATE)``
+    for ``"u@2=rotate"`` (only whether it was ROTATE); None without a lag."""
     if "@" not in field:
         return None
-    name, _, lag = field.partition("@")
+    name, _, rest = field.partition("@")
+    lag, eq, value = rest.partition("=")
     if name not in STEP_FIELDS or not lag.isdigit() or not 1 <= int(lag) <= MAX_MEMORY:
         raise ValueError(
-            f"bad history field {field!r}: a lagged field is NAME@J with NAME in "
-            f"{STEP_FIELDS} and J in 1..{MAX_MEMORY}"
+            f"bad history field {field!r}: a lagged field is NAME@J or NAME@J=VALUE with "
+            f"NAME in {STEP_FIELDS} and J in 1..{MAX_MEMORY}"
         )
-    return name, int(lag)
+    if not eq:
+        return name, int(lag), None
+    names = _STEP_VALUES[name]
+    if value not in names:
+        raise ValueError(
+            f"bad history field {field!r}: the value of {name} is one of {', '.join(names)}"
+        )
+    return name, int(lag), names.index(value)
 
 
 @dataclass(frozen=True, slots=True)
@@ -296,8 +317,9 @@ def _check_uses(uses: tuple[str, ...]) -> None:
             bad.append(f)
     if bad:
         raise ValueError(
-            f"unknown history fields {sorted(bad)}; valid: {HISTORY_FIELDS}, or NAME@J "
-            f"(NAME in {STEP_FIELDS}, J in 1..{MAX_MEMORY}: that field J steps back)"
+            f"unknown history fields {sorted(bad)}; valid: {HISTORY_FIELDS}, NAME@J "
+            f"(NAME in {STEP_FIELDS}, J in 1..{MAX_MEMORY}: that field J steps back), or "
+            f"NAME@J=VALUE (only whether it had that value, e.g. u@2=rotate)"
         )
 
 
@@ -502,7 +524,8 @@ def _lagged_fight(field: str, names: tuple[str, ...]) -> Callable[..., Feature]:
 
         name = f"{fam}[j={j},{field}={value[field]}]"
         doc = f"fight, when the {label} {j} step(s) back was {value[field]}"
-        return Feature(name, fn, doc, frozenset(("pending", f"{field}@{lag}")), key)
+        uses = frozenset(("pending", f"{field}@{lag}={value[field]}"))
+        return Feature(name, fn, doc, uses, key)
 
     return make
 
@@ -794,13 +817,14 @@ def _key(
     info: ContextInfo,
     confident: bool,
     plain: tuple[str, ...],
-    lagged: tuple[tuple[int, int], ...],
+    lagged: tuple[tuple[int, int, int | None], ...],
     uses_conf: bool,
 ) -> tuple[object, ...]:
-    key = [getattr(info, f) for f in plain]
+    key: list[object] = [getattr(info, f) for f in plain]
     steps = info.steps
-    for j, i in lagged:
-        key.append(steps[j][i] if j < len(steps) else _NO_STEP[i])
+    for j, i, v in lagged:
+        x = steps[j][i] if j < len(steps) else _NO_STEP[i]
+        key.append(x if v is None else x == v)
     if uses_conf:
         key.append(bool(confident))
     return tuple(key)
@@ -810,7 +834,7 @@ def _key(
 def _histories(
     memory: int,
     plain: tuple[str, ...],
-    lagged: tuple[tuple[int, int], ...],
+    lagged: tuple[tuple[int, int, int | None], ...],
     uses_conf: bool,
     keyed: tuple[HistoryKeyFn, ...] = (),
 ) -> tuple[tuple[ContextInfo, bool], ...]:
@@ -826,6 +850,26 @@ def _histories(
                 key = (*key, *(k(info, conf) for k in keyed))
             seen.setdefault(key, (info, conf))
     return tuple(seen.values())
+
+
+def _reads(fields: set[str], memory: int) -> list[tuple[int, int, int | None]]:
+    """``(lag, field index, value or None)`` of each lagged field read, up to ``memory``,
+    sorted; a test against a value is dropped where the whole field is read."""
+    out = {
+        (r[1], STEP_FIELDS.index(r[0]), r[2])
+        for f in fields
+        if (r := _parse_read(f)) is not None and r[1] <= memory
+    }
+    full = {(j, i) for j, i, v in out if v is None}
+    return sorted(
+        (r for r in out if r[2] is None or (r[0], r[1]) not in full),
+        key=lambda r: (r[0], r[1], -1 if r[2] is None else r[2]),
+    )
+
+
+def _read_name(j: int, i: int, v: int | None) -> str:
+    name = STEP_FIELDS[i]
+    return f"{name}@{j}" if v is None else f"{name}@{j}={_STEP_VALUES[name][v]}"
 
 
 class BoundFeatures:
@@ -868,37 +912,35 @@ class BoundFeatures:
                 keyed.append(feat.key)
             else:
                 used |= fields
-        lagged = sorted(
-            (lag[1], STEP_FIELDS.index(lag[0]))
-            for f in used
-            if (lag := _parse_lag(f)) is not None and lag[1] <= spec.memory
-        )
+        lagged = _reads(used, spec.memory)
         plain = tuple(f for f in HISTORY_FIELDS if f in used and f != "confident")
         #: the fields the features without a key read, ``"confident"`` last if they read it
         self.fields = (
             *plain,
-            *(f"{STEP_FIELDS[i]}@{j}" for j, i in lagged),
+            *(_read_name(j, i, v) for j, i, v in lagged),
             *(("confident",) if "confident" in used else ()),
         )
         self._plain = plain
-        self._lagged = tuple((j - 1, i) for j, i in lagged)
+        self._lagged = tuple((j - 1, i, v) for j, i, v in lagged)
         self._uses_conf = "confident" in used
         self._keyed = tuple(keyed)
         # The rollout keys its cache on pending, since and n_steps (which a push updates
         # from their old values and the step alone) and on the remembered steps, each
         # projected on what is read of it now or will be after later pushes: the step j
-        # back keeps the fields read at lags j and deeper. So pushing a step gives a key
-        # that depends on the old key and the step only, and the key decides every history
-        # key these features see further down the rollout.
-        reads = [
-            (lag[1], STEP_FIELDS.index(lag[0]))
-            for f in reach
-            if (lag := _parse_lag(f)) is not None and lag[1] <= spec.memory
-        ]
-        self.max_lag = max([0, *(j for j, _ in reads)])
-        self._project = tuple(
-            tuple(sorted({i for j, i in reads if j >= pos})) for pos in range(1, self.max_lag + 1)
-        )
+        # back keeps the fields (or the tests of a field against a value, ``u@2=rotate``)
+        # read at lags j and deeper. So pushing a step gives a key that depends on the old
+        # key and the step only, and the key decides every history key these features see
+        # further down the rollout.
+        reads = _reads(reach, spec.memory)
+        self.max_lag = max([0, *(j for j, _, _ in reads)])
+        project = []
+        for pos in range(1, self.max_lag + 1):
+            full = sorted({i for j, i, v in reads if j >= pos and v is None})
+            tests = sorted(
+                {(i, v) for j, i, v in reads if j >= pos and v is not None and i not in full}
+            )
+            project.append((tuple(full), tuple(tests)))
+        self._project = tuple(project)
         self._histories: tuple[tuple[ContextInfo, bool], ...] | None = None
 
     def history_key(self, info: ContextInfo, confident: bool) -> tuple[object, ...]:
@@ -914,7 +956,8 @@ class BoundFeatures:
         fields read of it now or after later pushes."""
         steps = info.steps
         proj = tuple(
-            tuple(steps[pos][i] for i in idx) for pos, idx in enumerate(self._project[: len(steps)])
+            (*(steps[pos][i] for i in full), *(steps[pos][i] == v for i, v in tests))
+            for pos, (full, tests) in enumerate(self._project[: len(steps)])
         )
         return (info.pending, info.since, info.n_steps, proj)
 

@@ -223,13 +223,21 @@ class UserModel:
                 self._tables.move_to_end(hkey)
                 row: NDArray[np.float64] = t[s]
                 return row
-        info = context_info(ctx)
+        if hkey is None:
+            hkey = self.history_key_of(ctx, confident)
+        row = self._table(hkey, context_info(ctx), confident)[s]
+        return row
+
+    def history_key_of(self, ctx: int, confident: bool) -> tuple[object, ...]:
+        """:meth:`BoundFeatures.history_key` of a context code, computed once per
+        (context, confident)."""
+        hkey = self._keys.get((ctx, confident))
         if hkey is None:
             if len(self._keys) >= _KEY_LIMIT:
                 self._keys.clear()
-            hkey = self._keys[(ctx, confident)] = self.bound_features.history_key(info, confident)
-        row = self._table(hkey, info, confident)[s]
-        return row
+            hkey = self.bound_features.history_key(context_info(ctx), confident)
+            self._keys[(ctx, confident)] = hkey
+        return hkey
 
     def table(self, info: ContextInfo, confident: bool) -> NDArray[np.float64]:
         """``log p[s, g, u]`` over all states for one decoded history: built once per

@@ -141,6 +141,35 @@ def test_members_share_tables_across_values_their_predicate_does_not_tell_apart(
     assert model.tables_built == 2
     # the whole model: pending x (ROTATE two back) -> 3 keys, not 2 x 6 x ...
     assert model.warm() == len(model.bound_features.histories()) == 3
+    # a member declares that it tests the input two back against ROTATE
+    assert model.bound_features.fields == ("pending",)  # fight's; the member is keyed
+
+
+def test_a_plain_feature_may_read_only_whether_a_step_had_a_value() -> None:
+    from server.engine.features import FEATURES, FeatureView, register_feature
+
+    name = "test_families_rotated_two_back"
+
+    @register_feature(name, "u is ROTATE when the input two back was ROTATE", uses=("u@2=rotate",))
+    def _f(v: FeatureView):  # type: ignore[no-untyped-def]
+        return np.eye(5)[ROTATE][None, None, :] * (v.info.u(2) == ROTATE)
+
+    try:
+        world, prior, fs, bound = bound_of((name,))
+        assert bound.fields == ("u@2=rotate",)
+        model = UserModel(world, prior, features=fs, theta=[1.5])
+        tables = {
+            u: model.table(context_info(ctx_of([(u, MOVED, KEEP), (UP, MOVED, KEEP)], 3)), False)
+            for u in (LEFT, RIGHT, DOWN)
+        }
+        assert tables[LEFT] is tables[RIGHT] is tables[DOWN]
+        assert model.warm() == 2  # rotated two back, or not
+        # the rollout key keeps that test, not the input, of the step two back
+        k1 = bound.rollout_key(context_info(ctx_of([(LEFT, MOVED, KEEP), (UP, MOVED, KEEP)], 3)))
+        k2 = bound.rollout_key(context_info(ctx_of([(DOWN, BLOCKED, KEEP), (UP, MOVED, KEEP)], 3)))
+        assert k1 == k2
+    finally:
+        FEATURES.pop(name, None)
 
 
 @pytest.mark.parametrize(

@@ -323,6 +323,8 @@ def test_a_feature_reading_the_input_two_steps_back_gets_it_right() -> None:
         register_feature("test_features_bad_lag", "x", uses=("u@4",))
     with pytest.raises(ValueError, match="unknown history fields"):
         register_feature("test_features_bad_lag", "x", uses=("mode@1",))
+    with pytest.raises(ValueError, match="unknown history fields.*NAME@J=VALUE"):
+        register_feature("test_features_bad_lag", "x", uses=("u@2=jump",))
 
 
 def test_histories_that_differ_only_where_no_feature_reads_share_one_table() -> None:
@@ -365,7 +367,17 @@ def test_histories_that_differ_only_where_no_feature_reads_share_one_table() -> 
         FEATURES.pop(name, None)
 
 
-@pytest.mark.parametrize("uses", [("pending",), ("u@2", "since"), ("effect@3", "action@2"), None])
+@pytest.mark.parametrize(
+    "uses",
+    [
+        ("pending",),
+        ("u@2", "since"),
+        ("effect@3", "action@2"),
+        ("u@1", "u@2=rotate", "u@3=rotate"),
+        ("u@2=rotate", "u@2", "effect@3=moved"),
+        None,
+    ],
+)
 def test_rollout_keys_are_closed_under_a_push_and_decide_the_history_key(
     uses: tuple[str, ...] | None,
 ) -> None:
