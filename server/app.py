@@ -31,6 +31,7 @@ from server.config import Settings, get_settings
 from server.db import current_revision_of, ping
 from server.deps import StudyDep
 from server.observability import Health, exposition, health_response, install
+from server.plugins import load_plugins
 from server.runtime import Database, Runtime
 from server.security import JoinLimiter, RequestGuard, SecurityHeaders, validation_error
 from server.study.api import router as api_router
@@ -195,6 +196,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app; raises StudyConfigError for a bad study file, before it starts."""
     settings = settings if settings is not None else get_settings()
+    load_plugins()  # the lab's features and users (entry points), once per process
     study = load_configured_study(settings)
     # No Swagger UI or ReDoc (they load scripts from a CDN onto the study's origin, which
     # the content security policy forbids); the schema itself only outside production.

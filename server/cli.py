@@ -1,6 +1,7 @@
 """`assistlab`: the command line.
 
 assistlab simulate [options]     the offline DAgger experiment (docs/results.md)
+assistlab features               the features, families and plug-ins a model may use
 """
 
 from __future__ import annotations
@@ -18,10 +19,18 @@ from typing import TYPE_CHECKING, Any, NoReturn
 import numpy as np
 
 from server.engine.assist import CONDITIONS, HEURISTICS
-from server.engine.features import FeatureSet
+from server.engine.features import (
+    DEFAULT_FEATURES,
+    FAMILIES,
+    FEATURES,
+    FeatureSet,
+    expand_features,
+    parse_feature_list,
+)
 from server.engine.maps import MapError, bundled_maps, load_map
 from server.engine.users import POPULATIONS, Observation, resolve_population
 from server.engine.world import INPUT_NAMES, World, WorldConfig
+from server.plugins import FEATURE_GROUP, PluginError, load_plugins, plugin_of
 
 if TYPE_CHECKING:
     from server.config import Settings
@@ -197,9 +206,17 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         "--memory",
         type=int,
         choices=(1, 2, 3),
-        default=2,
+        default=FeatureSet().memory,
         metavar="K",
         help="feature memory k in steps, 1..3 (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--features",
+        default="default",
+        metavar="NAME,...",
+        help="the learned model's features: names, 'default', families with or without "
+        "parameters (fight_x_u[j=2,u=rotate]), module:function, plug-ins; "
+        "`assistlab features` lists them (default: %(default)s)",
     )
     sim.add_argument(
         "--conditions",
@@ -217,6 +234,13 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         "--plot", type=Path, metavar="PATH", help="write a PNG of user cost per round per condition"
     )
     sim.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    feats = sub.add_parser(
+        "features",
+        help="list the features and feature families a model may use (plug-ins included)",
+        description="Print every registered feature (with what it is and the history "
+        "fields it reads), every feature family with its parameters, and the default "
+        "features: the names simulate --features and a study file's features take.",
+    )
     rep = sub.add_parser(
         "report",
         help="summarise simulate --json files as Markdown tables",
@@ -344,6 +368,7 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
     return p, {
         **extra,
         "simulate": sim,
+        "features": feats,
         "report": rep,
         "serve": srv,
         "db": db,
@@ -428,6 +453,11 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
         parser.error(
             f"unknown condition(s) {', '.join(bad) or '(none)'}; valid: {', '.join(CONDITIONS)}"
         )
+    try:
+        names = expand_features(parse_feature_list(args.features), args.memory)
+        features = FeatureSet(names=names, memory=args.memory)
+    except ValueError as exc:
+        parser.error(f"--features: {exc}")
     _check_output(args.json, "--json", parser)
     _check_output(args.plot, "--plot", parser)
     practice = args.episodes if args.practice_episodes is None else args.practice_episodes
@@ -443,7 +473,7 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
         seed=args.seed,
         conditions=conditions,
         practice_episodes=practice,
-        features=FeatureSet(memory=args.memory),
+        features=features,
         world=WorldConfig(),
     )
     progress = None if args.no_progress else ProgressBar()
@@ -462,12 +492,56 @@ def _simulate(args: argparse.Namespace, parser: _Parser) -> int:
     return 0
 
 
+def _features(args: argparse.Namespace, parser: _Parser) -> int:
+    def source(name: str) -> str:
+        plugin = plugin_of(FEATURE_GROUP, name)
+        return "" if plugin is None else f" (plug-in, {plugin.distribution})"
+
+    out = ["Features: name, what it is [the history fields it reads]"]
+    width = max(len(n) for n in FEATURES)
+    for name, f in FEATURES.items():
+        reads = "any" if f.uses is None else ", ".join(sorted(f.uses)) or "none"
+        out.append(f"  {name:<{width}}  {f.doc} [{reads}]{source(name)}")
+    out += ["", "Families: NAME[PARAM=VALUE,...]; a parameter left out takes every value"]
+    for fam in FAMILIES.values():
+        out.append(f"  {fam.name}{source(fam.name)}: {fam.doc}")
+        for p in fam.params:
+            vals = ", ".join(p.values)
+            if p.offset is not None:
+                need = p.name if p.offset == 0 else f"{p.name} + {p.offset}"
+                vals += f" (A..B for a range; at most the memory: k >= {need})"
+            out.append(f"      {p.name}: {vals}")
+    out += [
+        "",
+        "default: " + ", ".join(DEFAULT_FEATURES),
+        "",
+        "Also module:function (a function of a FeatureView, or a Feature). "
+        "docs/engine.md says how to write one.",
+    ]
+    sys.stdout.write("\n".join(out) + "\n")
+    return 0
+
+
+# Commands that resolve features or populations: plug-ins are registered before they run
+# (reading a study file registers them too, for the commands that only do that).
+PLUGIN_COMMANDS = frozenset(
+    {"simulate", "features", "serve", "trainer", "bots", "rehearse", "models"}
+)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser, commands = _build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
+    if args.command in PLUGIN_COMMANDS:
+        try:
+            load_plugins()
+        except PluginError as exc:
+            commands[args.command].error(str(exc))
+    if args.command == "features":
+        return _features(args, commands["features"])
     if args.command == "report":
         return _report(args, commands["report"])
     if args.command == "serve":

@@ -28,8 +28,10 @@ from pydantic import (
 )
 
 from server.engine.assist import CONDITIONS
+from server.engine.features import FeatureSet, expand_features
 from server.engine.maps import GridMap, MapError, bundled_maps, load_map
 from server.engine.world import WorldConfig
+from server.plugins import load_plugins
 
 __all__ = [
     "REJECT_RULES",
@@ -108,6 +110,17 @@ def _check_condition(name: str) -> str:
     return name
 
 
+def _check_feature(item: str, info: ValidationInfo) -> str:
+    """One item of ``features``: it must expand (at the study's feature memory) to
+    features a model can use; plug-ins are registered first, so their names resolve."""
+    load_plugins()
+    memory = info.data.get("feature_memory")
+    if memory is None:  # feature_memory itself is invalid: reported on its own
+        return item
+    FeatureSet(names=expand_features([item], memory), memory=memory)
+    return item
+
+
 def _unique(values: list[str], what: str) -> list[str]:
     duplicates = sorted({v for v in values if values.count(v) > 1})
     if duplicates:
@@ -116,6 +129,7 @@ def _unique(values: list[str], what: str) -> list[str]:
 
 
 MapRef = Annotated[str, AfterValidator(_check_map)]
+FeatureItem = Annotated[str, AfterValidator(_check_feature)]
 ConditionName = Annotated[str, AfterValidator(_check_condition)]
 StudyId = Annotated[str, Field(pattern=SLUG)]
 
@@ -471,8 +485,13 @@ class StudyConfig(_Strict):
     horizon: int = Field(default=2, ge=0, le=3)
     """Look-ahead of the assistant's QMDP selection, in steps (0..3)."""
 
-    feature_memory: int = Field(default=2, ge=1, le=3)
+    feature_memory: int = Field(default=FeatureSet().memory, ge=1, le=3)
     """Memory k of the learned user model's features (1..3)."""
+
+    features: Annotated[list[FeatureItem], Field(min_length=1, validate_default=True)] = ["default"]
+    """The learned user model's features, as ``assistlab simulate --features`` takes
+    them: feature names, ``default``, families (``fight_x_u[j=2]``), ``module:function``
+    and plug-ins' names (docs/engine.md); :meth:`feature_set` expands them."""
 
     assignment: Literal["least_filled"] = "least_filled"
     """How a new participant's condition is chosen: the one with fewest participants."""
@@ -558,6 +577,12 @@ class StudyConfig(_Strict):
         None before one is assigned: every item)."""
         played = condition.split(",") if condition else self.conditions
         return [item for item in self.survey if item.asked(played)]
+
+    def feature_set(self) -> FeatureSet:
+        """The learned model's features at ``feature_memory``: what model version 0
+        records (and every version fitted from it)."""
+        names = expand_features(self.features, self.feature_memory)
+        return FeatureSet(names=names, memory=self.feature_memory)
 
     def world_config(self) -> WorldConfig:
         """The engine's world constants for this study's trials."""

@@ -17,7 +17,6 @@ import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from server.engine.features import DEFAULT_FEATURES
 from server.engine.world import WorldConfig
 from server.study.config import StudyConfig
 from server.study.models import (
@@ -73,8 +72,9 @@ class Repository:
         return self.session.get(Study, study_id)
 
     def insert_study(self, config: StudyConfig) -> Study:
-        """The study row and its model version 0: the prior (theta = 0 over the default
-        features, so p_kl is p_me at the world's own weights)."""
+        """The study row and its model version 0: the prior (theta = 0 over the study's
+        features, so p_kl is p_me at the world's own weights). Version 0 fixes the
+        features and memory of every version the trainer fits after it."""
         now = utcnow()
         study = Study(
             id=config.id, name=config.name, config=config.model_dump(mode="json"), created_at=now
@@ -82,13 +82,14 @@ class Repository:
         self.session.add(study)
         self.session.flush()  # no relationship(): the parent row goes first
         world = WorldConfig()
+        features = config.feature_set()
         self.session.add(
             ModelVersion(
                 study_id=config.id,
                 version=0,
-                features=list(DEFAULT_FEATURES),
-                memory=config.feature_memory,
-                theta=[0.0] * len(DEFAULT_FEATURES),
+                features=list(features.names),
+                memory=features.memory,
+                theta=[0.0] * features.size,
                 lambda_=0.0,
                 prior={"beta": 1.0, "w_time": world.w_time, "w_input": world.w_input},
                 n_steps=0,

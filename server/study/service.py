@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -117,11 +118,17 @@ class TrialSpec:
     goal: int
 
 
+logger = logging.getLogger(__name__)
+
+
 def ensure_study(session: Session, study: StudyConfig) -> Study:
-    """The study's row, inserted with its prior model (version 0) on first use."""
+    """The study's row, inserted with its prior model (version 0) on first use. Version
+    0's features and memory stay what the study file said then: a changed ``features``
+    or ``feature_memory`` is logged as a warning and changes no model."""
     repo = Repository(session)
     existing = repo.get_study(study.id)
     if existing is not None:
+        _warn_if_features_changed(repo, study)
         return existing
     try:
         with session.begin_nested():  # several app processes start at once on a new database
@@ -131,6 +138,22 @@ def ensure_study(session: Session, study: StudyConfig) -> Study:
         if winner is None:
             raise
         return winner
+
+
+def _warn_if_features_changed(repo: Repository, study: StudyConfig) -> None:
+    base = repo.get_model_version(study.id, 0)
+    wanted = study.feature_set()
+    if base is None or (tuple(base.features), base.memory) == (wanted.names, wanted.memory):
+        return
+    logger.warning(
+        "study %s: the study file's features (%s) at feature_memory %d differ from model "
+        "version 0's (%s) at %d; every fit keeps version 0's (docs/study-config.md)",
+        study.id,
+        ", ".join(wanted.names),
+        wanted.memory,
+        ", ".join(base.features),
+        base.memory,
+    )
 
 
 # --- allocation ------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.engine import DEFAULT_FEATURES, World
+from server.engine import World
 from server.engine.predictor import MaxEntPrior
 from server.study.config import StudyConfig
 from server.study.models import Episode, ModelVersion, Participant, Step, utcnow
@@ -148,7 +148,7 @@ def fit_prior(
         raise LookupError(f"study {study.id!r} is not in the database: start the server once")
     base = repo.get_model_version(study.id, 0)
     memory = base.memory if base is not None else study.feature_memory
-    features = list(base.features) if base is not None else list(DEFAULT_FEATURES)
+    features = list(base.features) if base is not None else list(study.feature_set().names)
     mv = repo.add_model_version(
         ModelVersion(
             study_id=study.id,

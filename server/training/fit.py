@@ -170,9 +170,9 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
             f"episodes: beta {prior.beta:.3f}, w_time {prior.w_time:.3f}"
         )
     base = data.base
-    names = tuple(base.features if base is not None else FeatureSet().names)
-    memory = base.memory if base is not None else study.feature_memory
-    fs = FeatureSet(names=tuple(names), memory=memory)
+    # version 0's features and memory, fixed when the study first started (docs/trainer.md)
+    fs = FeatureSet(names=tuple(base.features), memory=base.memory) if base else study.feature_set()
+    names, memory = fs.names, fs.memory
     tr = study.training
     n_folds = tr.folds
     prior_params = {"beta": prior.beta, "w_time": prior.w_time, "w_input": prior.w_input}

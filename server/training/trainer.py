@@ -39,6 +39,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from server.db import make_engine, session_factory
 from server.observability import TRAINER_RUNS
+from server.plugins import load_plugins
 from server.study.config import StudyConfig
 from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
 from server.study.repository import Repository
@@ -55,6 +56,7 @@ NOTIFY_CHANNEL = "assistlab_models"
 def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
     """Read the study's data in one read-only transaction, let the database go, fit.
     Runs in a child process or a thread: takes and returns only plain, picklable data."""
+    load_plugins()  # a spawned child has none registered: version 0 may name plug-ins'
     study = StudyConfig.model_validate(study_json)
     engine = make_engine(database_url, readonly=True, poolclass=sa.pool.NullPool)
     try:
