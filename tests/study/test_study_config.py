@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from server.engine.assist import CONDITIONS
+from server.engine.features import DEFAULT_FEATURES, FeatureSet
 from server.engine.maps import SLOW
 from server.engine.world import WorldConfig
 from server.study.config import (
@@ -55,6 +56,32 @@ def test_minimal_file_gets_the_defaults(tmp_path: Path) -> None:
         ("frustration", "likert", 7),
         ("comments", "text", None),
     ]
+
+
+def test_features_default_to_the_default_features_at_the_engine_s_memory(
+    tmp_path: Path,
+) -> None:
+    study = load_study(write(tmp_path, MINIMAL))
+    assert study.feature_memory == FeatureSet().memory
+    assert study.features == ["default"]
+    assert study.feature_set() == FeatureSet(names=DEFAULT_FEATURES, memory=FeatureSet().memory)
+
+
+def test_features_expand_families_and_load_module_functions(tmp_path: Path) -> None:
+    text = MINIMAL + (
+        "feature_memory = 2\n"
+        'features = ["default", "fight_x_u[j=1..2,u=rotate]", "rotate", '
+        '"tests.engine.engine_plugins:ROTATE_AGAIN"]\n'
+    )
+    study = load_study(write(tmp_path, text))
+    assert study.feature_set().names == (
+        *DEFAULT_FEATURES,  # "rotate" again is dropped: it is in the defaults
+        "fight_x_u[j=1,u=rotate]",
+        "fight_x_u[j=2,u=rotate]",
+        "tests.engine.engine_plugins:ROTATE_AGAIN",
+    )
+    assert study.feature_set().memory == 2
+    assert load_study(write(tmp_path, study.to_toml(), "again.toml")) == study
 
 
 def test_demo_round_trips() -> None:
@@ -114,6 +141,12 @@ def test_map_file_with_an_error(tmp_path: Path) -> None:
         ("practice_trials = -2", "practice_trials", "greater than or equal to 0"),
         ("horizon = 4", "horizon", "less than or equal to 3"),
         ("feature_memory = 0", "feature_memory", "greater than or equal to 1"),
+        ('features = ["rotate", "nope"]', "features.1", "unknown feature 'nope'; valid: "),
+        ('features = ["fight_x_u[j=9]"]', "features.0", "j may be 1, 2, 3"),
+        ('feature_memory = 1\nfeatures = ["fight_x_u[j=2]"]', "features.0", "memory k = 1"),
+        ('features = ["rotate,fight"]', "features.0", "unknown feature 'rotate,fight'"),
+        ('features = ["no_such_module:f"]', "features.0", "cannot load feature"),
+        ("features = []", "features", "at least 1 item"),
         ('design = "mixed"', "design", "'between' or 'within'"),
         ('refresh_policy = "ignore"', "refresh_policy", "'resume'"),
         ('assignment = "random"', "assignment", "'least_filled'"),
