@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from server.cli import main
+from server.engine.features import DEFAULT_FEATURES, FAMILIES, FEATURES, FeatureSet
 
 SMALL = ["--map", "tiny", "--rounds", "2", "--episodes", "4", "--no-progress"]
 
@@ -69,6 +70,13 @@ def test_malformed_map_file_names_line_and_column(
         (["--population", "stubborn", "--user-param", "beta=true"], "must be a number"),
         (["--population", "tests.helpers.plugins:ReturnsText"], "act() must return an input"),
         (["--population", "tests.helpers.plugins:Crashes"], "RuntimeError: broken plug-in"),
+        (["--features", "rotate,grumpy"], "unknown feature 'grumpy'; valid: accept_best,"),
+        (["--features", "rotate,,fight"], "--features: empty item"),
+        (["--features", "fight_x_u[j=1"], "unbalanced '['"),
+        (["--features", "fight_x_u[u=sideways]"], "u may be left, right, up, down, rotate"),
+        (["--features", "fight_x_u[j=3]", "--memory", "2"], "memory k = 2"),
+        (["--features", "no.such.module:f"], "cannot load feature"),
+        (["--features", "tests.engine.engine_plugins:NOT_A_FEATURE"], "is not callable"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(
@@ -104,6 +112,51 @@ def test_json_has_one_row_per_round_per_condition(
             assert r["episodes"] == 4
     assert all("heldout_nll" in r for r in data["learned"])
     assert data["meta"]["config"]["map"] == "tiny"
+
+
+def test_features_take_names_families_and_module_functions(tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    spec = (
+        " rotate, fight_x_u[j=1..2,u=rotate],fight_x_since,"
+        "tests.engine.engine_plugins:ROTATE_AGAIN,tests.engine.engine_plugins:rotate_again"
+    )
+    argv = ["simulate", *SMALL, "--memory", "2", "--features", spec, "--json", str(out)]
+    assert main(argv) == 0
+    data = json.loads(out.read_text())
+    expected = [
+        "rotate",
+        "fight_x_u[j=1,u=rotate]",
+        "fight_x_u[j=2,u=rotate]",
+        "fight_x_since[n=0]",  # n + 1 <= k: at k = 2, n is 0 or 1
+        "fight_x_since[n=1]",
+        "tests.engine.engine_plugins:ROTATE_AGAIN",
+        "tests.engine.engine_plugins:rotate_again",
+    ]
+    assert data["meta"]["config"]["features"]["names"] == expected
+    assert data["meta"]["config"]["features"]["memory"] == 2
+    assert sorted(data["learned"][-1]["fit"]["theta"]) == sorted(expected)  # fit on them
+
+
+def test_features_default_to_the_default_features(tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    assert main(["simulate", *SMALL, "--json", str(out)]) == 0
+    config = json.loads(out.read_text())["meta"]["config"]["features"]
+    assert config["names"] == list(DEFAULT_FEATURES)
+    assert config["memory"] == FeatureSet().memory
+
+
+def test_features_lists_every_feature_and_family(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["features"]) == 0
+    out = capsys.readouterr().out
+    for name, feature in FEATURES.items():
+        assert f"  {name} " in out
+        assert feature.doc in out
+    for family in FAMILIES.values():
+        assert f"  {family.name}: {family.doc}" in out
+        for param in family.params:
+            assert f"      {param.name}: {', '.join(param.values)}" in out
+    assert "default: " + ", ".join(DEFAULT_FEATURES) in out
+    assert "[last_u]" in out  # repeat reads the last input
 
 
 def test_same_seed_same_json(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from server.cli import _build_parser
@@ -110,3 +111,17 @@ def test_every_route_and_field_of_the_participant_api_is_documented() -> None:
                     f"docs/api.md documents no field `{name}` of {model.__name__} "
                     f"({route.path}): add a table row for it"
                 )
+
+
+def test_the_feature_memory_defaults_in_the_docs_are_the_engine_s() -> None:
+    """``FeatureSet().memory`` may change: the docs of --memory and feature_memory follow."""
+    from server.engine.features import FeatureSet
+    from server.study.config import StudyConfig
+
+    k = FeatureSet().memory
+    assert f"| `--memory K` | {k} |" in (DOCS / "cli.md").read_text()
+    study = (DOCS / "study-config.md").read_text()
+    assert f"| `feature_memory` | integer 1..3 | `{k}` |" in study
+    assert StudyConfig.model_fields["feature_memory"].default == k
+    default = StudyConfig.model_fields["features"].default
+    assert f"| `features` | list of strings, at least one | `{json.dumps(default)}` |" in study
