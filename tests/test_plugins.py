@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 import tomllib
 from collections.abc import Callable, Iterator
 from importlib.metadata import EntryPoint, entry_points
@@ -130,6 +131,24 @@ def test_the_example_lab_package_works_as_docs_engine_md_says(
     config = json.loads(out.read_text())["meta"]["config"]
     assert config["features"]["names"] == [*DEFAULT_FEATURES, "fight_in_a_run"]
     assert config["population"] == "runner"
+    # the page quotes the package's code and pyproject.toml as they are...
+    text = (ROOT / "docs" / "engine.md").read_text()
+    blocks = [b.split("```", 1)[0] for b in text.split("```python\n")[1:]]
+    source = (EXAMPLE / "labfeatures" / "__init__.py").read_text()
+    assert [b for b in blocks if "def fight_in_a_run(" in b][0] in source
+    toml = [textwrap.dedent(b.split("```", 1)[0]) for b in text.split("```toml\n")[1:]]
+    assert [b for b in toml if "assistlab.features" in b][0] in (
+        EXAMPLE / "pyproject.toml"
+    ).read_text()
+    # ...and the two tests it shows run from the page itself
+    for test in (
+        "test_fight_in_a_run_sees_two_equal_keys_before_a_switch",
+        "test_runner_undoes_a_switch_after_two_equal_keys",
+    ):
+        (code,) = [b for b in blocks if f"def {test}()" in b]
+        namespace: dict[str, object] = {}
+        exec(compile(code, f"docs/engine.md:{test}", "exec"), namespace)
+        namespace[test]()  # type: ignore[operator]
     capsys.readouterr()
     assert main(["features"]) == 0
     listing = capsys.readouterr().out
