@@ -336,7 +336,10 @@ class ModelVersion(Base):
         UTCDateTime(), default=utcnow, doc="when the version was stored"
     )
     features: Mapped[list[str]] = mapped_column(  # feature names, in theta's order
-        JSON, doc="a list: the feature names, in the order of `theta` (docs/engine.md)"
+        JSON,
+        doc="a list: the feature names, in the order of `theta` (docs/engine.md): the "
+        "study file's `features`, expanded, as version 0 recorded them when the study first "
+        "started; every later version has version 0's (docs/study-config.md)",
     )
     memory: Mapped[int] = mapped_column(
         Integer, doc="how many past steps the features see (k)", info={"unit": "steps"}
