@@ -20,10 +20,11 @@ import numpy as np
 
 from server.engine.assist import CONDITIONS, HEURISTICS
 from server.engine.features import (
-    DEFAULT_FEATURES,
+    DEFAULT_MEMORY,
     FAMILIES,
     FEATURES,
     FeatureSet,
+    default_features,
     expand_features,
     parse_feature_list,
 )
@@ -206,7 +207,7 @@ def _build_parser() -> tuple[_Parser, dict[str, _Parser]]:
         "--memory",
         type=int,
         choices=(1, 2, 3),
-        default=FeatureSet().memory,
+        default=DEFAULT_MEMORY,
         metavar="K",
         help="feature memory k in steps, 1..3 (default: %(default)s)",
     )
@@ -511,9 +512,9 @@ def _features(args: argparse.Namespace, parser: _Parser) -> int:
                 need = p.name if p.offset == 0 else f"{p.name} + {p.offset}"
                 vals += f" (A..B for a range; at most the memory: k >= {need})"
             out.append(f"      {p.name}: {vals}")
+    out += ["", "default: the default features at the memory k"]
+    out += [f"  k = {k}: {', '.join(default_features(k))}" for k in (1, 2, 3)]
     out += [
-        "",
-        "default: " + ", ".join(DEFAULT_FEATURES),
         "",
         "Also module:function (a function of a FeatureView, or a Feature). "
         "docs/engine.md says how to write one.",

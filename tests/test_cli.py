@@ -8,7 +8,13 @@ from pathlib import Path
 import pytest
 
 from server.cli import main
-from server.engine.features import DEFAULT_FEATURES, FAMILIES, FEATURES, FeatureSet
+from server.engine.features import (
+    DEFAULT_FEATURES,
+    FAMILIES,
+    FEATURES,
+    FeatureSet,
+    default_features,
+)
 
 SMALL = ["--map", "tiny", "--rounds", "2", "--episodes", "4", "--no-progress"]
 
@@ -155,7 +161,8 @@ def test_features_lists_every_feature_and_family(capsys: pytest.CaptureFixture[s
         assert f"  {family.name}: {family.doc}" in out
         for param in family.params:
             assert f"      {param.name}: {', '.join(param.values)}" in out
-    assert "default: " + ", ".join(DEFAULT_FEATURES) in out
+    for k in (1, 2, 3):
+        assert f"  k = {k}: {', '.join(default_features(k))}" in out
     assert "[last_u]" in out  # repeat reads the last input
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from server.engine.assist import CONDITIONS
-from server.engine.features import DEFAULT_FEATURES, FeatureSet
+from server.engine.features import DEFAULT_FEATURES, FeatureSet, default_features
 from server.engine.maps import SLOW
 from server.engine.world import WorldConfig
 from server.study.config import (
@@ -70,14 +70,14 @@ def test_features_default_to_the_default_features_at_the_engine_s_memory(
 def test_features_expand_families_and_load_module_functions(tmp_path: Path) -> None:
     text = MINIMAL + (
         "feature_memory = 2\n"
-        'features = ["default", "fight_x_u[j=1..2,u=rotate]", "rotate", '
+        'features = ["default", "fight_x_u[j=1..2,u=left]", "rotate", '
         '"tests.engine.engine_plugins:ROTATE_AGAIN"]\n'
     )
     study = load_study(write(tmp_path, text))
     assert study.feature_set().names == (
-        *DEFAULT_FEATURES,  # "rotate" again is dropped: it is in the defaults
-        "fight_x_u[j=1,u=rotate]",
-        "fight_x_u[j=2,u=rotate]",
+        *default_features(2),  # "rotate" again is dropped: it is in the defaults
+        "fight_x_u[j=1,u=left]",
+        "fight_x_u[j=2,u=left]",
         "tests.engine.engine_plugins:ROTATE_AGAIN",
     )
     assert study.feature_set().memory == 2

@@ -12,7 +12,7 @@ import pytest
 import sqlalchemy as sa
 
 from server.db import session_factory
-from server.engine.features import DEFAULT_FEATURES, encode_step, push_context
+from server.engine.features import default_features, encode_step, push_context
 from server.engine.world import KEEP, LEFT, MOVED, ROTATE, ROTATED
 from server.study.config import load_study
 from server.study.models import ModelVersion
@@ -23,7 +23,7 @@ from server.training.synthetic import fill_study
 from server.training.trainer import Trainer
 
 PLUGIN = "tests.engine.engine_plugins:ROTATE_AGAIN"
-FAMILY_MEMBER = "fight_x_u[j=2,u=rotate]"
+FAMILY_MEMBER = "fight_x_since[n=1]"
 
 STUDY = f"""
 id = "features-test"
@@ -48,7 +48,7 @@ def test_a_module_function_in_the_study_file_is_in_the_trainer_s_model_version(
     path = tmp_path / "study.toml"
     path.write_text(STUDY)
     study = load_study(path)
-    names = [*DEFAULT_FEATURES, FAMILY_MEMBER, PLUGIN]
+    names = [*default_features(2), FAMILY_MEMBER, PLUGIN]
     sessions = session_factory(engine)
     fill_study(sessions, study, participants=4, population="stubborn")  # 12 learned episodes
     with sessions() as s:
