@@ -28,7 +28,7 @@ from pydantic import (
 )
 
 from server.engine.assist import CONDITIONS
-from server.engine.features import FeatureSet, expand_features
+from server.engine.features import DEFAULT_MEMORY, FeatureSet, expand_features
 from server.engine.maps import GridMap, MapError, bundled_maps, load_map
 from server.engine.world import WorldConfig
 from server.plugins import load_plugins
@@ -485,7 +485,7 @@ class StudyConfig(_Strict):
     horizon: int = Field(default=2, ge=0, le=3)
     """Look-ahead of the assistant's QMDP selection, in steps (0..3)."""
 
-    feature_memory: int = Field(default=FeatureSet().memory, ge=1, le=3)
+    feature_memory: int = Field(default=DEFAULT_MEMORY, ge=1, le=3)
     """Memory k of the learned user model's features (1..3)."""
 
     features: Annotated[list[FeatureItem], Field(min_length=1, validate_default=True)] = ["default"]
