@@ -309,3 +309,46 @@ def test_a_new_process_reading_a_study_file_registers_the_plugins(
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "('fight_in_a_run',)"
+
+
+def test_the_app_factory_loads_them_and_version_0_records_a_plug_in(
+    install: Install, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.config import Settings
+    from server.db import make_engine, session_factory, upgrade
+    from server.study.models import ModelVersion
+
+    project = tomllib.loads((EXAMPLE / "pyproject.toml").read_text())["project"]
+    install(project["name"], project["version"], project["entry-points"])
+    monkeypatch.syspath_prepend(str(EXAMPLE))
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY + 'features = ["default", "fight_in_a_run"]\n')
+    url = f"sqlite:///{tmp_path / 'app.db'}"
+    upgrade(url)
+    settings = Settings(env="test", study_file=study, database_url=url, trainer="off")
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/healthz").status_code == 200
+    assert plugin_of(USER_GROUP, "runner") is not None  # both groups, users too
+    engine = make_engine(url)
+    try:
+        with session_factory(engine)() as s:
+            v0 = s.get(ModelVersion, ("lab", 0))
+            assert v0 is not None
+            assert v0.features == [*DEFAULT_FEATURES, "fight_in_a_run"]
+    finally:
+        engine.dispose()
+
+
+def test_the_app_factory_refuses_to_start_with_a_refused_plugin(
+    install: Install, tmp_path: Path
+) -> None:
+    from server.app import create_app
+    from server.config import Settings
+
+    install("badlab", "1.0", {USER_GROUP: {"boltzmann": f"{MOD}:GreedyUser"}})
+    settings = Settings(env="test", study_file=None, database_url=f"sqlite:///{tmp_path}/a.db")
+    with pytest.raises(PluginError, match="badlab 1.0 refused: its name clashes with the popu"):
+        create_app(settings)
