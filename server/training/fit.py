@@ -171,7 +171,10 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
         )
     base = data.base
     # version 0's features and memory, fixed when the study first started (docs/trainer.md)
-    fs = FeatureSet(names=tuple(base.features), memory=base.memory) if base else study.feature_set()
+    if base is not None:
+        fs = FeatureSet(names=tuple(base.features), memory=base.memory)
+    else:
+        fs = study.feature_set()
     names, memory = fs.names, fs.memory
     tr = study.training
     n_folds = tr.folds

@@ -56,7 +56,7 @@ NOTIFY_CHANNEL = "assistlab_models"
 def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
     """Read the study's data in one read-only transaction, let the database go, fit.
     Runs in a child process or a thread: takes and returns only plain, picklable data."""
-    load_plugins()  # a spawned child has none registered: version 0 may name plug-ins'
+    load_plugins()  # a spawned child starts with none, and version 0 may name a plug-in
     study = StudyConfig.model_validate(study_json)
     engine = make_engine(database_url, readonly=True, poolclass=sa.pool.NullPool)
     try:
