@@ -26,7 +26,6 @@ import numpy as np
 from server.engine import FeatureSet, UserModel, World, soft_values
 from server.engine.dagger import build_tilt_data
 from server.engine.episode import EpisodeLog
-from server.engine.features import default_features
 from server.engine.learn import MinCrossEntropy, TiltData, nll
 from server.engine.predictor import MaxEntPrior
 from server.study.config import StudyConfig
@@ -171,9 +170,12 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
             f"episodes: beta {prior.beta:.3f}, w_time {prior.w_time:.3f}"
         )
     base = data.base
-    names = tuple(base.features if base is not None else default_features(study.feature_memory))
-    memory = base.memory if base is not None else study.feature_memory
-    fs = FeatureSet(names=tuple(names), memory=memory)
+    # version 0's features and memory, fixed when the study first started (docs/trainer.md)
+    if base is not None:
+        fs = FeatureSet(names=tuple(base.features), memory=base.memory)
+    else:
+        fs = study.feature_set()
+    names, memory = fs.names, fs.memory
     tr = study.training
     n_folds = tr.folds
     prior_params = {"beta": prior.beta, "w_time": prior.w_time, "w_input": prior.w_input}
