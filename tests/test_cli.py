@@ -211,9 +211,36 @@ def test_report_prints_markdown_summary(tmp_path: Path, capsys: pytest.CaptureFi
     capsys.readouterr()
     assert main(["report", str(out)]) == 0
     md = capsys.readouterr().out
-    assert md.startswith("| population | map | setup | direct | timeopt | prior | learned |")
-    assert "| stubborn | tiny | H=2, k=2, takeover |" in md
+    assert md.startswith(
+        "| population | map | setup | features | direct | timeopt | prior | learned | "
+        "learned - direct (paired) | learned / direct | learned / timeopt | learned fights |"
+    )
+    assert "| stubborn | tiny | H=2, k=3, takeover | 11 + fight_x_u x3 |" in md
     assert "learned held-out NLL" in md
+    assert "oracle" not in md  # no run had one
+    # with the owner's oracle: its column and the share of its gain learned captured
+    owner = tmp_path / "owner.json"
+    main(["simulate", *SMALL, "--population", "owner", "--oracle", "--json", str(owner)])
+    capsys.readouterr()
+    assert main(["report", str(out), str(owner)]) == 0
+    md = capsys.readouterr().out
+    head, rule, stub_row, owner_row = md.splitlines()[:4]
+    assert head.endswith("| learned / timeopt | oracle gain | learned fights |")
+    cols = [c.strip() for c in head.strip("|").split("|")]
+    cells = [c.strip() for c in owner_row.strip("|").split("|")]
+    assert len(cells) == len(cols) == rule.count("---")
+    assert cells[0] == "owner"
+    assert cells[cols.index("oracle")]
+    data = json.loads(owner.read_text())
+    last = {c: data[c][-1]["user_cost_mean"] for c in ("direct", "timeopt", "learned", "oracle")}
+    room = min(last["direct"], last["timeopt"]) - last["oracle"]
+    gain = cells[cols.index("oracle gain")]
+    if room > 0:
+        want = (min(last["direct"], last["timeopt"]) - last["learned"]) / room
+        assert gain == f"{want:.0%}"
+    else:
+        assert gain == "no gain to take"
+    assert [c.strip() for c in stub_row.strip("|").split("|")][cols.index("oracle")] == ""
 
 
 def test_report_refuses_other_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -231,3 +258,8 @@ def test_plugin_module_with_a_syntax_error_is_one_line(
     line = _fail(capsys, ["simulate", "--population", "broken_users:Anything"])
     assert "SyntaxError" in line
     assert "boltzmann" in line
+
+
+def test_simulate_oracle_needs_a_population_with_a_rule(capsys: pytest.CaptureFixture[str]) -> None:
+    line = _fail(capsys, ["simulate", *SMALL, "--oracle"])
+    assert "--oracle: population 'stubborn' has no fight_rate(recent) rule" in line

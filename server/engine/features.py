@@ -767,7 +767,15 @@ def _resolve(name: str) -> Feature:
         if isinstance(obj, Feature):
             return obj
         if callable(obj):
-            return Feature(name, obj, (obj.__doc__ or "").strip())
+            # a function registered with @register_feature keeps the fields it declared
+            known = next((f for f in FEATURES.values() if f.fn is obj), None)
+            if known is not None:
+                return Feature(name, obj, known.doc, known.uses, known.key)
+            uses = getattr(obj, "uses", None)
+            if uses is not None:
+                _check_uses(tuple(uses))
+            doc = (obj.__doc__ or "").strip()
+            return Feature(name, obj, doc, None if uses is None else frozenset(uses))
         raise ValueError(f"feature {name!r} is not callable")
     valid = ", ".join(sorted(FEATURES))
     fams = ", ".join(

@@ -229,3 +229,30 @@ def test_the_table_cache_is_bounded_lru_and_exact() -> None:
     assert q_small == q_full
     with pytest.raises(ValueError, match="max_tables"):
         UserModel(world, prior, features=fs, max_tables=0)
+
+
+def _two_back_probe(view):  # type: ignore[no-untyped-def]
+    """u is ROTATE when the input two back was ROTATE (named as module:function below)."""
+    return np.eye(5)[ROTATE][None, None, :] * (view.info.u(2) == ROTATE)
+
+
+def test_module_function_keeps_the_fields_its_decorator_or_attribute_declared() -> None:
+    from server.engine.features import FEATURES, register_feature
+
+    ref = f"{__name__}:_two_back_probe"
+    # undeclared: it may read anything, so every history of up to k steps is its own key
+    _, _, _, bound = bound_of((ref,))
+    assert bound.fields[-1] == "confident"
+    assert "u@3" in bound.fields
+    register_feature("test_families_probe", "probe", uses=("u@2=rotate",))(_two_back_probe)
+    try:
+        _, _, _, bound = bound_of((ref,))
+        assert bound.fields == ("u@2=rotate",)  # the decorator's, under the module:function name
+    finally:
+        FEATURES.pop("test_families_probe")
+    _two_back_probe.uses = ("u@2",)  # type: ignore[attr-defined]
+    try:
+        _, _, _, bound = bound_of((ref,))
+        assert bound.fields == ("u@2",)
+    finally:
+        del _two_back_probe.uses  # type: ignore[attr-defined]
