@@ -91,17 +91,17 @@ _STEP_VALUES: dict[str, tuple[str, ...]] = {
 }
 MAX_MEMORY = 3
 _NO_STEP: tuple[int, int, int] = (-1, -1, KEEP)
+HISTORY_FIELDS: tuple[str, ...] = (
+    "last_u",
+    "last_effect",
+    "last_action",
+    "pending",
+    "since",
+    "n_steps",
+    "confident",
+)
 _ANY = frozenset(
-    (
-        "last_u",
-        "last_effect",
-        "last_action",
-        "pending",
-        "since",
-        "n_steps",
-        "confident",
-        *(f"{f}@{j}" for j in range(1, MAX_MEMORY + 1) for f in STEP_FIELDS),
-    )
+    (*HISTORY_FIELDS, *(f"{f}@{j}" for j in range(1, MAX_MEMORY + 1) for f in STEP_FIELDS))
 )
 _ALIASES = {"last_u": "u@1", "last_effect": "effect@1", "last_action": "action@1"}
 
@@ -294,17 +294,6 @@ class Feature:
 
 
 FEATURES: dict[str, Feature] = {}
-
-
-HISTORY_FIELDS: tuple[str, ...] = (
-    "last_u",
-    "last_effect",
-    "last_action",
-    "pending",
-    "since",
-    "n_steps",
-    "confident",
-)
 
 
 def _check_uses(uses: tuple[str, ...]) -> None:

@@ -35,15 +35,7 @@ from server.engine.world import (
     WRONG_AXIS,
     World,
 )
-
-MAP = "S~..\n....\n...1\n"
-
-
-def ctx_of(steps: list[tuple[int, int, int]], memory: int) -> int:
-    ctx = 0
-    for u, e, a in steps:
-        ctx = push_context(ctx, encode_step(u, e, a), memory)
-    return ctx
+from tests.engine.test_features import MAP, ctx_of
 
 
 def bound_of(names: tuple[str, ...], memory: int = 3):  # type: ignore[no-untyped-def]
