@@ -12,17 +12,19 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 RUN groupadd --system assistlab && useradd --system --gid assistlab --create-home assistlab
 
 WORKDIR /app
-COPY requirements/runtime.lock requirements/runtime.lock
-RUN pip install --require-hashes -r requirements/runtime.lock
+COPY requirements/build.lock requirements/runtime.lock requirements/
+RUN pip install --require-hashes -r requirements/build.lock \
+    && pip install --require-hashes -r requirements/runtime.lock
 
 # the package is installed in place (editable, no dependencies: the lock has them),
-# since the server finds migrations/, templates/ and static/ next to server/
+# since the server finds migrations/, templates/ and static/ next to server/; built with
+# the pinned setuptools of build.lock rather than whatever an isolated build would fetch
 COPY pyproject.toml README.md ./
 COPY server server
 COPY migrations migrations
 COPY templates templates
 COPY static static
-RUN pip install --no-deps -e . && assistlab --help > /dev/null
+RUN pip install --no-deps -e . --no-build-isolation && assistlab --help > /dev/null
 
 USER assistlab
 WORKDIR /home/assistlab

@@ -225,8 +225,8 @@ class UserModel:
                 return row
         if hkey is None:
             hkey = self.history_key_of(ctx, confident)
-        row = self._table(hkey, context_info(ctx), confident)[s]
-        return row
+        fresh: NDArray[np.float64] = self._table(hkey, context_info(ctx), confident)[s]
+        return fresh
 
     def history_key_of(self, ctx: int, confident: bool) -> tuple[object, ...]:
         """:meth:`BoundFeatures.history_key` of a context code, computed once per

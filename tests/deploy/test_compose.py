@@ -397,7 +397,13 @@ def test_the_locks_satisfy_pyproject_and_agree() -> None:
     runtime, test = lock_pins("runtime.lock"), lock_pins("test.lock")
     for lock, requirements in (
         (runtime, project["dependencies"]),
-        (test, project["dependencies"] + project["optional-dependencies"]["test"]),
+        (
+            test,
+            project["dependencies"]
+            + project["optional-dependencies"]["test"]
+            + project["optional-dependencies"]["lint"],
+        ),
+        (lock_pins("build.lock"), build_requirements()),
     ):
         for line in requirements:
             requirement = Requirement(line)
@@ -411,6 +417,47 @@ def test_the_locks_satisfy_pyproject_and_agree() -> None:
             f"{name}: runtime.lock {version}, test.lock {test.get(name)}"
         )
     assert Version(runtime["starlette"]) >= Version("0.49.1")  # CVE-2025-62727
+
+
+def build_requirements() -> list[str]:
+    import tomllib
+
+    requires: list[str] = tomllib.loads((ROOT / "pyproject.toml").read_text())["build-system"][
+        "requires"
+    ]
+    return requires
+
+
+def test_ci_installs_nothing_unpinned() -> None:
+    """Every `pip install` in .ci/run and the Dockerfile takes a hashed lock, or the
+    package itself with neither dependencies nor an isolated build (which would fetch
+    today's setuptools): a fresh machine gets the versions CI passed with."""
+    for name in (".ci/run", "Dockerfile"):
+        text = (ROOT / name).read_text()
+        installs = re.findall(r"(?:^|&&)\s*(?:RUN\s+)?pip install ([^\n&]*)", text, flags=re.M)
+        assert installs, f"{name} installs nothing?"
+        for args in installs:
+            hashed = "--require-hashes -r requirements/" in args
+            package = "--no-deps" in args and "--no-build-isolation" in args and "-e ." in args
+            assert hashed or package, f"{name}: `pip install {args.strip()}` is not pinned"
+    assert "check_pinned.py" in (ROOT / ".ci/run").read_text()
+
+
+def test_check_pinned_refuses_what_no_lock_names(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+    from importlib import metadata
+
+    lock = tmp_path / "only-pytest.lock"
+    lock.write_text(f"pytest=={metadata.version('pytest')} \\\n    --hash=sha256:00\n")
+    run = subprocess.run(
+        [sys.executable, str(ROOT / ".ci/check_pinned.py"), str(lock)],
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 1
+    assert "no lock pins it" in run.stderr
+    assert "  pytest==" not in run.stderr
 
 
 # --- nginx itself, where it is installed -------------------------------------------
