@@ -82,7 +82,7 @@ def _rss_now_kb() -> int:
 
 def build(url: str, study_file: Path, n_steps: int) -> str:
     """Fill the database at ``url``; returns a read-scope API token."""
-    from server.admin.auth import create_token
+    from server.admin.tokens import create_token
     from server.db import make_engine, session_factory, upgrade
     from server.study.config import load_study
     from server.study.models import Base, utcnow

@@ -73,26 +73,17 @@ def _child(mode: str, keys: int) -> dict[str, float]:
     return result
 
 
-class _Runtime:
-    def __init__(self, db: Any) -> None:
-        self.db = db
-
-    def database(self) -> Any:
-        return self.db
-
-
 def write_checks(url: str, n: int) -> dict[str, float | None]:
     """``n`` write checks (INSERT into study, rolled back): their time and, on SQLite,
     how long each held the process's write lock (median, p99, max; ms)."""
-    from server.db import upgrade
-    from server.observability import _write_check
-    from server.runtime import Database
+    from server.db import Database, upgrade
+    from server.health import _write_check
 
     upgrade(url)
     db = Database(url)
     try:
-        _write_check(_Runtime(db))  # type: ignore[arg-type]  # the first connection
-        results = [_write_check(_Runtime(db)) for _ in range(n)]  # type: ignore[arg-type]
+        _write_check(db)  # the first connection
+        results = [_write_check(db) for _ in range(n)]
     finally:
         db.dispose()
     assert all(r.ok for r in results), results[0]

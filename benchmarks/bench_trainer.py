@@ -45,7 +45,7 @@ import sqlalchemy as sa  # noqa: E402
 
 from server.bots import run_bots, run_bots_async  # noqa: E402
 from server.bots.local import local_server  # noqa: E402
-from server.db import make_engine, session_factory, upgrade  # noqa: E402
+from server.db import Database, make_engine, session_factory, upgrade  # noqa: E402
 from server.study.config import load_study  # noqa: E402
 from server.study.models import Episode, ModelVersion, TrainerRun  # noqa: E402
 from server.training.runs import request_fit  # noqa: E402
@@ -298,7 +298,8 @@ def part_swap(tmp: Path, size: int, pin: bool) -> dict[str, Any]:
         player = threading.Thread(target=play, daemon=True)
         player.start()
         engine = make_engine(url)
-        trainer = Trainer(url, study, engine=engine)
+        db = Database(url)
+        trainer = Trainer(db, study)
         t0 = time.perf_counter()
         run = trainer.run_now(requested_by="benchmark")
         wall = time.perf_counter() - t0
@@ -313,7 +314,7 @@ def part_swap(tmp: Path, size: int, pin: bool) -> dict[str, Any]:
             assert mv is not None
             assert mv.activated_at is not None
             activated = mv.activated_at
-        from server.admin.auth import create_token  # /healthz tells admins the versions
+        from server.admin.tokens import create_token  # /healthz tells admins the versions
 
         with session_factory(engine).begin() as s:
             admin = {"Authorization": f"Bearer {create_token(s, 'bench-trainer', 'read')[1]}"}
@@ -333,6 +334,7 @@ def part_swap(tmp: Path, size: int, pin: bool) -> dict[str, Any]:
         stop.set()
         player.join(timeout=120)
         trainer.stop()
+        db.dispose()
         engine.dispose()
     row.update(
         fit_s=run.fit_seconds,

@@ -3,11 +3,13 @@
 ``create_app`` validates the study file before anything starts, so a bad file raises
 :class:`~server.study.config.StudyConfigError` from the call itself and
 ``assistlab serve`` can print its one-line message. The lifespan owns what lives as long
-as the process: the database engine (``app.state.engine``) and background jobs.
+as the process, its :class:`~server.runtime.Runtime` (``app.state.runtime``, the only
+thing ``app.state`` holds): the database and the background jobs.
 """
 
 from __future__ import annotations
 
+import logging
 import sys
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -15,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import jinja2
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import APIRouter, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -24,32 +26,28 @@ from starlette.concurrency import run_in_threadpool
 
 from server import __version__
 from server.admin.api import router as admin_api_router
-from server.admin.auth import ReadDep
+from server.admin.auth import ReadDep, require_read
 from server.admin.console import router as console_router
 from server.admin.export_api import router as export_router
+from server.admin.sessions import COOKIE_NAME
+from server.admin.tokens import Principal
 from server.config import Settings, get_settings
-from server.db import current_revision_of, ping
 from server.deps import StudyDep
-from server.observability import Health, exposition, health_response, install
+from server.health import Health, health_body
+from server.observability import exposition, install
 from server.plugins import load_plugins
-from server.runtime import Database, Runtime
+from server.runtime import Runtime
 from server.security import JoinLimiter, RequestGuard, SecurityHeaders, validation_error
 from server.study.api import router as api_router
-from server.study.claims import Sockets
 from server.study.config import StudyConfig, demo_study, load_study
-from server.study.game import Game
 from server.study.pages import router as pages_router
-from server.study.play import EngineCache
-from server.study.service import ensure_study
-from server.study.writer import StepWriter
 from server.study.ws import router as ws_router
-from server.training.hotswap import ActiveModels
-from server.training.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 STATIC_DIR = ROOT / "static"
 TEMPLATES_DIR = ROOT / "templates"
 
+logger = logging.getLogger(__name__)
 router = APIRouter()
 GIL_SWITCH_SECONDS = 0.0005
 
@@ -68,7 +66,38 @@ def healthz(request: Request, study: StudyDep) -> JSONResponse:
     ``unavailable`` if not); with an admin credential also the study, version, database
     (its URL without the password, each check's result and timing) and served ``models``
     (docs/monitoring.md)."""
-    return health_response(request, study)
+    runtime: Runtime = request.app.state.runtime
+    principal = _principal(request)
+    result = runtime.health.result(runtime.db, playing=runtime.game is not None)
+    code = 200 if result.ok else 503
+    if principal is None:
+        return JSONResponse({"status": "ok" if result.ok else "unavailable"}, status_code=code)
+    body = health_body(
+        result,
+        study_id=study.id,
+        version=__version__,
+        db=runtime.db,
+        database_url=runtime.settings.database_url,
+        models=runtime.models.versions() if runtime.models is not None else None,
+    )
+    return JSONResponse(body.model_dump(), status_code=code)
+
+
+def _principal(request: Request) -> Principal | None:
+    """The admin credential of the request: None without one, or when the database
+    cannot tell (then the public answer); 401 for a wrong bearer token."""
+    bearer = request.headers.get("authorization")
+    if not bearer and not request.cookies.get(COOKIE_NAME):
+        return None
+    try:
+        return require_read(request)
+    except HTTPException:
+        if bearer:
+            raise  # a wrong token says so; a stale console cookie is just the public
+        return None
+    except Exception:  # the database is away: nobody can be checked
+        logger.debug("health check: the credential could not be checked", exc_info=True)
+        return None
 
 
 @router.get(
@@ -131,66 +160,18 @@ def load_configured_study(settings: Settings) -> StudyConfig:
 
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    # One Database (two pools) per process. Migrations are not run here: with several
-    # app processes they would race; `assistlab serve` runs them once before.
     runtime: Runtime = app.state.runtime
-    settings, study = runtime.settings, runtime.study
     # The keypress writer's thread gives up the GIL at every database call; at the
     # default 5 ms switch interval, a busy event loop made it wait up to 5 ms to get it
     # back each time (acks seconds late under load). docs/performance.md has the figures.
     sys.setswitchinterval(GIL_SWITCH_SECONDS)
-    db = Database(settings.database_url, synchronous=settings.sqlite_synchronous)
-    runtime.db = db
-    # The older names, for the admin routes and the tests that read them.
-    app.state.engine, app.state.sessions = db.engine, db.sessions
-    app.state.read_sessions = db.read_sessions  # long or frequent reads: never SQLite's lock
-    background: list[ActiveModels | Trainer | StepWriter | Sockets | Game] = []
-    if ping(db.engine)[0] and current_revision_of(db.engine) is not None:
-        # the study's row and its prior model (version 0), once per database
-        with db.write() as s:
-            ensure_study(s, study)
-        models = ActiveModels(
-            db.read_sessions,
-            study,
-            runtime.engines,
-            poll_seconds=settings.model_poll_seconds,
-            database_url=settings.database_url,
-        )
-        await run_in_threadpool(models.refresh)  # warm before the first keypress
-        models.start()
-        runtime.models = app.state.models = models
-        background.append(models)
-        writer = StepWriter(
-            db, batch_ms=settings.write_batch_ms, batch_rows=settings.write_batch_rows
-        )
-        writer.start()
-        background.append(writer)
-        sockets = Sockets(settings.max_sockets_per_participant)
-        sockets.watch(db, settings.claim_poll_seconds)
-        background.append(sockets)
-        runtime.game = Game(db, study, runtime.engines, settings, writer, sockets)
-        background.append(runtime.game)
-        if settings.trainer == "embedded":
-            trainer = Trainer(
-                settings.database_url,
-                study,
-                executor="process",  # the fit never competes with keypresses for the GIL
-                lease_seconds=settings.trainer_lease_seconds,
-                poll_seconds=settings.trainer_poll_seconds,
-                engine=db.engine,
-            )
-            trainer.start()
-            runtime.trainer = app.state.trainer = trainer
-            background.append(trainer)
+    # One Database (two pools) per process, and the jobs of an app process
+    # (server/runtime.py); in the thread pool: warming the models takes a while.
+    await run_in_threadpool(runtime.open, "app")
     try:
         yield
     finally:
-        runtime.game = None
-        for job in reversed(background):  # the writer stores what is pending as it stops
-            await run_in_threadpool(job.stop)
-        db.dispose()
-        runtime.db = None
-        app.state.engine = None
+        await run_in_threadpool(runtime.close)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -216,20 +197,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         body_timeout_seconds=settings.body_timeout_seconds,
     )
     app.add_middleware(SecurityHeaders)  # the outermost: the guard's answers get them too
-    app.state.join_limiter = (
+    # app.state holds the runtime alone (server/runtime.py), set here so that it is
+    # there before start-up runs; its database and jobs open in the lifespan.
+    runtime = app.state.runtime = Runtime(settings, study)
+    runtime.join_limiter = (
         None if settings.join_rate_limit == "off" else JoinLimiter(settings.join_rate_limit)
     )
-    # Set here, not in the lifespan, so they are there even before start-up runs.
-    app.state.settings = settings
-    app.state.study = study
-    app.state.engine = None
-    app.state.models = None  # the hot-swap watcher (server/training/hotswap.py), at start-up
-    app.state.trainer = None  # the embedded trainer, unless settings.trainer is "off"
-    app.state.templates = templates = Jinja2Templates(directory=TEMPLATES_DIR)
-    templates.env.globals["url_for"] = asset_url(settings.public_url)
-    app.state.engines = EngineCache(study)  # per-process engine objects (server/study/play.py)
-    app.state.runtime = Runtime(settings, study, app.state.engines)
-    install(app)  # access timing, log filters and secrets, the health check (observability)
+    runtime.templates = Jinja2Templates(directory=TEMPLATES_DIR)
+    runtime.templates.env.globals["url_for"] = asset_url(settings.public_url)
+    install(app, settings)  # access timing, log filters and secrets (observability)
     app.include_router(router)
     app.include_router(ws_router)
     app.include_router(api_router)

@@ -684,7 +684,7 @@ def _serve(args: argparse.Namespace, parser: _Parser) -> int:
             "refused in production)\n"
         )
     sys.stderr.write(
-        f"assistlab: study {app.state.study.id} on {hide_password(settings.database_url)}, "
+        f"assistlab: study {app.state.runtime.study.id} on {hide_password(settings.database_url)}, "
         f"http://{settings.host}:{settings.port}/\n"
     )
     # Several processes: metrics in files of one directory, so that a scrape of any of
@@ -943,7 +943,7 @@ def _study_database(args: argparse.Namespace, parser: _Parser) -> tuple[Settings
 
 
 def _models(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.runtime import Database
+    from server.db import Database
     from server.study.repository import Repository
     from server.study.training import fit_prior
 

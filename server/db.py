@@ -1,26 +1,40 @@
-"""Engines, sessions and migrations for SQLite and PostgreSQL.
+"""Engines, sessions, migrations and notifications for SQLite and PostgreSQL.
 
 ``make_engine`` is the only place an engine is built, so every connection (app,
 migrations, tests) gets the same SQLite pragmas. ``upgrade`` runs the Alembic
 migrations in ``migrations/`` programmatically; the URL travels to ``env.py`` in
 ``Config.attributes["url"]``.
+
+:class:`Database` is one process's database: a write engine and a read engine, and on
+SQLite the process's :class:`WriteLock`. Every writer of an app process (request
+handlers, the game, the keypress writer, the trainer, the health check) writes through
+:meth:`Database.write` or waits its :meth:`Database.write_turn`, so none of them sleeps
+in SQLite's busy handler behind another. :func:`listen` is the one PostgreSQL LISTEN
+loop (the claim watch and the model watcher use it).
 """
 
 from __future__ import annotations
 
+import logging
 import secrets
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import psycopg
 import sqlalchemy as sa
 from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
+from psycopg import sql as psql
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.pool import ConnectionPoolEntry
+
+logger = logging.getLogger(__name__)
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
@@ -181,3 +195,168 @@ def fresh_postgres_database(server_url: str, prefix: str = "assistlab_t") -> Ite
         with admin.connect() as conn:
             conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
         admin.dispose()
+
+
+# --- one database of a process: its write lock and two engines -------------------------
+
+
+class WriteLock:
+    """SQLite's one writer at a time, within the process, with the keypress writer first.
+
+    A plain lock is not fair: under a burst of joins (each a unit of work of a few
+    milliseconds, forty request threads queued) the keypress writer, which stores every
+    socket's keys at once, waited up to a second for each batch while one request after
+    another took the lock. Here an ``urgent`` holder (the writer) waits at most for the
+    unit of work holding the lock. Units of work are not starved either: after an urgent
+    holder, a waiting unit goes before the next urgent one, so under load they take
+    turns (a batch, a unit, a batch...). Waiters are woken one at a time (no thundering
+    herd of request threads on each release).
+    """
+
+    def __init__(self) -> None:
+        self._mutex = threading.Lock()
+        self._urgent_turn = threading.Condition(self._mutex)
+        self._turn = threading.Condition(self._mutex)
+        self._held = False
+        self._urgent = 0  # urgent holders waiting
+        self._waiting = 0  # other holders waiting
+        self._their_turn = False  # an urgent holder just left: a waiting unit goes next
+
+    @contextmanager
+    def hold(self, *, urgent: bool = False) -> Iterator[None]:
+        with self._mutex:
+            if urgent:
+                self._urgent += 1
+                try:
+                    while self._held or self._their_turn:
+                        self._urgent_turn.wait()
+                finally:
+                    self._urgent -= 1
+            else:
+                self._waiting += 1
+                try:
+                    while self._held or (self._urgent and not self._their_turn):
+                        self._turn.wait()
+                finally:
+                    self._waiting -= 1
+                self._their_turn = False
+            self._held = True
+        try:
+            yield
+        finally:
+            with self._mutex:
+                self._held = False
+                self._their_turn = urgent and self._waiting > 0
+                if self._urgent and not self._their_turn:
+                    self._urgent_turn.notify()
+                else:
+                    self._turn.notify()
+
+
+class Database:
+    """A database's two engines: one for units of work that write (on SQLite their
+    transactions begin IMMEDIATE: writers queue for the lock instead of failing), one for
+    reads (DEFERRED on SQLite: a WAL snapshot that never waits for a writer; read-only
+    sessions on PostgreSQL)."""
+
+    def __init__(self, url: str, *, synchronous: str = "normal") -> None:
+        self.url = url
+        self.engine: sa.Engine = make_engine(url, synchronous=synchronous)
+        self.read_engine: sa.Engine = make_engine(url, readonly=True)
+        self.sessions: sessionmaker[Session] = session_factory(self.engine)
+        self.read_sessions: sessionmaker[Session] = session_factory(self.read_engine)
+        # SQLite has one writer at a time, and a connection waiting for its lock sleeps
+        # in SQLite's busy handler (up to 100 ms a try), so under load a unit of work
+        # could lose to the keypress writer for seconds. Writers of this process queue
+        # here instead and get the lock as soon as it is free.
+        self._write_lock = WriteLock() if self.is_sqlite else None
+        # Set by dispose(): from then on a connection is closed as it is given back.
+        self._disposed = False
+        for engine in (self.engine, self.read_engine):
+            # on the engine: the listener moves to the pool each dispose() recreates
+            sa.event.listen(engine, "checkin", self._close_once_disposed)
+
+    @property
+    def disposed(self) -> bool:
+        """:meth:`dispose` was called: every connection is closed as it is given back."""
+        return self._disposed
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.engine.dialect.name == "sqlite"
+
+    @contextmanager
+    def write(self, *, urgent: bool = False) -> Iterator[Session]:
+        """One unit of work: committed when the block ends, rolled back if it raises.
+        ``urgent`` (the keypress writer's batches): first in the queue for SQLite's lock."""
+        with self.write_turn(urgent=urgent), self.sessions.begin() as session:
+            yield session
+
+    @contextmanager
+    def write_turn(self, *, urgent: bool = False) -> Iterator[None]:
+        """The process's turn to write (SQLite; nothing to wait for on PostgreSQL), for
+        a writer with a connection of its own (the keypress writer)."""
+        if self._write_lock is None:
+            yield
+            return
+        with self._write_lock.hold(urgent=urgent):
+            yield
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A read-only session; whatever it did is rolled back when the block ends."""
+        with self.read_sessions() as session:
+            yield session
+
+    def dispose(self) -> None:
+        """Close the pools' connections, and from now on every connection as it is given
+        back: one checked out at this moment (a unit of work still running, the thread of
+        a background job that outlived its join) or taken afterwards (the pools
+        ``Engine.dispose`` recreates: a read of what the app stored, after it stopped).
+
+        ``Engine.dispose`` alone closes only the connections in its pool: the others went
+        back to the old pool, or stayed in the new one, open until the garbage collector
+        found it (psycopg's "Connection ... was deleted while still open" ResourceWarning,
+        in whichever later test that happened to be)."""
+        self._disposed = True
+        self.engine.dispose()
+        self.read_engine.dispose()
+
+    def _close_once_disposed(self, _dbapi_connection: object, entry: ConnectionPoolEntry) -> None:
+        if self._disposed:
+            entry.close()  # the entry stays in its pool, without a connection
+
+
+# --- PostgreSQL notifications ---------------------------------------------------------
+
+
+def listen(
+    url: str | URL,
+    channel: str,
+    on_payload: Callable[[str], None],
+    stop: threading.Event,
+    *,
+    what: str,
+    timeout: float = 1.0,
+    retry_seconds: float = 2.0,
+) -> None:
+    """LISTEN on ``channel`` of the PostgreSQL database at ``url`` and call
+    ``on_payload`` with each notification's payload, until ``stop`` is set (checked at
+    least every ``timeout`` seconds). A dropped connection is logged (``what`` names the
+    listener) and opened again after ``retry_seconds``: every listener here only wakes a
+    poll that runs anyway, so a lost notification costs latency, never correctness.
+
+    Runs in the caller's thread (the claim watch and the model watcher each start one).
+    A connection of its own, in autocommit: a LISTEN inside a pooled transaction would
+    hear nothing until that transaction ended."""
+    dsn = normalize_url(url).set(drivername="postgresql").render_as_string(hide_password=False)
+    while not stop.is_set():
+        try:
+            with psycopg.connect(dsn, autocommit=True) as conn:
+                conn.execute(psql.SQL("LISTEN {}").format(psql.Identifier(channel)))
+                while not stop.is_set():
+                    for note in conn.notifies(timeout=timeout):
+                        on_payload(note.payload)
+        except Exception:  # the connection dropped: the poll still runs; retry
+            logger.warning("%s lost its connection; retrying", what, exc_info=True)
+            stop.wait(retry_seconds)

@@ -12,8 +12,8 @@
   ``PROMETHEUS_MULTIPROC_DIR`` set (``assistlab serve --workers N`` sets it up) every
   process writes its values to files there and :func:`exposition` reads them all, so
   one scrape sees every process.
-- **Health.** :class:`HealthCheck`: a read (``SELECT 1``) and a real write (an INSERT
-  into ``study``, rolled back), cached for :data:`HEALTH_CACHE_SECONDS`.
+
+The health check is server/health.py.
 """
 
 from __future__ import annotations
@@ -25,11 +25,8 @@ import json
 import logging
 import os
 import re
-import secrets as _secrets
-import threading
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
-from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -44,15 +41,13 @@ from prometheus_client import (
     multiprocess,
     values,
 )
-from pydantic import BaseModel
 from sqlalchemy.engine import URL, make_url
 
 if TYPE_CHECKING:
-    from fastapi import FastAPI, Request
-    from fastapi.responses import JSONResponse
+    from fastapi import FastAPI
 
-    from server.runtime import Runtime
-    from server.study.config import StudyConfig
+    from server.config import Settings
+
 
 __all__ = [
     "ACK_LATENCY",
@@ -68,11 +63,8 @@ __all__ = [
     "WRITER_ROWS",
     "AccessFilter",
     "AccessTiming",
-    "Health",
-    "HealthCheck",
     "JsonFormatter",
     "exposition",
-    "health_response",
     "hide_password",
     "install",
     "logging_config",
@@ -479,244 +471,14 @@ if MULTIPROCESS:  # a process that ends cleanly takes its live gauges with it
     atexit.register(multiprocess.mark_process_dead, os.getpid())
 
 
-# --- the health check -------------------------------------------------------------------
-
-HEALTH_CACHE_SECONDS = 2.0  # a flood of /healthz is at most one write check per this
-HEALTH_STALE_SECONDS = 10.0  # a check running this long (a database that hangs): unavailable
-HEALTH_FIRST_WAIT_SECONDS = 5.0
-
-
-@dataclass
-class CheckResult:
-    ok: bool
-    ms: float
-    error: str | None = None
-    lock_wait_ms: float | None = None  # SQLite: waiting for the process's write lock
-    lock_held_ms: float | None = None  # SQLite: holding it (the INSERT and the rollback)
-
-
-@dataclass
-class HealthResult:
-    at: float  # monotonic
-    checked_at: datetime
-    read: CheckResult
-    write: CheckResult
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        return self.read.ok and self.write.ok
-
-
-def _error(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return scrub(f"{type(exc).__name__}: {text[0] if text else ''}")[:300]
-
-
-class HealthCheck:
-    """The database checks of one process, cached: at most one run at a time, and at
-    most one every :data:`HEALTH_CACHE_SECONDS`; requests meanwhile get the last result
-    (unavailable once it is older than :data:`HEALTH_STALE_SECONDS`)."""
-
-    def __init__(self, cache_seconds: float = HEALTH_CACHE_SECONDS) -> None:
-        self.cache_seconds = cache_seconds
-        self._lock = threading.Lock()
-        self._result: HealthResult | None = None
-        self.runs = 0
-
-    def invalidate(self) -> None:
-        self._result = None
-
-    def result(self, runtime: Runtime) -> HealthResult:
-        last = self._result
-        if last is not None and time.monotonic() - last.at < self.cache_seconds:
-            return last
-        if last is None:
-            got = self._lock.acquire(timeout=HEALTH_FIRST_WAIT_SECONDS)
-        else:
-            got = self._lock.acquire(blocking=False)
-        if not got:  # another request is running the check
-            age = time.monotonic() - last.at if last is not None else None
-            if last is not None and age is not None and age < HEALTH_STALE_SECONDS:
-                return last
-            why = "the database check has not finished" + (
-                f" in {age:.0f} s" if age is not None else ""
-            )
-            stuck = CheckResult(False, 0.0, why)
-            return HealthResult(time.monotonic(), datetime.now(UTC), stuck, stuck)
-        try:
-            last = self._result
-            if last is not None and time.monotonic() - last.at < self.cache_seconds:
-                return last
-            result = self._run(runtime)
-            if not result.ok and (self._result is None or self._result.ok):
-                logger.warning(
-                    "health check: unavailable (read: %s; write: %s)",
-                    result.read.error or "ok",
-                    result.write.error or "ok",
-                )
-            self._result = result
-            self.runs += 1
-            return result
-        finally:
-            self._lock.release()
-
-    def _run(self, runtime: Runtime) -> HealthResult:
-        db = runtime.db
-        now = datetime.now(UTC)
-        if db is None:
-            gone = CheckResult(False, 0.0, "the database is not open")
-            return HealthResult(time.monotonic(), now, gone, gone)
-        read = _read_check(db.read_engine)
-        write = _write_check(runtime)
-        if runtime.game is None and write.ok:
-            # migrations missing at start-up: the study cannot be played
-            write = CheckResult(False, write.ms, "the app did not start the game (migrated?)")
-        return HealthResult(time.monotonic(), now, read, write)
-
-
-def _read_check(engine: Any) -> CheckResult:
-    import sqlalchemy as sa
-
-    t0 = time.perf_counter()
-    try:
-        with engine.connect() as conn:
-            conn.execute(sa.text("SELECT 1"))
-    except Exception as exc:
-        return CheckResult(False, (time.perf_counter() - t0) * 1000.0, _error(exc))
-    return CheckResult(True, (time.perf_counter() - t0) * 1000.0)
-
-
-def _write_check(runtime: Runtime) -> CheckResult:
-    """A real write: a row of ``study`` (no foreign keys, no sequence, a random key)
-    inserted and rolled back, through the app's write engine and, on SQLite, its write
-    lock (not urgent: the keypress writer goes first)."""
-    import sqlalchemy as sa
-
-    from server.study.models import Study, utcnow
-
-    db = runtime.database()
-    table = Study.__table__
-    row = {
-        "id": f"_healthz_{_secrets.token_hex(8)}",
-        "name": "health check (rolled back)",
-        "config": {},
-        "created_at": utcnow(),
-    }
-    t0 = t1 = time.perf_counter()
-    held = None
-    sqlite = db.is_sqlite
-    try:
-        with db.write_turn():
-            t1 = time.perf_counter()
-            try:
-                with db.engine.connect() as conn:
-                    transaction = conn.begin()
-                    try:
-                        conn.execute(sa.insert(table), row)  # type: ignore[arg-type]
-                    finally:
-                        transaction.rollback()
-            finally:
-                held = (time.perf_counter() - t1) * 1000.0
-        error: str | None = None
-    except Exception as exc:
-        error = _error(exc)
-    return CheckResult(
-        error is None,
-        (time.perf_counter() - t0) * 1000.0,
-        error,
-        lock_wait_ms=(t1 - t0) * 1000.0 if sqlite else None,
-        lock_held_ms=held if sqlite else None,
-    )
-
-
-class Health(BaseModel):
-    """``/healthz``: ``status`` alone without credentials; the rest with an admin
-    credential (docs/monitoring.md)."""
-
-    status: Literal["ok", "unavailable"]
-    study: str | None = None
-    version: str | None = None
-    # backend, url (password hidden), checks: read and write with their timing
-    database: dict[str, Any] | None = None
-    # The model versions this process hands to new episodes (server/training/hotswap.py);
-    # null before its first look at the database.
-    models: dict[str, int | None] | None = None
-
-
-def _principal(request: Request) -> Any:
-    """The admin credential of the request: None without one, or when the database
-    cannot tell (then the public answer); 401 for a wrong bearer token."""
-    from fastapi import HTTPException
-
-    from server.admin.auth import require_read
-    from server.admin.sessions import COOKIE_NAME
-
-    bearer = request.headers.get("authorization")
-    if not bearer and not request.cookies.get(COOKIE_NAME):
-        return None
-    try:
-        return require_read(request)
-    except HTTPException:
-        if bearer:
-            raise  # a wrong token says so; a stale console cookie is just the public
-        return None
-    except Exception:  # the database is away: nobody can be checked
-        logger.debug("health check: the credential could not be checked", exc_info=True)
-        return None
-
-
-def health_response(request: Request, study: StudyConfig) -> JSONResponse:
-    """The answer of ``GET /healthz``."""
-    from fastapi.responses import JSONResponse
-
-    from server import __version__
-
-    runtime: Runtime = request.app.state.runtime
-    principal = _principal(request)
-    check: HealthCheck = request.app.state.health
-    result = check.result(runtime)
-    status: Literal["ok", "unavailable"] = "ok" if result.ok else "unavailable"
-    code = 200 if result.ok else 503
-    if principal is None:
-        return JSONResponse({"status": status}, status_code=code)
-    watcher = request.app.state.models
-    db = runtime.db
-    body = Health(
-        status=status,
-        study=study.id,
-        version=__version__,
-        database={
-            "backend": db.engine.dialect.name if db is not None else None,
-            "url": hide_password(runtime.settings.database_url),
-            "checked_at": result.checked_at.isoformat(timespec="milliseconds"),
-            "age_seconds": round(max(0.0, time.monotonic() - result.at), 3),
-            "read": _check_json(result.read),
-            "write": _check_json(result.write),
-        },
-        models=watcher.versions() if watcher is not None else None,
-    )
-    return JSONResponse(body.model_dump(), status_code=code)
-
-
-def _check_json(check: CheckResult) -> dict[str, Any]:
-    out: dict[str, Any] = {"ok": check.ok, "ms": round(check.ms, 3), "error": check.error}
-    if check.lock_wait_ms is not None:
-        out["lock_wait_ms"] = round(check.lock_wait_ms, 3)
-    if check.lock_held_ms is not None:
-        out["lock_held_ms"] = round(check.lock_held_ms, 3)
-    return out
-
-
 # --- wiring -----------------------------------------------------------------------------
 
 
-def install(app: FastAPI) -> None:
+def install(app: FastAPI, settings: Settings) -> None:
     """What one app needs of this module: the access timing, the access filter, the
-    database password and secret key out of the logs, the health check."""
+    database password and secret key out of the logs."""
     from server.config import PLACEHOLDER_SECRET
 
-    settings = app.state.settings
     app.add_middleware(AccessTiming)
     install_log_filters()
     try:
@@ -725,4 +487,3 @@ def install(app: FastAPI) -> None:
         pass
     if settings.secret_key != PLACEHOLDER_SECRET:
         register_secret(settings.secret_key)
-    app.state.health = HealthCheck()

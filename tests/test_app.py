@@ -21,7 +21,7 @@ def _db(tmp_path: Path) -> str:
 
 def _admin(client: TestClient) -> dict[str, str]:
     """The header of a new read-scope admin API token of the app behind ``client``."""
-    from server.admin.auth import create_token
+    from server.admin.tokens import create_token
 
     app: Any = client.app
     with app.state.runtime.database().write() as session:
@@ -76,10 +76,13 @@ def test_state_holds_settings_study_and_engine(tmp_path: Path) -> None:
     settings = Settings(env="test", database_url=_db(tmp_path))
     app = create_app(settings)
     with TestClient(app):
-        assert app.state.settings is settings
-        assert app.state.study.id == "demo"
-        assert app.state.engine is not None
-    assert app.state.engine is None  # disposed when the app stops
+        assert app.state.runtime.settings is settings
+        assert app.state.runtime.study.id == "demo"
+        assert app.state.runtime.db is not None
+        assert not app.state.runtime.db.disposed
+    assert app.state.runtime.db.disposed  # disposed when the app stops
+    # app.state holds the runtime alone (server/runtime.py)
+    assert set(vars(app.state)["_state"]) == {"runtime"}
 
 
 def test_configured_study_file(tmp_path: Path) -> None:

@@ -14,7 +14,7 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from server.admin.auth import create_token
+from server.admin.tokens import create_token
 from server.app import create_app
 from server.config import Settings
 from server.db import make_engine, upgrade
@@ -63,16 +63,16 @@ def _token(app: Any, scope: str = "read") -> str:
 
 
 def _participant(app: Any, worker: str) -> str:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         alloc = allocate(
             s,
-            app.state.study,
+            app.state.runtime.study,
             platform="mturk",
             worker_id=worker,
             assignment_id=f"A-{worker}",
             hit_id="H",
             external_session_id=None,
-            secret=app.state.settings.secret_key,
+            secret=app.state.runtime.settings.secret_key,
         )
         advance(s, alloc.participant, "consented")
         s.commit()
@@ -153,7 +153,7 @@ def test_healthz_refuses_a_wrong_token(client: TestClient) -> None:
 
 def test_healthz_write_check_is_cached_and_leaves_nothing(client: TestClient) -> None:
     app: Any = client.app
-    check = app.state.health
+    check = app.state.runtime.health
     check.invalidate()
     before = check.runs
     for _ in range(20):
@@ -176,14 +176,14 @@ def test_healthz_is_unavailable_when_sqlite_refuses_writes(client: TestClient) -
     sa.event.listen(db.engine, "connect", read_only)
     db.engine.dispose()  # new connections, read-only
     try:
-        app.state.health.invalidate()
+        app.state.runtime.health.invalidate()
         r = client.get("/healthz")
         assert r.status_code == 503
         assert r.json() == {"status": "unavailable"}
         sa.event.remove(db.engine, "connect", read_only)
         db.engine.dispose()
         time.sleep(0.01)
-        app.state.health.invalidate()
+        app.state.runtime.health.invalidate()
         assert client.get("/healthz").status_code == 200
     finally:
         if sa.event.contains(db.engine, "connect", read_only):
@@ -217,11 +217,11 @@ def test_healthz_is_unavailable_when_postgres_refuses_inserts(
             assert "***" in r.json()["database"]["url"]
             with admin.connect() as conn:
                 conn.exec_driver_sql(f'REVOKE INSERT ON study FROM "{role}"')
-            app.state.health.invalidate()
+            app.state.runtime.health.invalidate()
             r = client.get("/healthz")
             assert r.status_code == 503
             assert r.json() == {"status": "unavailable"}
-            app.state.health.invalidate()
+            app.state.runtime.health.invalidate()
             r = client.get("/healthz", headers=headers)
             body = r.json()
             assert body["database"]["read"]["ok"] is True

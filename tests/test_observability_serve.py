@@ -14,7 +14,7 @@ import pytest
 import sqlalchemy as sa
 from websockets.sync.client import connect
 
-from server.admin.auth import create_token
+from server.admin.tokens import create_token
 from server.bots import run_bots
 from server.bots.local import local_server
 from server.db import make_engine, session_factory, upgrade

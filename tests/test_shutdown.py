@@ -7,7 +7,7 @@ process started again in the same interpreter (the tests, ``assistlab serve --re
 leaves one per shutdown. Two ways it happened: a unit of work still holding its
 connection when ``db.dispose()`` ran (a request, or a background job's thread that
 outlived its join) gave it back to the disposed pool afterwards; and a read through
-``app.state.sessions`` after the app stopped (as the tests read what it stored) filled
+``app.state.runtime.db.sessions`` after the app stopped (as the tests read what it stored) filled
 the pool the disposal had recreated.
 """
 
@@ -55,7 +55,7 @@ def test_stopping_the_app_closes_every_connection_it_opened(
     )
     app = create_app(settings)
     assert settings.trainer == "embedded"
-    assert app.state.study.training.enabled
+    assert app.state.runtime.study.training.enabled
     opened: list[psycopg.Connection[Any]] = []  # the pools' and the LISTEN thread's
     connect = psycopg.connect
 
@@ -68,16 +68,16 @@ def test_stopping_the_app_closes_every_connection_it_opened(
     try:
         with TestClient(app) as client:
             assert client.get("/healthz").json()["status"] == "ok"
-            assert app.state.trainer is not None
-            assert app.state.models is not None
+            assert app.state.runtime.trainer is not None
+            assert app.state.runtime.models is not None
             # a unit of work that still holds its connection as the app stops
-            straggler = app.state.sessions()
+            straggler = app.state.runtime.db.sessions()
             straggler.execute(sa.select(1))
         straggler.close()  # ... and lets it go afterwards
         # what the app stored can still be read once it stopped (the tests do)
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             assert s.scalar(sa.select(sa.func.count()).select_from(Participant)) == 0
-        with app.state.read_sessions() as s:
+        with app.state.runtime.db.read_sessions() as s:
             assert s.scalar(sa.select(sa.func.count()).select_from(Participant)) == 0
         assert len(opened) >= 3  # the pools' connections and the listener's, at least
         assert [c for c in opened if not c.closed] == []

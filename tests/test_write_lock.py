@@ -6,7 +6,7 @@ import threading
 import time
 from pathlib import Path
 
-from server.runtime import Database, WriteLock
+from server.db import Database, WriteLock
 
 
 def _queued(lock: WriteLock, normal: int, urgent: int, timeout: float = 10.0) -> None:

@@ -196,7 +196,9 @@ def get_episode(
 ) -> EpisodeDetail:
     """One episode with its map and decoded steps (what the console's replay plays)."""
     with _work(request) as session:
-        return service.episode_detail(session, study.id, episode_id, request.app.state.engines)
+        return service.episode_detail(
+            session, study.id, episode_id, request.app.state.runtime.engines
+        )
 
 
 @router.get("/episodes/{episode_id}/steps", responses=NOT_FOUND)

@@ -84,7 +84,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from server.runtime import Database
+    from server.db import Database
 
     own: argparse.ArgumentParser = args.admin_parser
     url = _settings(args, own, database_url=args.database_url).database_url
@@ -116,7 +116,7 @@ def _print_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> No
 
 
 def _create_token(session: Session, args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    from server.admin.auth import create_token
+    from server.admin.tokens import create_token
 
     try:
         row, token = create_token(session, args.name, args.scope)
@@ -130,7 +130,7 @@ def _create_token(session: Session, args: argparse.Namespace, p: argparse.Argume
 
 
 def _list_tokens(session: Session, args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    from server.admin.auth import list_tokens
+    from server.admin.tokens import list_tokens
 
     rows = [
         (t.id, t.name, t.scope, t.prefix, _when(t.created_at), _when(t.last_used_at),
@@ -141,7 +141,7 @@ def _list_tokens(session: Session, args: argparse.Namespace, p: argparse.Argumen
 
 
 def _revoke_token(session: Session, args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    from server.admin.auth import revoke_token
+    from server.admin.tokens import revoke_token
 
     try:
         row = revoke_token(session, args.token_id)

@@ -22,8 +22,9 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
-from server.admin.auth import Principal, ReadDep
+from server.admin.auth import ReadDep
 from server.admin.sessions import COOKIE_NAME, SESSION_LIFETIME, close_session, sign_in
+from server.admin.tokens import Principal
 from server.deps import transaction
 from server.engine.assist import CONDITIONS
 from server.study.models import (
@@ -104,9 +105,9 @@ def _render(
     status_code: int = 200,
     headers: dict[str, str] | None = None,
 ) -> HTMLResponse:
-    study = request.app.state.study
+    study = request.app.state.runtime.study
     base = {"study": study, "principal": principal, "page": page, "pages": PAGES}
-    response: HTMLResponse = request.app.state.templates.TemplateResponse(
+    response: HTMLResponse = request.app.state.runtime.templates.TemplateResponse(
         request, template, {**base, **context}, status_code=status_code, headers=headers
     )
     return response
@@ -249,7 +250,7 @@ def _choices(request: Request) -> dict[str, Any]:
         "platforms": PLATFORMS,
         "outcomes": EPISODE_OUTCOMES,
         "conditions": CONDITIONS,
-        "study_conditions": request.app.state.study.conditions,
+        "study_conditions": request.app.state.runtime.study.conditions,
         "pay_platforms": PAY_PLATFORMS,
         "environments": ENVIRONMENTS,
         "payment_statuses": PAYMENT_STATUSES,

@@ -64,10 +64,8 @@ def _check_out(out: Path, force: bool, parser: _Parser) -> None:
 
 def _check_write_token(url: str, token: str | None, parser: _Parser) -> str:
     """The label of the write-scope API token ``token``, else exit 2 with one line."""
-    from fastapi import HTTPException
-
-    from server.admin.auth import principal_from_bearer
-    from server.runtime import Database
+    from server.admin.tokens import TokenRefused, principal_from_bearer
+    from server.db import Database
 
     if not token:
         parser.error(
@@ -78,8 +76,8 @@ def _check_write_token(url: str, token: str | None, parser: _Parser) -> str:
     try:
         with db.write() as session:  # records the token's use
             principal = principal_from_bearer(session, f"Bearer {token}")
-    except HTTPException as exc:
-        parser.error(f"--raw-worker-ids: {exc.detail}")
+    except TokenRefused as exc:
+        parser.error(f"--raw-worker-ids: {exc}")
     finally:
         db.dispose()
     if principal is None:  # not reached: a non-empty header gives a principal or raises

@@ -23,7 +23,7 @@ import sqlalchemy as sa
 from fastapi import Request
 from sqlalchemy.orm import Session
 
-from server.admin.auth import Principal, hash_secret
+from server.admin.tokens import Principal, hash_secret
 from server.admin.users import check_password
 from server.study.models import AdminSession, LoginAttempt, Researcher, utcnow
 

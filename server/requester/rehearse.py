@@ -286,16 +286,16 @@ def _wait_for_trainer(
     episode: a fit due again would see the same data). The runs by status."""
     import sqlalchemy as sa
 
-    from server.db import make_engine, session_factory
+    from server.db import Database
     from server.study.models import TrainerRun
     from server.training.trainer import Trainer
 
-    engine = make_engine(url, readonly=True, poolclass=sa.pool.NullPool)
-    trainer = Trainer(url, study, engine=engine)  # only to ask due(): it is not started
+    db = Database(url)
+    trainer = Trainer(db, study)  # only to ask due(), in a read: it is never started
     t0 = time.monotonic()
     try:
         while True:
-            with session_factory(engine)() as session:
+            with db.read() as session:
                 runs = session.execute(
                     sa.select(TrainerRun.status, TrainerRun.started_at).where(
                         TrainerRun.study_id == study.id
@@ -313,7 +313,7 @@ def _wait_for_trainer(
                 )
             time.sleep(poll_s)
     finally:
-        engine.dispose()
+        db.dispose()
     by_status: dict[str, int] = {}
     for status, _ in runs:
         by_status[status] = by_status.get(status, 0) + 1

@@ -52,7 +52,7 @@ def authorized(session: Session, request: Request, authorization: str) -> Partic
     if scheme.lower() != "bearer" or not token:
         raise HTTPException(401, "send the session token as 'Authorization: Bearer TOKEN'")
     try:
-        return authenticate(session, token, request.app.state.settings.secret_key)
+        return authenticate(session, token, request.app.state.runtime.settings.secret_key)
     except TokenError as exc:
         raise HTTPException(401, str(exc)) from exc
 
@@ -172,7 +172,7 @@ JOIN_ERRORS: dict[int | str, dict[str, Any]] = {
 def join(body: JoinRequest, request: Request, study: StudyDep, settings: SettingsDep) -> Joined:
     """Allocate (or resume, with proof) a place; a preview cannot start, a proven repeat
     worker is refused (docs/participants.md)."""
-    limiter = request.app.state.join_limiter
+    limiter = request.app.state.runtime.join_limiter
     wait = limiter.hit(request.client.host if request.client else "") if limiter else None
     if wait is not None:
         raise HTTPException(

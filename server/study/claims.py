@@ -17,16 +17,13 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from server.db import Database, listen
+from server.study.conn import Conn
 from server.study.models import Participant
-
-if TYPE_CHECKING:
-    from server.runtime import Database
-    from server.study.game import Conn
 
 __all__ = ["CLAIMS_CHANNEL", "Lost", "Sockets", "notify_claim"]
 
@@ -160,22 +157,11 @@ class Sockets:
             listener.start()
 
     def _listen(self, db: Database, run_check: Callable[[str | None], None]) -> None:
-        import psycopg
-        from psycopg import sql as psql
+        def check_one(participant_id: str) -> None:
+            if participant_id in self._live:
+                run_check(participant_id)
 
-        url = db.engine.url.set(drivername="postgresql")
-        dsn = url.render_as_string(hide_password=False)
-        while not self._stop.is_set():
-            try:
-                with psycopg.connect(dsn, autocommit=True) as conn:
-                    conn.execute(psql.SQL("LISTEN {}").format(psql.Identifier(CLAIMS_CHANNEL)))
-                    while not self._stop.is_set():
-                        for note in conn.notifies(timeout=1.0):
-                            if note.payload in self._live:
-                                run_check(note.payload)
-            except Exception:  # the connection dropped: the poll still runs; retry
-                logger.warning("claim listener lost its connection; retrying", exc_info=True)
-                self._stop.wait(2.0)
+        listen(db.engine.url, CLAIMS_CHANNEL, check_one, self._stop, what="claim listener")
 
     def stop(self) -> None:
         self._stop.set()

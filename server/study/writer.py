@@ -28,12 +28,13 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime
-from typing import TYPE_CHECKING, cast
+from typing import cast
 
 import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine.interfaces import DBAPICursor
 
+from server.db import Database
 from server.observability import (
     EVENT_ROWS,
     KEYDOWN_ROWS,
@@ -42,11 +43,8 @@ from server.observability import (
     WRITER_BATCH_SECONDS,
     WRITER_FAILURES,
 )
+from server.study.conn import Conn
 from server.study.models import Episode, Event, Keydown, Participant, Step, utcnow
-
-if TYPE_CHECKING:
-    from server.runtime import Database
-    from server.study.game import Conn
 
 Row = dict[str, object]  # column -> value, as the table's types take them
 

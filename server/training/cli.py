@@ -54,18 +54,13 @@ def _run_json(run: Any) -> dict[str, Any]:
 def run(args: argparse.Namespace, parser: Any) -> int:
     from server.cli import _study_database
     from server.observability import configure_logging, hide_password
-    from server.training.trainer import Trainer
+    from server.runtime import Runtime
 
     settings, study = _study_database(args, parser)
     configure_logging(settings.log_format)  # the trainer's runs, as `serve` logs them
-    trainer = Trainer(
-        settings.database_url,
-        study,
-        executor="thread",  # this process does nothing else
-        lease_seconds=settings.trainer_lease_seconds,
-        poll_seconds=settings.trainer_poll_seconds,
-    )
-    try:
+    with Runtime.opened(settings, study, "trainer") as runtime:
+        trainer = runtime.trainer
+        assert trainer is not None  # jobs="trainer" makes it
         if args.once:
             result = trainer.run_now(requested_by="cli:trainer --once")
             if result is None:
@@ -83,5 +78,3 @@ def run(args: argparse.Namespace, parser: Any) -> int:
         trainer.start()
         done.wait()
         return 0
-    finally:
-        trainer.stop()

@@ -18,11 +18,12 @@ from collections.abc import Callable
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from server.db import listen
 from server.observability import set_model_versions
 from server.study.config import StudyConfig
 from server.study.models import ModelVersion
 from server.study.play import EngineCache
-from server.training.runs import active_versions
+from server.training.runs import NOTIFY_CHANNEL, active_versions
 
 __all__ = ["ActiveModels"]
 
@@ -144,23 +145,10 @@ class ActiveModels:
 
     def _listen(self) -> None:
         """PostgreSQL: LISTEN for the trainer's notification and wake the watcher."""
-        import psycopg
-        from psycopg import sql as psql
-
-        from server.db import normalize_url
-        from server.training.trainer import NOTIFY_CHANNEL
-
         assert self.database_url is not None
-        url = normalize_url(self.database_url).set(drivername="postgresql")
-        dsn = url.render_as_string(hide_password=False)
-        while not self._stop.is_set():
-            try:
-                with psycopg.connect(dsn, autocommit=True) as conn:
-                    conn.execute(psql.SQL("LISTEN {}").format(psql.Identifier(NOTIFY_CHANNEL)))
-                    while not self._stop.is_set():
-                        for note in conn.notifies(timeout=1.0):
-                            if note.payload == self.study.id:
-                                self._wake.set()
-            except Exception:  # the connection dropped: polling still runs; retry
-                logger.warning("model listener lost its connection; retrying", exc_info=True)
-                self._stop.wait(2.0)
+
+        def wake(study_id: str) -> None:
+            if study_id == self.study.id:
+                self._wake.set()
+
+        listen(self.database_url, NOTIFY_CHANNEL, wake, self._stop, what="model listener")

@@ -13,7 +13,11 @@ from sqlalchemy.orm import Session
 
 from server.study.models import ModelVersion, TrainerRun
 
-__all__ = ["active_version", "active_versions", "list_runs", "request_fit"]
+__all__ = ["NOTIFY_CHANNEL", "active_version", "active_versions", "list_runs", "request_fit"]
+
+# The trainer notifies this channel (payload: the study id) on PostgreSQL when it stored
+# a version; every app process's model watcher listens (server/training/hotswap.py).
+NOTIFY_CHANNEL = "assistlab_models"
 
 
 def active_version(session: Session, study_id: str, kind: str) -> int | None:

@@ -35,22 +35,24 @@ from typing import Any
 
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session
 
-from server.db import make_engine, session_factory
+from server.db import Database, make_engine, session_factory
 from server.observability import TRAINER_RUNS
 from server.plugins import load_plugins
+from server.study.attention import abandon_stale
+from server.study.claims import notify_claim
 from server.study.config import StudyConfig
 from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
 from server.study.repository import Repository
 from server.training.data import count_learned, read_training_data
 from server.training.fit import FitOutcome, fit_iteration, outcome_metrics
+from server.training.runs import NOTIFY_CHANNEL, request_fit
 from server.version import code_version
 
-__all__ = ["NOTIFY_CHANNEL", "Due", "Trainer", "fit_job"]
+__all__ = ["Due", "Trainer", "fit_job"]
 
 logger = logging.getLogger(__name__)
-NOTIFY_CHANNEL = "assistlab_models"
 
 
 def fit_job(database_url: str, study_json: dict[str, Any]) -> FitOutcome:
@@ -102,26 +104,26 @@ class Trainer:
 
     def __init__(
         self,
-        database_url: str,
+        db: Database,
         study: StudyConfig,
         *,
         executor: str = "thread",
         lease_seconds: float = 30.0,
         poll_seconds: float = 2.0,
         holder: str | None = None,
-        engine: sa.Engine | None = None,
     ) -> None:
         if executor not in ("thread", "process"):
             raise ValueError(f"executor must be 'thread' or 'process', got {executor!r}")
-        self.database_url = database_url
+        # Every write (the lease, its renewals, the runs, the versions, the sweep) is a
+        # unit of work of ``db``: on SQLite it waits for the process's WriteLock like
+        # every other writer of the process. The fit's own read (fit_job) opens a
+        # read-only engine of its own, in the child process. The caller owns ``db``.
+        self.db = db
         self.study = study
         self.executor_kind = executor
         self.lease_seconds = lease_seconds
         self.poll_seconds = poll_seconds
         self.holder = holder or f"{socket.gethostname()}:{os.getpid()}"
-        self._owns_engine = engine is None
-        self.engine = engine if engine is not None else make_engine(database_url)
-        self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self._pool: cf.Executor | None = None
         # held to start a fit and by stop() to take the pool: no fit starts after stop()
         self._pool_lock = threading.Lock()
@@ -176,8 +178,6 @@ class Trainer:
             pool.shutdown(wait=True, cancel_futures=True)
         if self._thread is not None:
             self._thread.join(timeout=5)
-        if self._owns_engine:
-            self.engine.dispose()
 
     def serve_forever(self) -> None:
         last_sweep = float("-inf")
@@ -197,10 +197,7 @@ class Trainer:
     def sweep_stale(self) -> list[str]:
         """Mark the study's stale participants ``abandoned`` (study file:
         ``stale_after_minutes``), freeing their condition slots; returns their ids."""
-        from server.study.attention import abandon_stale
-        from server.study.claims import notify_claim
-
-        with self.sessions.begin() as session:
+        with self.db.write() as session:
             ids = abandon_stale(session, self.study)
             for participant_id in ids:  # a socket still open somewhere stores no more
                 notify_claim(session, participant_id)
@@ -257,9 +254,7 @@ class Trainer:
 
     def run_now(self, requested_by: str = "cli") -> TrainerRun | None:
         """A manual fit at once (``assistlab trainer --once``): request, then tick."""
-        from server.training.runs import request_fit
-
-        with self.sessions.begin() as session:
+        with self.db.write() as session:
             request_fit(session, self.study.id, requested_by=requested_by)
         return self.tick()
 
@@ -267,7 +262,7 @@ class Trainer:
         """Take the lease and open the run, in one transaction; None if not due or not
         ours to take."""
         try:
-            with self.sessions.begin() as session:
+            with self.db.write() as session:
                 due = self.due(session)
                 if due is None:
                     return None
@@ -313,7 +308,7 @@ class Trainer:
         return lease
 
     def _renew(self, run_id: int) -> bool:
-        with self.sessions.begin() as session:
+        with self.db.write() as session:
             query = (
                 sa.update(TrainerLease)
                 .where(
@@ -330,11 +325,11 @@ class Trainer:
         with self._pool_lock:
             # Checked under the lock stop() takes the pool with: a pool made after it
             # had looked would fit on (its child and this thread outliving the app, and
-            # the thread using the app's engine after the app disposed of it).
+            # the thread using the app's database after the app disposed of it).
             stopped = self._stop.is_set()
             if not stopped:
                 future = self._executor().submit(
-                    fit_job, self.database_url, self.study.model_dump(mode="json")
+                    fit_job, self.db.url, self.study.model_dump(mode="json")
                 )
         if stopped:
             why = "the trainer was stopped before the fit began (the process shut down)"
@@ -357,7 +352,7 @@ class Trainer:
     def _finish(
         self, run_id: int, outcome: FitOutcome | None, error: BaseException | None
     ) -> TrainerRun:
-        with self.sessions.begin() as session:
+        with self.db.write() as session:
             run = session.get(TrainerRun, run_id, populate_existing=True)
             assert run is not None
             lease = session.get(
@@ -477,11 +472,11 @@ class Trainer:
 
     def _notify(self) -> None:
         """Wake every app process's model watcher at once (PostgreSQL; SQLite polls)."""
-        if self.engine.dialect.name != "postgresql":
+        if self.db.is_sqlite:
             return
         try:
-            with self.engine.begin() as conn:
-                conn.execute(
+            with self.db.write() as session:
+                session.execute(
                     sa.text("SELECT pg_notify(:c, :s)"), {"c": NOTIFY_CHANNEL, "s": self.study.id}
                 )
         except sa.exc.SQLAlchemyError:

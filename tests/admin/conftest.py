@@ -15,7 +15,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from server.admin.auth import create_token
+from server.admin.tokens import create_token
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
@@ -63,7 +63,7 @@ def client(app: FastAPI) -> Iterator[TestClient]:
 
 def token(app: FastAPI, scope: str, name: str | None = None) -> str:
     """A new API token of ``scope`` (committed)."""
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         _, secret = create_token(s, name or f"test-{scope}", scope)
     return secret
 
@@ -150,7 +150,7 @@ class Game:
     def finish_trial(self) -> str:
         """Play the current trial to its goal; the episode id it was."""
         episode = self.episode
-        grid: GridMap = self.app.state.engines.grids[self.state["map"]["name"]]
+        grid: GridMap = self.app.state.runtime.engines.grids[self.state["map"]["name"]]
         dist = _distances(grid, grid.goals[self.state["goal"]])
         while self.state.get("episode") == episode:
             x, y, mode = self.state["x"], self.state["y"], self.state["mode"]

@@ -66,7 +66,7 @@ def played(app: FastAPI, client: TestClient) -> Played:
         game.key("left")
     with Game(client, app, t2) as other:
         w2_episode = other.episode
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         for minutes, pid in enumerate((w1, w2, w3)):
             when = T0 + timedelta(minutes=minutes)
             s.execute(sa.update(Participant).where(Participant.id == pid).values(created_at=when))
@@ -107,7 +107,7 @@ def _get(client: TestClient, url: str, headers: dict[str, str], status: int = 20
 
 
 def _set_step_times(app: FastAPI, when: datetime, episode_started: datetime) -> None:
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         s.execute(sa.update(Step).values(received_at=when))
         s.execute(
             sa.update(Episode)
@@ -126,7 +126,7 @@ def test_summary_counts_what_is_being_played(
     read_headers: dict[str, str],
     write_headers: dict[str, str],
 ) -> None:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         n_keys = s.scalar(sa.select(sa.func.count()).select_from(Step))
     now = utcnow()
     _set_step_times(app, now - timedelta(seconds=5), now - timedelta(seconds=20))
@@ -202,7 +202,7 @@ def test_participants_are_listed_newest_first_with_pseudonyms(
         "consented_at", "started_at", "completed_at", "submitted_at", "episodes",
         "user_cost",
     }  # fmt: skip
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         trial1 = s.get(Episode, played.trial1)
         assert trial1 is not None
         cost = trial1.user_cost
@@ -401,7 +401,7 @@ def test_the_replay_decodes_every_step_as_the_game_showed_it(
     app: FastAPI, client: TestClient, played: Played, read_headers: dict[str, str]
 ) -> None:
     body = _get(client, f"/admin/api/episodes/{played.trial1}", read_headers)
-    grid = app.state.engines.grids["tiny"]
+    grid = app.state.runtime.engines.grids["tiny"]
     assert body["map"] == {
         "name": "tiny",
         "rows": grid.to_text().splitlines(),
@@ -437,7 +437,7 @@ def test_raw_steps_are_the_stored_rows(
     app: FastAPI, client: TestClient, played: Played, read_headers: dict[str, str]
 ) -> None:
     items = _get(client, f"/admin/api/episodes/{played.trial2}/steps", read_headers)["items"]
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         rows = Repository(s).list_steps(played.trial2)
     assert len(items) == len(rows) == 2
     for item, row in zip(items, rows, strict=True):
@@ -451,7 +451,7 @@ def test_raw_steps_are_the_stored_rows(
 def test_an_episode_s_input_log_is_listed_as_stored(
     app: FastAPI, client: TestClient, played: Played, read_headers: dict[str, str]
 ) -> None:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         for n, (outcome, reason) in enumerate([("sent", None), ("ignored", "queue_full")]):
             s.add(
                 Keydown(
@@ -477,7 +477,7 @@ def test_an_episode_s_input_log_is_listed_as_stored(
 def test_an_episode_on_a_map_the_study_lost_replays_without_positions(
     app: FastAPI, client: TestClient, played: Played, read_headers: dict[str, str]
 ) -> None:
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         gone = Episode(
             participant_id=played.w3,
             study_id=STUDY_ID,
@@ -530,7 +530,7 @@ def test_models_list_every_version_and_the_active_ones(
     )
     assert v0["theta_by_feature"] == dict.fromkeys(DEFAULT_FEATURES, 0.0)
     theta = [0.5 * (k + 1) for k in range(len(DEFAULT_FEATURES))]
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         for version, status in ((1, "accepted"), (2, "rejected")):
             s.add(
                 ModelVersion(
@@ -572,7 +572,7 @@ def test_train_requests_one_run_and_runs_list_it(
     assert first.json() == again.json()
     body = first.json()
     assert (body["status"], body["requested_by"]) == ("requested", "token:writer")
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         runs = s.scalars(sa.select(TrainerRun).where(TrainerRun.study_id == STUDY_ID)).all()
     assert [r.id for r in runs] == [body["run"]]
     items = _get(client, "/admin/api/trainer/runs", read_headers)["items"]
@@ -581,7 +581,7 @@ def test_train_requests_one_run_and_runs_list_it(
     assert items[0]["requested_by"] == "token:writer"
     assert len(_get(client, "/admin/api/trainer/runs?status=requested", read_headers)["items"]) == 1
     assert _get(client, "/admin/api/trainer/runs?status=failed", read_headers)["items"] == []
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         s.execute(sa.update(TrainerRun).values(status="failed", reason="test"))
     newer = client.post("/admin/api/train", headers=write_headers).json()
     assert newer["run"] != body["run"]  # the first no longer waits: a new request

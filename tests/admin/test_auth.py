@@ -16,7 +16,7 @@ from fastapi import APIRouter, FastAPI
 from fastapi.routing import iter_route_contexts
 from fastapi.testclient import TestClient
 
-from server.admin.auth import revoke_token
+from server.admin.tokens import revoke_token
 from server.study.models import ApiToken
 
 from .conftest import bearer, token
@@ -128,7 +128,7 @@ def test_a_write_token_may_write(app: FastAPI, client: TestClient) -> None:
 def test_a_revoked_token_is_refused(app: FastAPI, client: TestClient) -> None:
     secret = token(app, "write", "leaked")
     assert client.get("/admin/api/summary", headers=bearer(secret)).status_code == 200
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         row = s.scalars(sa.select(ApiToken).where(ApiToken.name == "leaked")).one()
         revoke_token(s, row.id)
     for method, url in (("GET", "/admin/api/summary"), ("POST", "/admin/api/train")):
@@ -153,11 +153,11 @@ def test_bad_authorization_headers_are_refused(app: FastAPI, client: TestClient)
 
 def test_a_used_token_records_when(app: FastAPI, client: TestClient) -> None:
     secret = token(app, "read", "timed")
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         row = s.scalars(sa.select(ApiToken).where(ApiToken.name == "timed")).one()
         assert row.last_used_at is None
     assert client.get("/admin/api/models", headers=bearer(secret)).status_code == 200
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         row = s.scalars(sa.select(ApiToken).where(ApiToken.name == "timed")).one()
         assert row.last_used_at is not None
         assert row.last_used_at >= row.created_at

@@ -18,7 +18,6 @@ import sqlalchemy as sa
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from server.admin.auth import hash_secret
 from server.admin.console import LOGIN_CSRF_COOKIE
 from server.admin.sessions import (
     COOKIE_NAME,
@@ -27,6 +26,7 @@ from server.admin.sessions import (
     MAX_FAILURES_PER_USER,
     SESSION_LIFETIME,
 )
+from server.admin.tokens import hash_secret
 from server.admin.users import create_user, disable_user
 from server.app import create_app
 from server.config import Settings
@@ -59,7 +59,7 @@ def app(request: pytest.FixtureRequest, tmp_path: Path) -> FastAPI:
 @pytest.fixture
 def client(app: FastAPI) -> Iterator[TestClient]:
     with TestClient(app, headers=BROWSER) as c:
-        with app.state.sessions.begin() as s:
+        with app.state.runtime.db.sessions.begin() as s:
             create_user(s, "ada", PASSWORD)
             create_user(s, "reader", PASSWORD, scope="read")
         yield c
@@ -88,7 +88,7 @@ def _set_cookie(response: Any, name: str) -> SimpleCookie:
 
 
 def _attempts(app: FastAPI) -> list[tuple[str, str, bool]]:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         rows = s.execute(
             sa.select(LoginAttempt.username, LoginAttempt.address, LoginAttempt.succeeded).order_by(
                 LoginAttempt.id
@@ -98,7 +98,7 @@ def _attempts(app: FastAPI) -> list[tuple[str, str, bool]]:
 
 
 def _sessions(app: FastAPI) -> list[AdminSession]:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         return list(s.scalars(sa.select(AdminSession)).all())
 
 
@@ -138,7 +138,7 @@ def test_the_session_cookie_is_httponly_strict_and_scoped_to_admin(client: TestC
 
 def test_over_https_the_cookies_are_secure(app: FastAPI) -> None:
     with TestClient(app, base_url="https://testserver", headers=BROWSER) as c:
-        with app.state.sessions.begin() as s:
+        with app.state.runtime.db.sessions.begin() as s:
             create_user(s, "ada", PASSWORD)
         form = c.get("/admin/login")
         assert _set_cookie(form, LOGIN_CSRF_COOKIE)[LOGIN_CSRF_COOKIE]["secure"] is True
@@ -182,7 +182,7 @@ def test_five_failures_lock_the_username_out_with_429_and_retry_after(
     # another account from the same address is not locked by ada's failures
     assert _sign_in(client, "reader", PASSWORD).status_code == 303
     # once the failures are older than the window, ada may sign in again
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         s.execute(
             sa.update(LoginAttempt)
             .where(LoginAttempt.username == "ada")
@@ -290,7 +290,7 @@ def test_a_disabled_account_loses_its_session_and_cannot_sign_in(
 ) -> None:
     assert _sign_in(client, "ada", PASSWORD).status_code == 303
     assert client.get("/admin").status_code == 200
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         disable_user(s, "ada")
     assert client.get("/admin").status_code == 401
     assert _sign_in(client, "ada", PASSWORD).status_code == 401
@@ -298,7 +298,7 @@ def test_a_disabled_account_loses_its_session_and_cannot_sign_in(
 
 def test_an_expired_session_is_refused_and_cleaned_up(client: TestClient, app: FastAPI) -> None:
     assert _sign_in(client, "ada", PASSWORD).status_code == 303
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         s.execute(sa.update(AdminSession).values(expires_at=utcnow() - timedelta(seconds=1)))
     assert client.get("/admin").status_code == 401
     assert _sign_in(client, "reader", PASSWORD).status_code == 303  # deletes expired rows

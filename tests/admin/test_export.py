@@ -24,7 +24,6 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from server import __version__
-from server.admin.auth import create_token, revoke_token
 from server.admin.export import (
     CHUNK_BYTES,
     EXPORTED_TABLES,
@@ -34,6 +33,7 @@ from server.admin.export import (
     stream_export,
 )
 from server.admin.pseudonym import pseudonymise
+from server.admin.tokens import create_token, revoke_token
 from server.app import create_app
 from server.cli import main
 from server.config import Settings
@@ -271,7 +271,7 @@ def _fill(url: str, tmp_path: Path) -> Iterator[Filled]:
     study_file.write_text(STUDY)
     app = create_app(_settings(url, study_file))
     with TestClient(app) as client:
-        with app.state.sessions.begin() as s:
+        with app.state.runtime.db.sessions.begin() as s:
             _learned_version(s)
             _other_study(s)
             read = create_token(s, "reader", "read")[1]
@@ -477,7 +477,7 @@ def test_an_unknown_table_or_format_is_a_404_that_lists_the_valid_ones(
     (tmp_path / "study.toml").write_text(STUDY)
     app = create_app(_settings(url, tmp_path / "study.toml"))
     with TestClient(app) as client:
-        with app.state.sessions.begin() as s:
+        with app.state.runtime.db.sessions.begin() as s:
             token = create_token(s, "reader", "read")[1]
         assert client.get(path).status_code == 401  # anonymous
         r = client.get(path, headers={"Authorization": f"Bearer {token}"})
@@ -522,7 +522,7 @@ def _check_directory(out: Path, fmt: str, filled: Filled, *, raw: bool) -> dict[
         fmt,
         not raw,
     )
-    assert parse_study(manifest["study_file"], source="manifest") == filled.app.state.study
+    assert parse_study(manifest["study_file"], source="manifest") == filled.app.state.runtime.study
     assert manifest["code_version"]["version"] == __version__
     if (ROOT / ".git").exists():
         head = subprocess.run(
@@ -726,7 +726,7 @@ def test_the_api_streams_in_bounded_chunks(tmp_path: Path) -> None:
     (tmp_path / "study.toml").write_text(STUDY)
     app = create_app(_settings(url, tmp_path / "study.toml"))
     with TestClient(app) as client:
-        with app.state.sessions.begin() as s:
+        with app.state.runtime.db.sessions.begin() as s:
             token = create_token(s, "reader", "read")[1]
         headers = {"Authorization": f"Bearer {token}"}
         with client.stream("GET", "/admin/api/export/step.jsonl", headers=headers) as r:

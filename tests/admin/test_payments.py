@@ -35,7 +35,7 @@ def _pay(app: FastAPI, participant: str, worker: str, **kw: Any) -> int:
         "created_at": now - timedelta(minutes=5),
     }
     fields.update(kw)
-    with app.state.sessions.begin() as s:
+    with app.state.runtime.db.sessions.begin() as s:
         row = Payment(**fields)
         s.add(row)
         s.flush()

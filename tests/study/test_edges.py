@@ -112,7 +112,7 @@ def test_values_that_reach_the_route_are_stored_or_refused_never_a_500(
     token = _token(client)
     auth = {"Authorization": f"Bearer {token}"}
     odd = "\u202e🙂 é " + "z" * 1990
-    with client.app.state.sessions() as s:  # type: ignore[attr-defined]
+    with client.app.state.runtime.db.sessions() as s:  # type: ignore[attr-defined]
         from sqlalchemy import update
 
         from server.study.models import Participant
@@ -124,7 +124,7 @@ def test_values_that_reach_the_route_are_stored_or_refused_never_a_500(
     answers["comments"] = odd
     r = client.post("/api/survey", headers=auth, json={"answers": answers})
     assert r.status_code == 200, r.text
-    with client.app.state.sessions() as s:  # type: ignore[attr-defined]
+    with client.app.state.runtime.db.sessions() as s:  # type: ignore[attr-defined]
         from sqlalchemy import select
 
         from server.study.models import SurveyAnswer

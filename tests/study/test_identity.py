@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.config import Settings
-from server.db import upgrade
+from server.db import Database, upgrade
 from server.study.models import Participant
 
 STUDY = """
@@ -77,7 +77,7 @@ def _me(client: TestClient, token: str) -> int:
 
 
 def _participants(client: TestClient) -> list[Participant]:
-    with client.app.state.sessions() as s:  # type: ignore[attr-defined]
+    with client.app.state.runtime.db.sessions() as s:  # type: ignore[attr-defined]
         rows = s.scalars(sa.select(Participant).order_by(Participant.created_at)).all()
         s.expunge_all()
         return list(rows)
@@ -208,7 +208,7 @@ def test_each_participant_gets_a_completion_code_of_its_own(client: TestClient) 
     for worker in ("L1", "L2"):
         token = _join(client, worker=worker, platform="local").json()["token"]
         auth = {"Authorization": f"Bearer {token}"}
-        with client.app.state.sessions() as s:  # type: ignore[attr-defined]
+        with client.app.state.runtime.db.sessions() as s:  # type: ignore[attr-defined]
             s.execute(
                 sa.update(Participant)
                 .where(Participant.worker_id == worker)
@@ -243,7 +243,7 @@ def test_a_stale_participant_is_marked_abandoned_and_frees_its_slot(
         gone = _join(c, worker="GONE").json()
         assert _participants(c)[0].condition == "direct"
         fresh = _join(c, worker="FRESH").json()  # timeopt: the least filled
-        with c.app.state.sessions() as s:  # type: ignore[attr-defined]
+        with c.app.state.runtime.db.sessions() as s:  # type: ignore[attr-defined]
             old = utcnow() - timedelta(minutes=45)
             s.execute(
                 sa.update(Participant)
@@ -251,16 +251,18 @@ def test_a_stale_participant_is_marked_abandoned_and_frees_its_slot(
                 .values(updated_at=old, created_at=old)
             )
             s.commit()
-        trainer = Trainer(db_url, load_study(tmp_path / "study.toml"))
+        db = Database(db_url)
+        trainer = Trainer(db, load_study(tmp_path / "study.toml"))
         try:
             assert trainer.sweep_stale() == [gone["participant"]]
             assert trainer.sweep_stale() == []  # once
         finally:
             trainer.stop()
+            db.dispose()
         rows = {p.id: p for p in _participants(c)}
         assert rows[gone["participant"]].status == "abandoned"
         assert rows[fresh["participant"]].status == "allocated"
-        with c.app.state.sessions() as s:  # type: ignore[attr-defined]
+        with c.app.state.runtime.db.sessions() as s:  # type: ignore[attr-defined]
             event = s.scalars(sa.select(Event).where(Event.kind == "idle")).one()
             assert event.participant_id == gone["participant"]
             assert event.payload == {"phase": "stale", "after_minutes": 30.0}

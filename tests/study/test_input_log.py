@@ -51,7 +51,7 @@ def _keydown(key: str, outcome: str, reason: str | None = None, ms: float = 1.0)
 
 
 def _log(app: Any) -> list[tuple[str, int, int, str, str | None]]:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         rows = s.execute(
             sa.select(
                 Keydown.episode_id, Keydown.n, Keydown.key, Keydown.outcome, Keydown.reason
@@ -93,7 +93,7 @@ def test_keydowns_are_stored_once_acknowledged_and_linked_to_their_steps(
         (ep, 2, 0, "queued", "offline"),
         (ep, 3, 2, "ignored", "queue_full"),
     ]
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         presses = s.execute(sa.select(Step.seq, Step.press).order_by(Step.seq)).all()
     assert [tuple(p) for p in presses] == [(0, 0), (1, 1), (2, 2)]
     # a new socket learns where the count stands (the page kept none: another browser)
@@ -171,7 +171,7 @@ def test_the_state_after_a_trial_says_how_it_went_and_an_old_episode_can_still_b
         assert info["practice"] is True
         assert info["reached"] is True
         assert info["keys"] == n
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             row = s.get(Episode, practice)
             assert row is not None
             assert row.outcome == "reached"
@@ -189,7 +189,7 @@ def test_the_state_after_a_trial_says_how_it_went_and_an_old_episode_can_still_b
         m, finished = _play_to_the_end(ws, after)
         assert finished["finished"] is True
         assert finished["ended"]["practice"] is False
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             scored = s.scalars(sa.select(Episode).where(Episode.practice.is_(False))).one()
         assert finished["scored_cost"] == finished["ended"]["cost"] == scored.user_cost
         assert _log(app) == [(practice, 0, 0, "ignored", "trial_over")]

@@ -68,7 +68,7 @@ def test_a_trials_last_key_brings_the_next_trial_without_a_unit_of_work(
         assert state["episode"] != first["episode"]
         assert units == []  # stored with the key: no unit of work
         ws.press(0, "up")  # the new trial plays, and its keys are stored under it
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             ended = s.get(Episode, first["episode"])
             opened = s.get(Episode, state["episode"])
             participant = s.query(Participant).one()
@@ -77,9 +77,13 @@ def test_a_trials_last_key_brings_the_next_trial_without_a_unit_of_work(
             assert ended.outcome == "step_limit"
             assert ended.n_steps == 2
             # the same episode the unit of work would have made
-            spec = app.state.engines.plan(participant)[1]
+            spec = app.state.runtime.engines.plan(participant)[1]
             made = new_episode(
-                app.state.study, participant.id, spec, app.state.engines, opened.model_version
+                app.state.runtime.study,
+                participant.id,
+                spec,
+                app.state.runtime.engines,
+                opened.model_version,
             )
             columns = (
                 "participant_id",
@@ -112,7 +116,7 @@ def test_the_last_trial_ends_the_part_by_a_unit_of_work(app: Any, units: list[st
         final = _end_trial(ws)[2]
         assert (final["type"], final["finished"]) == ("state", True), final
         assert units == [last]  # only the last trial's end took the unit of work
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             assert s.query(Participant).one().status == "completed"
             assert s.query(Episode).filter(Episode.outcome == "running").count() == 0
             assert s.query(Episode).count() == trials
@@ -122,17 +126,19 @@ def test_a_trial_stored_first_by_another_way_is_the_one_played(app: Any, units: 
     with TestClient(app) as client, client.websocket_connect("/ws") as raw:
         ws = Sock(raw, _participant(app))
         first = ws.hello()
-        with app.state.sessions() as s:  # as if another socket had opened trial 1 first
+        with app.state.runtime.db.sessions() as s:  # as if another socket had opened trial 1 first
             participant = s.query(Participant).one()
-            spec = app.state.engines.plan(participant)[1]
-            other = new_episode(app.state.study, participant.id, spec, app.state.engines, 0)
+            spec = app.state.runtime.engines.plan(participant)[1]
+            other = new_episode(
+                app.state.runtime.study, participant.id, spec, app.state.runtime.engines, 0
+            )
             s.add(other)
             s.commit()
             other_id = other.id
         step, ack, state = _end_trial(ws)
         assert (state["type"], state["episode"]) == ("state", other_id), state
         assert units == [first["episode"]]  # the writer skipped its copy: the unit of work
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             assert s.query(Episode).filter(Episode.trial_index == 1).count() == 1
 
 
@@ -140,7 +146,7 @@ def test_a_model_version_not_read_yet_takes_the_unit_of_work(app: Any, units: li
     with TestClient(app) as client, client.websocket_connect("/ws") as raw:
         ws = Sock(raw, _participant(app))
         first = ws.hello()
-        app.state.engines.versions_read.clear()  # e.g. a version swapped in just now
+        app.state.runtime.engines.versions_read.clear()  # e.g. a version swapped in just now
         state = _end_trial(ws)[2]
         assert state["type"] == "state"
         assert state["trial"] == first["trial"] + 1

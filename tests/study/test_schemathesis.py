@@ -89,7 +89,7 @@ def running() -> Iterator[TestClient]:
 
 @pytest.fixture(scope="module")
 def admin_token(running: TestClient) -> str:
-    from server.admin.auth import create_token
+    from server.admin.tokens import create_token
 
     with APP.state.sessions() as s:
         _, token = create_token(s, "fuzz", "write")

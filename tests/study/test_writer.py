@@ -6,7 +6,7 @@ import asyncio
 import threading
 import time
 
-from server.study.game import Conn
+from server.study.conn import Conn
 from server.study.writer import PendingEvent, PendingStep, StepWriter, Stored, _tell
 
 

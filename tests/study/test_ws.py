@@ -75,16 +75,16 @@ def client(app: Any) -> Iterator[TestClient]:
 
 
 def _participant(app: Any, worker: str = "W1") -> str:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         alloc = allocate(
             s,
-            app.state.study,
+            app.state.runtime.study,
             platform="mturk",
             worker_id=worker,
             assignment_id=f"A-{worker}",
             hit_id="H",
             external_session_id=None,
-            secret=app.state.settings.secret_key,
+            secret=app.state.runtime.settings.secret_key,
         )
         advance(s, alloc.participant, "consented")
         s.commit()
@@ -113,7 +113,7 @@ class Player:
 
     def begin(self, state: dict[str, Any]) -> None:
         self.state = state
-        self.world = self.app.state.engines.world(state["map"]["name"])
+        self.world = self.app.state.runtime.engines.world(state["map"]["name"])
         self.user.begin_trial(self.world, state["goal"])
         self.x, self.y, self.mode = state["x"], state["y"], "HV".index(state["mode"])
         self.switched = False
@@ -129,7 +129,7 @@ class Player:
 
 
 def _stored(app: Any) -> list[tuple[str, int, int]]:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         rows = s.query(Step.episode_id, Step.seq, Step.key).order_by(Step.id).all()
     return [(e, q, k) for e, q, k in rows]
 
@@ -183,7 +183,7 @@ def test_a_whole_session_with_a_dropped_connection_loses_and_doubles_nothing(
     stored = _stored(app)
     assert len(stored) == len(set((e, q) for e, q, _ in stored))  # none doubled
     assert {(e, q): INPUT_NAMES[k] for e, q, k in stored} == sent  # none lost, none changed
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         episodes = s.query(Episode).order_by(Episode.trial_index).all()
         kinds = [k for (k,) in s.query(Event.kind).all()]
     assert [e.outcome for e in episodes] == ["reached"] * 3
@@ -193,7 +193,7 @@ def test_a_whole_session_with_a_dropped_connection_loses_and_doubles_nothing(
     assert "disconnect" in kinds
     # q_keep / q_switch are NULL where nothing was compared: the practice round (direct)
     # and each trial's last key (it reached the goal); set on every other timeopt key.
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         rows = s.query(Episode.practice, Episode.n_steps, Step.seq, Step.q_keep, Step.q_switch)
         rows = rows.join(Step, Step.episode_id == Episode.id).all()
     for practice, n_steps, seq, q_keep, q_switch in rows:
@@ -402,8 +402,8 @@ ERROR_CODES = {
 def _seqs(app: Any, token: str) -> list[tuple[int]]:
     from server.study.tokens import verify
 
-    pid = verify(token, app.state.settings.secret_key)
-    with app.state.sessions() as s:
+    pid = verify(token, app.state.runtime.settings.secret_key)
+    with app.state.runtime.db.sessions() as s:
         return [
             (q,)
             for (q,) in s.query(Step.seq)
@@ -418,7 +418,7 @@ def _seqs(app: Any, token: str) -> list[tuple[int]]:
 
 
 def _kinds(app: Any) -> list[str]:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         return [k for (k,) in s.query(Event.kind).order_by(Event.id).all()]
 
 
@@ -498,7 +498,7 @@ def test_a_supersession_in_another_process_is_pushed_without_a_key(
 
 
 def _episodes(app: Any) -> list[Episode]:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         rows = s.query(Episode).order_by(Episode.trial_index, Episode.attempt).all()
         s.expunge_all()
         return rows
@@ -586,7 +586,7 @@ def test_exclude_restarts_practice_and_ends_the_part_on_a_scored_trial(
             assert ws.recv()["code"] == "not_playing"
         outcomes = [(e.trial_index, e.attempt, e.outcome) for e in _episodes(app)]
         assert outcomes == [(0, 0, "restarted"), (0, 1, "reached"), (1, 0, "excluded")]
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             participant = s.query(Participant).one()
             assert participant.status == "abandoned"
             assert participant.live_socket is None
@@ -594,7 +594,7 @@ def test_exclude_restarts_practice_and_ends_the_part_on_a_scored_trial(
         assert "exclude" in _kinds(app)
         join = {"platform": "mturk", "worker_id": "W1", "assignment_id": "A-W1", "hit_id": "H"}
         # the same browser (its key, set here as a recovery code would): refused for good
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             p = s.query(Participant).one()
             p.resume_hash = identity.key_hash("k" * 43)
             s.commit()
@@ -651,7 +651,7 @@ def test_a_trial_ending_while_a_newer_tab_claims_does_not_take_the_claim_back(
                 assert state["trial"] == 1  # A's last key was stored; B goes on from there
                 step = b.press(0, "up")  # B holds the claim: its key is stored
                 assert step["seq"] == 0
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             participant = s.query(Participant).one()
             assert participant.socket_claims == 2
         assert _kinds(app).count("superseded") == 1

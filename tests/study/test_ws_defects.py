@@ -36,7 +36,7 @@ def client(app: Any) -> Iterator[TestClient]:
 
 
 def _events(app: Any, kind: str) -> list[Event]:
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         rows = s.query(Event).filter(Event.kind == kind).order_by(Event.id).all()
         s.expunge_all()
         return rows
@@ -145,7 +145,7 @@ def test_a_failed_batch_of_a_trials_last_key_moves_on_once_stored(tmp_path: Path
             ws.press(1, "rotate")
             nxt = ws.until("state")
             assert nxt["trial"] == first["trial"] + 1
-        with app.state.sessions() as s:
+        with app.state.runtime.db.sessions() as s:
             ended = s.get(Episode, first["episode"])
             assert ended is not None
             assert (ended.outcome, ended.n_steps) == ("step_limit", 2)
@@ -202,7 +202,7 @@ def test_a_second_hello_on_a_socket_never_takes_the_claim_back(
             a.send({"type": "hello", "token": token, "last_ack": 0})
             assert a.close_code() == 4409
             assert b.press(1, "down")["seq"] == 1  # the new tab keeps the claim
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         assert s.query(Participant).one().socket_claims == 2
 
 
@@ -380,7 +380,7 @@ def test_an_unreplayable_episode_is_ended_and_the_participant_moves_on(
         first = ws.hello()
         ws.press(0, "up")
         ws.press(1, "rotate")
-    with app.state.sessions() as s:  # as if the engine or the map had changed since
+    with app.state.runtime.db.sessions() as s:  # as if the engine or the map had changed since
         s.execute(sa.update(Step).where(Step.episode_id == first["episode"]).values(state_after=0))
         s.commit()
     with client.websocket_connect("/ws") as raw:
@@ -392,7 +392,7 @@ def test_an_unreplayable_episode_is_ended_and_the_participant_moves_on(
         state = ws.until("state")
         assert state["trial"] == first["trial"] + 1  # the next trial, not a 1011 loop
         ws.press(0, "up")
-    with app.state.sessions() as s:
+    with app.state.runtime.db.sessions() as s:
         ended = s.get(Episode, first["episode"])
         assert ended is not None
         assert (ended.outcome, ended.n_steps) == ("unreplayable", 2)
@@ -413,11 +413,15 @@ def test_a_row_stored_already_fails_its_socket_only(tmp_path: Path, db_url: str)
             b.hello()
             game = app.state.runtime.game
             conn = next(c for c in game.sockets._live.values() if c.episode.id == a.episode)
-            mv = app.state.engines.versions_read[
+            mv = app.state.runtime.engines.versions_read[
                 (conn.episode.study_id, conn.episode.model_version)
             ]
             # as if this socket had missed that key 0 is stored
-            conn.live, conn.records, conn.expected = app.state.engines.live(conn.episode, mv), {}, 0
+            conn.live, conn.records, conn.expected = (
+                app.state.runtime.engines.live(conn.episode, mv),
+                {},
+                0,
+            )
             a.key(0, "up")
             b.key(0, "up")
             assert b.until("ack")["seq"] == 0  # the other socket's key: stored, acknowledged

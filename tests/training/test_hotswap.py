@@ -6,7 +6,7 @@ import time
 
 import sqlalchemy as sa
 
-from server.db import session_factory
+from server.db import Database, session_factory
 from server.study.models import ModelVersion, Participant
 from server.study.play import EngineCache, next_episode
 from server.study.service import ensure_study
@@ -45,7 +45,11 @@ def test_a_new_accepted_version_is_warmed_then_served(db_url: str, engine: sa.En
         assert running is not None
         assert running.model_version == 0
     fill_study(sessions, study, participants=4, population="stubborn")
-    run = Trainer(db_url, study, engine=engine).run_now()
+    db = Database(db_url)
+    try:
+        run = Trainer(db, study).run_now()
+    finally:
+        db.dispose()
     assert run is not None
     assert run.status == "accepted"
     # not served until this process looked (and warmed it)
@@ -107,15 +111,19 @@ def test_old_versions_are_dropped_from_the_process(db_url: str, engine: sa.Engin
     cache = EngineCache(study)
     models = ActiveModels(sessions, study, cache)
     models.refresh()
-    trainer = Trainer(db_url, study, engine=engine)
+    db = Database(db_url)
+    trainer = Trainer(db, study)
     made = []
-    for seed in range(3):
-        fill_study(sessions, study, participants=4, population="stubborn", seed=seed)
-        run = trainer.run_now()
-        assert run is not None
-        assert run.status == "accepted"
-        made.append(run.model_version)
-        models.refresh()
+    try:
+        for seed in range(3):
+            fill_study(sessions, study, participants=4, population="stubborn", seed=seed)
+            run = trainer.run_now()
+            assert run is not None
+            assert run.status == "accepted"
+            made.append(run.model_version)
+            models.refresh()
+    finally:
+        db.dispose()
     # served: the newest; kept: the one before it (its episodes may still run)
     assert models.versions() == {"prior": 0, "learned": made[-1]}
     assert cache.versions() == {0, made[-2], made[-1]}

@@ -19,7 +19,7 @@ import sqlalchemy as sa
 from websockets.sync.client import connect
 
 from server.bots.local import ROOT, local_server
-from server.db import make_engine, session_factory, upgrade
+from server.db import Database, make_engine, session_factory, upgrade
 from server.study.config import StudyConfig, Training
 from server.study.models import Episode, TrainerLease, TrainerRun
 from server.study.play import model_version_for
@@ -119,7 +119,7 @@ include_bots = true
 
 def _admin(url: str) -> dict[str, str]:
     """An admin API token's header: /healthz tells the served versions only to admins."""
-    from server.admin.auth import create_token
+    from server.admin.tokens import create_token
 
     engine = make_engine(url)
     try:
@@ -196,7 +196,11 @@ def test_a_new_version_reaches_two_app_processes_within_5_s(
             engine = make_engine(postgres_url)
             try:
                 fill_study(session_factory(engine), study, participants=10, population="stubborn")
-                run = Trainer(postgres_url, study, engine=engine).run_now()
+                db = Database(postgres_url)
+                try:
+                    run = Trainer(db, study).run_now()
+                finally:
+                    db.dispose()
                 assert run is not None
                 assert run.status == "accepted"
                 assert run.ended_at is not None

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
-from server.db import session_factory
+from server.db import Database, session_factory
 from server.engine.features import default_features, encode_step, push_context
 from server.engine.world import KEEP, LEFT, MOVED, ROTATE, ROTATED
 from server.study.config import load_study
@@ -55,7 +55,11 @@ def test_a_module_function_in_the_study_file_is_in_the_trainer_s_model_version(
         v0 = s.get(ModelVersion, (study.id, 0))
         assert v0 is not None
         assert (v0.features, v0.memory, v0.theta) == (names, 2, [0.0] * len(names))
-    run = Trainer(db_url, study, engine=engine).tick()
+    db = Database(db_url)
+    try:
+        run = Trainer(db, study).tick()
+    finally:
+        db.dispose()
     assert run is not None
     assert run.status == "accepted", run.reason
     assert run.model_version is not None

@@ -4,12 +4,13 @@ SQLite and PostgreSQL."""
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from datetime import timedelta
 
 import pytest
 import sqlalchemy as sa
 
-from server.db import session_factory
+from server.db import Database, session_factory
 from server.study.models import Episode, ModelVersion, TrainerLease, TrainerRun, utcnow
 from server.study.play import model_version_for
 from server.study.repository import Repository
@@ -20,9 +21,22 @@ from server.training.synthetic import fill_study
 from server.training.trainer import Trainer
 from tests.training.conftest import loop_study
 
+_opened: list[Database] = []
+
+
+@pytest.fixture(autouse=True)
+def _close_databases() -> Iterator[None]:
+    """Dispose of every Database a test's trainers wrote through (server/db.py)."""
+    yield
+    while _opened:
+        _opened.pop().dispose()
+
 
 def _trainer(db_url: str, engine: sa.Engine, study: object, **kw: object) -> Trainer:
-    return Trainer(db_url, study, engine=engine, **kw)  # type: ignore[arg-type]
+    """A trainer on the app's Database for ``db_url`` (``engine`` migrated it)."""
+    db = Database(db_url)
+    _opened.append(db)
+    return Trainer(db, study, **kw)  # type: ignore[arg-type]
 
 
 def _ready(engine: sa.Engine, study: object) -> None:
