@@ -111,3 +111,57 @@ def test_after_the_writer_a_waiting_unit_goes_before_the_next_batch() -> None:
     holders.start("batch1", urgent=True)
     _queued(lock, 1, 1)
     assert holders.release() == ["batch0", "unit", "batch1"]
+
+
+def test_the_trainer_waits_for_the_write_lock(tmp_path: Path) -> None:
+    """The trainer writes through the process's Database: on SQLite its lease, its runs
+    and its sweep queue for the WriteLock like every other writer (they used to open
+    sessions on the app's engine and skip it). While another holder has the lock, no
+    write of the trainer runs; released, they all do."""
+    import sqlalchemy as sa
+
+    from server.db import upgrade
+    from server.study.config import demo_study
+    from server.study.models import TrainerRun
+    from server.study.service import ensure_study
+    from server.training.trainer import Trainer
+
+    url = f"sqlite:///{tmp_path / 'trainer.db'}"
+    upgrade(url)
+    db = Database(url)
+    study = demo_study()
+    with db.write() as s:
+        ensure_study(s, study)
+    lock = db._write_lock
+    assert lock is not None
+    trainer = Trainer(db, study)
+    done: dict[str, object] = {}
+
+    def sweep_and_request() -> None:
+        done["swept"] = trainer.sweep_stale()
+        done["run"] = trainer.run_now(requested_by="test")
+
+    holder = Holders(lock, "someone else")  # holds the WriteLock, not SQLite's lock
+    worker = threading.Thread(target=sweep_and_request)
+    worker.start()
+    try:
+        _queued(lock, 1, 0)  # the trainer's sweep is waiting for its turn
+        time.sleep(0.3)
+        assert worker.is_alive()
+        assert done == {}
+        with db.read() as s:  # nothing of the trainer's was written meanwhile
+            assert s.scalar(sa.select(sa.func.count()).select_from(TrainerRun)) == 0
+    finally:
+        holder.release()
+        worker.join(30)
+    try:
+        assert not worker.is_alive()
+        assert done["swept"] == []
+        run = done["run"]
+        assert isinstance(run, TrainerRun)
+        assert run.status == "skipped" or run.ended_at is not None
+        with db.read() as s:
+            assert s.scalar(sa.select(sa.func.count()).select_from(TrainerRun)) == 1
+    finally:
+        trainer.stop()
+        db.dispose()

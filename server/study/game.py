@@ -515,8 +515,15 @@ class Game:
         conn.expected, conn.records[seq] = seq + 1, rec
         KEYS_APPLIED.inc()
         conn.unacked.append((seq, conn.arrived or time.perf_counter()))
-        row = step_row(rec, seq=seq, condition=conn.condition, decision_us=decision_us)
-        row.update(episode_id=episode_id, client_time_ms=frame.client_ms, press=frame.press)
+        row = step_row(
+            rec,
+            episode_id=episode_id,
+            seq=seq,
+            condition=conn.condition,
+            decision_us=decision_us,
+            client_ms=frame.client_ms,
+            press=frame.press,
+        )
         if frame.press is not None and frame.press >= conn.presses:
             conn.presses = frame.press + 1
         ends = opens = None

@@ -11,8 +11,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from time import perf_counter_ns
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -38,16 +37,13 @@ from server.study.service import TrialSpec, trial_plan
 
 __all__ = [
     "EngineCache",
-    "Played",
     "Unreplayable",
     "close_episode",
     "episode_totals",
-    "finish",
     "model_version_for",
     "model_version_of",
     "new_episode",
     "next_episode",
-    "play_key",
     "rebuild",
     "restart_episode",
     "served_version",
@@ -276,36 +272,21 @@ def rebuild(
     return live, records
 
 
-@dataclass(frozen=True)
-class Played:
-    """One applied key: the engine's record and whether it was new to the database."""
-
-    record: StepRecord
-    stored: bool
-    decision_us: float
-
-
-def play_key(
-    session: Session,
-    episode: Episode,
-    live: LiveEpisode,
+def step_row(
+    rec: StepRecord,
     *,
+    episode_id: str,
     seq: int,
-    key: int,
-    client_ms: float | None,
-) -> Played:
-    """Apply ``key`` as step ``seq`` and store it (idempotent on (episode, seq))."""
-    t0 = perf_counter_ns()
-    rec = live.step(key)
-    decision_us = (perf_counter_ns() - t0) / 1e3
-    row = step_row(rec, seq=seq, condition=episode.condition, decision_us=decision_us)
-    result = Repository(session).insert_steps(episode.id, [{**row, "client_time_ms": client_ms}])
-    return Played(rec, bool(result.inserted), decision_us)
-
-
-def step_row(rec: StepRecord, *, seq: int, condition: str, decision_us: float) -> dict[str, Any]:
-    """The ``step`` row of one applied key (without ``episode_id`` and the client's
-    clock): what the server stores and the synthetic filler writes alike."""
+    condition: str,
+    decision_us: float,
+    client_ms: float | None = None,
+    press: int | None = None,
+    received_at: datetime | None = None,
+) -> dict[str, Any]:
+    """The ``step`` row of one applied key, every column but ``id``: the one place a
+    step row is shaped, for the game and the synthetic filler alike. Without
+    ``received_at`` the row leaves it out: the keypress writer stamps it with its batch's
+    time (a row stored otherwise gets the column's default, now)."""
     # NULL, not the engine's zeros, where nothing was compared: under ``direct``, and on
     # the key that reached the goal (no decision follows it).
     compared = condition != "direct" and not rec.reached
@@ -324,45 +305,56 @@ def step_row(rec: StepRecord, *, seq: int, condition: str, decision_us: float) -
         "cost": rec.cost,
         "time": rec.time,
         "decision_us": decision_us,
-    }
-
-
-def finish(session: Session, episode: Episode, *, reached: bool) -> Episode:
-    """Close a finished episode: its outcome and the totals of its stored steps."""
-    return close_episode(session, episode, "reached" if reached else "step_limit")
+        "episode_id": episode_id,
+        "client_time_ms": client_ms,
+        "press": press,
+    } | ({} if received_at is None else {"received_at": received_at})
 
 
 def close_episode(session: Session, episode: Episode, outcome: str) -> Episode:
     """End ``episode`` with ``outcome`` and the totals of its stored steps (also for an
     attempt cut short by a reload: its totals cover the keys it got)."""
     steps = Repository(session).list_steps(episode.id)
-    inputs = np.array([s.key for s in steps], dtype=np.intp)
-    actions = np.array([s.action for s in steps], dtype=np.intp)
+    totals = trial_totals(
+        [s.key for s in steps],
+        [s.action for s in steps],
+        [s.cost for s in steps],
+        [s.time for s in steps],
+    )
     episode.outcome = outcome
     episode.ended_at = utcnow()
-    episode.n_steps = episode.n_inputs = len(steps)
-    episode.user_cost = float(sum(s.cost for s in steps))
-    episode.total_time = float(sum(s.time for s in steps))
-    episode.n_switches = int(np.sum(actions == 1))
-    episode.n_fights = count_fights(inputs, actions)
+    for column, value in totals.items():
+        setattr(episode, column, value)
     session.flush()
     return episode
 
 
-def episode_totals(records: Sequence[StepRecord]) -> dict[str, Any]:
-    """An ended episode's totals from the engine's records of its keys, in order (what
-    :func:`close_episode` computes from the stored steps; the writer uses this so that a
-    trial's end costs one UPDATE)."""
-    inputs = np.array([r.input for r in records], dtype=np.intp)
-    actions = np.array([r.action for r in records], dtype=np.intp)
+def trial_totals(
+    inputs: Sequence[int], actions: Sequence[int], costs: Sequence[float], times: Sequence[float]
+) -> dict[str, Any]:
+    """An ended episode's totals (its ``episode`` columns) from its keys in order: the one
+    place they are computed, from stored steps (:func:`close_episode`) or from the
+    engine's records (:func:`episode_totals`)."""
+    acts = np.array(actions, dtype=np.intp)
     return {
-        "n_steps": len(records),
-        "n_inputs": len(records),
-        "user_cost": float(sum(r.cost for r in records)),
-        "total_time": float(sum(r.time for r in records)),
-        "n_switches": int(np.sum(actions == 1)),
-        "n_fights": count_fights(inputs, actions),
+        "n_steps": len(inputs),
+        "n_inputs": len(inputs),
+        "user_cost": float(sum(costs)),
+        "total_time": float(sum(times)),
+        "n_switches": int(np.sum(acts == 1)),
+        "n_fights": count_fights(np.array(inputs, dtype=np.intp), acts),
     }
+
+
+def episode_totals(records: Sequence[StepRecord]) -> dict[str, Any]:
+    """An ended episode's totals from the engine's records of its keys, in order (the
+    game uses this so that a trial's end costs one UPDATE, with its last key)."""
+    return trial_totals(
+        [r.input for r in records],
+        [r.action for r in records],
+        [r.cost for r in records],
+        [r.time for r in records],
+    )
 
 
 def restart_episode(session: Session, episode: Episode) -> Episode:

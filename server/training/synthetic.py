@@ -20,11 +20,10 @@ import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.engine import count_fights
 from server.engine.users import resolve_population
 from server.study.config import StudyConfig
 from server.study.models import Episode, Participant, Step, new_id, utcnow
-from server.study.play import EngineCache, model_version_for, new_episode, step_row
+from server.study.play import EngineCache, episode_totals, model_version_for, new_episode, step_row
 from server.study.repository import Repository
 from server.study.service import ensure_study, trial_plan
 
@@ -135,18 +134,21 @@ def fill_study(
             live = cache.live(episode, mv)
             user.begin_trial(live.world, spec.goal)
             base = int(rng.integers(2**63))
-            inputs, actions, cost, time = [], [], 0.0, 0.0
+            records = []
             while not live.done:
                 step_rng = np.random.Generator(np.random.PCG64([base, live.t]))
                 rec = live.step(int(user.act(live.observation(), step_rng)))
-                row = step_row(rec, seq=rec.t, condition=spec.condition, decision_us=0.0)
                 pending_steps.append(
-                    {**row, "episode_id": episode.id, "client_time_ms": None, "received_at": now}
+                    step_row(
+                        rec,
+                        episode_id=episode.id,
+                        seq=rec.t,
+                        condition=spec.condition,
+                        decision_us=0.0,
+                        received_at=now,
+                    )
                 )
-                inputs.append(rec.input)
-                actions.append(rec.action)
-                cost += rec.cost
-                time += rec.time
+                records.append(rec)
             user.end_trial(reached=live.reached)
             pending_eps.append(
                 {
@@ -164,18 +166,11 @@ def fill_study(
                     "started_at": now + timedelta(microseconds=spec.index),  # trial order
                     "ended_at": utcnow(),
                     "outcome": "reached" if live.reached else "step_limit",
-                    "n_steps": len(inputs),
-                    "user_cost": cost,
-                    "total_time": time,
-                    "n_inputs": len(inputs),
-                    "n_switches": int(sum(actions)),
-                    "n_fights": count_fights(
-                        np.asarray(inputs, dtype=np.intp), np.asarray(actions, dtype=np.intp)
-                    ),
+                    **episode_totals(records),
                 }
             )
             n_episodes += 1
-            n_steps += len(inputs)
+            n_steps += len(records)
         if len(pending_steps) >= batch_steps:
             flush()
     flush()

@@ -132,3 +132,31 @@ def test_stop_stores_what_is_pending() -> None:
     writer.stop(timeout=5.0)
     assert [seqs for _, seqs in writer.stored] == [[0, 1]]
     assert not thread.is_alive()  # it ended, rather than waiting for work again
+
+
+def test_step_row_is_the_whole_step_row() -> None:
+    """server.study.play.step_row shapes every column of a step row but its id: the game,
+    the keypress writer's column list and the synthetic filler all take it from there,
+    so a new column cannot be left out of one of them."""
+    from typing import cast
+
+    import sqlalchemy as sa
+
+    from server.engine import Assistant, LiveEpisode, UserModel, World, load_map, soft_values
+    from server.study.models import Step, utcnow
+    from server.study.play import episode_totals, step_row, trial_totals
+
+    world = World(load_map("tiny"))
+    model = UserModel(world, soft_values(world, beta=3.0))
+    live = LiveEpisode(world, 0, Assistant(world, "direct", model=model), model)
+    rec = live.step(0)
+    now = utcnow()
+    row = step_row(rec, episode_id="e", seq=0, condition="direct", decision_us=1.0, press=3)
+    columns = {c.name for c in cast(sa.Table, Step.__table__).columns} - {"id"}
+    assert set(row) == columns - {"received_at"}  # the writer stamps its batch's time
+    stamped = step_row(
+        rec, episode_id="e", seq=0, condition="direct", decision_us=1.0, received_at=now
+    )
+    assert set(stamped) == columns
+    assert (row["episode_id"], row["press"], row["q_keep"]) == ("e", 3, None)
+    assert episode_totals([rec]) == trial_totals([rec.input], [rec.action], [rec.cost], [rec.time])
