@@ -944,8 +944,8 @@ def _study_database(args: argparse.Namespace, parser: _Parser) -> tuple[Settings
 
 def _models(args: argparse.Namespace, parser: _Parser) -> int:
     from server.db import Database
+    from server.study.prior import fit_prior
     from server.study.repository import Repository
-    from server.study.training import fit_prior
 
     settings, study = _study_database(args, parser)
     db = Database(settings.database_url)

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 from server.engine.episode import EpisodeLog
 from server.study.config import StudyConfig
 from server.study.models import Episode, ModelVersion, Participant, Step, TrainerRun
-from server.study.training import DEMONSTRATION_OUTCOMES, Demonstrations, demonstrations
+from server.study.prior import DEMONSTRATION_OUTCOMES, Demonstrations, demonstrations
 from server.training.runs import active_versions
 
 __all__ = ["TrainingData", "VersionInfo", "count_learned", "read_training_data"]

@@ -17,7 +17,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from typing import Any
 
@@ -27,22 +27,11 @@ from server.engine import FeatureSet, UserModel, World, soft_values
 from server.engine.dagger import build_tilt_data
 from server.engine.episode import EpisodeLog
 from server.engine.learn import MinCrossEntropy, TiltData, nll
-from server.engine.predictor import MaxEntPrior
 from server.study.config import StudyConfig
+from server.study.prior import PriorFit, estimate_prior
 from server.training.data import TrainingData, VersionInfo
 
-__all__ = ["FitOutcome", "PriorRefit", "fit_iteration"]
-
-
-@dataclass(frozen=True)
-class PriorRefit:
-    beta: float
-    w_time: float
-    w_input: float
-    n_steps: int
-    n_episodes: int
-    nll: float | None
-    new: bool  # fitted on more direct steps than the active prior: store it
+__all__ = ["FitOutcome", "fit_iteration"]
 
 
 @dataclass(frozen=True)
@@ -50,7 +39,7 @@ class FitOutcome:
     """What a fit found; the trainer stores it. ``theta`` is None when there were no
     learned steps (only the prior may have been refit)."""
 
-    prior: PriorRefit
+    prior: PriorFit
     features: tuple[str, ...]
     memory: int
     theta: tuple[float, ...] | None
@@ -85,30 +74,18 @@ def _concat(parts: list[TiltData]) -> TiltData:
     )
 
 
-def _refit_prior(data: TrainingData, study: StudyConfig, worlds: dict[str, World]) -> PriorRefit:
+def _refit_prior(data: TrainingData, study: StudyConfig) -> PriorFit:
+    """p_me refit on every direct step (``refit_prior``), else the active prior kept;
+    ``new`` when it saw another number of steps than the active prior did."""
     cfg = study.world_config()
     active = data.active_prior
     beta = active.prior.get("beta", 1.0) if active is not None else 1.0
     w_time = active.prior.get("w_time", cfg.w_time) if active is not None else cfg.w_time
     demos = data.demos
-    if not (study.training.refit_prior and demos.n_steps):
-        return PriorRefit(beta, w_time, float(cfg.w_input), 0, 0, None, False)
-    fit = MaxEntPrior().fit_many(
-        [
-            (worlds[name], demos.states[name], demos.inputs[name], demos.goals[name])
-            for name in sorted(demos.states)
-        ]
-    )
-    grown = active is None or demos.n_steps != active.n_steps
-    return PriorRefit(
-        float(fit.beta_),
-        float(fit.w_time_),
-        float(cfg.w_input),
-        demos.n_steps,
-        demos.episodes,
-        float(fit.nll_),
-        grown,
-    )
+    fit = estimate_prior(demos, study, beta=beta, w_time=w_time, fit=study.training.refit_prior)
+    if fit.nll is None:
+        return fit
+    return replace(fit, new=active is None or demos.n_steps != active.n_steps)
 
 
 def _model(
@@ -120,7 +97,7 @@ def _model(
 
 
 def _nothing(
-    prior: PriorRefit,
+    prior: PriorFit,
     names: tuple[str, ...],
     memory: int,
     reason: str,
@@ -163,7 +140,7 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
     grids = study.grid_maps()
     maps = sorted(set(data.demos.states) | set(data.learned))
     worlds = {name: World(grids[name], cfg) for name in maps}
-    prior = _refit_prior(data, study, worlds)
+    prior = _refit_prior(data, study)
     if prior.n_steps:
         log.append(
             f"prior p_me refit on {prior.n_steps} direct steps of {prior.n_episodes} "

@@ -44,6 +44,7 @@ from server.study.attention import abandon_stale
 from server.study.claims import notify_claim
 from server.study.config import StudyConfig
 from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
+from server.study.prior import prior_version
 from server.study.repository import Repository
 from server.training.data import count_learned, read_training_data
 from server.training.fit import FitOutcome, fit_iteration, outcome_metrics
@@ -395,30 +396,20 @@ class Trainer:
         run.data_read_at = outcome.data_read_at
         run.log = "\n".join(outcome.log)
         p = outcome.prior
-        prior = {"beta": p.beta, "w_time": p.w_time, "w_input": p.w_input}
+        prior = p.params
         active_prior = repo.latest_model_version(self.study.id, "prior")
         if p.new:
             mv = repo.add_model_version(
-                ModelVersion(
-                    study_id=self.study.id,
-                    kind="prior",
+                prior_version(
+                    self.study.id,
+                    p,
                     features=list(outcome.features),
                     memory=outcome.memory,
-                    theta=[0.0] * len(outcome.features),
-                    lambda_=0.0,
-                    prior=prior,
-                    n_steps=p.n_steps,
-                    n_episodes=p.n_episodes,
-                    train_nll=p.nll,
-                    status="accepted",
-                    reason="prior refit on the direct and practice steps",
                     parent_version=active_prior,
-                    dagger_round=0,
-                    fit_seconds=outcome.fit_seconds,
-                    code_version=code_version(),
-                    created_at=now,
-                    activated_at=now,
+                    reason="prior refit on the direct and practice steps",
                     note=f"prior p_me refit by trainer run {run.id} on {p.n_steps} direct steps",
+                    now=now,
+                    fit_seconds=outcome.fit_seconds,
                 )
             )
             run.prior_version = mv.version

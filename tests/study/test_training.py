@@ -17,9 +17,9 @@ from server.engine import make_user
 from server.study.config import StudyConfig, demo_study
 from server.study.models import Episode, ModelVersion, Participant
 from server.study.play import EngineCache, model_version_for, next_episode
+from server.study.prior import demonstrations, fit_prior
 from server.study.repository import Repository
 from server.study.service import advance, allocate, ensure_study
-from server.study.training import demonstrations, fit_prior
 from tests.helpers.play import finish, play_key
 
 SECRET = "training-" + "x" * 32

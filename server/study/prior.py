@@ -1,11 +1,11 @@
-"""Fitting models on the study's own data (no web code): the prior p_me from direct
-teleoperation.
+"""The prior p_me, fitted on the study's own direct teleoperation (no web code).
 
 Practice rounds are played in ``direct`` (no assistance), and so are the scored trials
 of the ``direct`` condition: both are demonstrations of how workers teleoperate alone,
 with the goal known. :func:`fit_prior` fits p_me's ``beta`` and time weight on all of
 them by maximum likelihood (MaxEnt IOC, ALGORITHMS.md section 2; one fit across the
-study's maps) and stores the result as a new model version of kind ``prior``. New
+study's maps: :func:`estimate_prior`, which the trainer's refit uses too) and stores the
+result as a new model version of kind ``prior`` (:func:`prior_version`). New
 episodes of every condition then use it (``play.model_version_for``); running ones keep
 the version they started with.
 """
@@ -13,6 +13,7 @@ the version they started with.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from datetime import datetime
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
@@ -24,7 +25,15 @@ from server.study.models import Episode, ModelVersion, Participant, Step, utcnow
 from server.study.repository import Repository
 from server.version import code_version
 
-__all__ = ["DEMONSTRATION_OUTCOMES", "Demonstrations", "PriorFit", "demonstrations", "fit_prior"]
+__all__ = [
+    "DEMONSTRATION_OUTCOMES",
+    "Demonstrations",
+    "PriorFit",
+    "demonstrations",
+    "estimate_prior",
+    "fit_prior",
+    "prior_version",
+]
 
 # Ended episodes: the goal is known and every stored key is a real demonstration (a
 # restarted or excluded attempt's keys were pressed like any other).
@@ -44,21 +53,6 @@ class Demonstrations:
     @property
     def n_steps(self) -> int:
         return sum(len(v) for v in self.states.values())
-
-
-@dataclass(frozen=True)
-class PriorFit:
-    """The outcome of :func:`fit_prior`: the stored version (None if there was no data
-    and nothing was stored) and what the fit saw."""
-
-    version: ModelVersion | None
-    beta: float
-    w_time: float
-    w_input: float
-    n_steps: int
-    n_episodes: int
-    nll: float | None
-    skipped_changed_map: int
 
 
 def demonstrations(
@@ -104,6 +98,105 @@ def demonstrations(
     return out
 
 
+@dataclass(frozen=True)
+class PriorFit:
+    """p_me's parameters fitted on direct teleoperation (or kept, without data), what the
+    fit saw, and what became of it: the one result type of both prior fits, ``assistlab
+    models fit-prior`` (:func:`fit_prior`) and the trainer's refit
+    (``server/training/fit.py``).
+
+    ``nll`` is None when nothing was fitted; ``new``: fitted on more direct steps than
+    the active prior saw, so worth storing; ``version``: the stored version, if any."""
+
+    beta: float
+    w_time: float
+    w_input: float
+    n_steps: int
+    n_episodes: int
+    nll: float | None
+    skipped_changed_map: int = 0
+    new: bool = False
+    version: ModelVersion | None = None
+
+    @property
+    def params(self) -> dict[str, float]:
+        """The ``prior`` column of a model version (and soft_values' arguments)."""
+        return {"beta": self.beta, "w_time": self.w_time, "w_input": self.w_input}
+
+
+def estimate_prior(
+    data: Demonstrations,
+    study: StudyConfig,
+    *,
+    beta: float = 1.0,
+    w_time: float | None = None,
+    fit: bool = True,
+) -> PriorFit:
+    """p_me by maximum likelihood (MaxEnt IOC, ALGORITHMS.md section 2) on ``data``, one
+    fit across the study's maps; with no steps (or ``fit`` False) ``beta`` and ``w_time``
+    are kept (``w_time`` defaults to the study's world config). Computation only."""
+    config = study.world_config()
+    kept_w_time = config.w_time if w_time is None else w_time
+    if not (fit and data.n_steps):
+        return PriorFit(beta, kept_w_time, float(config.w_input), 0, 0, None)
+    grids = study.grid_maps()
+    worlds = {name: World(grids[name], config) for name in data.states}
+    found = MaxEntPrior().fit_many(
+        [
+            (worlds[name], data.states[name], data.inputs[name], data.goals[name])
+            for name in sorted(data.states)
+        ]
+    )
+    return PriorFit(
+        float(found.beta_),
+        float(found.w_time_),
+        float(config.w_input),
+        data.n_steps,
+        data.episodes,
+        float(found.nll_),
+        skipped_changed_map=data.skipped_changed_map,
+        new=True,
+    )
+
+
+def prior_version(
+    study_id: str,
+    fit: PriorFit,
+    *,
+    features: list[str],
+    memory: int,
+    parent_version: int | None,
+    reason: str,
+    note: str,
+    now: datetime,
+    fit_seconds: float | None = None,
+) -> ModelVersion:
+    """The model version row of a refit prior (kind ``prior``, theta 0, accepted and
+    active from ``now``), as both prior fits store it."""
+    return ModelVersion(
+        study_id=study_id,
+        kind="prior",
+        features=features,
+        memory=memory,
+        theta=[0.0] * len(features),
+        lambda_=0.0,
+        prior=fit.params,
+        n_steps=fit.n_steps,
+        n_episodes=fit.n_episodes,
+        heldout_nll=None,
+        train_nll=fit.nll,
+        status="accepted",
+        reason=reason,
+        parent_version=parent_version,
+        dagger_round=0,
+        fit_seconds=fit_seconds,
+        code_version=code_version(),
+        created_at=now,
+        activated_at=now,
+        note=note,
+    )
+
+
 def fit_prior(
     session: Session,
     study: StudyConfig,
@@ -118,59 +211,29 @@ def fit_prior(
     if min_steps < 1:
         raise ValueError(f"min_steps must be >= 1, got {min_steps}")
     data = demonstrations(session, study, include_bots=include_bots)
-    grids = study.grid_maps()
-    config = study.world_config()
-    worlds = {name: World(grids[name], config) for name in data.states}
-    beta, w_time, nll = 1.0, config.w_time, None  # the defaults, with no data
-    if data.n_steps:
-        fit = MaxEntPrior().fit_many(
-            [
-                (worlds[name], data.states[name], data.inputs[name], data.goals[name])
-                for name in sorted(data.states)
-            ]
-        )
-        beta, w_time, nll = float(fit.beta_), float(fit.w_time_), float(fit.nll_)
-    result = PriorFit(
-        version=None,
-        beta=beta,
-        w_time=w_time,
-        w_input=float(config.w_input),
+    result = replace(
+        estimate_prior(data, study),
         n_steps=data.n_steps,
         n_episodes=data.episodes,
-        nll=nll,
         skipped_changed_map=data.skipped_changed_map,
     )
     if data.n_steps < min_steps:
         return result
     repo = Repository(session)
-    now = utcnow()
     if repo.lock_study(study.id) is None:
         raise LookupError(f"study {study.id!r} is not in the database: start the server once")
     base = repo.get_model_version(study.id, 0)
-    memory = base.memory if base is not None else study.feature_memory
-    features = list(base.features) if base is not None else list(study.feature_set().names)
     mv = repo.add_model_version(
-        ModelVersion(
-            study_id=study.id,
-            kind="prior",
-            features=features,
-            memory=memory,
-            theta=[0.0] * len(features),
-            lambda_=0.0,
-            prior={"beta": beta, "w_time": w_time, "w_input": float(config.w_input)},
-            n_steps=data.n_steps,
-            heldout_nll=None,
-            n_episodes=data.episodes,
-            train_nll=nll,
-            status="accepted",
-            reason="prior refit by assistlab models fit-prior",
+        prior_version(
+            study.id,
+            result,
+            features=list(base.features) if base is not None else list(study.feature_set().names),
+            memory=base.memory if base is not None else study.feature_memory,
             parent_version=repo.latest_model_version(study.id, "prior"),
-            dagger_round=0,
-            code_version=code_version(),
-            created_at=now,
-            activated_at=now,
+            reason="prior refit by assistlab models fit-prior",
             note=note
             or f"prior p_me refit on {data.n_steps} direct steps of {data.episodes} episodes",
+            now=utcnow(),
         )
     )
     return replace(result, version=mv)
