@@ -1,4 +1,4 @@
-"""One game socket's state, :class:`Conn`, and what travels with it.
+"""One game socket's state, :class:`Conn`, and the reasons it must close (:class:`Closing`).
 
 The game (``server/study/game.py``) owns a Conn's rules; the keypress writer
 (``server/study/writer.py``) and the claim registry (``server/study/claims.py``) only
@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 
 from server.engine import LiveEpisode, StepRecord
 from server.study.models import Episode, new_id
-from server.study.protocol import TrialEnd
+from server.study.protocol import Close, ErrorCode, ErrorFrame, TrialEnd
 from server.study.service import TrialSpec
 
-__all__ = ["Conn", "Opening"]
+__all__ = ["BadToken", "Closing", "Conn", "Excluded", "Opening", "Superseded"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,3 +82,55 @@ class Conn:
         of acks uses one callback for all its sockets instead: writer._tell)."""
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self.deliver, signal)
+
+
+# --- why a socket must close ---------------------------------------------------------
+
+EXCLUDED_MESSAGE = (
+    "You reloaded the page during a trial. This study's rules do not allow that (the "
+    "trial could not be used), so your part in the study has ended. Please return the "
+    "task; it cannot be submitted."
+)
+
+
+class Closing(Exception):
+    """The socket must close with ``code``, after sending ``error`` if any (and logging
+    the event ``event`` for the participant, if any)."""
+
+    code = Close.SERVER_ERROR
+    event: str | None = None
+
+    def __init__(
+        self, error: ErrorCode | None = None, message: str = "", code: Close | None = None
+    ):
+        super().__init__(message or self.__class__.__name__)
+        self.code = code if code is not None else self.code
+        self.error = None if error is None else ErrorFrame(code=error, message=message)
+
+
+class BadToken(Closing):
+    """The hello's token is invalid, expired or retired: close 4401."""
+
+    code = Close.BAD_TOKEN
+
+    def __init__(self, message: str) -> None:
+        super().__init__(ErrorCode.BAD_TOKEN, message)
+
+
+class Superseded(Closing):
+    """A newer socket of the same participant holds the claim: close 4409."""
+
+    code = Close.SUPERSEDED
+    event = "superseded"
+
+    def __init__(self) -> None:
+        super().__init__(None, "superseded by a newer connection")
+
+
+class Excluded(Closing):
+    """The refresh policy ``exclude`` ended the participant's part: close 4403."""
+
+    code = Close.EXCLUDED
+
+    def __init__(self) -> None:
+        super().__init__(ErrorCode.EXCLUDED, EXCLUDED_MESSAGE)

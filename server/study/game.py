@@ -1,11 +1,14 @@
 """The game service: the study's rules for one socket, with no web code.
 
 ``ws.py`` parses a frame and calls one of :class:`Game`'s methods; each returns the
-frames to send (``server/study/protocol.py``) or raises one of this module's exceptions
-(:class:`BadToken`, :class:`Superseded`, :class:`Excluded`) or a ``FrameError``.
+frames to send (``server/study/protocol.py``) or raises a
+:class:`~server.study.conn.Closing` (:class:`~server.study.conn.BadToken`,
+:class:`~server.study.conn.Superseded`, :class:`~server.study.conn.Excluded`) or a
+``FrameError``.
 
-- :meth:`Game.hello` (a unit of work) authenticates, claims the participant, applies the
-  refresh policy and rebuilds the episode from its stored keys.
+- :meth:`Game.hello` (a unit of work) authenticates, claims the participant and resumes
+  (``server/study/resume.py``: the refresh policy, the episode rebuilt from its stored
+  keys).
 - :meth:`Game.key` applies a key **in memory** (no database: the engine is
   deterministic and the episode's model version fixed) and hands its row to the
   process's :class:`~server.study.writer.StepWriter`, which stores it with everything
@@ -19,6 +22,11 @@ frames to send (``server/study/protocol.py``) or raises one of this module's exc
   last trial, a model version not read yet, an episode stored by another socket first).
 
 A :class:`~server.study.conn.Conn` is one socket's game state (server/study/conn.py).
+
+Why one module: :class:`Game` is one state machine over a Conn (hello, key, the writer's
+answers, resync, the next trial, the input log); its methods share the invariants of
+``Conn.expected``, ``stored``, ``epoch`` and ``ending``, which are easier to keep true
+read together than spread over files.
 """
 
 from __future__ import annotations
@@ -40,17 +48,13 @@ from server.study import tokens
 from server.study.attention import check_passed
 from server.study.claims import Lost, Sockets, notify_claim
 from server.study.config import StudyConfig
-from server.study.conn import Conn, Opening
+from server.study.conn import BadToken, Closing, Conn, Excluded, Opening, Superseded
 from server.study.models import Episode, Event, Participant
 from server.study.play import (
     EngineCache,
-    Unreplayable,
-    close_episode,
     episode_totals,
     new_episode,
-    next_episode,
     rebuild,
-    restart_episode,
     served_version,
     step_row,
 )
@@ -74,70 +78,22 @@ from server.study.protocol import (
     step_text,
 )
 from server.study.repository import Repository
+from server.study.resume import Records, resume, upcoming_trials
 from server.study.service import BadTransition, TrialSpec, advance
 from server.study.writer import (
     Failed,
     Fenced,
+    LogStored,
     PendingEvent,
     PendingKeydowns,
     PendingStep,
     StepWriter,
     Stored,
 )
-from server.study.writer import Logged as LogStored
 
-__all__ = ["BadToken", "Closing", "Excluded", "Game", "Superseded"]
+__all__ = ["Game"]
 
-Records = dict[int, StepRecord]  # seq -> the engine's record of an applied key
 KEYS_INDEX = {name: i for i, name in enumerate(INPUT_NAMES)}
-EXCLUDED_MESSAGE = (
-    "You reloaded the page during a trial. This study's rules do not allow that (the "
-    "trial could not be used), so your part in the study has ended. Please return the "
-    "task; it cannot be submitted."
-)
-
-
-class Closing(Exception):
-    """The socket must close with ``code``, after sending ``error`` if any (and logging
-    the event ``event`` for the participant, if any)."""
-
-    code = Close.SERVER_ERROR
-    event: str | None = None
-
-    def __init__(
-        self, error: ErrorCode | None = None, message: str = "", code: Close | None = None
-    ):
-        super().__init__(message or self.__class__.__name__)
-        self.code = code if code is not None else self.code
-        self.error = None if error is None else ErrorFrame(code=error, message=message)
-
-
-class BadToken(Closing):
-    """The hello's token is invalid, expired or retired: close 4401."""
-
-    code = Close.BAD_TOKEN
-
-    def __init__(self, message: str) -> None:
-        super().__init__(ErrorCode.BAD_TOKEN, message)
-
-
-class Superseded(Closing):
-    """A newer socket of the same participant holds the claim: close 4409."""
-
-    code = Close.SUPERSEDED
-    event = "superseded"
-
-    def __init__(self) -> None:
-        super().__init__(None, "superseded by a newer connection")
-
-
-class Excluded(Closing):
-    """The refresh policy ``exclude`` ended the participant's part: close 4403."""
-
-    code = Close.EXCLUDED
-
-    def __init__(self) -> None:
-        super().__init__(ErrorCode.EXCLUDED, EXCLUDED_MESSAGE)
 
 
 class Game:
@@ -270,8 +226,10 @@ class Game:
                 participant.live_socket = conn.socket_id
                 conn.claim = participant.socket_claims
                 notify_claim(s, participant.id)
-            episode, live, records, notes = self._open(s, participant, reload=frame.reload)
-            upcoming = self._upcoming(s, participant, episode)
+            episode, live, records, notes = resume(
+                s, self.study, self.cache, participant, reload=frame.reload
+            )
+            upcoming = upcoming_trials(s, self.cache, participant, episode)
             conn.ended, conn.scored_cost = None, repo.scored_cost(participant.id)
             presses = repo.next_press(episode.id) if episode is not None else 0
             if participant.status == "abandoned":  # excluded by the refresh policy
@@ -303,96 +261,6 @@ class Game:
         self._begin(conn, episode, live, records, upcoming)
         conn.presses = max(conn.presses, presses)
         return [*frames, self.state(conn)]
-
-    def _open(
-        self, s: Session, participant: Participant, *, reload: bool
-    ) -> tuple[Episode | None, LiveEpisode | None, Records, list[Outgoing]]:
-        """The episode to play, rebuilt: the running one or the next trial's (None: all
-        played; the participant is then completed). A reload applies the refresh policy;
-        an episode that does not replay is ended as ``unreplayable``."""
-        notes: list[Outgoing] = []
-        first = True
-        while True:
-            episode = next_episode(s, self.study, participant, self.cache)
-            if episode is None:
-                if participant.status == "started":
-                    advance(s, participant, "completed")
-                return None, None, {}, notes
-            if first and reload and self.study.refresh_policy != "resume":
-                again = self._refresh(s, participant, episode)
-                if again is None:
-                    return None, None, {}, notes  # excluded
-                episode = again
-            first = False
-            try:
-                live, records = rebuild(s, episode, self.cache)
-            except Unreplayable as exc:
-                close_episode(s, episode, "unreplayable")
-                Repository(s).insert_event(
-                    Event(
-                        participant_id=participant.id,
-                        episode_id=episode.id,
-                        kind="unreplayable",
-                        payload={"reason": str(exc)},
-                    )
-                )
-                notes.append(
-                    ErrorFrame(
-                        code=ErrorCode.UNREPLAYABLE,
-                        message="this trial could not be resumed after a change to the "
-                        "study; it was ended and the next one starts",
-                        episode=episode.id,
-                    )
-                )
-                continue
-            s.expunge(episode)  # readable after the unit of work, never reloaded
-            return episode, live, records, notes
-
-    def _upcoming(
-        self, s: Session, participant: Participant, episode: Episode | None
-    ) -> list[TrialSpec]:
-        """The trials of the plan not played yet, after ``episode`` (none once done)."""
-        if episode is None:
-            return []
-        played = {
-            e.trial_index
-            for e in Repository(s).list_episodes(participant.id)
-            if e.outcome != "restarted"  # a restarted attempt's trial has a newer one
-        }
-        played.add(episode.trial_index)
-        return [spec for spec in self.cache.plan(participant) if spec.index not in played]
-
-    def _refresh(self, s: Session, participant: Participant, episode: Episode) -> Episode | None:
-        """A reload in the middle of ``episode``: ``restart_trial`` keeps it as a
-        ``restarted`` attempt and opens the next; ``exclude`` ends the participant's part
-        (a practice round is restarted instead: it is not data) and returns None."""
-        repo = Repository(s)
-        n_steps = repo.last_seq(episode.id) + 1
-        if n_steps == 0:
-            return episode  # nothing played yet: nothing to restart
-        if self.study.refresh_policy == "restart_trial" or episode.practice:
-            again = restart_episode(s, episode)
-            repo.insert_event(
-                Event(
-                    participant_id=participant.id,
-                    episode_id=episode.id,
-                    kind="restart",
-                    payload={"steps": n_steps, "attempt": again.attempt, "next_episode": again.id},
-                )
-            )
-            return again
-        close_episode(s, episode, "excluded")
-        advance(s, participant, "abandoned")
-        participant.live_socket = None
-        repo.insert_event(
-            Event(
-                participant_id=participant.id,
-                episode_id=episode.id,
-                kind="exclude",
-                payload={"steps": n_steps, "reason": "reload during a trial"},
-            )
-        )
-        return None
 
     def _begin(
         self,
@@ -633,8 +501,10 @@ class Game:
             participant = Repository(s).lock_participant(conn.participant_id or "")
             if participant is None or participant.live_socket != conn.socket_id:
                 raise Superseded()
-            episode, live, records, notes = self._open(s, participant, reload=False)
-            upcoming = self._upcoming(s, participant, episode)
+            episode, live, records, notes = resume(
+                s, self.study, self.cache, participant, reload=False
+            )
+            upcoming = upcoming_trials(s, self.cache, participant, episode)
         self._begin(conn, episode, live, records, upcoming)
         return [*notes, self.state(conn)]
 

@@ -51,7 +51,7 @@ Row = dict[str, object]  # column -> value, as the table's types take them
 __all__ = [
     "Failed",
     "Fenced",
-    "Logged",
+    "LogStored",
     "PendingEvent",
     "PendingKeydowns",
     "PendingStep",
@@ -90,7 +90,7 @@ class PendingKeydowns:
 
 
 @dataclass(frozen=True, slots=True)
-class Logged:
+class LogStored:
     """Keydowns ``first`` to ``last`` of ``episode_id`` are durable."""
 
     episode_id: str
@@ -477,7 +477,7 @@ class StepWriter:
             for key, (conn, episode_id, seq) in highest.items()
         ]
         signals += [(conns[key], Fenced(reason)) for key, reason in fenced.items()]
-        signals += [(b.conn, Logged(b.episode_id, b.first, b.last)) for b in logs]
+        signals += [(b.conn, LogStored(b.episode_id, b.first, b.last)) for b in logs]
         _tell(signals)
 
     def _open_episodes(self, conn: sa.Connection, steps: list[PendingStep]) -> set[int]:

@@ -24,8 +24,8 @@ from starlette.websockets import WebSocketDisconnect
 from server.config import Settings
 from server.observability import GAME_SOCKETS, observe_acks
 from server.runtime import Runtime
-from server.study.conn import Conn
-from server.study.game import Closing, Game
+from server.study.conn import Closing, Conn
+from server.study.game import Game
 from server.study.inbox import Inbox
 from server.study.protocol import (
     Close,
