@@ -173,6 +173,18 @@ class Settings(BaseSettings):
     status, duration_ms, client). Paths never carry their query string
     (docs/monitoring.md)."""
 
+    def environ(self) -> dict[str, str]:
+        """Every field as the ``ASSISTLAB_<FIELD>`` variable that gives it back: what
+        ``assistlab serve --workers N`` hands its worker processes, so that each builds
+        the very settings the command resolved (a test reads them back). Unset optional
+        fields are left out (they stay unset)."""
+        out: dict[str, str] = {}
+        for name in type(self).model_fields:
+            value = getattr(self, name)
+            if value is not None:
+                out[f"{ENV_PREFIX}{name.upper()}"] = str(value)
+        return out
+
     @field_validator("database_url")
     @classmethod
     def _supported_database(cls, url: str) -> str:

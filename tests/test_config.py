@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -100,3 +101,33 @@ def test_get_settings_is_cached(monkeypatch: pytest.MonkeyPatch) -> None:
     assert get_settings() is first
     assert first.port == 8123
     get_settings.cache_clear()
+
+
+def test_environ_gives_every_setting_back(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """What `assistlab serve --workers N` hands its worker processes: each of them, built
+    from that environment alone, has the settings the command resolved, every field (no
+    hand-kept list that a new setting could be missing from)."""
+    changed = Settings(
+        database_url=f"sqlite:///{tmp_path / 'w.db'}",
+        study_file=tmp_path / "study.toml",
+        host="0.0.0.0",
+        port=8123,
+        workers=3,
+        header_timeout_seconds=7.5,
+        max_header_bytes=9000,
+        log_format="json",
+        join_rate_limit="off",
+        trainer="off",
+        sqlite_synchronous="full",
+        min_key_interval_ms=0,
+    )
+    for name in list(os.environ):
+        if name.startswith("ASSISTLAB_") or name == "DATABASE_URL":
+            monkeypatch.delenv(name)
+    environ = changed.environ()
+    assert set(environ) == {f"ASSISTLAB_{n.upper()}" for n in Settings.model_fields} - {
+        f"ASSISTLAB_{n.upper()}" for n in Settings.model_fields if getattr(changed, n) is None
+    }
+    for name, value in environ.items():
+        monkeypatch.setenv(name, value)
+    assert Settings() == changed

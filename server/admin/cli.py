@@ -21,7 +21,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from server.cli import _database_url_option, _positive, _require_migrated, _settings
+from server.commands.options import database_url_option, positive, require_migrated, settings_from
 
 __all__ = ["add_parser", "run"]
 
@@ -42,7 +42,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     def action(name: str, handler: Handler, help: str) -> argparse.ArgumentParser:
         description = help[0].upper() + help[1:] + "."
         p: argparse.ArgumentParser = actions.add_parser(name, help=help, description=description)
-        _database_url_option(p)
+        database_url_option(p)
         p.set_defaults(admin_handler=handler, admin_parser=p)
         return p
 
@@ -56,7 +56,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     )
     action("list-tokens", _list_tokens, "list every API token (never the tokens themselves)")
     revoke = action("revoke-token", _revoke_token, "revoke an API token: it stops working")
-    revoke.add_argument("token_id", type=_positive("ID"), metavar="ID", help="from list-tokens")
+    revoke.add_argument("token_id", type=positive("ID"), metavar="ID", help="from list-tokens")
     user = action("create-user", _create_user, "make a researcher account of the console")
     user.add_argument("username", metavar="USERNAME")
     user.add_argument(
@@ -87,8 +87,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from server.db import Database
 
     own: argparse.ArgumentParser = args.admin_parser
-    url = _settings(args, own, database_url=args.database_url).database_url
-    _require_migrated(url, own)
+    url = settings_from(args, own, database_url=args.database_url).database_url
+    require_migrated(url, own)
     db = Database(url)
     try:
         with db.write() as session:  # the app's unit of work

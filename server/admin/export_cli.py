@@ -9,13 +9,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.cli import ProgressBar, _database_url_option, _Parser, _study_database, _study_option
+from server.commands.options import (
+    Parser,
+    ProgressBar,
+    database_url_option,
+    study_database,
+    study_option,
+)
 
 TOKEN_ENV = "ASSISTLAB_ADMIN_TOKEN"
 
 
-def add_parser(sub: Any) -> _Parser:
-    p: _Parser = sub.add_parser(
+def add_parser(sub: Any) -> Parser:
+    p: Parser = sub.add_parser(
         "export",
         help="write the study's tables, codebook and manifest to a directory",
         description="Export every table of the study (one file each, CSV, JSONL or "
@@ -43,12 +49,12 @@ def add_parser(sub: Any) -> _Parser:
     )
     p.add_argument("--force", action="store_true", help="write into a non-empty DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    _database_url_option(p)
-    _study_option(p)
+    database_url_option(p)
+    study_option(p)
     return p
 
 
-def _check_out(out: Path, force: bool, parser: _Parser) -> None:
+def _check_out(out: Path, force: bool, parser: Parser) -> None:
     if out.exists() and not out.is_dir():
         parser.error(f"--out {str(out)!r} is a file; give a directory")
     if out.is_dir() and any(out.iterdir()) and not force:
@@ -62,7 +68,7 @@ def _check_out(out: Path, force: bool, parser: _Parser) -> None:
         parser.error(f"--out: cannot create {str(out)!r}: {exc.strerror or exc}")
 
 
-def _check_write_token(url: str, token: str | None, parser: _Parser) -> str:
+def _check_write_token(url: str, token: str | None, parser: Parser) -> str:
     """The label of the write-scope API token ``token``, else exit 2 with one line."""
     from server.admin.tokens import TokenRefused, principal_from_bearer
     from server.db import Database
@@ -89,7 +95,7 @@ def _check_write_token(url: str, token: str | None, parser: _Parser) -> str:
     return principal.label
 
 
-def run(args: argparse.Namespace, parser: _Parser) -> int:
+def run(args: argparse.Namespace, parser: Parser) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
     from server.admin.export_files import write_export
@@ -104,7 +110,7 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
                 "--format parquet needs pyarrow: pip install 'assistlab[parquet]' "
                 "(or use --format csv or jsonl)"
             )
-    settings, study = _study_database(args, parser)
+    settings, study = study_database(args, parser)
     secret_key: str | None = settings.secret_key
     if args.raw_worker_ids:
         label = _check_write_token(

@@ -9,11 +9,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.cli import _check_output, _database_url_option, _Parser, _study_database, _study_option
+from server.commands.options import (
+    Parser,
+    check_output,
+    database_url_option,
+    study_database,
+    study_option,
+)
 
 
-def add_parser(sub: Any) -> _Parser:
-    p: _Parser = sub.add_parser(
+def add_parser(sub: Any) -> Parser:
+    p: Parser = sub.add_parser(
         "results",
         help="the live study's results per DAgger round and condition",
         description="Print the live study's user cost, fights, inputs, time and success "
@@ -26,19 +32,19 @@ def add_parser(sub: Any) -> _Parser:
         action="store_true",
         help="count participants of platform 'bot' too (default: left out)",
     )
-    _database_url_option(p)
-    _study_option(p)
+    database_url_option(p)
+    study_option(p)
     return p
 
 
-def run(args: argparse.Namespace, parser: _Parser) -> int:
+def run(args: argparse.Namespace, parser: Parser) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
     from server.admin.results import format_results, study_results
     from server.db import readonly_session
 
-    _check_output(args.json, "--json", parser)
-    settings, study = _study_database(args, parser)
+    check_output(args.json, "--json", parser)
+    settings, study = study_database(args, parser)
     try:
         with readonly_session(settings.database_url) as session:
             results = study_results(session, study, include_bots=args.include_bots)

@@ -18,15 +18,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.cli import (
-    _check_output,
-    _database_url_option,
-    _integer,
-    _Parser,
-    _positive,
-    _positive_float,
-    _study_database,
-    _study_option,
+from server.commands.options import (
+    Parser,
+    check_output,
+    database_url_option,
+    integer,
+    positive,
+    positive_float,
+    study_database,
+    study_option,
 )
 
 __all__ = ["add_parser", "run"]
@@ -34,21 +34,21 @@ __all__ = ["add_parser", "run"]
 WRITES = ("create-hit", "block", "approve", "reject", "bonus", "expire")
 
 
-def add_parser(sub: Any) -> _Parser:
-    mturk: _Parser = sub.add_parser(
+def add_parser(sub: Any) -> Parser:
+    mturk: Parser = sub.add_parser(
         "mturk",
         help="post HITs, reconcile, approve, reject, pay bonuses and expire on MTurk",
         description="The study's requester side on Amazon Mechanical Turk, through boto3: "
         "the sandbox unless --live (docs/requester.md).",
     )
     verbs = mturk.add_subparsers(
-        dest="mturk_verb", metavar="VERB", parser_class=_Parser, required=True
+        dest="mturk_verb", metavar="VERB", parser_class=Parser, required=True
     )
 
-    def verb(name: str, help: str) -> _Parser:
-        p: _Parser = verbs.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".")
-        _study_option(p)
-        _database_url_option(p)
+    def verb(name: str, help: str) -> Parser:
+        p: Parser = verbs.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".")
+        study_option(p)
+        database_url_option(p)
         p.add_argument(
             "--live",
             action="store_true",
@@ -79,31 +79,31 @@ def add_parser(sub: Any) -> _Parser:
     create.add_argument("--url", required=True, help="the study's public https:// address")
     create.add_argument(
         "--reward",
-        type=_positive_float("--reward"),
+        type=positive_float("--reward"),
         metavar="USD",
         help="pay per assignment (default: [payment] base_usd)",
     )
     create.add_argument(
         "--assignments",
-        type=_positive("--assignments"),
+        type=positive("--assignments"),
         metavar="N",
         help="assignments of the HIT (default: [mturk] assignments)",
     )
     create.add_argument(
         "--lifetime-hours",
-        type=_positive_float("--lifetime-hours"),
+        type=positive_float("--lifetime-hours"),
         metavar="H",
         help="how long it can be accepted (default: [mturk] lifetime_hours)",
     )
     create.add_argument(
         "--duration-minutes",
-        type=_positive("--duration-minutes"),
+        type=positive("--duration-minutes"),
         metavar="M",
         help="time from accepting to submitting (default: [mturk] duration_minutes)",
     )
     create.add_argument(
         "--auto-approve-days",
-        type=_positive_float("--auto-approve-days"),
+        type=positive_float("--auto-approve-days"),
         metavar="D",
         help="MTurk approves by itself after this (default: [mturk] auto_approve_days)",
     )
@@ -112,13 +112,13 @@ def add_parser(sub: Any) -> _Parser:
     )
     create.add_argument(
         "--min-approval-rate",
-        type=_integer("--min-approval-rate", 0),
+        type=integer("--min-approval-rate", 0),
         metavar="PCT",
         help="workers' approval rate at least (default: [mturk] min_approval_rate)",
     )
     create.add_argument(
         "--min-approved-hits",
-        type=_integer("--min-approved-hits", 0),
+        type=integer("--min-approved-hits", 0),
         metavar="N",
         help="workers' approved HITs at least (default: [mturk] min_approved_hits)",
     )
@@ -147,7 +147,7 @@ def add_parser(sub: Any) -> _Parser:
     bonus = verb("bonus", "pay every approved participant's bonus through the ledger")
     bonus.add_argument(
         "--cancel",
-        type=_positive("--cancel"),
+        type=positive("--cancel"),
         metavar="PAYMENT_ID",
         help="instead: cancel a pending bonus that was never sent (from `ledger`); no later "
         "run pays it",
@@ -156,16 +156,16 @@ def add_parser(sub: Any) -> _Parser:
     return mturk
 
 
-def run(args: argparse.Namespace, parser: _Parser) -> int:
+def run(args: argparse.Namespace, parser: Parser) -> int:
     from server.db import make_engine, session_factory
     from server.requester import ledger
     from server.requester.common import confirm, plan_text, write_json
     from server.requester.mturk import Mturk, MturkError
 
-    p: _Parser = args.mturk_parser
+    p: Parser = args.mturk_parser
     verb: str = args.mturk_verb
-    _check_output(args.json, "--json", p)
-    settings, study = _study_database(args, p)
+    check_output(args.json, "--json", p)
+    settings, study = study_database(args, p)
     environment = "live" if args.live else "sandbox"
     dry_run = bool(getattr(args, "dry_run", False))
     engine = make_engine(settings.database_url)

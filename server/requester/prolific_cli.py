@@ -26,13 +26,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from server.cli import (
-    _check_output,
-    _database_url_option,
-    _Parser,
-    _positive,
-    _study_database,
-    _study_option,
+from server.commands.options import (
+    Parser,
+    check_output,
+    database_url_option,
+    positive,
+    study_database,
+    study_option,
 )
 
 __all__ = ["add_parser", "http_client", "run"]
@@ -47,10 +47,10 @@ def http_client() -> Any:
     return httpx2.Client(timeout=TIMEOUT_S, follow_redirects=False)
 
 
-def add_parser(sub: Any) -> _Parser:
+def add_parser(sub: Any) -> Parser:
     from server.requester.prolific import API_URL, TOKEN_ENV
 
-    p: _Parser = sub.add_parser(
+    p: Parser = sub.add_parser(
         "prolific",
         help="Prolific: create the study, reconcile, approve, reject, pay bonuses",
         description="Create the Prolific study from the study file, reconcile Prolific's "
@@ -61,11 +61,11 @@ def add_parser(sub: Any) -> _Parser:
         dest="prolific_action", metavar="ACTION", parser_class=type(p), required=True
     )
 
-    def action(name: str, help: str, *, api: bool = True) -> _Parser:
+    def action(name: str, help: str, *, api: bool = True) -> Parser:
         description = help[0].upper() + help[1:] + "."
-        v: _Parser = actions.add_parser(name, help=help, description=description)
-        _database_url_option(v)
-        _study_option(v)
+        v: Parser = actions.add_parser(name, help=help, description=description)
+        database_url_option(v)
+        study_option(v)
         if api:
             v.add_argument(
                 "--api-url",
@@ -76,7 +76,7 @@ def add_parser(sub: Any) -> _Parser:
         v.set_defaults(prolific_parser=v)
         return v
 
-    def writes(v: _Parser) -> None:
+    def writes(v: Parser) -> None:
         v.add_argument(
             "--dry-run",
             action="store_true",
@@ -90,7 +90,7 @@ def add_parser(sub: Any) -> _Parser:
     )
     create.add_argument(
         "--places",
-        type=_positive("--places"),
+        type=positive("--places"),
         metavar="N",
         help="participants it takes (default: [prolific] places)",
     )
@@ -115,19 +115,19 @@ def add_parser(sub: Any) -> _Parser:
     which = bon.add_mutually_exclusive_group()
     which.add_argument(
         "--confirm-paid",
-        type=_positive("--confirm-paid"),
+        type=positive("--confirm-paid"),
         metavar="PAYMENT_ID",
         help="mark an uncertain payment paid (after seeing it paid on Prolific)",
     )
     which.add_argument(
         "--resend",
-        type=_positive("--resend"),
+        type=positive("--resend"),
         metavar="PAYMENT_ID",
         help="pay an uncertain payment again (after seeing on Prolific that it was not paid)",
     )
     which.add_argument(
         "--cancel",
-        type=_positive("--cancel"),
+        type=positive("--cancel"),
         metavar="PAYMENT_ID",
         help="cancel a pending bonus that was never sent to be paid; no later run pays it",
     )
@@ -141,7 +141,7 @@ def _say(text: str = "") -> None:
     sys.stdout.flush()
 
 
-def _confirm(args: argparse.Namespace, parser: _Parser, question: str, study_id: str) -> bool:
+def _confirm(args: argparse.Namespace, parser: Parser, question: str, study_id: str) -> bool:
     """True to go on: ``--yes``, or the study id typed at the prompt (as ``assistlab
     mturk --live`` asks: :func:`server.requester.common.confirm`). In a shell that cannot
     answer (stdin is not a terminal) without ``--yes``: exit 2."""
@@ -156,10 +156,10 @@ def _confirm(args: argparse.Namespace, parser: _Parser, question: str, study_id:
 
 
 @contextmanager
-def _database(args: argparse.Namespace, parser: _Parser) -> Iterator[tuple[Any, Any]]:
+def _database(args: argparse.Namespace, parser: Parser) -> Iterator[tuple[Any, Any]]:
     from server.db import make_engine, session_factory
 
-    settings, study = _study_database(args, parser)
+    settings, study = study_database(args, parser)
     engine = make_engine(settings.database_url)
     try:
         with session_factory(engine)() as session:
@@ -179,7 +179,7 @@ def _client(args: argparse.Namespace) -> Iterator[Any]:
         http.close()
 
 
-def _write_json(path: Path | None, data: Any, parser: _Parser) -> None:
+def _write_json(path: Path | None, data: Any, parser: Parser) -> None:
     if path is None:
         return
     try:
@@ -189,13 +189,13 @@ def _write_json(path: Path | None, data: Any, parser: _Parser) -> None:
     _say(f"wrote {path}")
 
 
-def run(args: argparse.Namespace, parser: _Parser) -> int:
+def run(args: argparse.Namespace, parser: Parser) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
     from server.requester.ledger import Refused
     from server.requester.prolific import ProlificError
 
-    verb: _Parser = args.prolific_parser
+    verb: Parser = args.prolific_parser
     handler = {
         "create-study": _create_study,
         "list": _list,
@@ -205,7 +205,7 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
         "bonus": _bonus,
         "ledger": _ledger,
     }[args.prolific_action]
-    _check_output(getattr(args, "json", None), "--json", verb)
+    check_output(getattr(args, "json", None), "--json", verb)
     try:
         return handler(args, verb)
     except ProlificError as exc:
@@ -229,7 +229,7 @@ def _usd(amount_cents: int) -> str:
 # --- the verbs ---------------------------------------------------------------------------
 
 
-def _create_study(args: argparse.Namespace, parser: _Parser) -> int:
+def _create_study(args: argparse.Namespace, parser: Parser) -> int:
     from server.requester import prolific
 
     with _database(args, parser) as (session, study):
@@ -278,7 +278,7 @@ def _create_study(args: argparse.Namespace, parser: _Parser) -> int:
     return 0
 
 
-def _list(args: argparse.Namespace, parser: _Parser) -> int:
+def _list(args: argparse.Namespace, parser: Parser) -> int:
     from server.requester import prolific
     from server.requester.report import format_table
 
@@ -306,7 +306,7 @@ def _list(args: argparse.Namespace, parser: _Parser) -> int:
     return 0
 
 
-def _reconcile(args: argparse.Namespace, parser: _Parser) -> int:
+def _reconcile(args: argparse.Namespace, parser: Parser) -> int:
     from server.requester import prolific
     from server.requester.report import format_table
 
@@ -338,7 +338,7 @@ def _reconcile(args: argparse.Namespace, parser: _Parser) -> int:
     return 0
 
 
-def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
+def _review(args: argparse.Namespace, parser: Parser, action: str) -> int:
     from server.requester import prolific
 
     if args.dry_run:
@@ -422,15 +422,15 @@ def _show_review(plan: Any, action: str, *, dry_run: bool) -> int:
     return 0
 
 
-def _approve(args: argparse.Namespace, parser: _Parser) -> int:
+def _approve(args: argparse.Namespace, parser: Parser) -> int:
     return _review(args, parser, "approve")
 
 
-def _reject(args: argparse.Namespace, parser: _Parser) -> int:
+def _reject(args: argparse.Namespace, parser: Parser) -> int:
     return _review(args, parser, "reject")
 
 
-def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
+def _bonus(args: argparse.Namespace, parser: Parser) -> int:
     from server.requester import prolific
     from server.requester.report import format_table
 
@@ -533,13 +533,13 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
         return 1 if result.uncertain else 0
 
 
-def _ledger(args: argparse.Namespace, parser: _Parser) -> int:
+def _ledger(args: argparse.Namespace, parser: Parser) -> int:
     from server.db import readonly_session
     from server.requester.ledger import ledger_rows, ledger_summary
     from server.requester.prolific import PLATFORM
     from server.requester.report import format_ledger, format_summary, ledger_json
 
-    settings, study = _study_database(args, parser)
+    settings, study = study_database(args, parser)
     with readonly_session(settings.database_url) as session:
         rows = ledger_rows(session, study.id, platform=PLATFORM)
         summary = ledger_summary(rows)

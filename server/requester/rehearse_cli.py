@@ -10,13 +10,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.cli import (
-    _check_output,
-    _integer,
-    _Parser,
-    _positive,
-    _positive_float,
-    _study_option,
+from server.commands.options import (
+    Parser,
+    check_output,
+    integer,
+    positive,
+    positive_float,
+    study_option,
 )
 from server.engine.users import POPULATIONS
 from server.requester.rehearse import (
@@ -43,8 +43,8 @@ def _non_negative_float(name: str) -> Any:
     return conv
 
 
-def add_parser(sub: Any) -> _Parser:
-    p: _Parser = sub.add_parser(
+def add_parser(sub: Any) -> Parser:
+    p: Parser = sub.add_parser(
         "rehearse",
         help="play the study through with bots on a fresh database: results, time, cost",
         description="Start a real server on a fresh database with the trainer, play N bot "
@@ -52,10 +52,10 @@ def add_parser(sub: Any) -> _Parser:
         "results per round and condition, the expected wall time of the real study and "
         "its cost on MTurk and Prolific (docs/rehearse.md).",
     )
-    _study_option(p)
+    study_option(p)
     p.add_argument(
         "--participants",
-        type=_positive("--participants"),
+        type=positive("--participants"),
         required=True,
         metavar="N",
         help="bot participants to play (and the study size the time and cost are for)",
@@ -68,24 +68,24 @@ def add_parser(sub: Any) -> _Parser:
     )
     p.add_argument(
         "--bots-at-once",
-        type=_positive("--bots-at-once"),
+        type=positive("--bots-at-once"),
         default=DEFAULT_BOTS_AT_ONCE,
         metavar="K",
         help="bots playing at once on this machine (default: %(default)s)",
     )
     p.add_argument(
-        "--seed", type=_integer("--seed", 0), default=0, help="the bots' seed (default: 0)"
+        "--seed", type=integer("--seed", 0), default=0, help="the bots' seed (default: 0)"
     )
     p.add_argument(
         "--concurrency",
-        type=_positive("--concurrency"),
+        type=positive("--concurrency"),
         metavar="C",
         help="participants playing at once in the real study, for the wall time "
         "(default: the study's [mturk] assignments)",
     )
     p.add_argument(
         "--seconds-per-key",
-        type=_positive_float("--seconds-per-key"),
+        type=positive_float("--seconds-per-key"),
         default=DEFAULT_SECONDS_PER_KEY,
         metavar="S",
         help="a person's time per key, for the wall time (default: %(default)s)",
@@ -119,14 +119,14 @@ def add_parser(sub: Any) -> _Parser:
     )
     p.add_argument(
         "--timeout-minutes",
-        type=_positive_float("--timeout-minutes"),
+        type=positive_float("--timeout-minutes"),
         default=DEFAULT_TIMEOUT_MINUTES,
         metavar="M",
         help="the longest the whole run may take (default: %(default)s)",
     )
     p.add_argument(
         "--trainer-poll-seconds",
-        type=_positive_float("--trainer-poll-seconds"),
+        type=positive_float("--trainer-poll-seconds"),
         default=DEFAULT_TRAINER_POLL_SECONDS,
         metavar="S",
         help="how often the rehearsal's trainer and model watcher look (default: %(default)s)",
@@ -134,8 +134,8 @@ def add_parser(sub: Any) -> _Parser:
     return p
 
 
-def run(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.cli import _dry_run
+def run(args: argparse.Namespace, parser: Parser) -> int:
+    from server.commands.simulate import dry_run
     from server.engine.maps import load_map
     from server.engine.users import resolve_population
     from server.engine.world import World
@@ -148,7 +148,7 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
     )
     from server.study.config import StudyConfigError, demo_study, load_study
 
-    _check_output(args.json, "--json", parser)
+    check_output(args.json, "--json", parser)
     keep = args.keep_database
     if keep is not None:
         if args.database_url is not None:
@@ -169,7 +169,7 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
         cls = resolve_population(args.population)
     except ValueError as exc:
         parser.error(str(exc).splitlines()[0])
-    _dry_run(cls, {}, World(load_map(study.maps[0])), parser, args.population)
+    dry_run(cls, {}, World(load_map(study.maps[0])), parser, args.population)
     platforms = PLATFORMS if args.platform == "both" else (args.platform,)
     options = RehearsalOptions(
         participants=args.participants,

@@ -4,6 +4,11 @@
 Every problem raises :class:`StudyConfigError` naming the file and the field path,
 ``study.toml: conditions.1: unknown condition 'magic' (valid: ...)``, so a bad file
 stops start-up with one line that says what to fix.
+
+Why one module: the file's sections are one pydantic schema whose validators read
+across sections (the study's conditions against its survey items, its maps and
+training), and docs/study-config.md documents it field by field (tests/test_docs.py
+checks every field); split, each part would import the others to validate.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(sub: Any) -> Any:
-    from server.cli import _database_url_option, _study_option
+    from server.commands.options import database_url_option, study_option
 
     p = sub.add_parser(
         "trainer",
@@ -26,8 +26,8 @@ def add_parser(sub: Any) -> Any:
         "[training] says a fit is due (or a researcher asks), and store them as model "
         "versions that every app process picks up within seconds (docs/trainer.md).",
     )
-    _database_url_option(p)
-    _study_option(p)
+    database_url_option(p)
+    study_option(p)
     p.add_argument(
         "--once",
         action="store_true",
@@ -52,11 +52,11 @@ def _run_json(run: Any) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace, parser: Any) -> int:
-    from server.cli import _study_database
+    from server.commands.options import study_database
     from server.observability import configure_logging, hide_password
     from server.runtime import Runtime
 
-    settings, study = _study_database(args, parser)
+    settings, study = study_database(args, parser)
     configure_logging(settings.log_format)  # the trainer's runs, as `serve` logs them
     with Runtime.opened(settings, study, "trainer") as runtime:
         trainer = runtime.trainer
