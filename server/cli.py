@@ -19,15 +19,9 @@ from typing import TYPE_CHECKING, Any, NoReturn
 import numpy as np
 
 from server.engine.assist import CONDITIONS, HEURISTICS
-from server.engine.features import (
-    DEFAULT_MEMORY,
-    FAMILIES,
-    FEATURES,
-    FeatureSet,
-    default_features,
-    expand_features,
-    parse_feature_list,
-)
+from server.engine.families import FAMILIES, expand_features, parse_feature_list
+from server.engine.features import DEFAULT_MEMORY, FEATURES, default_features
+from server.engine.featureset import FeatureSet
 from server.engine.maps import MapError, bundled_maps, load_map
 from server.engine.users import POPULATIONS, Observation, resolve_population
 from server.engine.world import INPUT_NAMES, World, WorldConfig

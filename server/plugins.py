@@ -30,14 +30,8 @@ from dataclasses import dataclass, replace
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, cast
 
-from server.engine.features import (
-    FAMILIES,
-    FEATURES,
-    Family,
-    Feature,
-    register_family,
-    register_feature,
-)
+from server.engine.families import FAMILIES, Family, register_family
+from server.engine.features import FEATURES, Feature, register_feature
 from server.engine.users import POPULATIONS, SimulatedUser
 
 __all__ = [

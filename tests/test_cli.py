@@ -8,13 +8,9 @@ from pathlib import Path
 import pytest
 
 from server.cli import main
-from server.engine.features import (
-    DEFAULT_FEATURES,
-    FAMILIES,
-    FEATURES,
-    FeatureSet,
-    default_features,
-)
+from server.engine.families import FAMILIES
+from server.engine.features import DEFAULT_FEATURES, FEATURES, default_features
+from server.engine.featureset import FeatureSet
 
 SMALL = ["--map", "tiny", "--rounds", "2", "--episodes", "4", "--no-progress"]
 

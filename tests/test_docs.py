@@ -7,7 +7,8 @@ import json
 from pathlib import Path
 
 from server.cli import _build_parser
-from server.engine.features import DEFAULT_FEATURES, FAMILIES
+from server.engine.families import FAMILIES
+from server.engine.features import DEFAULT_FEATURES
 from server.engine.maps import bundled_maps
 from server.engine.users import POPULATIONS
 
@@ -120,7 +121,7 @@ def test_every_route_and_field_of_the_participant_api_is_documented() -> None:
 
 def test_the_feature_memory_defaults_in_the_docs_are_the_engine_s() -> None:
     """``FeatureSet().memory`` may change: the docs of --memory and feature_memory follow."""
-    from server.engine.features import FeatureSet
+    from server.engine.featureset import FeatureSet
     from server.study.config import StudyConfig
 
     k = FeatureSet().memory

@@ -19,15 +19,10 @@ import pytest
 from server import plugins
 from server.cli import main
 from server.engine import UserModel, World, load_map, soft_values
-from server.engine.features import (
-    DEFAULT_FEATURES,
-    FAMILIES,
-    FEATURES,
-    FeatureSet,
-    encode_step,
-    expand_features,
-    push_context,
-)
+from server.engine.families import FAMILIES, expand_features
+from server.engine.features import DEFAULT_FEATURES, FEATURES
+from server.engine.featureset import FeatureSet
+from server.engine.history import encode_step, push_context
 from server.engine.users import POPULATIONS, StubbornUser, resolve_population
 from server.engine.world import KEEP, LEFT, MOVED, RIGHT, SWITCH
 from server.plugins import FEATURE_GROUP, USER_GROUP, PluginError, load_plugins, plugin_of

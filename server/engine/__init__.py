@@ -18,16 +18,9 @@ The small public API the web app, the trainer and the bots build on (docs/engine
 from .assist import CONDITIONS, HEURISTICS, Assistant, Decision
 from .dagger import Dagger, build_tilt_data, step_contexts
 from .episode import EpisodeLog, EpisodeStats, count_fights, run_episode
-from .features import (
-    DEFAULT_FEATURES,
-    FEATURES,
-    FeatureSet,
-    FeatureView,
-    context_info,
-    encode_step,
-    push_context,
-    register_feature,
-)
+from .features import DEFAULT_FEATURES, FEATURES, FeatureView, register_feature
+from .featureset import FeatureSet
+from .history import context_info, encode_step, push_context
 from .learn import MinCrossEntropy, TiltData
 from .live import EpisodeOver, LiveEpisode, StepRecord
 from .maps import GridMap, MapError, bundled_maps, load_map, parse_map

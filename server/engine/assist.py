@@ -20,12 +20,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .features import (
-    ContextInfo,
-    context_info,
-    encode_step,
-    push_context,
-)
+from .history import ContextInfo, context_info, encode_step, push_context
 from .predictor import UserModel
 from .values import Takeover, expected_to_go, takeover_values
 from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
@@ -187,9 +182,6 @@ class Assistant:
         q_keep, q_switch = expected_costs(belief, vk, vs, self._c_sw)
         action = SWITCH if q_switch < q_keep - 1e-9 else KEEP
         return Decision(action, (q_keep, q_switch))
-
-    def clear_cache(self) -> None:
-        self._cache.clear()
 
     # -- rollout ----------------------------------------------------------------------
     def _value(self, h: int, s: int, ctx: int, confident: bool) -> NDArray[np.float64]:

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .episode import EpisodeLog
-from .features import context_info
+from .history import context_info
 from .learn import MinCrossEntropy, TiltData, nll
 from .predictor import UserModel
 

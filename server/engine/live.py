@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .assist import Assistant, RuleAwareOracle
-from .features import encode_step, push_context
+from .history import encode_step, push_context
 from .predictor import UserModel, uniform_belief, update_belief
 from .users import Observation
 from .world import KEEP, N_INPUTS, SWITCH, World

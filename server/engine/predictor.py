@@ -15,12 +15,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
-from .features import (
-    BoundFeatures,
-    ContextInfo,
-    FeatureSet,
-    context_info,
-)
+from .featureset import BoundFeatures, FeatureSet
+from .history import ContextInfo, context_info
 from .values import (
     SoftValueError,
     SoftValues,
@@ -274,11 +270,6 @@ class UserModel:
         for info, conf in self.bound_features.histories()[: self.max_tables]:
             self.table(info, conf)
         return len(self._tables)
-
-    @property
-    def table_bytes(self) -> int:
-        """Bytes one table takes (S x G x 5 float64)."""
-        return self.world.n_states * self.world.n_goals * 5 * 8
 
     @property
     def _prior_sgu(self) -> NDArray[np.float64]:

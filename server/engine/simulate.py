@@ -19,7 +19,7 @@ from scipy import stats as sps
 from .assist import CONDITIONS, Assistant, RuleAwareOracle
 from .dagger import Dagger
 from .episode import EpisodeLog, run_episode
-from .features import FeatureSet
+from .featureset import FeatureSet
 from .maps import GridMap, load_map
 from .predictor import MaxEntPrior, UserModel
 from .users import resolve_population

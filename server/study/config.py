@@ -28,7 +28,9 @@ from pydantic import (
 )
 
 from server.engine.assist import CONDITIONS
-from server.engine.features import DEFAULT_MEMORY, FeatureSet, expand_features
+from server.engine.families import expand_features
+from server.engine.features import DEFAULT_MEMORY
+from server.engine.featureset import FeatureSet
 from server.engine.maps import GridMap, MapError, bundled_maps, load_map
 from server.engine.world import WorldConfig
 from server.plugins import load_plugins

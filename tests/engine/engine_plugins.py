@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from server.engine.features import Family, FamilyParam, Feature, FeatureView
+from server.engine.families import Family, FamilyParam
+from server.engine.features import Feature, FeatureView
 from server.engine.users import Observation, SimulatedUser
 from server.engine.world import INPUT_NAMES, N_INPUTS, ROTATE
 

@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from server.engine.assist import Assistant, Decision, expected_costs
-from server.engine.features import FeatureSet, encode_step, push_context
+from server.engine.featureset import FeatureSet
+from server.engine.history import encode_step, push_context
 from server.engine.maps import MODE_H, MODE_V, load_map, parse_map
 from server.engine.predictor import UserModel
 from server.engine.values import expected_to_go, soft_values, takeover_values

@@ -6,18 +6,10 @@ import numpy as np
 import pytest
 
 from server.engine.assist import Assistant
-from server.engine.features import (
-    DEFAULT_FEATURES,
-    FAMILIES,
-    FeatureSet,
-    all_context_codes,
-    context_info,
-    default_features,
-    encode_step,
-    expand_features,
-    parse_feature_list,
-    push_context,
-)
+from server.engine.families import FAMILIES, expand_features, parse_feature_list
+from server.engine.features import DEFAULT_FEATURES, default_features
+from server.engine.featureset import FeatureSet
+from server.engine.history import all_context_codes, context_info, encode_step, push_context
 from server.engine.maps import MODE_H, parse_map
 from server.engine.predictor import UserModel
 from server.engine.values import soft_values, takeover_values

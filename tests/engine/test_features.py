@@ -6,16 +6,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from server.engine.features import (
-    DEFAULT_FEATURES,
-    FEATURES,
-    FeatureSet,
-    FeatureView,
-    context_info,
-    encode_step,
-    push_context,
-    register_feature,
-)
+from server.engine.features import DEFAULT_FEATURES, FEATURES, FeatureView, register_feature
+from server.engine.featureset import FeatureSet
+from server.engine.history import context_info, encode_step, push_context
 from server.engine.maps import MODE_H, MODE_V, parse_map
 from server.engine.predictor import UserModel
 from server.engine.values import soft_values, takeover_values
@@ -391,7 +384,7 @@ def test_rollout_keys_are_closed_under_a_push_and_decide_the_history_key(
         bound = FeatureSet(names=(name,), memory=3).bind(
             world, soft_values(world, beta=2.0), takeover_values(world)
         )
-        from server.engine.features import all_context_codes
+        from server.engine.history import all_context_codes
 
         codes = all_context_codes(3)
         rng = np.random.default_rng(0)

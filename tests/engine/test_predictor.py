@@ -16,7 +16,8 @@ from numpy.typing import NDArray
 
 from server.engine.assist import Assistant
 from server.engine.episode import run_episode
-from server.engine.features import FeatureSet, encode_step, push_context
+from server.engine.featureset import FeatureSet
+from server.engine.history import encode_step, push_context
 from server.engine.maps import load_map, parse_map
 from server.engine.predictor import (
     MAX_BELIEF,

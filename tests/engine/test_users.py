@@ -301,7 +301,7 @@ def test_owner_fights_a_switch_after_its_own_rotation_two_or_three_inputs_back()
 
 def test_the_rule_aware_oracle_switches_only_where_the_owner_accepts() -> None:
     from server.engine.assist import RuleAwareOracle
-    from server.engine.features import encode_step, push_context
+    from server.engine.history import encode_step, push_context
     from server.engine.world import KEEP, MOVED, ROTATED
 
     world = World(load_map("maze"))

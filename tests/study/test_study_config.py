@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from server.engine.assist import CONDITIONS
-from server.engine.features import DEFAULT_FEATURES, FeatureSet, default_features
+from server.engine.features import DEFAULT_FEATURES, default_features
+from server.engine.featureset import FeatureSet
 from server.engine.maps import SLOW
 from server.engine.world import WorldConfig
 from server.study.config import (

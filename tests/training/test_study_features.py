@@ -12,7 +12,8 @@ import pytest
 import sqlalchemy as sa
 
 from server.db import session_factory
-from server.engine.features import default_features, encode_step, push_context
+from server.engine.features import default_features
+from server.engine.history import encode_step, push_context
 from server.engine.world import KEEP, LEFT, MOVED, ROTATE, ROTATED
 from server.study.config import load_study
 from server.study.models import ModelVersion
