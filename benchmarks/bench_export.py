@@ -85,7 +85,7 @@ def build(url: str, study_file: Path, n_steps: int) -> str:
     from server.admin.auth import create_token
     from server.db import make_engine, session_factory, upgrade
     from server.study.config import load_study
-    from server.study.models import Base, utcnow
+    from server.study.models.base import Base, utcnow
     from server.study.service import ensure_study
 
     upgrade(url)

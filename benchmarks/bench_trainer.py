@@ -47,7 +47,8 @@ from server.bots import run_bots, run_bots_async  # noqa: E402
 from server.bots.local import local_server  # noqa: E402
 from server.db import make_engine, session_factory, upgrade  # noqa: E402
 from server.study.config import load_study  # noqa: E402
-from server.study.models import Episode, ModelVersion, TrainerRun  # noqa: E402
+from server.study.models.study import Episode
+from server.study.models.training import ModelVersion, TrainerRun  # noqa: E402
 from server.training.runs import request_fit  # noqa: E402
 from server.training.synthetic import fill_study  # noqa: E402
 from server.training.trainer import Trainer  # noqa: E402
@@ -179,7 +180,7 @@ def part_latency(tmp: Path, args: Any, pin: bool) -> dict[str, Any]:
     each: the machine's drift (SQLite's commit latency here varies a lot from minute to
     minute) lands on both kinds alike. Reported: each phase, and per kind the median of
     the phases' percentiles."""
-    from server.study.models import utcnow
+    from server.study.models.base import utcnow
 
     url, fill_s = fresh_database(tmp, "latency.db", args.fit_steps)
     steps = learned_steps(url)

@@ -490,7 +490,7 @@ def check_database(database_url: str, raw: dict[str, Any]) -> dict[str, Any]:
     import sqlalchemy as sa
 
     from server.db import readonly_session
-    from server.study.models import Episode, Keydown, Step
+    from server.study.models.study import Episode, Keydown, Step
 
     clients = [c for proc in raw["procs"] for c in proc["clients"]]
     participants = [c["participant"] for c in clients if c["participant"]]

@@ -14,7 +14,7 @@ from alembic import context
 from alembic.autogenerate.api import AutogenContext
 
 from server.db import make_engine, normalize_url
-from server.study.models import Base, UTCDateTime
+from server.study.models.base import Base, UTCDateTime
 
 config = context.config
 target_metadata = Base.metadata

@@ -593,7 +593,8 @@ def _write_check(runtime: Runtime) -> CheckResult:
     lock (not urgent: the keypress writer goes first)."""
     import sqlalchemy as sa
 
-    from server.study.models import Study, utcnow
+    from server.study.models.base import utcnow
+    from server.study.models.study import Study
 
     db = runtime.database()
     table = Study.__table__

@@ -57,7 +57,7 @@ def test_every_setting_and_study_field_is_documented() -> None:
 
 
 def test_every_database_column_is_documented() -> None:
-    from server.study.models import Base
+    from server.study.models.base import Base
 
     text = (DOCS / "data.md").read_text()
     for table in Base.metadata.sorted_tables:

@@ -26,7 +26,7 @@ from server.observability import (
     register_secret,
     scrub,
 )
-from server.study.models import Study
+from server.study.models.study import Study
 from server.study.service import advance, allocate
 from tests.study.wsclient import Sock
 

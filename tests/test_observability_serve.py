@@ -18,7 +18,7 @@ from server.admin.auth import create_token
 from server.bots import run_bots
 from server.bots.local import local_server
 from server.db import make_engine, session_factory, upgrade
-from server.study.models import Step
+from server.study.models.study import Step
 
 STUDY = """
 id = "obs-serve"

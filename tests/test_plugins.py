@@ -314,7 +314,7 @@ def test_the_app_factory_loads_them_and_version_0_records_a_plug_in(
     from server.app import create_app
     from server.config import Settings
     from server.db import make_engine, session_factory, upgrade
-    from server.study.models import ModelVersion
+    from server.study.models.training import ModelVersion
 
     project = tomllib.loads((EXAMPLE / "pyproject.toml").read_text())["project"]
     install(project["name"], project["version"], project["entry-points"])

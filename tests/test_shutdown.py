@@ -26,7 +26,7 @@ from fastapi.testclient import TestClient
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
-from server.study.models import Participant
+from server.study.models.study import Participant
 
 # the trainer on (the study file's [training] defaults), on a map whose warm-up is quick
 STUDY = """

@@ -35,15 +35,9 @@ from server.admin.schemas import (
 )
 from server.deps import SettingsDep, StudyDep, reading, transaction
 from server.engine import CONDITIONS
-from server.study.models import (
-    ENVIRONMENTS,
-    EPISODE_OUTCOMES,
-    PARTICIPANT_STATUSES,
-    PAY_PLATFORMS,
-    PAYMENT_STATUSES,
-    PLATFORMS,
-    TRAINER_RUN_STATUSES,
-)
+from server.study.models.payment import ENVIRONMENTS, PAY_PLATFORMS, PAYMENT_STATUSES
+from server.study.models.study import EPISODE_OUTCOMES, PARTICIPANT_STATUSES, PLATFORMS
+from server.study.models.training import TRAINER_RUN_STATUSES
 
 __all__ = ["router"]
 

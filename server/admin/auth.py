@@ -28,7 +28,8 @@ from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import Session
 
 from server.deps import reading, transaction
-from server.study.models import TOKEN_SCOPES, ApiToken, utcnow
+from server.study.models.admin import TOKEN_SCOPES, ApiToken
+from server.study.models.base import utcnow
 
 # What every /admin/api route may answer before it runs (listed in the OpenAPI schema).
 ADMIN_ERRORS: dict[int | str, dict[str, Any]] = {

@@ -204,7 +204,7 @@ def _recovery_code(session: Session, args: argparse.Namespace, p: argparse.Argum
     import sqlalchemy as sa
 
     from server.study import identity
-    from server.study.models import Participant
+    from server.study.models.study import Participant
     from server.study.repository import ENDED_EARLY
 
     def spellings(value: str) -> set[str]:

@@ -1,5 +1,5 @@
 """The codebook: every table and column of the study database, with its type, unit and
-meaning, built from the models' own metadata (``server/study/models.py``).
+meaning, built from the models' own metadata (``server/study/models/``).
 
 A column's meaning is its ``doc`` and its unit ``info["unit"]`` (times are UTC). The
 export writes the codebook beside the data (``codebook.json``, ``codebook.md``) and
@@ -26,7 +26,7 @@ from typing import Any
 
 import sqlalchemy as sa
 
-from server.study.models import Base, UTCDateTime
+from server.study.models.base import Base, UTCDateTime
 
 __all__ = [
     "TYPES",

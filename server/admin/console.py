@@ -26,14 +26,8 @@ from server.admin.auth import Principal, ReadDep
 from server.admin.sessions import COOKIE_NAME, SESSION_LIFETIME, close_session, sign_in
 from server.deps import transaction
 from server.engine.assist import CONDITIONS
-from server.study.models import (
-    ENVIRONMENTS,
-    EPISODE_OUTCOMES,
-    PARTICIPANT_STATUSES,
-    PAY_PLATFORMS,
-    PAYMENT_STATUSES,
-    PLATFORMS,
-)
+from server.study.models.payment import ENVIRONMENTS, PAY_PLATFORMS, PAYMENT_STATUSES
+from server.study.models.study import EPISODE_OUTCOMES, PARTICIPANT_STATUSES, PLATFORMS
 
 __all__ = ["LOGIN_CSRF_COOKIE", "router"]
 

@@ -32,7 +32,7 @@ from server.admin.codebook import build_codebook, column_type
 from server.admin.pseudonym import pseudonymise
 from server.admin.queries import count_rows, scoped_rows
 from server.db import make_engine
-from server.study.models import Base
+from server.study.models.base import Base
 
 __all__ = [
     "BATCH_ROWS",

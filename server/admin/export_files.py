@@ -32,7 +32,7 @@ from server.admin.export import (
 )
 from server.admin.export import encode as encode_rows
 from server.study.config import StudyConfig
-from server.study.models import utcnow
+from server.study.models.base import utcnow
 from server.version import git_commit
 
 __all__ = ["MANIFEST", "code_version", "file_digest", "write_export", "write_parquet"]

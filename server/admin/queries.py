@@ -12,7 +12,8 @@ from typing import Any
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.study.models import Base, Episode, Participant
+from server.study.models.base import Base
+from server.study.models.study import Episode, Participant
 
 __all__ = ["count_rows", "episodes_to_score", "scoped_rows"]
 

@@ -16,16 +16,16 @@ from typing import Any, Generic, TypeVar
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.study.models import (
+from server.study.models.study import (
     PARTICIPANT_STATUSES,
     Episode,
     Event,
     Keydown,
-    ModelVersion,
     Participant,
     Step,
     SurveyAnswer,
 )
+from server.study.models.training import ModelVersion
 
 __all__ = [
     "MAX_LIMIT",

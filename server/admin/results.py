@@ -23,7 +23,9 @@ from server.admin.queries import episodes_to_score
 from server.engine.simulate import ci95
 from server.report import text_table
 from server.study.config import StudyConfig
-from server.study.models import Episode, ModelVersion, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Episode
+from server.study.models.training import ModelVersion
 from server.study.repository import Repository
 
 __all__ = ["ENDED", "format_results", "round_of", "scored_episodes", "study_results"]

@@ -47,7 +47,8 @@ from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, World
 from server.engine.maps import MODE_NAMES
 from server.requester import ledger
 from server.study.config import StudyConfig
-from server.study.models import Participant, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Participant
 from server.study.play import EngineCache
 from server.training import runs
 

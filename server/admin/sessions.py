@@ -25,7 +25,8 @@ from sqlalchemy.orm import Session
 
 from server.admin.auth import Principal, hash_secret
 from server.admin.users import check_password
-from server.study.models import AdminSession, LoginAttempt, Researcher, utcnow
+from server.study.models.admin import AdminSession, LoginAttempt, Researcher
+from server.study.models.base import utcnow
 
 __all__ = [
     "COOKIE_NAME",

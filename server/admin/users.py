@@ -14,7 +14,8 @@ from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy.orm import Session
 
-from server.study.models import TOKEN_SCOPES, Researcher, utcnow
+from server.study.models.admin import TOKEN_SCOPES, Researcher
+from server.study.models.base import utcnow
 
 __all__ = [
     "MIN_PASSWORD_LENGTH",

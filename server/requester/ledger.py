@@ -29,7 +29,9 @@ from sqlalchemy.orm import Session
 from server.requester.cost import cents, dollars, fee_cents
 from server.study import service
 from server.study.config import StudyConfig
-from server.study.models import Participant, Payment, Posting, utcnow
+from server.study.models.base import utcnow
+from server.study.models.payment import Payment, Posting
+from server.study.models.study import Participant
 from server.study.repository import Repository
 
 __all__ = [

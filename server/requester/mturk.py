@@ -31,7 +31,9 @@ from server.requester import ledger
 from server.requester.cost import cents, dollars, mturk_reward_fee_cents
 from server.study import service
 from server.study.config import StudyConfig
-from server.study.models import Participant, Payment, Posting, utcnow
+from server.study.models.base import utcnow
+from server.study.models.payment import Payment, Posting
+from server.study.models.study import Participant
 
 __all__ = [
     "ENDPOINTS",

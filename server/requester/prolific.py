@@ -44,7 +44,9 @@ from server.requester.cost import cents, dollars, fee_cents
 from server.requester.ledger import FINISHED_STATUSES, Refused
 from server.study import service
 from server.study.config import StudyConfig
-from server.study.models import Participant, Payment, Posting, utcnow
+from server.study.models.base import utcnow
+from server.study.models.payment import Payment, Posting
+from server.study.models.study import Participant
 
 __all__ = [
     "API_URL",

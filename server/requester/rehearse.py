@@ -287,7 +287,7 @@ def _wait_for_trainer(
     import sqlalchemy as sa
 
     from server.db import make_engine, session_factory
-    from server.study.models import TrainerRun
+    from server.study.models.training import TrainerRun
     from server.training.trainer import Trainer
 
     engine = make_engine(url, readonly=True, poolclass=sa.pool.NullPool)
@@ -331,7 +331,7 @@ def participant_figures(session: Any, study: StudyConfig) -> list[dict[str, Any]
     a participant a real study would not pay)."""
     import sqlalchemy as sa
 
-    from server.study.models import Episode, Participant
+    from server.study.models.study import Episode, Participant
     from server.study.repository import Repository
 
     repo = Repository(session)
@@ -380,7 +380,7 @@ def _play_waves(
     summary (:func:`server.bots.runner.summarise`, without ``per_bot``) and the
     trainer's runs."""
     from server.bots.runner import summarise
-    from server.study.models import utcnow
+    from server.study.models.base import utcnow
 
     config = _bot_config(base, options)
     results: list[Any] = []

@@ -9,7 +9,7 @@ from datetime import datetime
 from typing import Any
 
 from server.requester.cost import dollars
-from server.study.models import Payment
+from server.study.models.payment import Payment
 
 __all__ = ["format_ledger", "format_summary", "format_table", "ledger_json", "short"]
 

@@ -19,7 +19,7 @@ from server.study import attention, identity
 from server.study.claims import notify_claim
 from server.study.comprehension import QUESTIONS, Question
 from server.study.config import StudyConfig, SurveyItem
-from server.study.models import Participant
+from server.study.models.study import Participant
 from server.study.repository import Repository
 from server.study.service import (
     AllocationError,

@@ -13,7 +13,8 @@ from sqlalchemy.orm import Session
 
 from server.study.comprehension import Graded, grade
 from server.study.config import StudyConfig
-from server.study.models import Episode, Event, Participant, Step, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Episode, Event, Participant, Step
 from server.study.play import close_episode
 from server.study.repository import Repository
 from server.study.service import advance

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.study.models import Participant
+from server.study.models.study import Participant
 
 if TYPE_CHECKING:
     from server.runtime import Database

@@ -44,7 +44,8 @@ from server.study import tokens
 from server.study.attention import check_passed
 from server.study.claims import Lost, Sockets, notify_claim
 from server.study.config import StudyConfig
-from server.study.models import Episode, Event, Participant, new_id
+from server.study.models.base import new_id
+from server.study.models.study import Episode, Event, Participant
 from server.study.play import (
     EngineCache,
     Unreplayable,

@@ -32,7 +32,9 @@ from server.engine import (
 )
 from server.engine.maps import GridMap
 from server.study.config import StudyConfig
-from server.study.models import Episode, ModelVersion, Participant, new_id, utcnow
+from server.study.models.base import new_id, utcnow
+from server.study.models.study import Episode, Participant
+from server.study.models.training import ModelVersion
 from server.study.repository import Repository
 from server.study.service import TrialSpec, trial_plan
 

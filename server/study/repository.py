@@ -19,17 +19,17 @@ from sqlalchemy.orm import Session
 
 from server.engine.world import WorldConfig
 from server.study.config import StudyConfig
-from server.study.models import (
+from server.study.models.base import utcnow
+from server.study.models.study import (
     Episode,
     Event,
     Keydown,
-    ModelVersion,
     Participant,
     Step,
     Study,
     SurveyAnswer,
-    utcnow,
 )
+from server.study.models.training import ModelVersion
 
 __all__ = ["ENDED_EARLY", "Repository", "StepInsert"]
 

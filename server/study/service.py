@@ -21,7 +21,8 @@ from sqlalchemy.orm import Session
 from server.engine.maps import GridMap
 from server.study import identity, tokens
 from server.study.config import StudyConfig
-from server.study.models import Participant, Study, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Participant, Study
 from server.study.repository import ENDED_EARLY, Repository
 
 __all__ = [

@@ -20,7 +20,9 @@ from sqlalchemy.orm import Session
 from server.engine import World
 from server.engine.predictor import MaxEntPrior
 from server.study.config import StudyConfig
-from server.study.models import Episode, ModelVersion, Participant, Step, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Episode, Participant, Step
+from server.study.models.training import ModelVersion
 from server.study.repository import Repository
 from server.version import code_version
 

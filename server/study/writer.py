@@ -42,7 +42,8 @@ from server.observability import (
     WRITER_BATCH_SECONDS,
     WRITER_FAILURES,
 )
-from server.study.models import Episode, Event, Keydown, Participant, Step, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Episode, Event, Keydown, Participant, Step
 
 if TYPE_CHECKING:
     from server.runtime import Database

@@ -19,7 +19,8 @@ from sqlalchemy.orm import Session
 
 from server.engine.episode import EpisodeLog
 from server.study.config import StudyConfig
-from server.study.models import Episode, ModelVersion, Participant, Step, TrainerRun
+from server.study.models.study import Episode, Participant, Step
+from server.study.models.training import ModelVersion, TrainerRun
 from server.study.training import DEMONSTRATION_OUTCOMES, Demonstrations, demonstrations
 from server.training.runs import active_versions
 

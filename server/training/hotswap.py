@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from server.observability import set_model_versions
 from server.study.config import StudyConfig
-from server.study.models import ModelVersion
+from server.study.models.training import ModelVersion
 from server.study.play import EngineCache
 from server.training.runs import active_versions
 

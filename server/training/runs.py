@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.study.models import ModelVersion, TrainerRun
+from server.study.models.training import ModelVersion, TrainerRun
 
 __all__ = ["active_version", "active_versions", "list_runs", "request_fit"]
 

@@ -23,7 +23,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from server.engine import count_fights
 from server.engine.users import resolve_population
 from server.study.config import StudyConfig
-from server.study.models import Episode, Participant, Step, new_id, utcnow
+from server.study.models.base import new_id, utcnow
+from server.study.models.study import Episode, Participant, Step
 from server.study.play import EngineCache, model_version_for, new_episode, step_row
 from server.study.repository import Repository
 from server.study.service import ensure_study, trial_plan

@@ -41,7 +41,8 @@ from server.db import make_engine, session_factory
 from server.observability import TRAINER_RUNS
 from server.plugins import load_plugins
 from server.study.config import StudyConfig
-from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
+from server.study.models.base import utcnow
+from server.study.models.training import ModelVersion, TrainerLease, TrainerRun
 from server.study.repository import Repository
 from server.training.data import count_learned, read_training_data
 from server.training.fit import FitOutcome, fit_iteration, outcome_metrics

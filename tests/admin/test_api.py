@@ -15,18 +15,16 @@ from fastapi.testclient import TestClient
 
 from server.admin.pseudonym import pseudonymise
 from server.engine.features import DEFAULT_FEATURES
-from server.study.models import (
+from server.study.models.base import Base, utcnow
+from server.study.models.study import (
     PARTICIPANT_STATUSES,
-    Base,
     Episode,
     Keydown,
-    ModelVersion,
     Participant,
     Step,
     Study,
-    TrainerRun,
-    utcnow,
 )
+from server.study.models.training import ModelVersion, TrainerRun
 from server.study.repository import Repository
 
 from .conftest import SECRET, STUDY_ID, Game, join

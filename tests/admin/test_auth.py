@@ -17,7 +17,7 @@ from fastapi.routing import iter_route_contexts
 from fastapi.testclient import TestClient
 
 from server.admin.auth import revoke_token
-from server.study.models import ApiToken
+from server.study.models.admin import ApiToken
 
 from .conftest import bearer, token
 

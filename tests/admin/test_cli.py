@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from server.admin.users import check_password
 from server.cli import _build_parser, main
 from server.db import make_engine, session_factory, upgrade
-from server.study.models import ApiToken, Researcher
+from server.study.models.admin import ApiToken, Researcher
 
 from .conftest import bearer, make_app
 

@@ -17,7 +17,7 @@ from server.admin.codebook import (
     main,
     render_docs,
 )
-from server.study.models import Base
+from server.study.models.base import Base
 
 DATA_MD = Path(__file__).resolve().parents[2] / "docs" / "data.md"
 

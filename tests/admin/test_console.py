@@ -31,7 +31,8 @@ from server.admin.users import create_user, disable_user
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
-from server.study.models import AdminSession, LoginAttempt, utcnow
+from server.study.models.admin import AdminSession, LoginAttempt
+from server.study.models.base import utcnow
 
 PASSWORD = "correct horse battery"
 BROWSER = {"Accept": "text/html,application/xhtml+xml,*/*;q=0.8"}  # as a browser's page load

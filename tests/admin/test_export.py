@@ -39,18 +39,9 @@ from server.cli import main
 from server.config import Settings
 from server.db import make_engine, session_factory, upgrade
 from server.study.config import demo_study, parse_study
-from server.study.models import (
-    Base,
-    Episode,
-    Event,
-    Keydown,
-    ModelVersion,
-    Participant,
-    Step,
-    SurveyAnswer,
-    TrainerRun,
-    utcnow,
-)
+from server.study.models.base import Base, utcnow
+from server.study.models.study import Episode, Event, Keydown, Participant, Step, SurveyAnswer
+from server.study.models.training import ModelVersion, TrainerRun
 from server.study.service import ensure_study
 from server.training.runs import request_fit
 from server.version import ROOT

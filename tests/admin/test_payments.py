@@ -11,7 +11,8 @@ from fastapi.testclient import TestClient
 
 from server.admin.pseudonym import pseudonymise
 from server.requester.ledger import request_token
-from server.study.models import Payment, utcnow
+from server.study.models.base import utcnow
+from server.study.models.payment import Payment
 from tests.admin.conftest import SECRET, STUDY_ID, join
 
 

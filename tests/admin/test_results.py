@@ -16,7 +16,8 @@ from sqlalchemy.orm import Session
 from server.admin.results import format_results, study_results
 from server.cli import main
 from server.study.config import StudyConfig, demo_study
-from server.study.models import Episode, ModelVersion, Participant
+from server.study.models.study import Episode, Participant
+from server.study.models.training import ModelVersion
 
 T0 = datetime(2025, 3, 1, 12, 0, tzinfo=UTC)
 T1 = T0 + timedelta(hours=1)  # v1 (learned, round 1) activated

@@ -14,7 +14,7 @@ import sqlalchemy as sa
 from server.bots import check_loopback, run_bots
 from server.bots.local import free_port, local_server
 from server.db import readonly_session
-from server.study.models import Episode, Participant, Step
+from server.study.models.study import Episode, Participant, Step
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 STUDY = """

@@ -31,7 +31,10 @@ from server.bots.local import local_server
 from server.bots.runner import run_bots
 from server.db import make_engine, session_factory
 from server.requester.ledger import request_token
-from server.study.models import ModelVersion, Participant, Payment, utcnow
+from server.study.models.base import utcnow
+from server.study.models.payment import Payment
+from server.study.models.study import Participant
+from server.study.models.training import ModelVersion
 from tests.browser._bidi import Tab
 from tests.browser.test_firefox import firefox, tab  # noqa: F401  (fixtures)
 

@@ -23,7 +23,7 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from server.db import make_engine, normalize_url
-from server.study.models import Base
+from server.study.models.base import Base
 from tests.admin.conftest import Game, join, make_app, token
 
 ROOT = Path(__file__).resolve().parents[2]

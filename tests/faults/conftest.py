@@ -19,7 +19,7 @@ import sqlalchemy as sa
 
 from server.bots import run_bots
 from server.db import make_engine, normalize_url, readonly_session
-from server.study.models import Episode, Step
+from server.study.models.study import Episode, Step
 
 # Two maps with long paths and four scored trials: at THINK_MS a bot plays 7 to 11 s,
 # so a fault that starts after the first few hundred keys and lasts a few seconds hits

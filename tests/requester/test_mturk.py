@@ -28,7 +28,8 @@ from server.db import make_engine, session_factory, upgrade
 from server.requester import ledger
 from server.requester.mturk import ENDPOINTS, SYSTEM_QUALIFICATIONS, Mturk, hit_spec
 from server.study.config import StudyConfig, parse_study
-from server.study.models import Episode, Participant, Payment, Posting
+from server.study.models.payment import Payment, Posting
+from server.study.models.study import Episode, Participant
 from server.study.service import ensure_study
 
 STUDY = """

@@ -23,7 +23,8 @@ from server.requester import ledger
 from server.requester.cost import cents, dollars
 from server.requester.mturk import ENDPOINTS, Mturk
 from server.study.config import parse_study
-from server.study.models import Participant, Payment, Posting
+from server.study.models.payment import Payment, Posting
+from server.study.models.study import Participant
 from server.study.repository import Repository
 
 pytestmark = pytest.mark.slow

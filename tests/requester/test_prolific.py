@@ -28,7 +28,9 @@ from server.cli import main
 from server.db import make_engine, session_factory, upgrade
 from server.requester import ledger, prolific, prolific_cli
 from server.study.config import StudyConfig, load_study
-from server.study.models import Participant, Payment, Posting, utcnow
+from server.study.models.base import utcnow
+from server.study.models.payment import Payment, Posting
+from server.study.models.study import Participant
 from server.study.pages import launch_params
 from server.study.service import ensure_study
 from tests.study.conftest import db_url  # noqa: F401  (fixture)

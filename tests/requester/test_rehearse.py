@@ -460,7 +460,7 @@ def test_bad_options_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[s
 def _hold_study(url: str, study: StudyConfig) -> None:
     """Put one participant of ``study`` in the (migrated) database at ``url``."""
     from server.db import make_engine, session_factory
-    from server.study.models import Participant, Study
+    from server.study.models.study import Participant, Study
 
     engine = make_engine(url)
     try:

@@ -115,7 +115,7 @@ def test_values_that_reach_the_route_are_stored_or_refused_never_a_500(
     with client.app.state.sessions() as s:  # type: ignore[attr-defined]
         from sqlalchemy import update
 
-        from server.study.models import Participant
+        from server.study.models.study import Participant
 
         s.execute(update(Participant).values(status="completed"))
         s.commit()
@@ -127,7 +127,7 @@ def test_values_that_reach_the_route_are_stored_or_refused_never_a_500(
     with client.app.state.sessions() as s:  # type: ignore[attr-defined]
         from sqlalchemy import select
 
-        from server.study.models import SurveyAnswer
+        from server.study.models.study import SurveyAnswer
 
         stored = s.scalars(select(SurveyAnswer.value).where(SurveyAnswer.item == "comments"))
         assert list(stored) == [odd]

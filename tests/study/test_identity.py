@@ -19,7 +19,7 @@ from fastapi.testclient import TestClient
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
-from server.study.models import Participant
+from server.study.models.study import Participant
 
 STUDY = """
 id = "identity"
@@ -236,7 +236,8 @@ def test_a_stale_participant_is_marked_abandoned_and_frees_its_slot(
     from datetime import timedelta
 
     from server.study.config import load_study
-    from server.study.models import Event, utcnow
+    from server.study.models.base import utcnow
+    from server.study.models.study import Event
     from server.training.trainer import Trainer
 
     with _client(db_url, tmp_path, extra="stale_after_minutes = 30") as c:

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
-from server.study.models import Episode, Keydown, Step
+from server.study.models.study import Episode, Keydown, Step
 from tests.study.test_ws import _make_app, _participant, _until
 
 TINY = """

@@ -5,6 +5,9 @@ The ``db_url`` and ``engine`` fixtures (``conftest.py``) run each test on both b
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
@@ -26,22 +29,20 @@ from server.db import (
     session_factory,
     upgrade,
 )
-from server.study.models import (
+from server.study.models.base import Base
+from server.study.models.payment import Payment, Posting
+from server.study.models.study import (
     EPISODE_OUTCOMES,
     EVENT_KINDS,
-    Base,
     Episode,
     Event,
     Keydown,
-    ModelVersion,
     Participant,
-    Payment,
-    Posting,
     Step,
     Study,
     SurveyAnswer,
-    TrainerRun,
 )
+from server.study.models.training import ModelVersion, TrainerRun
 
 HEAD = "0008"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
@@ -68,6 +69,45 @@ def test_migrations_agree_with_models(engine: sa.Engine, db_url: str) -> None:
     assert _schema_diff(engine) == []
     assert set(sa.inspect(engine).get_table_names()) == TABLES | {"alembic_version"}
     assert current_revision(db_url) == HEAD
+
+
+# The tables in the order of server/study/models/__init__.py's imports (study, training,
+# admin, payment): the codebook's default order and docs/data.md's.
+TABLE_ORDER = [
+    "study",
+    "participant",
+    "episode",
+    "step",
+    "keydown",
+    "event",
+    "survey_answer",
+    "model_version",
+    "trainer_run",
+    "trainer_lease",
+    "api_token",
+    "researcher",
+    "admin_session",
+    "login_attempt",
+    "payment",
+    "posting",
+]
+
+
+@pytest.mark.parametrize("module", ["base", "study", "training", "admin", "payment"])
+def test_importing_any_model_module_registers_every_table_in_order(module: str) -> None:
+    # In a fresh interpreter, importing one domain module (or the base alone) must give
+    # Alembic and the codebook the whole metadata, always in the same order.
+    code = (
+        f"import json, server.study.models.{module}; "
+        "from server.study.models.base import Base; "
+        "print(json.dumps(list(Base.metadata.tables)))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == TABLE_ORDER
+    assert set(TABLE_ORDER) == TABLES
+    assert list(Base.metadata.tables) == TABLE_ORDER
 
 
 def test_check_constraints_agree_with_models(engine: sa.Engine) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from server.study.models import Episode, Participant
+from server.study.models.study import Episode, Participant
 from server.study.play import new_episode
 from tests.study.test_ws import _make_app, _participant
 from tests.study.wsclient import Sock

@@ -29,7 +29,7 @@ from schemathesis.checks import not_a_server_error, status_code_conformance
 from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
-from server.study.models import Participant
+from server.study.models.study import Participant
 
 STUDY = """
 id = "fuzz"

@@ -25,7 +25,8 @@ from sqlalchemy.orm import Session
 from server.db import make_engine, session_factory, upgrade
 from server.study import tokens
 from server.study.config import StudyConfig, demo_study
-from server.study.models import Episode, Event, ModelVersion, Participant
+from server.study.models.study import Episode, Event, Participant
+from server.study.models.training import ModelVersion
 from server.study.repository import Repository
 from server.study.service import (
     ALLOWED,
@@ -397,7 +398,7 @@ def test_trial_plan_is_the_same_in_another_process(study: StudyConfig) -> None:
     code = (
         "import json; from dataclasses import asdict\n"
         "from server.study.config import demo_study\n"
-        "from server.study.models import Participant\n"
+        "from server.study.models.study import Participant\n"
         "from server.study.service import trial_plan\n"
         "s = demo_study().model_copy(update={'trials_per_participant': 40})\n"
         "p = Participant(id='p-abc', study_id=s.id, condition='learned')\n"

@@ -15,7 +15,8 @@ from server.cli import main
 from server.db import head_revision, make_engine, session_factory, upgrade
 from server.engine import make_user
 from server.study.config import StudyConfig, demo_study
-from server.study.models import Episode, ModelVersion, Participant
+from server.study.models.study import Episode, Participant
+from server.study.models.training import ModelVersion
 from server.study.play import EngineCache, finish, model_version_for, next_episode, play_key
 from server.study.repository import Repository
 from server.study.service import advance, allocate, ensure_study

@@ -21,7 +21,7 @@ from server.db import upgrade
 from server.engine import INPUT_NAMES, make_user
 from server.engine.users import Observation
 from server.study import identity
-from server.study.models import Episode, Event, Participant, Step
+from server.study.models.study import Episode, Event, Participant, Step
 from server.study.service import advance, allocate
 from tests.study.wsclient import Sock
 

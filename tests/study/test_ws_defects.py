@@ -17,7 +17,7 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from server.engine import INPUT_NAMES
-from server.study.models import Episode, Event, Participant, Step
+from server.study.models.study import Episode, Event, Participant, Step
 from tests.study.test_ws import _make_app, _participant, _stored
 from tests.study.wsclient import Sock
 

@@ -7,7 +7,8 @@ import time
 import sqlalchemy as sa
 
 from server.db import session_factory
-from server.study.models import ModelVersion, Participant
+from server.study.models.study import Participant
+from server.study.models.training import ModelVersion
 from server.study.play import EngineCache, next_episode
 from server.study.service import ensure_study
 from server.training.hotswap import ActiveModels

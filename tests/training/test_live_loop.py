@@ -31,7 +31,9 @@ from server.engine.maps import load_map
 from server.engine.users import resolve_population
 from server.requester.rehearse import _wait_for_trainer
 from server.study.config import load_study
-from server.study.models import Episode, ModelVersion, TrainerRun, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Episode
+from server.study.models.training import ModelVersion, TrainerRun
 
 pytestmark = pytest.mark.slow
 

@@ -21,7 +21,8 @@ from websockets.sync.client import connect
 from server.bots.local import ROOT, local_server
 from server.db import make_engine, session_factory, upgrade
 from server.study.config import StudyConfig, Training
-from server.study.models import Episode, TrainerLease, TrainerRun
+from server.study.models.study import Episode
+from server.study.models.training import TrainerLease, TrainerRun
 from server.study.play import model_version_for
 from server.study.repository import Repository
 from server.training.synthetic import fill_study

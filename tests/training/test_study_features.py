@@ -16,7 +16,7 @@ from server.engine.features import default_features
 from server.engine.history import encode_step, push_context
 from server.engine.world import KEEP, LEFT, MOVED, ROTATE, ROTATED
 from server.study.config import load_study
-from server.study.models import ModelVersion
+from server.study.models.training import ModelVersion
 from server.study.play import EngineCache, model_version_for
 from server.study.repository import Repository
 from server.study.service import ensure_study

@@ -10,7 +10,9 @@ import pytest
 import sqlalchemy as sa
 
 from server.db import session_factory
-from server.study.models import Episode, ModelVersion, TrainerLease, TrainerRun, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Episode
+from server.study.models.training import ModelVersion, TrainerLease, TrainerRun
 from server.study.play import model_version_for
 from server.study.repository import Repository
 from server.study.service import ensure_study
