@@ -22,7 +22,8 @@ from pydantic import BaseModel
 
 from server.db import Database
 from server.observability import hide_password, scrub
-from server.study.models import Study, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Study
 
 __all__ = ["CheckResult", "Health", "HealthCheck", "HealthResult", "health_body"]
 

@@ -19,15 +19,10 @@ import pytest
 from server import plugins
 from server.cli import main
 from server.engine import UserModel, World, load_map, soft_values
-from server.engine.features import (
-    DEFAULT_FEATURES,
-    FAMILIES,
-    FEATURES,
-    FeatureSet,
-    encode_step,
-    expand_features,
-    push_context,
-)
+from server.engine.families import FAMILIES, expand_features
+from server.engine.features import DEFAULT_FEATURES, FEATURES
+from server.engine.featureset import FeatureSet
+from server.engine.history import encode_step, push_context
 from server.engine.users import POPULATIONS, StubbornUser, resolve_population
 from server.engine.world import KEEP, LEFT, MOVED, RIGHT, SWITCH
 from server.plugins import FEATURE_GROUP, USER_GROUP, PluginError, load_plugins, plugin_of
@@ -319,7 +314,7 @@ def test_the_app_factory_loads_them_and_version_0_records_a_plug_in(
     from server.app import create_app
     from server.config import Settings
     from server.db import make_engine, session_factory, upgrade
-    from server.study.models import ModelVersion
+    from server.study.models.training import ModelVersion
 
     project = tomllib.loads((EXAMPLE / "pyproject.toml").read_text())["project"]
     install(project["name"], project["version"], project["entry-points"])

@@ -122,7 +122,7 @@ def test_the_trainer_waits_for_the_write_lock(tmp_path: Path) -> None:
 
     from server.db import upgrade
     from server.study.config import demo_study
-    from server.study.models import TrainerRun
+    from server.study.models.training import TrainerRun
     from server.study.service import ensure_study
     from server.training.trainer import Trainer
 

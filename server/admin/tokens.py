@@ -20,7 +20,8 @@ from typing import Literal
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.study.models import TOKEN_SCOPES, ApiToken, utcnow
+from server.study.models.admin import TOKEN_SCOPES, ApiToken
+from server.study.models.base import utcnow
 
 __all__ = [
     "TOKEN_PREFIX",

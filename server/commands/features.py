@@ -10,11 +10,8 @@ from typing import TYPE_CHECKING, Any
 from server.commands.options import (
     Parser,
 )
-from server.engine.features import (
-    FAMILIES,
-    FEATURES,
-    default_features,
-)
+from server.engine.families import FAMILIES
+from server.engine.features import FEATURES, default_features
 from server.plugins import FEATURE_GROUP, plugin_of
 
 if TYPE_CHECKING:

@@ -20,12 +20,9 @@ from server.commands.options import (
     positive,
 )
 from server.engine.assist import CONDITIONS, HEURISTICS
-from server.engine.features import (
-    DEFAULT_MEMORY,
-    FeatureSet,
-    expand_features,
-    parse_feature_list,
-)
+from server.engine.families import expand_features, parse_feature_list
+from server.engine.features import DEFAULT_MEMORY
+from server.engine.featureset import FeatureSet
 from server.engine.maps import MapError, bundled_maps, load_map
 from server.engine.users import POPULATIONS, Observation, resolve_population
 from server.engine.world import INPUT_NAMES, World, WorldConfig

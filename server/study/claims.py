@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 
 from server.db import Database, listen
 from server.study.conn import Conn
-from server.study.models import Participant
+from server.study.models.study import Participant
 
 __all__ = ["CLAIMS_CHANNEL", "Lost", "Sockets", "notify_claim"]
 

@@ -17,7 +17,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from server.engine import LiveEpisode, StepRecord
-from server.study.models import Episode, new_id
+from server.study.models.base import new_id
+from server.study.models.study import Episode
 from server.study.protocol import Close, ErrorCode, ErrorFrame, TrialEnd
 from server.study.service import TrialSpec
 

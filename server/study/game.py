@@ -49,7 +49,7 @@ from server.study.attention import check_passed
 from server.study.claims import Lost, Sockets, notify_claim
 from server.study.config import StudyConfig
 from server.study.conn import BadToken, Closing, Conn, Excluded, Opening, Superseded
-from server.study.models import Episode, Event, Participant
+from server.study.models.study import Episode, Event, Participant
 from server.study.play import (
     EngineCache,
     episode_totals,

@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from server.engine import LiveEpisode, StepRecord
 from server.study.config import StudyConfig
-from server.study.models import Episode, Event, Participant
+from server.study.models.study import Episode, Event, Participant
 from server.study.play import (
     EngineCache,
     Unreplayable,

@@ -44,7 +44,8 @@ from server.observability import (
     WRITER_FAILURES,
 )
 from server.study.conn import Conn
-from server.study.models import Episode, Event, Keydown, Participant, Step, utcnow
+from server.study.models.base import utcnow
+from server.study.models.study import Episode, Event, Keydown, Participant, Step
 
 Row = dict[str, object]  # column -> value, as the table's types take them
 

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from server.db import listen
 from server.observability import set_model_versions
 from server.study.config import StudyConfig
-from server.study.models import ModelVersion
+from server.study.models.training import ModelVersion
 from server.study.play import EngineCache
 from server.training.runs import NOTIFY_CHANNEL, active_versions
 

@@ -43,7 +43,8 @@ from server.plugins import load_plugins
 from server.study.attention import abandon_stale
 from server.study.claims import notify_claim
 from server.study.config import StudyConfig
-from server.study.models import ModelVersion, TrainerLease, TrainerRun, utcnow
+from server.study.models.base import utcnow
+from server.study.models.training import ModelVersion, TrainerLease, TrainerRun
 from server.study.prior import prior_version
 from server.study.repository import Repository
 from server.training.data import count_learned, read_training_data

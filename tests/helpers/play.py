@@ -11,7 +11,7 @@ from time import perf_counter_ns
 from sqlalchemy.orm import Session
 
 from server.engine import LiveEpisode, StepRecord
-from server.study.models import Episode
+from server.study.models.study import Episode
 from server.study.play import close_episode, step_row
 from server.study.repository import Repository
 

@@ -143,7 +143,8 @@ def test_step_row_is_the_whole_step_row() -> None:
     import sqlalchemy as sa
 
     from server.engine import Assistant, LiveEpisode, UserModel, World, load_map, soft_values
-    from server.study.models import Step, utcnow
+    from server.study.models.base import utcnow
+    from server.study.models.study import Step
     from server.study.play import episode_totals, step_row, trial_totals
 
     world = World(load_map("tiny"))
