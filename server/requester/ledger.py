@@ -33,8 +33,6 @@ from server.study.models import Participant, Payment, Posting, utcnow
 from server.study.repository import Repository
 
 __all__ = [
-    "BONUS_STATUSES",
-    "FINISHED_STATUSES",
     "BonusDue",
     "Refused",
     "SpendCapExceeded",
@@ -49,12 +47,6 @@ __all__ = [
     "pending_payment",
     "request_token",
 ]
-
-# A participant who played the trials to the end (the survey may or may not be done).
-FINISHED_STATUSES = ("completed", "submitted", "approved", "rejected", "bonused")
-# Who may be paid a bonus: an approved submission (MTurk pays bonuses on approved work;
-# the commands approve first).
-BONUS_STATUSES = ("approved",)
 
 
 class Refused(RuntimeError):

@@ -160,7 +160,8 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
     from server.db import make_engine, session_factory
     from server.requester import ledger
     from server.requester.common import confirm, plan_text, write_json
-    from server.requester.mturk import Mturk, MturkError
+    from server.requester.mturk.client import MturkError
+    from server.requester.mturk.operations import Mturk
 
     p: _Parser = args.mturk_parser
     verb: str = args.mturk_verb
@@ -219,7 +220,7 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
 
 
 def _client(environment: str, profile: str | None) -> Any:
-    from server.requester.mturk import make_client
+    from server.requester.mturk.client import make_client
 
     return make_client(environment, profile=profile)
 
@@ -233,7 +234,7 @@ def _dispatch(
 ) -> dict[str, Any]:
     from server.requester import ledger
     from server.requester.cost import dollars
-    from server.requester.mturk import hit_spec
+    from server.requester.mturk.posting import hit_spec
     from server.requester.report import format_ledger, format_summary, ledger_json
 
     if verb == "create-hit":

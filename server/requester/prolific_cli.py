@@ -48,7 +48,7 @@ def http_client() -> Any:
 
 
 def add_parser(sub: Any) -> _Parser:
-    from server.requester.prolific import API_URL, TOKEN_ENV
+    from server.requester.prolific.client import API_URL, TOKEN_ENV
 
     p: _Parser = sub.add_parser(
         "prolific",
@@ -170,7 +170,7 @@ def _database(args: argparse.Namespace, parser: _Parser) -> Iterator[tuple[Any, 
 
 @contextmanager
 def _client(args: argparse.Namespace) -> Iterator[Any]:
-    from server.requester.prolific import TOKEN_ENV, ProlificClient
+    from server.requester.prolific.client import TOKEN_ENV, ProlificClient
 
     http = http_client()
     try:
@@ -193,7 +193,7 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
     from server.requester.ledger import Refused
-    from server.requester.prolific import ProlificError
+    from server.requester.prolific.client import ProlificError
 
     verb: _Parser = args.prolific_parser
     handler = {
@@ -230,10 +230,10 @@ def _usd(amount_cents: int) -> str:
 
 
 def _create_study(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.requester import prolific
+    from server.requester.prolific import posting
 
     with _database(args, parser) as (session, study):
-        plan = prolific.plan_create_study(session, study, url=args.url, places=args.places)
+        plan = posting.plan_create_study(session, study, url=args.url, places=args.places)
         session.commit()
         body = plan.body
         _say(
@@ -268,7 +268,7 @@ def _create_study(args: argparse.Namespace, parser: _Parser) -> int:
             _say("nothing done")
             return 1
         with _client(args) as client:
-            result = prolific.create_study(session, study, client, plan, publish=args.publish)
+            result = posting.create_study(session, study, client, plan, publish=args.publish)
         how = "found the draft an earlier run created" if result.recovered else "created"
         _say(f"{how}: Prolific study {result.prolific_id} (posting {result.posting.id})")
         if result.published:
@@ -279,11 +279,11 @@ def _create_study(args: argparse.Namespace, parser: _Parser) -> int:
 
 
 def _list(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.requester import prolific
+    from server.requester.prolific import posting
     from server.requester.report import format_table
 
     with _database(args, parser) as (session, study), _client(args) as client:
-        items = prolific.list_studies(session, study, client)
+        items = posting.list_studies(session, study, client)
     if not items:
         _say("no Prolific study yet: `assistlab prolific create-study --url ...`")
         return 0
@@ -307,12 +307,12 @@ def _list(args: argparse.Namespace, parser: _Parser) -> int:
 
 
 def _reconcile(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.requester import prolific
+    from server.requester.prolific import reconcile
     from server.requester.report import format_table
 
     with _database(args, parser) as (session, study), _client(args) as client:
-        rows = prolific.reconcile(session, study, client, apply=args.apply)
-    counts = prolific.summarise(rows)
+        rows = reconcile.reconcile(session, study, client, apply=args.apply)
+    counts = reconcile.summarise(rows)
     if rows:
         sys.stdout.write(
             format_table(
@@ -339,16 +339,16 @@ def _reconcile(args: argparse.Namespace, parser: _Parser) -> int:
 
 
 def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
-    from server.requester import prolific
+    from server.requester.prolific import reconcile, review
 
     if args.dry_run:
         # plan from what the last reconcile (or approve, reject) read: no request at all
         with _database(args, parser) as (session, study):
-            snapshot = prolific.SnapshotClient(session, study.id)
+            snapshot = reconcile.SnapshotClient(session, study.id)
             if action == "approve":
-                plan = prolific.plan_approve(session, study, snapshot)
+                plan = review.plan_approve(session, study, snapshot)
             else:
-                plan = prolific.plan_reject(session, study, snapshot, reason=args.reason)
+                plan = review.plan_reject(session, study, snapshot, reason=args.reason)
             as_of = snapshot.as_of
             _say(
                 f"dry run: Prolific's submissions as read at {as_of} (run `assistlab prolific "
@@ -360,9 +360,9 @@ def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
             return _show_review(plan, action, dry_run=True)
     with _database(args, parser) as (session, study), _client(args) as client:
         if action == "approve":
-            plan = prolific.plan_approve(session, study, client)
+            plan = review.plan_approve(session, study, client)
         else:
-            plan = prolific.plan_reject(session, study, client, reason=args.reason)
+            plan = review.plan_reject(session, study, client, reason=args.reason)
         verb = action.rstrip("e")
         if not plan.items:
             _say(f"nothing to {action}")
@@ -377,7 +377,7 @@ def _review(args: argparse.Namespace, parser: _Parser, action: str) -> int:
         ):
             _say("nothing done")
             return 1
-        result = (prolific.approve if action == "approve" else prolific.reject)(
+        result = (review.approve if action == "approve" else review.reject)(
             session, client, plan, progress=_say
         )
         for note in result.notes:
@@ -431,7 +431,7 @@ def _reject(args: argparse.Namespace, parser: _Parser) -> int:
 
 
 def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
-    from server.requester import prolific
+    from server.requester.prolific import bonus
     from server.requester.report import format_table
 
     with _database(args, parser) as (session, study):
@@ -448,14 +448,14 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
             return 0
         if args.confirm_paid is not None:
             if args.dry_run:
-                row = prolific.plan_resend(session, study, args.confirm_paid)
+                row = bonus.plan_resend(session, study, args.confirm_paid)
                 _say(f"dry run: would mark payment {row.id} ({_usd(row.amount_cents)}) paid")
                 return 0
-            row = prolific.confirm_paid(session, study, args.confirm_paid)
+            row = bonus.confirm_paid(session, study, args.confirm_paid)
             _say(f"payment {row.id} marked paid ({_usd(row.amount_cents)} to {row.worker_id})")
             return 0
         if args.resend is not None:
-            row = prolific.plan_resend(session, study, args.resend)
+            row = bonus.plan_resend(session, study, args.resend)
             _say(
                 f"payment {row.id}: {_usd(row.amount_cents)} to {row.worker_id}, sent "
                 f"{row.sent_at:%Y-%m-%d %H:%M:%S} UTC ({row.attempts} attempt"
@@ -474,10 +474,10 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
                 _say("nothing done")
                 return 1
             with _client(args) as client:
-                prolific.resend(session, client, row)
+                bonus.resend(session, client, row)
             _say(f"payment {row.id} paid")
             return 0
-        plan = prolific.plan_bonus(session, study)
+        plan = bonus.plan_bonus(session, study)
         session.commit()
         lines = [
             (
@@ -528,7 +528,7 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
             _say("nothing done")
             return 1
         with _client(args) as client:
-            result = prolific.bonus(session, study, client, plan, progress=_say)
+            result = bonus.bonus(session, study, client, plan, progress=_say)
         _say(f"paid {len(result.paid)} bonus(es)")
         return 1 if result.uncertain else 0
 
@@ -536,7 +536,7 @@ def _bonus(args: argparse.Namespace, parser: _Parser) -> int:
 def _ledger(args: argparse.Namespace, parser: _Parser) -> int:
     from server.db import readonly_session
     from server.requester.ledger import ledger_rows, ledger_summary
-    from server.requester.prolific import PLATFORM
+    from server.requester.prolific.client import PLATFORM
     from server.requester.report import format_ledger, format_summary, ledger_json
 
     settings, study = _study_database(args, parser)

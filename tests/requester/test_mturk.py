@@ -26,7 +26,9 @@ from server.bots.local import ROOT
 from server.cli import main
 from server.db import make_engine, session_factory, upgrade
 from server.requester import ledger
-from server.requester.mturk import ENDPOINTS, SYSTEM_QUALIFICATIONS, Mturk, hit_spec
+from server.requester.mturk.client import ENDPOINTS
+from server.requester.mturk.operations import Mturk
+from server.requester.mturk.posting import SYSTEM_QUALIFICATIONS, hit_spec
 from server.study.config import StudyConfig, parse_study
 from server.study.models import Episode, Participant, Payment, Posting
 from server.study.service import ensure_study

@@ -21,7 +21,8 @@ from server.bots.local import ROOT, local_server
 from server.db import make_engine, session_factory
 from server.requester import ledger
 from server.requester.cost import cents, dollars
-from server.requester.mturk import ENDPOINTS, Mturk
+from server.requester.mturk.client import ENDPOINTS
+from server.requester.mturk.operations import Mturk
 from server.study.config import parse_study
 from server.study.models import Participant, Payment, Posting
 from server.study.repository import Repository

@@ -2,7 +2,7 @@
 
 The fake records every request and checks its method, path and JSON body (field names
 and types) against Prolific's API reference (the pages cited in
-server/requester/prolific.py): a body the real API would refuse is answered 400 here
+server/requester/prolific/client.py): a body the real API would refuse is answered 400 here
 too, and the test fails on the recorded mismatch. Each test has a fresh database (the
 study tests' ``db_url``: SQLite, and PostgreSQL when ``ASSISTLAB_TEST_POSTGRES_URL`` is
 set).
@@ -26,7 +26,11 @@ from sqlalchemy.orm import Session
 
 from server.cli import main
 from server.db import make_engine, session_factory, upgrade
-from server.requester import ledger, prolific, prolific_cli
+from server.requester import ledger, prolific_cli
+from server.requester.prolific.bonus import bonus, plan_bonus
+from server.requester.prolific.client import TOKEN_ENV, ProlificClient
+from server.requester.prolific.posting import external_url
+from server.requester.prolific.review import MIN_REJECT_MESSAGE
 from server.study.config import StudyConfig, load_study
 from server.study.models import Participant, Payment, Posting, utcnow
 from server.study.pages import launch_params
@@ -39,7 +43,7 @@ REASON = (
     "Your submission could not be accepted: the study's records show that the task was not "
     "completed as the instructions asked."
 )
-assert len(REASON) >= prolific.MIN_REJECT_MESSAGE
+assert len(REASON) >= MIN_REJECT_MESSAGE
 
 STUDY = """
 id = "prolific-test"
@@ -361,7 +365,7 @@ def make_env(
         )
         return Env(db_url, study_file, study, fake, engine)
 
-    monkeypatch.setenv(prolific.TOKEN_ENV, TOKEN)
+    monkeypatch.setenv(TOKEN_ENV, TOKEN)
     monkeypatch.setattr("sys.stdin", io.StringIO(""))  # not a terminal: --yes or refuse
     yield make
     for e in engines:
@@ -466,7 +470,7 @@ def test_create_study_sends_the_study_file_s_study_as_a_draft(
 
 
 def test_the_study_link_is_what_the_join_page_reads(env: Env) -> None:
-    link = prolific.external_url("https://study.example.org/?lang=en")
+    link = external_url("https://study.example.org/?lang=en")
     filled = (
         link.replace("{{%PROLIFIC_PID%}}", "5F00AA")
         .replace("{{%STUDY_ID%}}", "st1")
@@ -482,7 +486,7 @@ def test_the_study_link_is_what_the_join_page_reads(env: Env) -> None:
     )
     assert urlsplit(filled).query.startswith("lang=en&")
     with pytest.raises(ledger.Refused, match="already has"):
-        prolific.external_url("https://x.org/?PROLIFIC_PID=1")
+        external_url("https://x.org/?PROLIFIC_PID=1")
 
 
 def test_publish_publishes_the_draft(env: Env) -> None:
@@ -500,7 +504,7 @@ def test_publish_publishes_the_draft(env: Env) -> None:
 def test_dry_run_sends_no_request_and_writes_nothing(
     env: Env, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.delenv(prolific.TOKEN_ENV)  # not even the token is needed
+    monkeypatch.delenv(TOKEN_ENV)  # not even the token is needed
     assert run(env, "create-study", "--url", "https://s.example.org/", "--dry-run") == 0
     assert env.fake.calls == []
     assert env.rows(Posting) == []
@@ -806,7 +810,7 @@ def test_bonus_dry_run_sends_nothing(
     approved: tuple[Env, str], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     env, pid = approved
-    monkeypatch.delenv(prolific.TOKEN_ENV)
+    monkeypatch.delenv(TOKEN_ENV)
     assert run(env, "bonus", "--dry-run") == 0
     assert env.fake.calls == []
     assert env.rows(Payment) == []
@@ -870,15 +874,15 @@ def test_a_crash_after_the_pay_call_is_uncertain_on_the_next_run(
 
     monkeypatch.setattr(ledger, "mark_paid", crash)
     with env.session() as s, httpx2.Client(transport=env.fake.transport()) as http:
-        client = prolific.ProlificClient(http, token=TOKEN, base_url=API)
-        plan = prolific.plan_bonus(s, env.study)
+        client = ProlificClient(http, token=TOKEN, base_url=API)
+        plan = plan_bonus(s, env.study)
         with pytest.raises(RuntimeError):
-            prolific.bonus(s, env.study, client, plan)
+            bonus(s, env.study, client, plan)
     monkeypatch.undo()
     row = payment(env)
     assert (row.status, row.attempts, row.paid_at) == ("pending", 1, None)
     with env.session() as s:
-        plan = prolific.plan_bonus(s, env.study)
+        plan = plan_bonus(s, env.study)
     assert plan.new == []
     assert plan.resume == []
     assert [r.id for r in plan.uncertain] == [row.id]
@@ -913,7 +917,7 @@ def test_a_set_up_bonus_that_was_never_sent_is_paid_without_a_second_set_up(
     env, pid = approved
     # what a crash between the set-up's commit and the pay leaves: an id, no sent_at
     with env.session() as s, httpx2.Client(transport=env.fake.transport()) as http:
-        client = prolific.ProlificClient(http, token=TOKEN, base_url=API)
+        client = ProlificClient(http, token=TOKEN, base_url=API)
         p = s.get(Participant, pid)
         assert p is not None
         due = ledger.bonus_due(s, env.study, p, platform="prolific")
