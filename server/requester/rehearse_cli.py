@@ -19,7 +19,7 @@ from server.cli import (
     _study_option,
 )
 from server.engine.users import POPULATIONS
-from server.requester.rehearse import (
+from server.requester.rehearse_options import (
     DEFAULT_BOTS_AT_ONCE,
     DEFAULT_OVERHEAD_MINUTES,
     DEFAULT_SECONDS_PER_KEY,
@@ -139,13 +139,9 @@ def run(args: argparse.Namespace, parser: _Parser) -> int:
     from server.engine.maps import load_map
     from server.engine.users import resolve_population
     from server.engine.world import World
-    from server.requester.rehearse import (
-        PLATFORMS,
-        RehearsalError,
-        RehearsalOptions,
-        format_rehearsal,
-        rehearse,
-    )
+    from server.requester.rehearse import RehearsalError, rehearse
+    from server.requester.rehearse_options import PLATFORMS, RehearsalOptions
+    from server.requester.rehearse_report import format_rehearsal
     from server.study.config import StudyConfigError, demo_study, load_study
 
     _check_output(args.json, "--json", parser)

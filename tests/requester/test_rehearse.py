@@ -25,14 +25,10 @@ from server.bots.client import BotResult
 from server.bots.local import ROOT
 from server.cli import main
 from server.requester import rehearse as rh
-from server.requester.rehearse import (
-    RehearsalOptions,
-    assemble,
-    format_rehearsal,
-    per_round,
-    rehearsal_study,
-    wall_time,
-)
+from server.requester import rehearse_options, rehearse_report
+from server.requester.rehearse import rehearsal_study
+from server.requester.rehearse_options import RehearsalOptions
+from server.requester.rehearse_report import assemble, format_rehearsal, per_round, wall_time
 from server.study.config import StudyConfig, load_study, parse_study
 
 STUDY = """
@@ -344,7 +340,7 @@ def test_conditions_hold_rows_per_round_ascending_and_every_condition() -> None:
     out = per_round(_results(rows), study.conditions)
     assert list(out) == ["direct", "learned"]
     assert [r["round"] for r in out["learned"]] == [0, 1]
-    assert set(out["learned"][0]) == set(rh.ROUND_FIELDS)
+    assert set(out["learned"][0]) == set(rehearse_report.ROUND_FIELDS)
     assert per_round(_results([]), ["learned"]) == {"learned": []}
 
 
@@ -554,9 +550,9 @@ def test_bots_that_fail_end_the_run_with_their_errors(
 
 
 def test_options_default_to_the_documented_values() -> None:
-    assert math.isclose(rh.DEFAULT_SECONDS_PER_KEY, 0.6)
-    assert rh.DEFAULT_OVERHEAD_MINUTES == 3.0
-    assert rh.DEFAULT_BOTS_AT_ONCE == 6
+    assert math.isclose(rehearse_options.DEFAULT_SECONDS_PER_KEY, 0.6)
+    assert rehearse_options.DEFAULT_OVERHEAD_MINUTES == 3.0
+    assert rehearse_options.DEFAULT_BOTS_AT_ONCE == 6
     docs = (ROOT / "docs" / "rehearse.md").read_text()
     assert "| `--seconds-per-key S` | `0.6` |" in docs
     assert "| `--overhead-minutes M` | `3` |" in docs
