@@ -29,7 +29,6 @@ __all__ = [
     "MTURK",
     "PAID_STATUSES",
     "PROLIFIC",
-    "REJECT_RULES",
     "PlatformStatuses",
     "approvable",
     "record_decision",
@@ -53,9 +52,6 @@ LEFT_STATUSES = ("returned", "abandoned", "screened_out")
 BONUS_STATUSES = ("approved",)
 # The statuses here a platform's decision on a submission moves a participant to.
 DECISIONS = ("approved", "rejected")
-# The rules ``[review] reject`` may name (server.study.config.ReviewConfig.reject), in
-# the order :func:`reject_rule` tries them.
-REJECT_RULES = ("unknown", "screened_out", "not_completed")
 
 
 def approvable(status_here: str | None) -> bool:
@@ -65,10 +61,10 @@ def approvable(status_here: str | None) -> bool:
 
 
 def reject_rule(status_here: str | None) -> str | None:
-    """The ``[review] reject`` rule that marks a submission whose participant here has
-    ``status_here``: ``unknown`` (None: nobody here has it), ``screened_out`` (failed the
-    controls check), ``not_completed`` (never played the trials to the end); None for a
-    participant who finished."""
+    """The ``[review] reject`` rule (``server.study.config.REJECT_RULES``) that marks a
+    submission whose participant here has ``status_here``: ``unknown`` (None: nobody here
+    has it), ``screened_out`` (failed the controls check), ``not_completed`` (never played
+    the trials to the end); None for a participant who finished."""
     if status_here is None:
         return "unknown"
     if status_here == "screened_out":

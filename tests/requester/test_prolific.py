@@ -688,6 +688,28 @@ def test_reconcile_sorts_every_submission_and_participant(
     assert env.participant(ids["done"]).status == "submitted"
 
 
+def test_reconcile_apply_records_what_prolific_decided(env: Env) -> None:
+    # as MTurk's reconcile does: an auto-approval or a decision on Prolific's dashboard
+    # becomes the status here, so that bonus pays whom Prolific approved
+    seed_posting(env)
+    done = add_participant(env, "aa01", "se01", "completed")
+    refused = add_participant(env, "aa02", "se02", "submitted")
+    midway = add_participant(env, "aa03", "se03", "started")
+    env.fake.submission("st1", "se01", "aa01", "APPROVED")
+    env.fake.submission("st1", "se02", "aa02", "REJECTED")
+    env.fake.submission("st1", "se03", "aa03", "APPROVED")
+    assert run(env, "reconcile") == 0
+    assert env.participant(done).status == "completed"  # not without --apply
+    assert run(env, "reconcile", "--apply") == 0
+    assert env.fake.writes() == []  # nothing is sent to Prolific
+    approved = env.participant(done)
+    assert (approved.status, approved.submitted_at is not None) == ("approved", True)
+    assert env.participant(refused).status == "rejected"
+    assert env.participant(midway).status == "started"  # never finished here: stays
+    with env.session() as s:
+        assert [d.participant.id for d in plan_bonus(s, env.study).new] == [done]
+
+
 def test_approve_approves_those_who_finished(
     reviewed: tuple[Env, dict[str, str]], capsys: pytest.CaptureFixture[str]
 ) -> None:
