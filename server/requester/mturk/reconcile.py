@@ -1,8 +1,8 @@
 """MTurk's submitted assignments against the participant table (docs/requester.md,
 "Reconcile"): reading them (and keeping them on each HIT's ``posting`` row, the snapshot
 dry runs plan from), sorting every assignment and participant into a category, and with
-``--apply`` recording here what MTurk decided and who left. The rules are
-:mod:`server.requester.review_rules`'."""
+``--apply`` recording here what MTurk decided and who left. The rules come from
+:mod:`server.requester.review_rules`."""
 
 from __future__ import annotations
 

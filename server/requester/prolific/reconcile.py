@@ -2,7 +2,7 @@
 reading them (and keeping them on each study's ``posting`` row, the snapshot dry runs
 plan from: :class:`SnapshotClient`), sorting every submission and participant into a
 category, and with ``--apply`` recording here what Prolific decided and who left. The
-rules are :mod:`server.requester.review_rules`'."""
+rules come from :mod:`server.requester.review_rules`."""
 
 from __future__ import annotations
 
@@ -83,6 +83,9 @@ def _key(worker: Any, session_id: Any) -> tuple[str, str]:
 
 @dataclass
 class Submission:
+    """One submission as Prolific listed it (``data``), of Prolific study
+    ``prolific_study``."""
+
     prolific_study: str
     data: dict[str, Any]
 
