@@ -1,22 +1,15 @@
-// The game client's protocol state machine (static/game/protocol.js) against the rules
-// of docs/protocol.md, with a fake clock and a recorded `send`: no browser, no server.
+// The game client's protocol (static/game/protocol.js, the facade over link.js, keys.js
+// and inputlog.js) against the rules of docs/protocol.md, with a fake clock and a
+// recorded `send`: no browser, no server.
 // Run: node --test tests/js/
 
 import assert from "node:assert/strict";
 import { test } from "node:test";
 
-import {
-  BACKOFF_MAX_MS,
-  GameProtocol,
-  KEY_GAP_MS,
-  LOG_BATCH_MS,
-  LOG_RESEND_MS,
-  MAX_QUEUED_KEYS,
-  PING_QUIET_MS,
-  SUSPECT_MS,
-  STALL_MS,
-  TOO_FAST_RESEND_MS,
-} from "../../static/game/protocol.js";
+import { LOG_BATCH_MS, LOG_RESEND_MS } from "../../static/game/inputlog.js";
+import { KEY_GAP_MS, MAX_QUEUED_KEYS, TOO_FAST_RESEND_MS } from "../../static/game/keys.js";
+import { BACKOFF_MAX_MS, PING_QUIET_MS, STALL_MS, SUSPECT_MS } from "../../static/game/link.js";
+import { GameProtocol } from "../../static/game/protocol.js";
 
 const MAP = {
   name: "tiny",

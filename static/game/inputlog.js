@@ -1,0 +1,145 @@
+// The input log (docs/protocol.md, "The input log"): every game keydown, numbered per
+// episode, sent in `inputs` frames in batches and re-sent until the server answers
+// `logged`; what is not logged yet is handed to the page to keep over a reload. No DOM
+// and no timers (tests/js/inputlog.test.mjs): frames go to an injected `send`.
+
+export const LOG_BATCH_MS = 1000; // keydowns gather this long before an `inputs` frame
+export const LOG_RESEND_MS = 3000; // an `inputs` frame not `logged` by then goes again
+export const LOG_FRAME_KEYS = 32; // keydowns in one `inputs` frame (the server's limit)
+export const LOG_KEPT = 2000; // unacknowledged keydowns kept (the oldest go beyond)
+export const LOG_EPISODES = 8; // episodes whose keydown count is remembered
+export const LOG_MAX_N = 100000; // an episode's log holds keydowns 0 to this - 1 (the server's)
+export const MAX_EARLY = 50; // keydowns kept from before the first episode is known
+
+export class InputLog {
+  /**
+   * @param {object} o
+   * @param {(frame: object) => void} o.send   put an `inputs` frame on the socket
+   * @param {() => number} o.now               monotonic ms
+   * @param {(kept: {entries: object[], counts: object}) => void} [o.save] what to keep
+   *   over a reload, after every change
+   * @param {(text: string) => void} [o.warn]
+   * @param {{entries?: object[], counts?: object}} [o.saved] what a reload kept
+   */
+  constructor(o) {
+    this.send = o.send;
+    this.now = o.now;
+    this.save = o.save ?? (() => {});
+    this.warn = o.warn ?? (() => {});
+    // keydowns not yet `logged` ({episode, n, key, client_ms, repeat, outcome, reason,
+    // sentAt}), each episode's next keydown number, and keydowns pressed before any
+    // episode was known
+    const saved = o.saved ?? {};
+    this.entries = Array.isArray(saved.entries)
+      ? saved.entries.filter((e) => e && typeof e.episode === "string").map((e) => ({ ...e, sentAt: null }))
+      : [];
+    this.counts = new Map(Object.entries(saved.counts ?? {}).filter(([, v]) => Number.isInteger(v)));
+    this.early = [];
+    this.dueAt = this.entries.length ? 0 : null; // when flush() has something to send
+  }
+
+  /** Start `episode`'s keydown numbers at `from` at least (the state's `presses`). */
+  countFrom(episode, from) {
+    if ((this.counts.get(episode) ?? 0) < from) this.counts.set(episode, from);
+  }
+
+  /** The keydowns pressed before any episode was known belong to `episode`. */
+  adopt(episode) {
+    for (const e of this.early.splice(0)) {
+      this.record(episode, e.key, e.repeat, e.outcome, e.reason, e.client_ms);
+    }
+  }
+
+  /**
+   * Log a keydown under `episode`; returns its number, or null (no episode known yet:
+   * kept aside for adopt(); or beyond the LOG_MAX_N the server stores: not logged).
+   */
+  record(episode, key, repeat, outcome, reason, clientMs) {
+    const entry = { key, client_ms: clientMs, repeat: Boolean(repeat), outcome, reason };
+    if (typeof episode !== "string") {
+      if (this.early.length < MAX_EARLY) this.early.push(entry);
+      return null;
+    }
+    const n = this.counts.get(episode) ?? 0;
+    this.counts.delete(episode); // re-inserted: the most recent episodes are kept
+    this.counts.set(episode, n + 1);
+    while (this.counts.size > LOG_EPISODES) this.counts.delete(this.counts.keys().next().value);
+    if (n >= LOG_MAX_N) return null;
+    this.entries.push({ episode, n, ...entry, sentAt: null });
+    if (this.entries.length > LOG_KEPT) {
+      this.entries.splice(0, this.entries.length - LOG_KEPT);
+      this.warn(`input log: more than ${LOG_KEPT} keydowns unacknowledged; the oldest dropped`);
+    }
+    const batch = this.now() + LOG_BATCH_MS; // (a later re-send time is moved up)
+    if (this.dueAt === null || this.dueAt > batch) this.dueAt = batch;
+    this.keep();
+    return n;
+  }
+
+  /** Every unacknowledged keydown goes again now (a new connection's state). */
+  resendAll(open) {
+    for (const e of this.entries) e.sentAt = null;
+    this.flush(open, true);
+  }
+
+  /**
+   * On an `open` socket, send the keydowns due (`all`: also those whose batch window is
+   * still open) in `inputs` frames of consecutive numbers of one episode; then set when
+   * the next batch or re-send is due (0 when closed: as soon as a socket has its state).
+   */
+  flush(open, all = false) {
+    const t = this.now();
+    if (open && (all || (this.dueAt !== null && t >= this.dueAt))) {
+      const due = this.entries.filter((e) => e.sentAt === null || t - e.sentAt >= LOG_RESEND_MS);
+      let i = 0;
+      while (i < due.length) {
+        const run = [due[i]];
+        while (
+          i + run.length < due.length &&
+          run.length < LOG_FRAME_KEYS &&
+          due[i + run.length].episode === run[0].episode &&
+          due[i + run.length].n === run[run.length - 1].n + 1
+        ) {
+          run.push(due[i + run.length]);
+        }
+        i += run.length;
+        this.send({
+          type: "inputs",
+          episode: run[0].episode,
+          first: run[0].n,
+          keys: run.map(({ key, client_ms, repeat, outcome, reason }) => ({
+            key,
+            client_ms,
+            repeat,
+            outcome,
+            reason,
+          })),
+        });
+        for (const e of run) e.sentAt = t;
+      }
+    }
+    const waiting = this.entries.filter((e) => e.sentAt === null).length;
+    const oldest = this.entries.reduce((m, e) => (e.sentAt === null ? m : Math.min(m, e.sentAt)), Infinity);
+    if (waiting) this.dueAt = open ? t + LOG_BATCH_MS : 0;
+    else this.dueAt = Number.isFinite(oldest) ? oldest + LOG_RESEND_MS : null;
+  }
+
+  /** `logged`: the server stored keydowns `first` to `last` of `episode`. */
+  onLogged(msg, open) {
+    if (!Number.isInteger(msg.first) || !Number.isInteger(msg.last)) return;
+    const before = this.entries.length;
+    this.entries = this.entries.filter(
+      (e) => !(e.episode === msg.episode && e.n >= msg.first && e.n <= msg.last),
+    );
+    if (this.entries.length !== before) {
+      this.keep();
+      this.flush(open); // the next re-send time
+    }
+  }
+
+  /** Hand the page what it keeps over a reload: the unacknowledged keydowns, the counts. */
+  keep() {
+    const entries = this.entries.map(({ sentAt, ...e }) => e);
+    this.save({ entries, counts: Object.fromEntries(this.counts) });
+  }
+}

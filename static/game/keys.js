@@ -1,0 +1,279 @@
+// The key queue (docs/protocol.md, "Keys"; docs/game.md, "Keys"): the keys of the
+// episode on screen, numbered, sent in order, kept until acknowledged and re-sent after a
+// reconnect or a refusal; one key in flight and at most MAX_QUEUED_KEYS waiting. It also
+// holds the episode's view (the last `state` with the steps shown since), since a state
+// is read against the keys still pending. No DOM and no timers (tests/js/keys.test.mjs):
+// the frames go to an injected `send`, and `linked()` says whether keys may flow.
+
+/** The five keys, in the engine's order (server/study/protocol.py KEYS). */
+export const KEYS = Object.freeze(["left", "right", "up", "down", "rotate"]);
+
+export const TOO_FAST_RESEND_MS = 60; // the server's min_key_interval_ms is 30 by default
+export const RATE_LIMITED_RESEND_MS = 1000; // the socket's frame budget refills per second
+export const KEY_GAP_MS = 40; // between re-sent keys: each is a fresh key to the server
+// The key policy (docs/game.md, "Keys"): one key in flight, at most this many waiting
+export const MAX_QUEUED_KEYS = 3;
+
+export class KeyQueue {
+  /**
+   * @param {object} o
+   * @param {(frame: object) => void} o.send  put a `key` frame on the socket
+   * @param {() => number} o.now              monotonic ms
+   * @param {() => number} [o.wallMs]         wall-clock ms for client_ms
+   * @param {() => boolean} o.linked          a socket has its state: keys may go out
+   * @param {string|null} [o.episode]         the episode this page played before a reload
+   * @param {number} [o.lastAck]              its last acknowledged seq
+   */
+  constructor(o) {
+    this.send = o.send;
+    this.now = o.now;
+    this.wallMs = o.wallMs ?? o.now;
+    this.linked = o.linked;
+
+    this.episode = o.episode ?? null; // the episode being played (from the last state)
+    this.acked = this.episode === null ? -1 : (o.lastAck ?? -1); // of this.episode
+    this.view = null; // the state as shown: the last `state` with the steps shown since
+    this.shown = -1; // the highest seq of this.episode whose effect is in this.view
+    this.nextSeq = 0;
+    this.pending = []; // {episode, seq, key, client_ms, press, stepped, dueAt}: not yet acked
+    this.queue = []; // {key, press}: keys pressed while busy, sent in order (MAX_QUEUED_KEYS)
+    this.resync = false; // a write failed: keys wait for the state that follows
+    this.viewBusy = false; // the page is animating or holding: no fresh key goes out
+  }
+
+  // --- frames from the server ------------------------------------------------------------
+
+  /**
+   * A `state` (not the finished one): the view, the episode and the pending keys it
+   * covers. Returns how the page shows it: `jump` (drawn as it is, not animated on from
+   * the view) and `newEpisode`. The keys still pending go again with resend().
+   */
+  onState(msg) {
+    this.resync = false;
+    const newEpisode = msg.episode !== this.episode;
+    if (newEpisode) {
+      // the keys of another trial never go into this one, not even renumbered
+      this.pending = this.pending.filter((k) => k.episode === msg.episode);
+      this.queue = [];
+      this.episode = msg.episode;
+      this.shown = -1;
+    }
+    const acked = Number.isInteger(msg.acked) ? msg.acked : -1;
+    this.acked = acked;
+    this.pending = this.pending.filter((k) => k.episode === this.episode && k.seq > acked);
+    const contiguous = this.pending.every((k, i) => k.seq === acked + 1 + i);
+    if (!contiguous) {
+      // a key went missing (refused and dropped): number what is left after `acked`
+      this.pending.forEach((k, i) => {
+        k.seq = acked + 1 + i;
+      });
+    }
+    const t = msg.t;
+    const covered = this.pending.filter((k) => k.seq >= t && k.seq <= this.shown).length;
+    const jump = newEpisode || !contiguous || this.shown <= t - 1 || covered !== this.shown - t + 1;
+    if (jump) {
+      this.view = { ...msg };
+      this.shown = t - 1;
+      for (const k of this.pending) k.stepped = k.seq <= this.shown;
+    } else {
+      // the steps shown since are re-sent and will come back the same (the engine is
+      // deterministic): keep showing them
+      const { x, y, mode, done } = this.view;
+      this.view = { ...msg, x, y, mode, done, t: this.shown + 1 };
+    }
+    const last = this.pending.length ? this.pending[this.pending.length - 1].seq : -1;
+    this.nextSeq = Math.max(t, last + 1);
+    if (this.view.done) this.queue = [];
+    return { jump, newEpisode };
+  }
+
+  /** The `state` with `finished: true`: no more keys. */
+  finish(msg) {
+    this.resync = false;
+    this.pending = [];
+    this.queue = [];
+    this.view = { ...msg };
+  }
+
+  /** Every pending key after `acked` goes again, in order (after a state). */
+  resend() {
+    this.schedule(this.acked + 1, this.now());
+  }
+
+  /**
+   * A `step`: `other` (not of this episode: ignored), `again` (a re-sent key's, already
+   * shown) or `new` (to show: the view moved on).
+   */
+  onStep(msg) {
+    if (msg.episode !== this.episode || !Number.isInteger(msg.seq)) return "other";
+    const k = this.pending.find((p) => p.seq === msg.seq);
+    if (k) k.stepped = true;
+    if (msg.seq <= this.shown) return "again";
+    this.shown = msg.seq;
+    const { x, y, mode, done } = msg;
+    this.view = { ...this.view, x, y, mode, done, t: msg.seq + 1 };
+    if (msg.done) this.queue = []; // keys pressed for a trial that is over
+    return "new";
+  }
+
+  /**
+   * An `ack`: `stored` (a pending key was dropped), `advanced` (this episode's acked
+   * moved on); null for an ack without a seq.
+   */
+  onAck(msg) {
+    if (!Number.isInteger(msg.seq)) return null;
+    const before = this.pending.length;
+    this.pending = this.pending.filter((k) => !(k.episode === msg.episode && k.seq <= msg.seq));
+    const advanced = msg.episode === this.episode && msg.seq > this.acked;
+    if (advanced) this.acked = msg.seq;
+    return { stored: this.pending.length < before, advanced };
+  }
+
+  /** The pending key of this episode an error names (its `episode` and `seq`), if any. */
+  keyOf(msg) {
+    const mine = msg.episode === undefined || msg.episode === null || msg.episode === this.episode;
+    return mine && Number.isInteger(msg.seq) ? this.findKey(msg.seq) : undefined;
+  }
+
+  /** The oldest key of this episode whose step has not come back. */
+  oldestUnanswered() {
+    return this.pending.find((p) => p.episode === this.episode && !p.stepped);
+  }
+
+  /**
+   * `seq_gap`: the server expects `expected`; re-send from there. False when that key is
+   * gone here: the keys then wait (resync) for the state a new hello brings.
+   */
+  resendFrom(expected) {
+    const from = this.findKey(expected);
+    if (from) {
+      // already scheduled (after a too_fast, say): the later ones follow it; else now
+      this.schedule(expected, from.dueAt ?? this.now());
+      return true;
+    }
+    this.resync = true;
+    return false;
+  }
+
+  findKey(seq) {
+    return this.pending.find((p) => p.episode === this.episode && p.seq === seq);
+  }
+
+  /** A key the server refused for good: never re-sent. */
+  drop(key) {
+    this.pending = this.pending.filter((p) => p !== key);
+    this.pump();
+  }
+
+  /** The socket is gone: nothing is re-sent until the next state. */
+  unschedule() {
+    for (const k of this.pending) k.dueAt = null;
+  }
+
+  // --- keys pressed --------------------------------------------------------------------------
+
+  /**
+   * [outcome, reason] of a fresh keydown now (docs/data.md, `keydown`): `sent`, `queued`
+   * (`moving`, or `offline` when the link is down or `suspect`) or `ignored`.
+   */
+  decide(repeat, suspect = false) {
+    if (this.view === null) return ["ignored", "not_started"];
+    if (this.view.done) return ["ignored", "trial_over"];
+    if (!this.busy() && this.queue.length === 0) return ["sent", null];
+    if (repeat) return ["ignored", "repeat"]; // holding a key never piles up moves
+    if (this.queue.length >= MAX_QUEUED_KEYS) return ["ignored", "queue_full"];
+    const offline = !this.linked() || suspect || this.resync;
+    return ["queued", offline ? "offline" : "moving"];
+  }
+
+  /** Carry out a decision: `sent` numbers and sends the key, `queued` keeps it waiting. */
+  take(outcome, key, press = null) {
+    if (outcome === "queued") this.queue.push({ key, press });
+    else if (outcome === "sent") this.pressNow(key, press);
+  }
+
+  /** A fresh key cannot go out now: not linked, a key in flight, or the page is busy. */
+  busy() {
+    return (
+      !this.linked() ||
+      this.resync ||
+      this.view === null ||
+      this.view.done ||
+      this.viewBusy ||
+      this.inFlight()
+    );
+  }
+
+  /** A key of this episode was sent and its step has not come back. */
+  inFlight() {
+    return this.pending.some((k) => k.episode === this.episode && !k.stepped);
+  }
+
+  /** A key pressed now would be sent at once. */
+  ready() {
+    return !this.busy() && this.queue.length === 0;
+  }
+
+  pressNow(key, press = null) {
+    const k = {
+      episode: this.episode,
+      seq: this.nextSeq,
+      key,
+      client_ms: this.wallMs(),
+      press,
+      stepped: false,
+      dueAt: null,
+    };
+    this.nextSeq += 1;
+    this.pending.push(k);
+    this.schedule(k.seq, this.now());
+  }
+
+  /** After an answer or the page's animation: the queued key, if it may go now. */
+  pump() {
+    if (this.queue.length === 0 || this.busy()) return;
+    if (this.view === null || this.view.done) {
+      this.queue = [];
+      return;
+    }
+    const { key, press } = this.queue.shift();
+    this.pressNow(key, press);
+  }
+
+  /**
+   * (Re-)send every pending key of this episode from `fromSeq` on, in order, the first at
+   * `at` and each later one KEY_GAP_MS after the one before (each is fresh to the server,
+   * whose min_key_interval_ms would refuse them back to back).
+   */
+  schedule(fromSeq, at) {
+    let due = at;
+    const prior = this.pending.filter((k) => k.seq < fromSeq && k.dueAt !== null);
+    if (prior.length) due = Math.max(due, prior[prior.length - 1].dueAt + KEY_GAP_MS);
+    for (const k of this.pending) {
+      if (k.episode !== this.episode || k.seq < fromSeq) continue;
+      k.dueAt = due;
+      due += KEY_GAP_MS;
+    }
+    this.flush();
+  }
+
+  /** Send the keys whose time has come, in seq order. */
+  flush() {
+    if (!this.linked() || this.resync) return;
+    const t = this.now();
+    for (const k of this.pending) {
+      if (k.dueAt === null) continue;
+      if (k.dueAt > t) break; // order: a later key never overtakes this one
+      k.dueAt = null;
+      const frame = { type: "key", episode: k.episode, seq: k.seq, key: k.key, client_ms: k.client_ms };
+      if (k.press !== null && k.press !== undefined) frame.press = k.press;
+      this.send(frame);
+    }
+  }
+
+  /** When a key is due to go (monotonic ms); none while the keys wait for a state. */
+  dueTimes() {
+    if (this.resync) return [];
+    return this.pending.filter((k) => k.dueAt !== null).map((k) => k.dueAt);
+  }
+}
