@@ -30,6 +30,7 @@ from pathlib import Path
 import pytest
 
 RENDER_JS = Path(__file__).resolve().parents[1] / "static" / "game" / "render.js"
+BOARD_JS = Path(__file__).resolve().parents[1] / "static" / "admin" / "board.js"
 MIN_CONTRAST = 3.0
 
 RGB = tuple[float, float, float]  # sRGB, each in [0, 1]
@@ -420,6 +421,28 @@ def test_a_colour_changed_to_a_failing_one_is_caught() -> None:
     assert p.outline.rgb == p.wall.rgb
     failing = "\n".join(_failing(checked_pairs(p), "normal"))
     assert re.search(r"robot vs wall: \d\.\d\d:1 \(body", failing), failing
+
+
+_COLOUR_LITERAL = re.compile(r"#[0-9a-fA-F]{3,8}\b|rgba?\([^)]*\)")
+
+
+def test_the_replay_board_paints_with_the_games_palette() -> None:
+    """static/admin/board.js draws through render.js's drawScene and writes no colour of
+    its own but its MARKS (the start cell, the path), none of which is a colour the game
+    paints: so the replay checked here is the palette checked above (the old board kept
+    a copy of the drawing with the old greens and blues)."""
+    src = BOARD_JS.read_text()
+    imported = re.search(r'import \{([^}]*)\} from "\.\./game/render\.js";', src)
+    assert imported, "board.js does not import the game's renderer"
+    assert "drawScene" in imported.group(1).split(", ")
+    assert re.search(r"\bdrawScene\(this\.ctx,", src), "board.js does not draw with drawScene"
+    marks = re.search(r"export const MARKS = Object\.freeze\(\{(.*?)\}\);", src, re.S)
+    assert marks, "board.js has no `export const MARKS = Object.freeze({...})`"
+    outside = src[: marks.start()] + src[marks.end() :]
+    assert not _COLOUR_LITERAL.findall(outside), "board.js paints a colour outside MARKS"
+    game = {c.lower() for c in _colours(RENDER_JS.read_text()).values()}
+    for name, colour in re.findall(r'(\w+):\s*"([^"]+)"', marks.group(1)):
+        assert colour.lower() not in game, f"the board's {name} mark looks like the game's {colour}"
 
 
 def test_the_simulation_is_the_matrices_in_linear_rgb() -> None:

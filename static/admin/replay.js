@@ -2,12 +2,14 @@
 //
 // Frame 0 is the start (before the first key); frame k shows the board after step k
 // (the k-th key) and that step's key, effect, the assistant's choice and its
-// q_keep/q_switch, and the belief after it. Stepping forward animates the step as the
-// game did (the move, the participant's own rotation, then the system's switch);
-// stepping back, the slider, Home and End jump.
+// q_keep/q_switch, and the belief after it. Stepping forward animates the step with the
+// game's own plan (static/game/animation.js: the move, the participant's own rotation,
+// then the system's switch, a blocked move's shake, the switch's halo) on a clock run at
+// the chosen speed; stepping back, the slider, Home and End jump.
 
+import { angleOf, planStep, poseAt as plannedPose } from "../game/animation.js";
 import { getJSON } from "./api.js";
-import { Board, angleOf, modeName } from "./board.js";
+import { Board } from "./board.js";
 import { dash, el, num, setText, shortId, showError, when } from "./dom.js";
 
 const KEYS = ["left", "right", "up", "down", "rotate"];
@@ -20,11 +22,6 @@ const EFFECT_LABEL = {
   blocked: "blocked (wall or edge)",
   rotated: "rotated",
 };
-// the game's timings (static/game/animation.js), at speed 1
-const FAST_MS = 140;
-const SLOW_MS = 3 * FAST_MS;
-const ROTATE_MS = 160;
-const SWITCH_MS = 550;
 const PAUSE_MS = 260; // between two steps while playing
 
 const root = document.getElementById("replay");
@@ -38,12 +35,13 @@ let steps = [];
 let board = null;
 let frame = 0;
 let playing = false;
-let anim = null; // {start, from, to, step, moveMs, rotateMs, switchMs}
+let anim = null; // {plan (animation.js planStep, from 0), since (performance.now()), speed}
 let nextTimer = null;
 
 const named = (list, v) => (typeof v === "number" ? (list[v] ?? String(v)) : String(v));
 const speed = () => Number(speedSelect.value) || 1;
 const poseOf = (p) => ({ x: p[0], y: p[1], angle: angleOf(p[2]) });
+const modeName = (mode) => (mode === "V" ? "V" : "H");
 
 function poseAt(f) {
   if (f === 0) return poseOf(steps.length ? steps[0].before : episode.map.start);
@@ -54,10 +52,6 @@ function trail(f) {
   const out = [steps.length ? steps[0].before : episode.map.start];
   for (let i = 0; i < f; i++) out.push(steps[i].after);
   return out.map((p) => [p[0], p[1]]);
-}
-
-function ease(u) {
-  return u < 0.5 ? 2 * u * u : 1 - (-2 * u + 2) ** 2 / 2;
 }
 
 // --- the panel -------------------------------------------------------------------
@@ -153,39 +147,29 @@ function drawStill() {
   });
 }
 
-function animatedPose(t) {
-  const a = anim;
-  let u = t - a.start;
-  if (u < a.moveMs) {
-    const k = ease(u / a.moveMs);
-    return { x: a.from.x + (a.mid.x - a.from.x) * k, y: a.from.y + (a.mid.y - a.from.y) * k, angle: a.from.angle };
-  }
-  u -= a.moveMs;
-  if (u < a.rotateMs) {
-    const k = ease(u / a.rotateMs);
-    return { x: a.mid.x, y: a.mid.y, angle: a.from.angle + (a.mid.angle - a.from.angle) * k };
-  }
-  u -= a.rotateMs;
-  if (u < a.switchMs) {
-    const k = ease(u / a.switchMs);
-    return { x: a.mid.x, y: a.mid.y, angle: a.mid.angle + (a.to.angle - a.mid.angle) * k };
-  }
-  return a.to;
+/** The replay's clock for the step animating: ms since it began, at the chosen speed. */
+function animClock() {
+  return (performance.now() - anim.since) * anim.speed;
 }
 
 function tick() {
   if (!anim) return;
-  const t = performance.now();
-  const total = anim.moveMs + anim.rotateMs + anim.switchMs;
-  if (t - anim.start >= total) {
+  const t = animClock();
+  const { plan } = anim;
+  // over when the robot rests and a blocked move's shake and the switch's halo are done
+  if (t >= Math.max(plan.end, plan.shakeUntil, plan.flashUntil)) {
     anim = null;
     root.dataset.animating = "0";
     drawStill();
     if (playing) nextTimer = setTimeout(advance, PAUSE_MS / speed());
     return;
   }
-  const inSwitch = t - anim.start >= anim.moveMs + anim.rotateMs && anim.switchMs > 0;
-  board.draw(animatedPose(t), { trail: trail(frame - 1), flash: inSwitch });
+  board.draw(plannedPose(plan, t), {
+    trail: trail(frame - 1),
+    t,
+    shakeUntil: plan.shakeUntil,
+    flashUntil: plan.flashUntil,
+  });
   requestAnimationFrame(tick);
 }
 
@@ -209,21 +193,18 @@ function goTo(f, animate = false) {
     return;
   }
   const s = steps[f - 1];
-  const from = poseOf(s.before);
-  const mid = poseOf(s.after_input);
-  const to = poseOf(s.after);
-  const rows = board.rows;
-  const moved = from.x !== mid.x || from.y !== mid.y;
-  const slow = (rows[mid.y] ?? "")[mid.x] === "~";
-  const k = speed();
+  // the step as the game's `step` frame had it: the pose after it, its effect and action
+  const frameOf = {
+    effect: named(EFFECTS, s.effect),
+    action: named(ACTIONS, s.action),
+    x: s.after[0],
+    y: s.after[1],
+    mode: s.after[2],
+  };
   anim = {
-    start: performance.now(),
-    from,
-    mid,
-    to,
-    moveMs: moved ? (slow ? SLOW_MS : FAST_MS) / k : 0,
-    rotateMs: mid.angle !== from.angle ? ROTATE_MS / k : 0,
-    switchMs: to.angle !== mid.angle ? SWITCH_MS / k : 0,
+    plan: planStep(poseOf(s.before), s.before[2], frameOf, board.rows, 0),
+    since: performance.now(),
+    speed: speed(),
   };
   root.dataset.animating = "1";
   requestAnimationFrame(tick);

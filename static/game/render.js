@@ -1,6 +1,8 @@
 // The game's canvas drawing (docs/game.md, "The game screen"): the grid, the goals, the
 // robot. Pure drawing on a 2D context from a plain scene object; it keeps no state and
-// listens to nothing, so the controller decides what to draw and when.
+// listens to nothing, so the caller decides what to draw and when: the game's
+// controller, and the researcher's replay board (static/admin/board.js), which draws
+// the same scene with its own marks on it, so a replay shows what the worker saw.
 
 export const COLOURS = Object.freeze({
   fast: "#ffffff",
@@ -71,10 +73,15 @@ export function fitCanvas(canvas, ctx, map, cell, dpr = 1) {
  * @param {number} scene.shakeUntil
  * @param {number} scene.flashUntil
  * @param {boolean} [scene.still]  prefers-reduced-motion: no shake, a steady halo
+ * @param {string} [scene.label]   the own goal's label (default "your goal")
+ * @param {(ctx: CanvasRenderingContext2D, scene: object) => void} [scene.marks] a
+ *   caller's own marks (the replay's start cell and path), drawn over the cells and
+ *   under the goals and the robot
  */
 export function drawScene(ctx, scene) {
   ctx.clearRect(0, 0, ctx.canvas.width, ctx.canvas.height);
   drawCells(ctx, scene);
+  if (scene.marks) scene.marks(ctx, scene);
   drawGoals(ctx, scene);
   drawRobot(ctx, scene);
   drawGoalLabel(ctx, scene);
@@ -189,11 +196,13 @@ function drawRobot(ctx, { pose, cell: c, t, shakeUntil, flashUntil, still = fals
   ctx.restore();
 }
 
-/** "your goal", drawn last so that nothing covers it; below the cell on the top row. */
-function drawGoalLabel(ctx, { map, goal, cell: c }) {
+/**
+ * "your goal" (or the scene's label), drawn last so that nothing covers it; below the
+ * cell on the top row.
+ */
+function drawGoalLabel(ctx, { map, goal, cell: c, label = "your goal" }) {
   const own = map.goals[goal];
   if (!own) return;
-  const label = "your goal";
   ctx.font = `700 ${Math.max(11, Math.round(c * 0.22))}px system-ui, sans-serif`;
   const w = ctx.measureText(label).width + 10;
   const h = Math.max(16, Math.min(26, Math.round(c * 0.3)));
