@@ -1,14 +1,16 @@
 // The participant's flow on the study page (docs/game.md): join, consent, instructions,
 // the game (game.js), the survey, and the end (a form POSTed to MTurk, or a Prolific
-// completion code). The page's template hands over the launch parameters and the study
-// in a JSON script tag; the session token lives in sessionStorage, keyed by assignment,
-// so a reload resumes where the participant was.
+// completion code). The page's template hands over the launch parameters, the study and
+// the server's limits (`limits`: never copied here) in a JSON script tag; the session
+// token lives in sessionStorage, keyed by assignment, so a reload resumes where the
+// participant was.
 
 import { Game } from "./game.js";
 
 const page = JSON.parse(document.getElementById("page-data").textContent);
 const launch = page.launch;
 const study = page.study;
+const limits = page.limits;
 const storeKey = `assistlab:${study.id}:${launch.assignment_id}`;
 // how a worker withdraws, in the words of the platform they came from
 const RETURN_IT = {
@@ -142,7 +144,7 @@ function workerKey() {
 function resumeKeys() {
   try {
     const keys = JSON.parse(localStorage.getItem(workerKey()) ?? "[]");
-    return Array.isArray(keys) ? keys.filter((k) => typeof k === "string").slice(-16) : [];
+    return Array.isArray(keys) ? keys.filter((k) => typeof k === "string").slice(-limits.max_resume_keys) : [];
   } catch {
     return []; // storage off or unreadable: the join goes without proof
   }
@@ -153,7 +155,7 @@ function keepResumeKey(key) {
   try {
     const keys = resumeKeys().filter((k) => k !== key);
     keys.push(key);
-    localStorage.setItem(workerKey(), JSON.stringify(keys.slice(-16)));
+    localStorage.setItem(workerKey(), JSON.stringify(keys.slice(-limits.max_resume_keys)));
   } catch {
     // storage off: a reload still resumes from sessionStorage's token
   }
@@ -195,7 +197,7 @@ async function join(extraKey) {
       assignment_id: launch.assignment_id,
       hit_id: launch.hit_id,
       external_session_id: launch.external_session_id,
-      resume_keys: keys.slice(-15),
+      resume_keys: keys.slice(-(limits.max_resume_keys - 1)),
       new_key: proposedKey(),
     },
   });
@@ -391,6 +393,7 @@ function startGame(resumed) {
     canvas: $("game-canvas"),
     token,
     practiceTrials: study.practice_trials,
+    minKeyIntervalMs: limits.min_key_interval_ms,
     onCounter: (text) => {
       $("trial-counter").textContent = text;
     },
@@ -506,7 +509,7 @@ function textItem(item) {
   area.id = `survey-${item.id}`;
   area.name = item.id;
   area.rows = 4;
-  area.maxLength = 2000;
+  area.maxLength = limits.max_answer_chars;
   wrap.append(label, document.createElement("br"), area);
   return wrap;
 }

@@ -41,6 +41,7 @@ _409: Responses = {409: {"description": "not now: the participant's status does 
 _404: Responses = {404: {"description": "the study has this turned off"}}
 
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
+MAX_ANSWER_CHARS = 2000  # a text answer of the survey (the page's textarea is told it)
 # Only MTurk's own hosts may receive the final form (turkSubmitTo comes from the query
 # string, so anything else would let a link post a worker's assignment elsewhere).
 MTURK_HOSTS = ("www.mturk.com", "workersandbox.mturk.com")
@@ -67,7 +68,9 @@ class JoinRequest(BaseModel):
     assignment_id: str = Field(min_length=1, max_length=64)
     hit_id: str | None = Field(default=None, max_length=64)
     external_session_id: str | None = Field(default=None, max_length=64)
-    resume_keys: list[Annotated[str, Field(max_length=64)]] = Field(default=[], max_length=16)
+    resume_keys: list[Annotated[str, Field(max_length=64)]] = Field(
+        default=[], max_length=identity.MAX_KEYS
+    )
     """The resume keys this browser holds for the worker id (from earlier joins' answers,
     or a recovery code): the proof a join again needs (docs/participants.md)."""
     new_key: str | None = Field(default=None, max_length=64)
@@ -310,8 +313,8 @@ def _check_answers(
             scale = item.scale or 7
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= scale:
                 raise HTTPException(422, f"{key}: a rating from 1 to {scale}, got {value!r}")
-        elif len(str(value)) > 2000:
-            raise HTTPException(422, f"{key}: at most 2000 characters")
+        elif len(str(value)) > MAX_ANSWER_CHARS:
+            raise HTTPException(422, f"{key}: at most {MAX_ANSWER_CHARS} characters")
         out[key] = str(value)
     missing = sorted(i for i, item in asked.items() if item.kind == "likert" and i not in out)
     if missing:

@@ -16,8 +16,9 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 
-from server.deps import StudyDep, TemplatesDep
-from server.study.api import PREVIEW_ASSIGNMENT
+from server.deps import SettingsDep, StudyDep, TemplatesDep
+from server.study.api import MAX_ANSWER_CHARS, PREVIEW_ASSIGNMENT
+from server.study.identity import MAX_KEYS
 
 router = APIRouter()
 
@@ -82,8 +83,12 @@ def launch_params(query: dict[str, str]) -> dict[str, Any]:
     response_class=HTMLResponse,
     responses={400: {"description": "ids missing or too long: a page that names them"}},
 )
-def study_page(request: Request, study: StudyDep, templates: TemplatesDep) -> HTMLResponse:
-    """The study page; 400 with a page naming the parameters when ids are missing."""
+def study_page(
+    request: Request, study: StudyDep, settings: SettingsDep, templates: TemplatesDep
+) -> HTMLResponse:
+    """The study page; 400 with a page naming the parameters when ids are missing. Its
+    data carries the server's limits that the page's scripts follow (``limits``), so that
+    each is set in one place."""
     launch = launch_params(dict(request.query_params))
     launch.setdefault("preview", False)
     too_long = [
@@ -106,6 +111,11 @@ def study_page(request: Request, study: StudyDep, templates: TemplatesDep) -> HT
                 "refresh_policy": study.refresh_policy,
                 "payment": study.payment.model_dump(),
                 "attention": study.attention.model_dump(),
+            },
+            "limits": {
+                "min_key_interval_ms": settings.min_key_interval_ms,
+                "max_resume_keys": MAX_KEYS,
+                "max_answer_chars": MAX_ANSWER_CHARS,
             },
         },
     }

@@ -60,6 +60,8 @@ export class Game {
    * @param {HTMLCanvasElement} options.canvas
    * @param {string} options.token       the participant's session token
    * @param {number} options.practiceTrials
+   * @param {number} [options.minKeyIntervalMs]  the server's min_key_interval_ms (the
+   *   page data's `limits`): the re-sent keys' spacing follows it
    * @param {(text: string) => void} [options.onCounter]
    * @param {(text: string) => void} [options.onCue]
    * @param {(text: string) => void} [options.onStatus]
@@ -109,6 +111,7 @@ export class Game {
       wallMs: () => Date.now(),
       episode: saved.episode,
       lastAck: saved.acked,
+      minKeyIntervalMs: options.minKeyIntervalMs,
       log: this.loadLog(),
       reload: true, // a new Game is a (re)loaded page
       hooks: {

@@ -8,9 +8,14 @@
 /** The five keys, in the engine's order (server/study/protocol.py KEYS). */
 export const KEYS = Object.freeze(["left", "right", "up", "down", "rotate"]);
 
-export const TOO_FAST_RESEND_MS = 60; // the server's min_key_interval_ms is 30 by default
+// The server refuses keys closer than its min_key_interval_ms (30 ms by default, a
+// setting the page is told: the page data's `limits`). A refused key goes again after
+// twice that, and re-sent keys are spaced by it and 10 ms more, so each is a fresh key
+// to the server; never less than these, the values at the default (tests/test_js_limits.py
+// ties them to the server's default).
+export const TOO_FAST_RESEND_MS = 60;
+export const KEY_GAP_MS = 40;
 export const RATE_LIMITED_RESEND_MS = 1000; // the socket's frame budget refills per second
-export const KEY_GAP_MS = 40; // between re-sent keys: each is a fresh key to the server
 // The key policy (docs/game.md, "Keys"): one key in flight, at most this many waiting
 export const MAX_QUEUED_KEYS = 3;
 
@@ -23,12 +28,16 @@ export class KeyQueue {
    * @param {() => boolean} o.linked          a socket has its state: keys may go out
    * @param {string|null} [o.episode]         the episode this page played before a reload
    * @param {number} [o.lastAck]              its last acknowledged seq
+   * @param {number} [o.minKeyIntervalMs]     the server's min_key_interval_ms, if known
    */
   constructor(o) {
     this.send = o.send;
     this.now = o.now;
     this.wallMs = o.wallMs ?? o.now;
     this.linked = o.linked;
+    const interval = Number.isFinite(o.minKeyIntervalMs) ? o.minKeyIntervalMs : 0;
+    this.keyGapMs = Math.max(KEY_GAP_MS, interval + 10);
+    this.tooFastResendMs = Math.max(TOO_FAST_RESEND_MS, 2 * interval);
 
     this.episode = o.episode ?? null; // the episode being played (from the last state)
     this.acked = this.episode === null ? -1 : (o.lastAck ?? -1); // of this.episode
@@ -242,17 +251,17 @@ export class KeyQueue {
 
   /**
    * (Re-)send every pending key of this episode from `fromSeq` on, in order, the first at
-   * `at` and each later one KEY_GAP_MS after the one before (each is fresh to the server,
+   * `at` and each later one keyGapMs after the one before (each is fresh to the server,
    * whose min_key_interval_ms would refuse them back to back).
    */
   schedule(fromSeq, at) {
     let due = at;
     const prior = this.pending.filter((k) => k.seq < fromSeq && k.dueAt !== null);
-    if (prior.length) due = Math.max(due, prior[prior.length - 1].dueAt + KEY_GAP_MS);
+    if (prior.length) due = Math.max(due, prior[prior.length - 1].dueAt + this.keyGapMs);
     for (const k of this.pending) {
       if (k.episode !== this.episode || k.seq < fromSeq) continue;
       k.dueAt = due;
-      due += KEY_GAP_MS;
+      due += this.keyGapMs;
     }
     this.flush();
   }

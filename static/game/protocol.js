@@ -19,7 +19,7 @@
 // (`hooks.link`) are listed in link.js.
 
 import { InputLog } from "./inputlog.js";
-import { KEYS, KeyQueue, RATE_LIMITED_RESEND_MS, TOO_FAST_RESEND_MS } from "./keys.js";
+import { KEYS, KeyQueue, RATE_LIMITED_RESEND_MS } from "./keys.js";
 import { Link } from "./link.js";
 
 export class GameProtocol {
@@ -32,6 +32,7 @@ export class GameProtocol {
    * @param {() => number} [o.random]        in [0, 1): the backoff's jitter
    * @param {string|null} [o.episode]        the episode this page played before a reload
    * @param {number} [o.lastAck]             its last acknowledged seq
+   * @param {number} [o.minKeyIntervalMs]    the server's min_key_interval_ms (keys.js)
    * @param {boolean} [o.reload]             the page was (re)loaded: true until a `state`
    * @param {{entries?: object[], counts?: object}} [o.log] the input log kept over a reload
    * @param {object} [o.hooks]
@@ -61,6 +62,7 @@ export class GameProtocol {
       linked: () => this.connection.phase === "synced",
       episode: o.episode,
       lastAck: o.lastAck,
+      minKeyIntervalMs: o.minKeyIntervalMs,
     });
     this.inputs = new InputLog({
       send: o.send,
@@ -249,7 +251,7 @@ export class GameProtocol {
     switch (msg.code) {
       case "too_fast":
         // dropped: the same key (same seq) again a little later, and the ones after it
-        if (key) this.keys.schedule(key.seq, this.now() + TOO_FAST_RESEND_MS);
+        if (key) this.keys.schedule(key.seq, this.now() + this.keys.tooFastResendMs);
         return;
       case "rate_limited": {
         // dropped: a key (named, or the oldest not answered) goes again when the budget refills

@@ -581,3 +581,17 @@ test("the first assisted trial is announced once, before any switch; practice an
   again.socket().recv(state("E3", 0, { trial: 3, trials: 4, practice: false, assisted: true }));
   assert.ok(!again.out.cue.some((t) => intro.test(t)));
 });
+
+test("the server's min_key_interval_ms (the page data's limits) paces a refused key", () => {
+  const g = makeGame(store, { minKeyIntervalMs: 100 });
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  g.press("ArrowRight");
+  ws.recv({ type: "error", code: "too_fast", message: "slow down", seq: 0, episode: "E1" });
+  advance(199);
+  assert.equal(ws.of("key").length, 1);
+  advance(1);
+  assert.equal(ws.of("key").length, 2, "again after twice the server's interval");
+});

@@ -7,7 +7,7 @@
 import assert from "node:assert/strict";
 import { test } from "node:test";
 
-import { KEY_GAP_MS, KeyQueue, MAX_QUEUED_KEYS } from "../../static/game/keys.js";
+import { KEY_GAP_MS, KeyQueue, MAX_QUEUED_KEYS, TOO_FAST_RESEND_MS } from "../../static/game/keys.js";
 
 function state(episode, t = 0, extra = {}) {
   return { type: "state", episode, t, x: t, y: 0, mode: "H", done: false, acked: t - 1, ...extra };
@@ -24,6 +24,7 @@ function harness(options = {}) {
     linked: () => line.up,
     episode: options.episode,
     lastAck: options.lastAck,
+    minKeyIntervalMs: options.minKeyIntervalMs,
   });
   return { keys, clock, sent, line, seqs: () => sent.map((f) => f.seq) };
 }
@@ -189,4 +190,20 @@ test("unschedule(): after a lost socket nothing is due until the next state", ()
   h.keys.onState(state("E1", 0));
   h.keys.resend();
   assert.deepEqual(h.seqs(), [0]);
+});
+
+test("the spacing follows the server's min_key_interval_ms, never below the defaults", () => {
+  for (const [interval, gap, resend] of [
+    [undefined, KEY_GAP_MS, TOO_FAST_RESEND_MS],
+    [0, KEY_GAP_MS, TOO_FAST_RESEND_MS],
+    [30, KEY_GAP_MS, TOO_FAST_RESEND_MS],
+    [50, 60, 100],
+  ]) {
+    const h = harness({ minKeyIntervalMs: interval, linked: false });
+    assert.deepEqual([h.keys.keyGapMs, h.keys.tooFastResendMs], [gap, resend], `interval ${interval}`);
+    h.keys.onState(state("E1", 0));
+    h.keys.pressNow("left");
+    h.keys.pressNow("right");
+    assert.deepEqual(h.keys.dueTimes(), [100, 100 + gap]);
+  }
 });

@@ -91,6 +91,7 @@ function harness(options = {}) {
     episode: options.episode ?? null,
     lastAck: options.lastAck ?? -1,
     log: options.log,
+    minKeyIntervalMs: options.minKeyIntervalMs,
     reload: options.reload ?? true,
     hooks,
   });
@@ -815,4 +816,15 @@ test("a new connection re-sends what was not logged; a state's presses raise the
   h.recv(step("E1", 0)); // the re-sent key's step is not needed: a fresh key now
   h.p.press("down");
   assert.equal(h.of("key").at(-1).press, 5, "from the server's count (another tab logged some)");
+});
+
+test("a server with a longer min_key_interval_ms: too_fast re-sends after twice it", () => {
+  const h = harness({ minKeyIntervalMs: 80 });
+  h.connect();
+  h.p.press("right");
+  h.recv({ type: "error", code: "too_fast", message: "slow down", seq: 0, episode: "E1" });
+  h.advance(159);
+  assert.equal(h.of("key").length, 1);
+  h.advance(1);
+  assert.equal(h.of("key").length, 2);
 });
