@@ -8,11 +8,11 @@
 // the chosen speed; stepping back, the slider, Home and End jump.
 
 import { angleOf, planStep, poseAt as plannedPose } from "../game/animation.js";
+import { KEYS } from "../game/keys.js";
 import { getJSON } from "./api.js";
 import { Board } from "./board.js";
 import { dash, el, num, setText, shortId, showError, when } from "./dom.js";
 
-const KEYS = ["left", "right", "up", "down", "rotate"];
 const EFFECTS = ["moved", "wrong_axis", "blocked", "rotated"];
 const ACTIONS = ["keep", "switch"];
 const KEY_LABEL = { left: "\u2190 left", right: "\u2192 right", up: "\u2191 up", down: "\u2193 down", rotate: "Space (rotate)" };
