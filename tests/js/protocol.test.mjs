@@ -1,22 +1,15 @@
-// The game client's protocol state machine (static/game/protocol.js) against the rules
-// of docs/protocol.md, with a fake clock and a recorded `send`: no browser, no server.
+// The game client's protocol (static/game/protocol.js, the facade over link.js, keys.js
+// and inputlog.js) against the rules of docs/protocol.md, with a fake clock and a
+// recorded `send`: no browser, no server.
 // Run: node --test tests/js/
 
 import assert from "node:assert/strict";
 import { test } from "node:test";
 
-import {
-  BACKOFF_MAX_MS,
-  GameProtocol,
-  KEY_GAP_MS,
-  LOG_BATCH_MS,
-  LOG_RESEND_MS,
-  MAX_QUEUED_KEYS,
-  PING_QUIET_MS,
-  SUSPECT_MS,
-  STALL_MS,
-  TOO_FAST_RESEND_MS,
-} from "../../static/game/protocol.js";
+import { LOG_BATCH_MS, LOG_RESEND_MS } from "../../static/game/inputlog.js";
+import { KEY_GAP_MS, MAX_QUEUED_KEYS, TOO_FAST_RESEND_MS } from "../../static/game/keys.js";
+import { BACKOFF_MAX_MS, PING_QUIET_MS, STALL_MS, SUSPECT_MS } from "../../static/game/link.js";
+import { GameProtocol } from "../../static/game/protocol.js";
 
 const MAP = {
   name: "tiny",
@@ -98,6 +91,7 @@ function harness(options = {}) {
     episode: options.episode ?? null,
     lastAck: options.lastAck ?? -1,
     log: options.log,
+    minKeyIntervalMs: options.minKeyIntervalMs,
     reload: options.reload ?? true,
     hooks,
   });
@@ -822,4 +816,15 @@ test("a new connection re-sends what was not logged; a state's presses raise the
   h.recv(step("E1", 0)); // the re-sent key's step is not needed: a fresh key now
   h.p.press("down");
   assert.equal(h.of("key").at(-1).press, 5, "from the server's count (another tab logged some)");
+});
+
+test("a server with a longer min_key_interval_ms: too_fast re-sends after twice it", () => {
+  const h = harness({ minKeyIntervalMs: 80 });
+  h.connect();
+  h.p.press("right");
+  h.recv({ type: "error", code: "too_fast", message: "slow down", seq: 0, episode: "E1" });
+  h.advance(159);
+  assert.equal(h.of("key").length, 1);
+  h.advance(1);
+  assert.equal(h.of("key").length, 2);
 });
