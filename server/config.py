@@ -13,7 +13,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal, Self
 
-from pydantic import AliasChoices, Field, field_validator, model_validator
+from pydantic import AliasChoices, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "ASSISTLAB_"
@@ -173,6 +173,21 @@ class Settings(BaseSettings):
     status, duration_ms, client). Paths never carry their query string
     (docs/monitoring.md)."""
 
+    # --- the commands' credentials
+    admin_token: SecretStr | None = Field(default=None, repr=False)
+    """A write-scope API token (``assistlab admin create-token --scope write``) that
+    ``assistlab export --raw-worker-ids`` uses when ``--token`` is not given."""
+
+    prolific_api_token: SecretStr | None = Field(
+        default=None,
+        repr=False,
+        validation_alias=AliasChoices(
+            "ASSISTLAB_PROLIFIC_API_TOKEN", "PROLIFIC_API_TOKEN", "prolific_api_token"
+        ),
+    )
+    """Prolific's API token, for ``assistlab prolific`` (docs/prolific.md); Prolific's
+    own name for it, ``PROLIFIC_API_TOKEN``, is accepted too."""
+
     def environ(self) -> dict[str, str]:
         """Every field as the ``ASSISTLAB_<FIELD>`` variable that gives it back: what
         ``assistlab serve --workers N`` hands its worker processes, so that each builds
@@ -181,6 +196,8 @@ class Settings(BaseSettings):
         out: dict[str, str] = {}
         for name in type(self).model_fields:
             value = getattr(self, name)
+            if isinstance(value, SecretStr):
+                value = value.get_secret_value()
             if value is not None:
                 out[f"{ENV_PREFIX}{name.upper()}"] = str(value)
         return out

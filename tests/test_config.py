@@ -120,6 +120,8 @@ def test_environ_gives_every_setting_back(monkeypatch: pytest.MonkeyPatch, tmp_p
         trainer="off",
         sqlite_synchronous="full",
         min_key_interval_ms=0,
+        admin_token="al_write",
+        prolific_api_token="prolific-token",
     )
     for name in list(os.environ):
         if name.startswith("ASSISTLAB_") or name == "DATABASE_URL":
@@ -131,3 +133,19 @@ def test_environ_gives_every_setting_back(monkeypatch: pytest.MonkeyPatch, tmp_p
     for name, value in environ.items():
         monkeypatch.setenv(name, value)
     assert Settings() == changed
+
+
+def test_the_commands_credentials_are_settings(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The tokens the commands read are settings like any other, under Prolific's own
+    variable name too, and never in a repr or a log line."""
+    monkeypatch.setenv("PROLIFIC_API_TOKEN", "from-prolific")
+    monkeypatch.setenv("ASSISTLAB_ADMIN_TOKEN", "al_abc")
+    settings = Settings()
+    assert settings.prolific_api_token is not None
+    assert settings.prolific_api_token.get_secret_value() == "from-prolific"
+    assert settings.admin_token is not None
+    assert settings.admin_token.get_secret_value() == "al_abc"
+    assert "from-prolific" not in repr(settings)
+    assert "al_abc" not in repr(settings)
+    monkeypatch.setenv("ASSISTLAB_PROLIFIC_API_TOKEN", "ours")
+    assert Settings().prolific_api_token.get_secret_value() == "ours"  # type: ignore[union-attr]

@@ -4,7 +4,6 @@ written to a directory (docs/export.md, docs/cli.md)."""
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -113,9 +112,8 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     settings, study = study_database(args, parser)
     secret_key: str | None = settings.secret_key
     if args.raw_worker_ids:
-        label = _check_write_token(
-            settings.database_url, args.token or os.environ.get(TOKEN_ENV), parser
-        )
+        configured = settings.admin_token.get_secret_value() if settings.admin_token else None
+        label = _check_write_token(settings.database_url, args.token or configured, parser)
         sys.stderr.write(f"assistlab export: raw worker ids, authorised by {label}\n")
         secret_key = None
     elif settings.secret_key == PLACEHOLDER_SECRET:

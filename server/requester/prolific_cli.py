@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -170,11 +169,14 @@ def _database(args: argparse.Namespace, parser: Parser) -> Iterator[tuple[Any, A
 
 @contextmanager
 def _client(args: argparse.Namespace) -> Iterator[Any]:
-    from server.requester.prolific.client import TOKEN_ENV, ProlificClient
+    from server.config import Settings
+    from server.requester.prolific.client import ProlificClient
 
+    secret = Settings().prolific_api_token  # the settings' one place for it
+    token = secret.get_secret_value() if secret is not None else ""
     http = http_client()
     try:
-        yield ProlificClient(http, token=os.environ.get(TOKEN_ENV, ""), base_url=args.api_url)
+        yield ProlificClient(http, token=token, base_url=args.api_url)
     finally:
         http.close()
 
