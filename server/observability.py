@@ -1,4 +1,4 @@
-"""Logs, metrics and the health check of an app process (docs/monitoring.md).
+"""Logs and metrics of an app process (docs/monitoring.md).
 
 - **Logs.** :func:`logging_config` is the ``dictConfig`` that ``assistlab serve`` hands
   to uvicorn (every worker applies it): uvicorn's loggers and the app's own
@@ -13,7 +13,9 @@
   process writes its values to files there and :func:`exposition` reads them all, so
   one scrape sees every process.
 
-The health check is server/health.py.
+The health check, which needs the database, is server/health.py: nothing here imports
+the app, the runtime or the admin side, so the writer and the game can count their
+metrics without them.
 """
 
 from __future__ import annotations
