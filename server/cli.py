@@ -787,8 +787,7 @@ def _bots(args: argparse.Namespace, parser: _Parser) -> int:
     except ValueError as exc:
         parser.error(str(exc).splitlines()[0])
     sys.stdout.write(json.dumps(summary) + "\n")
-    ok = summary["completed"] == summary["participants"] and summary["lost_steps"] == 0
-    return 0 if ok else 1
+    return 0 if summary["ok"] else 1
 
 
 def _db(args: argparse.Namespace, parser: _Parser) -> int:

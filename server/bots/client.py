@@ -28,8 +28,14 @@ A bot rides out a server that cannot answer for a while (docs/bots.md, "Riding o
 outage"): refused or lost connections, closes other than the final ones, HTTP 5xx and
 failed writes are retried with a capped exponential backoff for up to ``outage_s``
 seconds; every HTTP call it makes is safe to repeat, and the join is sent once (again
-only if its answer never came). ``BotResult`` lists per episode the seqs sent and
-acknowledged, so a test can compare them with the database after a fault.
+only if its answer never came). A server that says "not now" is waited for, as a
+well-behaved HTTP client does (docs/bots.md, "Too many requests"): a 429 (and a 503) is
+sent again after its ``Retry-After`` (seconds or an HTTP date), jittered, at most
+``throttle_s`` seconds in all per call and :data:`MAX_THROTTLED` times; a wait that would
+pass that, or the bot's ``timeout_s``, ends the bot at once with the reason.
+``BotResult`` lists per episode the seqs sent and acknowledged, so a test can compare
+them with the database after a fault, and ``failure`` names in a few words why a bot did
+not complete (the step and the status: ``join: HTTP 429, Retry-After past the wait cap``).
 
 Every bot stops by itself: a wall-clock limit (``timeout_s``) and a key budget
 (``max_keys``). Only loopback servers are allowed (:func:`check_loopback`).
@@ -38,6 +44,7 @@ Every bot stops by itself: a wall-clock limit (``timeout_s``) and a key budget
 from __future__ import annotations
 
 import asyncio
+import email.utils
 import ipaddress
 import re
 import secrets
@@ -68,7 +75,15 @@ from server.study.protocol import (
     Step,
 )
 
-__all__ = ["Bot", "BotConfig", "BotError", "BotResult", "ServerFrame", "check_loopback"]
+__all__ = [
+    "Bot",
+    "BotConfig",
+    "BotError",
+    "BotResult",
+    "ServerFrame",
+    "check_loopback",
+    "retry_after_s",
+]
 
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
 SANDBOX = "https://workersandbox.mturk.com"
@@ -84,6 +99,12 @@ FINAL_CLOSES = frozenset({Close.BAD_TOKEN, Close.EXCLUDED, Close.SUPERSEDED})
 CLIENT_FAULT_CLOSES = frozenset({Close.UNSUPPORTED, Close.TOO_LARGE})
 BACKOFF_FIRST_S = 0.25  # the page's reconnect backoff: 0.25 s doubling to 8 s, jittered
 BACKOFF_MAX_S = 8.0  # the default cap, BotConfig.backoff_max_s
+# How long one HTTP call waits, in all, on answers that say "not now" (429, or 503 with a
+# Retry-After), and how many such answers it takes, before the bot gives up:
+# BotConfig.throttle_s. 60 bots joining from one address against the default
+# join_rate_limit (30 a minute) wait about a minute for the second 30 places.
+THROTTLE_S = 120.0
+MAX_THROTTLED = 60
 SLOW_DOWN_MS = 50  # pace after a too_fast / rate_limited whose message names no interval
 # Refused keys to slow down for and send again; answers to a hello that end the flow.
 RETRY_LATER = frozenset({ErrorCode.TOO_FAST, ErrorCode.RATE_LIMITED})
@@ -101,7 +122,33 @@ _SERVER_FRAME: TypeAdapter[State | Step | Ack | ErrorFrame | Pong] = TypeAdapter
 
 
 class BotError(RuntimeError):
-    """The flow cannot go on (a refused request, a bad answer, a budget spent)."""
+    """The flow cannot go on (a refused request, a bad answer, a budget spent).
+
+    ``reason`` is the short form counted in the run's summary (``failures``): the step
+    and what went wrong, without the ids and numbers that differ from bot to bot."""
+
+    def __init__(self, message: str, *, reason: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def retry_after_s(value: str | None, now: float) -> float | None:
+    """The seconds a ``Retry-After`` header asks to wait: delay-seconds (``"120"``) or an
+    HTTP date (``"Wed, 21 Oct 2026 07:28:00 GMT"``, counted from ``now``, Unix seconds;
+    a date in the past is 0). None without the header or for a value that is neither
+    (RFC 9110, section 10.2.3)."""
+    if value is None:
+        return None
+    text = value.strip()
+    if text.isdigit():
+        return float(text)
+    try:
+        when = email.utils.parsedate_to_datetime(text)
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:  # an HTTP date is GMT; a date without a zone is taken so
+        return None
+    return max(0.0, when.timestamp() - now)
 
 
 def check_loopback(url: str) -> str:
@@ -156,6 +203,7 @@ class BotConfig:
     answer_timeout_s: float = 30.0  # the longest wait for one frame
     outage_s: float = OUTAGE_S  # how long to retry a server that cannot answer
     backoff_max_s: float = BACKOFF_MAX_S  # the cap of the retries' exponential backoff
+    throttle_s: float = THROTTLE_S  # the most one HTTP call waits on 429 / Retry-After
 
 
 @dataclass
@@ -173,11 +221,14 @@ class BotResult:
     opened again after the server closed one or refused it, ``http_retries`` the HTTP
     calls sent again, ``close_codes`` the server's closes by code, ``incidents`` the
     first few such transient failures as text and ``longest_outage_s`` the longest time
-    from a failure to the next progress."""
+    from a failure to the next progress. ``throttled`` counts the answers 429 (and 503
+    with ``Retry-After``) waited for, ``throttled_s`` the seconds waited on them;
+    ``failure`` is why the bot did not complete, in a few words (None if it did)."""
 
     worker_id: str
     participant: str | None = None  # the participant id the join answered with
     completed: bool = False
+    failure: str | None = None
     preview_checked: bool = False
     joined: bool = False
     submitted: bool = False
@@ -200,6 +251,8 @@ class BotResult:
     acked_keys: int = 0
     reconnects: int = 0
     http_retries: int = 0
+    throttled: int = 0
+    throttled_s: float = 0.0
     close_codes: dict[str, int] = field(default_factory=dict)
     incidents: list[str] = field(default_factory=list)
     longest_outage_s: float = 0.0
@@ -248,6 +301,9 @@ class Bot:
         self.resume_key = secrets.token_urlsafe(32)
         self.result = BotResult(self.worker_id)
         self.rng = np.random.default_rng([config.seed, index])
+        # the waits' jitter draws from a stream of its own: the keys a bot presses do not
+        # depend on how often the server made it wait
+        self.timing_rng = np.random.default_rng([config.seed, index, 1])
         self.user: SimulatedUser = make_user(config.population, **config.user_params)
         self.finished = False  # the server said finished: true
         self.episode: _Episode | None = None  # the one being played
@@ -291,10 +347,13 @@ class Bot:
                     await self._finish(http)
         except TimeoutError:
             self.result.errors.append(f"{self.phase}: timed out after {self.cfg.timeout_s:g} s")
+            self.result.failure = f"{self.phase}: timed out (timeout_s)"
         except BotError as exc:
             self.result.errors.append(str(exc))
+            self.result.failure = exc.reason
         except (httpx2.HTTPError, OSError, ConnectionClosed, InvalidHandshake) as exc:
             self.result.errors.append(f"{self.phase}: {type(exc).__name__}: {exc}")
+            self.result.failure = f"{self.phase}: {type(exc).__name__}"
         self.result.completed = self.result.submitted
         self.result.seconds = time.perf_counter() - self.t0
         for book in self.books.values():
@@ -314,47 +373,113 @@ class Bot:
         self.outage_since = None
         self.failures = 0
 
-    async def _failed(self, what: str) -> None:
-        """A transient failure (``what``): wait the backoff, or raise :class:`BotError`
-        once the server has been failing for longer than ``outage_s``."""
+    async def _failed(self, what: str, *, retry_after: float | None = None) -> None:
+        """A transient failure (``what``): wait the backoff (or the ``retry_after`` the
+        server asked for, if longer, jittered), or raise :class:`BotError` once the server
+        has been failing for longer than ``outage_s`` or asks to wait past it."""
         now = time.perf_counter()
         if self.outage_since is None:
             self.outage_since = now
         self.failures += 1
         lasted = now - self.outage_since
-        if len(self.result.incidents) < MAX_INCIDENTS:
-            self.result.incidents.append(f"{now - self.t0:.2f} s {self.phase}: {what}")
+        self._incident(what)
         if lasted > self.cfg.outage_s:
             raise BotError(
                 f"{self.phase}: the server failed for {lasted:.1f} s (outage_s "
-                f"{self.cfg.outage_s:g}), {self.failures} tries; last: {what}"
+                f"{self.cfg.outage_s:g}), {self.failures} tries; last: {what}",
+                reason=f"{self.phase}: server failing past outage_s",
             )
-        await asyncio.sleep(self._backoff(self.failures))
+        wait = self._backoff(self.failures)
+        if retry_after is not None:
+            if lasted + retry_after > self.cfg.outage_s:
+                raise BotError(
+                    f"{self.phase}: {what}; Retry-After {retry_after:g} s is past what is "
+                    f"left of outage_s {self.cfg.outage_s:g} ({lasted:.1f} s failing)",
+                    reason=f"{self.phase}: server failing, Retry-After past outage_s",
+                )
+            wait = max(wait, self._jittered(retry_after))
+        await asyncio.sleep(wait)
+
+    def _incident(self, what: str) -> None:
+        if len(self.result.incidents) < MAX_INCIDENTS:
+            now = time.perf_counter()
+            self.result.incidents.append(f"{now - self.t0:.2f} s {self.phase}: {what}")
+
+    def _jittered(self, retry_after: float) -> float:
+        """``retry_after`` plus up to a second and a tenth of it, at random, so that bots
+        told the same time do not all come back in the same instant."""
+        return retry_after + float(self.timing_rng.uniform(0.0, 1.0 + 0.1 * retry_after))
+
+    async def _throttled(
+        self, what: str, retry_after: float | None, *, waited: float, tries: int
+    ) -> float:
+        """The ``tries``-th 429 of one call (``what``; ``waited`` seconds so far on it):
+        wait what the server asked (jittered; the backoff without a ``Retry-After``) and
+        return the wait, or raise :class:`BotError` if that would pass ``throttle_s``,
+        :data:`MAX_THROTTLED` answers or this bot's ``timeout_s``. The server answered:
+        no outage."""
+        self._progress()
+        self.result.throttled += 1
+        wait = self._backoff(tries) if retry_after is None else self._jittered(retry_after)
+        asked = "no Retry-After" if retry_after is None else f"Retry-After {retry_after:g} s"
+        left = self.cfg.timeout_s - (time.perf_counter() - self.t0)
+        if waited + wait > self.cfg.throttle_s or tries > MAX_THROTTLED:
+            raise BotError(
+                f"{self.phase}: {what} ({asked}); waited {waited:.1f} s of this call's "
+                f"throttle_s {self.cfg.throttle_s:g}, {tries} answers 429 (at most "
+                f"{MAX_THROTTLED}): giving up",
+                reason=f"{self.phase}: HTTP 429, retries exhausted",
+            )
+        if wait > left:
+            raise BotError(
+                f"{self.phase}: {what} ({asked}): waiting {wait:.1f} s would pass this "
+                f"bot's timeout_s {self.cfg.timeout_s:g} ({left:.1f} s left)",
+                reason=f"{self.phase}: HTTP 429, Retry-After past timeout_s",
+            )
+        self._incident(f"{what} ({asked}), waiting {wait:.1f} s")
+        self.result.throttled_s += wait
+        await asyncio.sleep(wait)
+        return wait
 
     async def _call(
         self, http: httpx2.AsyncClient, method: str, path: str, **kwargs: Any
     ) -> httpx2.Response:
         """One HTTP call, sent again (capped exponential backoff, for up to ``outage_s``)
         while the server cannot answer it: a connection refused or lost, a timeout, a
-        5xx. Only calls that are safe to repeat come here (docs/bots.md); a join is
-        repeated as it was, and what a repeat answers is checked by the caller."""
+        5xx (a 503's ``Retry-After`` is waited for if longer than the backoff); and sent
+        again after a 429's ``Retry-After`` (:meth:`_throttled`), which a refused join
+        never stored. Only calls that are safe to repeat come here (docs/bots.md); a join
+        is repeated as it was, and what a repeat answers is checked by the caller."""
+        throttled_s, throttled = 0.0, 0
         while True:
+            retry_after = None
             try:
                 r = await http.request(method, path, **kwargs)
             except httpx2.TransportError as exc:
                 what = f"{method} {path}: {type(exc).__name__}: {exc}"
             else:
+                what = f"{method} {path}: {r.status_code} {r.text[:120]}"
+                retry_after = retry_after_s(r.headers.get("retry-after"), time.time())
+                if r.status_code == 429:
+                    throttled += 1
+                    throttled_s += await self._throttled(
+                        what, retry_after, waited=throttled_s, tries=throttled
+                    )
+                    self.result.http_retries += 1
+                    continue
                 if r.status_code < 500:
                     self._progress()
                     return r
-                what = f"{method} {path}: {r.status_code} {r.text[:120]}"
-            await self._failed(what)
+            await self._failed(what, retry_after=retry_after)
             self.result.http_retries += 1
 
     async def _preview(self, http: httpx2.AsyncClient) -> None:
         r = await self._call(http, "GET", "/healthz")  # 503 while the database is down
         if r.status_code != 200 or r.json().get("status") != "ok":
-            raise BotError(f"/healthz answered {r.status_code}: {r.text[:200]}")
+            raise BotError(
+                f"/healthz answered {r.status_code}: {r.text[:200]}",
+                reason=f"preview: /healthz HTTP {r.status_code}",
+            )
         r = await self._call(  # a preview is refused whatever happened before: safe
             http,
             "POST",
@@ -367,7 +492,10 @@ class Bot:
             },
         )
         if r.status_code != 409:
-            raise BotError(f"a preview join must be refused with 409, got {r.status_code}")
+            raise BotError(
+                f"a preview join must be refused with 409, got {r.status_code}: {r.text[:200]}",
+                reason=f"preview: join HTTP {r.status_code}",
+            )
         self.result.preview_checked = True
 
     async def _join(self, http: httpx2.AsyncClient) -> None:
@@ -398,9 +526,13 @@ class Bot:
                 raise BotError(
                     f"join: a repeat of a join whose answer was lost was refused with "
                     f"{r.status_code} ({r.text[:200]}): the first may have taken the place, "
-                    "and the bot has no token or resume key to prove it is the same worker"
+                    "and the bot has no token or resume key to prove it is the same worker",
+                    reason=f"join: repeated join HTTP {r.status_code}",
                 )
-            raise BotError(f"join answered {r.status_code}: {r.text[:200]}")
+            raise BotError(
+                f"join answered {r.status_code}: {r.text[:200]}",
+                reason=f"join: HTTP {r.status_code}",
+            )
         body = r.json()
         self.token = body["token"]
         self.result.participant = body.get("participant")
@@ -413,14 +545,20 @@ class Bot:
         # consenting twice is harmless (docs/api.md): safe to repeat
         r = await self._call(http, "POST", "/api/consent", headers=self._auth())
         if r.status_code != 200 or r.json().get("status") != "consented":
-            raise BotError(f"consent answered {r.status_code}: {r.text[:200]}")
+            raise BotError(
+                f"consent answered {r.status_code}: {r.text[:200]}",
+                reason=f"join: consent HTTP {r.status_code}",
+            )
 
     async def _finish(self, http: httpx2.AsyncClient) -> None:
         # /api/me reads; the survey is an upsert while the status is completed; a submit
         # repeated answers as the first (docs/api.md): all three are safe to repeat
         r = await self._call(http, "GET", "/api/me", headers=self._auth())
         if r.status_code != 200 or r.json().get("status") != "completed":
-            raise BotError(f"after the trials /api/me says {r.status_code}: {r.text[:200]}")
+            raise BotError(
+                f"after the trials /api/me says {r.status_code}: {r.text[:200]}",
+                reason=f"survey/submit: /api/me HTTP {r.status_code}",
+            )
         answers: dict[str, str | int] = {}
         for item in r.json()["survey"]:  # the items asked under this bot's condition
             if item["kind"] == "likert":
@@ -431,21 +569,33 @@ class Bot:
             http, "POST", "/api/survey", headers=self._auth(), json={"answers": answers}
         )
         if r.status_code != 200:
-            raise BotError(f"survey answered {r.status_code}: {r.text[:200]}")
+            raise BotError(
+                f"survey answered {r.status_code}: {r.text[:200]}",
+                reason=f"survey/submit: survey HTTP {r.status_code}",
+            )
         body: dict[str, Any] = {}
         if self.cfg.platform == "mturk":
             body["turk_submit_to"] = SANDBOX
         r = await self._call(http, "POST", "/api/submit", headers=self._auth(), json=body)
         if r.status_code != 200:
-            raise BotError(f"submit answered {r.status_code}: {r.text[:200]}")
+            raise BotError(
+                f"submit answered {r.status_code}: {r.text[:200]}",
+                reason=f"survey/submit: submit HTTP {r.status_code}",
+            )
         out = r.json()
         if out.get("status") != "submitted":
-            raise BotError(f"submit left the status at {out.get('status')!r}")
+            raise BotError(
+                f"submit left the status at {out.get('status')!r}",
+                reason="survey/submit: submit left the status",
+            )
         if self.cfg.platform == "mturk" and (
             out.get("mturk_action") != SANDBOX_ACTION
             or out.get("assignment_id") != self.assignment_id
         ):
-            raise BotError(f"submit gave the wrong form target: {out}")
+            raise BotError(
+                f"submit gave the wrong form target: {out}",
+                reason="survey/submit: wrong form target",
+            )
         self.result.submitted = True
 
     def _auth(self) -> dict[str, str]:
@@ -480,7 +630,10 @@ class Bot:
                 continue
             except InvalidStatus as exc:  # the server accepts every upgrade (protocol.md)
                 if exc.response.status_code < 500:
-                    raise BotError(f"websocket upgrade refused: {exc}") from None
+                    raise BotError(
+                        f"websocket upgrade refused: {exc}",
+                        reason=f"play: upgrade HTTP {exc.response.status_code}",
+                    ) from None
                 kind = why = f"upgrade answered {exc.response.status_code}"
             except (ConnectionClosed, OSError, InvalidHandshake, TimeoutError) as exc:
                 # not a drop of ours: a close by the server, a refused or lost connection,
@@ -489,7 +642,9 @@ class Bot:
                     code = exc.rcvd.code if exc.rcvd else None
                     why = close_name(code)
                     if code in FINAL_CLOSES or code in CLIENT_FAULT_CLOSES:
-                        raise BotError(f"the server closed the socket: {why}") from None
+                        raise BotError(
+                            f"the server closed the socket: {why}", reason=f"play: close {why}"
+                        ) from None
                     kind = f"close {why}"
                 else:
                     kind = f"connect failed: {type(exc).__name__}"
@@ -502,7 +657,7 @@ class Bot:
 
     def _backoff(self, failures: int) -> float:
         base = min(self.cfg.backoff_max_s, BACKOFF_FIRST_S * 2.0 ** (failures - 1))
-        return base * float(self.rng.uniform(0.5, 1.0))
+        return base * float(self.timing_rng.uniform(0.5, 1.0))
 
     async def _session(self, ws: ClientConnection) -> None:
         ep = self.episode
@@ -540,7 +695,9 @@ class Bot:
             await self._key(ws, ep, seq, fresh=False)
         while not ep.done:
             if self.result.keys_sent >= self.cfg.max_keys:
-                raise BotError(f"key budget of {self.cfg.max_keys} spent")
+                raise BotError(
+                    f"key budget of {self.cfg.max_keys} spent", reason="play: key budget spent"
+                )
             key = self._choose()
             seq = max(ep.sent, default=-1) + 1
             ep.sent[seq] = key
@@ -594,7 +751,10 @@ class Bot:
                         break  # wait, then send the same key again
                     if answer.code in (ErrorCode.WRITE_FAILED, ErrorCode.UNREPLAYABLE):
                         continue  # a state follows
-                    raise BotError(f"key {seq} of episode {ep.id} refused: {_text(answer)}")
+                    raise BotError(
+                        f"key {seq} of episode {ep.id} refused: {_text(answer)}",
+                        reason=f"play: key refused {answer.code.value}",
+                    )
                 if isinstance(answer, ErrorFrame):
                     self._stray(answer)
 
@@ -614,7 +774,10 @@ class Bot:
                 return frame
             if isinstance(frame, ErrorFrame):
                 if frame.code in HELLO_REFUSALS:
-                    raise BotError(f"hello refused: {_text(frame)}")
+                    raise BotError(
+                        f"hello refused: {_text(frame)}",
+                        reason=f"play: hello refused {frame.code.value}",
+                    )
                 self._stray(frame)
 
     async def _recv(self, ws: ClientConnection) -> State | Step | Ack | ErrorFrame | Pong:
@@ -623,13 +786,21 @@ class Bot:
         try:
             raw = await asyncio.wait_for(ws.recv(), self.cfg.answer_timeout_s)
         except TimeoutError:
-            raise BotError(f"no frame within {self.cfg.answer_timeout_s:g} s") from None
+            raise BotError(
+                f"no frame within {self.cfg.answer_timeout_s:g} s",
+                reason="play: no frame in time",
+            ) from None
         if not isinstance(raw, str):
-            raise BotError(f"the server sent a binary frame: {raw!r:.200}")
+            raise BotError(
+                f"the server sent a binary frame: {raw!r:.200}", reason="play: binary frame"
+            )
         try:
             frame = _SERVER_FRAME.validate_json(raw)
         except ValidationError as exc:
-            raise BotError(f"a server frame the protocol refuses: {raw[:200]!r}: {exc}") from None
+            raise BotError(
+                f"a server frame the protocol refuses: {raw[:200]!r}: {exc}",
+                reason="play: frame the protocol refuses",
+            ) from None
         if isinstance(frame, Step):
             self._on_step(frame)
         elif isinstance(frame, Ack):
@@ -701,7 +872,10 @@ class Bot:
             return
         missing = [f for f in PLAYING_FIELDS if getattr(state, f) is None]
         if missing:
-            raise BotError(f"a state of an unfinished study without {', '.join(missing)}")
+            raise BotError(
+                f"a state of an unfinished study without {', '.join(missing)}",
+                reason="play: state without its fields",
+            )
         episode, rows = cast(str, state.episode), cast(MapInfo, state.map).rows
         book = self.books.get(episode) or _Episode(episode)
         if episode not in self.books:

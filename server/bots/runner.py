@@ -1,8 +1,10 @@
 """Run N headless bots against a server on this machine and summarise them (docs/bots.md).
 
 ``run_bots(url, n, population, ...)`` returns one JSON-ready dict; ``assistlab bots``
-prints it. At most ``concurrency`` bots play at a time (an ``asyncio.Semaphore``); each
-has its own HTTP client and websocket. Only loopback URLs are accepted.
+prints it and exits 1 unless its ``ok`` is true (every bot completed, no error, no key
+lost); ``failures`` counts why the others did not complete. At most ``concurrency``
+bots play at a time (an ``asyncio.Semaphore``); each has its own HTTP client and
+websocket. Only loopback URLs are accepted.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 
 from server.engine.users import resolve_population
 
-from .client import BACKOFF_MAX_S, OUTAGE_S, Bot, BotConfig, BotResult, check_loopback
+from .client import BACKOFF_MAX_S, OUTAGE_S, THROTTLE_S, Bot, BotConfig, BotResult, check_loopback
 
 __all__ = ["run_bots", "run_bots_async", "summarise"]
 
@@ -30,7 +32,7 @@ def run_bots(url: str, n: int, population: str, **options: Any) -> dict[str, Any
 
     ``options`` are :func:`run_bots_async`'s keyword arguments (concurrency, user_params,
     seed, drop_every, timeout_s, max_keys, think_ms, reconnect_delay_ms, platform,
-    run_id, outage_s, backoff_max_s). ValueError (before any traffic) for a URL that is
+    run_id, outage_s, backoff_max_s, throttle_s). ValueError (before any traffic) for a URL that is
     not on this machine, an unknown population or bad parameters. Every bot stops by
     itself after ``timeout_s`` seconds or ``max_keys`` keys. ``drop_every`` > 0 closes
     each bot's socket after every N-th key, before its answer (fault injection).
@@ -38,7 +40,9 @@ def run_bots(url: str, n: int, population: str, **options: Any) -> dict[str, Any
     itself when the server answers ``too_fast`` or ``rate_limited``. A bot rides out a
     server that cannot answer (refused or lost connections, HTTP 5xx, failed writes) for
     up to ``outage_s`` seconds, retrying with an exponential backoff capped at
-    ``backoff_max_s``.
+    ``backoff_max_s``. A 429 (too many joins from this address, docs/settings.md) is
+    sent again after its ``Retry-After``, jittered, for at most ``throttle_s`` seconds of
+    waiting per call.
     """
     return asyncio.run(run_bots_async(url, n, population, **options))
 
@@ -60,6 +64,7 @@ async def run_bots_async(
     run_id: str | None = None,
     outage_s: float = OUTAGE_S,
     backoff_max_s: float = BACKOFF_MAX_S,
+    throttle_s: float = THROTTLE_S,
 ) -> dict[str, Any]:
     """:func:`run_bots` inside a running event loop."""
     url = check_loopback(url)
@@ -75,6 +80,7 @@ async def run_bots_async(
         ("timeout_s", timeout_s),
         ("outage_s", outage_s),
         ("backoff_max_s", backoff_max_s),
+        ("throttle_s", throttle_s),
     ):
         if isinstance(seconds, bool) or not isinstance(seconds, int | float) or not seconds > 0:
             raise ValueError(f"{name} must be a number > 0, got {seconds!r}")
@@ -99,6 +105,7 @@ async def run_bots_async(
         max_keys=max_keys,
         outage_s=float(outage_s),
         backoff_max_s=float(backoff_max_s),
+        throttle_s=float(throttle_s),
     )
     gate = asyncio.Semaphore(concurrency)
 
@@ -120,6 +127,7 @@ async def run_bots_async(
         seed=seed,
         outage_s=outage_s,
         backoff_max_s=backoff_max_s,
+        throttle_s=throttle_s,
     )
     return summary
 
@@ -138,17 +146,28 @@ def summarise(results: Sequence[BotResult], seconds: float) -> dict[str, Any]:
     for b in results:
         for code, count in b.close_codes.items():
             closes[code] = closes.get(code, 0) + count
+    failures: dict[str, int] = {}
+    for b in results:
+        if not b.completed:
+            why = b.failure or "ended without submitting"
+            failures[why] = failures.get(why, 0) + 1
+    completed = sum(1 for b in results if b.completed)
+    lost = sum(b.lost_steps for b in results)
     return {
+        # every bot completed, and nothing went wrong on the way (`assistlab bots` exits 1
+        # otherwise)
+        "ok": completed == len(results) and not errors and lost == 0,
         "participants": sum(1 for b in results if b.joined),
         "previews_refused": sum(1 for b in results if b.preview_checked),
         "bots": len(results),
-        "completed": sum(1 for b in results if b.completed),
+        "completed": completed,
+        "failures": dict(sorted(failures.items())),
         "episodes": sum(b.episodes for b in results),
         "steps": sum(b.steps for b in results),
         "keys_sent": keys,
         "resent": sum(b.resent for b in results),
         "in_flight_at_drop": sum(b.in_flight_at_drop for b in results),
-        "lost_steps": sum(b.lost_steps for b in results),
+        "lost_steps": lost,
         "acked_mismatch": sum(b.acked_mismatch for b in results),
         "drops": sum(b.drops for b in results),
         "connections": sum(b.connections for b in results),
@@ -168,6 +187,8 @@ def summarise(results: Sequence[BotResult], seconds: float) -> dict[str, Any]:
         "acked_keys": sum(b.acked_keys for b in results),
         "reconnects": sum(b.reconnects for b in results),
         "http_retries": sum(b.http_retries for b in results),
+        "throttled": sum(b.throttled for b in results),
+        "throttled_s": round(sum(b.throttled_s for b in results), 3),
         "close_codes": dict(sorted(closes.items())),
         "longest_outage_s": round(max((b.longest_outage_s for b in results), default=0.0), 3),
         "incident_samples": incidents[:INCIDENT_SAMPLES],
@@ -181,6 +202,7 @@ def _per_bot(b: BotResult) -> dict[str, Any]:
         "worker_id": b.worker_id,
         "participant": b.participant,
         "completed": b.completed,
+        "failure": b.failure,
         "keys_sent": b.keys_sent,
         "resent": b.resent,
         "key_frames": b.key_frames,
@@ -188,6 +210,8 @@ def _per_bot(b: BotResult) -> dict[str, Any]:
         "steps": b.steps,
         "reconnects": b.reconnects,
         "http_retries": b.http_retries,
+        "throttled": b.throttled,
+        "throttled_s": round(b.throttled_s, 3),
         "write_failed": b.write_failed,
         "close_codes": dict(sorted(b.close_codes.items())),
         "longest_outage_s": round(b.longest_outage_s, 3),

@@ -172,6 +172,11 @@ JOIN_ERRORS: dict[int | str, dict[str, Any]] = {
 def join(body: JoinRequest, request: Request, study: StudyDep, settings: SettingsDep) -> Joined:
     """Allocate (or resume, with proof) a place; a preview cannot start, a proven repeat
     worker is refused (docs/participants.md)."""
+    # A preview is refused before the limiter counts it: it allocates nothing and reads
+    # no database (as cheap as a malformed body, which never reaches the route), and the
+    # study page never sends one; only a client checking the refusal does (the bots).
+    if body.assignment_id.strip().upper() == PREVIEW_ASSIGNMENT:
+        raise HTTPException(409, "this is a preview: accept the HIT to start the task")
     limiter = request.app.state.join_limiter
     wait = limiter.hit(request.client.host if request.client else "") if limiter else None
     if wait is not None:
@@ -180,8 +185,6 @@ def join(body: JoinRequest, request: Request, study: StudyDep, settings: Setting
             f"too many joins from this address: try again in {wait:.0f} s",
             headers={"Retry-After": str(int(wait + 0.999))},
         )
-    if body.assignment_id.strip().upper() == PREVIEW_ASSIGNMENT:
-        raise HTTPException(409, "this is a preview: accept the HIT to start the task")
     try:
         with transaction(request) as session:
             alloc = allocate(
