@@ -4,6 +4,9 @@ dropped connections, and every acknowledged key in the database once."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -32,9 +35,11 @@ class Served(NamedTuple):
     database_url: str
 
 
-def _serve(tmp: Path, *, fast: bool) -> Iterator[Served]:
+def _serve(tmp: Path, *, fast: bool, join_rate_limit: str | None = None) -> Iterator[Served]:
     (tmp / "study.toml").write_text(STUDY)
     settings = {}
+    if join_rate_limit is not None:  # local_server turns the limit off unless told
+        settings["ASSISTLAB_JOIN_RATE_LIMIT"] = join_rate_limit
     if fast:  # no floor between keys, and a frame budget no bot reaches
         settings["ASSISTLAB_MIN_KEY_INTERVAL_MS"] = "0"
         settings["ASSISTLAB_MAX_FRAMES_PER_SECOND"] = "100000"
@@ -140,6 +145,42 @@ def test_bots_slow_down_when_the_server_says_too_fast(default_server: str) -> No
     assert s["completed"] == 3
     assert s["lost_steps"] == 0
     assert s["too_fast"] > 0  # refused, then re-sent more slowly: never counted as an error
+
+
+def test_bots_wait_for_the_join_limit_and_all_complete(tmp_path: Path) -> None:
+    """3 joins per 2 s from one address: the 4th to 6th bots are answered 429 with a
+    Retry-After, wait it and join; their previews are not counted by the limit."""
+    for served in _serve(tmp_path, fast=True, join_rate_limit="3/2second"):
+        s = run_bots(served.url, n=6, population="stubborn", concurrency=6, seed=2)
+    assert s["ok"] is True, s["failures"]
+    assert (s["completed"], s["errors"], s["previews_refused"]) == (6, 0, 6)
+    assert s["failures"] == {}
+    assert s["throttled"] >= 3  # the 4th, 5th and 6th joins at least once each
+    assert 0 < s["throttled_s"] < 6 * 10
+    assert s["http_retries"] >= s["throttled"]
+
+
+def test_the_command_exits_1_and_names_why_when_bots_are_refused_for_good(
+    tmp_path: Path,
+) -> None:
+    """2 joins an hour: the others are told to come back in about an hour, past the wait
+    a bot allows, so they end at once with the step and status, and the command fails."""
+    for served in _serve(tmp_path, fast=True, join_rate_limit="2/hour"):
+        out = subprocess.run(
+            [sys.executable, "-m", "server.cli", "bots", "--url", served.url, "--n", "4"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    assert out.returncode == 1, out.stdout + out.stderr
+    s = json.loads(out.stdout)
+    assert (s["ok"], s["bots"], s["completed"], s["errors"]) == (False, 4, 2, 2)
+    assert s["failures"] == {"join: HTTP 429, retries exhausted": 2}
+    assert s["seconds"] < 60  # nobody slept for the hour
+    refused = [b for b in s["per_bot"] if not b["completed"]]
+    assert all("Retry-After" in b["errors"][0] for b in refused)
 
 
 @pytest.mark.parametrize(

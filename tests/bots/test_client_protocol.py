@@ -371,9 +371,12 @@ def test_a_step_or_ack_for_a_key_never_sent_is_counted(monkeypatch: pytest.Monke
 
 
 def _http_bot(
-    monkeypatch: pytest.MonkeyPatch, handler: Callable[[httpx2.Request], httpx2.Response]
+    monkeypatch: pytest.MonkeyPatch,
+    handler: Callable[[httpx2.Request], httpx2.Response],
+    **config: Any,
 ) -> Bot:
-    """A bot whose HTTP calls go to ``handler`` (no server), quickly retried."""
+    """A bot whose HTTP calls go to ``handler`` (no server), quickly retried; ``config``
+    overrides its BotConfig."""
     real = httpx2.AsyncClient
 
     def client(**kwargs: Any) -> httpx2.AsyncClient:
@@ -382,7 +385,8 @@ def _http_bot(
 
     monkeypatch.setattr(httpx2, "AsyncClient", client)
     monkeypatch.setattr(bot_client, "BACKOFF_FIRST_S", 0.01)
-    return Bot(BotConfig(url="http://127.0.0.1:9", outage_s=2.0, backoff_max_s=0.05), 0)
+    settings: dict[str, Any] = {"outage_s": 2.0, "backoff_max_s": 0.05, **config}
+    return Bot(BotConfig(url="http://127.0.0.1:9", **settings), 0)
 
 
 def test_a_repeated_join_that_is_refused_is_reported_not_raised(

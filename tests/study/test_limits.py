@@ -67,6 +67,21 @@ def test_300_joins_from_one_address_are_limited(db_url: str, tmp_path: Path) -> 
         assert _join(other, 1000) == 201
 
 
+def test_a_preview_is_not_counted_as_a_join(db_url: str, tmp_path: Path) -> None:
+    """A preview (refused with 409, nothing allocated) does not use up the address's
+    joins, and is answered 409 even once they are spent; every real join still counts."""
+    settings = _settings(db_url, tmp_path, join_rate_limit="5/minute")
+    preview = {
+        "platform": "mturk",
+        "worker_id": "P",
+        "assignment_id": "ASSIGNMENT_ID_NOT_AVAILABLE",
+    }
+    with TestClient(create_app(settings)) as client:
+        assert [client.post("/api/join", json=preview).status_code for _ in range(50)] == [409] * 50
+        assert [_join(client, n) for n in range(7)] == [201] * 5 + [429] * 2
+        assert client.post("/api/join", json=preview).status_code == 409
+
+
 def test_a_200_mib_body_is_refused_unread(app_client: TestClient) -> None:
     """The body cap answers from the declared length: the app never asks for the body."""
     app = app_client.app
