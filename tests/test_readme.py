@@ -272,9 +272,8 @@ def _json(out: subprocess.CompletedProcess[str]) -> object:
     return json.loads(out.stdout)
 
 
-@pytest.mark.slow
 def test_set_up_runs_the_main_job(shell: Shell) -> None:
-    """47 to 63 s on two busy cores: marked slow (CI runs slow tests too)."""
+    """15 s here alone, 63 s while other jobs share the two cores."""
     out = shell.run(SET_UP, timeout=600)
     assert "stubborn" in out.stdout
     assert "round" in out.stdout.lower()
@@ -316,6 +315,7 @@ def test_a_rehearsal_with_60_bots_against_the_defaults(shell: Shell) -> None:
 
 @pytest.mark.slow
 def test_rehearse_in_one_command(shell: Shell) -> None:
+    """24 s here alone, 253 s while other jobs share the two cores."""
     shell.run(STUDY[0])
     out = shell.run(REHEARSE, timeout=1200)
     assert "40" in out.stdout
