@@ -27,7 +27,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import create_app
-from server.bots import client as bots
+from server.bots import config as bots
 from server.config import Settings
 from server.db import upgrade
 from server.study import api, identity, protocol

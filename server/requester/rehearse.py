@@ -156,7 +156,7 @@ def _bot_config(url: str, options: RehearsalOptions) -> Any:
     """What every bot of the rehearsal shares (platform ``bot``)."""
     import secrets
 
-    from server.bots.client import BotConfig
+    from server.bots.config import BotConfig
 
     return BotConfig(
         url=url,

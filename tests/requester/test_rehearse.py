@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from server.bots.client import BotResult
+from server.bots.config import BotResult
 from server.bots.local import ROOT
 from server.cli import main
 from server.requester import rehearse as rh

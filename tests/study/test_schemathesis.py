@@ -91,7 +91,7 @@ def running() -> Iterator[TestClient]:
 def admin_token(running: TestClient) -> str:
     from server.admin.tokens import create_token
 
-    with APP.state.sessions() as s:
+    with APP.state.runtime.db.sessions() as s:
         _, token = create_token(s, "fuzz", "write")
         s.commit()
     return token
@@ -103,7 +103,7 @@ def _participant_token(client: TestClient, status: str) -> str:
         "/api/join", json={"platform": "local", "worker_id": f"F{n}", "assignment_id": f"A{n}"}
     )
     assert r.status_code == 201, r.text
-    with APP.state.sessions() as s:
+    with APP.state.runtime.db.sessions() as s:
         s.execute(
             sa.update(Participant)
             .where(Participant.id == r.json()["participant"])
