@@ -608,7 +608,7 @@ def test_a_finished_state_sends_the_fields_its_row_says() -> None:
 @pytest.mark.parametrize(
     "frame",
     [
-        protocol.Step(
+        protocol.StepFrame(
             episode="0f" * 16,
             seq=0,
             effect="moved",
@@ -619,7 +619,7 @@ def test_a_finished_state_sends_the_fields_its_row_says() -> None:
             done=False,
             reached=False,
         ),
-        protocol.Step(
+        protocol.StepFrame(
             episode="épisode",
             seq=2**53,
             effect="rotated",
@@ -639,7 +639,7 @@ def test_the_fast_encoding_of_steps_and_acks_is_pydantic_s_text(frame: Any) -> N
     # ack_text); what a client receives must not change by a byte.
     fast = (
         protocol.step_text(**frame.model_dump(exclude={"type"}))
-        if isinstance(frame, protocol.Step)
+        if isinstance(frame, protocol.StepFrame)
         else protocol.ack_text(**frame.model_dump(exclude={"type"}))
     )
     assert protocol.encode(fast) == frame.model_dump_json(exclude_none=True)
@@ -673,7 +673,7 @@ def test_step_text_and_ack_text_are_the_models_text_for_any_fields(
     fields: dict[str, Any] = dict(
         effect=effect, action=action, x=x, y=y, mode=mode, done=done, reached=reached
     )
-    step = protocol.Step(episode=episode, seq=seq, **fields)
+    step = protocol.StepFrame(episode=episode, seq=seq, **fields)
     assert protocol.encode(protocol.step_text(episode, seq, **fields)) == step.model_dump_json()
     ack = protocol.Ack(episode=episode, seq=seq)
     assert protocol.encode(protocol.ack_text(episode, seq)) == ack.model_dump_json()

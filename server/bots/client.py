@@ -92,7 +92,7 @@ from server.study.protocol import (
     MapInfo,
     Pong,
     State,
-    Step,
+    StepFrame,
 )
 
 __all__ = ["Bot", "ServerFrame"]
@@ -109,8 +109,8 @@ PLAYING_FIELDS = ("episode", "trial", "practice", "map", "goal", "t", "x", "y", 
 _INPUT = {name: i for i, name in enumerate(INPUT_NAMES)}
 _MS = re.compile(r"(\d+)\s*ms")
 
-ServerFrame = Annotated[State | Step | Ack | ErrorFrame | Pong, Field(discriminator="type")]
-_SERVER_FRAME: TypeAdapter[State | Step | Ack | ErrorFrame | Pong] = TypeAdapter(ServerFrame)
+ServerFrame = Annotated[State | StepFrame | Ack | ErrorFrame | Pong, Field(discriminator="type")]
+_SERVER_FRAME: TypeAdapter[State | StepFrame | Ack | ErrorFrame | Pong] = TypeAdapter(ServerFrame)
 
 
 @dataclass
@@ -592,7 +592,7 @@ class Bot:
                 raise _Dropped
             while True:
                 answer = await self._recv(ws)
-                if isinstance(answer, Step) and answer.episode == ep.id and answer.seq == seq:
+                if isinstance(answer, StepFrame) and answer.episode == ep.id and answer.seq == seq:
                     if fresh:
                         self.result.rtts.append((time.perf_counter() - sent_at) * 1000.0)
                     return
@@ -633,7 +633,7 @@ class Bot:
                     )
                 self._stray(frame)
 
-    async def _recv(self, ws: ClientConnection) -> State | Step | Ack | ErrorFrame | Pong:
+    async def _recv(self, ws: ClientConnection) -> State | StepFrame | Ack | ErrorFrame | Pong:
         """The next frame, parsed by the protocol's models; ``step``, ``ack`` and
         ``error`` frames update the bot's books first."""
         try:
@@ -654,7 +654,7 @@ class Bot:
                 f"a server frame the protocol refuses: {raw[:200]!r}: {exc}",
                 reason="play: frame the protocol refuses",
             ) from None
-        if isinstance(frame, Step):
+        if isinstance(frame, StepFrame):
             self._on_step(frame)
         elif isinstance(frame, Ack):
             self._on_ack(frame)
@@ -662,7 +662,7 @@ class Bot:
             self._on_error(frame)
         return frame
 
-    def _on_step(self, step: Step) -> None:
+    def _on_step(self, step: StepFrame) -> None:
         book = self.books.get(step.episode)
         if book is None or step.seq not in book.sent:
             self.result.acked_mismatch += 1

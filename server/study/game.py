@@ -72,7 +72,7 @@ from server.study.protocol import (
     MapInfo,
     Outgoing,
     State,
-    Step,
+    StepFrame,
     TrialEnd,
     ack_text,
     step_text,
@@ -456,7 +456,7 @@ class Game:
             last = steps[-1].seq
             done = hit.seq == last and episode.outcome != "running"
             return [
-                Step(
+                StepFrame(
                     episode=episode.id,
                     seq=hit.seq,
                     effect=EFFECT_NAMES[hit.effect],  # type: ignore[arg-type]

@@ -53,7 +53,7 @@ __all__ = [
     "Ping",
     "Pong",
     "State",
-    "Step",
+    "StepFrame",
     "TrialEnd",
     "ack_text",
     "encode",
@@ -325,7 +325,7 @@ class State(_Frame):
     scored_cost: float | None = None  # the user cost of the scored trials played so far
 
 
-class Step(_Frame):
+class StepFrame(_Frame):
     """The result of key ``seq``, sent as soon as it is applied (before it is stored)."""
 
     type: Literal["step"] = "step"
@@ -371,7 +371,7 @@ class Pong(_Frame):
     nonce: int | str | None = None
 
 
-ServerFrame = State | Step | Ack | Logged | ErrorFrame | Pong
+ServerFrame = State | StepFrame | Ack | Logged | ErrorFrame | Pong
 
 
 @dataclass(frozen=True, slots=True)
@@ -379,7 +379,7 @@ class Encoded:
     """A ``step`` or an ``ack`` already in its wire text: the two frames sent for every
     key, made by :func:`step_text` and :func:`ack_text` without building a model (a
     model costs microseconds the keypress path does not have). The text is exactly
-    that of the :class:`Step` or :class:`Ack` with the same fields, which a test checks."""
+    that of the :class:`StepFrame` or :class:`Ack` with the same fields, which a test checks."""
 
     text: str
 
@@ -413,7 +413,7 @@ def step_text(
     done: bool,
     reached: bool,
 ) -> Encoded:
-    """The text of ``Step(...)`` with these fields. ``effect``, ``action`` and ``mode``
+    """The text of ``StepFrame(...)`` with these fields. ``effect``, ``action`` and ``mode``
     are one of their literals (the engine's names): plain ASCII, never escaped."""
     return Encoded(
         f'{{"type":"step","episode":{_quoted(episode)},"seq":{seq:d},'
