@@ -18,8 +18,8 @@ from fastapi.testclient import TestClient
 from server.admin.auth import create_token
 from server.app import create_app
 from server.config import Settings
-from server.db import upgrade
 from server.engine.maps import WALL, GridMap
+from tests.helpers.databases import migrate
 from tests.study.conftest import db_url, engine, session  # noqa: F401  (fixtures)
 
 STUDY_ID = "admin-test"
@@ -36,7 +36,7 @@ practice_trials = 1
 
 
 def make_app(tmp_path: Path, url: str) -> FastAPI:
-    upgrade(url)
+    migrate(url)
     (tmp_path / "study.toml").write_text(STUDY)
     settings = Settings(
         env="test",

@@ -15,9 +15,10 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.db import make_engine, session_factory, upgrade
+from server.db import make_engine, session_factory
 from server.study.config import StudyConfig
 from server.study.service import ensure_study
+from tests.helpers.databases import migrate
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -31,8 +32,8 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
 
 @pytest.fixture
 def engine(db_url: str) -> Iterator[sa.Engine]:
-    """An engine on a database migrated to head."""
-    upgrade(db_url)
+    """An engine on a database migrated to head (a copy of a migrated template)."""
+    migrate(db_url)
     engine = make_engine(db_url)
     try:
         yield engine
