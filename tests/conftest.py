@@ -63,7 +63,8 @@ def pytest_configure(config: pytest.Config) -> None:
 # own unless it shares something heavy: the fault tests are one group (each plays six
 # bots against a real server flat out; two at once on two cores would starve each other
 # of the timing they check), and a module whose tests share a module-scoped fixture (a
-# browser and its server, a fitted model) is one group, so the fixture is made once.
+# browser and its server, a fitted model) is one group, so the fixture is made once and
+# the module's tests run in their order.
 # Groups of known weight go first, heaviest first: a long group that started last
 # would run alone at the end while the other workers sit idle.
 FAULTS_GROUP = "faults"
@@ -71,15 +72,24 @@ _HEAVY_FIRST = (FAULTS_GROUP, "tests/browser/")
 _SHARED_SCOPES = ("module", "package", "class")
 
 
-def _group_of(item: pytest.Item) -> str | None:
-    path = item.nodeid.split("::", 1)[0]
-    if path.startswith("tests/faults/"):
-        return FAULTS_GROUP
-    info = getattr(item, "_fixtureinfo", None)
-    defs = info.name2fixturedefs.values() if info is not None else ()
-    if any(d[-1].scope in _SHARED_SCOPES for d in defs if d):
-        return path
-    return None
+def _module_groups(items: list[pytest.Item]) -> dict[str, str]:
+    """Each grouped test's group: "faults" for tests/faults, the module's path for every
+    test of a module in which any test takes a module-scoped fixture (the whole module,
+    in its order: a module may also check at its end what its earlier tests left)."""
+    shared: set[str] = set()
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d and d[-1].scope in _SHARED_SCOPES for d in defs):
+            shared.add(item.nodeid.split("::", 1)[0])
+    groups: dict[str, str] = {}
+    for item in items:
+        path = item.nodeid.split("::", 1)[0]
+        if path.startswith("tests/faults/"):
+            groups[item.nodeid] = FAULTS_GROUP
+        elif path in shared:
+            groups[item.nodeid] = path
+    return groups
 
 
 def _rank(item: pytest.Item, group: str | None) -> int:
@@ -91,12 +101,27 @@ def _rank(item: pytest.Item, group: str | None) -> int:
     return len(_HEAVY_FIRST) + (1 if item.get_closest_marker("slow") else 2)
 
 
+def _unique_node_ids(items: list[pytest.Item]) -> None:
+    """Give each test an id of its own. schemathesis names every operation's test
+    ``test_x[GET /path]`` but gives them all the node id ``...::test_x``; xdist's
+    loadgroup schedules by node id, so it would run one of them and drop the rest."""
+    seen: dict[str, int] = {}
+    for item in items:
+        seen[item.nodeid] = seen.get(item.nodeid, 0) + 1
+    for item in items:
+        if seen[item.nodeid] > 1 and item.parent is not None:
+            # pytest's NodeId (pytest 9): path, names and [params], parsed from the text
+            item._id = type(item._id).parse(f"{item.parent.nodeid}::{item.name}")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    _unique_node_ids(items)
     if not hasattr(config, "workerinput"):
         return  # a serial run keeps pytest's order
+    groups = _module_groups(items)
     rank: dict[str, int] = {}
     for item in items:
-        group = _group_of(item)
+        group = groups.get(item.nodeid)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
         rank[item.nodeid] = _rank(item, group)

@@ -319,7 +319,8 @@ def test_the_live_page_shows_bots_playing(
         # A later refresh shows someone further on: the page follows them. Any
         # participant, compared refresh to refresh by (trial, keys): following one
         # chosen row raced its episode's end (keys restart at 0) and its last trial (the
-        # row goes), and timed out under load.
+        # row goes), and timed out under load. The row must show a stored key: one seen
+        # just after its trial moved on has none yet (0 keys, "no key yet").
         cells = page.wait_for_function(
             """() => {
               const seen = (window.__seen = window.__seen || {});
@@ -330,7 +331,7 @@ def test_the_live_page_shows_bots_playing(
                 const who = row.dataset.participant;
                 const now = [parseInt(cells[2]), Number(cells[4]), tiles];
                 const then = seen[who];
-                if (then && then[2] !== tiles &&
+                if (then && then[2] !== tiles && now[1] > 0 &&
                     (now[0] > then[0] || (now[0] === then[0] && now[1] > then[1]))) {
                   found = cells;
                 }
