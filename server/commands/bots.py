@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from server.commands.options import (
     Parser,
@@ -15,9 +15,6 @@ from server.commands.options import (
     positive_float,
 )
 from server.engine.users import POPULATIONS
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["add_parser", "run"]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from server.commands.options import (
     Parser,
@@ -15,9 +15,6 @@ from server.commands.options import (
     missing_sqlite_file,
     settings_from,
 )
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["add_parser", "run"]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from server.commands.options import (
     Parser,
@@ -13,9 +13,6 @@ from server.commands.options import (
 from server.engine.families import FAMILIES
 from server.engine.features import FEATURES, default_features
 from server.plugins import FEATURE_GROUP, plugin_of
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["add_parser", "run"]
 

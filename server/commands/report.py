@@ -6,14 +6,11 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from server.commands.options import (
     Parser,
 )
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["add_parser", "run"]
 

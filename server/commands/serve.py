@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from server.commands.options import (
     Parser,
@@ -18,9 +18,6 @@ from server.commands.options import (
     settings_from,
     study_option,
 )
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["add_parser", "run"]
 
