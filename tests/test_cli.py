@@ -257,5 +257,6 @@ def test_plugin_module_with_a_syntax_error_is_one_line(
 
 
 def test_simulate_oracle_needs_a_population_with_a_rule(capsys: pytest.CaptureFixture[str]) -> None:
-    line = _fail(capsys, ["simulate", *SMALL, "--oracle"])
-    assert "--oracle: population 'stubborn' has no fight_rate(recent) rule" in line
+    line = _fail(capsys, ["simulate", *SMALL, "--population", "boltzmann", "--oracle"])
+    assert "--oracle: population 'boltzmann' has no switch rule" in line
+    assert "switch_response" in line

@@ -24,6 +24,7 @@ from server.engine.families import expand_features, parse_feature_list
 from server.engine.features import DEFAULT_MEMORY
 from server.engine.featureset import FeatureSet
 from server.engine.maps import MapError, bundled_maps, load_map
+from server.engine.populations import has_rule
 from server.engine.users import POPULATIONS, Observation, resolve_population
 from server.engine.world import INPUT_NAMES, World, WorldConfig
 
@@ -99,8 +100,9 @@ def add_parser(sub: Any) -> Parser:
     p.add_argument(
         "--oracle",
         action="store_true",
-        help="also play the rule-aware oracle each round (a population with a "
-        "fight_rate(recent) rule, such as owner): what knowing the rule is worth",
+        help="also play the rule-aware oracle each round (every bundled population "
+        "but boltzmann has a rule; yours with a switch_response(s) method): what "
+        "knowing the rule is worth",
     )
     p.add_argument(
         "--memory",
@@ -199,10 +201,10 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         features = FeatureSet(names=names, memory=args.memory)
     except ValueError as exc:
         parser.error(f"--features: {exc}")
-    if args.oracle and not callable(getattr(cls, "fight_rate", None)):
+    if args.oracle and not has_rule(cls):
         parser.error(
-            f"--oracle: population {args.population!r} has no fight_rate(recent) rule to "
-            f"give the oracle (owner has one; docs/users.md)"
+            f"--oracle: population {args.population!r} has no switch rule to give the "
+            f"oracle (a switch_response(s) method; docs/users.md)"
         )
     check_output(args.json, "--json", parser)
     check_output(args.plot, "--plot", parser)

@@ -24,6 +24,8 @@ from .history import context_info, encode_step, push_context
 from .learn import MinCrossEntropy, TiltData
 from .live import EpisodeOver, LiveEpisode, StepRecord
 from .maps import GridMap, MapError, bundled_maps, load_map, parse_map
+from .oracle import ResponseOracle
+from .populations import switch_response
 from .predictor import MaxEntPrior, UserModel, clip_belief, uniform_belief, update_belief
 from .simulate import SimulationConfig, run_simulation
 from .users import POPULATIONS, Observation, SimulatedUser, make_user, resolve_population
@@ -64,6 +66,7 @@ __all__ = [
     "MaxEntPrior",
     "MinCrossEntropy",
     "Observation",
+    "ResponseOracle",
     "SimulatedUser",
     "SimulationConfig",
     "SoftValueError",
@@ -91,6 +94,7 @@ __all__ = [
     "run_simulation",
     "soft_values",
     "step_contexts",
+    "switch_response",
     "takeover_values",
     "uniform_belief",
     "update_belief",

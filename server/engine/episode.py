@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .assist import Assistant, RuleAwareOracle
+from .oracle import ResponseOracle
 from .predictor import UserModel
 from .world import ROTATE, SWITCH, World
 
@@ -103,7 +104,7 @@ def run_episode(
     world: World,
     user: object,
     goal: int,
-    assistant: Assistant | RuleAwareOracle,
+    assistant: Assistant | RuleAwareOracle | ResponseOracle,
     predictor: UserModel,
     rng: np.random.Generator,
     *,

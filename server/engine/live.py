@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from .assist import Assistant, RuleAwareOracle
 from .history import encode_step, push_context
+from .oracle import ResponseOracle
 from .predictor import UserModel, uniform_belief, update_belief
 from .users import Observation
 from .world import KEEP, N_INPUTS, SWITCH, World
@@ -57,7 +58,7 @@ class LiveEpisode:
         self,
         world: World,
         goal: int,
-        assistant: Assistant | RuleAwareOracle,
+        assistant: Assistant | RuleAwareOracle | ResponseOracle,
         predictor: UserModel,
         *,
         max_steps: int | None = None,

@@ -21,6 +21,8 @@ from .dagger import Dagger
 from .episode import EpisodeLog, run_episode
 from .featureset import FeatureSet
 from .maps import GridMap, load_map
+from .oracle import ResponseOracle
+from .populations import has_rule
 from .predictor import MaxEntPrior, UserModel
 from .users import resolve_population
 from .values import soft_values
@@ -51,9 +53,10 @@ class SimulationConfig:
     features: FeatureSet = field(default_factory=FeatureSet)
     world: WorldConfig = field(default_factory=WorldConfig)
     oracle: bool = False
-    """Also play ``oracle`` each round: :class:`RuleAwareOracle` with the population's own
-    fight rule (its ``fight_rate(recent)``), to calibrate what knowing the rule is
-    worth. Not a study condition."""
+    """Also play ``oracle`` each round: the policy that knows the population's rule, to
+    calibrate what knowing it is worth (not a study condition): :class:`RuleAwareOracle`
+    with its ``fight_rate(recent)`` where it has one (``owner``), else
+    :class:`ResponseOracle` bound to each participant (its ``switch_response``)."""
 
     def __post_init__(self) -> None:
         for n in ("rounds", "episodes", "trials_per_participant"):
@@ -67,10 +70,10 @@ class SimulationConfig:
         if bad or not self.conditions:
             raise ValueError(f"unknown conditions {bad}; valid: {', '.join(CONDITIONS)}")
         cls = resolve_population(self.population)
-        if self.oracle and not callable(getattr(cls, "fight_rate", None)):
+        if self.oracle and not has_rule(cls):
             raise ValueError(
-                f"population {self.population!r} has no fight_rate(recent) rule, so there is "
-                f"no rule-aware oracle for it (owner has one)"
+                f"population {self.population!r} has no switch rule (a switch_response(s) "
+                f"method, docs/users.md), so there is no rule-aware oracle for it"
             )
 
     def to_dict(self) -> dict[str, Any]:
@@ -121,7 +124,7 @@ def _rng(seed: int, *path: int) -> np.random.Generator:
 def _play(
     world: World,
     cfg: SimulationConfig,
-    assistant: Assistant | RuleAwareOracle,
+    assistant: Assistant | RuleAwareOracle | ResponseOracle,
     predictor: UserModel,
     stream: int,
     round_: int,
@@ -135,6 +138,8 @@ def _play(
     logs: list[EpisodeLog] = []
     for p in range(math.ceil(n_episodes / tpp)):
         user = cls(**cfg.user_params)
+        if isinstance(assistant, ResponseOracle):
+            assistant.bind_user(user)
         goals_rng = _rng(cfg.seed, stream, round_, p, 0)
         act_rng = _rng(cfg.seed, stream, round_, p, 1)
         for trial in range(min(tpp, n_episodes - p * tpp)):
@@ -186,10 +191,12 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
         played: dict[str, list[EpisodeLog]] = {}
         for cond in conditions:
             model = dagger.model if cond == "learned" else prior_model
-            assistant: Assistant | RuleAwareOracle
-            if cond == "oracle":
+            assistant: Assistant | RuleAwareOracle | ResponseOracle
+            if cond == "oracle" and callable(getattr(cls, "fight_rate", None)):
                 rule = cls(**cfg.user_params).fight_rate  # type: ignore[attr-defined]
                 assistant = RuleAwareOracle(world, rule, memory=cfg.features.memory)
+            elif cond == "oracle":
+                assistant = ResponseOracle(world)
             else:
                 assistant = Assistant(
                     world, cond, model=model, horizon=cfg.horizon, heuristic=cfg.heuristic
