@@ -20,8 +20,10 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .history import ContextInfo, context_info, encode_step, push_context
+from .history import ContextInfo, advance_context, context_info, encode_step, push_context
+from .maps import SLOW
 from .predictor import UserModel
+from .trial import TrialCounters
 from .values import Takeover, expected_to_go, takeover_values
 from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
 
@@ -146,6 +148,18 @@ class Assistant:
         self._eff: list[list[int]] = world.effect.tolist()
         self._sw: list[int] = world.switched.tolist()
         self._mod = 64**self.memory
+        # trial counters the model's features read: contexts then carry them, and each
+        # push advances them with the step's time (the input's, plus t_auto for a switch)
+        self._trial = (
+            model.features.trial_counters
+            if model is not None and not self._history_free
+            else TrialCounters()
+        )
+        cfg = world.config
+        self._t_auto = cfg.t_auto
+        #: the time of the input that left the robot in s: per effect, the moved one by cell
+        self._t_moved = np.where(world.cell_type == SLOW, cfg.t_slow, cfg.t_fast).tolist()
+        self._t_other = (0.0, cfg.t_noop, cfg.t_noop, cfg.t_rot)  # by effect, MOVED unused
         if warm and model is not None and condition in ("prior", "learned"):
             # every table before the first keypress: ~30 ms on the maze
             if model.is_prior:
@@ -174,6 +188,12 @@ class Assistant:
         if self.horizon == 0:
             vk = self._leaf[:, s]
             vs = self._leaf[:, world.switched[s]]
+        elif self._trial.any:
+            dt = self._t_moved[s] if effect == 0 else self._t_other[effect]
+            ck = advance_context(ctx, steps[KEEP], self.memory, dt, self._trial)
+            cs = advance_context(ctx, steps[SWITCH], self.memory, dt + self._t_auto, self._trial)
+            vk = self._value(self.horizon, s, ck, confident)
+            vs = self._value(self.horizon, int(world.switched[s]), cs, confident)
         else:
             ck = push_context(ctx, steps[KEEP], self.memory)
             cs = push_context(ctx, steps[SWITCH], self.memory)
@@ -198,6 +218,8 @@ class Assistant:
             if rkey is None:
                 assert self.model is not None
                 rkey = self.model.bound_features.rollout_key(context_info(ctx))
+                if len(self._rkeys) >= _CACHE_LIMIT:
+                    self._rkeys.clear()
                 self._rkeys[ctx] = rkey
         key = (h, s, rkey, confident)
         cached = self._cache.get(key)
@@ -225,13 +247,19 @@ class Assistant:
             mem_mod, row_of = self._mod, self._v1_row
             nxt_l, eff_l, sw_l = self._nxt[s], self._eff[s], self._sw
             keep_rows, switch_rows = [], []
+            trial = self._trial
             for u in range(N_INPUTS):
                 su = nxt_l[u]
                 steps = self._keep_sw_steps[u * 4 + eff_l[u]]
-                keep_rows.append(row_of(su, (ctx * 64 + steps[KEEP]) % mem_mod, confident))
-                switch_rows.append(
-                    row_of(sw_l[su], (ctx * 64 + steps[SWITCH]) % mem_mod, confident)
-                )
+                if trial.any:
+                    dt = float(world.time[s, u])
+                    ck = advance_context(ctx, steps[KEEP], self.memory, dt, trial)
+                    cs = advance_context(ctx, steps[SWITCH], self.memory, dt + self._t_auto, trial)
+                else:
+                    ck = (ctx * 64 + steps[KEEP]) % mem_mod
+                    cs = (ctx * 64 + steps[SWITCH]) % mem_mod
+                keep_rows.append(row_of(su, ck, confident))
+                switch_rows.append(row_of(sw_l[su], cs, confident))
             after = np.minimum(np.array(keep_rows), self._c_sw + np.array(switch_rows)).T
         else:
             after = self._children(h, s, ctx, confident)
@@ -260,16 +288,19 @@ class Assistant:
         after = np.empty((world.n_goals, N_INPUTS))
         nxt = world.next_state[s]
         eff = world.effect[s]
+        trial, mem = self._trial, self.memory
         for u in range(N_INPUTS):
             su = int(nxt[u])
             steps = self._keep_sw_steps[u * 4 + int(eff[u])]
-            vk = self._value(h - 1, su, push_context(ctx, steps[KEEP], self.memory), confident)
-            vs = self._value(
-                h - 1,
-                int(world.switched[su]),
-                push_context(ctx, steps[SWITCH], self.memory),
-                confident,
-            )
+            if trial.any:
+                dt = float(world.time[s, u])
+                ck = advance_context(ctx, steps[KEEP], mem, dt, trial)
+                cs = advance_context(ctx, steps[SWITCH], mem, dt + self._t_auto, trial)
+            else:
+                ck = push_context(ctx, steps[KEEP], mem)
+                cs = push_context(ctx, steps[SWITCH], mem)
+            vk = self._value(h - 1, su, ck, confident)
+            vs = self._value(h - 1, int(world.switched[su]), cs, confident)
             after[:, u] = np.minimum(vk, self._c_sw + vs)
         return after
 

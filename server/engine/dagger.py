@@ -18,13 +18,40 @@ from .episode import EpisodeLog
 from .history import context_info
 from .learn import MinCrossEntropy, TiltData, nll
 from .predictor import UserModel
+from .trial import CTX_STEPS, TrialCounters, trial_codes
+from .world import ROTATE, SWITCH
 
 __all__ = ["Dagger", "RoundFit", "build_tilt_data", "step_contexts"]
 
 
-def step_contexts(log: EpisodeLog, memory: int) -> NDArray[np.int64]:
-    """History context before each input of an episode (the last ``memory`` steps)."""
-    return _contexts(log.inputs, log.effects, log.actions, np.arange(log.n_steps), memory)
+def step_contexts(
+    log: EpisodeLog, memory: int, counters: TrialCounters | None = None
+) -> NDArray[np.int64]:
+    """History context before each input of an episode (the last ``memory`` steps, and
+    the trial ``counters`` a model reads: ``model.features.trial_counters``)."""
+    t = np.arange(log.n_steps)
+    ctx = _contexts(log.inputs, log.effects, log.actions, t, memory)
+    if counters is None or not counters.any:
+        return ctx
+    return _with_trial(ctx, log.inputs, log.actions, log.time, t, counters)
+
+
+def _with_trial(
+    ctx: NDArray[np.int64],
+    inputs: NDArray[np.intp],
+    actions: NDArray[np.intp],
+    time: NDArray[np.float64],
+    t: NDArray[np.intp],
+    counters: TrialCounters,
+) -> NDArray[np.int64]:
+    """The contexts with the trial counters before each step above the steps (as
+    ``advance_context`` builds them step by step)."""
+    uniq, inv = np.unique(ctx, return_inverse=True)
+    pending = np.array([context_info(int(c)).pending for c in uniq.tolist()], dtype=bool)
+    fought = (inputs == ROTATE) & pending[inv.reshape(-1)]
+    code = trial_codes(counters, t, actions == SWITCH, fought, time.astype(np.float64))
+    out: NDArray[np.int64] = ctx + code * CTX_STEPS
+    return out
 
 
 def _contexts(
@@ -89,6 +116,10 @@ def build_tilt_data(
     conf = np.concatenate([ep.belief_max >= thr for ep in eps]).astype(np.int64)
     t_in = np.arange(state.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     ctx = _contexts(inputs, effects, actions, t_in, memory)
+    counters = model.features.trial_counters
+    if counters.any:
+        time = np.concatenate([ep.time for ep in eps]).astype(np.float64)
+        ctx = _with_trial(ctx, inputs, actions, time, t_in, counters)
 
     # Map each distinct (context, confident) to the id of what the features can see of it.
     bound = model.bound_features

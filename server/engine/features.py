@@ -65,7 +65,10 @@ class FeatureTables:
     best[s, g, u]: u is a most likely input of p_me at s for goal g; wasted[s, u]: u is a
     key along the other axis; slow[s]; mode_good[s, g]: s's mode is a best mode for g;
     turn[s, g]: moves before the optimal path for g in s's mode needs a switch;
-    switched[s]: s with its mode toggled; cell[s]: FAST / SLOW. ``n_goals`` = G.
+    switched[s]: s with its mode toggled; cell[s]: FAST / SLOW; mode[s]: 0 (H) or 1 (V);
+    dist[s, g]: path distance in cells to g's cell (``geometry.path_distance``), and
+    dist_bin[s, g] its bin of ``geometry.DIST_BINS``; togo[s, g]: the takeover cost to go
+    (the robot switching for a user who moves optimally). ``n_goals`` = G.
     """
 
     n_goals: int
@@ -76,6 +79,10 @@ class FeatureTables:
     turn: NDArray[np.int16]
     switched: NDArray[np.intp]
     cell: NDArray[np.int8]
+    mode: NDArray[np.int8]
+    dist: NDArray[np.float64]
+    dist_bin: NDArray[np.int8]
+    togo: NDArray[np.float64]
 
 
 FeatureFn = Callable[[FeatureView], Any]

@@ -10,13 +10,16 @@ table over all states per (ContextInfo, confident).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from itertools import product
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import context_families  # noqa: F401  (registers the mode, map and trial families)
 from .families import resolve_feature
 from .features import DEFAULT_MEMORY, FeatureTables, FeatureView, default_features
+from .geometry import dist_bin, path_distance, robot_mode
 from .history import (
     HISTORY_FIELDS,
     ContextInfo,
@@ -30,6 +33,7 @@ from .history import (
     read_name,
 )
 from .maps import SLOW
+from .trial import TRIAL_BUCKETS, TRIAL_FIELDS, TrialCounters
 from .values import SoftValues, Takeover
 from .world import N_INPUTS, WRONG_AXIS, World
 
@@ -54,14 +58,23 @@ class FeatureSet:
             raise ValueError(f"confidence threshold must be in (0, 1), got {self.confidence}")
         if len(set(self.names)) != len(self.names):
             raise ValueError(f"duplicate feature names in {self.names}")
+        reach: set[str] = set()
         for n in self.names:
             uses = resolve_feature(n).uses
+            reach |= read_fields(uses)
             deep = [f for f in uses or () if (lag := parse_lag(f)) and lag[1] > self.memory]
             if deep:
                 raise ValueError(
                     f"feature {n!r} reads {sorted(deep)}, further back than the memory "
                     f"k = {self.memory}"
                 )
+        object.__setattr__(self, "_trial", TrialCounters.of(reach & set(TRIAL_FIELDS)))
+
+    @property
+    def trial_counters(self) -> TrialCounters:
+        """The trial counters these features read (contexts advance those)."""
+        trial: TrialCounters = self.__dict__["_trial"]
+        return trial
 
     @property
     def size(self) -> int:
@@ -95,6 +108,10 @@ class BoundFeatures:
             turn=np.ascontiguousarray(takeover.turn.T),
             switched=world.switched,
             cell=world.cell_type,
+            mode=robot_mode(world),
+            dist=np.ascontiguousarray(path_distance(world).T),
+            dist_bin=np.ascontiguousarray(dist_bin(path_distance(world)).T),
+            togo=np.ascontiguousarray(takeover.V.T),
         )
         self.n_states = world.n_states
         self._goals = world.n_goals
@@ -138,6 +155,9 @@ class BoundFeatures:
             )
             project.append((tuple(full), tuple(tests)))
         self._project = tuple(project)
+        #: the trial counters these features read, which contexts then advance
+        self.trial = spec.trial_counters
+        self._trial_names = self.trial.names
         self._histories: tuple[tuple[ContextInfo, bool], ...] | None = None
 
     def history_key(self, info: ContextInfo, confident: bool) -> tuple[object, ...]:
@@ -156,15 +176,35 @@ class BoundFeatures:
             (*(steps[pos][i] for i in full), *(steps[pos][i] == v for i, v in tests))
             for pos, (full, tests) in enumerate(self._project[: len(steps)])
         )
+        if self._trial_names:
+            return (
+                info.pending,
+                info.since,
+                info.n_steps,
+                proj,
+                *(getattr(info, f) for f in self._trial_names),
+            )
         return (info.pending, info.since, info.n_steps, proj)
 
     def histories(self) -> tuple[tuple[ContextInfo, bool], ...]:
         """One (info, confident) per distinct :meth:`history_key` over every history of
-        up to k steps: what a model needs a table for."""
+        up to k steps: what a model needs a table for. With trial counters read, each of
+        those at every combination of the counters' bucket edges (the histories a trial
+        is most likely to meet; others get their table when first used)."""
         if self._histories is None:
-            self._histories = distinct_histories(
+            base = distinct_histories(
                 self.memory, self._plain, self._lagged, self._uses_conf, self._keyed
             )
+            if self._trial_names:
+                seen: dict[tuple[object, ...], tuple[ContextInfo, bool]] = {}
+                edges = [TRIAL_BUCKETS[f] for f in self._trial_names]
+                for values in sorted(product(*edges), key=sum):
+                    for info, conf in base:
+                        counts: dict[str, int] = dict(zip(self._trial_names, values, strict=True))
+                        at = replace(info, **counts)  # type: ignore[arg-type]
+                        seen.setdefault(self.history_key(at, conf), (at, conf))
+                base = tuple(seen.values())
+            self._histories = base
         return self._histories
 
     def compute_states(

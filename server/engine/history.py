@@ -15,6 +15,7 @@ from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from functools import lru_cache
 
+from .trial import CTX_STEPS, TRIAL_FIELDS, TrialCounters, decode_trial, encode_trial
 from .world import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, KEEP, N_INPUTS, ROTATE, SWITCH
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "MAX_MEMORY",
     "STEP_FIELDS",
     "ContextInfo",
+    "advance_context",
     "HistoryKeyFn",
     "all_context_codes",
     "all_context_infos",
@@ -48,8 +50,32 @@ def encode_step(u: int, effect: int, action: int) -> int:
 
 
 def push_context(ctx: int, step: int, memory: int) -> int:
-    """Append an encoded step to a context, keeping the last ``memory`` steps."""
-    return int((ctx * _BASE + step) % int(_BASE**memory))
+    """Append an encoded step to a context, keeping the last ``memory`` steps (and the
+    trial counters above them, unchanged: :func:`advance_context` advances them)."""
+    if ctx < CTX_STEPS:
+        return int((ctx * _BASE + step) % int(_BASE**memory))
+    low = ctx % CTX_STEPS
+    return int(ctx - low + (low * _BASE + step) % int(_BASE**memory))
+
+
+def advance_context(ctx: int, step: int, memory: int, dt: float, counters: TrialCounters) -> int:
+    """:func:`push_context`, and the trial counters in ``counters`` advanced by the step
+    (``dt``: its time, an automatic switch after it included; see
+    :mod:`server.engine.trial`). With no counters it is :func:`push_context`."""
+    new = push_context(ctx, step, memory)
+    if not counters.any:
+        return new
+    sw, fi, inp, el = decode_trial(ctx // CTX_STEPS)
+    u, a = (step - 1) // 8, (step - 1) % 2
+    if counters.switches and a == SWITCH:
+        sw += 1
+    if counters.fights and u == ROTATE and context_info(ctx).pending:
+        fi += 1
+    if counters.inputs:
+        inp += 1
+    if counters.elapsed:
+        el += int(round(dt))
+    return encode_trial(sw, fi, inp, el) * CTX_STEPS + new % CTX_STEPS
 
 
 STEP_FIELDS: tuple[str, ...] = ("u", "effect", "action")
@@ -68,9 +94,14 @@ HISTORY_FIELDS: tuple[str, ...] = (
     "since",
     "n_steps",
     "confident",
+    *TRIAL_FIELDS,
 )
+# "any" field: everything of the remembered steps; a trial counter is read only if declared
 _ANY = frozenset(
-    (*HISTORY_FIELDS, *(f"{f}@{j}" for j in range(1, MAX_MEMORY + 1) for f in STEP_FIELDS))
+    (
+        *(f for f in HISTORY_FIELDS if f not in TRIAL_FIELDS),
+        *(f"{f}@{j}" for j in range(1, MAX_MEMORY + 1) for f in STEP_FIELDS),
+    )
 )
 _ALIASES = {"last_u": "u@1", "last_effect": "effect@1", "last_action": "action@1"}
 
@@ -145,7 +176,9 @@ class ContextInfo:
     the history has fewer than j steps, as ``last_u``, ``last_effect`` and
     ``last_action`` do for j = 1). ``pending``: an automatic switch is in memory and the
     user has not rotated since; ``since``: inputs the user has made after it (0 = the
-    switch came right after the last input)."""
+    switch came right after the last input). ``switches``, ``fights``, ``inputs``,
+    ``elapsed``: the trial counters (:mod:`server.engine.trial`; 0 unless the model
+    advances them)."""
 
     last_u: int
     last_effect: int
@@ -154,6 +187,10 @@ class ContextInfo:
     since: int
     n_steps: int
     steps: tuple[tuple[int, int, int], ...] = ()
+    switches: int = 0
+    fights: int = 0
+    inputs: int = 0
+    elapsed: int = 0
 
     def step(self, j: int) -> tuple[int, int, int]:
         """``(input, effect, action)`` j steps back (j >= 1)."""
@@ -184,7 +221,7 @@ class ContextInfo:
 @lru_cache(maxsize=1 << 17)
 def context_info(ctx: int) -> ContextInfo:
     steps: list[tuple[int, int, int]] = []
-    code = ctx
+    code = ctx % CTX_STEPS
     while code:
         v = code % _BASE - 1
         code //= _BASE
@@ -202,7 +239,10 @@ def context_info(ctx: int) -> ContextInfo:
         lu, le, la = steps[0]
     else:
         lu, le, la = _NO_STEP
-    return ContextInfo(lu, le, la, pending, since, len(steps), tuple(steps))
+    if ctx < CTX_STEPS:
+        return ContextInfo(lu, le, la, pending, since, len(steps), tuple(steps))
+    sw, fi, inp, el = decode_trial(ctx // CTX_STEPS)
+    return ContextInfo(lu, le, la, pending, since, len(steps), tuple(steps), sw, fi, inp, el)
 
 
 @lru_cache(maxsize=4)

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .assist import Assistant, RuleAwareOracle
-from .history import encode_step, push_context
+from .history import advance_context, encode_step
 from .oracle import ResponseOracle
 from .predictor import UserModel, uniform_belief, update_belief
 from .users import Observation
@@ -69,6 +69,12 @@ class LiveEpisode:
             raise ValueError(
                 f"the assistant's model remembers {assistant.memory} steps and the "
                 f"predictor {predictor.memory}: they must agree (one history context)"
+            )
+        model = assistant.model
+        if model is not None and model.features.trial_counters != predictor.features.trial_counters:
+            raise ValueError(
+                "the assistant's model and the predictor read different trial counters: "
+                "they must agree (one history context)"
             )
         self.world = world
         self.goal = goal
@@ -142,7 +148,13 @@ class LiveEpisode:
             reached=reached,
             done=reached or self.t + 1 >= self.max_steps,
         )
-        self.ctx = push_context(self.ctx, encode_step(u, e, a), self.predictor.memory)
+        self.ctx = advance_context(
+            self.ctx,
+            encode_step(u, e, a),
+            self.predictor.memory,
+            time,
+            self.predictor.features.trial_counters,
+        )
         self.state, self.auto_switched, self.last_input = s2, a == SWITCH, u
         self.t += 1
         self.reached = reached

@@ -158,5 +158,6 @@ def test_owner_learned_takes_most_of_the_oracle_s_gain_with_the_defaults(
 
 
 def test_the_oracle_needs_a_population_with_a_rule() -> None:
-    with pytest.raises(ValueError, match="no fight_rate"):
-        SimulationConfig(population="stubborn", oracle=True)
+    with pytest.raises(ValueError, match="no switch rule"):
+        SimulationConfig(population="boltzmann", oracle=True)
+    SimulationConfig(population="stubborn", oracle=True)  # stubborn has one
