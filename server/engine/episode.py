@@ -33,6 +33,15 @@ class EpisodeLog:
     belief entry before input t; beliefs[t, g]: belief before input t (``T+1`` rows, the
     last is the final one); q[t, a]: expected costs compared after input t;
     cost[t], time[t]: the user's cost and time of step t including an automatic switch.
+
+    What the user had on the screen (docs/data.md, "What the worker saw"), ``None`` for
+    a record without timing (the idealised simulator, data from an old page); one entry
+    per input, on the page's clock in ms: ``press_ms[t]`` when key t was pressed;
+    ``seen[t]`` the last step whose result had finished drawing at that press (-1: only
+    the trial's start; -2: unknown); ``shown_prev_ms[t]`` when step t-1's result (for
+    t = 0 the trial's start) finished drawing; ``queued[t]`` keys waiting on the page
+    behind key t when it was sent (-1: unknown); ``rtt_prev_ms[t]`` the round trip of key
+    t-1. Unknown floats are NaN.
     """
 
     goal: int
@@ -51,6 +60,16 @@ class EpisodeLog:
     participant: int = 0
     trial: int = 0
     extra: dict[str, float] = field(default_factory=dict)
+    press_ms: NDArray[np.float64] | None = None
+    seen: NDArray[np.intp] | None = None
+    shown_prev_ms: NDArray[np.float64] | None = None
+    queued: NDArray[np.intp] | None = None
+    rtt_prev_ms: NDArray[np.float64] | None = None
+
+    @property
+    def timed(self) -> bool:
+        """The record says when each key was pressed and what was on screen."""
+        return self.press_ms is not None and self.shown_prev_ms is not None
 
     @property
     def n_steps(self) -> int:
