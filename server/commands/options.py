@@ -85,6 +85,80 @@ def positive(name: str) -> Any:
     return integer(name, 1)
 
 
+def milliseconds(name: str) -> Any:
+    """An argparse type: a finite number of milliseconds >= 0, with an error that says so."""
+
+    def conv(v: str) -> float:
+        try:
+            x = float(v)
+        except ValueError:
+            x = float("nan")
+        if not 0 <= x < float("inf"):
+            raise argparse.ArgumentTypeError(f"{name} must be a number of ms >= 0, got {v!r}")
+        return x
+
+    return conv
+
+
+def add_timing_options(p: argparse.ArgumentParser) -> None:
+    """The simulated users' timing model (docs/users.md, "Timing"): any of these options
+    puts the users in time; with none of them they are the idealised users."""
+    g = p.add_argument_group(
+        "users in time (docs/users.md, 'Timing'; any of these turns the timing model on)"
+    )
+    g.add_argument(
+        "--rtt-ms",
+        type=milliseconds("--rtt-ms"),
+        metavar="MS",
+        help="the link's round trip in ms (MTurk workers: 50 to 300)",
+    )
+    g.add_argument(
+        "--key-ms",
+        type=milliseconds("--key-ms"),
+        metavar="MS",
+        help="median interval between keys along a straight run (default 200)",
+    )
+    g.add_argument(
+        "--decide-ms",
+        type=milliseconds("--decide-ms"),
+        metavar="MS",
+        help="extra pause where the user decides: a turn, a rotation, a switch just seen "
+        "(default 250)",
+    )
+    g.add_argument(
+        "--reaction-ms",
+        type=milliseconds("--reaction-ms"),
+        metavar="MS",
+        help="time to take in a change on the screen (default 250)",
+    )
+    g.add_argument(
+        "--speed",
+        type=positive_float("--speed"),
+        metavar="X",
+        help="a typist X times as fast: key, decide and reaction times divided by X",
+    )
+
+
+def timing_from(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Any:
+    """The :class:`~server.engine.timing.TimingModel` the options ask for, or None when
+    none of them was given (the idealised users)."""
+    from server.engine.timing import TimingModel
+
+    given = {
+        k: getattr(args, k)
+        for k in ("rtt_ms", "key_ms", "decide_ms", "reaction_ms")
+        if getattr(args, k, None) is not None
+    }
+    speed = getattr(args, "speed", None)
+    if not given and speed is None:
+        return None
+    try:
+        model = TimingModel(**given)
+        return model if speed is None else model.scaled(1.0 / speed)
+    except ValueError as exc:
+        parser.error(str(exc))
+
+
 def positive_float(name: str) -> Any:
     """An argparse type: a finite number > 0, with an error that says so."""
 

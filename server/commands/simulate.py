@@ -15,9 +15,11 @@ import numpy as np
 from server.commands.options import (
     Parser,
     ProgressBar,
+    add_timing_options,
     check_output,
     integer,
     positive,
+    timing_from,
 )
 from server.engine.assist import CONDITIONS, HEURISTICS
 from server.engine.families import expand_features, parse_feature_list
@@ -129,6 +131,24 @@ def add_parser(sub: Any) -> Parser:
         default=0,
         help="random seed, an integer >= 0 (default: %(default)s)",
     )
+    add_timing_options(p)
+    p.add_argument(
+        "--typed-ahead",
+        choices=("apply", "hold", "price"),
+        default="apply",
+        help="how assistance treats a user who types ahead: apply every key as it comes; "
+        "hold (no automatic switch after a key with keys waiting behind it); price (hold, "
+        "and weigh every switch by the chance that the next key is already chosen); "
+        "needs the timing model (default: %(default)s)",
+    )
+    p.add_argument(
+        "--unseen",
+        choices=("perceived", "response"),
+        default="perceived",
+        help="the learner reads a key chosen before a switch was in view as chosen in the "
+        "state the user saw (perceived) or as its answer to the switch (response, the "
+        "idealised reading); timing model only (default: %(default)s)",
+    )
     p.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
     p.add_argument(
         "--plot", type=Path, metavar="PATH", help="write a PNG of user cost per round per condition"
@@ -207,6 +227,9 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     check_output(args.json, "--json", parser)
     check_output(args.plot, "--plot", parser)
     practice = args.episodes if args.practice_episodes is None else args.practice_episodes
+    timing = timing_from(args, parser)
+    if timing is None and args.typed_ahead != "apply":
+        parser.error("--typed-ahead needs the timing model: add --rtt-ms (docs/users.md)")
     cfg = SimulationConfig(
         population=args.population,
         user_params=params,
@@ -222,6 +245,9 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         practice_episodes=practice,
         features=features,
         world=WorldConfig(),
+        timing=timing,
+        typed_ahead=args.typed_ahead,
+        unseen=args.unseen,
     )
     progress = None if args.no_progress else ProgressBar()
     result = run_simulation(cfg, progress)

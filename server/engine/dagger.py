@@ -15,11 +15,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .episode import EpisodeLog
-from .history import context_info
+from .history import context_info, encode_step, push_context
 from .learn import MinCrossEntropy, TiltData, nll
 from .predictor import UserModel
+from .timing import in_view_ms
+from .world import KEEP, SWITCH, World
 
-__all__ = ["Dagger", "RoundFit", "build_tilt_data", "step_contexts"]
+__all__ = ["Dagger", "RoundFit", "build_tilt_data", "perceived_steps", "step_contexts"]
 
 
 def step_contexts(log: EpisodeLog, memory: int) -> NDArray[np.int64]:
@@ -45,12 +47,46 @@ def _contexts(
     return ctx
 
 
+def perceived_steps(
+    log: EpisodeLog, world: World, ctx: NDArray[np.int64], memory: int, reaction_ms: float
+) -> list[tuple[int, int, int]]:
+    """``(t, state, ctx)`` for the inputs of a timed record that were chosen before an
+    automatic switch was seen: the state and history the user had in view (the last step
+    in view ``reaction_ms`` before the press, :func:`~server.engine.timing.in_view_ms`,
+    then its own keys since, by direct control and with no switch), in place of the real
+    ones. ``ctx`` is the record's real history
+    context before each input. Inputs whose view matched the real state are not listed,
+    nor is anything of a record without timing."""
+    if log.press_ms is None or log.shown_prev_ms is None or log.n_steps < 2:
+        return []
+    view = in_view_ms(log)[1:]  # view[j]: when step j came into view
+    out: list[tuple[int, int, int]] = []
+    switched = log.actions == SWITCH
+    for t in range(1, log.n_steps):
+        p = float(log.press_ms[t])
+        if not (np.isfinite(p) and np.isfinite(view[t - 1])) or p >= view[t - 1] + reaction_ms:
+            continue  # the step before was in view (or the page did not say)
+        seen = np.flatnonzero(view[:t] <= p - reaction_ms)
+        j = int(seen[-1]) if seen.size else -1
+        if not switched[j + 1 : t].any():
+            continue  # no switch out of view: the user's view was the real state
+        s, c = int(log.states[j + 1]), int(ctx[j + 1])
+        for i in range(j + 1, t):
+            u = int(log.inputs[i])
+            e = int(world.effect[s, u])
+            c = push_context(c, encode_step(u, e, KEEP), memory)
+            s = int(world.next_state[s, u])
+        out.append((t, s, c))
+    return out
+
+
 def build_tilt_data(
     model: UserModel,
     episodes: Sequence[EpisodeLog],
     *,
     n_folds: int = 4,
     folds: Sequence[int] | None = None,
+    reaction_ms: float | None = None,
 ) -> TiltData:
     """The learner's rows: steps with the same (fold, goal, state, visible history) merged,
     with counts per input. The visible history is what the model's features can see of
@@ -61,6 +97,12 @@ def build_tilt_data(
     with no participants). The fold is the row's group, which the held-out lambda
     selection splits on; all of a participant's trials land in one fold. ``folds``
     (one per episode) sets them instead, so that data built map by map shares folds.
+
+    ``reaction_ms``: an input of a timed record pressed before an automatic switch had
+    been in view that long is evidence of what the user wanted in the state it saw, not
+    of how it answers the switch: its row takes that state and history
+    (:func:`perceived_steps`). ``None`` reads every input as chosen in the real state
+    (the idealised learner).
     """
     if folds is not None and len(folds) != len(episodes):
         raise ValueError(f"folds has {len(folds)} entries for {len(episodes)} episodes")
@@ -89,6 +131,14 @@ def build_tilt_data(
     conf = np.concatenate([ep.belief_max >= thr for ep in eps]).astype(np.int64)
     t_in = np.arange(state.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     ctx = _contexts(inputs, effects, actions, t_in, memory)
+    if reaction_ms is not None:
+        offset = 0
+        for ep in eps:
+            if ep.timed:
+                here = ctx[offset : offset + ep.n_steps]
+                for t, st, c in perceived_steps(ep, model.world, here, memory, reaction_ms):
+                    state[offset + t], ctx[offset + t] = st, c
+            offset += ep.n_steps
 
     # Map each distinct (context, confident) to the id of what the features can see of it.
     bound = model.bound_features
@@ -143,9 +193,17 @@ class Dagger:
     """Aggregates episodes across rounds and refits the model on all of them."""
 
     def __init__(
-        self, model: UserModel, *, learner: MinCrossEntropy | None = None, n_folds: int = 4
+        self,
+        model: UserModel,
+        *,
+        learner: MinCrossEntropy | None = None,
+        n_folds: int = 4,
+        reaction_ms: float | None = None,
     ) -> None:
+        """``reaction_ms``: read inputs chosen before a switch was in view as the user's
+        view of the state (:func:`build_tilt_data`); None: every input as a response."""
         self.model = model
+        self.reaction_ms = reaction_ms
         self.prior_model = model.with_theta(np.zeros(model.features.size), version=0)
         self.learner = learner if learner is not None else MinCrossEntropy(n_folds=n_folds)
         self.n_folds = n_folds
@@ -158,11 +216,15 @@ class Dagger:
     def heldout_nll(self, episodes: Sequence[EpisodeLog]) -> float:
         """Mean NLL per input of ``episodes`` under the current model (before they are
         added, they are held out)."""
-        data = build_tilt_data(self.model, episodes, n_folds=self.n_folds)
+        data = build_tilt_data(
+            self.model, episodes, n_folds=self.n_folds, reaction_ms=self.reaction_ms
+        )
         return nll(np.asarray(self.model.theta), data)
 
     def refit(self) -> UserModel:
-        data = build_tilt_data(self.prior_model, self.episodes, n_folds=self.n_folds)
+        data = build_tilt_data(
+            self.prior_model, self.episodes, n_folds=self.n_folds, reaction_ms=self.reaction_ms
+        )
         fit = self.learner.fit(data)
         version = self.model.version + 1
         self.model = self.model.with_theta(fit.theta_, version=version)

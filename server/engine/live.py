@@ -16,8 +16,9 @@ from numpy.typing import NDArray
 from .assist import Assistant, RuleAwareOracle
 from .history import encode_step, push_context
 from .predictor import UserModel, uniform_belief, update_belief
+from .screen import TYPED_AHEAD, KeyTiming, UnseenRate
 from .users import Observation
-from .world import KEEP, N_INPUTS, SWITCH, World
+from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
 
 __all__ = ["EpisodeOver", "LiveEpisode", "StepRecord"]
 
@@ -61,7 +62,17 @@ class LiveEpisode:
         predictor: UserModel,
         *,
         max_steps: int | None = None,
+        typed_ahead: str = "apply",
+        reaction_ms: float = 250.0,
+        unseen_rate: UnseenRate | None = None,
     ) -> None:
+        """``typed_ahead`` (one of :data:`TYPED_AHEAD`), ``reaction_ms`` and
+        ``unseen_rate`` (the participant's, across its trials; a fresh one if None):
+        what :meth:`step` does with a key chosen before a switch could be seen."""
+        if typed_ahead not in TYPED_AHEAD:
+            raise ValueError(
+                f"typed_ahead must be one of {', '.join(TYPED_AHEAD)}, got {typed_ahead!r}"
+            )
         if not 0 <= goal < world.n_goals:
             raise ValueError(f"goal must be 0..{world.n_goals - 1}, got {goal}")
         if assistant.model is not None and assistant.memory != predictor.memory:
@@ -83,6 +94,9 @@ class LiveEpisode:
         self.last_input = -1
         self._ruled_out = np.zeros(world.n_goals, dtype=bool)
         self._any_ruled_out = False
+        self.typed_ahead = typed_ahead
+        self.reaction_ms = float(reaction_ms)
+        self.unseen_rate = unseen_rate if unseen_rate is not None else UnseenRate()
 
     @property
     def done(self) -> bool:
@@ -92,8 +106,16 @@ class LiveEpisode:
         x, y, m = self.world.coords(self.state)
         return Observation(self.state, x, y, m, self.auto_switched, self.last_input, self.t)
 
-    def step(self, u: int) -> StepRecord:
-        """Apply user input ``u`` (0..4): direct effect, belief update, assistance."""
+    def step(self, u: int, *, timing: KeyTiming | None = None) -> StepRecord:
+        """Apply user input ``u`` (0..4): direct effect, belief update, assistance.
+
+        ``timing``: what the page said of the key (:class:`KeyTiming`), which the
+        ``typed_ahead`` policy reads: ``hold`` makes no automatic switch after a key
+        with keys waiting behind it; ``price`` also weighs every other switch by the
+        chance ``pi`` that the next key is already chosen (then it undoes the switch or
+        is wasted along the old axis): ``Q_switch' = (1 - pi) Q_switch + pi (Q_keep +
+        c_sw + c(ROTATE))``, the form of :class:`RuleAwareOracle`. The record's ``q``
+        is what was compared."""
         if self.done:
             raise EpisodeOver(f"the episode ended after {self.t} inputs")
         if not (isinstance(u, int | np.integer) and 0 <= u < N_INPUTS):
@@ -119,6 +141,8 @@ class LiveEpisode:
         else:
             d = self.assistant.decide(s1, self.ctx, u, e, self.belief)
             a, q = d.action, d.q
+            if self.typed_ahead != "apply":
+                a, q = self._typed_ahead(a, q, s1, timing)
         cost, time = float(w.cost[s, u]), float(w.time[s, u])
         s2 = s1
         if a == SWITCH:
@@ -141,8 +165,26 @@ class LiveEpisode:
             reached=reached,
             done=reached or self.t + 1 >= self.max_steps,
         )
+        if timing is not None and self.unseen_rate is not None and u != self.last_input:
+            self.unseen_rate.observe(timing.unseen(self.reaction_ms, self.auto_switched))
         self.ctx = push_context(self.ctx, encode_step(u, e, a), self.predictor.memory)
         self.state, self.auto_switched, self.last_input = s2, a == SWITCH, u
         self.t += 1
         self.reached = reached
         return rec
+
+    def _typed_ahead(
+        self, a: int, q: tuple[float, float], s1: int, timing: KeyTiming | None
+    ) -> tuple[int, tuple[float, float]]:
+        """The ``typed_ahead`` policy on the assistant's choice (see :meth:`step`)."""
+        if timing is None:
+            return a, q
+        queued = bool(timing.queued)
+        if self.typed_ahead == "hold":
+            return (KEEP if queued else a), q
+        pi = 1.0 if queued else self.unseen_rate.p
+        w = self.world
+        q_keep, q_switch = q
+        undo = w.config.switch_cost + float(w.cost[int(w.switched[s1]), ROTATE])
+        q_sw = (1.0 - pi) * q_switch + pi * (q_keep + undo)
+        return (SWITCH if q_sw < q_keep - 1e-9 else KEEP), (q_keep, q_sw)

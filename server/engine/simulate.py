@@ -22,13 +22,16 @@ from .episode import EpisodeLog, run_episode
 from .featureset import FeatureSet
 from .maps import GridMap, load_map
 from .predictor import MaxEntPrior, UserModel
+from .screen import TYPED_AHEAD, UnseenRate
+from .timing import TimingModel, run_timed_episode, unseen_keys
 from .users import resolve_population
 from .values import soft_values
-from .world import ROTATE, World, WorldConfig
+from .world import ROTATE, SWITCH, World, WorldConfig
 
 __all__ = ["SimulationConfig", "ci95", "run_simulation", "summarise"]
 
 Progress = Callable[[int, int, str], None]
+UNSEEN = ("perceived", "response")
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,17 @@ class SimulationConfig:
     """Also play ``oracle`` each round: :class:`RuleAwareOracle` with the population's own
     fight rule (its ``fight_rate(recent)``), to calibrate what knowing the rule is
     worth. Not a study condition."""
+    timing: TimingModel | None = None
+    """Users in time (:mod:`server.engine.timing`): keys pressed on a clock, chosen from
+    what was on the screen a reaction time before, over a link. None: idealised users
+    who choose every key after seeing the result of the one before."""
+    typed_ahead: str = "apply"
+    """How assistance treats a worker who types ahead (:data:`TYPED_AHEAD`: ``apply``,
+    ``hold`` or ``price``, :meth:`LiveEpisode.step`). Needs ``timing``."""
+    unseen: str = "perceived"
+    """How the learner reads a key chosen before an automatic switch was in view
+    (``timing`` only): ``perceived`` (as chosen in the state the user saw) or
+    ``response`` (as the user's answer to the switch, the idealised learner's reading)."""
 
     def __post_init__(self) -> None:
         for n in ("rounds", "episodes", "trials_per_participant"):
@@ -66,6 +80,14 @@ class SimulationConfig:
         bad = [c for c in self.conditions if c not in CONDITIONS]
         if bad or not self.conditions:
             raise ValueError(f"unknown conditions {bad}; valid: {', '.join(CONDITIONS)}")
+        if self.typed_ahead not in TYPED_AHEAD:
+            raise ValueError(
+                f"typed_ahead must be one of {', '.join(TYPED_AHEAD)}, got {self.typed_ahead!r}"
+            )
+        if self.unseen not in UNSEEN:
+            raise ValueError(f"unseen must be one of {', '.join(UNSEEN)}, got {self.unseen!r}")
+        if self.typed_ahead != "apply" and self.timing is None:
+            raise ValueError(f"typed_ahead = {self.typed_ahead!r} needs a timing model")
         cls = resolve_population(self.population)
         if self.oracle and not callable(getattr(cls, "fight_rate", None)):
             raise ValueError(
@@ -81,6 +103,10 @@ class SimulationConfig:
             "memory": self.features.memory,
             "confidence": self.features.confidence,
         }
+        if self.timing is None:
+            # the idealised users' config stays what it always was
+            for key in ("timing", "typed_ahead", "unseen"):
+                d.pop(key)
         return d
 
 
@@ -111,6 +137,29 @@ def summarise(episodes: list[EpisodeLog]) -> dict[str, Any]:
         "switches_mean": float(np.mean([s.switches for s in st])),
         "rotation_time_share": rot_time / total_time if total_time else 0.0,
         "success_rate": float(np.mean([s.reached for s in st])),
+        **_timing_summary(episodes),
+    }
+
+
+def _timing_summary(episodes: list[EpisodeLog]) -> dict[str, Any]:
+    """What the worker saw, for timed records: the share of keys pressed before the step
+    before had finished drawing, the median interval between presses, and the share of
+    automatic switches whose next key was chosen before the switch was in view."""
+    timed = [e for e in episodes if e.timed and e.n_steps]
+    if not timed:
+        return {}
+    ahead = np.concatenate([np.asarray(e.seen) < np.arange(e.n_steps) - 1 for e in timed])
+    gaps = np.concatenate([np.diff(np.asarray(e.press_ms)) for e in timed])
+    sw = unseen_sw = 0
+    for e in timed:
+        reaction = float(e.extra.get("reaction_ms", 0.0))
+        after = np.flatnonzero(e.actions[:-1] == SWITCH) + 1
+        sw += after.size
+        unseen_sw += int(unseen_keys(e, reaction)[after].sum())
+    return {
+        "typed_ahead_share": float(ahead.mean()),
+        "press_interval_median_ms": float(np.median(gaps)) if gaps.size else None,
+        "switches_unseen_share": unseen_sw / sw if sw else None,
     }
 
 
@@ -135,11 +184,26 @@ def _play(
     logs: list[EpisodeLog] = []
     for p in range(math.ceil(n_episodes / tpp)):
         user = cls(**cfg.user_params)
+        rate = UnseenRate()
         goals_rng = _rng(cfg.seed, stream, round_, p, 0)
         act_rng = _rng(cfg.seed, stream, round_, p, 1)
         for trial in range(min(tpp, n_episodes - p * tpp)):
             goal = int(goals_rng.integers(world.n_goals))
-            log = run_episode(world, user, goal, assistant, predictor, act_rng)
+            if cfg.timing is None:
+                log = run_episode(world, user, goal, assistant, predictor, act_rng)
+            else:
+                log = run_timed_episode(
+                    world,
+                    user,
+                    goal,
+                    assistant,
+                    predictor,
+                    act_rng,
+                    cfg.timing,
+                    typed_ahead=cfg.typed_ahead,
+                    unseen_rate=rate,
+                )
+                log.extra["reaction_ms"] = cfg.timing.reaction_ms
             log.episode_id = first_id + len(logs)
             # unique per condition across rounds: the learner holds out by participant
             log.participant, log.trial = round_ * 1_000_000 + p, trial
@@ -178,7 +242,10 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
     else:
         fitter.fit(world, [], [], [])
     prior_model = UserModel(world, fitter.values_, features=cfg.features)
-    dagger = Dagger(prior_model)
+    reaction = (
+        cfg.timing.reaction_ms if cfg.timing is not None and cfg.unseen == "perceived" else None
+    )
+    dagger = Dagger(prior_model, reaction_ms=reaction)
     conditions = (*cfg.conditions, *(("oracle",) if cfg.oracle else ()))
     results: dict[str, list[dict[str, Any]]] = {c: [] for c in conditions}
     next_id = 1_000_000
@@ -199,7 +266,9 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
             row: dict[str, Any] = {"round": r, **summarise(logs), "model_version": model.version}
             if cond == "learned":
                 row["heldout_nll"] = dagger.heldout_nll(logs)
-                row["heldout_nll_prior"] = Dagger(prior_model).heldout_nll(logs)
+                row["heldout_nll_prior"] = Dagger(prior_model, reaction_ms=reaction).heldout_nll(
+                    logs
+                )
                 dagger.add(logs)
                 fit_model = dagger.refit()
                 fit = dagger.history[-1]

@@ -1,0 +1,109 @@
+"""What the worker had on the screen when it pressed a key, and what assistance does
+with it (docs/users.md, "Timing"; the study option ``typed_ahead``).
+
+The page (static/game) sends one key at a time and draws each step before it sends the
+next; keys pressed meanwhile wait in its queue. So a key that follows an automatic switch
+was often chosen before the switch was in view: it is the worker's plan for the robot it
+last saw, not an answer to the switch. The key frame says when each key was pressed, when
+the step before it finished drawing, and how many keys wait behind it (:class:`KeyTiming`);
+:class:`UnseenRate` turns a participant's keys into the chance that its next key is
+already chosen, and the live episode can hold or price a switch by it.
+
+Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .maps import SLOW
+from .world import MOVED, ROTATED, SWITCH, World
+
+__all__ = ["PAGE", "TYPED_AHEAD", "KeyTiming", "PageTiming", "UnseenRate"]
+
+#: How assistance treats a worker who types ahead (the study option ``typed_ahead``):
+#: ``apply`` every key as it comes (the paper's idealised reading); ``hold`` no automatic
+#: switch after a key with keys waiting behind it on the page; ``price`` as ``hold``, and
+#: every other switch priced by the chance that the next key is already chosen.
+TYPED_AHEAD = ("apply", "hold", "price")
+
+
+@dataclass(frozen=True)
+class PageTiming:
+    """How long the page draws a step, and how many keys it keeps waiting (ms).
+
+    The one place these figures live on the Python side; ``static/game/animation.js``
+    (``FAST_MS``, ``SLOW_MS``, ``ROTATE_MS``, ``SWITCH_MS``) and ``static/game/keys.js``
+    (``MAX_QUEUED_KEYS``) hold the page's copies, and tests/test_js_limits.py fails when
+    they differ. A blocked key or one along the wrong axis shakes the robot but does not
+    hold the queue (the page's drawing ends at once)."""
+
+    fast_ms: float = 140.0
+    slow_ms: float = 420.0
+    rotate_ms: float = 160.0
+    switch_ms: float = 550.0
+    queue: int = 3
+
+    def draw_ms(self, world: World, state_input: int, effect: int, action: int) -> float:
+        """How long the page draws a step: the move or rotation, then a switch's turn."""
+        ms = 0.0
+        if effect == MOVED:
+            ms += self.slow_ms if world.cell_type[state_input] == SLOW else self.fast_ms
+        elif effect == ROTATED:
+            ms += self.rotate_ms
+        if action == SWITCH:
+            ms += self.switch_ms
+        return ms
+
+
+PAGE = PageTiming()
+
+
+@dataclass(frozen=True, slots=True)
+class KeyTiming:
+    """What the page says about a key (the key frame, docs/protocol.md), on its clock in
+    ms: when it was pressed, when the step before it (or the trial's start) finished
+    drawing, and how many keys wait behind it. ``None`` where the page did not say."""
+
+    press_ms: float | None = None
+    shown_prev_ms: float | None = None
+    queued: int | None = None
+
+    def unseen(self, reaction_ms: float, prev_switched: bool, page: PageTiming = PAGE) -> bool:
+        """Pressed before the step before had been in view for ``reaction_ms``: an
+        automatic switch is in view from the start of its turn (``page.switch_ms`` before
+        its drawing ends), any other step once drawn. False when the page did not say."""
+        if self.press_ms is None or self.shown_prev_ms is None:
+            return False
+        view = self.shown_prev_ms - (page.switch_ms if prev_switched else 0.0)
+        return self.press_ms < view + reaction_ms
+
+
+class UnseenRate:
+    """The chance that a participant's next key is chosen before an automatic switch
+    made now could be in view: the share of its recent *decision* keys (a key other than
+    the one before: where a switch would matter) pressed before the step before them was
+    in view, over the last ``window`` of them, with a Beta(``prior_unseen``,
+    ``prior_seen``) prior. One instance per participant, across its trials."""
+
+    def __init__(self, *, window: int = 20, prior_unseen: float = 1.0, prior_seen: float = 1.0):
+        if not (isinstance(window, int) and window >= 1):
+            raise ValueError(f"window must be an integer >= 1, got {window!r}")
+        for name, v in (("prior_unseen", prior_unseen), ("prior_seen", prior_seen)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a number > 0, got {v!r}")
+        self.window = window
+        self.prior = (float(prior_unseen), float(prior_seen))
+        self._recent: list[bool] = []
+
+    def observe(self, unseen: bool) -> None:
+        self._recent.append(bool(unseen))
+        if len(self._recent) > self.window:
+            del self._recent[0]
+
+    @property
+    def p(self) -> float:
+        a, b = self.prior
+        k = sum(self._recent)
+        return (a + k) / (a + b + len(self._recent))

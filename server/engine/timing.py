@@ -1,0 +1,310 @@
+"""Simulated users in time: when keys are pressed, what the user had seen, and the link.
+
+The idealised simulator (:func:`~server.engine.episode.run_episode`) lets a user choose
+every key after it has seen the result of the key before. A worker in a browser does not:
+it taps 4 to 8 times a second along a corridor, needs about a quarter of a second to take
+in a change on the screen, and its keys travel to the server and back while the page
+animates each step. This module plays an episode on a clock (docs/users.md, "Timing"):
+
+* **The page** (:class:`PageTiming`, the constants of static/game/animation.js and
+  keys.js; tests/test_js_limits.py checks that they agree) sends one key at a time: a key
+  pressed while a key is in flight or a step is drawing waits in its queue. A step is
+  drawn when it arrives: the move (140 ms, a slow cell 420 ms) or the rotation (160 ms),
+  then an automatic switch's turn (550 ms). The next key goes when the drawing ends.
+* **The link** (``rtt_ms``): a key reaches the server half a round trip after it is sent
+  and its step is back on the page a whole round trip after (with ``rtt_spread`` of
+  log-normal jitter per key).
+* **The user** (:class:`TimingModel`) presses its next key ``key_ms`` after the last one
+  along a straight run (log-normal with ``spread``), and ``decide_ms`` later where it
+  decides: where the key it means to press is not the one before, or where an automatic
+  switch has just come into view. It chooses each key from what it had seen
+  ``reaction_ms`` before the press: the last step whose drawing had ended by then, with
+  its own keys pressed since applied as it expects them to act (direct control, no
+  switch); an automatic switch is in view from the moment its turn begins (the halo and
+  the robot turning by itself), not only once the turn has ended. So whether a key was
+  typed ahead of a switch *emerges* from the user's speed
+  and the latency. It presses no key while ``ahead`` of its keys are unseen (then it
+  waits for the oldest to be drawn and taken in), so the page's queue never overflows.
+
+Pure and deterministic: the same ``rng`` gives the same episode. The user's key choices
+use the same per-press random streams as the idealised runner, and the timing draws a
+stream of its own, so conditions keep common random numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .assist import Assistant, RuleAwareOracle
+from .episode import EpisodeLog
+from .live import LiveEpisode
+from .predictor import UserModel
+from .screen import PAGE, KeyTiming, PageTiming, UnseenRate
+from .users import Observation
+from .values import soft_values
+from .world import SWITCH, World
+
+__all__ = ["TimingModel", "in_view_ms", "run_timed_episode", "unseen_keys"]
+
+
+def _ms(name: str, value: object, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number of milliseconds, got {value!r}")
+    v = float(value)
+    if not (math.isfinite(v) and low <= v <= high):
+        raise ValueError(f"{name} must be in [{low:g}, {high:g}], got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class TimingModel:
+    """A simulated user's pace and the link it plays over (docs/users.md, "Timing").
+
+    The defaults are the human figures the study has to expect: a median of 200 ms
+    between keys along a straight run (4 to 8 keys a second are typical of grid games),
+    a simple reaction time of 250 ms, and a choice of where to go next that costs about
+    250 ms more (choice reaction times exceed simple ones by 150 to 300 ms for two to four
+    alternatives). ``rtt_ms`` is 0 by default: set it to the link's round trip (MTurk
+    workers are 50 to 300 ms from a server)."""
+
+    key_ms: float = 200.0
+    decide_ms: float = 250.0
+    reaction_ms: float = 250.0
+    spread: float = 0.25
+    rtt_ms: float = 0.0
+    rtt_spread: float = 0.1
+    ahead: int = 4
+    page: PageTiming = field(default_factory=PageTiming)
+
+    def __post_init__(self) -> None:
+        _ms("key_ms", self.key_ms, 1.0, 60_000.0)
+        _ms("decide_ms", self.decide_ms, 0.0, 60_000.0)
+        _ms("reaction_ms", self.reaction_ms, 0.0, 10_000.0)
+        _ms("rtt_ms", self.rtt_ms, 0.0, 10_000.0)
+        _ms("spread", self.spread, 0.0, 2.0)
+        _ms("rtt_spread", self.rtt_spread, 0.0, 2.0)
+        cap = self.page.queue + 1
+        if isinstance(self.ahead, bool) or not isinstance(self.ahead, int):
+            raise ValueError(f"ahead must be an integer, got {self.ahead!r}")
+        if not 1 <= self.ahead <= cap:
+            raise ValueError(
+                f"ahead must be 1..{cap} (one key in flight and {self.page.queue} waiting "
+                f"on the page), got {self.ahead}"
+            )
+
+    def scaled(self, factor: float) -> TimingModel:
+        """The same user ``factor`` times as slow: every interval of its own (between keys,
+        deciding, reacting) multiplied; the link and the page stay."""
+        return TimingModel(
+            key_ms=self.key_ms * factor,
+            decide_ms=self.decide_ms * factor,
+            reaction_ms=self.reaction_ms * factor,
+            spread=self.spread,
+            rtt_ms=self.rtt_ms,
+            rtt_spread=self.rtt_spread,
+            ahead=self.ahead,
+            page=self.page,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class _Clock:
+    """The timing's own random stream: one generator per press (and per key's link), so a
+    recomputed interval draws the same numbers."""
+
+    def __init__(self, base: int) -> None:
+        self.base = base
+
+    def lognormal(self, what: int, index: int, sigma: float) -> float:
+        if sigma == 0.0:
+            return 1.0
+        g = np.random.Generator(np.random.PCG64([self.base, what, index]))
+        return float(math.exp(sigma * g.standard_normal()))
+
+
+def run_timed_episode(
+    world: World,
+    user: object,
+    goal: int,
+    assistant: Assistant | RuleAwareOracle,
+    predictor: UserModel,
+    rng: np.random.Generator,
+    timing: TimingModel,
+    *,
+    max_steps: int | None = None,
+    typed_ahead: str = "apply",
+    unseen_rate: UnseenRate | None = None,
+) -> EpisodeLog:
+    """Play one trial on the clock of ``timing`` (see the module's docstring).
+
+    ``typed_ahead`` and ``unseen_rate`` are the live episode's (:class:`LiveEpisode`):
+    how assistance treats keys chosen before a switch could be seen, and the
+    participant's running estimate of how often that happens (one per participant)."""
+    live = LiveEpisode(
+        world,
+        goal,
+        assistant,
+        predictor,
+        max_steps=max_steps,
+        typed_ahead=typed_ahead,
+        reaction_ms=timing.reaction_ms,
+        unseen_rate=unseen_rate,
+    )
+    user.begin_trial(world, goal)  # type: ignore[attr-defined]
+    base = int(rng.integers(2**63))
+    clock = _Clock(base)
+    page = timing.page
+    reaction = timing.reaction_ms
+
+    presses: list[float] = []  # press time of key m (keys are applied in press order)
+    keys: list[int] = []
+    drawn: list[float] = []  # drawn[k]: when step k's result had finished drawing
+    after: list[int] = [world.start_state]  # after[k + 1]: the real state after step k
+    switched: list[bool] = []
+    sent_at: list[float] = []
+    rtts: list[float] = []
+    queued: list[int] = []
+    seen_at_press: list[int] = []
+    recs = []
+    beliefs = [live.belief]
+    start_drawn = 0.0
+    # where the user decides: the best key for its goal is not the one it just pressed
+    best = np.argmax(soft_values(world).log_policy[goal], axis=-1)
+
+    def last_drawn_by(t: float) -> int:
+        """The last step whose drawing had ended by ``t`` (-1: only the start)."""
+        j = len(drawn) - 1
+        while j >= 0 and drawn[j] > t:
+            j -= 1
+        return j
+
+    def last_in_view_by(t: float) -> int:
+        """The last step the user could know by ``t``: a switch once its turn had begun
+        (its halo and the robot turning by itself), any other step once drawn."""
+        j = len(drawn) - 1
+        while j >= 0 and drawn[j] - (page.switch_ms if switched[j] else 0.0) > t:
+            j -= 1
+        return j
+
+    def perceived(m: int, at: float) -> tuple[int, int, bool]:
+        """(state the user believes the robot in, last seen step, a switch just seen)
+        for key ``m`` chosen at time ``at``: the last step drawn a reaction time before,
+        then its own keys since, applied by direct control."""
+        j = last_in_view_by(at - reaction)
+        s = after[j + 1]
+        for i in range(j + 1, m):
+            s = int(world.next_state[s, keys[i]])
+        return s, j, j >= 0 and switched[j] and m == j + 1
+
+    def next_press(m: int, limit: float) -> float | None:
+        """When key ``m`` is pressed, or None when that is not before ``limit`` (what
+        the user would see by then is not known yet)."""
+        prev = presses[m - 1] if m else start_drawn + reaction
+        t = prev + timing.key_ms * clock.lognormal(0, m, timing.spread)
+        # no more than `ahead` keys whose result the user has not taken in
+        if m >= timing.ahead:
+            oldest = m - timing.ahead
+            if oldest >= len(drawn):
+                return None
+            t = max(t, drawn[oldest] + reaction)
+        if t >= limit:
+            return None
+        s, _, fresh_switch = perceived(m, t)
+        intended = int(best[s])
+        last = keys[m - 1] if m else -1
+        if intended != last or fresh_switch:
+            t += timing.decide_ms * clock.lognormal(1, m, timing.spread)
+            if t >= limit:
+                return None
+        return t
+
+    def press(m: int, t: float) -> None:
+        s, j, fresh_switch = perceived(m, t)
+        last = keys[m - 1] if m else -1
+        obs = _observation(world, s, fresh_switch, last, m)
+        step_rng = np.random.Generator(np.random.PCG64([base, m]))
+        keys.append(int(user.act(obs, step_rng)))  # type: ignore[attr-defined]
+        presses.append(t)
+        seen_at_press.append(last_drawn_by(t))
+
+    k = 0
+    while not live.done:
+        ready = drawn[k - 1] if k else start_drawn  # the page sends key k once step k-1 is drawn
+        while len(presses) <= k:
+            t = next_press(len(presses), math.inf)
+            assert t is not None
+            press(len(presses), t)
+        send = max(presses[k], ready)
+        # keys pressed before key k goes out wait behind it
+        while True:
+            t = next_press(len(presses), send)
+            if t is None:
+                break
+            press(len(presses), t)
+        behind = sum(1 for m in range(k + 1, len(presses)) if presses[m] <= send)
+        rtt = timing.rtt_ms * clock.lognormal(2, k, timing.rtt_spread)
+        rec = live.step(
+            keys[k], timing=KeyTiming(press_ms=presses[k], shown_prev_ms=ready, queued=behind)
+        )
+        recs.append(rec)
+        beliefs.append(rec.belief)
+        sent_at.append(send)
+        rtts.append(rtt)
+        queued.append(behind)
+        drawn.append(send + rtt + page.draw_ms(world, rec.state_input, rec.effect, rec.action))
+        after.append(rec.state_after)
+        switched.append(rec.action == SWITCH)
+        k += 1
+    user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
+    n = len(recs)
+    shown_prev = np.array([start_drawn, *drawn[: n - 1]], dtype=np.float64)
+    return EpisodeLog(
+        goal=goal,
+        condition=assistant.condition,
+        model_version=predictor.version,
+        states=np.asarray([r.state for r in recs], dtype=np.intp),
+        inputs=np.asarray([r.input for r in recs], dtype=np.intp),
+        effects=np.asarray([r.effect for r in recs], dtype=np.intp),
+        actions=np.asarray([r.action for r in recs], dtype=np.intp),
+        beliefs=np.asarray(beliefs, dtype=np.float64),
+        q=np.asarray([r.q for r in recs], dtype=np.float64).reshape(-1, 2),
+        cost=np.asarray([r.cost for r in recs], dtype=np.float64),
+        time=np.asarray([r.time for r in recs], dtype=np.float64),
+        reached=live.reached,
+        press_ms=np.asarray(presses[:n], dtype=np.float64),
+        seen=np.asarray(seen_at_press[:n], dtype=np.intp),
+        shown_prev_ms=shown_prev,
+        queued=np.asarray(queued, dtype=np.intp),
+        rtt_prev_ms=np.array([math.nan, *rtts[: n - 1]], dtype=np.float64),
+    )
+
+
+def in_view_ms(log: EpisodeLog, page: PageTiming = PAGE) -> np.ndarray:
+    """Per input t of a timed record: when step t-1 came into view (for t = 0 the trial's
+    start): when its drawing ended, or for an automatic switch when its turn began
+    (``page.switch_ms`` before the end). NaN where the page did not say."""
+    if log.shown_prev_ms is None:
+        return np.full(log.n_steps, np.nan)
+    prev_switch = np.concatenate([[False], log.actions[:-1] == SWITCH])
+    return np.asarray(log.shown_prev_ms - np.where(prev_switch, page.switch_ms, 0.0))
+
+
+def unseen_keys(log: EpisodeLog, reaction_ms: float, page: PageTiming = PAGE) -> np.ndarray:
+    """Per input of a timed record: pressed before the previous step (for the first
+    input, the trial's start) had been in view for ``reaction_ms``, so chosen without it.
+    All False for a record without timing."""
+    if log.press_ms is None or log.shown_prev_ms is None:
+        return np.zeros(log.n_steps, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        return np.asarray(log.press_ms < in_view_ms(log, page) + reaction_ms)
+
+
+def _observation(world: World, s: int, switched: bool, last: int, step: int) -> Observation:
+    x, y, m = world.coords(s)
+    return Observation(s, x, y, m, switched, last, step)
