@@ -1,0 +1,304 @@
+"""Simulated users in time, the learner's reading of typed-ahead keys, and the
+``typed_ahead`` policies (issue 25; docs/users.md, "Timing")."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.engine.assist import Assistant
+from server.engine.dagger import Dagger, build_tilt_data, perceived_steps, step_contexts
+from server.engine.episode import EpisodeLog, run_episode
+from server.engine.live import LiveEpisode
+from server.engine.maps import load_map
+from server.engine.predictor import UserModel
+from server.engine.screen import PAGE, KeyTiming, PageTiming, UnseenRate
+from server.engine.simulate import SimulationConfig, run_simulation
+from server.engine.timing import TimingModel, in_view_ms, run_timed_episode, unseen_keys
+from server.engine.users import BoltzmannUser, StubbornUser
+from server.engine.values import soft_values
+from server.engine.world import KEEP, MODE_H, MODE_V, ROTATE, SWITCH, World
+
+STATIC = Path(__file__).resolve().parents[2] / "static" / "game"
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return World(load_map("maze"))
+
+
+def _timed(world: World, timing: TimingModel, seed: int = 0, condition: str = "timeopt"):
+    model = UserModel(world, soft_values(world))
+    assistant = Assistant(world, condition, model=model)
+    return run_timed_episode(
+        world, BoltzmannUser(), 1, assistant, model, np.random.default_rng(seed), timing
+    )
+
+
+def test_page_constants_are_the_pages_own() -> None:
+    """The simulator's page is the page: animation.js and keys.js hold the same figures."""
+    anim = (STATIC / "animation.js").read_text()
+    keys = (STATIC / "keys.js").read_text()
+
+    def const(src: str, name: str) -> float:
+        m = re.search(rf"^export const {name} = ([^;]+);", src, re.M)
+        assert m, name
+        expr = m.group(1).split("//")[0].strip()
+        return float(eval(expr, {"FAST_MS": const(src, "FAST_MS")} if "FAST_MS" in expr else {}))
+
+    assert const(anim, "FAST_MS") == PAGE.fast_ms
+    assert const(anim, "SLOW_MS") == PAGE.slow_ms
+    assert const(anim, "ROTATE_MS") == PAGE.rotate_ms
+    assert const(anim, "SWITCH_MS") == PAGE.switch_ms
+    assert const(keys, "MAX_QUEUED_KEYS") == PAGE.queue
+
+
+def test_timed_episode_is_deterministic_and_consistent(world: World) -> None:
+    t = TimingModel(rtt_ms=150)
+    a, b = _timed(world, t, 3), _timed(world, t, 3)
+    assert np.array_equal(a.inputs, b.inputs)
+    assert np.array_equal(a.press_ms, b.press_ms)
+    assert a.timed
+    assert a.reached
+    p, shown = np.asarray(a.press_ms), np.asarray(a.shown_prev_ms)
+    assert np.all(np.diff(p) > 0)  # keys in press order
+    assert np.all(np.diff(shown) >= 0)
+    # a key is sent once the step before is drawn, so its round trip ends after both
+    seen = np.asarray(a.seen)
+    for t_ in range(1, a.n_steps):
+        drawn = shown[1 : t_ + 1]  # drawn[j] for j < t_
+        assert seen[t_] == int(np.sum(drawn[:t_] <= p[t_])) - 1
+    rtt = np.asarray(a.rtt_prev_ms)[1:]
+    assert np.all(rtt > 100)
+    assert np.all(rtt < 250)
+
+
+def test_typed_ahead_emerges_from_speed_and_latency(world: World) -> None:
+    """Nothing decides that a key is typed ahead: a slow user on a fast link never is,
+    a fast one on a slow link mostly is."""
+
+    def share(timing: TimingModel) -> float:
+        logs = [_timed(world, timing, s, "direct") for s in range(4)]
+        ahead = np.concatenate([np.asarray(e.seen) < np.arange(e.n_steps) - 1 for e in logs])
+        return float(ahead.mean())
+
+    slow = share(TimingModel(key_ms=1500, decide_ms=500, rtt_ms=0))
+    fast = share(TimingModel(key_ms=150, rtt_ms=300))
+    assert slow == 0.0
+    assert fast > 0.5
+
+
+def test_slow_user_plays_as_the_idealised_one(world: World) -> None:
+    """A user slow enough to see every step before its next key presses the same keys
+    as the idealised runner (same per-key random streams): the timing adds no dice."""
+    model = UserModel(world, soft_values(world))
+    for seed in range(3):
+        ideal = run_episode(
+            world,
+            StubbornUser(),
+            2,
+            Assistant(world, "timeopt", model=model),
+            model,
+            np.random.default_rng(seed),
+        )
+        timed = run_timed_episode(
+            world,
+            StubbornUser(),
+            2,
+            Assistant(world, "timeopt", model=model),
+            model,
+            np.random.default_rng(seed),
+            TimingModel(key_ms=3000, decide_ms=0, spread=0, rtt_ms=0),
+        )
+        assert np.array_equal(ideal.inputs, timed.inputs)
+        assert np.array_equal(ideal.actions, timed.actions)
+        assert not unseen_keys(timed, 250).any()
+
+
+def _log(world: World, inputs, actions, press, shown) -> EpisodeLog:
+    """A hand-made timed record played by direct control plus the given actions."""
+    s = world.start_state
+    states, effects = [], []
+    for u, a in zip(inputs, actions, strict=True):
+        states.append(s)
+        effects.append(int(world.effect[s, u]))
+        s = int(world.next_state[s, u])
+        if a == SWITCH:
+            s = int(world.switched[s])
+    n = len(inputs)
+    return EpisodeLog(
+        goal=0,
+        condition="timeopt",
+        model_version=0,
+        states=np.array(states),
+        inputs=np.array(inputs),
+        effects=np.array(effects),
+        actions=np.array(actions),
+        beliefs=np.full((n + 1, world.n_goals), 1 / world.n_goals),
+        q=np.zeros((n, 2)),
+        cost=np.ones(n),
+        time=np.ones(n),
+        reached=False,
+        press_ms=np.array(press, dtype=float),
+        seen=np.full(n, -2),
+        shown_prev_ms=np.array(shown, dtype=float),
+        queued=np.zeros(n, dtype=int),
+        rtt_prev_ms=np.full(n, np.nan),
+    )
+
+
+def test_perceived_steps_put_an_unseen_switch_out_of_the_users_view(world: World) -> None:
+    """Key 1 was pressed 100 ms after the switch after key 0 began to turn: the user had
+    not taken it in, so the learner sees the pre-switch robot; key 2, pressed long after,
+    answers the switch and keeps its real state."""
+    u = 0  # any key: what it did is replayed by direct control
+    # step 0 drawn at 1000 (its switch's turn began at 1000 - 550 = 450)
+    log = _log(world, [u, ROTATE, u], [SWITCH, KEEP, KEEP], [0, 550, 5000], [0, 1000, 1200])
+    ctx = step_contexts(log, 2)
+    got = perceived_steps(log, world, ctx, 2, 250)
+    assert [t for t, _, _ in got] == [1]
+    _, s, c = got[0]
+    real = int(log.states[1])
+    assert s == int(world.switched[real])  # the mode before the switch
+    assert world.coords(s)[:2] == world.coords(real)[:2]
+    assert c != int(ctx[1])  # the history says KEEP after key 0, not SWITCH
+    # the same key 250+ ms after the turn began is a response
+    late = _log(world, [u, ROTATE, u], [SWITCH, KEEP, KEEP], [0, 701, 5000], [0, 1000, 1200])
+    assert perceived_steps(late, world, step_contexts(late, 2), 2, 250) == []
+    assert in_view_ms(log)[1] == 1000 - PAGE.switch_ms
+
+
+def test_the_learner_does_not_read_typed_ahead_rotations_as_fights(world: World) -> None:
+    """A population that accepts every switch it sees, on a slow link: read as responses,
+    its typed-ahead ROTATEs look like fights and the fight weight goes up; read as what
+    the user saw, they do not."""
+    model = UserModel(world, soft_values(world))
+    timing = TimingModel(rtt_ms=150)
+    logs = [
+        run_timed_episode(
+            world,
+            BoltzmannUser(),
+            g % world.n_goals,
+            Assistant(world, "timeopt", model=model),
+            model,
+            np.random.default_rng(g),
+            timing,
+        )
+        for g in range(12)
+    ]
+    assert sum(int(np.sum(e.actions == SWITCH)) for e in logs) > 20
+    names = list(model.features.names)
+    fight = names.index("fight")
+    theta = {}
+    for reading, reaction in (("response", None), ("perceived", 250.0)):
+        d = Dagger(model, reaction_ms=reaction)
+        d.add(logs)
+        theta[reading] = float(d.refit().theta[fight])
+    assert theta["response"] > 0.5
+    assert abs(theta["perceived"]) < theta["response"] / 3
+    # the rows themselves differ only where a switch was out of view
+    a = build_tilt_data(model, logs)
+    b = build_tilt_data(model, logs, reaction_ms=250.0)
+    assert a.n_steps == b.n_steps
+
+
+def test_key_timing_unseen() -> None:
+    k = KeyTiming(press_ms=1100.0, shown_prev_ms=1000.0, queued=0)
+    assert k.unseen(250, prev_switched=False)
+    assert not k.unseen(50, prev_switched=False)
+    # a switch was in view from the start of its turn
+    assert not k.unseen(250, prev_switched=True)
+    assert not KeyTiming().unseen(250, prev_switched=True)
+
+
+def test_unseen_rate() -> None:
+    r = UnseenRate(window=4)
+    assert r.p == 0.5
+    for _ in range(10):
+        r.observe(True)
+    assert r.p == pytest.approx(5 / 6)
+    with pytest.raises(ValueError, match="window"):
+        UnseenRate(window=0)
+
+
+def _corner_switch(world: World, policy: str, queued: int, rate: float = 0.0):
+    """The first step after which timeopt switches on the maze, under ``policy``."""
+    model = UserModel(world, soft_values(world))
+    ur = UnseenRate(prior_unseen=max(rate, 1e-9) * 1e6, prior_seen=max(1 - rate, 1e-9) * 1e6)
+    ep = LiveEpisode(
+        world,
+        0,
+        Assistant(world, "timeopt", model=model),
+        model,
+        typed_ahead=policy,
+        unseen_rate=ur,
+    )
+    ideal = LiveEpisode(world, 0, Assistant(world, "timeopt", model=model), model)
+    pol = soft_values(world).log_policy[0]
+    for _ in range(200):
+        u = int(np.argmax(pol[ideal.state]))
+        r0 = ideal.step(u)
+        r = ep.step(u, timing=KeyTiming(press_ms=0.0, shown_prev_ms=0.0, queued=queued))
+        if r0.action == SWITCH:
+            return r0, r
+        if r0.done:
+            break
+    raise AssertionError("timeopt never switched")
+
+
+def test_hold_and_price(world: World) -> None:
+    ideal, held = _corner_switch(world, "hold", queued=1)
+    assert held.action == KEEP
+    assert held.q == ideal.q
+    _, free = _corner_switch(world, "hold", queued=0)
+    assert free.action == SWITCH
+    _, sure = _corner_switch(world, "price", queued=0, rate=0.0)
+    assert sure.action == SWITCH
+    _, unsure = _corner_switch(world, "price", queued=0, rate=0.99)
+    assert unsure.action == KEEP
+    assert unsure.q[1] > unsure.q[0]
+    with pytest.raises(ValueError, match="typed_ahead"):
+        LiveEpisode(
+            world,
+            0,
+            Assistant(world, "direct"),
+            UserModel(world, soft_values(world)),
+            typed_ahead="later",
+        )
+
+
+def test_timing_model_checks_its_figures() -> None:
+    with pytest.raises(ValueError, match="rtt_ms"):
+        TimingModel(rtt_ms=-1)
+    with pytest.raises(ValueError, match="ahead must be 1..4"):
+        TimingModel(ahead=5)
+    fast = TimingModel(rtt_ms=150).scaled(0.5)
+    assert (fast.key_ms, fast.decide_ms, fast.reaction_ms, fast.rtt_ms) == (100, 125, 125, 150)
+    assert PageTiming().draw_ms(World(load_map("maze")), 0, 2, SWITCH) == PAGE.switch_ms
+    assert MODE_H != MODE_V
+
+
+def test_simulate_with_timing_reports_what_was_seen() -> None:
+    cfg = SimulationConfig(
+        population="boltzmann",
+        rounds=1,
+        episodes=4,
+        practice_episodes=4,
+        seed=1,
+        timing=TimingModel(rtt_ms=150),
+        typed_ahead="price",
+    )
+    out = run_simulation(cfg)
+    row = out["timeopt"][0]
+    assert 0 < row["typed_ahead_share"] <= 1
+    assert row["press_interval_median_ms"] > 150
+    assert out["meta"]["config"]["timing"]["rtt_ms"] == 150
+    assert out["meta"]["config"]["typed_ahead"] == "price"
+    with pytest.raises(ValueError, match="needs a timing model"):
+        SimulationConfig(typed_ahead="hold")
+    ideal = SimulationConfig().to_dict()
+    assert "timing" not in ideal
+    assert "typed_ahead" not in ideal
