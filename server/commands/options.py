@@ -123,7 +123,7 @@ def add_timing_options(p: argparse.ArgumentParser) -> None:
         type=milliseconds("--decide-ms"),
         metavar="MS",
         help="extra pause where the user decides: a turn, a rotation, a switch just seen "
-        "(default 250)",
+        "(default 750)",
     )
     g.add_argument(
         "--reaction-ms",
@@ -135,7 +135,8 @@ def add_timing_options(p: argparse.ArgumentParser) -> None:
         "--speed",
         type=positive_float("--speed"),
         metavar="X",
-        help="a typist X times as fast: key, decide and reaction times divided by X",
+        help="a typist X times as fast: the intervals between keys (along a run and where "
+        "it decides) divided by X; the reaction time stays",
     )
 
 

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from .assist import Assistant, RuleAwareOracle
 from .history import encode_step, push_context
 from .predictor import UserModel, uniform_belief, update_belief
-from .screen import TYPED_AHEAD, KeyTiming, UnseenRate
+from .screen import PAGE, TYPED_AHEAD, KeyTiming, UnseenRate
 from .users import Observation
 from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
 
@@ -97,6 +97,8 @@ class LiveEpisode:
         self.typed_ahead = typed_ahead
         self.reaction_ms = float(reaction_ms)
         self.unseen_rate = unseen_rate if unseen_rate is not None else UnseenRate()
+        self._last_press: float | None = None
+        self._rtt = 0.0  # the latest round trip the page reported
 
     @property
     def done(self) -> bool:
@@ -142,7 +144,7 @@ class LiveEpisode:
             d = self.assistant.decide(s1, self.ctx, u, e, self.belief)
             a, q = d.action, d.q
             if self.typed_ahead != "apply":
-                a, q = self._typed_ahead(a, q, s1, timing)
+                a, q = self._typed_ahead(a, q, s1, e, timing)
         cost, time = float(w.cost[s, u]), float(w.time[s, u])
         s2 = s1
         if a == SWITCH:
@@ -165,8 +167,15 @@ class LiveEpisode:
             reached=reached,
             done=reached or self.t + 1 >= self.max_steps,
         )
-        if timing is not None and self.unseen_rate is not None and u != self.last_input:
-            self.unseen_rate.observe(timing.unseen(self.reaction_ms, self.auto_switched))
+        if timing is not None and u != self.last_input:
+            gap = None
+            if timing.press_ms is not None and self._last_press is not None:
+                gap = timing.press_ms - self._last_press
+            self.unseen_rate.observe(timing.unseen(self.reaction_ms, self.auto_switched), gap)
+        if timing is not None:
+            self._last_press = timing.press_ms
+            if timing.rtt_prev_ms is not None:
+                self._rtt = timing.rtt_prev_ms
         self.ctx = push_context(self.ctx, encode_step(u, e, a), self.predictor.memory)
         self.state, self.auto_switched, self.last_input = s2, a == SWITCH, u
         self.t += 1
@@ -174,7 +183,7 @@ class LiveEpisode:
         return rec
 
     def _typed_ahead(
-        self, a: int, q: tuple[float, float], s1: int, timing: KeyTiming | None
+        self, a: int, q: tuple[float, float], s1: int, effect: int, timing: KeyTiming | None
     ) -> tuple[int, tuple[float, float]]:
         """The ``typed_ahead`` policy on the assistant's choice (see :meth:`step`)."""
         if timing is None:
@@ -182,8 +191,18 @@ class LiveEpisode:
         queued = bool(timing.queued)
         if self.typed_ahead == "hold":
             return (KEEP if queued else a), q
-        pi = 1.0 if queued else self.unseen_rate.p
         w = self.world
+        if queued:
+            pi = 1.0
+        elif timing.press_ms is None or timing.shown_prev_ms is None:
+            pi = self.unseen_rate.p
+        else:
+            # when a switch made now would come into view, from this key's press: the
+            # key waited for the step before to be drawn, went and came back, and its
+            # own move is drawn first
+            wait = max(0.0, timing.shown_prev_ms - timing.press_ms)
+            own = PAGE.draw_ms(w, s1, effect, KEEP)
+            pi = self.unseen_rate.p_before(wait + self._rtt + own + self.reaction_ms)
         q_keep, q_switch = q
         undo = w.config.switch_cost + float(w.cost[int(w.switched[s1]), ROTATE])
         q_sw = (1.0 - pi) * q_switch + pi * (q_keep + undo)

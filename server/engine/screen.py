@@ -69,6 +69,7 @@ class KeyTiming:
     press_ms: float | None = None
     shown_prev_ms: float | None = None
     queued: int | None = None
+    rtt_prev_ms: float | None = None
 
     def unseen(self, reaction_ms: float, prev_switched: bool, page: PageTiming = PAGE) -> bool:
         """Pressed before the step before had been in view for ``reaction_ms``: an
@@ -82,13 +83,22 @@ class KeyTiming:
 
 class UnseenRate:
     """The chance that a participant's next key is chosen before an automatic switch
-    made now could be in view: the share of its recent *decision* keys (a key other than
-    the one before: where a switch would matter) pressed before the step before them was
-    in view, over the last ``window`` of them, with a Beta(``prior_unseen``,
-    ``prior_seen``) prior. One instance per participant, across its trials."""
+    made now comes into view.
 
-    def __init__(self, *, window: int = 20, prior_unseen: float = 1.0, prior_seen: float = 1.0):
-        if not (isinstance(window, int) and window >= 1):
+    It keeps the participant's recent *decision* intervals (the time from a key to the
+    next one where the next is not the same key again: where it decides, and where a
+    switch would matter), ``window`` of them, across its trials. A switch made after a
+    key comes into view once the key has been sent (when the page had drawn the step
+    before it), has come back over the link, and its own move has been drawn; the user
+    takes it in ``reaction_ms`` later. The chance is the share of the participant's
+    decision intervals shorter than that (:meth:`p_before`), with a Beta(``prior_unseen``,
+    ``prior_seen``) prior; :attr:`p` is the plain share of recent decision keys that
+    were pressed before the step before them was in view."""
+
+    def __init__(
+        self, *, window: int = 30, prior_unseen: float = 1.0, prior_seen: float = 1.0
+    ) -> None:
+        if isinstance(window, bool) or not (isinstance(window, int) and window >= 1):
             raise ValueError(f"window must be an integer >= 1, got {window!r}")
         for name, v in (("prior_unseen", prior_unseen), ("prior_seen", prior_seen)):
             if not (math.isfinite(v) and v > 0):
@@ -96,14 +106,25 @@ class UnseenRate:
         self.window = window
         self.prior = (float(prior_unseen), float(prior_seen))
         self._recent: list[bool] = []
+        self._intervals: list[float] = []
 
-    def observe(self, unseen: bool) -> None:
+    def observe(self, unseen: bool, interval_ms: float | None = None) -> None:
+        """A decision key: whether it was pressed before the step before it was in view,
+        and the time since the key before it (None if unknown)."""
         self._recent.append(bool(unseen))
-        if len(self._recent) > self.window:
-            del self._recent[0]
+        del self._recent[: -self.window]
+        if interval_ms is not None and math.isfinite(interval_ms) and interval_ms >= 0:
+            self._intervals.append(float(interval_ms))
+            del self._intervals[: -self.window]
 
     @property
     def p(self) -> float:
         a, b = self.prior
-        k = sum(self._recent)
-        return (a + k) / (a + b + len(self._recent))
+        return (a + sum(self._recent)) / (a + b + len(self._recent))
+
+    def p_before(self, ms: float) -> float:
+        """The chance that the participant's next decision key comes within ``ms`` of
+        its last key."""
+        a, b = self.prior
+        k = sum(1 for x in self._intervals if x < ms)
+        return (a + k) / (a + b + len(self._intervals))

@@ -64,15 +64,18 @@ def _ms(name: str, value: object, low: float, high: float) -> float:
 class TimingModel:
     """A simulated user's pace and the link it plays over (docs/users.md, "Timing").
 
-    The defaults are the human figures the study has to expect: a median of 200 ms
-    between keys along a straight run (4 to 8 keys a second are typical of grid games),
-    a simple reaction time of 250 ms, and a choice of where to go next that costs about
-    250 ms more (choice reaction times exceed simple ones by 150 to 300 ms for two to four
-    alternatives). ``rtt_ms`` is 0 by default: set it to the link's round trip (MTurk
-    workers are 50 to 300 ms from a server)."""
+    The defaults are human figures (docs/users.md, "Timing", gives the sources): 200 ms
+    between keys along a straight run (a keystroke of an average typist in the
+    keystroke-level model; 4 to 8 keys a second along a corridor), a simple reaction time
+    of 250 ms, and 750 ms more where the user decides (between a choice reaction, about
+    300 ms more than a simple one for two to four alternatives, and the keystroke-level
+    model's 1.35 s of mental preparation). How often a key after a switch is typed ahead
+    depends steeply on ``decide_ms`` (docs/results.md has the table): measure it on your
+    own workers (docs/data.md, "What the worker saw"). ``rtt_ms`` is 0 by default: set it
+    to the link's round trip (MTurk workers are 50 to 300 ms from a server)."""
 
     key_ms: float = 200.0
-    decide_ms: float = 250.0
+    decide_ms: float = 750.0
     reaction_ms: float = 250.0
     spread: float = 0.25
     rtt_ms: float = 0.0
@@ -97,12 +100,13 @@ class TimingModel:
             )
 
     def scaled(self, factor: float) -> TimingModel:
-        """The same user ``factor`` times as slow: every interval of its own (between keys,
-        deciding, reacting) multiplied; the link and the page stay."""
+        """The same user ``factor`` times as slow: every interval between its keys (along
+        a run and where it decides) multiplied. Its reaction time, the link and the page
+        stay: a faster typist does not see faster."""
         return TimingModel(
             key_ms=self.key_ms * factor,
             decide_ms=self.decide_ms * factor,
-            reaction_ms=self.reaction_ms * factor,
+            reaction_ms=self.reaction_ms,
             spread=self.spread,
             rtt_ms=self.rtt_ms,
             rtt_spread=self.rtt_spread,
@@ -250,7 +254,13 @@ def run_timed_episode(
         behind = sum(1 for m in range(k + 1, len(presses)) if presses[m] <= send)
         rtt = timing.rtt_ms * clock.lognormal(2, k, timing.rtt_spread)
         rec = live.step(
-            keys[k], timing=KeyTiming(press_ms=presses[k], shown_prev_ms=ready, queued=behind)
+            keys[k],
+            timing=KeyTiming(
+                press_ms=presses[k],
+                shown_prev_ms=ready,
+                queued=behind,
+                rtt_prev_ms=rtts[-1] if rtts else None,
+            ),
         )
         recs.append(rec)
         beliefs.append(rec.belief)

@@ -276,7 +276,7 @@ def test_timing_model_checks_its_figures() -> None:
     with pytest.raises(ValueError, match="ahead must be 1..4"):
         TimingModel(ahead=5)
     fast = TimingModel(rtt_ms=150).scaled(0.5)
-    assert (fast.key_ms, fast.decide_ms, fast.reaction_ms, fast.rtt_ms) == (100, 125, 125, 150)
+    assert (fast.key_ms, fast.decide_ms, fast.reaction_ms, fast.rtt_ms) == (100, 375, 250, 150)
     assert PageTiming().draw_ms(World(load_map("maze")), 0, 2, SWITCH) == PAGE.switch_ms
     assert MODE_H != MODE_V
 
