@@ -48,7 +48,7 @@ from .users import Observation
 from .values import soft_values
 from .world import SWITCH, World
 
-__all__ = ["TimingModel", "in_view_ms", "run_timed_episode", "unseen_keys"]
+__all__ = ["TimedUser", "TimingModel", "in_view_ms", "run_timed_episode", "unseen_keys"]
 
 
 def _ms(name: str, value: object, low: float, high: float) -> float:
@@ -132,6 +132,103 @@ class _Clock:
         return float(math.exp(sigma * g.standard_normal()))
 
 
+class TimedUser:
+    """A simulated user on a clock: when it presses its next key and which, from the
+    steps it has seen drawn (see the module's docstring). The offline runner
+    (:func:`run_timed_episode`) and the bots (server/bots/timed.py, in real time over
+    the protocol) both drive it: tell it each step's drawing (:meth:`drawn_step`), ask
+    when the next key comes (:meth:`next_press`), and press it (:meth:`press`).
+
+    ``base`` seeds its random streams: the key choices use the same per-press streams
+    as the idealised runner (``PCG64([base, m])`` for press ``m``)."""
+
+    def __init__(
+        self, user: object, world: World, goal: int, timing: TimingModel, base: int
+    ) -> None:
+        self.user, self.world, self.goal, self.timing = user, world, goal, timing
+        self.base = base
+        self._clock = _Clock(base)
+        self.presses: list[float] = []  # press time of key m (keys go in press order)
+        self.keys: list[int] = []
+        self.drawn: list[float] = []  # drawn[k]: when step k's result finished drawing
+        self.after: list[int] = [world.start_state]  # after[k + 1]: state after step k
+        self.switched: list[bool] = []
+        self.seen_at_press: list[int] = []
+        self.start_drawn = 0.0
+        # where the user decides: the best key for its goal is not the one it just pressed
+        self._best = np.argmax(soft_values(world).log_policy[goal], axis=-1)
+
+    def drawn_step(self, at: float, state_after: int, switched: bool) -> None:
+        """The page finished drawing the next step at ``at``: the robot in
+        ``state_after``, after an automatic switch or not."""
+        self.drawn.append(at)
+        self.after.append(int(state_after))
+        self.switched.append(bool(switched))
+
+    def last_drawn_by(self, t: float) -> int:
+        """The last step whose drawing had ended by ``t`` (-1: only the start)."""
+        j = len(self.drawn) - 1
+        while j >= 0 and self.drawn[j] > t:
+            j -= 1
+        return j
+
+    def _last_in_view_by(self, t: float) -> int:
+        """The last step the user could know by ``t``: a switch once its turn had begun
+        (its halo and the robot turning by itself), any other step once drawn."""
+        sw = self.timing.page.switch_ms
+        j = len(self.drawn) - 1
+        while j >= 0 and self.drawn[j] - (sw if self.switched[j] else 0.0) > t:
+            j -= 1
+        return j
+
+    def _perceived(self, m: int, at: float) -> tuple[int, bool]:
+        """(the state the user believes the robot in, a switch just seen) for key ``m``
+        chosen at ``at``: the last step in view a reaction time before, then its own
+        keys since, applied by direct control."""
+        j = self._last_in_view_by(at - self.timing.reaction_ms)
+        s = self.after[j + 1]
+        for i in range(j + 1, m):
+            s = int(self.world.next_state[s, self.keys[i]])
+        return s, j >= 0 and self.switched[j] and m == j + 1
+
+    def next_press(self, limit: float = math.inf) -> float | None:
+        """When the next key is pressed, or None when that is not before ``limit`` or
+        depends on a step not drawn yet (what the user would see by then is unknown)."""
+        tm = self.timing
+        m = len(self.presses)
+        prev = self.presses[m - 1] if m else self.start_drawn + tm.reaction_ms
+        t = prev + tm.key_ms * self._clock.lognormal(0, m, tm.spread)
+        # no more than `ahead` keys whose result the user has not taken in
+        if m >= tm.ahead:
+            oldest = m - tm.ahead
+            if oldest >= len(self.drawn):
+                return None
+            t = max(t, self.drawn[oldest] + tm.reaction_ms)
+        if t >= limit:
+            return None
+        s, fresh_switch = self._perceived(m, t)
+        last = self.keys[m - 1] if m else -1
+        if int(self._best[s]) != last or fresh_switch:
+            t += tm.decide_ms * self._clock.lognormal(1, m, tm.spread)
+            if t >= limit:
+                return None
+        return t
+
+    def press(self, t: float) -> int:
+        """Press the next key at ``t``: the user's choice from what it had in view."""
+        m = len(self.presses)
+        s, fresh_switch = self._perceived(m, t)
+        last = self.keys[m - 1] if m else -1
+        x, y, mode = self.world.coords(s)
+        obs = Observation(s, x, y, mode, fresh_switch, last, m)
+        step_rng = np.random.Generator(np.random.PCG64([self.base, m]))
+        u = int(self.user.act(obs, step_rng))  # type: ignore[attr-defined]
+        self.keys.append(u)
+        self.presses.append(t)
+        self.seen_at_press.append(self.last_drawn_by(t))
+        return u
+
+
 def run_timed_episode(
     world: World,
     user: object,
@@ -161,102 +258,30 @@ def run_timed_episode(
         unseen_rate=unseen_rate,
     )
     user.begin_trial(world, goal)  # type: ignore[attr-defined]
-    base = int(rng.integers(2**63))
-    clock = _Clock(base)
-    page = timing.page
-    reaction = timing.reaction_ms
-
-    presses: list[float] = []  # press time of key m (keys are applied in press order)
-    keys: list[int] = []
-    drawn: list[float] = []  # drawn[k]: when step k's result had finished drawing
-    after: list[int] = [world.start_state]  # after[k + 1]: the real state after step k
-    switched: list[bool] = []
+    tu = TimedUser(user, world, goal, timing, int(rng.integers(2**63)))
     sent_at: list[float] = []
     rtts: list[float] = []
     queued: list[int] = []
-    seen_at_press: list[int] = []
     recs = []
     beliefs = [live.belief]
-    start_drawn = 0.0
-    # where the user decides: the best key for its goal is not the one it just pressed
-    best = np.argmax(soft_values(world).log_policy[goal], axis=-1)
-
-    def last_drawn_by(t: float) -> int:
-        """The last step whose drawing had ended by ``t`` (-1: only the start)."""
-        j = len(drawn) - 1
-        while j >= 0 and drawn[j] > t:
-            j -= 1
-        return j
-
-    def last_in_view_by(t: float) -> int:
-        """The last step the user could know by ``t``: a switch once its turn had begun
-        (its halo and the robot turning by itself), any other step once drawn."""
-        j = len(drawn) - 1
-        while j >= 0 and drawn[j] - (page.switch_ms if switched[j] else 0.0) > t:
-            j -= 1
-        return j
-
-    def perceived(m: int, at: float) -> tuple[int, int, bool]:
-        """(state the user believes the robot in, last seen step, a switch just seen)
-        for key ``m`` chosen at time ``at``: the last step drawn a reaction time before,
-        then its own keys since, applied by direct control."""
-        j = last_in_view_by(at - reaction)
-        s = after[j + 1]
-        for i in range(j + 1, m):
-            s = int(world.next_state[s, keys[i]])
-        return s, j, j >= 0 and switched[j] and m == j + 1
-
-    def next_press(m: int, limit: float) -> float | None:
-        """When key ``m`` is pressed, or None when that is not before ``limit`` (what
-        the user would see by then is not known yet)."""
-        prev = presses[m - 1] if m else start_drawn + reaction
-        t = prev + timing.key_ms * clock.lognormal(0, m, timing.spread)
-        # no more than `ahead` keys whose result the user has not taken in
-        if m >= timing.ahead:
-            oldest = m - timing.ahead
-            if oldest >= len(drawn):
-                return None
-            t = max(t, drawn[oldest] + reaction)
-        if t >= limit:
-            return None
-        s, _, fresh_switch = perceived(m, t)
-        intended = int(best[s])
-        last = keys[m - 1] if m else -1
-        if intended != last or fresh_switch:
-            t += timing.decide_ms * clock.lognormal(1, m, timing.spread)
-            if t >= limit:
-                return None
-        return t
-
-    def press(m: int, t: float) -> None:
-        s, j, fresh_switch = perceived(m, t)
-        last = keys[m - 1] if m else -1
-        obs = _observation(world, s, fresh_switch, last, m)
-        step_rng = np.random.Generator(np.random.PCG64([base, m]))
-        keys.append(int(user.act(obs, step_rng)))  # type: ignore[attr-defined]
-        presses.append(t)
-        seen_at_press.append(last_drawn_by(t))
 
     k = 0
     while not live.done:
-        ready = drawn[k - 1] if k else start_drawn  # the page sends key k once step k-1 is drawn
-        while len(presses) <= k:
-            t = next_press(len(presses), math.inf)
+        ready = tu.drawn[k - 1] if k else tu.start_drawn  # key k goes once step k-1 is drawn
+        while len(tu.presses) <= k:
+            t = tu.next_press()
             assert t is not None
-            press(len(presses), t)
-        send = max(presses[k], ready)
+            tu.press(t)
+        send = max(tu.presses[k], ready)
         # keys pressed before key k goes out wait behind it
-        while True:
-            t = next_press(len(presses), send)
-            if t is None:
-                break
-            press(len(presses), t)
-        behind = sum(1 for m in range(k + 1, len(presses)) if presses[m] <= send)
-        rtt = timing.rtt_ms * clock.lognormal(2, k, timing.rtt_spread)
+        while (t := tu.next_press(send)) is not None:
+            tu.press(t)
+        behind = sum(1 for p in tu.presses[k + 1 :] if p <= send)
+        rtt = timing.rtt_ms * tu._clock.lognormal(2, k, timing.rtt_spread)
         rec = live.step(
-            keys[k],
+            tu.keys[k],
             timing=KeyTiming(
-                press_ms=presses[k],
+                press_ms=tu.presses[k],
                 shown_prev_ms=ready,
                 queued=behind,
                 rtt_prev_ms=rtts[-1] if rtts else None,
@@ -267,13 +292,12 @@ def run_timed_episode(
         sent_at.append(send)
         rtts.append(rtt)
         queued.append(behind)
-        drawn.append(send + rtt + page.draw_ms(world, rec.state_input, rec.effect, rec.action))
-        after.append(rec.state_after)
-        switched.append(rec.action == SWITCH)
+        draw = timing.page.draw_ms(world, rec.state_input, rec.effect, rec.action)
+        tu.drawn_step(send + rtt + draw, rec.state_after, rec.action == SWITCH)
         k += 1
     user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
     n = len(recs)
-    shown_prev = np.array([start_drawn, *drawn[: n - 1]], dtype=np.float64)
+    shown_prev = np.array([tu.start_drawn, *tu.drawn[: n - 1]], dtype=np.float64)
     return EpisodeLog(
         goal=goal,
         condition=assistant.condition,
@@ -287,8 +311,8 @@ def run_timed_episode(
         cost=np.asarray([r.cost for r in recs], dtype=np.float64),
         time=np.asarray([r.time for r in recs], dtype=np.float64),
         reached=live.reached,
-        press_ms=np.asarray(presses[:n], dtype=np.float64),
-        seen=np.asarray(seen_at_press[:n], dtype=np.intp),
+        press_ms=np.asarray(tu.presses[:n], dtype=np.float64),
+        seen=np.asarray(tu.seen_at_press[:n], dtype=np.intp),
         shown_prev_ms=shown_prev,
         queued=np.asarray(queued, dtype=np.intp),
         rtt_prev_ms=np.array([math.nan, *rtts[: n - 1]], dtype=np.float64),
@@ -313,8 +337,3 @@ def unseen_keys(log: EpisodeLog, reaction_ms: float, page: PageTiming = PAGE) ->
         return np.zeros(log.n_steps, dtype=bool)
     with np.errstate(invalid="ignore"):
         return np.asarray(log.press_ms < in_view_ms(log, page) + reaction_ms)
-
-
-def _observation(world: World, s: int, switched: bool, last: int, step: int) -> Observation:
-    x, y, m = world.coords(s)
-    return Observation(s, x, y, m, switched, last, step)
