@@ -17,8 +17,9 @@ from .assist import Assistant, RuleAwareOracle
 from .history import advance_context, encode_step
 from .oracle import ResponseOracle
 from .predictor import UserModel, uniform_belief, update_belief
+from .screen import PAGE, TYPED_AHEAD, KeyTiming, UnseenRate
 from .users import Observation
-from .world import KEEP, N_INPUTS, SWITCH, World
+from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
 
 __all__ = ["EpisodeOver", "LiveEpisode", "StepRecord"]
 
@@ -62,7 +63,17 @@ class LiveEpisode:
         predictor: UserModel,
         *,
         max_steps: int | None = None,
+        typed_ahead: str = "apply",
+        reaction_ms: float = 250.0,
+        unseen_rate: UnseenRate | None = None,
     ) -> None:
+        """``typed_ahead`` (one of :data:`TYPED_AHEAD`), ``reaction_ms`` and
+        ``unseen_rate`` (the participant's, across its trials; a fresh one if None):
+        what :meth:`step` does with a key chosen before a switch could be seen."""
+        if typed_ahead not in TYPED_AHEAD:
+            raise ValueError(
+                f"typed_ahead must be one of {', '.join(TYPED_AHEAD)}, got {typed_ahead!r}"
+            )
         if not 0 <= goal < world.n_goals:
             raise ValueError(f"goal must be 0..{world.n_goals - 1}, got {goal}")
         if assistant.model is not None and assistant.memory != predictor.memory:
@@ -90,6 +101,11 @@ class LiveEpisode:
         self.last_input = -1
         self._ruled_out = np.zeros(world.n_goals, dtype=bool)
         self._any_ruled_out = False
+        self.typed_ahead = typed_ahead
+        self.reaction_ms = float(reaction_ms)
+        self.unseen_rate = unseen_rate if unseen_rate is not None else UnseenRate()
+        self._last_press: float | None = None
+        self._rtt = 0.0  # the latest round trip the page reported
 
     @property
     def done(self) -> bool:
@@ -99,8 +115,16 @@ class LiveEpisode:
         x, y, m = self.world.coords(self.state)
         return Observation(self.state, x, y, m, self.auto_switched, self.last_input, self.t)
 
-    def step(self, u: int) -> StepRecord:
-        """Apply user input ``u`` (0..4): direct effect, belief update, assistance."""
+    def step(self, u: int, *, timing: KeyTiming | None = None) -> StepRecord:
+        """Apply user input ``u`` (0..4): direct effect, belief update, assistance.
+
+        ``timing``: what the page said of the key (:class:`KeyTiming`), which the
+        ``typed_ahead`` policy reads: ``hold`` makes no automatic switch after a key
+        with keys waiting behind it; ``price`` also weighs every other switch by the
+        chance ``pi`` that the next key is already chosen (then it undoes the switch or
+        is wasted along the old axis): ``Q_switch' = (1 - pi) Q_switch + pi (Q_keep +
+        c_sw + c(ROTATE))``, the form of :class:`RuleAwareOracle`. The record's ``q``
+        is what was compared."""
         if self.done:
             raise EpisodeOver(f"the episode ended after {self.t} inputs")
         if not (isinstance(u, int | np.integer) and 0 <= u < N_INPUTS):
@@ -126,6 +150,8 @@ class LiveEpisode:
         else:
             d = self.assistant.decide(s1, self.ctx, u, e, self.belief)
             a, q = d.action, d.q
+            if self.typed_ahead != "apply":
+                a, q = self._typed_ahead(a, q, s1, e, timing)
         cost, time = float(w.cost[s, u]), float(w.time[s, u])
         s2 = s1
         if a == SWITCH:
@@ -148,6 +174,15 @@ class LiveEpisode:
             reached=reached,
             done=reached or self.t + 1 >= self.max_steps,
         )
+        if timing is not None and u != self.last_input:
+            gap = None
+            if timing.press_ms is not None and self._last_press is not None:
+                gap = timing.press_ms - self._last_press
+            self.unseen_rate.observe(timing.unseen(self.reaction_ms, self.auto_switched), gap)
+        if timing is not None:
+            self._last_press = timing.press_ms
+            if timing.rtt_prev_ms is not None:
+                self._rtt = timing.rtt_prev_ms
         self.ctx = advance_context(
             self.ctx,
             encode_step(u, e, a),
@@ -159,3 +194,29 @@ class LiveEpisode:
         self.t += 1
         self.reached = reached
         return rec
+
+    def _typed_ahead(
+        self, a: int, q: tuple[float, float], s1: int, effect: int, timing: KeyTiming | None
+    ) -> tuple[int, tuple[float, float]]:
+        """The ``typed_ahead`` policy on the assistant's choice (see :meth:`step`)."""
+        if timing is None:
+            return a, q
+        queued = bool(timing.queued)
+        if self.typed_ahead == "hold":
+            return (KEEP if queued else a), q
+        w = self.world
+        if queued:
+            pi = 1.0
+        elif timing.press_ms is None or timing.shown_prev_ms is None:
+            pi = self.unseen_rate.p
+        else:
+            # when a switch made now would come into view, from this key's press: the
+            # key waited for the step before to be drawn, went and came back, and its
+            # own move is drawn first
+            wait = max(0.0, timing.shown_prev_ms - timing.press_ms)
+            own = PAGE.draw_ms(w, s1, effect, KEEP)
+            pi = self.unseen_rate.p_before(wait + self._rtt + own + self.reaction_ms)
+        q_keep, q_switch = q
+        undo = w.config.switch_cost + float(w.cost[int(w.switched[s1]), ROTATE])
+        q_sw = (1.0 - pi) * q_switch + pi * (q_keep + undo)
+        return (SWITCH if q_sw < q_keep - 1e-9 else KEEP), (q_keep, q_sw)
