@@ -133,6 +133,25 @@ def add_parser(sub: Any) -> Parser:
         default=0,
         help="random seed, an integer >= 0 (default: %(default)s)",
     )
+    p.add_argument(
+        "--explore",
+        type=_budget,
+        default=0.0,
+        metavar="BUDGET",
+        help="exploration with a price in the learned condition: the most an episode may "
+        "be charged for switches the learned policy would not make, in cost units (each "
+        "is charged an automatic switch plus a rotation by hand, 3 by default); 0 is off "
+        "(default: %(default)s; docs/engine.md)",
+    )
+    p.add_argument(
+        "--explore-rate",
+        type=_rate,
+        default=0.5,
+        metavar="P",
+        help="with --explore: the probability of exploring where time-optimal switching "
+        "would switch and the learned policy keeps, while the budget lasts (default: "
+        "%(default)s)",
+    )
     add_timing_options(p)
     p.add_argument(
         "--typed-ahead",
@@ -157,6 +176,26 @@ def add_parser(sub: Any) -> Parser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
+
+
+def _budget(v: str) -> float:
+    try:
+        x = float(v)
+    except ValueError:
+        x = float("nan")
+    if not 0.0 <= x <= 1000.0:
+        raise argparse.ArgumentTypeError(f"--explore must be 0..1000 cost units, got {v!r}")
+    return x
+
+
+def _rate(v: str) -> float:
+    try:
+        x = float(v)
+    except ValueError:
+        x = float("nan")
+    if not 0.0 < x <= 1.0:
+        raise argparse.ArgumentTypeError(f"--explore-rate must be in (0, 1], got {v!r}")
+    return x
 
 
 def _parse_params(items: Sequence[str], parser: Parser) -> dict[str, Any]:
@@ -232,6 +271,8 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     timing = timing_from(args, parser)
     if timing is None and args.typed_ahead != "apply":
         parser.error("--typed-ahead needs the timing model: add --rtt-ms (docs/users.md)")
+    if args.explore and timing is not None:
+        parser.error("--explore does not run with the timing model (--rtt-ms) yet")
     cfg = SimulationConfig(
         population=args.population,
         user_params=params,
@@ -250,6 +291,8 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         timing=timing,
         typed_ahead=args.typed_ahead,
         unseen=args.unseen,
+        explore=args.explore,
+        explore_rate=args.explore_rate,
     )
     progress = None if args.no_progress else ProgressBar()
     result = run_simulation(cfg, progress)

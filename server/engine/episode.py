@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .assist import Assistant, RuleAwareOracle
+from .explore import Exploration
 from .oracle import ResponseOracle
 from .predictor import UserModel
 from .world import ROTATE, SWITCH, World
@@ -128,9 +129,13 @@ def run_episode(
     rng: np.random.Generator,
     *,
     max_steps: int | None = None,
+    explore: Exploration | None = None,
+    explore_seed: int = 0,
 ) -> EpisodeLog:
     """Play one trial with a simulated user (the SimulatedUser interface); ``predictor``
     is the model behind the goal belief (the assistant's own for prior/learned).
+    ``explore`` (with ``explore_seed``): exploration with a price in this episode; the
+    log's ``extra["explored"]`` counts its switches.
 
     ``rng`` is drawn from once per episode; input t gets its own generator seeded by that
     draw and t. So a user that draws extra numbers after a switch (stubborn, adaptive...)
@@ -138,7 +143,10 @@ def run_episode(
     two conditions keeps the same dice step by step (common random numbers)."""
     from .live import LiveEpisode  # live imports users, which imports values only
 
-    live = LiveEpisode(world, goal, assistant, predictor, max_steps=max_steps)
+    explorer = (
+        explore.for_episode(world, explore_seed) if explore is not None and explore.on else None
+    )
+    live = LiveEpisode(world, goal, assistant, predictor, max_steps=max_steps, explorer=explorer)
     user.begin_trial(world, goal)  # type: ignore[attr-defined]
     beliefs = [live.belief]
     recs = []
@@ -149,7 +157,7 @@ def run_episode(
         recs.append(rec)
         beliefs.append(rec.belief)
     user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
-    return EpisodeLog(
+    log = EpisodeLog(
         goal=goal,
         condition=assistant.condition,
         model_version=predictor.version,
@@ -163,3 +171,6 @@ def run_episode(
         time=np.asarray([r.time for r in recs], dtype=np.float64),
         reached=live.reached,
     )
+    if explorer is not None:
+        log.extra["explored"] = float(explorer.explored)
+    return log

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .assist import Assistant, RuleAwareOracle
+from .explore import Explorer
 from .history import advance_context, encode_step
 from .oracle import ResponseOracle
 from .predictor import UserModel, uniform_belief, update_belief
@@ -66,10 +67,13 @@ class LiveEpisode:
         typed_ahead: str = "apply",
         reaction_ms: float = 250.0,
         unseen_rate: UnseenRate | None = None,
+        explorer: Explorer | None = None,
     ) -> None:
-        """``typed_ahead`` (one of :data:`TYPED_AHEAD`), ``reaction_ms`` and
-        ``unseen_rate`` (the participant's, across its trials; a fresh one if None):
-        what :meth:`step` does with a key chosen before a switch could be seen."""
+        """``explorer``: this episode's exploration with a price (``explore.py``; the
+        learned condition's), which may turn a KEEP into a SWITCH. ``typed_ahead`` (one
+        of :data:`TYPED_AHEAD`), ``reaction_ms`` and ``unseen_rate`` (the participant's,
+        across its trials; a fresh one if None): what :meth:`step` does with a key chosen
+        before a switch could be seen."""
         if typed_ahead not in TYPED_AHEAD:
             raise ValueError(
                 f"typed_ahead must be one of {', '.join(TYPED_AHEAD)}, got {typed_ahead!r}"
@@ -106,6 +110,7 @@ class LiveEpisode:
         self.unseen_rate = unseen_rate if unseen_rate is not None else UnseenRate()
         self._last_press: float | None = None
         self._rtt = 0.0  # the latest round trip the page reported
+        self.explorer = explorer
 
     @property
     def done(self) -> bool:
@@ -152,6 +157,8 @@ class LiveEpisode:
             a, q = d.action, d.q
             if self.typed_ahead != "apply":
                 a, q = self._typed_ahead(a, q, s1, e, timing)
+            if self.explorer is not None:
+                a = self.explorer.choose(s1, self.t, a, self.belief)
         cost, time = float(w.cost[s, u]), float(w.time[s, u])
         s2 = s1
         if a == SWITCH:

@@ -19,6 +19,7 @@ from scipy import stats as sps
 from .assist import CONDITIONS, Assistant, RuleAwareOracle
 from .dagger import Dagger
 from .episode import EpisodeLog, run_episode
+from .explore import Exploration
 from .featureset import FeatureSet
 from .maps import GridMap, load_map
 from .oracle import ResponseOracle
@@ -71,6 +72,12 @@ class SimulationConfig:
     """How the learner reads a key chosen before an automatic switch was in view
     (``timing`` only): ``perceived`` (as chosen in the state the user saw) or
     ``response`` (as the user's answer to the switch, the idealised learner's reading)."""
+    explore: float = 0.0
+    """Exploration with a price in the ``learned`` condition (``explore.py``): the most
+    an episode may be charged for exploratory switches, in cost units (each is charged
+    ``c_sw + c(ROTATE)``, 3 by default); 0 is off."""
+    explore_rate: float = 0.5
+    """The probability of exploring at each opportunity while the budget lasts."""
 
     def __post_init__(self) -> None:
         for n in ("rounds", "episodes", "trials_per_participant"):
@@ -91,6 +98,9 @@ class SimulationConfig:
             raise ValueError(f"unseen must be one of {', '.join(UNSEEN)}, got {self.unseen!r}")
         if self.typed_ahead != "apply" and self.timing is None:
             raise ValueError(f"typed_ahead = {self.typed_ahead!r} needs a timing model")
+        Exploration(self.explore, self.explore_rate)  # validates both
+        if self.explore and self.timing is not None:
+            raise ValueError("exploration is not available with a timing model yet")
         cls = resolve_population(self.population)
         if self.oracle and not has_rule(cls):
             raise ValueError(
@@ -109,6 +119,9 @@ class SimulationConfig:
         if self.timing is None:
             # the idealised users' config stays what it always was
             for key in ("timing", "typed_ahead", "unseen"):
+                d.pop(key)
+        if not self.explore:
+            for key in ("explore", "explore_rate"):  # off: the config it always was
                 d.pop(key)
         return d
 
@@ -141,7 +154,15 @@ def summarise(episodes: list[EpisodeLog]) -> dict[str, Any]:
         "rotation_time_share": rot_time / total_time if total_time else 0.0,
         "success_rate": float(np.mean([s.reached for s in st])),
         **_timing_summary(episodes),
+        **_explore_summary(episodes),
     }
+
+
+def _explore_summary(episodes: list[EpisodeLog]) -> dict[str, Any]:
+    """Exploratory switches per episode, for a condition that explored."""
+    if not any("explored" in e.extra for e in episodes):
+        return {}
+    return {"explored_mean": float(np.mean([e.extra.get("explored", 0.0) for e in episodes]))}
 
 
 def _timing_summary(episodes: list[EpisodeLog]) -> dict[str, Any]:
@@ -164,6 +185,11 @@ def _timing_summary(episodes: list[EpisodeLog]) -> dict[str, Any]:
         "press_interval_median_ms": float(np.median(gaps)) if gaps.size else None,
         "switches_unseen_share": unseen_sw / sw if sw else None,
     }
+
+
+def _seed(seed: int, *path: int) -> int:
+    """One 64-bit integer from (seed, path): an episode's exploration seed."""
+    return int(np.random.SeedSequence([seed, *path]).generate_state(1, np.uint64)[0])
 
 
 def _rng(seed: int, *path: int) -> np.random.Generator:
@@ -195,7 +221,19 @@ def _play(
         for trial in range(min(tpp, n_episodes - p * tpp)):
             goal = int(goals_rng.integers(world.n_goals))
             if cfg.timing is None:
-                log = run_episode(world, user, goal, assistant, predictor, act_rng)
+                explore = None
+                if cfg.explore and assistant.condition == "learned":
+                    explore = Exploration(cfg.explore, cfg.explore_rate)
+                log = run_episode(
+                    world,
+                    user,
+                    goal,
+                    assistant,
+                    predictor,
+                    act_rng,
+                    explore=explore,
+                    explore_seed=_seed(cfg.seed, stream, round_, p, trial),
+                )
             else:
                 log = run_timed_episode(
                     world,
