@@ -404,6 +404,15 @@ class Training(_Strict):
     folds: int = Field(default=4, ge=2, le=20)
     """Participant folds of the held-out NLL (lambda choice and acceptance)."""
 
+    explore_budget: float = Field(default=0.0, ge=0, le=1000)
+    """Exploration with a price in the learned condition (docs/engine.md): the most an
+    episode may be charged for switches the learned policy would not make, in cost
+    units (each is charged an automatic switch plus a rotation by hand: 3 by default,
+    2 units of time). 0: off."""
+
+    explore_rate: float = Field(default=0.5, gt=0, le=1)
+    """The probability of exploring at each opportunity while the budget lasts."""
+
 
 class SurveyItem(_Strict):
     """One question of the end-of-study survey."""

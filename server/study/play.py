@@ -8,6 +8,7 @@ reconnect that lands on another app process resumes at the same state.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -29,6 +30,7 @@ from server.engine import (
     count_fights,
     soft_values,
 )
+from server.engine.explore import Exploration
 from server.engine.maps import GridMap
 from server.study.config import StudyConfig
 from server.study.models.base import new_id, utcnow
@@ -152,7 +154,15 @@ class EngineCache:
         """A fresh LiveEpisode for ``episode`` (no keys applied)."""
         model = self.model(episode.map_name, mv)
         assistant = self.assistant(episode.map_name, episode.condition, mv)
-        return LiveEpisode(self.world(episode.map_name), episode.goal, assistant, model)
+        world = self.world(episode.map_name)
+        training = self.study.training
+        explorer = None
+        if episode.condition == "learned" and training.explore_budget > 0:
+            # the episode's id seeds the dice: a replay on any process makes the same choices
+            seed = int.from_bytes(hashlib.sha256(episode.id.encode()).digest()[:8], "big")
+            spec = Exploration(training.explore_budget, training.explore_rate)
+            explorer = spec.for_episode(world, seed)
+        return LiveEpisode(world, episode.goal, assistant, model, explorer=explorer)
 
 
 def model_version_of(

@@ -219,3 +219,44 @@ def test_the_models_command_lists_and_refits(
     ]
     assert versions[1]["prior"]["beta"] == fitted["beta"]
     assert versions[1]["n_steps"] == fitted["n_steps"]
+
+
+def test_the_study_files_exploration_reaches_learned_episodes_and_replays(
+    session: Session, study: StudyConfig
+) -> None:
+    """``[training] explore_budget`` gives the learned condition's episodes an explorer,
+    seeded by the episode's id: a replay of the same keys makes the same switches."""
+    explore = study.training.model_copy(update={"explore_budget": 6.0, "explore_rate": 1.0})
+    cfg = study.model_copy(
+        update={"training": explore, "practice_trials": 0, "conditions": ["learned"]}
+    )
+    cache = EngineCache(cfg)
+    participant = _participant(session, cfg, "W-explore")
+    episode = next_episode(session, cfg, participant, cache)
+    assert episode is not None
+    assert episode.condition == "learned"
+    mv = Repository(session).get_model_version(cfg.id, episode.model_version or 0)
+    assert mv is not None
+    live = cache.live(episode, mv)
+    assert live.explorer is not None
+    assert live.explorer.left == 6.0
+    user = make_user("stubborn", rho=1.0)
+    user.begin_trial(live.world, episode.goal)
+    rng = np.random.default_rng(0)
+    keys, actions = [], []
+    while not live.done and live.t < 60:
+        keys.append(int(user.act(live.observation(), rng)))
+        actions.append(live.step(keys[-1]).action)
+    again = cache.live(episode, mv)
+    assert again.explorer is not None
+    assert again.explorer.seed == live.explorer.seed  # from the episode's id, not a clock
+    assert [again.step(k).action for k in keys] == actions
+    # the prior model switches where timeopt does, so exploring needs a learned KEEP:
+    # the explorer was consulted and stayed within its budget
+    assert live.explorer.left >= 0.0
+    assert live.explorer.explored * live.explorer.price <= 6.0
+    prior_cfg = cfg.model_copy(update={"conditions": ["prior"]})
+    other = _participant(session, prior_cfg, "W-prior")
+    prior_episode = next_episode(session, prior_cfg, other, EngineCache(prior_cfg))
+    assert prior_episode is not None
+    assert EngineCache(prior_cfg).live(prior_episode, mv).explorer is None
