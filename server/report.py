@@ -255,6 +255,11 @@ def markdown_report(results: Sequence[tuple[Path, dict[str, Any]]]) -> str:
                 room = min(base) - last["oracle"]["user_cost_mean"]
                 gain = f"{(min(base) - lc) / room:.0%}" if room > 0 else "no gain to take"
         setup = f"H={cfg['horizon']}, k={cfg['features']['memory']}, {cfg['heuristic']}"
+        if cfg.get("explore"):
+            setup += f", explore {cfg['explore']:g}"
+        params = cfg.get("user_params") or {}
+        if params:
+            setup += ", " + ", ".join(f"{k}={v}" for k, v in sorted(params.items()))
         out.append(
             f"| {cfg['population']} | {res['meta']['map']['name']} | {setup} | "
             f"{_features_label(cfg['features'])} | "

@@ -211,7 +211,8 @@ def test_report_prints_markdown_summary(tmp_path: Path, capsys: pytest.CaptureFi
         "| population | map | setup | features | direct | timeopt | prior | learned | "
         "learned - direct (paired) | learned / direct | learned / timeopt | learned fights |"
     )
-    assert "| stubborn | tiny | H=2, k=3, takeover | 11 + fight_x_u x3 |" in md
+    label = "11 + fight_x_u x3 + fight_x_mode x2 + fight_x_dist x5"
+    assert f"| stubborn | tiny | H=2, k=3, takeover | {label} |" in md
     assert "learned held-out NLL" in md
     assert "oracle" not in md  # no run had one
     # with the owner's oracle: its column and the share of its gain learned captured

@@ -4,6 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 out=docs/results
+# The tables of this script are those of issue 12's defaults (the eleven features and
+# fight_x_u[u=rotate] at k = 3), named here since issue 29 added fight_x_mode and
+# fight_x_dist to the defaults; docs/results/issue29.sh runs the defaults of now.
+issue12=rotate,wasted,best_move,repeat,fight,fight_x_good_mode,fight_x_slow,fight_x_confident,fight_x_early,confusion,accept_best,fight_x_u[u=rotate]
 common=(--rounds 6 --episodes 40 --trials-per-participant 4 --seed 0 --no-progress)
 pops="boltzmann stubborn adaptive confused contextual owner"
 oracle() { [ "$1" = owner ] && echo --oracle || true; }
@@ -14,6 +18,7 @@ for map in maze swamps; do
   for pop in $pops; do
     # shellcheck disable=SC2046
     assistlab simulate --population "$pop" --map "$map" "${common[@]}" $(oracle "$pop") \
+      --features "$issue12" \
       --json "$out/$pop-$map.json" --plot "$out/$pop-$map.png" > "$out/$pop-$map.txt"
     # shellcheck disable=SC2046
     assistlab simulate --population "$pop" --map "$map" "${common[@]}" $(oracle "$pop") \
@@ -25,7 +30,7 @@ for map in maze swamps; do
   for pop in adaptive contextual owner; do
     # shellcheck disable=SC2046
     assistlab simulate --population "$pop" --map "$map" "${common[@]}" $(oracle "$pop") \
-      --features default,fight_x_effect --conditions direct,timeopt,learned \
+      --features "$issue12,fight_x_effect" --conditions direct,timeopt,learned \
       --json "$out/family-effect-$pop-$map.json" > "$out/family-effect-$pop-$map.txt"
   done
 done
@@ -33,12 +38,14 @@ done
 for pop in boltzmann stubborn contextual; do
   map=maze; [ "$pop" = contextual ] && map=swamps
   assistlab simulate --population "$pop" --map "$map" "${common[@]}" --heuristic soft \
+    --features "$issue12" \
     --conditions direct,prior,learned --json "$out/heuristic-soft-$pop-$map.json" \
     > "$out/heuristic-soft-$pop-$map.txt"
 done
 # Horizon and memory
 for h in 1 3; do
   assistlab simulate --population contextual --map swamps "${common[@]}" --horizon "$h" \
+    --features "$issue12" \
     --conditions direct,prior,learned --json "$out/horizon-$h-contextual-swamps.json" \
     > "$out/horizon-$h-contextual-swamps.txt"
 done
@@ -46,6 +53,7 @@ for k in 1 2; do
   for pop in adaptive owner; do
     # shellcheck disable=SC2046
     assistlab simulate --population "$pop" --map maze "${common[@]}" --memory "$k" $(oracle "$pop") \
+      --features "$issue12" \
       --conditions direct,timeopt,learned --json "$out/memory-$k-$pop-maze.json" \
       > "$out/memory-$k-$pop-maze.txt"
   done
@@ -72,6 +80,7 @@ for s in 1 2 3 4; do
     pop=${pm%%:*}; map=${pm##*:}
     # shellcheck disable=SC2046
     assistlab simulate --population "$pop" --map "$map" --rounds 3 --episodes 20 --seed "$s" \
+      --features "$issue12" \
       $(oracle "$pop") --no-progress --json "$out/seed-$s-$pop-$map.json" > /dev/null
   done
 done

@@ -241,12 +241,28 @@ _PLAIN_DEFAULTS: tuple[str, ...] = (
 )
 
 
+#: what the defaults add beyond the lagged members (issue 29, docs/results.md): the mode the
+#: switch chose and the path distance to the goal; both read per-map tables only, so they
+#: add no table. The trial counters' families (``fight_x_switches``...) are not defaults:
+#: on little data the switches made so far stand in for other causes of fights
+_CONTEXT_DEFAULTS: tuple[str, ...] = (
+    "fight_x_mode[mode=h]",
+    "fight_x_mode[mode=v]",
+    "fight_x_dist[d=0-2]",
+    "fight_x_dist[d=3-5]",
+    "fight_x_dist[d=6-9]",
+    "fight_x_dist[d=10-15]",
+    "fight_x_dist[d=16+]",
+)
+
+
 def default_features(memory: int = DEFAULT_MEMORY) -> tuple[str, ...]:
     """The default feature set at memory k: the eleven features of the paper's
-    experiment and ``fight_x_u[u=rotate]`` (fight, when the user rotated by hand j
-    inputs back) for every j <= k. Chosen on the runs in docs/results.md."""
+    experiment, ``fight_x_u[u=rotate]`` (fight, when the user rotated by hand j inputs
+    back) for every j <= k, and every member of ``fight_x_mode`` and ``fight_x_dist``
+    (issue 29). Chosen on the runs in docs/results.md."""
     lags = tuple(f"fight_x_u[j={j},u=rotate]" for j in range(1, memory + 1))
-    return (*_PLAIN_DEFAULTS, *lags)
+    return (*_PLAIN_DEFAULTS, *lags, *_CONTEXT_DEFAULTS)
 
 
 #: :func:`default_features` at the default memory

@@ -14,9 +14,10 @@ from numpy.typing import NDArray
 
 from server.engine.assist import Assistant, Decision, expected_costs
 from server.engine.featureset import FeatureSet
-from server.engine.history import encode_step, push_context
+from server.engine.history import advance_context, encode_step, push_context
 from server.engine.maps import MODE_H, MODE_V, load_map, parse_map
 from server.engine.predictor import UserModel
+from server.engine.trial import CTX_STEPS, encode_trial
 from server.engine.values import expected_to_go, soft_values, takeover_values
 from server.engine.world import (
     DOWN,
@@ -132,12 +133,28 @@ class Expectimax:
         self.c_sw = world.config.switch_cost
 
     def q(
-        self, h: int, g: int, s: int, ctx: int, u: int, effect: int, a: int, confident: bool
+        self,
+        h: int,
+        g: int,
+        s: int,
+        ctx: int,
+        u: int,
+        effect: int,
+        a: int,
+        confident: bool,
+        dt: float,
     ) -> float:
-        """Q^h_g of action a after input u (with effect) left the robot in s; ctx is the
-        history before u."""
+        """Q^h_g of action a after input u (with effect, taking time dt) left the robot in
+        s; ctx is the history before u (its trial counters advance with the step)."""
         s_a = int(self.world.switched[s]) if a == SWITCH else s
-        ctx_a = push_context(ctx, encode_step(u, effect, a), self.memory)
+        step_time = dt + (self.world.config.t_auto if a == SWITCH else 0.0)
+        ctx_a = advance_context(
+            ctx,
+            encode_step(u, effect, a),
+            self.memory,
+            step_time,
+            self.model.features.trial_counters,
+        )
         c_r = self.c_sw if a == SWITCH else 0.0
         if h == 0:
             return c_r + float(self.leaf[g, s_a])
@@ -149,7 +166,7 @@ class Expectimax:
                 rest = 0.0
             else:
                 rest = min(
-                    self.q(h - 1, g, r.state, ctx_a, u2, r.effect, a2, confident)
+                    self.q(h - 1, g, r.state, ctx_a, u2, r.effect, a2, confident, r.time)
                     for a2 in (KEEP, SWITCH)
                 )
             total += p[u2] * (r.cost + rest)
@@ -159,11 +176,15 @@ class Expectimax:
         self, h: int, s: int, ctx: int, u: int, effect: int, b: NDArray[np.float64], conf: float
     ) -> tuple[float, float]:
         confident = bool(b.max() >= conf)
+        w = self.world
+        # the time of input u that left the robot in s: from any state it came from
+        came = np.flatnonzero((w.next_state[:, u] == s) & (w.effect[:, u] == effect))
+        dt = float(w.time[int(came[0]), u])
         out = []
         for a in (KEEP, SWITCH):
             out.append(
                 sum(
-                    b[g] * self.q(h, g, s, ctx, u, effect, a, confident)
+                    b[g] * self.q(h, g, s, ctx, u, effect, a, confident, dt)
                     for g in range(self.world.n_goals)
                 )
             )
@@ -215,6 +236,8 @@ def test_decide_equals_brute_force_expectimax(horizon: int, kind: str) -> None:
     assistant = Assistant(world, condition, model=model, horizon=horizon)
     n_nodes = {1: 25, 2: 12, 3: 4}[horizon]
     for s, ctx, u, e, b in random_nodes(world, rng, n_nodes, model.memory):
+        if kind == "random_theta":  # some switches made earlier in the trial
+            ctx += encode_trial(int(rng.integers(0, 10)), 0, 0, 0) * CTX_STEPS
         d = assistant.decide(s, ctx, u, e, b)
         want = brute.decide_q(horizon, s, ctx, u, e, b, model.features.confidence)
         assert d.q == pytest.approx(want, rel=1e-10, abs=1e-10)

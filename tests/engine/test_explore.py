@@ -9,6 +9,8 @@ from server.engine.assist import Assistant
 from server.engine.dagger import Dagger
 from server.engine.episode import EpisodeLog, run_episode
 from server.engine.explore import Exploration
+from server.engine.features import default_features
+from server.engine.featureset import FeatureSet
 from server.engine.maps import load_map
 from server.engine.predictor import UserModel, uniform_belief
 from server.engine.simulate import SimulationConfig, run_simulation
@@ -83,10 +85,13 @@ def test_the_learner_recovers_when_the_user_stops_fighting_only_if_it_explores()
     learner that has stopped switching never sees the change; with exploration it asks
     a few times an episode, learns, and switches again."""
     prior = soft_values(MAZE, beta=3.0)
+    # issue 12's defaults: nothing in them tells these users' later switches from the
+    # early ones, so the old fights weigh on every later switch
+    features = FeatureSet(names=default_features(3)[:14])
     last: dict[bool, tuple[float, float]] = {}
     for on in (False, True):
         explore = Exploration(6.0, 0.5) if on else None
-        dagger = Dagger(UserModel(MAZE, prior))
+        dagger = Dagger(UserModel(MAZE, prior, features=features))
         dagger.add(play(dagger.model, StubbornUser(rho=1.0), 3, 0, explore))  # fights all
         dagger.refit()
         for rnd in range(1, 4):

@@ -66,7 +66,8 @@ def test_a_family_expands_to_its_members_up_to_the_memory() -> None:
     # default is the default set; duplicates keep the first place
     names = expand_features(["default", "rotate", "fight_x_cell"], 2)
     assert names == (*default_features(2), "fight_x_cell[cell=fast]", "fight_x_cell[cell=slow]")
-    assert default_features(2) == DEFAULT_FEATURES[:-1]  # the defaults at k = 3 less u@3
+    # the defaults at k = 3 less the member that reads 3 back
+    assert default_features(2) == tuple(n for n in DEFAULT_FEATURES if "j=3" not in n)
     # every expansion is a valid feature set
     FeatureSet(names=expand_features([*FAMILIES], 3), memory=3)
 
