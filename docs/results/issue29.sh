@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 out=docs/results/issue29
-mkdir -p "$out/before" "$out/explore"
+mkdir -p "$out/before" "$out/explore" "$out/switches" "$out/small"
 common="--rounds 5 --episodes 40 --trials-per-participant 4 --seed 0 --no-progress"
 pops="boltzmann stubborn adaptive confused contextual owner modal weary homing"
 maps="maze swamps docs/results/maps/orchard.txt"
@@ -19,6 +19,19 @@ for map in $maps; do
     o=--oracle; [ "$pop" = boltzmann ] && o=
     echo "assistlab simulate --population $pop --map $map $common $o --json $out/$pop-$m.json" >> "$jobs_file"
     echo "assistlab simulate --population $pop --map $map $common $o $before --json $out/before/$pop-$m.json" >> "$jobs_file"
+  done
+done
+# Trial memory: the defaults and every fight_x_switches member (not a default, results.md)
+for map in $maps; do
+  m=$(basename "$map" .txt)
+  for pop in weary owner modal; do
+    echo "assistlab simulate --population $pop --map $map $common --oracle --features default,fight_x_switches --json $out/switches/$pop-$m.json" >> "$jobs_file"
+  done
+done
+# Why fight_x_switches is no default: the science tests' size (3 rounds of 20, one trial each)
+for pop in owner modal weary homing; do
+  for f in default default,fight_x_switches; do
+    echo "assistlab simulate --population $pop --map maze --rounds 3 --episodes 20 --seed 0 --no-progress --oracle --features $f --json $out/small/$pop-${f//,/+}.json" >> "$jobs_file"
   done
 done
 # Exploration with a price: users whose fights no feature predicts (stubborn, rho = 0.5),
@@ -41,5 +54,9 @@ for dir in "$out" "$out/before"; do
   # shellcheck disable=SC2086
   assistlab report $files | sed -n '1,/^$/p' > "$dir/summary.md"
 done
+# shellcheck disable=SC2046
+assistlab report $(ls $out/small/*.json) | sed -n '1,/^$/p' > "$out/small/summary.md"
+# shellcheck disable=SC2046
+assistlab report $(ls $out/switches/*.json) | sed -n '1,/^$/p' > "$out/switches/summary.md"
 # shellcheck disable=SC2046
 assistlab report $(ls $out/explore/*.json) | sed -n '1,/^$/p' > "$out/explore/summary.md"
