@@ -132,6 +132,12 @@ def add_timing_options(p: argparse.ArgumentParser) -> None:
         help="time to take in a change on the screen (default 250)",
     )
     g.add_argument(
+        "--switch-after-move",
+        action="store_true",
+        help="the page of before issue 25: an automatic switch's turn begins after the "
+        "step's own move, not with it (in view a move later)",
+    )
+    g.add_argument(
         "--speed",
         type=positive_float("--speed"),
         metavar="X",
@@ -143,6 +149,7 @@ def add_timing_options(p: argparse.ArgumentParser) -> None:
 def timing_from(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Any:
     """The :class:`~server.engine.timing.TimingModel` the options ask for, or None when
     none of them was given (the idealised users)."""
+    from server.engine.screen import PageTiming
     from server.engine.timing import TimingModel
 
     given = {
@@ -151,10 +158,11 @@ def timing_from(args: argparse.Namespace, parser: argparse.ArgumentParser) -> An
         if getattr(args, k, None) is not None
     }
     speed = getattr(args, "speed", None)
-    if not given and speed is None:
+    after_move = bool(getattr(args, "switch_after_move", False))
+    if not given and speed is None and not after_move:
         return None
     try:
-        model = TimingModel(**given)
+        model = TimingModel(**given, page=PageTiming(switch_with_move=not after_move))
         return model if speed is None else model.scaled(1.0 / speed)
     except ValueError as exc:
         parser.error(str(exc))

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from .assist import Assistant, RuleAwareOracle
 from .history import encode_step, push_context
 from .predictor import UserModel, uniform_belief, update_belief
-from .screen import PAGE, TYPED_AHEAD, KeyTiming, UnseenRate
+from .screen import PAGE, TYPED_AHEAD, KeyTiming, PageTiming, UnseenRate
 from .users import Observation
 from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
 
@@ -65,10 +65,12 @@ class LiveEpisode:
         typed_ahead: str = "apply",
         reaction_ms: float = 250.0,
         unseen_rate: UnseenRate | None = None,
+        page: PageTiming = PAGE,
     ) -> None:
         """``typed_ahead`` (one of :data:`TYPED_AHEAD`), ``reaction_ms`` and
         ``unseen_rate`` (the participant's, across its trials; a fresh one if None):
-        what :meth:`step` does with a key chosen before a switch could be seen."""
+        what :meth:`step` does with a key chosen before a switch could be seen; ``page``
+        how the page draws a step (when a switch comes into view)."""
         if typed_ahead not in TYPED_AHEAD:
             raise ValueError(
                 f"typed_ahead must be one of {', '.join(TYPED_AHEAD)}, got {typed_ahead!r}"
@@ -97,6 +99,7 @@ class LiveEpisode:
         self.typed_ahead = typed_ahead
         self.reaction_ms = float(reaction_ms)
         self.unseen_rate = unseen_rate if unseen_rate is not None else UnseenRate()
+        self.page = page
         self._last_press: float | None = None
         self._rtt = 0.0  # the latest round trip the page reported
 
@@ -198,11 +201,11 @@ class LiveEpisode:
             pi = self.unseen_rate.p
         else:
             # when a switch made now would come into view, from this key's press: the
-            # key waited for the step before to be drawn, went and came back, and its
-            # own move is drawn first
+            # key waited for the step before to be drawn, went and came back, and the
+            # page began the switch's turn (after the key's own move, or with it)
             wait = max(0.0, timing.shown_prev_ms - timing.press_ms)
-            own = PAGE.draw_ms(w, s1, effect, KEEP)
-            pi = self.unseen_rate.p_before(wait + self._rtt + own + self.reaction_ms)
+            turn = self.page.switch_starts_ms(w, s1, effect)
+            pi = self.unseen_rate.p_before(wait + self._rtt + turn + self.reaction_ms)
         q_keep, q_switch = q
         undo = w.config.switch_cost + float(w.cost[int(w.switched[s1]), ROTATE])
         q_sw = (1.0 - pi) * q_switch + pi * (q_keep + undo)

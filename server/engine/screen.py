@@ -44,17 +44,30 @@ class PageTiming:
     rotate_ms: float = 160.0
     switch_ms: float = 550.0
     queue: int = 3
+    switch_with_move: bool = True
+    """An automatic switch's turn begins with the step's own move (the robot turns as it
+    moves into the cell), so that it is in view a move sooner; after the user's own
+    rotation it still follows the rotation (which it undoes). ``SWITCH_WITH_MOVE`` in
+    animation.js; False is the page before issue 25 (the turn after the move)."""
+
+    def own_ms(self, world: World, state_input: int, effect: int) -> float:
+        """How long the page draws the user's own move or rotation of a step."""
+        if effect == MOVED:
+            return self.slow_ms if world.cell_type[state_input] == SLOW else self.fast_ms
+        return self.rotate_ms if effect == ROTATED else 0.0
+
+    def switch_starts_ms(self, world: World, state_input: int, effect: int) -> float:
+        """When, after the step arrives, an automatic switch's turn begins."""
+        if self.switch_with_move and effect != ROTATED:
+            return 0.0
+        return self.own_ms(world, state_input, effect)
 
     def draw_ms(self, world: World, state_input: int, effect: int, action: int) -> float:
-        """How long the page draws a step: the move or rotation, then a switch's turn."""
-        ms = 0.0
-        if effect == MOVED:
-            ms += self.slow_ms if world.cell_type[state_input] == SLOW else self.fast_ms
-        elif effect == ROTATED:
-            ms += self.rotate_ms
-        if action == SWITCH:
-            ms += self.switch_ms
-        return ms
+        """How long the page draws a step: the move or rotation, and a switch's turn."""
+        own = self.own_ms(world, state_input, effect)
+        if action != SWITCH:
+            return own
+        return max(own, self.switch_starts_ms(world, state_input, effect) + self.switch_ms)
 
 
 PAGE = PageTiming()

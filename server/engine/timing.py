@@ -256,6 +256,7 @@ def run_timed_episode(
         typed_ahead=typed_ahead,
         reaction_ms=timing.reaction_ms,
         unseen_rate=unseen_rate,
+        page=timing.page,
     )
     user.begin_trial(world, goal)  # type: ignore[attr-defined]
     tu = TimedUser(user, world, goal, timing, int(rng.integers(2**63)))

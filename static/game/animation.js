@@ -10,6 +10,11 @@ export const SWITCH_MS = 550; // an automatic switch by the system: slow enough 
 export const SHAKE_MS = 220; // a blocked move or a key along the wrong axis
 export const FLASH_AFTER_MS = 400; // the switch's halo stays a little after the turn
 export const BREAK_MIN_MS = 1000; // a trial's end screen takes no "go on" for this long
+// An automatic switch turns the robot while it moves into the cell, not after: in view a
+// move sooner, before a worker's next key is chosen (docs/game.md, "Timing"; the
+// simulator's server/engine/screen.py PageTiming.switch_with_move). After the worker's
+// own rotation, which it undoes, it still follows the rotation.
+export const SWITCH_WITH_MOVE = true;
 
 export function easeInOut(u) {
   return u < 0.5 ? 2 * u * u : 1 - (-2 * u + 2) ** 2 / 2;
@@ -41,6 +46,8 @@ export function planStep(from, modeBefore, step, rows, start) {
   const userMode = rotated ? (modeBefore === "H" ? "V" : "H") : modeBefore;
   const rotateMs = rotated ? ROTATE_MS : 0;
   const switchMs = step.action === "switch" ? SWITCH_MS : 0;
+  const switchAt = SWITCH_WITH_MOVE && !rotated ? 0 : moveMs + rotateMs;
+  const turnEnd = switchMs ? switchAt + switchMs : 0;
   const shaken = step.effect === "blocked" || step.effect === "wrong_axis";
   return {
     start,
@@ -49,38 +56,35 @@ export function planStep(from, modeBefore, step, rows, start) {
     moveMs,
     rotateMs,
     switchMs,
+    switchAt,
     angleFrom: from.angle,
     angleUser: angleOf(userMode),
     angleEnd: angleOf(step.mode),
-    end: start + moveMs + rotateMs + switchMs,
+    end: start + Math.max(moveMs + rotateMs, turnEnd),
     shakeUntil: shaken ? start + SHAKE_MS : 0,
-    flashUntil: switchMs ? start + moveMs + rotateMs + switchMs + FLASH_AFTER_MS : 0,
+    flashUntil: switchMs ? start + turnEnd + FLASH_AFTER_MS : 0,
   };
 }
 
 /** Where the robot is drawn at time `t` during `anim` (its end pose once it is over). */
 export function poseAt(anim, t) {
-  let u = t - anim.start;
+  const u = Math.max(0, t - anim.start);
   const { x, y } = anim.to;
-  if (u < anim.moveMs) {
-    const k = easeInOut(Math.max(0, u) / anim.moveMs);
-    return {
-      x: anim.from.x + (x - anim.from.x) * k,
-      y: anim.from.y + (y - anim.from.y) * k,
-      angle: anim.angleFrom,
-    };
+  // the cell: eased over the move
+  const km = anim.moveMs ? easeInOut(Math.min(1, u / anim.moveMs)) : 1;
+  const px = anim.from.x + (x - anim.from.x) * km;
+  const py = anim.from.y + (y - anim.from.y) * km;
+  // the angle: the user's own rotation after the move, then (or with the move) the switch
+  let angle = anim.angleFrom;
+  if (anim.rotateMs) {
+    const kr = easeInOut(Math.min(1, Math.max(0, u - anim.moveMs) / anim.rotateMs));
+    angle = anim.angleFrom + (anim.angleUser - anim.angleFrom) * kr;
   }
-  u -= anim.moveMs;
-  if (u < anim.rotateMs) {
-    const k = easeInOut(u / anim.rotateMs);
-    return { x, y, angle: anim.angleFrom + (anim.angleUser - anim.angleFrom) * k };
+  if (anim.switchMs && u > anim.switchAt) {
+    const ks = easeInOut(Math.min(1, (u - anim.switchAt) / anim.switchMs));
+    angle = anim.angleUser + (anim.angleEnd - anim.angleUser) * ks;
   }
-  u -= anim.rotateMs;
-  if (u < anim.switchMs) {
-    const k = easeInOut(u / anim.switchMs);
-    return { x, y, angle: anim.angleUser + (anim.angleEnd - anim.angleUser) * k };
-  }
-  return { x, y, angle: anim.angleEnd };
+  return { x: px, y: py, angle };
 }
 
 export const SWITCH_CUE_MS = 2500; // how long the switch's explanation stays

@@ -54,6 +54,9 @@ def test_page_constants_are_the_pages_own() -> None:
     assert const(anim, "ROTATE_MS") == PAGE.rotate_ms
     assert const(anim, "SWITCH_MS") == PAGE.switch_ms
     assert const(keys, "MAX_QUEUED_KEYS") == PAGE.queue
+    m = re.search(r"^export const SWITCH_WITH_MOVE = (true|false);", anim, re.M)
+    assert m
+    assert (m.group(1) == "true") == PAGE.switch_with_move
 
 
 def test_timed_episode_is_deterministic_and_consistent(world: World) -> None:
@@ -173,35 +176,40 @@ def test_perceived_steps_put_an_unseen_switch_out_of_the_users_view(world: World
 
 def test_the_learner_does_not_read_typed_ahead_rotations_as_fights(world: World) -> None:
     """A population that accepts every switch it sees, on a slow link: read as responses,
-    its typed-ahead ROTATEs look like fights and the fight weight goes up; read as what
-    the user saw, they do not."""
+    its typed-ahead ROTATEs look like fights and the fight weight goes far above what the
+    same users give when they see every switch; read as what the user saw, it stays
+    near that."""
     model = UserModel(world, soft_values(world))
-    timing = TimingModel(rtt_ms=150)
-    logs = [
-        run_timed_episode(
-            world,
-            BoltzmannUser(),
-            g % world.n_goals,
-            Assistant(world, "timeopt", model=model),
-            model,
-            np.random.default_rng(g),
-            timing,
-        )
-        for g in range(12)
-    ]
-    assert sum(int(np.sum(e.actions == SWITCH)) for e in logs) > 20
-    names = list(model.features.names)
-    fight = names.index("fight")
-    theta = {}
-    for reading, reaction in (("response", None), ("perceived", 250.0)):
+
+    def play(timing: TimingModel | None) -> list[EpisodeLog]:
+        out = []
+        for g in range(12):
+            a = Assistant(world, "timeopt", model=model)
+            rng = np.random.default_rng(g)
+            goal = g % world.n_goals
+            if timing is None:
+                out.append(run_episode(world, BoltzmannUser(), goal, a, model, rng))
+            else:
+                out.append(run_timed_episode(world, BoltzmannUser(), goal, a, model, rng, timing))
+        return out
+
+    timed, ideal = play(TimingModel(rtt_ms=150)), play(None)
+    assert sum(int(np.sum(e.actions == SWITCH)) for e in timed) > 20
+    fight = list(model.features.names).index("fight")
+
+    def weight(logs: list[EpisodeLog], reaction: float | None) -> float:
         d = Dagger(model, reaction_ms=reaction)
         d.add(logs)
-        theta[reading] = float(d.refit().theta[fight])
-    assert theta["response"] > 0.5
-    assert abs(theta["perceived"]) < theta["response"] / 3
+        return float(d.refit().theta[fight])
+
+    seen_all = weight(ideal, None)
+    as_response = weight(timed, None)
+    as_seen = weight(timed, 250.0)
+    assert as_response - seen_all > 1.0
+    assert abs(as_seen - seen_all) < (as_response - seen_all) / 4
     # the rows themselves differ only where a switch was out of view
-    a = build_tilt_data(model, logs)
-    b = build_tilt_data(model, logs, reaction_ms=250.0)
+    a = build_tilt_data(model, timed)
+    b = build_tilt_data(model, timed, reaction_ms=250.0)
     assert a.n_steps == b.n_steps
 
 
@@ -277,7 +285,13 @@ def test_timing_model_checks_its_figures() -> None:
         TimingModel(ahead=5)
     fast = TimingModel(rtt_ms=150).scaled(0.5)
     assert (fast.key_ms, fast.decide_ms, fast.reaction_ms, fast.rtt_ms) == (100, 375, 250, 150)
-    assert PageTiming().draw_ms(World(load_map("maze")), 0, 2, SWITCH) == PAGE.switch_ms
+    w = World(load_map("maze"))
+    assert PageTiming().draw_ms(w, 0, 2, SWITCH) == PAGE.switch_ms  # blocked, then the turn
+    assert PageTiming().draw_ms(w, 0, 0, SWITCH) == max(PAGE.fast_ms, PAGE.switch_ms)
+    after = PageTiming(switch_with_move=False)
+    assert after.switch_starts_ms(w, 0, 0) == PAGE.fast_ms
+    assert after.draw_ms(w, 0, 0, SWITCH) == PAGE.fast_ms + PAGE.switch_ms
+    assert PageTiming().draw_ms(w, 0, 3, SWITCH) == PAGE.rotate_ms + PAGE.switch_ms
     assert MODE_H != MODE_V
 
 

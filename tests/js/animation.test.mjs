@@ -10,6 +10,7 @@ import {
   ROTATE_MS,
   SLOW_MS,
   SWITCH_MS,
+  SWITCH_WITH_MOVE,
   cueFor,
   planStep,
   poseAt,
@@ -46,13 +47,22 @@ test("a rotation, then the system's switch, each take their time", () => {
   const a = planStep(restPose(0, 0, "H"), "H", rotate, ROWS, 0);
   assert.equal(a.end, ROTATE_MS);
   assert.equal(poseAt(a, ROTATE_MS).angle, Math.PI / 2);
-  // a move and a switch to V: the move first, then the slow turn with its halo
+  // a move and a switch to V: the slow turn with its halo begins with the move
+  assert.equal(SWITCH_WITH_MOVE, true);
   const sw = step({ x: 1, action: "switch", mode: "V" });
   const b = planStep(restPose(0, 0, "H"), "H", sw, ROWS, 0);
-  assert.equal(b.end, FAST_MS + SWITCH_MS);
-  assert.equal(poseAt(b, FAST_MS).angle, 0);
-  assert.equal(poseAt(b, FAST_MS + SWITCH_MS).angle, Math.PI / 2);
+  assert.equal(b.end, Math.max(FAST_MS, SWITCH_MS));
+  const during = poseAt(b, FAST_MS);
+  assert.equal(during.x, 1, "the move is done");
+  assert.ok(during.angle > 0 && during.angle < Math.PI / 2, `turning: ${during.angle}`);
+  assert.equal(poseAt(b, SWITCH_MS).angle, Math.PI / 2);
   assert.ok(b.flashUntil > b.end);
+  // after the user's own rotation the switch (which undoes it) follows the rotation
+  const undo = step({ effect: "rotated", x: 0, action: "switch", mode: "H" });
+  const c = planStep(restPose(0, 0, "H"), "H", undo, ROWS, 0);
+  assert.equal(c.end, ROTATE_MS + SWITCH_MS);
+  assert.equal(poseAt(c, ROTATE_MS).angle, Math.PI / 2);
+  assert.equal(poseAt(c, ROTATE_MS + SWITCH_MS).angle, 0);
 });
 
 test("blocked and wrong-axis steps shake the robot and say why; a switch is explained first", () => {
