@@ -404,6 +404,13 @@ class Training(_Strict):
     folds: int = Field(default=4, ge=2, le=20)
     """Participant folds of the held-out NLL (lambda choice and acceptance)."""
 
+    unseen: Literal["perceived", "response"] = "perceived"
+    """How the learner reads a key the worker pressed before an automatic switch had been
+    in view for ``reaction_ms`` (the page's display facts, docs/data.md): ``perceived``
+    fits it in the state and history the worker saw (the switch out of view);
+    ``response`` as the worker's answer to the switch, the paper's idealised reading
+    (docs/users.md, "Timing")."""
+
 
 class SurveyItem(_Strict):
     """One question of the end-of-study survey."""
@@ -491,6 +498,19 @@ class StudyConfig(_Strict):
 
     horizon: int = Field(default=2, ge=0, le=3)
     """Look-ahead of the assistant's QMDP selection, in steps (0..3)."""
+
+    typed_ahead: Literal["apply", "hold", "price"] = "price"
+    """How assistance treats a worker who types ahead (docs/users.md, "Timing"):
+    ``apply`` every key as it comes (the paper's reading); ``hold`` no automatic switch
+    after a key with keys waiting behind it on the page (they were chosen before any
+    switch could be seen); ``price`` as ``hold``, and every other switch weighed by the
+    chance that the worker's next key is already chosen (from its own decision intervals
+    and round trip). Chosen on the evidence of docs/results.md, "What the worker saw";
+    stored with every episode."""
+
+    reaction_ms: float = Field(default=250.0, ge=0, le=2000)
+    """The reaction time (ms) the learner and ``typed_ahead`` assume: a key pressed less
+    than this after the step before came into view was chosen without it."""
 
     feature_memory: int = Field(default=DEFAULT_MEMORY, ge=1, le=3)
     """Memory k of the learned user model's features (1..3)."""

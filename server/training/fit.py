@@ -155,6 +155,9 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
     names, memory = fs.names, fs.memory
     tr = study.training
     n_folds = tr.folds
+    # a key chosen before an automatic switch was in view is fit in the state the worker
+    # saw (docs/users.md, "Timing"), from the page's display facts stored with it
+    reaction = study.reaction_ms if tr.unseen == "perceived" else None
     prior_params = {"beta": prior.beta, "w_time": prior.w_time, "w_input": prior.w_input}
     active_version = data.active_version
     parts_all: list[TiltData] = []
@@ -167,20 +170,27 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
         world = worlds[name]
         base_model = _model(world, None, prior_params, fs)
         folds = [ep.participant % n_folds for ep in eps]
-        parts_all.append(build_tilt_data(base_model, eps, n_folds=n_folds, folds=folds))
+        parts_all.append(build_tilt_data(
+                base_model, eps, n_folds=n_folds, folds=folds, reaction_ms=reaction
+            )
+        )
         steps_per_map[name] = sum(ep.n_steps for ep in eps)
         recent = [ep for ep in eps if ep.episode_id in data.unseen]
         if recent:
             recent_folds = [ep.participant % n_folds for ep in recent]
             parts_new.append(
-                build_tilt_data(base_model, recent, n_folds=n_folds, folds=recent_folds)
+                build_tilt_data(
+                    base_model, recent, n_folds=n_folds, folds=recent_folds, reaction_ms=reaction
+                )
             )
             # the active model scores them with its own prior and theta
             active = data.active_learned or data.active_prior
             active_prior = active.prior if active is not None else prior_params
             active_model = _model(world, data.active_learned, active_prior, fs)
             active_theta = np.asarray(active_model.theta, float)
-            parts_active.append(build_tilt_data(active_model, recent, n_folds=n_folds))
+            parts_active.append(
+                build_tilt_data(active_model, recent, n_folds=n_folds, reaction_ms=reaction)
+            )
     n_steps = sum(steps_per_map.values())
     n_episodes = data.n_learned_episodes
     if not parts_all or n_steps == 0:
