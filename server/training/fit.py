@@ -170,9 +170,8 @@ def fit_iteration(data: TrainingData, study: StudyConfig) -> FitOutcome:
         world = worlds[name]
         base_model = _model(world, None, prior_params, fs)
         folds = [ep.participant % n_folds for ep in eps]
-        parts_all.append(build_tilt_data(
-                base_model, eps, n_folds=n_folds, folds=folds, reaction_ms=reaction
-            )
+        parts_all.append(
+            build_tilt_data(base_model, eps, n_folds=n_folds, folds=folds, reaction_ms=reaction)
         )
         steps_per_map[name] = sum(ep.n_steps for ep in eps)
         recent = [ep for ep in eps if ep.episode_id in data.unseen]
