@@ -80,6 +80,7 @@ from server.bots.config import (
     close_name,
     retry_after_s,
 )
+from server.bots.timed import TimedTrial, new_timed_user, play_timed
 from server.engine import INPUT_NAMES, World, make_user, parse_map
 from server.engine.users import Observation, SimulatedUser
 from server.study.protocol import (
@@ -167,6 +168,7 @@ class Bot:
         self.t = 0
         self.last_input = -1
         self.switched = False
+        self.timed: TimedTrial | None = None  # a timed bot's trial on its clock
         self.pace_s = config.think_ms / 1000.0
         self.last_send = -1e9
         self.acks_seen = 0  # acks received; a reconnect backoff is reset only by an ack
@@ -546,6 +548,9 @@ class Bot:
                 break
             self.result.resent += 1
             await self._key(ws, ep, seq, fresh=False)
+        if self.cfg.timing is not None:
+            await play_timed(self, ws, ep)
+            return
         while not ep.done:
             if self.result.keys_sent >= self.cfg.max_keys:
                 raise BotError(
@@ -566,11 +571,19 @@ class Bot:
         return INPUT_NAMES[self.user.act(obs, self.rng)]
 
     async def _key(
-        self, ws: ClientConnection, ep: _Episode, seq: int, *, fresh: bool, drop: bool = False
-    ) -> None:
+        self,
+        ws: ClientConnection,
+        ep: _Episode,
+        seq: int,
+        *,
+        fresh: bool,
+        drop: bool = False,
+        screen: dict[str, Any] | None = None,
+    ) -> StepFrame:
         """Send key ``seq`` and read frames up to its ``step`` (its ``ack`` comes later and
         is handled by :meth:`_recv`); after ``too_fast`` or ``rate_limited``, slow down
-        and send the same key again. A ``state`` meanwhile raises :class:`_Resync`."""
+        and send the same key again. A ``state`` meanwhile raises :class:`_Resync`.
+        ``screen``: the key frame's display facts and press time (a timed bot's)."""
         while True:
             wait = self.last_send + self.pace_s - time.perf_counter()
             if wait > 0:
@@ -583,6 +596,7 @@ class Bot:
                 key=cast(KeyName, ep.sent[seq]),  # INPUT_NAMES are the protocol's KEYS
                 # the page's Date.now(): milliseconds since 1970 (docs/data.md)
                 client_ms=round(time.time() * 1000.0, 3),
+                **(screen or {}),
             )
             await ws.send(frame.model_dump_json())
             self.result.key_frames += 1
@@ -595,7 +609,7 @@ class Bot:
                 if isinstance(answer, StepFrame) and answer.episode == ep.id and answer.seq == seq:
                     if fresh:
                         self.result.rtts.append((time.perf_counter() - sent_at) * 1000.0)
-                    return
+                    return answer
                 if isinstance(answer, State):
                     raise _Resync(answer)
                 if isinstance(answer, ErrorFrame) and _about(answer, ep.id, seq):
@@ -740,6 +754,8 @@ class Bot:
             self.world = world
             self.user.begin_trial(world, cast(int, state.goal))
             self.last_input = -1
+            if self.cfg.timing is not None:
+                self.timed = new_timed_user(self, world, cast(int, state.goal))
         elif state.acked < book.acked:
             self.result.errors.append(
                 f"episode {book.id}: state says {state.acked} stored, after an ack of {book.acked}"

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import urlsplit
 
+from server.engine.timing import TimingModel
 from server.study.protocol import Close
 
 __all__ = [
@@ -134,6 +135,9 @@ class BotConfig:
     outage_s: float = OUTAGE_S  # how long to retry a server that cannot answer
     backoff_max_s: float = BACKOFF_MAX_S  # the cap of the retries' exponential backoff
     throttle_s: float = THROTTLE_S  # the most one HTTP call waits on 429 / Retry-After
+    # users in time (server/engine/timing.py): keys on a clock through a page and a link
+    # of this round trip, with the key frame's display facts (docs/bots.md, "In time")
+    timing: TimingModel | None = None
 
 
 @dataclass

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from server.engine.timing import TimingModel
 from server.engine.users import resolve_population
 
 from .client import Bot
@@ -32,18 +33,20 @@ def run_bots(url: str, n: int, population: str, **options: Any) -> dict[str, Any
     """Play ``n`` bots of ``population`` against the server at ``url``; the summary.
 
     ``options`` are :func:`run_bots_async`'s keyword arguments (concurrency, user_params,
-    seed, drop_every, timeout_s, max_keys, think_ms, reconnect_delay_ms, platform,
-    run_id, outage_s, backoff_max_s, throttle_s). ValueError (before any traffic) for a URL that is
-    not on this machine, an unknown population or bad parameters. Every bot stops by
-    itself after ``timeout_s`` seconds or ``max_keys`` keys. ``drop_every`` > 0 closes
-    each bot's socket after every N-th key, before its answer (fault injection).
+    seed, drop_every, timeout_s, max_keys, think_ms, reconnect_delay_ms, platform, run_id,
+    outage_s, backoff_max_s, throttle_s, timing). ``timing``: bots in time (a
+    :class:`~server.engine.timing.TimingModel`: human typing speed, the page's drawing and a
+    link of ``timing.rtt_ms``; docs/bots.md, "In time"). ValueError (before any traffic) for
+    a URL that is not on this machine, an unknown population or bad parameters. Every bot
+    stops by itself after ``timeout_s`` seconds or ``max_keys`` keys. ``drop_every`` > 0
+    closes each bot's socket after every N-th key, before its answer (fault injection).
     ``think_ms`` is the least time between two keys of a bot; a bot also slows down by
     itself when the server answers ``too_fast`` or ``rate_limited``. A bot rides out a
-    server that cannot answer (refused or lost connections, HTTP 5xx, failed writes) for
-    up to ``outage_s`` seconds, retrying with an exponential backoff capped at
-    ``backoff_max_s``. A 429 (too many joins from this address, docs/settings.md) is
-    sent again after its ``Retry-After``, jittered, for at most ``throttle_s`` seconds of
-    waiting per call.
+    server that cannot answer (refused or lost connections, HTTP 5xx, failed writes) for up
+    to ``outage_s`` seconds, retrying with an exponential backoff capped at
+    ``backoff_max_s``. A 429 (too many joins from this address, docs/settings.md) is sent
+    again after its ``Retry-After``, jittered, for at most ``throttle_s`` seconds of waiting
+    per call.
     """
     return asyncio.run(run_bots_async(url, n, population, **options))
 
@@ -66,6 +69,7 @@ async def run_bots_async(
     outage_s: float = OUTAGE_S,
     backoff_max_s: float = BACKOFF_MAX_S,
     throttle_s: float = THROTTLE_S,
+    timing: TimingModel | None = None,
 ) -> dict[str, Any]:
     """:func:`run_bots` inside a running event loop."""
     url = check_loopback(url)
@@ -88,6 +92,8 @@ async def run_bots_async(
     for name, ms in (("think_ms", think_ms), ("reconnect_delay_ms", reconnect_delay_ms)):
         if isinstance(ms, bool) or not isinstance(ms, int | float) or not ms >= 0:
             raise ValueError(f"{name} must be a number >= 0, got {ms!r}")
+    if timing is not None and drop_every:
+        raise ValueError("drop_every needs untimed bots: a timed bot's clock does not survive it")
     if platform not in ("mturk", "bot"):
         raise ValueError(f"platform must be 'mturk' or 'bot', got {platform!r}")
     params = dict(user_params or {})
@@ -107,6 +113,7 @@ async def run_bots_async(
         outage_s=float(outage_s),
         backoff_max_s=float(backoff_max_s),
         throttle_s=float(throttle_s),
+        timing=timing,
     )
     gate = asyncio.Semaphore(concurrency)
 

@@ -10,9 +10,11 @@ from typing import Any
 
 from server.commands.options import (
     Parser,
+    add_timing_options,
     integer,
     positive,
     positive_float,
+    timing_from,
 )
 from server.engine.users import POPULATIONS
 
@@ -67,12 +69,24 @@ def add_parser(sub: Any) -> Parser:
         help="how long each bot retries a server that cannot answer (refused or lost "
         "connections, HTTP 5xx, failed writes) before it gives up (default: 30)",
     )
+    p.add_argument(
+        "--timeout-seconds",
+        type=positive_float("--timeout-seconds"),
+        default=None,
+        metavar="S",
+        help="the wall-clock limit of one bot (default: 120, or 900 for bots in time)",
+    )
+    add_timing_options(p)
     return p
 
 
 def run(args: argparse.Namespace, parser: Parser) -> int:
     from server.bots import run_bots
 
+    timing = timing_from(args, parser)
+    if timing is not None and args.drop_every:
+        parser.error("--drop-every needs untimed bots (no --rtt-ms and no timing option)")
+    timeout = args.timeout_seconds or (900.0 if timing is not None else 120.0)
     try:
         summary = run_bots(
             args.url,
@@ -83,6 +97,8 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
             seed=args.seed,
             platform=args.platform,
             outage_s=args.outage_seconds,
+            timeout_s=timeout,
+            timing=timing,
         )
     except ValueError as exc:
         parser.error(str(exc).splitlines()[0])
