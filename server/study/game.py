@@ -391,6 +391,10 @@ class Game:
             decision_us=decision_us,
             client_ms=frame.client_ms,
             press=frame.press,
+            seen=frame.seen,
+            queued=frame.queued,
+            prev_shown_ms=frame.shown_ms,
+            prev_rtt_ms=frame.rtt_ms,
         )
         if frame.press is not None and frame.press >= conn.presses:
             conn.presses = frame.press + 1
@@ -586,10 +590,13 @@ class Game:
                 "outcome": k.outcome,
                 "reason": k.reason,
                 "client_time_ms": k.client_ms,
+                "seen": k.seen,
             }
             for i, k in enumerate(frame.keys)
         ]
-        self.writer.submit(PendingKeydowns(conn, frame.episode, frame.first, last, rows))
+        shown = frame.shown
+        final = None if shown is None else (shown.seq, shown.client_ms, shown.rtt_ms)
+        self.writer.submit(PendingKeydowns(conn, frame.episode, frame.first, last, rows, final))
 
     def log(
         self, conn: Conn, kind: str, data: Mapping[str, object], client_ms: float | None = None

@@ -283,10 +283,16 @@ def step_row(
     decision_us: float,
     client_ms: float | None = None,
     press: int | None = None,
+    seen: int | None = None,
+    queued: int | None = None,
+    prev_shown_ms: float | None = None,
+    prev_rtt_ms: float | None = None,
     received_at: datetime | None = None,
 ) -> dict[str, Any]:
     """The ``step`` row of one applied key, every column but ``id``: the one place a
-    step row is shaped, for the game and the synthetic filler alike. Without
+    step row is shaped, for the game and the synthetic filler alike. ``seen``,
+    ``queued``, ``prev_shown_ms`` and ``prev_rtt_ms`` are the key frame's display facts
+    (docs/protocol.md), stored with the row itself (None: the client did not say). Without
     ``received_at`` the row leaves it out: the keypress writer stamps it with its batch's
     time (a row stored otherwise gets the column's default, now)."""
     # NULL, not the engine's zeros, where nothing was compared: under ``direct``, and on
@@ -310,6 +316,10 @@ def step_row(
         "episode_id": episode_id,
         "client_time_ms": client_ms,
         "press": press,
+        "seen": seen,
+        "queued": queued,
+        "prev_shown_ms": prev_shown_ms,
+        "prev_rtt_ms": prev_rtt_ms,
     } | ({} if received_at is None else {"received_at": received_at})
 
 

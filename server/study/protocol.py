@@ -36,6 +36,8 @@ __all__ = [
     "KEYS",
     "MAX_DEPTH",
     "MAX_INT",
+    "MAX_QUEUED",
+    "MAX_RTT_MS",
     "Ack",
     "ClientFrame",
     "Close",
@@ -52,6 +54,7 @@ __all__ = [
     "Outgoing",
     "Ping",
     "Pong",
+    "Shown",
     "State",
     "StepFrame",
     "TrialEnd",
@@ -84,6 +87,10 @@ MAX_TOKEN = 512  # characters of a session token
 MAX_CLIENT_MS = 1e15  # |client_ms|: Date.now() is about 1.8e12
 MAX_INPUTS = 32  # keydowns in one ``inputs`` frame (32 of the longest: 3.3 kB)
 MAX_KEYDOWNS = 100_000  # keydowns of one episode's input log (n from 0 to this - 1)
+# What the worker saw (docs/protocol.md, "What was on the screen"): a key's round trip
+# in ms (a page sends none beyond it) and the keys waiting behind a key on the page.
+MAX_RTT_MS = 3_600_000.0
+MAX_QUEUED = 32
 # What the page did with a keydown, and why (docs/game.md, "Every keydown")
 KEYDOWN_OUTCOMES = ("sent", "queued", "ignored")
 KeydownOutcome = Literal["sent", "queued", "ignored"]
@@ -103,6 +110,8 @@ KeydownReason = Literal[
 
 Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
 ClientMs = Annotated[float, Field(ge=-MAX_CLIENT_MS, le=MAX_CLIENT_MS, allow_inf_nan=False)]
+Seen = Annotated[int, Field(ge=-1, le=MAX_SEQ)]  # a step's seq, or -1: the trial's start
+RttMs = Annotated[float, Field(ge=0, le=MAX_RTT_MS, allow_inf_nan=False)]
 EpisodeId = Annotated[str, Field(min_length=1, max_length=MAX_ID)]
 
 
@@ -197,8 +206,15 @@ class KeyFrame(_Frame):
     episode: EpisodeId
     seq: Seq
     key: KeyName
-    client_ms: ClientMs | None = None
+    client_ms: ClientMs | None = None  # when the key was pressed (not when it was sent)
     press: Seq | None = None  # the keydown's ``n`` in the page's input log (``inputs``)
+    # What was on the screen (all optional: None is unknown): the last step of the
+    # episode whose result had finished drawing at the press; when step seq - 1's result
+    # finished drawing; key seq - 1's round trip; the keys waiting behind this one.
+    seen: Seen | None = None
+    shown_ms: ClientMs | None = None
+    rtt_ms: RttMs | None = None
+    queued: int | None = Field(default=None, ge=0, le=MAX_QUEUED)
 
 
 class Keydown(_Frame):
@@ -209,6 +225,7 @@ class Keydown(_Frame):
     repeat: bool = False
     outcome: KeydownOutcome
     reason: KeydownReason | None = None
+    seen: Seen | None = None  # the last step drawn when the key went down (-1: the start)
 
     @model_validator(mode="after")
     def _reason_fits(self) -> Keydown:
@@ -228,14 +245,25 @@ _REASONS_OF: dict[str, tuple[str | None, ...]] = {
 }
 
 
+class Shown(_Frame):
+    """When the result of an episode's last step (``seq``) finished drawing on the page
+    and that key's round trip: what no later key of the episode can carry."""
+
+    seq: Seq
+    client_ms: ClientMs
+    rtt_ms: RttMs | None = None
+
+
 class Inputs(_Frame):
     """Keydowns ``first``, ``first + 1``, ... of ``episode``'s input log, in order;
-    answered by ``logged`` once stored (a repeated one is stored once)."""
+    answered by ``logged`` once stored (a repeated one is stored once); ``shown``: the
+    display of the episode's last step, once the page has drawn it."""
 
     type: Literal["inputs"]
     episode: EpisodeId
     first: int = Field(ge=0, lt=MAX_KEYDOWNS)
     keys: list[Keydown] = Field(min_length=1, max_length=MAX_INPUTS)
+    shown: Shown | None = None
 
     @model_validator(mode="after")
     def _within_the_log(self) -> Inputs:
@@ -489,7 +517,19 @@ def parse_client_frame(raw: str) -> Hello | KeyFrame | Inputs | EventFrame | Pin
         ) from None
 
 
+# the valid range of the fields whose messages name one bound only
+_RANGES = {
+    "seen": f"an integer from -1 to {MAX_SEQ}",
+    "queued": f"an integer from 0 to {MAX_QUEUED}",
+    "rtt_ms": f"a number from 0 to {MAX_RTT_MS:.0f}",
+    "shown_ms": f"a number from -{MAX_CLIENT_MS:.0e} to {MAX_CLIENT_MS:.0e}",
+}
+
+
 def _valid(kind: str, where: str) -> str:
+    field = where.rpartition(".")[2]
+    if field in _RANGES:
+        return f" (valid: {_RANGES[field]}, or null)"
     if where == "key":
         return f" (valid: {', '.join(KEYS)})"
     if where == "kind":

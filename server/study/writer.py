@@ -87,7 +87,9 @@ class PendingKeydowns:
     episode_id: str
     first: int
     last: int
-    rows: list[Row]  # episode_id, n, key, repeat, outcome, reason, client_time_ms
+    rows: list[Row]  # episode_id, n, key, repeat, outcome, reason, client_time_ms, seen
+    # the frame's ``shown``: (seq, client_ms, rtt_ms) of the episode's last step
+    shown: tuple[int, float, float | None] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -230,6 +232,13 @@ class StepWriter:
         self._end_sql = (
             f"UPDATE {episode.name} SET {', '.join(f'{n} = {mark}' for n in _END_COLUMNS)} "
             f"WHERE id = {mark} AND outcome = 'running'"
+        )
+        # the display of an episode's last step (an input log's ``shown``): stored only
+        # on an episode that ended with that step (``n_steps`` is its seq + 1)
+        self._shown_sql = (
+            f"UPDATE {episode.name} SET {episode.c.final_shown_ms.name} = {mark}, "
+            f"{episode.c.final_rtt_ms.name} = {mark} WHERE id = {mark} "
+            f"AND {episode.c.n_steps.name} = {mark} AND outcome <> 'running'"
         )
 
     def _init_batching(self, batch_ms: float, batch_rows: int) -> None:
@@ -382,6 +391,17 @@ class StepWriter:
         with _cursor(conn) as cursor:
             cursor.executemany(self._kd_sql, params)
 
+    def _store_shown(self, conn: sa.Connection, logs: list[PendingKeydowns]) -> None:
+        """The last steps' display facts that came with input logs (once per trial)."""
+        params = []
+        for b in logs:
+            if b.shown is not None:
+                seq, ms, rtt = b.shown
+                params.append((ms, rtt, b.episode_id, seq + 1))
+        if params:
+            with _cursor(conn) as cursor:
+                cursor.executemany(self._shown_sql, params)
+
     def _end_trials(self, conn: sa.Connection, ends: list[tuple[str, dict[str, object]]]) -> None:
         """Each ended episode's outcome and totals (``ended_at`` now), if still running."""
         now = utcnow()
@@ -432,6 +452,7 @@ class StepWriter:
                     s.execute(self._insert_events, events)
                 if logs:
                     self._insert_keydowns(s, [row for b in logs for row in b.rows], now)
+                    self._store_shown(s, logs)
                 if self.before_commit is not None:
                     self.before_commit(s)
         except _Slow:

@@ -44,7 +44,7 @@ from server.study.models.study import (
 )
 from server.study.models.training import ModelVersion, TrainerRun
 
-HEAD = "0008"
+HEAD = "0009"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -664,14 +664,90 @@ def test_0008_refuses_a_downgrade_that_would_lose_the_payment_ledger(
             )
         )
         session.commit()
+    downgrade(db_url, "0008")  # 0009 holds nothing here
     with pytest.raises(
         RuntimeError, match="cannot downgrade below 0008: 1 payment rows and 1 postings"
     ):
         downgrade(db_url, "0007")
-    assert current_revision(db_url) == HEAD
+    assert current_revision(db_url) == "0008"
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM payment"))
         conn.execute(sa.text("DELETE FROM posting"))
     downgrade(db_url, "0007")
     assert current_revision(db_url) == "0007"
     assert {"payment", "posting"}.isdisjoint(sa.inspect(engine).get_table_names())
+
+
+def test_0009_keeps_the_display_facts_and_refuses_a_downgrade_that_would_lose_them(
+    engine: sa.Engine, db_url: str
+) -> None:
+    _study_with_participant(engine, status="started")
+    with session_factory(engine)() as session:
+        session.add(
+            Episode(
+                id="e",
+                participant_id="p",
+                study_id="s",
+                trial_index=0,
+                map_name="tiny",
+                goal=0,
+                condition="direct",
+                practice=False,
+                map_digest="d",
+                final_shown_ms=1_734_000_000_500.25,
+                final_rtt_ms=150.5,
+            )
+        )
+        session.flush()
+        session.add(
+            Step(
+                episode_id="e",
+                seq=1,
+                t=1,
+                state_before=0,
+                key=1,
+                effect=0,
+                state_input=1,
+                action=1,
+                state_after=2,
+                belief=[1.0],
+                cost=1.0,
+                time=1.0,
+                decision_us=3.0,
+                seen=-1,
+                queued=2,
+                prev_shown_ms=1_734_000_000_123.5,
+                prev_rtt_ms=151.25,
+            )
+        )
+        session.add(Keydown(episode_id="e", n=0, key=1, repeat=False, outcome="sent", seen=-1))
+        session.commit()
+    with engine.connect() as conn:
+        row = conn.execute(
+            sa.text("SELECT seen, queued, prev_shown_ms, prev_rtt_ms FROM step")
+        ).one()
+        assert tuple(row) == (-1, 2, 1_734_000_000_123.5, 151.25)
+        assert conn.execute(sa.text("SELECT seen FROM keydown")).scalar() == -1
+        final = conn.execute(sa.text("SELECT final_shown_ms, final_rtt_ms FROM episode")).one()
+        assert tuple(final) == (1_734_000_000_500.25, 150.5)
+    with pytest.raises(
+        RuntimeError,
+        match="cannot downgrade below 0009: 1 steps, 1 keydowns and 1 episodes hold display",
+    ):
+        downgrade(db_url, "0008")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("UPDATE step SET seen = NULL, queued = NULL"))
+        conn.execute(sa.text("UPDATE step SET prev_shown_ms = NULL, prev_rtt_ms = NULL"))
+        conn.execute(sa.text("UPDATE keydown SET seen = NULL"))
+        conn.execute(sa.text("UPDATE episode SET final_shown_ms = NULL, final_rtt_ms = NULL"))
+    downgrade(db_url, "0008")
+    assert current_revision(db_url) == "0008"
+    columns = {c["name"] for c in sa.inspect(engine).get_columns("step")}
+    assert columns.isdisjoint({"seen", "queued", "prev_shown_ms", "prev_rtt_ms"})
+    assert "seen" not in {c["name"] for c in sa.inspect(engine).get_columns("keydown")}
+    # the rows themselves stay
+    with engine.connect() as conn:
+        assert conn.execute(sa.text("SELECT count(*) FROM step")).scalar() == 1
+    upgrade(db_url)
+    assert current_revision(db_url) == HEAD

@@ -315,6 +315,20 @@ class Episode(Base):
         doc="keys that undid an automatic switch right after it (docs/engine.md)",
         info={"unit": "keys"},
     )
+    # The last step has no next key to carry its display facts: the input log does.
+    final_shown_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="when the result of the episode's last step had finished drawing on the page "
+        '(the `step.prev_shown_ms` no later key can carry; docs/data.md, "What the worker '
+        'saw"); NULL: unknown (not reached, or a client that does not say)',
+        info={"unit": "milliseconds since 1970, worker's clock"},
+    )
+    final_rtt_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the round trip of the episode's last key on the page (sent to its step "
+        "received); NULL: unknown",
+        info={"unit": "milliseconds"},
+    )
 
 
 class Step(Base):
@@ -392,6 +406,32 @@ class Step(Base):
         doc="the `n` of the keydown (table `keydown`, same episode) that this key is: "
         "NULL from a client that keeps no input log (the bundled bots)",
     )
+    # What the worker saw (docs/data.md, "What the worker saw"): NULL is unknown, from a
+    # client that does not say (the bundled bots, a page from before these columns).
+    seen: Mapped[int | None] = mapped_column(
+        Integer,
+        doc="the `seq` of the episode's last step whose result had finished drawing on "
+        "the page when this key was pressed; -1: only the trial's start was on screen; "
+        "below `seq - 1`: the key was typed ahead of the previous step's result",
+    )
+    queued: Mapped[int | None] = mapped_column(
+        Integer,
+        doc="keys pressed and waiting on the page behind this one when it was sent",
+        info={"unit": "keys"},
+    )
+    prev_shown_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="when the result of step `seq - 1` had finished drawing on the page (for "
+        "`seq` 0: when the trial's start was drawn); the page's clock, as "
+        "`client_time_ms`",
+        info={"unit": "milliseconds since 1970, worker's clock"},
+    )
+    prev_rtt_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the round trip of key `seq - 1` on the page: from its first sending to its "
+        "`step` frame received (NULL for `seq` 0)",
+        info={"unit": "milliseconds"},
+    )
     received_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, doc="when the server stored the key"
     )
@@ -438,6 +478,11 @@ class Keydown(Base):
         Float,
         doc="the page's clock when the key went down (`Date.now()`)",
         info={"unit": "milliseconds since 1970, worker's clock"},
+    )
+    seen: Mapped[int | None] = mapped_column(
+        Integer,
+        doc="the `seq` of the episode's last step whose result had finished drawing on "
+        "the page when the key went down (-1: only the trial's start); NULL: unknown",
     )
     received_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, doc="when the server stored it"
