@@ -341,6 +341,7 @@ export class Game {
       this.robot = restPose(view.x, view.y, view.mode);
       this.mode = view.mode;
       this.resize();
+      this.drawnNow(view.episode, view.t - 1, false); // drawn as it is: its step t - 1
     } else {
       const { x, y, done } = this.view; // the steps shown since stay on screen
       this.view = { ...view, x, y, mode: this.mode, done };
@@ -371,8 +372,15 @@ export class Game {
     this.anim = null;
     this.robot = restPose(step.x, step.y, step.mode);
     this.stepsShown += 1;
+    this.drawnNow(step.episode, step.seq, step.done); // before a waiting key may go
     if (step.done) this.openBreak(step);
     this.drain();
+  }
+
+  /** A step's result (or a state) has finished drawing: what the next keys say was on
+   * the screen (docs/protocol.md, "What was on the screen"). */
+  drawnNow(episode, seq, done) {
+    this.proto.drawn(episode, seq, done);
   }
 
   // --- a trial's end screen ----------------------------------------------------------

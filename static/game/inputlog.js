@@ -36,6 +36,11 @@ export class InputLog {
     this.counts = new Map(Object.entries(saved.counts ?? {}).filter(([, v]) => Number.isInteger(v)));
     this.early = [];
     this.dueAt = this.entries.length ? 0 : null; // when flush() has something to send
+    // the display of an episode's last step (`shown`, carryShown()): episode -> {shown,
+    // carriedBy: the keydown numbers of the frames that carried it}; and each episode's
+    // last keydown, to carry it when every keydown of the episode was logged already
+    this.finals = new Map();
+    this.lastOf = new Map();
   }
 
   /** Start `episode`'s keydown numbers at `from` at least (the state's `presses`). */
@@ -46,7 +51,7 @@ export class InputLog {
   /** The keydowns pressed before any episode was known belong to `episode`. */
   adopt(episode) {
     for (const e of this.early.splice(0)) {
-      this.record(episode, e.key, e.repeat, e.outcome, e.reason, e.client_ms);
+      this.record(episode, e.key, e.repeat, e.outcome, e.reason, e.client_ms, e.seen);
     }
   }
 
@@ -54,8 +59,9 @@ export class InputLog {
    * Log a keydown under `episode`; returns its number, or null (no episode known yet:
    * kept aside for adopt(); or beyond the LOG_MAX_N the server stores: not logged).
    */
-  record(episode, key, repeat, outcome, reason, clientMs) {
+  record(episode, key, repeat, outcome, reason, clientMs, seen = null) {
     const entry = { key, client_ms: clientMs, repeat: Boolean(repeat), outcome, reason };
+    if (Number.isInteger(seen)) entry.seen = seen; // the last step drawn at the press
     if (typeof episode !== "string") {
       if (this.early.length < MAX_EARLY) this.early.push(entry);
       return null;
@@ -66,6 +72,7 @@ export class InputLog {
     while (this.counts.size > LOG_EPISODES) this.counts.delete(this.counts.keys().next().value);
     if (n >= LOG_MAX_N) return null;
     this.entries.push({ episode, n, ...entry, sentAt: null });
+    this.remember(episode, this.entries.at(-1));
     if (this.entries.length > LOG_KEPT) {
       this.entries.splice(0, this.entries.length - LOG_KEPT);
       this.warn(`input log: more than ${LOG_KEPT} keydowns unacknowledged; the oldest dropped`);
@@ -103,18 +110,18 @@ export class InputLog {
           run.push(due[i + run.length]);
         }
         i += run.length;
-        this.send({
+        const frame = {
           type: "inputs",
           episode: run[0].episode,
           first: run[0].n,
-          keys: run.map(({ key, client_ms, repeat, outcome, reason }) => ({
-            key,
-            client_ms,
-            repeat,
-            outcome,
-            reason,
-          })),
-        });
+          keys: run.map(({ key, client_ms, repeat, outcome, reason, seen }) =>
+            seen === undefined
+              ? { key, client_ms, repeat, outcome, reason }
+              : { key, client_ms, repeat, outcome, reason, seen },
+          ),
+        };
+        this.attachShown(frame, run);
+        this.send(frame);
         for (const e of run) e.sentAt = t;
       }
     }
@@ -131,10 +138,46 @@ export class InputLog {
     this.entries = this.entries.filter(
       (e) => !(e.episode === msg.episode && e.n >= msg.first && e.n <= msg.last),
     );
+    const final = this.finals.get(msg.episode);
+    if (final && [...final.carriedBy].some((n) => n >= msg.first && n <= msg.last)) {
+      this.finals.delete(msg.episode); // stored with a frame that carried it
+    }
     if (this.entries.length !== before) {
       this.keep();
       this.flush(open); // the next re-send time
     }
+  }
+
+  // --- the display of a trial's last step (docs/protocol.md, "What was on the screen") ---
+
+  /**
+   * Carry `shown` ({seq, client_ms, rtt_ms}) on `episode`'s next `inputs` frames until one
+   * is logged; if none of its keydowns waits, its last one goes again to carry it.
+   */
+  carryShown(episode, shown) {
+    this.finals.set(episode, { shown, carriedBy: new Set() });
+    while (this.finals.size > LOG_EPISODES) this.finals.delete(this.finals.keys().next().value);
+    if (this.entries.some((e) => e.episode === episode)) return;
+    const last = this.lastOf.get(episode);
+    if (!last) return; // no keydown of it in this page's life: nothing can carry it
+    this.entries.push({ ...last, sentAt: null });
+    const batch = this.now() + LOG_BATCH_MS;
+    if (this.dueAt === null || this.dueAt > batch) this.dueAt = batch;
+    this.keep();
+  }
+
+  attachShown(frame, run) {
+    const final = this.finals.get(frame.episode);
+    if (!final) return;
+    frame.shown = final.shown;
+    for (const e of run) final.carriedBy.add(e.n);
+  }
+
+  remember(episode, entry) {
+    const { sentAt, ...kept } = entry;
+    this.lastOf.delete(episode);
+    this.lastOf.set(episode, kept);
+    while (this.lastOf.size > LOG_EPISODES) this.lastOf.delete(this.lastOf.keys().next().value);
   }
 
   /** Hand the page what it keeps over a reload: the unacknowledged keydowns, the counts. */

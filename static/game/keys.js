@@ -29,12 +29,15 @@ export class KeyQueue {
    * @param {string|null} [o.episode]         the episode this page played before a reload
    * @param {number} [o.lastAck]              its last acknowledged seq
    * @param {number} [o.minKeyIntervalMs]     the server's min_key_interval_ms, if known
+   * @param {import("./screen.js").ScreenRecord} [o.screen]  what was on the screen: the
+   *   keys' display facts (docs/protocol.md, "What was on the screen"); none without it
    */
   constructor(o) {
     this.send = o.send;
     this.now = o.now;
     this.wallMs = o.wallMs ?? o.now;
     this.linked = o.linked;
+    this.screen = o.screen ?? null;
     const interval = Number.isFinite(o.minKeyIntervalMs) ? o.minKeyIntervalMs : 0;
     this.keyGapMs = Math.max(KEY_GAP_MS, interval + 10);
     this.tooFastResendMs = Math.max(TOO_FAST_RESEND_MS, 2 * interval);
@@ -44,8 +47,10 @@ export class KeyQueue {
     this.view = null; // the state as shown: the last `state` with the steps shown since
     this.shown = -1; // the highest seq of this.episode whose effect is in this.view
     this.nextSeq = 0;
-    this.pending = []; // {episode, seq, key, client_ms, press, stepped, dueAt}: not yet acked
-    this.queue = []; // {key, press}: keys pressed while busy, sent in order (MAX_QUEUED_KEYS)
+    // not yet acked: {episode, seq, key, client_ms, press, facts, stepped, dueAt, sentAt}
+    this.pending = [];
+    // keys pressed while busy, sent in order (MAX_QUEUED_KEYS): {key, press, pressed}
+    this.queue = [];
     this.resync = false; // a write failed: keys wait for the state that follows
     this.viewBusy = false; // the page is animating or holding: no fresh key goes out
   }
@@ -116,6 +121,9 @@ export class KeyQueue {
   onStep(msg) {
     if (msg.episode !== this.episode || !Number.isInteger(msg.seq)) return "other";
     const k = this.pending.find((p) => p.seq === msg.seq);
+    if (k && !k.stepped && k.sentAt !== undefined && this.screen) {
+      this.screen.answered(k.episode, k.seq, this.now() - k.sentAt); // its first round trip
+    }
     if (k) k.stepped = true;
     if (msg.seq <= this.shown) return "again";
     this.shown = msg.seq;
@@ -195,10 +203,14 @@ export class KeyQueue {
     return ["queued", offline ? "offline" : "moving"];
   }
 
-  /** Carry out a decision: `sent` numbers and sends the key, `queued` keeps it waiting. */
-  take(outcome, key, press = null) {
-    if (outcome === "queued") this.queue.push({ key, press });
-    else if (outcome === "sent") this.pressNow(key, press);
+  /**
+   * Carry out a decision: `sent` numbers and sends the key, `queued` keeps it waiting.
+   * `pressed`: what was true when it was pressed ({client_ms, seen}; default: now, unknown).
+   */
+  take(outcome, key, press = null, pressed = null) {
+    const at = pressed ?? { client_ms: this.wallMs(), seen: null };
+    if (outcome === "queued") this.queue.push({ key, press, pressed: at });
+    else if (outcome === "sent") this.pressNow(key, press, at);
   }
 
   /** A fresh key cannot go out now: not linked, a key in flight, or the page is busy. */
@@ -223,13 +235,15 @@ export class KeyQueue {
     return !this.busy() && this.queue.length === 0;
   }
 
-  pressNow(key, press = null) {
+  /** Number key `key` and send it; `pressed` as in take() (a queued key's, from its press). */
+  pressNow(key, press = null, pressed = null) {
     const k = {
       episode: this.episode,
       seq: this.nextSeq,
       key,
-      client_ms: this.wallMs(),
+      client_ms: pressed?.client_ms ?? this.wallMs(), // when pressed, not when sent
       press,
+      facts: this.facts(this.nextSeq, pressed?.seen ?? null),
       stepped: false,
       dueAt: null,
     };
@@ -245,8 +259,8 @@ export class KeyQueue {
       this.queue = [];
       return;
     }
-    const { key, press } = this.queue.shift();
-    this.pressNow(key, press);
+    const { key, press, pressed } = this.queue.shift();
+    this.pressNow(key, press, pressed);
   }
 
   /**
@@ -276,8 +290,20 @@ export class KeyQueue {
       k.dueAt = null;
       const frame = { type: "key", episode: k.episode, seq: k.seq, key: k.key, client_ms: k.client_ms };
       if (k.press !== null && k.press !== undefined) frame.press = k.press;
+      Object.assign(frame, k.facts); // the same on a re-send: what the page knew
+      if (k.sentAt === undefined) k.sentAt = t; // the round trip runs from the first sending
       this.send(frame);
     }
+  }
+
+  /**
+   * The display facts of key `seq` as it goes out now (docs/protocol.md, "What was on the
+   * screen"): those known, none without a screen record. `seen`: at its press.
+   */
+  facts(seq, seen) {
+    if (!this.screen) return {};
+    const out = { ...this.screen.keyFacts(this.episode, seq), seen, queued: this.queue.length };
+    return Object.fromEntries(Object.entries(out).filter(([, v]) => Number.isFinite(v)));
   }
 
   /** When a key is due to go (monotonic ms); none while the keys wait for a state. */

@@ -15,12 +15,15 @@
 //
 // The page calls `start()`, then `opened()`, `received(text)` and `closed(code)` for its
 // socket, `keydown(key, ...)` for every game key pressed, `logEvent(kind, data)`,
-// `setViewBusy(busy)` while it animates, and `tick()` when woken. The link's phases
+// `setViewBusy(busy)` while it animates, `drawn(episode, seq, done)` when a step's result
+// has finished drawing (screen.js: what the keys say was on the screen), and `tick()`
+// when woken. The link's phases
 // (`hooks.link`) are listed in link.js.
 
 import { InputLog } from "./inputlog.js";
 import { KEYS, KeyQueue, RATE_LIMITED_RESEND_MS } from "./keys.js";
 import { Link } from "./link.js";
+import { ScreenRecord } from "./screen.js";
 
 export class GameProtocol {
   /**
@@ -41,6 +44,7 @@ export class GameProtocol {
     this.now = o.now;
     this.wallMs = o.wallMs ?? o.now;
     this.hooks = o.hooks ?? {};
+    this.screen = new ScreenRecord();
     this.connection = new Link({
       token: o.token,
       send: o.send,
@@ -63,6 +67,7 @@ export class GameProtocol {
       episode: o.episode,
       lastAck: o.lastAck,
       minKeyIntervalMs: o.minKeyIntervalMs,
+      screen: this.screen,
     });
     this.inputs = new InputLog({
       send: o.send,
@@ -326,10 +331,33 @@ export class GameProtocol {
     if (!KEYS.includes(key)) return "ignored"; // not a game key: not logged either
     const [outcome, reason] = this.decide(repeat, block);
     const episodeShown = episode ?? this.keys.episode;
-    const press = this.inputs.record(episodeShown, key, repeat, outcome, reason, this.wallMs());
-    this.keys.take(outcome, key, press);
+    const pressed = { client_ms: this.wallMs(), seen: this.screen.seen(episodeShown) };
+    const press = this.inputs.record(
+      episodeShown,
+      key,
+      repeat,
+      outcome,
+      reason,
+      pressed.client_ms,
+      pressed.seen,
+    );
+    this.keys.take(outcome, key, press, pressed);
     this.settle();
     return outcome;
+  }
+
+  /**
+   * The result of step `seq` of `episode` has finished drawing (-1: the trial's start;
+   * a state drawn as it is: its `t - 1`). `done`: the trial's last step, whose display
+   * the input log carries (`inputs`' `shown`). Call it before the next key may go.
+   */
+  drawn(episode, seq, done = false) {
+    this.screen.drawn(episode, seq, this.wallMs());
+    if (done) {
+      const shown = this.screen.shownOf(episode, seq);
+      if (shown) this.inputs.carryShown(episode, shown);
+    }
+    this.settle();
   }
 
   /** The same as keydown(key): a fresh key, not a repeat, on the episode shown. */

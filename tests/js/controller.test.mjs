@@ -595,3 +595,48 @@ test("the server's min_key_interval_ms (the page data's limits) paces a refused 
   advance(1);
   assert.equal(ws.of("key").length, 2, "again after twice the server's interval");
 });
+
+test("a tap typed ahead of an automatic switch says so: seen, shown_ms when the turn ended", () => {
+  const realNow = Date.now;
+  Date.now = () => 1_700_000_000_000 + clock.t; // the page's wall clock, on the fake one
+  try {
+    const g = makeGame(store);
+    g.game.start();
+    const ws = g.socket();
+    ws.open();
+    ws.recv(state("E1")); // drawn at 1000
+    advance(100);
+    g.press("ArrowRight");
+    advance(80);
+    // the move (140 ms) and then the system's switch (550 ms): over at 1180 + 690
+    ws.recv(step("E1", 0, { action: "switch", mode: "V" }));
+    advance(300);
+    g.press("ArrowUp"); // typed ahead: the robot is still turning
+    advance(389);
+    assert.equal(ws.of("key").length, 1, "not while the switch animates");
+    advance(1);
+    const keys = ws.of("key");
+    assert.equal(keys.length, 2);
+    const wall = (t) => 1_700_000_000_000 + t;
+    assert.deepEqual(
+      [keys[0].seen, keys[0].shown_ms, keys[0].client_ms, keys[0].rtt_ms],
+      [-1, wall(1000), wall(1100), undefined],
+    );
+    assert.deepEqual(
+      [keys[1].seen, keys[1].shown_ms, keys[1].client_ms, keys[1].rtt_ms, keys[1].queued],
+      [-1, wall(1870), wall(1480), 80, 0],
+    );
+    assert.ok(keys[1].seen < keys[1].seq - 1, "typed ahead of step 0's result");
+    // the last step: its display in the input log
+    advance(50);
+    ws.recv(step("E1", 1, { effect: "moved", x: 1, y: 1, mode: "V", done: true, reached: true }));
+    advance(140);
+    advance(1100);
+    const shown = ws.of("inputs").find((f) => f.shown)?.shown;
+    assert.deepEqual(shown, { seq: 1, client_ms: wall(2060), rtt_ms: 50 });
+    const seen = ws.of("inputs").flatMap((f) => f.keys.map((k) => k.seen));
+    assert.deepEqual(seen, [-1, -1]);
+  } finally {
+    Date.now = realNow;
+  }
+});

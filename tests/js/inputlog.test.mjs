@@ -152,3 +152,55 @@ test("the bounds: LOG_KEPT entries, LOG_EPISODES counts, numbers below LOG_MAX_N
   assert.equal(h.press("G"), null, "beyond what the server stores");
   assert.equal(h.log.entries.length, before);
 });
+
+test("a keydown's seen goes in the frame; unknown, it is left out", () => {
+  const h = harness();
+  h.log.record("E1", "up", false, "queued", "moving", 7, -1);
+  h.log.record("E1", "up", false, "ignored", "trial_over", 8, null);
+  h.log.flush(true, true);
+  assert.equal(h.sent[0].keys[0].seen, -1);
+  assert.equal("seen" in h.sent[0].keys[1], false);
+});
+
+test("the last step's `shown` rides on the episode's frames until one is logged", () => {
+  const h = harness();
+  h.press("E1");
+  h.press("E1");
+  const shown = { seq: 1, client_ms: 123.5, rtt_ms: 150 };
+  h.log.carryShown("E1", shown);
+  h.press("E2");
+  h.log.flush(true, true);
+  assert.deepEqual(
+    h.sent.map((f) => [f.episode, f.shown]),
+    [
+      ["E1", shown],
+      ["E2", undefined],
+    ],
+  );
+  h.log.onLogged({ type: "logged", episode: "E2", first: 0, last: 0 }, true);
+  h.clock.t = LOG_RESEND_MS;
+  h.log.flush(true);
+  assert.deepEqual(h.sent.at(-1).shown, shown, "re-sent, still carrying it");
+  h.log.onLogged({ type: "logged", episode: "E1", first: 0, last: 1 }, true);
+  assert.equal(h.log.finals.size, 0, "stored: carried no more");
+});
+
+test("when every keydown of the episode was logged, its last one goes again to carry `shown`", () => {
+  const h = harness();
+  h.press("E1");
+  h.press("E1", "down");
+  h.log.flush(true, true);
+  h.log.onLogged({ type: "logged", episode: "E1", first: 0, last: 1 }, true);
+  assert.equal(h.log.entries.length, 0);
+  h.log.carryShown("E1", { seq: 4, client_ms: 99, rtt_ms: null });
+  assert.equal(h.log.dueAt, h.clock.t + LOG_BATCH_MS, "with the next batch");
+  h.clock.t += LOG_BATCH_MS;
+  h.log.flush(true);
+  const frame = h.sent.at(-1);
+  assert.deepEqual([frame.episode, frame.first, frame.keys.map((k) => k.key)], ["E1", 1, ["down"]]);
+  assert.deepEqual(frame.shown, { seq: 4, client_ms: 99, rtt_ms: null });
+  assert.equal(h.kept.at(-1).entries.length, 1, "kept over a reload like any keydown");
+  // an episode this page never logged a keydown of: nothing can carry it
+  h.log.carryShown("E9", { seq: 0, client_ms: 1, rtt_ms: null });
+  assert.equal(h.log.entries.filter((e) => e.episode === "E9").length, 0);
+});

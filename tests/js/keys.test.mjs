@@ -207,3 +207,29 @@ test("the spacing follows the server's min_key_interval_ms, never below the defa
     assert.deepEqual(h.keys.dueTimes(), [100, 100 + gap]);
   }
 });
+
+test("a key that waited in the queue carries the time it was pressed, not when it was sent", () => {
+  const h = harness();
+  h.keys.onState(state("E1", 0));
+  h.keys.take("sent", "left", 0); // pressed at 100: wall 9100
+  h.clock.t = 130;
+  h.keys.take("queued", "up", 1); // pressed at 130 (wall 9130) while key 0 is in flight
+  h.keys.viewBusy = true;
+  h.keys.onStep({ type: "step", episode: "E1", seq: 0, x: 1, y: 0, mode: "H", done: false });
+  h.clock.t = 420; // the animation ends: key 1 goes out now
+  h.keys.viewBusy = false;
+  h.keys.pump();
+  assert.deepEqual(
+    h.sent.map((f) => [f.seq, f.client_ms]),
+    [
+      [0, 9100],
+      [1, 9130],
+    ],
+  );
+  // a press time handed over with the decision wins over the queue's own clock
+  h.keys.take("queued", "down", 2, { client_ms: 5555, seen: 0 });
+  h.keys.onStep({ type: "step", episode: "E1", seq: 1, x: 1, y: 0, mode: "H", done: false });
+  h.keys.pump();
+  assert.equal(h.sent.at(-1).client_ms, 5555);
+  assert.equal("seen" in h.sent.at(-1), false, "no screen record: no display facts");
+});

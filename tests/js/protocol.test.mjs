@@ -182,7 +182,8 @@ test("keys before the first state are ignored; then numbered from its t, with th
   assert.equal(h.of("key").length, 0);
   assert.equal(h.p.press("right"), "sent");
   assert.deepEqual(h.of("key"), [
-    { type: "key", episode: "E1", seq: 3, key: "right", client_ms: 1_700_000_001_000, press: 1 },
+    // nothing of the trial was drawn yet (no drawn()): `seen` and `shown_ms` unknown
+    { type: "key", episode: "E1", seq: 3, key: "right", client_ms: 1_700_000_001_000, press: 1, queued: 0 },
   ]);
   // the stray key is logged with the first episode, before the one that was sent
   h.advance(LOG_BATCH_MS);
@@ -827,4 +828,68 @@ test("a server with a longer min_key_interval_ms: too_fast re-sends after twice 
   assert.equal(h.of("key").length, 1);
   h.advance(1);
   assert.equal(h.of("key").length, 2);
+});
+
+test("what was on the screen: seen at the press, shown_ms, rtt_ms and queued as sent", () => {
+  const wall = (t) => 1_700_000_000_000 + t;
+  const h = harness();
+  h.connect(state("E1", 0));
+  h.p.drawn("E1", -1); // the trial's start is drawn at 1000
+  h.clock.t = 1100;
+  assert.equal(h.p.press("right"), "sent");
+  h.clock.t = 1250;
+  h.recv(step("E1", 0)); // 150 ms later
+  h.p.setViewBusy(true); // the page animates step 0
+  h.clock.t = 1300;
+  assert.equal(h.p.press("up"), "queued"); // typed ahead: step 0 is not drawn yet
+  h.clock.t = 1320;
+  assert.equal(h.p.press("down"), "queued");
+  h.clock.t = 1390;
+  h.p.drawn("E1", 0); // step 0's result has finished drawing
+  h.p.setViewBusy(false); // key 1 goes now, key 2 waits behind it
+  const [k0, k1] = h.of("key");
+  assert.deepEqual(k0, {
+    type: "key",
+    episode: "E1",
+    seq: 0,
+    key: "right",
+    client_ms: wall(1100),
+    press: 0,
+    seen: -1,
+    shown_ms: wall(1000),
+    queued: 0,
+  });
+  assert.deepEqual(k1, {
+    type: "key",
+    episode: "E1",
+    seq: 1,
+    key: "up",
+    client_ms: wall(1300), // when pressed, not when sent (1390)
+    press: 1,
+    seen: -1, // below seq - 1: typed ahead of step 0's result
+    shown_ms: wall(1390),
+    rtt_ms: 150,
+    queued: 1,
+  });
+  // a re-send carries the same facts
+  h.recv({ type: "error", code: "too_fast", seq: 1, episode: "E1", message: "" });
+  h.advance(TOO_FAST_RESEND_MS);
+  assert.deepEqual(h.of("key").at(-1), k1);
+  // the trial's last step: its display goes with the input log
+  h.recv(step("E1", 1, { done: true, reached: true }));
+  h.clock.t = 1800;
+  h.p.drawn("E1", 1, true);
+  h.advance(LOG_BATCH_MS);
+  const inputs = h.of("inputs");
+  // key 1 went out at 1390, again after the too_fast, and its step came at 1450: the
+  // round trip runs from the first sending
+  assert.deepEqual(inputs.at(-1).shown, { seq: 1, client_ms: wall(1800), rtt_ms: 60 });
+  assert.deepEqual(
+    inputs.flatMap((f) => f.keys.map((k) => [k.key, k.outcome, k.seen])),
+    [
+      ["right", "sent", -1],
+      ["up", "queued", -1],
+      ["down", "queued", -1],
+    ],
+  );
 });
