@@ -89,6 +89,11 @@ def equalities(src: dict[str, str] | None = None) -> list[tuple[str, float, floa
             n("keys.js", "TOO_FAST_RESEND_MS"),
             2 * interval,
         ),
+        (
+            "screen.js MAX_RTT_MS = MAX_RTT_MS",
+            n("screen.js", "MAX_RTT_MS"),
+            protocol.MAX_RTT_MS,
+        ),
         # the bots reconnect as the page does (server/bots/client.py)
         (
             "link.js BACKOFF_MIN_MS = bots' BACKOFF_FIRST_S",
@@ -144,6 +149,7 @@ def _largest_inputs_frame() -> str:
         "repeat": False,
         "outcome": max(protocol.KEYDOWN_OUTCOMES, key=len),
         "reason": max(protocol.KEYDOWN_REASONS, key=len),
+        "seen": protocol.MAX_SEQ,
     }
     n = int(js_number("inputlog.js", "LOG_FRAME_KEYS"))
     frame = {
@@ -151,6 +157,12 @@ def _largest_inputs_frame() -> str:
         "episode": "e" * protocol.MAX_ID,
         "first": int(js_number("inputlog.js", "LOG_MAX_N")) - n,
         "keys": [longest] * n,
+        # the last step's display (screen.js shownOf): a far-future time, a long round trip
+        "shown": {
+            "seq": protocol.MAX_SEQ,
+            "client_ms": 9_999_999_999_999.123,
+            "rtt_ms": js_number("screen.js", "MAX_RTT_MS") - 0.123,
+        },
     }
     return json.dumps(frame, separators=(",", ":"))
 
@@ -173,6 +185,8 @@ def test_a_live_page_is_never_closed_as_idle() -> None:
 def test_the_page_budgets_fit_the_server_budgets() -> None:
     # the events queued while disconnected go in one burst after the hello
     assert js_number("link.js", "MAX_QUEUED_EVENTS") <= default("max_events_per_minute")
+    # the keys waiting behind a key on the page are within what a key frame's `queued` takes
+    assert js_number("keys.js", "MAX_QUEUED_KEYS") <= protocol.MAX_QUEUED
     # a rate_limited key goes again no sooner than one frame's budget refills
     assert js_number("keys.js", "RATE_LIMITED_RESEND_MS") >= 1000 / default("max_frames_per_second")
 
