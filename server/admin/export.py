@@ -15,6 +15,11 @@ Encodings, per codebook type (``server/admin/codebook.py``):
   columns as nested values; NULL as ``null``.
 - Parquet (files only, ``server/admin/export_files.py``): int64, float64, bool, string,
   ``timestamp[us, UTC]``; JSON columns as JSON text; written in batches.
+
+The ``step`` table leaves with derived columns after its own (server/admin/timing.py:
+``typed_ahead``, ``since_shown_ms``, ``shown_ms``, ``rtt_ms``), computed by the database
+in the same query, marked ``derived`` in the codebook. ``leave_out`` drops participants
+(``--max-rtt-ms``) with every row of theirs.
 """
 
 from __future__ import annotations
@@ -22,15 +27,16 @@ from __future__ import annotations
 import csv
 import io
 import json
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
 import sqlalchemy as sa
 
-from server.admin.codebook import build_codebook, column_type
+from server.admin.codebook import build_codebook
 from server.admin.pseudonym import pseudonymise
 from server.admin.queries import count_rows, scoped_rows
+from server.admin.timing import DERIVED_STEP_COLUMNS, Derived, derived_step_columns
 from server.db import make_engine
 from server.study.models.base import Base
 
@@ -45,6 +51,7 @@ __all__ = [
     "TEXT_FORMATS",
     "UnknownExport",
     "compact_json",
+    "column_entries",
     "encode",
     "export_codebook",
     "export_columns",
@@ -110,9 +117,33 @@ def _table(name: str) -> sa.Table:
 
 
 def export_columns(table: str) -> list[sa.Column[Any]]:
-    """The exported columns of ``table``, in the model's order."""
+    """The exported columns of ``table`` that it stores, in the model's order."""
     omit = NEVER_EXPORTED_COLUMNS.get(table, {})
     return [c for c in _table(table).columns if c.name not in omit]
+
+
+def _derived(table: str) -> tuple[Derived, ...]:
+    """The derived columns ``table`` leaves with, after its own."""
+    return DERIVED_STEP_COLUMNS if table == "step" else ()
+
+
+def column_entries(table: str) -> list[dict[str, Any]]:
+    """The codebook entries of every column an export of ``table`` holds, in order: the
+    stored ones (``derived`` false) and then the derived ones (nullable)."""
+    (entry,) = build_codebook([table], omit=NEVER_EXPORTED_COLUMNS)["tables"]
+    stored = [c | {"derived": False} for c in entry["columns"]]
+    derived = [
+        {
+            "name": d.name,
+            "type": d.type,
+            "nullable": True,
+            "unit": d.unit,
+            "meaning": d.meaning,
+            "derived": True,
+        }
+        for d in _derived(table)
+    ]
+    return stored + derived
 
 
 def parse_export_name(filename: str, formats: Sequence[str] = TEXT_FORMATS) -> tuple[str, str]:
@@ -133,6 +164,7 @@ def export_codebook(*, pseudonymised: bool) -> dict[str, Any]:
     book = build_codebook(EXPORTED_TABLES, omit=NEVER_EXPORTED_COLUMNS)
     for table in book["tables"]:
         hidden = PSEUDONYMISED_COLUMNS.get(table["name"], ()) if pseudonymised else ()
+        table["columns"] = column_entries(table["name"])
         for column in table["columns"]:
             column["pseudonymised"] = column["name"] in hidden
     book["pseudonymised"] = pseudonymised
@@ -151,6 +183,8 @@ def export_codebook(*, pseudonymised: bool) -> dict[str, Any]:
         if pseudonymised
         else "Worker ids are raw (exported with --raw-worker-ids by a write-scope token).",
         "CSV: an empty cell is NULL where the column is nullable, else the empty string.",
+        "Derived columns (`derived`: true) are not stored: the export computes them from "
+        'the stored ones (docs/data.md, "What the worker saw").',
     ]
     return book
 
@@ -166,9 +200,11 @@ def snapshot(engine: sa.Engine) -> Iterator[sa.Connection]:
             yield conn
 
 
-def table_count(conn: sa.Connection, table: str, study_id: str) -> int:
+def table_count(
+    conn: sa.Connection, table: str, study_id: str, *, leave_out: Collection[str] = ()
+) -> int:
     """Rows :func:`iter_rows` gives for ``table``."""
-    return int(conn.scalar(count_rows(_table(table), study_id)) or 0)
+    return int(conn.scalar(count_rows(_table(table), study_id, leave_out)) or 0)
 
 
 def iter_rows(
@@ -178,15 +214,17 @@ def iter_rows(
     *,
     secret_key: str | None,
     batch_rows: int = BATCH_ROWS,
+    leave_out: Collection[str] = (),
 ) -> Iterator[tuple[Any, ...]]:
     """``table``'s rows of ``study_id`` in primary key order, as tuples in the order of
-    :func:`export_columns`, typed as the models hand them back (aware datetimes, parsed
-    JSON). The ids of :data:`PSEUDONYMISED_COLUMNS` are pseudonymised with
-    ``secret_key``; ``secret_key=None`` leaves them raw."""
+    :func:`column_entries` (the stored columns, then the derived ones), typed as the
+    models hand them back (aware datetimes, parsed JSON). The ids of
+    :data:`PSEUDONYMISED_COLUMNS` are pseudonymised with ``secret_key``;
+    ``secret_key=None`` leaves them raw. ``leave_out``: participants whose rows stay out."""
     columns = export_columns(table)
-    query = scoped_rows(_table(table), study_id, columns).execution_options(
-        yield_per=batch_rows, stream_results=True
-    )
+    derived = derived_step_columns() if _derived(table) else []
+    query = scoped_rows(_table(table), study_id, [*columns, *derived], leave_out)
+    query = query.execution_options(yield_per=batch_rows, stream_results=True)
     names = [c.name for c in columns]
     hide = [names.index(n) for n in PSEUDONYMISED_COLUMNS.get(table, ())]
     result = conn.execute(query)
@@ -274,9 +312,9 @@ def encode(
 ) -> Iterator[bytes]:
     """``rows`` of ``table`` (from :func:`iter_rows`) as UTF-8 CSV or JSONL, in chunks of
     about ``chunk_bytes``."""
-    columns = export_columns(table)
-    names = [c.name for c in columns]
-    kinds = [column_type(c) for c in columns]
+    entries = column_entries(table)
+    names = [c["name"] for c in entries]
+    kinds = [c["type"] for c in entries]
     if fmt == "csv":
         return _csv_chunks(names, kinds, rows, chunk_bytes)
     if fmt == "jsonl":

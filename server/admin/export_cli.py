@@ -12,6 +12,7 @@ from server.commands.options import (
     Parser,
     ProgressBar,
     database_url_option,
+    positive_float,
     study_database,
     study_option,
 )
@@ -45,6 +46,14 @@ def add_parser(sub: Any) -> Parser:
         "--token",
         metavar="TOKEN",
         help=f"a write-scope API token for --raw-worker-ids (default: {TOKEN_ENV})",
+    )
+    p.add_argument(
+        "--max-rtt-ms",
+        type=positive_float("--max-rtt-ms"),
+        metavar="R",
+        help="leave out the participants whose median round trip (key sent to its step "
+        "received, on their page) is above R ms, with all their rows; those with none "
+        "measured are kept (docs/export.md)",
     )
     p.add_argument("--force", action="store_true", help="write into a non-empty DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -98,6 +107,7 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
     from server.admin.export_files import write_export
+    from server.admin.timing import left_out_text
     from server.config import PLACEHOLDER_SECRET
     from server.db import make_engine
 
@@ -126,7 +136,13 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     progress = None if args.no_progress else ProgressBar()
     try:
         manifest = write_export(
-            engine, args.out, study, fmt=args.format, secret_key=secret_key, progress=progress
+            engine,
+            args.out,
+            study,
+            fmt=args.format,
+            secret_key=secret_key,
+            progress=progress,
+            max_rtt_ms=args.max_rtt_ms,
         )
     except (SQLAlchemyError, OSError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
@@ -139,4 +155,6 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         f"exported {len(tables)} tables ({rows} rows, {args.format}) of study {study.id} "
         f"to {args.out}; manifest {args.out / 'manifest.json'}\n"
     )
+    if manifest["left_out"] is not None:
+        sys.stdout.write(left_out_text(manifest["left_out"]) + "\n")
     return 0

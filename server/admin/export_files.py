@@ -18,12 +18,12 @@ from typing import Any
 import sqlalchemy as sa
 
 from server import __version__
-from server.admin.codebook import build_codebook, codebook_markdown
+from server.admin.codebook import codebook_markdown
 from server.admin.export import (
     BATCH_ROWS,
     EXPORTED_TABLES,
     FORMATS,
-    NEVER_EXPORTED_COLUMNS,
+    column_entries,
     compact_json,
     export_codebook,
     iter_rows,
@@ -31,6 +31,7 @@ from server.admin.export import (
     table_count,
 )
 from server.admin.export import encode as encode_rows
+from server.admin.timing import far_participants, participant_timing
 from server.study.config import StudyConfig
 from server.study.models.base import utcnow
 from server.version import git_commit
@@ -79,8 +80,7 @@ def write_parquet(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    (entry,) = build_codebook([table], omit=NEVER_EXPORTED_COLUMNS)["tables"]
-    columns = entry["columns"]
+    columns = column_entries(table)
     schema = pa.schema(
         [
             pa.field(
@@ -149,20 +149,29 @@ def write_export(
     fmt: str,
     secret_key: str | None,
     progress: Progress | None = None,
+    max_rtt_ms: float | None = None,
 ) -> dict[str, Any]:
     """Write every exported table of ``study`` to ``out`` (an existing directory) as
     ``TABLE.FMT``, then ``codebook.json``, ``codebook.md`` and ``manifest.json``; returns
-    the manifest. ``secret_key`` pseudonymises the worker ids (None: raw ids)."""
+    the manifest. ``secret_key`` pseudonymises the worker ids (None: raw ids).
+    ``max_rtt_ms``: leave out the participants whose median round trip is above it, with
+    all their rows (the manifest's ``left_out`` says how many and why)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     files: list[dict[str, Any]] = []
     with snapshot(engine) as conn:
-        counts = {t: table_count(conn, t, study.id) for t in EXPORTED_TABLES}
+        far: set[str] = set()
+        left_out = None
+        if max_rtt_ms is not None:
+            far, left_out = far_participants(participant_timing(conn, study.id), max_rtt_ms)
+        counts = {t: table_count(conn, t, study.id, leave_out=far) for t in EXPORTED_TABLES}
         ticker = _Ticker(progress, sum(counts.values()))
         for table in EXPORTED_TABLES:
             path = out / f"{table}.{fmt}"
             before = ticker.done
-            rows = ticker.over(iter_rows(conn, table, study.id, secret_key=secret_key), table)
+            rows = ticker.over(
+                iter_rows(conn, table, study.id, secret_key=secret_key, leave_out=far), table
+            )
             if fmt == "parquet":
                 write_parquet(path, table, rows)
             else:
@@ -196,6 +205,7 @@ def write_export(
         "pseudonymised": secret_key is not None,
         "code_version": code_version(),
         "database": engine.dialect.name,
+        "left_out": left_out,
         "files": files,
         "study_file": study.to_toml(),
     }

@@ -6,7 +6,7 @@ Core ``SELECT`` statements and session queries only; nothing here writes or comm
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from typing import Any
 
 import sqlalchemy as sa
@@ -21,34 +21,55 @@ _EPISODE = Base.metadata.tables["episode"]
 _PARTICIPANT = Base.metadata.tables["participant"]
 
 
-def _scope(table: sa.Table, study_id: str) -> sa.ColumnElement[bool]:
+def _scope(
+    table: sa.Table, study_id: str, leave_out: Collection[str] = ()
+) -> sa.ColumnElement[bool]:
     """The condition that keeps ``table``'s rows of ``study_id``: its own ``study_id``,
-    or for steps their episode's and for events and answers their participant's."""
+    or for steps their episode's and for events and answers their participant's; without
+    the rows of the participants ``leave_out`` names (their own, their episodes', their
+    steps', ...)."""
+    out = sorted(leave_out)
     if table.name == "study":
         return table.c.id == study_id
+    if table.name == "participant":
+        keep = table.c.study_id == study_id
+        return sa.and_(keep, table.c.id.not_in(out)) if out else keep
+    if "study_id" in table.c and "participant_id" in table.c:  # the episodes
+        keep = table.c.study_id == study_id
+        return sa.and_(keep, table.c.participant_id.not_in(out)) if out else keep
     if "study_id" in table.c:
         return table.c.study_id == study_id
     if "episode_id" in table.c and "participant_id" not in table.c:
-        return table.c.episode_id.in_(
-            sa.select(_EPISODE.c.id).where(_EPISODE.c.study_id == study_id)
-        )
+        episodes = sa.select(_EPISODE.c.id).where(_EPISODE.c.study_id == study_id)
+        if out:
+            episodes = episodes.where(_EPISODE.c.participant_id.not_in(out))
+        return table.c.episode_id.in_(episodes)
     if "participant_id" in table.c:
-        return table.c.participant_id.in_(
-            sa.select(_PARTICIPANT.c.id).where(_PARTICIPANT.c.study_id == study_id)
-        )
+        people = sa.select(_PARTICIPANT.c.id).where(_PARTICIPANT.c.study_id == study_id)
+        if out:
+            people = people.where(_PARTICIPANT.c.id.not_in(out))
+        return table.c.participant_id.in_(people)
     raise ValueError(f"table {table.name} has no link to a study")
 
 
 def scoped_rows(
-    table: sa.Table, study_id: str, columns: Sequence[sa.Column[Any]]
+    table: sa.Table,
+    study_id: str,
+    columns: Sequence[sa.ColumnElement[Any]],
+    leave_out: Collection[str] = (),
 ) -> sa.Select[Any]:
-    """``columns`` of ``table``'s rows of ``study_id``, in primary key order."""
-    return sa.select(*columns).where(_scope(table, study_id)).order_by(*table.primary_key.columns)
+    """``columns`` (of ``table``, or expressions over it) of ``table``'s rows of
+    ``study_id``, in primary key order, without ``leave_out``'s participants' rows."""
+    return (
+        sa.select(*columns)
+        .where(_scope(table, study_id, leave_out))
+        .order_by(*table.primary_key.columns)
+    )
 
 
-def count_rows(table: sa.Table, study_id: str) -> sa.Select[int]:
+def count_rows(table: sa.Table, study_id: str, leave_out: Collection[str] = ()) -> sa.Select[int]:
     """How many rows :func:`scoped_rows` gives."""
-    return sa.select(sa.func.count()).select_from(table).where(_scope(table, study_id))
+    return sa.select(sa.func.count()).select_from(table).where(_scope(table, study_id, leave_out))
 
 
 def episodes_to_score(session: Session, study_id: str, *, include_bots: bool) -> Sequence[Episode]:

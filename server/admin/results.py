@@ -4,9 +4,11 @@ simulate`` reports the offline experiment (docs/results-live.md). No web code.
 Which episodes count: scored ones (``practice = false``), one per (participant,
 trial_index): the latest attempt that was not ``restarted``, if it ended (``reached``
 or ``step_limit``); participants of platform ``bot`` are left out unless
-``include_bots``. An episode's round is the highest ``dagger_round`` of the accepted
-``learned`` versions activated at or before it started (0 before the first), so every
-condition's episodes are grouped by the DAgger round that was live when they started.
+``include_bots``; with ``max_rtt_ms``, so are the participants whose median round trip
+(server/admin/timing.py) is above it. An episode's round is the highest ``dagger_round``
+of the accepted ``learned`` versions activated at or before it started (0 before the
+first), so every condition's episodes are grouped by the DAgger round that was live when
+they started.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from server.admin.queries import episodes_to_score
+from server.admin.timing import far_participants, left_out_text, participant_timing
 from server.engine.simulate import ci95
 from server.report import text_table
 from server.study.config import StudyConfig
@@ -114,10 +117,16 @@ def _iso(value: datetime | None) -> str | None:
 
 
 def study_results(
-    session: Session, study: StudyConfig, *, include_bots: bool = False
+    session: Session,
+    study: StudyConfig,
+    *,
+    include_bots: bool = False,
+    max_rtt_ms: float | None = None,
 ) -> dict[str, Any]:
     """The live study's results (docs/results-live.md): a row per (round, condition), in
-    round order and the study's condition order, and every model version."""
+    round order and the study's condition order, and every model version. ``max_rtt_ms``
+    leaves out the participants whose median round trip is above it (``left_out`` says
+    how many and why)."""
     versions = Repository(session).list_model_versions(study.id)
     starts = _round_starts(versions)
     # the accepted learned version whose activation started each round
@@ -125,8 +134,14 @@ def study_results(
     for mv in versions:
         if mv.kind == "learned" and mv.status == "accepted" and mv.dagger_round is not None:
             starters[mv.dagger_round] = mv  # versions ascend: the newest wins
+    scored = scored_episodes(session, study.id, include_bots=include_bots)
+    left_out = None
+    if max_rtt_ms is not None:
+        timings = participant_timing(session, study.id, {e.participant_id for e in scored})
+        far, left_out = far_participants(timings, max_rtt_ms)
+        scored = [e for e in scored if e.participant_id not in far]
     groups: dict[tuple[int, str], list[Episode]] = defaultdict(list)
-    for e in scored_episodes(session, study.id, include_bots=include_bots):
+    for e in scored:
         groups[(round_of(e.started_at, starts), e.condition)].append(e)
     order = {c: i for i, c in enumerate(study.conditions)}
     pairs = study.design == "within" and "direct" in study.conditions
@@ -146,6 +161,7 @@ def study_results(
         "study": study.id,
         "generated_at": _iso(utcnow()),
         "include_bots": include_bots,
+        "left_out": left_out,
         "design": study.design,
         "rows": rows,
         "versions": [
@@ -190,6 +206,8 @@ def format_results(results: dict[str, Any]) -> str:
         f"{len(results['versions'])} model version(s), {len(accepted)} accepted learned; "
         f"generated {results['generated_at']}\n"
     )
+    if results.get("left_out") is not None:
+        head += left_out_text(results["left_out"]) + "\n"
     cols = (
         "condition",
         "round",

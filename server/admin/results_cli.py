@@ -13,6 +13,7 @@ from server.commands.options import (
     Parser,
     check_output,
     database_url_option,
+    positive_float,
     study_database,
     study_option,
 )
@@ -32,6 +33,13 @@ def add_parser(sub: Any) -> Parser:
         action="store_true",
         help="count participants of platform 'bot' too (default: left out)",
     )
+    p.add_argument(
+        "--max-rtt-ms",
+        type=positive_float("--max-rtt-ms"),
+        metavar="R",
+        help="leave out the participants whose median round trip (key sent to its step "
+        "received, on their page) is above R ms; those with none measured are kept",
+    )
     database_url_option(p)
     study_option(p)
     return p
@@ -47,7 +55,9 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     settings, study = study_database(args, parser)
     try:
         with readonly_session(settings.database_url) as session:
-            results = study_results(session, study, include_bots=args.include_bots)
+            results = study_results(
+                session, study, include_bots=args.include_bots, max_rtt_ms=args.max_rtt_ms
+            )
     except SQLAlchemyError as exc:
         parser.error(f"cannot read the results: {type(exc).__name__}: {str(exc).splitlines()[0]}")
     sys.stdout.write(format_results(results))

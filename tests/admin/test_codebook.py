@@ -119,10 +119,20 @@ def test_the_export_codebook_lists_every_exported_column_and_what_is_left_out() 
     assert not set(EXPORTED_TABLES) & set(NEVER_EXPORTED_TABLES)
     book = export_codebook(pseudonymised=True)
     assert [t["name"] for t in book["tables"]] == list(EXPORTED_TABLES)
+    derived = {"step": ["typed_ahead", "since_shown_ms", "shown_ms", "rtt_ms"]}
     for table in book["tables"]:
         omitted = NEVER_EXPORTED_COLUMNS.get(table["name"], {})
         expected = [c.name for c in Base.metadata.tables[table["name"]].columns]
-        assert [c["name"] for c in table["columns"]] == [n for n in expected if n not in omitted]
+        stored = [n for n in expected if n not in omitted]
+        # the stored columns, then the derived ones: described, nullable, marked
+        extra = derived.get(table["name"], [])
+        assert [c["name"] for c in table["columns"]] == stored + extra
+        for c in table["columns"]:
+            assert c["derived"] is (c["name"] in extra)
+            assert c["meaning"]
+            if c["derived"]:
+                assert c["nullable"]
+                assert c["meaning"].startswith("derived:")
         for c in table["columns"]:
             hidden = c["name"] in PSEUDONYMISED_COLUMNS.get(table["name"], ())
             assert c["pseudonymised"] is hidden

@@ -118,7 +118,8 @@ def _play(client: TestClient, token: str, rng: np.random.Generator, drop_after: 
                     key = KEYS[int(rng.integers(len(KEYS)))]
                     frame = {"type": "key", "episode": episode, "seq": seq, "key": key}
                     ms = 1.7e12 + seq * 50.0
-                    ws.send_text(json.dumps({**frame, "client_ms": ms, "press": seq}))
+                    facts = _display_facts(seq, ms)
+                    ws.send_text(json.dumps({**frame, "client_ms": ms, "press": seq, **facts}))
                     step = _until(ws, "step")
                     acked = _until(ws, "ack")["seq"]
                     if step["done"]:
@@ -126,6 +127,10 @@ def _play(client: TestClient, token: str, rng: np.random.Generator, drop_after: 
                     # the page's input log: this key as a keydown (stored, then logged)
                     down = {"key": key, "client_ms": ms, "outcome": "sent"}
                     log = {"type": "inputs", "episode": episode, "first": seq, "keys": [down]}
+                    if "seen" in facts:
+                        down["seen"] = facts["seen"]
+                    if step["done"]:  # the last step's display, which no key carries
+                        log["shown"] = {"seq": seq, "client_ms": ms + 333.25, "rtt_ms": 77.5}
                     ws.send_text(json.dumps(log))
                     _until(ws, "logged")
                     keys += 1
@@ -138,6 +143,23 @@ def _play(client: TestClient, token: str, rng: np.random.Generator, drop_after: 
                         break
             if not dropped:
                 return
+
+
+def _display_facts(seq: int, ms: float) -> dict[str, Any]:
+    """What a page says was on its screen for key ``seq`` pressed at ``ms``: every third
+    key typed ahead (pressed 60 ms before step seq - 1 was drawn), the others 40 ms after
+    it; every fifth key says nothing (an older page)."""
+    if seq % 5 == 4:
+        return {}
+    ahead = seq % 3 == 2
+    facts: dict[str, Any] = {
+        "seen": -1 if seq == 0 else seq - (2 if ahead else 1),
+        "shown_ms": ms + (60.0 if ahead else -40.0),
+        "queued": seq % 2,
+    }
+    if seq > 0:
+        facts["rtt_ms"] = 100.0 + 2.5 * seq
+    return facts
 
 
 def _take_part(client: TestClient, worker: dict[str, str], seed: int, drop_after: int) -> None:
@@ -325,6 +347,8 @@ def _db_rows(url: str, table: str, *, raw: bool) -> list[dict[str, Any]]:
         return row["participant_id"] in parts
 
     out = []
+    if table == "step":
+        rows = _with_derived(url, rows)
     for row in filter(ours, rows):
         for name in NEVER_EXPORTED_COLUMNS.get(table, {}):
             del row[name]
@@ -333,6 +357,50 @@ def _db_rows(url: str, table: str, *, raw: bool) -> list[dict[str, Any]]:
                 if row[name] is not None:
                     row[name] = pseudonymise(SECRET, STUDY_ID, row[name])
         out.append(row)
+    return out
+
+
+def _with_derived(url: str, steps: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The step rows with their derived columns, worked out here from the stored ones
+    (docs/data.md, "What the worker saw"): the next step's display facts, or the
+    episode's final ones for the step that ended it."""
+    episode = Base.metadata.tables["episode"]
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            ends = {
+                e.id: e
+                for e in conn.execute(
+                    sa.select(
+                        episode.c.id,
+                        episode.c.n_steps,
+                        episode.c.final_shown_ms,
+                        episode.c.final_rtt_ms,
+                    )
+                )
+            }
+    finally:
+        engine.dispose()
+    by_key = {(r["episode_id"], r["seq"]): r for r in steps}
+    out = []
+    for r in steps:
+        after = by_key.get((r["episode_id"], r["seq"] + 1))
+        end = ends[r["episode_id"]]
+        last = after is None and end.n_steps == r["seq"] + 1
+        seen, shown = r["seen"], r["prev_shown_ms"]
+        out.append(
+            r
+            | {
+                "typed_ahead": None if seen is None else seen < r["seq"] - 1,
+                "since_shown_ms": (
+                    None
+                    if shown is None or r["client_time_ms"] is None
+                    else r["client_time_ms"] - shown
+                ),
+                "shown_ms": end.final_shown_ms if last else after and after["prev_shown_ms"],
+                "rtt_ms": end.final_rtt_ms if last else after and after["prev_rtt_ms"],
+            }
+        )
     return out
 
 
@@ -414,6 +482,13 @@ def test_the_api_exports_every_table_back_to_the_database_rows(filled: Filled) -
     )
     # the other study's rows are in the database, never in the export
     assert len(_db_rows(filled.url, "step", raw=False)) < _count(filled.url, "step")
+    # the derived columns compared above hold every kind of value
+    steps = _db_rows(filled.url, "step", raw=False)
+    assert {s["typed_ahead"] for s in steps} == {True, False, None}
+    assert any(s["since_shown_ms"] is not None and s["since_shown_ms"] < 0 for s in steps)
+    assert any(s["rtt_ms"] == 77.5 for s in steps), "an episode's last step, from final_rtt_ms"
+    assert any(s["shown_ms"] is None for s in steps)
+    assert any(s["shown_ms"] for s in steps)
 
     # pseudonyms: stable, not the raw id; raw ids only for a write-scope token
     columns = _columns(book, "participant")
@@ -554,6 +629,86 @@ def test_the_command_writes_every_table_the_codebook_and_a_true_manifest(
     assert _export(filled, tmp_path / "raw", "--raw-worker-ids") == 0
     _check_directory(tmp_path / "raw", "csv", filled, raw=True)
     assert "authorised by token:writer" in capsys.readouterr().err
+
+
+def test_max_rtt_ms_leaves_out_far_participants_with_every_row_and_says_so(
+    filled: Filled,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setenv("ASSISTLAB_SECRET_KEY", SECRET)
+    engine = make_engine(filled.url)
+    try:
+        with engine.begin() as conn:
+            people = list(
+                conn.scalars(
+                    sa.text("SELECT id FROM participant WHERE study_id = :s ORDER BY id"),
+                    {"s": STUDY_ID},
+                )
+            )
+            far, unmeasured = people[0], people[1]
+            conn.execute(
+                sa.text(
+                    "UPDATE step SET prev_rtt_ms = prev_rtt_ms + 800 WHERE episode_id IN "
+                    "(SELECT id FROM episode WHERE participant_id = :p)"
+                ),
+                {"p": far},
+            )
+            conn.execute(
+                sa.text(
+                    "UPDATE step SET prev_rtt_ms = NULL WHERE episode_id IN "
+                    "(SELECT id FROM episode WHERE participant_id = :p)"
+                ),
+                {"p": unmeasured},
+            )
+            conn.execute(
+                sa.text("UPDATE episode SET final_rtt_ms = NULL WHERE participant_id = :p"),
+                {"p": unmeasured},
+            )
+    finally:
+        engine.dispose()
+    out = tmp_path / "near"
+    assert _export(filled, out, "--max-rtt-ms", "500") == 0
+    said = capsys.readouterr().out
+    assert (
+        "left out 1 participant (--max-rtt-ms 500): median round trip above 500 ms; "
+        "1 with no round trip measured were kept"
+    ) in said
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["left_out"] == {
+        "max_rtt_ms": 500.0,
+        "participants": 1,
+        "reason": "median round trip above 500 ms",
+        "unmeasured_kept": 1,
+    }
+    book = json.loads((out / "codebook.json").read_text())
+    kept = _read_export(out, "csv", book, "participant")
+    assert sorted(p["id"] for p in kept) == sorted(people[1:])
+    episodes = _read_export(out, "csv", book, "episode")
+    assert far not in {e["participant_id"] for e in episodes}
+    theirs = {e["id"] for e in _db_rows(filled.url, "episode", raw=False)} - {
+        e["id"] for e in episodes
+    }
+    assert theirs, "the far participant's episodes exist"
+    for table in ("step", "keydown"):
+        rows = _read_export(out, "csv", book, table)
+        assert rows, table
+        assert not {r["episode_id"] for r in rows} & theirs, table
+        want = [r for r in _db_rows(filled.url, table, raw=False) if r["episode_id"] not in theirs]
+        assert_same_rows(rows, want, table)
+    for table in ("event", "survey_answer"):
+        assert far not in {r["participant_id"] for r in _read_export(out, "csv", book, table)}
+    files = {f["table"]: f["rows"] for f in manifest["files"] if f["table"]}
+    assert files["participant"] == 2
+    # without the option nothing is left out, and the manifest says so
+    assert _export(filled, tmp_path / "all") == 0
+    assert json.loads((tmp_path / "all" / "manifest.json").read_text())["left_out"] is None
+    assert "left out" not in capsys.readouterr().out
+    for bad in ("0", "-5", "inf", "fast"):
+        with pytest.raises(SystemExit):
+            _export(filled, tmp_path / f"bad{bad}", "--max-rtt-ms", bad)
+        assert "--max-rtt-ms" in capsys.readouterr().err
 
 
 def _one_line_error(capsys: pytest.CaptureFixture[str], run: Any) -> str:

@@ -9,14 +9,17 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+import sqlalchemy as sa
 from scipy import stats
 from sqlalchemy.orm import Session
 
 from server.admin.results import format_results, study_results
+from server.admin.timing import participant_timing
 from server.cli import main
 from server.study.config import StudyConfig, demo_study
-from server.study.models.study import Episode, Participant
+from server.study.models.study import Episode, Participant, Step
 from server.study.models.training import ModelVersion
 
 T0 = datetime(2025, 3, 1, 12, 0, tzinfo=UTC)
@@ -328,3 +331,85 @@ def test_the_command_refuses_a_missing_database_in_one_line(
     assert len(err) == 1
     assert "no database file" in err[0]
     assert not missing.exists()
+
+
+def _timed_steps(
+    session: Session, episode_id: str, facts: list[tuple[int | None, float | None]]
+) -> None:
+    """Steps 0, 1, ... of ``episode_id`` with ``(seen, prev_rtt_ms)`` each."""
+    for seq, (seen, rtt) in enumerate(facts):
+        session.add(
+            Step(
+                episode_id=episode_id,
+                seq=seq,
+                t=seq,
+                state_before=0,
+                key=1,
+                effect=0,
+                state_input=0,
+                action=0,
+                state_after=0,
+                belief=[1.0],
+                cost=1.0,
+                time=1.0,
+                decision_us=1.0,
+                seen=seen,
+                prev_rtt_ms=rtt,
+            )
+        )
+
+
+def test_a_round_trip_limit_leaves_far_participants_out_and_says_how_many(
+    built: Session,
+    study: StudyConfig,
+    db_url: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    episodes = {
+        (e.participant_id, e.trial_index, e.attempt): e for e in built.scalars(sa.select(Episode))
+    }
+    # a: near (round trips 100, 120, 140 and the last key's 90), one key typed ahead
+    _timed_steps(built, episodes[("p-a", 1, 0)].id, [(-1, None), (0, 100.0), (0, 120.0)])
+    _timed_steps(built, episodes[("p-a", 2, 0)].id, [(-1, None), (0, 140.0)])
+    episodes[("p-a", 2, 0)].final_rtt_ms = 90.0
+    # d: far (median 400); c: nothing measured (an old page), kept
+    _timed_steps(built, episodes[("p-d", 1, 0)].id, [(None, None), (None, 390.0), (None, 410.0)])
+    built.commit()
+    timing = participant_timing(built, study.id)
+    assert timing["p-a"].rtt_n == 4
+    assert timing["p-a"].rtt_median_ms == pytest.approx(110.0)
+    assert timing["p-a"].rtt_p95_ms == pytest.approx(float(np.percentile([90, 100, 120, 140], 95)))
+    assert (timing["p-a"].keys_seen, timing["p-a"].typed_ahead) == (3, 1)  # seq 2 saw step 0
+    assert timing["p-a"].typed_ahead_share == pytest.approx(1 / 3)
+    assert timing["p-d"].rtt_median_ms == pytest.approx(400.0)
+    assert timing["p-d"].typed_ahead_share is None
+    assert "p-c" not in timing or timing["p-c"].rtt_median_ms is None
+
+    res = study_results(built, study, max_rtt_ms=300)
+    assert res["left_out"] == {
+        "max_rtt_ms": 300,
+        "participants": 1,
+        "reason": "median round trip above 300 ms",
+        "unmeasured_kept": 1,
+    }
+    rows = _rows(res)
+    assert rows[(0, "direct")]["episodes"] == 2  # a and c; d left out
+    assert (2, "learned") not in rows  # d's only round-2 trial
+    assert rows[(0, "learned")]["paired_vs_direct"]["pairs"] == 2
+    assert study_results(built, study)["left_out"] is None
+    assert _rows(study_results(built, study, max_rtt_ms=400))[(0, "direct")]["episodes"] == 3
+    text = format_results(res)
+    assert text.splitlines()[1] == (
+        "left out 1 participant (--max-rtt-ms 300): median round trip above 300 ms; "
+        "1 with no round trip measured were kept"
+    )
+    study_file = tmp_path / "study.toml"
+    study_file.write_text(study.to_toml())
+    built.rollback()
+    argv = ["results", "--database-url", db_url, "--study", str(study_file)]
+    assert main([*argv, "--max-rtt-ms", "300"]) == 0
+    assert "left out 1 participant (--max-rtt-ms 300)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main([*argv, "--max-rtt-ms", "-1"])
+    assert "--max-rtt-ms must be a number > 0" in capsys.readouterr().err

@@ -608,11 +608,12 @@ test("a tap typed ahead of an automatic switch says so: seen, shown_ms when the 
     advance(100);
     g.press("ArrowRight");
     advance(80);
-    // the move (140 ms) and then the system's switch (550 ms): over at 1180 + 690
+    // the move (140 ms) with the system's switch (550 ms) turning the robot meanwhile:
+    // over at 1180 + 550 (animation.js planStep(...).end)
     ws.recv(step("E1", 0, { action: "switch", mode: "V" }));
     advance(300);
     g.press("ArrowUp"); // typed ahead: the robot is still turning
-    advance(389);
+    advance(249);
     assert.equal(ws.of("key").length, 1, "not while the switch animates");
     advance(1);
     const keys = ws.of("key");
@@ -624,7 +625,7 @@ test("a tap typed ahead of an automatic switch says so: seen, shown_ms when the 
     );
     assert.deepEqual(
       [keys[1].seen, keys[1].shown_ms, keys[1].client_ms, keys[1].rtt_ms, keys[1].queued],
-      [-1, wall(1870), wall(1480), 80, 0],
+      [-1, wall(1730), wall(1480), 80, 0],
     );
     assert.ok(keys[1].seen < keys[1].seq - 1, "typed ahead of step 0's result");
     // the last step: its display in the input log
@@ -633,7 +634,7 @@ test("a tap typed ahead of an automatic switch says so: seen, shown_ms when the 
     advance(140);
     advance(1100);
     const shown = ws.of("inputs").find((f) => f.shown)?.shown;
-    assert.deepEqual(shown, { seq: 1, client_ms: wall(2060), rtt_ms: 50 });
+    assert.deepEqual(shown, { seq: 1, client_ms: wall(1920), rtt_ms: 50 });
     const seen = ws.of("inputs").flatMap((f) => f.keys.map((k) => k.seen));
     assert.deepEqual(seen, [-1, -1]);
   } finally {
