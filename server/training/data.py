@@ -195,6 +195,11 @@ def read_training_data(session: Session, study: StudyConfig, *, include_bots: bo
             Step.belief,
             Step.cost,
             Step.time,
+            Step.client_time_ms,
+            Step.seen,
+            Step.prev_shown_ms,
+            Step.queued,
+            Step.prev_rtt_ms,
         )
         .where(Step.episode_id.in_(list(keep)))
         .order_by(Step.episode_id, Step.seq)
@@ -228,6 +233,33 @@ def read_training_data(session: Session, study: StudyConfig, *, include_bots: bo
             reached=reached,
             episode_id=index,
             participant=person,
+            **_timing(st),
         )
         data.learned.setdefault(map_name, []).append(log)
     return data
+
+
+def _timing(st: list[tuple[Any, ...]]) -> dict[str, Any]:
+    """The EpisodeLog's timing arrays (server/engine/episode.py) from the steps' display
+    facts (docs/data.md, "What the worker saw"): press_ms (``client_time_ms``), seen,
+    shown_prev_ms (``prev_shown_ms``), queued and rtt_prev_ms (``prev_rtt_ms``), NaN or
+    the engine's -2 (seen) and -1 (queued) where a key did not say. An episode whose page
+    said nothing of its display (the bots, a page before migration 0009) has none: the
+    learner reads it as untimed."""
+    press, seen, shown, queued, rtt = (list(col) for col in zip(*(r[7:] for r in st), strict=True))
+    if all(v is None for v in seen) and all(v is None for v in shown):
+        return {}
+
+    def floats(values: list[Any]) -> np.ndarray:
+        return np.asarray([np.nan if v is None else v for v in values], dtype=np.float64)
+
+    def ints(values: list[Any], unknown: int) -> np.ndarray:
+        return np.asarray([unknown if v is None else v for v in values], dtype=np.intp)
+
+    return {
+        "press_ms": floats(press),
+        "seen": ints(seen, -2),
+        "shown_prev_ms": floats(shown),
+        "queued": ints(queued, -1),
+        "rtt_prev_ms": floats(rtt),
+    }

@@ -8,6 +8,7 @@ import sqlalchemy as sa
 
 from server.db import session_factory
 from server.study.config import StudyConfig
+from server.study.models.study import Episode, Step
 from server.training.data import read_training_data
 from server.training.fit import fit_iteration
 from server.training.synthetic import fill_study
@@ -144,3 +145,53 @@ def test_folds_hold_out_whole_participants(engine: sa.Engine, folds: int) -> Non
     out = fit_iteration(_data(engine, study, 12, "stubborn"), study)  # type: ignore[arg-type]
     assert out.heldout_nll is not None
     assert np.isfinite(out.heldout_nll)
+
+
+def test_the_steps_display_facts_become_the_episode_logs_timing(engine: sa.Engine) -> None:
+    """What the page said it had on the screen reaches the learner's EpisodeLog as its
+    timing arrays (unknown: NaN, seen -2, queued -1); an episode whose page said nothing
+    (the bots fill_study makes) stays untimed."""
+    study = loop_study()
+    sessions = session_factory(engine)
+    fill_study(sessions, study, participants=2, population="stubborn")
+    with sessions() as session, session.begin():
+        untimed = read_training_data(session, study, include_bots=True)
+        assert not any(log.timed for log in untimed.learned["open"])
+        assert all(log.press_ms is None for log in untimed.learned["open"])
+        episode = session.scalars(
+            sa.select(Step.episode_id)
+            .join(Episode, Episode.id == Step.episode_id)
+            .where(Episode.condition == "learned", Episode.practice.is_(False))
+            .order_by(Episode.started_at, Episode.id)
+        ).first()
+        steps = session.scalars(
+            sa.select(Step).where(Step.episode_id == episode).order_by(Step.seq)
+        ).all()
+        assert len(steps) >= 3
+        for s in steps:
+            s.client_time_ms = 1000.0 + 300.0 * s.seq
+            s.seen = s.seq - 2 if s.seq >= 1 else -1  # every key after the first typed ahead
+            s.prev_shown_ms = 1000.0 + 300.0 * s.seq + 50.0
+            s.queued = s.seq % 2
+            s.prev_rtt_ms = None if s.seq == 0 else 120.0 + s.seq
+        steps[1].seen, steps[1].queued, steps[1].client_time_ms = None, None, None
+    with sessions() as session, session.begin():
+        data = read_training_data(session, study, include_bots=True)
+    timed = [log for log in data.learned["open"] if log.timed]
+    assert len(timed) == 1
+    log = timed[0]
+    n = log.n_steps
+    assert n == len(steps)
+    press = 1000.0 + 300.0 * np.arange(n)
+    press[1] = np.nan
+    np.testing.assert_array_equal(log.press_ms, press)
+    seen = np.arange(n) - 2
+    seen[0], seen[1] = -1, -2
+    np.testing.assert_array_equal(log.seen, seen)
+    assert log.seen is not None
+    assert log.seen.dtype == np.intp
+    np.testing.assert_array_equal(log.shown_prev_ms, 1000.0 + 300.0 * np.arange(n) + 50.0)
+    queued = np.arange(n) % 2
+    queued[1] = -1
+    np.testing.assert_array_equal(log.queued, queued)
+    np.testing.assert_array_equal(log.rtt_prev_ms, [np.nan, *(120.0 + np.arange(1, n))])
