@@ -43,6 +43,7 @@ from sqlalchemy.orm import Session
 from server.config import Settings
 from server.db import Database
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode, StepRecord
+from server.engine.screen import KeyTiming
 from server.observability import KEYS_APPLIED
 from server.study import tokens
 from server.study.attention import check_passed
@@ -375,7 +376,15 @@ class Game:
         conn.last_key_at = now
         t0 = perf_counter_ns()
         try:
-            rec = live.step(KEYS_INDEX[frame.key])
+            rec = live.step(
+                KEYS_INDEX[frame.key],
+                timing=KeyTiming(
+                    press_ms=frame.client_ms,
+                    shown_prev_ms=frame.shown_ms,
+                    queued=frame.queued,
+                    rtt_prev_ms=frame.rtt_ms,
+                ),
+            )
         except Exception:
             conn.live = None  # never run ahead of what can be rebuilt: reconnect
             raise

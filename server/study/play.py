@@ -30,9 +30,10 @@ from server.engine import (
     soft_values,
 )
 from server.engine.maps import GridMap
+from server.engine.screen import KeyTiming
 from server.study.config import StudyConfig
 from server.study.models.base import new_id, utcnow
-from server.study.models.study import Episode, Participant
+from server.study.models.study import Episode, Participant, Step
 from server.study.models.training import ModelVersion
 from server.study.repository import Repository
 from server.study.service import TrialSpec, trial_plan
@@ -152,7 +153,15 @@ class EngineCache:
         """A fresh LiveEpisode for ``episode`` (no keys applied)."""
         model = self.model(episode.map_name, mv)
         assistant = self.assistant(episode.map_name, episode.condition, mv)
-        return LiveEpisode(self.world(episode.map_name), episode.goal, assistant, model)
+        return LiveEpisode(
+            self.world(episode.map_name),
+            episode.goal,
+            assistant,
+            model,
+            # the policy the episode began with (NULL: before the option, every key applied)
+            typed_ahead=episode.typed_ahead or "apply",
+            reaction_ms=episode.reaction_ms if episode.reaction_ms is not None else 250.0,
+        )
 
 
 def model_version_of(
@@ -223,6 +232,8 @@ def new_episode(
         map_digest=cache.grids[spec.map_name].digest(),
         goal=spec.goal,
         model_version=version,
+        typed_ahead=study.typed_ahead,
+        reaction_ms=study.reaction_ms,
         started_at=utcnow(),
         outcome="running",
     )
@@ -267,11 +278,22 @@ def rebuild(
     live = cache.live(episode, model_version_of(repo, episode, cache))
     records: dict[int, StepRecord] = {}
     for step in repo.list_steps(episode.id):
-        rec = live.step(step.key)
+        rec = live.step(step.key, timing=stored_timing(step))
         if rec.state_after != step.state_after or rec.action != step.action:
             raise Unreplayable(f"episode {episode.id} step {step.seq} does not replay")
         records[step.seq] = rec
     return live, records
+
+
+def stored_timing(step: Step) -> KeyTiming:
+    """What the page said of a stored key, as its first application read it (a replay
+    must make the same decisions)."""
+    return KeyTiming(
+        press_ms=step.client_time_ms,
+        shown_prev_ms=step.prev_shown_ms,
+        queued=step.queued,
+        rtt_prev_ms=step.prev_rtt_ms,
+    )
 
 
 def step_row(
@@ -385,5 +407,7 @@ def restart_episode(session: Session, episode: Episode) -> Episode:
         map_digest=episode.map_digest,
         goal=episode.goal,
         model_version=episode.model_version,
+        typed_ahead=episode.typed_ahead,
+        reaction_ms=episode.reaction_ms,
     )
     return Repository(session).insert_episode(again)

@@ -44,7 +44,7 @@ from server.study.models.study import (
 )
 from server.study.models.training import ModelVersion, TrainerRun
 
-HEAD = "0009"
+HEAD = "0010"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -735,7 +735,8 @@ def test_0009_keeps_the_display_facts_and_refuses_a_downgrade_that_would_lose_th
         match="cannot downgrade below 0009: 1 steps, 1 keydowns and 1 episodes hold display",
     ):
         downgrade(db_url, "0008")
-    assert current_revision(db_url) == HEAD
+    # 0010 (nothing to keep here) may have gone down before 0009 refused (SQLite)
+    assert current_revision(db_url) in ("0009", HEAD)
     with engine.begin() as conn:
         conn.execute(sa.text("UPDATE step SET seen = NULL, queued = NULL"))
         conn.execute(sa.text("UPDATE step SET prev_shown_ms = NULL, prev_rtt_ms = NULL"))
@@ -751,3 +752,41 @@ def test_0009_keeps_the_display_facts_and_refuses_a_downgrade_that_would_lose_th
         assert conn.execute(sa.text("SELECT count(*) FROM step")).scalar() == 1
     upgrade(db_url)
     assert current_revision(db_url) == HEAD
+
+
+def test_0010_records_the_typed_ahead_policy_and_refuses_to_lose_it(
+    engine: sa.Engine, db_url: str
+) -> None:
+    _study_with_participant(engine, status="started")
+    with session_factory(engine)() as session:
+        for i, policy in enumerate(("price", "apply", None)):
+            session.add(
+                Episode(
+                    id=f"e{i}",
+                    participant_id="p",
+                    study_id="s",
+                    trial_index=i,
+                    map_name="tiny",
+                    goal=0,
+                    condition="timeopt",
+                    practice=False,
+                    map_digest="d",
+                    typed_ahead=policy,
+                    reaction_ms=None if policy is None else 250.0,
+                )
+            )
+        session.commit()
+    with engine.connect() as conn:
+        rows = conn.execute(
+            sa.text("SELECT typed_ahead, reaction_ms FROM episode ORDER BY id")
+        ).all()
+        assert [tuple(r) for r in rows] == [("price", 250.0), ("apply", 250.0), (None, None)]
+    with pytest.raises(RuntimeError, match="cannot downgrade below 0010: 1 episodes"):
+        downgrade(db_url, "0009")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("UPDATE episode SET typed_ahead = 'apply' WHERE id = 'e0'"))
+    downgrade(db_url, "0009")
+    assert current_revision(db_url) == "0009"
+    cols = {c["name"] for c in sa.inspect(engine).get_columns("episode")}
+    assert {"typed_ahead", "reaction_ms"}.isdisjoint(cols)

@@ -273,6 +273,16 @@ class Episode(Base):
         Integer,
         doc="the `model_version.version` the assistant and the goal belief used",
     )
+    typed_ahead: Mapped[str | None] = mapped_column(
+        String(8),
+        doc="how assistance treated keys typed ahead: `apply`, `hold` or `price` (the "
+        "study option `typed_ahead` when the episode began; NULL: before it existed, "
+        "which is `apply`)",
+    )
+    reaction_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the reaction time (ms) `typed_ahead` assumed (the study's `reaction_ms`)",
+    )
     started_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, doc="the episode was created (the trial was shown)"
     )
