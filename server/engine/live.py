@@ -188,8 +188,10 @@ class LiveEpisode:
     def _typed_ahead(
         self, a: int, q: tuple[float, float], s1: int, effect: int, timing: KeyTiming | None
     ) -> tuple[int, tuple[float, float]]:
-        """The ``typed_ahead`` policy on the assistant's choice (see :meth:`step`)."""
-        if timing is None:
+        """The ``typed_ahead`` policy on the assistant's choice (see :meth:`step`). A key
+        whose page said nothing of its timing (an old page, an untimed bot) is applied
+        as it comes: there is no evidence that it was typed ahead."""
+        if timing is None or (timing.queued is None and timing.shown_prev_ms is None):
             return a, q
         queued = bool(timing.queued)
         if self.typed_ahead == "hold":

@@ -257,6 +257,19 @@ def _corner_switch(world: World, policy: str, queued: int, rate: float = 0.0):
     raise AssertionError("timeopt never switched")
 
 
+def _corner_switch_silent(world: World):
+    model = UserModel(world, soft_values(world))
+    ep = LiveEpisode(world, 0, Assistant(world, "timeopt", model=model), model, typed_ahead="price")
+    ideal = LiveEpisode(world, 0, Assistant(world, "timeopt", model=model), model)
+    pol = soft_values(world).log_policy[0]
+    for _ in range(200):
+        u = int(np.argmax(pol[ideal.state]))
+        r0, r = ideal.step(u), ep.step(u, timing=KeyTiming(press_ms=1.0))
+        if r0.action == SWITCH:
+            return r0, r
+    raise AssertionError("timeopt never switched")
+
+
 def test_hold_and_price(world: World) -> None:
     ideal, held = _corner_switch(world, "hold", queued=1)
     assert held.action == KEEP
@@ -268,6 +281,9 @@ def test_hold_and_price(world: World) -> None:
     _, unsure = _corner_switch(world, "price", queued=0, rate=0.99)
     assert unsure.action == KEEP
     assert unsure.q[1] > unsure.q[0]
+    # a key whose page said nothing is applied as it comes
+    ideal2, silent = _corner_switch_silent(world)
+    assert silent.action == ideal2.action == SWITCH
     with pytest.raises(ValueError, match="typed_ahead"):
         LiveEpisode(
             world,
