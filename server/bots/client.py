@@ -594,9 +594,9 @@ class Bot:
                 episode=ep.id,
                 seq=seq,
                 key=cast(KeyName, ep.sent[seq]),  # INPUT_NAMES are the protocol's KEYS
-                # the page's Date.now(): milliseconds since 1970 (docs/data.md)
-                client_ms=round(time.time() * 1000.0, 3),
-                **(screen or {}),
+                # the page's Date.now(): milliseconds since 1970 (docs/data.md); a timed
+                # bot's screen facts name the press time instead
+                **{"client_ms": round(time.time() * 1000.0, 3), **(screen or {})},
             )
             await ws.send(frame.model_dump_json())
             self.result.key_frames += 1
