@@ -149,3 +149,33 @@ def test_the_commands_credentials_are_settings(monkeypatch: pytest.MonkeyPatch) 
     assert "al_abc" not in repr(settings)
     monkeypatch.setenv("ASSISTLAB_PROLIFIC_API_TOKEN", "ours")
     assert Settings().prolific_api_token.get_secret_value() == "ours"  # type: ignore[union-attr]
+
+
+def test_typed_ahead_defaults_and_the_unsafe_pair_is_refused() -> None:
+    from server.study.config import StudyConfigError, parse_study
+
+    base = 'id = "st"\nname = "S"\nmaps = ["tiny"]\nconditions = ["direct", "learned"]\n'
+    study = parse_study(base, source="study.toml")
+    assert (study.typed_ahead, study.reaction_ms, study.training.unseen) == (
+        "price",
+        250.0,
+        "perceived",
+    )
+    with pytest.raises(StudyConfigError, match="typed_ahead = 'apply' with"):
+        parse_study(base + 'typed_ahead = "apply"\n', source="study.toml")
+    ok = parse_study(
+        base + 'typed_ahead = "apply"\n[training]\nunseen = "response"\n', source="study.toml"
+    )
+    assert ok.typed_ahead == "apply"
+    with pytest.raises(StudyConfigError, match="typed_ahead"):
+        parse_study(base + 'typed_ahead = "later"\n', source="study.toml")
+    with pytest.raises(StudyConfigError, match="reaction_ms"):
+        parse_study(base + "reaction_ms = -1\n", source="study.toml")
+    # a study with no assisting condition has nothing to guard
+    assert (
+        parse_study(
+            'id = "st"\nname = "S"\nmaps = ["tiny"]\nconditions = ["direct"]\ntyped_ahead = "apply"\n',
+            source="study.toml",
+        ).typed_ahead
+        == "apply"
+    )

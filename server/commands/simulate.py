@@ -135,11 +135,11 @@ def add_parser(sub: Any) -> Parser:
     p.add_argument(
         "--typed-ahead",
         choices=("apply", "hold", "price"),
-        default="apply",
+        default=None,
         help="how assistance treats a user who types ahead: apply every key as it comes; "
         "hold (no automatic switch after a key with keys waiting behind it); price (hold, "
         "and weigh every switch by the chance that the next key is already chosen); "
-        "needs the timing model (default: %(default)s)",
+        "needs the timing model (default: price, the study's default)",
     )
     p.add_argument(
         "--unseen",
@@ -228,7 +228,7 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     check_output(args.plot, "--plot", parser)
     practice = args.episodes if args.practice_episodes is None else args.practice_episodes
     timing = timing_from(args, parser)
-    if timing is None and args.typed_ahead != "apply":
+    if timing is None and args.typed_ahead is not None:
         parser.error("--typed-ahead needs the timing model: add --rtt-ms (docs/users.md)")
     cfg = SimulationConfig(
         population=args.population,
@@ -246,7 +246,7 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         features=features,
         world=WorldConfig(),
         timing=timing,
-        typed_ahead=args.typed_ahead,
+        typed_ahead=args.typed_ahead or "price",
         unseen=args.unseen,
     )
     progress = None if args.no_progress else ProgressBar()

@@ -61,9 +61,10 @@ class SimulationConfig:
     """Users in time (:mod:`server.engine.timing`): keys pressed on a clock, chosen from
     what was on the screen a reaction time before, over a link. None: idealised users
     who choose every key after seeing the result of the one before."""
-    typed_ahead: str = "apply"
+    typed_ahead: str = "price"
     """How assistance treats a worker who types ahead (:data:`TYPED_AHEAD`: ``apply``,
-    ``hold`` or ``price``, :meth:`LiveEpisode.step`). Needs ``timing``."""
+    ``hold`` or ``price``, :meth:`LiveEpisode.step`); the study's default. Without
+    ``timing`` no key is typed ahead and it changes nothing."""
     unseen: str = "perceived"
     """How the learner reads a key chosen before an automatic switch was in view
     (``timing`` only): ``perceived`` (as chosen in the state the user saw) or
@@ -86,8 +87,6 @@ class SimulationConfig:
             )
         if self.unseen not in UNSEEN:
             raise ValueError(f"unseen must be one of {', '.join(UNSEEN)}, got {self.unseen!r}")
-        if self.typed_ahead != "apply" and self.timing is None:
-            raise ValueError(f"typed_ahead = {self.typed_ahead!r} needs a timing model")
         cls = resolve_population(self.population)
         if self.oracle and not callable(getattr(cls, "fight_rate", None)):
             raise ValueError(

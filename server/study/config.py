@@ -598,6 +598,20 @@ class StudyConfig(_Strict):
             )
         return self
 
+    @model_validator(mode="after")
+    def _perceived_needs_a_typed_ahead_policy(self) -> Self:
+        assisted = any(c != "direct" for c in self.conditions)
+        if assisted and self.typed_ahead == "apply" and self.training.unseen == "perceived":
+            raise ValueError(
+                "typed_ahead = 'apply' with [training] unseen = 'perceived' is refused: the "
+                "learner would learn that workers accept switches while assistance keeps "
+                "switching into keys they typed before seeing them (in simulation, at 150 "
+                "ms, that cost 2.3 times the whole benefit of assistance: docs/results.md, "
+                "'What the worker saw'); set typed_ahead = 'hold' or 'price', or [training] "
+                "unseen = 'response' (the paper's reading)"
+            )
+        return self
+
     def survey_for(self, condition: str | None) -> list[SurveyItem]:
         """The survey items a participant is asked, in order: ``condition`` is theirs
         (``participant.condition``: one name, or the within-subject order comma-joined;

@@ -327,8 +327,8 @@ def test_simulate_with_timing_reports_what_was_seen() -> None:
     assert row["press_interval_median_ms"] > 150
     assert out["meta"]["config"]["timing"]["rtt_ms"] == 150
     assert out["meta"]["config"]["typed_ahead"] == "price"
-    with pytest.raises(ValueError, match="needs a timing model"):
-        SimulationConfig(typed_ahead="hold")
+    with pytest.raises(ValueError, match="typed_ahead must be one of apply, hold, price"):
+        SimulationConfig(typed_ahead="later")
     ideal = SimulationConfig().to_dict()
     assert "timing" not in ideal
     assert "typed_ahead" not in ideal
