@@ -16,6 +16,7 @@ from typing import Any, Generic, TypeVar
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from server.admin.timing import Timing, derived_step_columns, participant_timing
 from server.study.models.study import (
     PARTICIPANT_STATUSES,
     Episode,
@@ -216,6 +217,20 @@ class AdminRepository:
     def steps(self, episode_id: str) -> Sequence[Step]:
         query = sa.select(Step).where(Step.episode_id == episode_id).order_by(Step.seq)
         return self.session.scalars(query).all()
+
+    def steps_with_display(self, episode_id: str) -> list[tuple[Step, dict[str, Any]]]:
+        """The episode's steps by ``seq``, each with its derived display facts
+        (server/admin/timing.py: ``typed_ahead``, ``since_shown_ms``, ...)."""
+        derived = derived_step_columns()
+        query = sa.select(Step, *derived).where(Step.episode_id == episode_id).order_by(Step.seq)
+        names = [d.name for d in derived]
+        return [
+            (row[0], dict(zip(names, row[1:], strict=True))) for row in self.session.execute(query)
+        ]
+
+    def timing(self, participant_ids: Sequence[str]) -> dict[str, Timing]:
+        """The round trips and keys typed ahead of these participants."""
+        return participant_timing(self.session, self.study_id, participant_ids)
 
     def keydowns(self, episode_id: str) -> Sequence[Keydown]:
         query = sa.select(Keydown).where(Keydown.episode_id == episode_id).order_by(Keydown.n)

@@ -131,6 +131,8 @@ class EpisodeOut(_Columns):
     n_inputs: int
     n_switches: int
     n_fights: int
+    final_shown_ms: float | None
+    final_rtt_ms: float | None
 
 
 class StepOut(_Columns):
@@ -154,6 +156,10 @@ class StepOut(_Columns):
     decision_us: float
     client_time_ms: float | None
     press: int | None
+    seen: int | None
+    queued: int | None
+    prev_shown_ms: float | None
+    prev_rtt_ms: float | None
     received_at: datetime
 
 
@@ -181,6 +187,10 @@ class _ParticipantBase(BaseModel):
     completed_at: datetime | None
     submitted_at: datetime | None
     user_cost: float
+    # what the participant's page measured (server/admin/timing.py): None when nothing
+    rtt_median_ms: float | None = None
+    rtt_p95_ms: float | None = None
+    typed_ahead_share: float | None = None
 
 
 class ParticipantItem(_ParticipantBase):
@@ -247,6 +257,16 @@ class ReplayStep(BaseModel):
     decision_us: float
     client_time_ms: float | None
     received_at: datetime
+    # what was on the worker's screen (docs/data.md, "What the worker saw"): stored ...
+    seen: int | None
+    queued: int | None
+    prev_shown_ms: float | None
+    prev_rtt_ms: float | None
+    # ... and derived (server/admin/timing.py)
+    typed_ahead: bool | None
+    since_shown_ms: float | None
+    shown_ms: float | None
+    rtt_ms: float | None
 
 
 class EpisodeDetail(EpisodeOut):
@@ -269,6 +289,7 @@ class KeydownOut(_Columns):
     outcome: str
     reason: str | None
     client_time_ms: float | None
+    seen: int | None
     received_at: datetime
 
 

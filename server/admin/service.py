@@ -43,6 +43,7 @@ from server.admin.schemas import (
     TrainerRunOut,
     TrainRequested,
 )
+from server.admin.timing import Timing
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, World
 from server.engine.maps import MODE_NAMES
 from server.requester import ledger
@@ -111,7 +112,7 @@ def summary(session: Session, study: StudyConfig, *, now: datetime | None = None
 
 
 def _participant_fields(
-    p: Participant, secret_key: str, *, raw: bool, user_cost: float
+    p: Participant, secret_key: str, *, raw: bool, user_cost: float, timing: Timing | None
 ) -> dict[str, Any]:
     fields: dict[str, Any] = {
         "id": p.id,
@@ -126,6 +127,10 @@ def _participant_fields(
         "submitted_at": p.submitted_at,
         "user_cost": user_cost,
     }
+    if timing is not None:
+        fields["rtt_median_ms"] = timing.rtt_median_ms
+        fields["rtt_p95_ms"] = timing.rtt_p95_ms
+        fields["typed_ahead_share"] = timing.typed_ahead_share
     if raw:  # write scope only: the platform's own ids of the worker
         fields["worker_id"] = p.worker_id
     return fields
@@ -134,10 +139,18 @@ def _participant_fields(
 def list_participants(
     session: Session, study_id: str, f: ParticipantFilter, *, secret_key: str, raw: bool
 ) -> ParticipantPage:
-    page = AdminRepository(session, study_id).participants(f)
+    repo = AdminRepository(session, study_id)
+    page = repo.participants(f)
+    timings = repo.timing([r.participant.id for r in page.items])
     items = [
         ParticipantItem.model_validate(
-            _participant_fields(r.participant, secret_key, raw=raw, user_cost=r.user_cost)
+            _participant_fields(
+                r.participant,
+                secret_key,
+                raw=raw,
+                user_cost=r.user_cost,
+                timing=timings.get(r.participant.id),
+            )
             | {"episodes": r.episodes}
         )
         for r in page.items
@@ -153,7 +166,8 @@ def participant_detail(
     if p is None:
         raise NotFound(f"no participant {participant_id!r} in study {study_id!r}")
     _, cost = repo.episode_stats([p.id]).get(p.id, (0, 0.0))
-    fields = _participant_fields(p, secret_key, raw=raw, user_cost=cost)
+    timing = repo.timing([p.id]).get(p.id)
+    fields = _participant_fields(p, secret_key, raw=raw, user_cost=cost, timing=timing)
     if raw:
         fields["assignment_id"] = p.assignment_id
     return ParticipantDetail.model_validate(
@@ -221,8 +235,13 @@ def episode_detail(
             decision_us=s.decision_us,
             client_time_ms=s.client_time_ms,
             received_at=s.received_at,
+            seen=s.seen,
+            queued=s.queued,
+            prev_shown_ms=s.prev_shown_ms,
+            prev_rtt_ms=s.prev_rtt_ms,
+            **derived,
         )
-        for s in repo.steps(episode.id)
+        for s, derived in repo.steps_with_display(episode.id)
     ]
     return EpisodeDetail(
         **EpisodeOut.model_validate(episode).model_dump(), map=map_out, steps=steps

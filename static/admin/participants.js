@@ -3,6 +3,16 @@
 import { dash, el, num, shortId, stamp } from "./dom.js";
 import { listPage, numCell } from "./table.js";
 
+/** "152 ms", or a dash. */
+function ms(value) {
+  return value === null || value === undefined ? "\u2013" : `${num(value, 0)} ms`;
+}
+
+/** "12%", or a dash. */
+function share(value) {
+  return value === null || value === undefined ? "\u2013" : `${num(100 * value, 0)}%`;
+}
+
 /** A date input's day as the start (or the end) of that day in the browser's zone. */
 function dayBound(day, end) {
   if (!day) return undefined;
@@ -45,5 +55,9 @@ listPage({
         el("a", { href: `/admin/episodes?participant=${encodeURIComponent(p.id)}` }, String(p.episodes ?? 0)),
       ),
     (p) => numCell(num(p.user_cost, 1)),
+    // what the participant's page measured (docs/console.md): a dash when it said nothing
+    (p) => numCell(ms(p.rtt_median_ms)),
+    (p) => numCell(ms(p.rtt_p95_ms)),
+    (p) => numCell(share(p.typed_ahead_share)),
   ],
 });

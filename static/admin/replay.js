@@ -2,7 +2,9 @@
 //
 // Frame 0 is the start (before the first key); frame k shows the board after step k
 // (the k-th key) and that step's key, effect, the assistant's choice and its
-// q_keep/q_switch, and the belief after it. Stepping forward animates the step with the
+// q_keep/q_switch, the belief after it, and what the worker had on the screen when the
+// key was pressed (docs/data.md, "What the worker saw": a key typed ahead of the step
+// before it is marked, in the panel and in the strip of keys under the slider). Stepping forward animates the step with the
 // game's own plan (static/game/animation.js: the move, the participant's own rotation,
 // then the system's switch, a blocked move's shake, the switch's halo) on a clock run at
 // the chosen speed; stepping back, the slider, Home and End jump.
@@ -71,11 +73,74 @@ function renderFacts() {
     ["Time", num(e.total_time, 1)],
     ["Switches", String(e.n_switches)],
     ["Fights", String(e.n_fights)],
+    ["Typed ahead", typedAheadText()],
     ["Started", when(e.started_at)],
   ];
   document.getElementById("replay-facts").replaceChildren(
     ...facts.map(([k, v]) => el("div", {}, el("dt", {}, k), el("dd", {}, v ?? "\u2013"))),
   );
+}
+
+// --- what was on the screen --------------------------------------------------------
+
+/** "3 of 12 keys", or "not said" when the page said nothing of its screen. */
+function typedAheadText() {
+  const known = steps.filter((s) => s.typed_ahead !== null && s.typed_ahead !== undefined);
+  if (!known.length) return "not said";
+  return `${known.filter((s) => s.typed_ahead).length} of ${known.length} keys`;
+}
+
+/** What the worker had on the screen when key `s` was pressed, in words. */
+function seenText(s) {
+  if (s.seen === null || s.seen === undefined) return "\u2013 (not said)";
+  const what = s.seen < 0 ? "the trial's start" : `step ${s.seen + 1}`;
+  const since = s.since_shown_ms;
+  if (s.typed_ahead) {
+    const early = since === null || since === undefined ? "" : ` (${num(-since, 0)} ms before`;
+    return `${what}: typed ahead of step ${s.seq}${early ? `${early} it was drawn)` : ""}`;
+  }
+  const after = since === null || since === undefined ? "" : `, ${num(since, 0)} ms after it was drawn`;
+  return `${what}${after}`;
+}
+
+function stripClass(s) {
+  if (s.typed_ahead === null || s.typed_ahead === undefined) return "key-mark unknown";
+  return s.typed_ahead ? "key-mark ahead" : "key-mark";
+}
+
+function renderStrip() {
+  const strip = document.getElementById("key-strip");
+  strip.replaceChildren(
+    ...steps.map((s, i) =>
+      el("button", {
+        type: "button",
+        class: stripClass(s),
+        title: `step ${i + 1}: ${named(KEYS, s.key)}${s.typed_ahead ? ", typed ahead" : ""}`,
+        "aria-label": `step ${i + 1}${s.typed_ahead ? ", typed ahead" : ""}`,
+        dataset: { step: String(i + 1), ahead: s.typed_ahead ? "1" : "0" },
+        onclick: () => {
+          setPlaying(false);
+          goTo(i + 1);
+        },
+      }),
+    ),
+  );
+}
+
+function renderScreen(s) {
+  const ahead = document.getElementById("step-ahead");
+  ahead.hidden = !(s && s.typed_ahead);
+  root.dataset.typedAhead = s && s.typed_ahead !== null && s.typed_ahead !== undefined ? (s.typed_ahead ? "1" : "0") : "";
+  for (const mark of document.querySelectorAll("#key-strip .key-mark")) {
+    mark.classList.toggle("current", s !== null && mark.dataset.step === String(frame));
+  }
+  if (!s) {
+    for (const id of ["step-seen", "step-rtt", "step-queued"]) setText(id, "\u2013");
+    return;
+  }
+  setText("step-seen", seenText(s));
+  setText("step-rtt", s.rtt_ms === null || s.rtt_ms === undefined ? "\u2013" : `${num(s.rtt_ms, 0)} ms`);
+  setText("step-queued", s.queued === null || s.queued === undefined ? "\u2013" : String(s.queued));
 }
 
 function renderBelief(belief, note) {
@@ -113,6 +178,7 @@ function renderStep() {
     root.dataset.key = "";
     root.dataset.choice = "";
     renderBelief(null, "Before the first key: the belief starts uniform.");
+    renderScreen(null);
     return;
   }
   const s = steps[frame - 1];
@@ -133,6 +199,7 @@ function renderStep() {
   root.dataset.key = key;
   root.dataset.choice = action;
   renderBelief(s.belief, `After key ${frame} (seq ${s.seq}).`);
+  renderScreen(s);
 }
 
 // --- drawing and animation -------------------------------------------------------
@@ -282,6 +349,7 @@ async function start() {
   }
   steps = episode.steps ?? [];
   renderFacts();
+  renderStrip();
   board = new Board(canvas, episode.map, episode.goal);
   slider.max = String(steps.length);
   slider.disabled = steps.length === 0;

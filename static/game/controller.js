@@ -33,6 +33,10 @@ const ASSIST_INTRO =
   "From now on the system may switch the robot\u2019s mode for you: the robot then " +
   "flashes yellow while it turns.";
 const ASSIST_INTRO_MS = 8000;
+// A step's animation ends with the frame that draws its end pose (what the keys say was
+// on the screen is stamped there, docs/protocol.md "What was on the screen"); a timer
+// this long after the planned end ends it where no frame comes (a hidden tab).
+export const END_FALLBACK_MS = 50;
 
 function now() {
   return performance.now();
@@ -91,11 +95,13 @@ export class Game {
     this.mode = "H";
     this.robot = restPose(0, 0, "H"); // drawn position (cells) and angle (rad) at rest
     this.anim = null; // the step being animated
+    this.animStep = null; // its step frame
     this.display = []; // steps and states waiting for the animation: {kind, ...}
     this.pause = null; // a trial's end screen: {episode, trial, practice, reached, ready}
     this.idlePrompt = false; // "are you still there?" shows
     this.lastInputAt = now();
     this.viewBusy = false;
+    this.stateToDraw = null; // a state applied, not drawn yet: {episode, seq}
     this.stepsShown = 0;
     this.shakeUntil = 0;
     this.flashUntil = 0;
@@ -341,7 +347,8 @@ export class Game {
       this.robot = restPose(view.x, view.y, view.mode);
       this.mode = view.mode;
       this.resize();
-      this.drawnNow(view.episode, view.t - 1, false); // drawn as it is: its step t - 1
+      // drawn as it is (its step t - 1): stamped by the first frame that shows it
+      this.stateToDraw = { episode: view.episode, seq: view.t - 1 };
     } else {
       const { x, y, done } = this.view; // the steps shown since stay on screen
       this.view = { ...view, x, y, mode: this.mode, done };
@@ -365,11 +372,15 @@ export class Game {
     this.view = { ...this.view, x: step.x, y: step.y, mode: step.mode, done: step.done };
     this.mode = step.mode;
     this.updateMode();
-    this.timers.anim = setTimeout(() => this.endAnimation(step), anim.end - start);
+    this.animStep = step;
+    this.timers.anim = setTimeout(() => this.endAnimation(step), anim.end - start + END_FALLBACK_MS);
   }
 
   endAnimation(step) {
+    if (this.anim === null || this.animStep !== step) return; // ended by a frame already
+    clearTimeout(this.timers.anim);
     this.anim = null;
+    this.animStep = null;
     this.robot = restPose(step.x, step.y, step.mode);
     this.stepsShown += 1;
     this.drawnNow(step.episode, step.seq, step.done); // before a waiting key may go
@@ -708,5 +719,13 @@ export class Game {
       flashUntil: this.flashUntil,
       still: this.still,
     });
+    if (this.stateToDraw) {
+      // a state is on screen with the frame that drew it: the first after it was applied
+      // can come tens of ms later, while the page lays the game screen out
+      const { episode, seq } = this.stateToDraw;
+      this.stateToDraw = null;
+      this.drawnNow(episode, seq, false);
+    }
+    if (this.anim && t >= this.anim.end) this.endAnimation(this.animStep); // its end pose drawn
   }
 }

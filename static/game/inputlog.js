@@ -141,6 +141,8 @@ export class InputLog {
     const final = this.finals.get(msg.episode);
     if (final && [...final.carriedBy].some((n) => n >= msg.first && n <= msg.last)) {
       this.finals.delete(msg.episode); // stored with a frame that carried it
+    } else if (final) {
+      this.carrier(msg.episode); // a frame sent before it was known: another must go
     }
     if (this.entries.length !== before) {
       this.keep();
@@ -152,12 +154,19 @@ export class InputLog {
 
   /**
    * Carry `shown` ({seq, client_ms, rtt_ms}) on `episode`'s next `inputs` frames until one
-   * is logged; if none of its keydowns waits, its last one goes again to carry it.
+   * is logged; if none of its keydowns waits to be sent, its last one goes again to carry
+   * it (once those already on their way are logged: a frame of theirs may still carry it
+   * if it has to be sent again).
    */
   carryShown(episode, shown) {
     this.finals.set(episode, { shown, carriedBy: new Set() });
     while (this.finals.size > LOG_EPISODES) this.finals.delete(this.finals.keys().next().value);
-    if (this.entries.some((e) => e.episode === episode)) return;
+    this.carrier(episode);
+  }
+
+  /** A keydown of `episode` to carry its `shown`: one waiting, else its last again. */
+  carrier(episode) {
+    if (this.entries.some((e) => e.episode === episode)) return; // sent with, or after, them
     const last = this.lastOf.get(episode);
     if (!last) return; // no keydown of it in this page's life: nothing can carry it
     this.entries.push({ ...last, sentAt: null });

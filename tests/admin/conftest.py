@@ -130,11 +130,13 @@ class Game:
         frame = {"type": "event", "kind": kind, "data": data, "client_ms": client_ms}
         self.ws.send_text(json.dumps(frame))
 
-    def key(self, name: str) -> dict[str, Any]:
+    def key(self, name: str, **facts: Any) -> dict[str, Any]:
+        """Press ``name``; ``facts``: more fields of the key frame (what was on the screen:
+        ``seen``, ``shown_ms``, ...)."""
         episode = self.episode
         sent = self.sent.setdefault(episode, [])
         seq = len(sent)
-        frame = {"type": "key", "episode": episode, "seq": seq, "key": name}
+        frame = {"type": "key", "episode": episode, "seq": seq, "key": name, **facts}
         self.ws.send_text(json.dumps(frame))
         sent.append(name)
         step = self._until("step")

@@ -198,8 +198,10 @@ def test_participants_are_listed_newest_first_with_pseudonyms(
     assert set(w1) == {
         "id", "platform", "worker_pseudonym", "condition", "status", "created_at",
         "consented_at", "started_at", "completed_at", "submitted_at", "episodes",
-        "user_cost",
+        "user_cost", "rtt_median_ms", "rtt_p95_ms", "typed_ahead_share",
     }  # fmt: skip
+    # the page of these keys said nothing of its screen: unknown, not zero
+    assert (w1["rtt_median_ms"], w1["rtt_p95_ms"], w1["typed_ahead_share"]) == (None, None, None)
     with app.state.runtime.db.sessions() as s:
         trial1 = s.get(Episode, played.trial1)
         assert trial1 is not None
@@ -429,6 +431,52 @@ def test_the_replay_decodes_every_step_as_the_game_showed_it(
     assert position[:2] in ([3, 0], [3, 2])  # it ended on a goal
     # timeopt compares keep and switch on every key but the one that reached the goal
     assert [s["q_keep"] is not None for s in steps] == [True] * (len(steps) - 1) + [False]
+
+
+def test_the_replay_and_the_participants_say_what_was_on_the_screen(
+    app: FastAPI, client: TestClient, read_headers: dict[str, str]
+) -> None:
+    """The replay's steps carry their stored display facts and the derived ones (typed
+    ahead, time since the display, the step's own display and round trip); the
+    participants list their round trips' median and 95th percentile and the share of keys
+    typed ahead."""
+    pid, secret = join(client, "W7")
+    t0 = 1.7e12
+    with Game(client, app, secret) as game:
+        episode = game.episode
+        game.key("right", client_ms=t0, seen=-1, shown_ms=t0 - 500, queued=0)
+        # typed ahead of step 0's result: pressed 80 ms before it was drawn
+        game.key("right", client_ms=t0 + 100, seen=-1, shown_ms=t0 + 180, rtt_ms=150, queued=1)
+        game.key("left", client_ms=t0 + 400, seen=1, shown_ms=t0 + 350, rtt_ms=250, queued=0)
+        game.key("left")  # an older page: nothing said
+    body = _get(client, f"/admin/api/episodes/{episode}", read_headers)
+    facts = [
+        (
+            s["seen"],
+            s["queued"],
+            s["typed_ahead"],
+            s["since_shown_ms"],
+            s["shown_ms"],
+            s["rtt_ms"],
+        )
+        for s in body["steps"]
+    ]
+    assert facts == [
+        (-1, 0, False, 500.0, t0 + 180, 150.0),
+        (-1, 1, True, -80.0, t0 + 350, 250.0),
+        (1, 0, False, 50.0, None, None),  # the next key said nothing
+        (None, None, None, None, None, None),  # the running episode's last step: unknown
+    ]
+    assert [s["prev_rtt_ms"] for s in body["steps"]] == [None, 150.0, 250.0, None]
+    assert (body["final_shown_ms"], body["final_rtt_ms"]) == (None, None)
+    items = _get(client, "/admin/api/participants", read_headers)["items"]
+    mine = next(p for p in items if p["id"] == pid)
+    assert mine["rtt_median_ms"] == pytest.approx(200.0)
+    assert mine["rtt_p95_ms"] == pytest.approx(245.0)  # linear between 150 and 250
+    assert mine["typed_ahead_share"] == pytest.approx(1 / 2)  # of keys 1 and 2
+    detail = _get(client, f"/admin/api/participants/{pid}", read_headers)
+    assert detail["rtt_median_ms"] == pytest.approx(200.0)
+    assert detail["episodes"][0]["final_rtt_ms"] is None
 
 
 def test_raw_steps_are_the_stored_rows(

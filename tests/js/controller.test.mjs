@@ -127,6 +127,7 @@ function uninstall() {
 }
 
 const { Game } = await import("../../static/game.js");
+const { END_FALLBACK_MS } = await import("../../static/game/controller.js");
 
 const MAP = {
   name: "tiny",
@@ -604,8 +605,10 @@ test("a tap typed ahead of an automatic switch says so: seen, shown_ms when the 
     g.game.start();
     const ws = g.socket();
     ws.open();
-    ws.recv(state("E1")); // drawn at 1000
-    advance(100);
+    ws.recv(state("E1"));
+    advance(16);
+    g.game.draw(); // the first frame that shows it (the stand-in has no frames of its own)
+    advance(84);
     g.press("ArrowRight");
     advance(80);
     // the move (140 ms) with the system's switch (550 ms) turning the robot meanwhile:
@@ -614,14 +617,16 @@ test("a tap typed ahead of an automatic switch says so: seen, shown_ms when the 
     advance(300);
     g.press("ArrowUp"); // typed ahead: the robot is still turning
     advance(249);
+    g.game.draw(); // a frame before the end
     assert.equal(ws.of("key").length, 1, "not while the switch animates");
     advance(1);
+    g.game.draw(); // the frame that draws the end pose ends the animation
     const keys = ws.of("key");
     assert.equal(keys.length, 2);
     const wall = (t) => 1_700_000_000_000 + t;
     assert.deepEqual(
       [keys[0].seen, keys[0].shown_ms, keys[0].client_ms, keys[0].rtt_ms],
-      [-1, wall(1000), wall(1100), undefined],
+      [-1, wall(1016), wall(1100), undefined],
     );
     assert.deepEqual(
       [keys[1].seen, keys[1].shown_ms, keys[1].client_ms, keys[1].rtt_ms, keys[1].queued],
@@ -632,11 +637,35 @@ test("a tap typed ahead of an automatic switch says so: seen, shown_ms when the 
     advance(50);
     ws.recv(step("E1", 1, { effect: "moved", x: 1, y: 1, mode: "V", done: true, reached: true }));
     advance(140);
+    g.game.draw();
     advance(1100);
     const shown = ws.of("inputs").find((f) => f.shown)?.shown;
     assert.deepEqual(shown, { seq: 1, client_ms: wall(1920), rtt_ms: 50 });
     const seen = ws.of("inputs").flatMap((f) => f.keys.map((k) => k.seen));
     assert.deepEqual(seen, [-1, -1]);
+  } finally {
+    Date.now = realNow;
+  }
+});
+
+test("without frames (a hidden tab) a step's animation still ends, END_FALLBACK_MS late", () => {
+  const realNow = Date.now;
+  Date.now = () => 1_700_000_000_000 + clock.t;
+  try {
+    const g = makeGame(store);
+    g.game.start();
+    const ws = g.socket();
+    ws.open();
+    ws.recv(state("E1"));
+    g.press("ArrowRight");
+    g.press("ArrowRight"); // waits for the first one's animation
+    ws.recv(step("E1", 0)); // at 1000: a 140 ms move
+    advance(140 + END_FALLBACK_MS - 1);
+    assert.equal(ws.of("key").length, 1);
+    advance(1);
+    assert.equal(ws.of("key").length, 2);
+    assert.equal(ws.of("key")[1].shown_ms, 1_700_000_000_000 + 1000 + 140 + END_FALLBACK_MS);
+    assert.equal("shown_ms" in ws.of("key")[0], false, "no frame ever drew the trial's start");
   } finally {
     Date.now = realNow;
   }

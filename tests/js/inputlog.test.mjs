@@ -204,3 +204,20 @@ test("when every keydown of the episode was logged, its last one goes again to c
   h.log.carryShown("E9", { seq: 0, client_ms: 1, rtt_ms: null });
   assert.equal(h.log.entries.filter((e) => e.episode === "E9").length, 0);
 });
+
+test("keydowns already on their way when `shown` is known: once logged, the last goes again", () => {
+  const h = harness();
+  h.press("E1");
+  h.press("E1");
+  h.log.flush(true, true); // sent (a new connection's state, say) before the last step drew
+  h.log.carryShown("E1", { seq: 1, client_ms: 50, rtt_ms: 140 });
+  assert.equal(h.sent.length, 1, "nothing new yet: the frame on its way may still carry it");
+  h.log.onLogged({ type: "logged", episode: "E1", first: 0, last: 1 }, true);
+  h.clock.t += LOG_BATCH_MS;
+  h.log.flush(true);
+  assert.equal(h.sent.length, 2);
+  assert.deepEqual([h.sent[1].first, h.sent[1].shown], [1, { seq: 1, client_ms: 50, rtt_ms: 140 }]);
+  h.log.onLogged({ type: "logged", episode: "E1", first: 1, last: 1 }, true);
+  assert.equal(h.log.finals.size, 0);
+  assert.equal(h.log.entries.length, 0);
+});
