@@ -23,7 +23,9 @@ draws are Python's (not numpy scalars) and the loop is uvloop's when it is insta
 
 Latencies are measured per key from its first send to its ``step`` and to the first
 ``ack`` covering it (acks may cover several keys), for keys first sent inside the
-measured window only; the time of a frame is when its bytes were read off the socket.
+measured window only; the time of a frame is when its bytes were read off the socket
+(with ``rtt_ms``, when the link's delay handed them over: every byte each way is held
+half the round trip, :class:`_Lag`, so the figures include the round trip).
 Every key sent (warm-up, drain and re-sends included) goes to the ledger that load.py
 checks against the database.
 """
@@ -82,6 +84,35 @@ ABNORMAL = 1006  # no close frame: the connection was lost (or failed by us)
 _rand32 = random.Random().getrandbits  # masking keys: per frame, not secret
 
 
+class _Lag:
+    """A delay on the link, in the client (benchmarks/load.py ``--rtt-ms``): each item
+    put is handed to ``deliver`` ``delay`` seconds later, in order (one timer at a time,
+    for the oldest)."""
+
+    def __init__(
+        self, loop: asyncio.AbstractEventLoop, delay: float, deliver: Callable[[Any], None]
+    ) -> None:
+        self.loop, self.delay, self.deliver = loop, delay, deliver
+        self.queue: deque[tuple[float, Any]] = deque()
+        self.handle: asyncio.TimerHandle | None = None
+
+    def put(self, item: Any) -> None:
+        self.queue.append((self.loop.time() + self.delay, item))
+        if self.handle is None:
+            self.handle = self.loop.call_at(self.queue[0][0], self._fire)
+
+    def _fire(self) -> None:
+        self.handle = None
+        now = self.loop.time()
+        while self.queue and self.queue[0][0] <= now:
+            self.deliver(self.queue.popleft()[1])
+        if self.queue and self.handle is None:
+            self.handle = self.loop.call_at(self.queue[0][0], self._fire)
+
+
+_LOST = object()  # the connection was lost (after the data before it)
+
+
 class HandshakeError(Exception):
     """The server did not upgrade the connection to a websocket as RFC 6455 says."""
 
@@ -119,13 +150,15 @@ class WebSocket(asyncio.Protocol):
     messages go to ``on_text(payload, perf_counter at read)``; ``on_close()`` is called
     once, when the server's close frame arrives or the connection is lost, whichever
     comes first. ``close_code`` is the code of the server's close frame (1005 without
-    one, 1006 if none came), as ``websockets`` reports it."""
+    one, 1006 if none came), as ``websockets`` reports it. ``delay`` (s): every byte
+    written, and every byte read, is held that long (half the round trip of a far link)."""
 
     def __init__(
         self,
         url: str,
         on_text: Callable[[bytes, float], None],
         on_close: Callable[[], None],
+        delay: float = 0.0,
     ) -> None:
         parts = urlsplit(url)
         if parts.scheme != "ws" or parts.hostname is None:
@@ -151,14 +184,39 @@ class WebSocket(asyncio.Protocol):
         self.close_reason = ""
         self._buf = bytearray()
         self._parts: list[bytes] = []  # a fragmented message so far
+        self._out = _Lag(loop, delay, self._write_now) if delay > 0 else None
+        self._in = _Lag(loop, delay, self._read_now) if delay > 0 else None
+        self._lost_exc: Exception | None = None
+
+    def _write(self, data: bytes) -> None:
+        if self._out is not None:
+            self._out.put(data)
+        else:
+            self._write_now(data)
+
+    def _write_now(self, data: bytes) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.write(data)
+
+    def _read_now(self, item: Any) -> None:
+        if item is _LOST:
+            self._lost()
+        else:
+            self._received(item)
 
     # -- asyncio.Protocol ------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = cast(asyncio.Transport, transport)  # uvloop's is not a subclass
-        self.transport.write(self._request)
+        self._write(self._request)
 
     def data_received(self, data: bytes) -> None:
-        now = time.perf_counter()
+        if self._in is not None:
+            self._in.put(data)
+        else:
+            self._received(data)
+
+    def _received(self, data: bytes) -> None:
+        now = time.perf_counter()  # when the client gets it: after the link's delay
         buf = self._buf
         buf += data
         if not self.upgraded:
@@ -203,6 +261,14 @@ class WebSocket(asyncio.Protocol):
             del buf[:i]
 
     def connection_lost(self, exc: Exception | None) -> None:
+        self._lost_exc = exc
+        if self._in is not None:
+            self._in.put(_LOST)  # after the bytes still on the link
+        else:
+            self._lost()
+
+    def _lost(self) -> None:
+        exc = self._lost_exc
         if self.close_code is None:
             self.close_code = ABNORMAL
         if not self.opened.done():
@@ -234,7 +300,7 @@ class WebSocket(asyncio.Protocol):
                     self.on_text(message, now)
         elif opcode == OP_PING:
             if not self.close_sent and self.transport is not None:
-                self.transport.write(client_frame(OP_PONG, payload))
+                self._write(client_frame(OP_PONG, payload))
         elif opcode == OP_PONG:
             pass  # we send no pings
         elif opcode == OP_CLOSE:
@@ -242,7 +308,7 @@ class WebSocket(asyncio.Protocol):
             self.close_code, self.close_reason = code, payload[2:].decode("utf-8", "replace")
             if not self.close_sent and self.transport is not None:
                 self.close_sent = True  # echo the code; the server then ends the TCP
-                self.transport.write(client_frame(OP_CLOSE, payload[:2]))
+                self._write(client_frame(OP_CLOSE, payload[:2]))
             self._closed()
         else:
             self._fail(1002, f"opcode {opcode} out of place")
@@ -252,7 +318,7 @@ class WebSocket(asyncio.Protocol):
     def send_text(self, text: bytes) -> None:
         if self.transport is None or self.close_sent or self.close_code is not None:
             raise ConnectionClosed(self._why_closed())
-        self.transport.write(client_frame(OP_TEXT, text))
+        self._write(client_frame(OP_TEXT, text))
 
     async def close(self, code: int = Close.NORMAL) -> None:
         """Our close frame (unless a close already went either way), then wait for the
@@ -263,7 +329,7 @@ class WebSocket(asyncio.Protocol):
             return
         if not self.close_sent and self.close_code is None and not transport.is_closing():
             self.close_sent = True
-            transport.write(client_frame(OP_CLOSE, int(code).to_bytes(2, "big")))
+            self._write(client_frame(OP_CLOSE, int(code).to_bytes(2, "big")))
         if not self.lost.done():
             try:
                 await asyncio.wait_for(asyncio.shield(self.lost), CLOSE_TIMEOUT_S)
@@ -322,9 +388,11 @@ async def ws_connect(
     on_text: Callable[[bytes, float], None],
     on_close: Callable[[], None],
     timeout: float,
+    delay: float = 0.0,
 ) -> WebSocket:
-    """Open ``url`` (TCP and the upgrade) within ``timeout`` seconds."""
-    ws = WebSocket(url, on_text, on_close)
+    """Open ``url`` (TCP and the upgrade) within ``timeout`` seconds; ``delay``: the
+    link's one-way delay (s), as :class:`WebSocket`'s."""
+    ws = WebSocket(url, on_text, on_close, delay)
     loop = asyncio.get_running_loop()
 
     async def open_() -> None:
@@ -443,6 +511,7 @@ class LoadClient:
         self.rate = float(spec["rate"])
         self.jitter = float(spec["jitter"])
         self.timeout = float(spec["answer_timeout_s"])
+        self.one_way_s = float(spec.get("rtt_ms", 0.0)) / 2000.0  # --rtt-ms: half each way
         # --input-log: every fresh key is also a keydown of the page's input log, sent
         # in ``inputs`` frames every LOG_BATCH_S (docs/protocol.md, "The input log")
         self.input_log = bool(spec.get("input_log", False))
@@ -526,7 +595,9 @@ class LoadClient:
         failures = 0
         while not self.finished and time.time() < self.window.t1:
             self.closed = self.synced = False
-            ws = await ws_connect(self.spec["ws_url"], self._on_text, self._on_close, self.timeout)
+            ws = await ws_connect(
+                self.spec["ws_url"], self._on_text, self._on_close, self.timeout, self.one_way_s
+            )
             try:
                 self.counts["connections"] += 1
                 await self._session(ws)

@@ -32,6 +32,15 @@ server that sleeps 5 ms at a time woke more than 10 ms late: moments when the wh
 process stood still. ``--set NAME=VALUE`` (repeatable) runs the app server (not the
 echo) with the setting ``NAME`` (docs/settings.md), e.g. ``--set write_batch_ms=10``.
 
+``--rtt-ms R`` puts every client ``R`` ms away: a delay on the link, held in the clients
+themselves (benchmarks/_load_client.py ``_Lag``: every byte each way waits ``R / 2`` ms,
+in order, the upgrade included; the HTTP join before it is not delayed). In the client
+rather than through a proxy (tests/helpers/delay.py, which the browser tests use)
+because here the proxy would be the bottleneck: a third process relaying every frame of
+hundreds of sockets on a two-core machine, whose own lag and CPU would land in the
+figures of the server under test. The step and ack times then include the round trip;
+each client still presses its next key once the last key's step is back.
+
 On Linux the servers are pinned to core 1 and the clients (and this process) to core 0
 (``--no-pin``: nothing is pinned). Everything runs on loopback and stops by itself;
 the servers and client processes are killed when this script ends, Ctrl-C included
@@ -39,7 +48,7 @@ the servers and client processes are killed when this script ends, Ctrl-C includ
 
 Usage: python benchmarks/load.py [--clients N] [--rate R] [--seconds T]
        [--database-url URL] [--client-procs P] [--join-rate J] [--settle S]
-       [--pauses] [--set NAME=VALUE ...] [--json PATH] [--quick] [--no-pin]
+       [--pauses] [--set NAME=VALUE ...] [--rtt-ms R] [--json PATH] [--quick] [--no-pin]
 """
 
 from __future__ import annotations
@@ -99,6 +108,7 @@ class Plan:
     pauses: bool = False  # the pause probe in the servers
     input_log: bool = False  # clients also send the page's input log (``inputs``)
     settings: tuple[tuple[str, str], ...] = ()  # --set, for the app server
+    rtt_ms: float = 0.0  # --rtt-ms: the link's round trip, held in the clients
 
     @property
     def offered(self) -> float:
@@ -327,6 +337,7 @@ def run_clients(srv: Server, plan: Plan, tmp: Path) -> dict[str, Any]:
             "rate": plan.rate,
             "jitter": JITTER,
             "input_log": plan.input_log,
+            "rtt_ms": plan.rtt_ms,
             "ramp_s": plan.ramp_s,
             "settle_s": plan.settle_s,
             "seconds": plan.seconds,
@@ -661,6 +672,14 @@ def main() -> int:
         "frame every second, as the study page does (docs/protocol.md)",
     )
     p.add_argument(
+        "--rtt-ms",
+        type=float,
+        default=0.0,
+        metavar="R",
+        help="every client R ms away: each frame waits R/2 ms each way in the clients "
+        "(0: none; MTurk workers are 50 to 300 ms away)",
+    )
+    p.add_argument(
         "--no-echo",
         action="store_true",
         help="skip the echo server's run (no ratios; for quick comparisons of the app)",
@@ -674,6 +693,8 @@ def main() -> int:
         p.error("--clients and --client-procs must be >= 1, --rate and --seconds > 0")
     if not args.join_rate > 0 or args.settle < 0:
         p.error("--join-rate must be > 0 and --settle >= 0")
+    if not 0 <= args.rtt_ms < math.inf:
+        p.error(f"--rtt-ms must be a number of ms >= 0, got {args.rtt_ms}")
     from server.config import Settings
 
     chosen = []
@@ -700,6 +721,7 @@ def main() -> int:
         pauses=args.pauses,
         input_log=args.input_log,
         settings=tuple(chosen),
+        rtt_ms=args.rtt_ms,
     )
     info = C.machine_info()
     if not args.quick:
@@ -724,7 +746,8 @@ def _run(plan: Plan, args: argparse.Namespace, info: dict[str, Any]) -> int:
         f"offered {plan.offered:g} keys/s, window {plan.seconds:g} s after a ramp of "
         f"{plan.ramp_s:g} s + {plan.settle_s:g} s; {plan.client_procs} client process(es), "
         f"one app process (--workers 1), {where}; study: {', '.join(MAPS)} under "
-        f"timeopt/prior, 1 practice + {plan.trials} trials each; database {backend}",
+        f"timeopt/prior, 1 practice + {plan.trials} trials each; database {backend}"
+        + (f"; every client {plan.rtt_ms:g} ms away (held in the clients)" if plan.rtt_ms else ""),
         flush=True,
     )
     with tempfile.TemporaryDirectory(prefix="bench-load-") as d:

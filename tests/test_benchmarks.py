@@ -83,3 +83,29 @@ def test_load_quick_run_loses_and_doubles_nothing(tmp_path: Path) -> None:
         assert paused["probe_lines"] >= 1
         assert set(paused["gc"]) == {"0", "1", "2"}
     assert "assistlab pauses in the window:" in proc.stdout
+
+
+@pytest.mark.slow
+def test_load_quick_run_through_a_delayed_link(tmp_path: Path) -> None:
+    """benchmarks/load.py --rtt-ms: every client's frames wait half the round trip each
+    way, so no step comes back sooner than the round trip; nothing is lost or doubled."""
+    out = tmp_path / "load.json"
+    proc = subprocess.run(
+        [
+            *(sys.executable, str(ROOT / "benchmarks" / "load.py"), "--quick", "--no-echo"),
+            *("--rtt-ms", "120", "--json", str(out)),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
+    figures = json.loads(out.read_text())
+    assert figures["plan"]["rtt_ms"] == 120.0
+    steps = figures["assistlab"]["step_ms"]
+    assert steps["n"] > 0
+    assert steps["p50"] >= 120.0
+    assert figures["database"]["lost"] == figures["database"]["doubled"] == 0
+    assert "every client 120 ms away" in proc.stdout
