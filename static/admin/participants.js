@@ -3,9 +3,13 @@
 import { dash, el, num, shortId, stamp } from "./dom.js";
 import { listPage, numCell } from "./table.js";
 
-/** "152 ms", or a dash. */
-function ms(value) {
-  return value === null || value === undefined ? "\u2013" : `${num(value, 0)} ms`;
+/** "152 / 240": the round trip's median and 95th percentile in ms, or a dash. */
+function rttCell(p) {
+  if (p.rtt_median_ms === null || p.rtt_median_ms === undefined) return numCell("\u2013");
+  const td = numCell(`${num(p.rtt_median_ms, 0)} / ${num(p.rtt_p95_ms, 0)}`);
+  td.classList.add("nowrap");
+  td.title = "round trip, ms: median / 95th percentile";
+  return td;
 }
 
 /** "12%", or a dash. */
@@ -56,8 +60,7 @@ listPage({
       ),
     (p) => numCell(num(p.user_cost, 1)),
     // what the participant's page measured (docs/console.md): a dash when it said nothing
-    (p) => numCell(ms(p.rtt_median_ms)),
-    (p) => numCell(ms(p.rtt_p95_ms)),
+    (p) => rttCell(p),
     (p) => numCell(share(p.typed_ahead_share)),
   ],
 });

@@ -83,11 +83,12 @@ function renderFacts() {
 
 // --- what was on the screen --------------------------------------------------------
 
-/** "3 of 12 keys", or "not said" when the page said nothing of its screen. */
+/** "3 of 11 keys after the first" (which cannot be), or "not said" when the page said
+ * nothing of its screen: the share the participants page shows. */
 function typedAheadText() {
-  const known = steps.filter((s) => s.typed_ahead !== null && s.typed_ahead !== undefined);
+  const known = steps.filter((s) => s.seq >= 1 && s.typed_ahead !== null && s.typed_ahead !== undefined);
   if (!known.length) return "not said";
-  return `${known.filter((s) => s.typed_ahead).length} of ${known.length} keys`;
+  return `${known.filter((s) => s.typed_ahead).length} of ${known.length} keys after the first`;
 }
 
 /** What the worker had on the screen when key `s` was pressed, in words. */

@@ -32,7 +32,9 @@ import pytest
 import sqlalchemy as sa
 
 from server.admin.timing import derived_step_columns
+from server.admin.users import create_user
 from server.bots.local import local_server
+from server.db import make_engine, session_factory
 from server.study.models.base import Base
 from tests.browser.conftest import watched_page
 from tests.helpers.delay import DelayProxy
@@ -40,6 +42,8 @@ from tests.helpers.delay import DelayProxy
 pytestmark = pytest.mark.browser
 
 RTT_MS = 150.0
+USER, PASSWORD = "grace", "a long console password"
+SHOTS = os.environ.get("ASSISTLAB_DISPLAY_SHOTS")  # a directory for the console's screenshots
 FRAME_MS = 1000 / 60
 TOLERANCE_MS = FRAME_MS + 8.0
 STUDY = """
@@ -83,10 +87,16 @@ def delayed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
     with local_server(
         tmp / "study.toml", f"sqlite:///{db}", tmp / "server.log", settings=settings
     ) as url:
+        engine = make_engine(f"sqlite:///{db}")
+        try:
+            with session_factory(engine).begin() as s:
+                create_user(s, USER, PASSWORD)
+        finally:
+            engine.dispose()
         port = urlsplit(url).port
         assert port is not None
         with DelayProxy(port, rtt_ms=RTT_MS) as proxy:
-            yield {"url": proxy.url, "db": db, "proxy": proxy}
+            yield {"url": proxy.url, "direct": url, "db": db, "proxy": proxy, "tmp": tmp}
 
 
 def _game(page: Any) -> dict[str, str]:
@@ -234,6 +244,50 @@ def test_taps_typed_ahead_of_a_switch_are_stored_with_what_was_on_the_screen(
     # the trial's start: stamped by the frame that first drew it
     assert steps[0]["prev_shown_ms"] == pytest.approx(rests[0][0], abs=TOLERANCE_MS)
     gaps = [seen_at - stored for (seen_at, _), stored in zip(rests[1:], shown, strict=True)]
+    _the_console_shows_it(browser, delayed, ep["id"], steps)
     if os.environ.get("ASSISTLAB_SHOW_GAPS"):
         print("display gaps (ms), seen minus stored:", [round(g, 1) for g in gaps])
     assert all(abs(g) <= TOLERANCE_MS for g in gaps), gaps
+
+
+def _the_console_shows_it(
+    browser: Any, delayed: dict[str, Any], episode: str, steps: list[dict[str, Any]]
+) -> None:
+    """The console's replay marks the typed-ahead keys; its participants page shows the
+    round trips and the share typed ahead (docs/console.md). Screenshots at 1280x800."""
+    shots = Path(SHOTS) if SHOTS else delayed["tmp"]
+    with watched_page(browser, {"width": 1280, "height": 800}) as page:
+        page.goto(delayed["direct"] + "/admin/participants")  # the console: no delay
+        page.wait_for_selector("#login-form")
+        page.errors[:] = [e for e in page.errors if "status of 401" not in e]
+        page.fill("#username", USER)
+        page.fill("#password", PASSWORD)
+        page.click("#sign-in")
+        page.wait_for_function("() => document.querySelector('#list').dataset.loaded === '1'")
+        cells = page.eval_on_selector_all(
+            "#list tbody tr td", "tds => tds.map(td => td.textContent.trim())"
+        )
+        ahead = sum(bool(s["typed_ahead"]) for s in steps[1:])
+        assert f"{round(100 * ahead / (len(steps) - 1))}%" in cells, cells
+        rtt = next(c for c in cells if " / " in c)  # "median / p95", in ms
+        median, p95 = (float(v) for v in rtt.split(" / "))
+        assert RTT_MS <= median <= p95, rtt
+        page.screenshot(path=str(shots / "display-participants.png"))
+        page.goto(f"{delayed['direct']}/admin/episodes/{episode}")
+        page.wait_for_function("() => document.querySelector('#replay').dataset.ready === '1'")
+        marks = page.eval_on_selector_all(
+            "#key-strip .key-mark", "ms => ms.map(m => m.dataset.ahead)"
+        )
+        assert marks == ["1" if s["typed_ahead"] else "0" for s in steps]
+        page.click("#key-strip .key-mark[data-step='4']")  # step 4 is seq 3, typed ahead
+        page.wait_for_function("() => document.querySelector('#replay').dataset.step === '4'")
+        assert page.eval_on_selector("#replay", "e => e.dataset.typedAhead") == "1"
+        assert page.is_visible("#step-ahead")
+        said = page.inner_text("#step-seen")
+        assert said.startswith("step 2: typed ahead of step 3 ("), said
+        assert page.inner_text("#step-rtt").endswith(" ms")
+        page.screenshot(path=str(shots / "display-replay.png"))
+        page.click("#key-strip .key-mark[data-step='2']")
+        page.wait_for_function("() => document.querySelector('#replay').dataset.step === '2'")
+        assert page.eval_on_selector("#replay", "e => e.dataset.typedAhead") == "0"
+        assert not page.is_visible("#step-ahead")
