@@ -174,7 +174,7 @@ def test_typed_ahead_defaults_and_the_unsafe_pair_is_refused() -> None:
     # a study with no assisting condition has nothing to guard
     assert (
         parse_study(
-            'id = "st"\nname = "S"\nmaps = ["tiny"]\nconditions = ["direct"]\ntyped_ahead = "apply"\n',
+            base.replace('"direct", "learned"', '"direct"') + 'typed_ahead = "apply"\n',
             source="study.toml",
         ).typed_ahead
         == "apply"

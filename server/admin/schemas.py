@@ -133,6 +133,8 @@ class EpisodeOut(_Columns):
     n_fights: int
     final_shown_ms: float | None
     final_rtt_ms: float | None
+    typed_ahead: str | None
+    reaction_ms: float | None
 
 
 class StepOut(_Columns):

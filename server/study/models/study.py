@@ -273,16 +273,6 @@ class Episode(Base):
         Integer,
         doc="the `model_version.version` the assistant and the goal belief used",
     )
-    typed_ahead: Mapped[str | None] = mapped_column(
-        String(8),
-        doc="how assistance treated keys typed ahead: `apply`, `hold` or `price` (the "
-        "study option `typed_ahead` when the episode began; NULL: before it existed, "
-        "which is `apply`)",
-    )
-    reaction_ms: Mapped[float | None] = mapped_column(
-        Float,
-        doc="the reaction time (ms) `typed_ahead` assumed (the study's `reaction_ms`)",
-    )
     started_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, doc="the episode was created (the trial was shown)"
     )
@@ -337,6 +327,18 @@ class Episode(Base):
         Float,
         doc="the round trip of the episode's last key on the page (sent to its step "
         "received); NULL: unknown",
+        info={"unit": "milliseconds"},
+    )
+    typed_ahead: Mapped[str | None] = mapped_column(
+        String(8),
+        doc="how assistance treated keys typed ahead: `apply`, `hold` or `price` (the "
+        "study option `typed_ahead` when the episode began; NULL: before it existed, "
+        "which is `apply`)",
+    )
+    reaction_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the reaction time `typed_ahead` assumed (the study's `reaction_ms`); NULL "
+        "with `typed_ahead`",
         info={"unit": "milliseconds"},
     )
 
