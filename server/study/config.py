@@ -404,6 +404,13 @@ class Training(_Strict):
     folds: int = Field(default=4, ge=2, le=20)
     """Participant folds of the held-out NLL (lambda choice and acceptance)."""
 
+    unseen: Literal["perceived", "response"] = "perceived"
+    """How the learner reads a key the worker pressed before an automatic switch had been
+    in view for ``reaction_ms`` (the page's display facts, docs/data.md): ``perceived``
+    fits it in the state and history the worker saw (the switch out of view);
+    ``response`` as the worker's answer to the switch, the paper's idealised reading
+    (docs/users.md, "Timing")."""
+
     explore_budget: float = Field(default=0.0, ge=0, le=1000)
     """Exploration with a price in the learned condition (docs/engine.md): the most an
     episode may be charged for switches the learned policy would not make, in cost
@@ -501,6 +508,19 @@ class StudyConfig(_Strict):
     horizon: int = Field(default=2, ge=0, le=3)
     """Look-ahead of the assistant's QMDP selection, in steps (0..3)."""
 
+    typed_ahead: Literal["apply", "hold", "price"] = "price"
+    """How assistance treats a worker who types ahead (docs/users.md, "Timing"):
+    ``apply`` every key as it comes (the paper's reading); ``hold`` no automatic switch
+    after a key with keys waiting behind it on the page (they were chosen before any
+    switch could be seen); ``price`` as ``hold``, and every other switch weighed by the
+    chance that the worker's next key is already chosen (from its own decision intervals
+    and round trip). Chosen on the evidence of docs/results.md, "What the worker saw";
+    stored with every episode."""
+
+    reaction_ms: float = Field(default=250.0, ge=0, le=2000)
+    """The reaction time (ms) the learner and ``typed_ahead`` assume: a key pressed less
+    than this after the step before came into view was chosen without it."""
+
     feature_memory: int = Field(default=DEFAULT_MEMORY, ge=1, le=3)
     """Memory k of the learned user model's features (1..3)."""
 
@@ -584,6 +604,20 @@ class StudyConfig(_Strict):
             raise ValueError(
                 f"trials_per_participant ({self.trials_per_participant}) must be a multiple "
                 f"of the {n} conditions under design = 'within'"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _perceived_needs_a_typed_ahead_policy(self) -> Self:
+        assisted = any(c != "direct" for c in self.conditions)
+        if assisted and self.typed_ahead == "apply" and self.training.unseen == "perceived":
+            raise ValueError(
+                "typed_ahead = 'apply' with [training] unseen = 'perceived' is refused: the "
+                "learner would learn that workers accept switches while assistance keeps "
+                "switching into keys they typed before seeing them (in simulation, at 150 "
+                "ms, that cost 2.3 times the whole benefit of assistance: docs/results.md, "
+                "'What the worker saw'); set typed_ahead = 'hold' or 'price', or [training] "
+                "unseen = 'response' (the paper's reading)"
             )
         return self
 

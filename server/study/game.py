@@ -43,6 +43,7 @@ from sqlalchemy.orm import Session
 from server.config import Settings
 from server.db import Database
 from server.engine import ACTION_NAMES, EFFECT_NAMES, INPUT_NAMES, LiveEpisode, StepRecord
+from server.engine.screen import KeyTiming
 from server.observability import KEYS_APPLIED
 from server.study import tokens
 from server.study.attention import check_passed
@@ -375,7 +376,15 @@ class Game:
         conn.last_key_at = now
         t0 = perf_counter_ns()
         try:
-            rec = live.step(KEYS_INDEX[frame.key])
+            rec = live.step(
+                KEYS_INDEX[frame.key],
+                timing=KeyTiming(
+                    press_ms=frame.client_ms,
+                    shown_prev_ms=frame.shown_ms,
+                    queued=frame.queued,
+                    rtt_prev_ms=frame.rtt_ms,
+                ),
+            )
         except Exception:
             conn.live = None  # never run ahead of what can be rebuilt: reconnect
             raise
@@ -391,6 +400,10 @@ class Game:
             decision_us=decision_us,
             client_ms=frame.client_ms,
             press=frame.press,
+            seen=frame.seen,
+            queued=frame.queued,
+            prev_shown_ms=frame.shown_ms,
+            prev_rtt_ms=frame.rtt_ms,
         )
         if frame.press is not None and frame.press >= conn.presses:
             conn.presses = frame.press + 1
@@ -586,10 +599,13 @@ class Game:
                 "outcome": k.outcome,
                 "reason": k.reason,
                 "client_time_ms": k.client_ms,
+                "seen": k.seen,
             }
             for i, k in enumerate(frame.keys)
         ]
-        self.writer.submit(PendingKeydowns(conn, frame.episode, frame.first, last, rows))
+        shown = frame.shown
+        final = None if shown is None else (shown.seq, shown.client_ms, shown.rtt_ms)
+        self.writer.submit(PendingKeydowns(conn, frame.episode, frame.first, last, rows, final))
 
     def log(
         self, conn: Conn, kind: str, data: Mapping[str, object], client_ms: float | None = None

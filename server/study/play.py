@@ -32,9 +32,10 @@ from server.engine import (
 )
 from server.engine.explore import Exploration
 from server.engine.maps import GridMap
+from server.engine.screen import KeyTiming
 from server.study.config import StudyConfig
 from server.study.models.base import new_id, utcnow
-from server.study.models.study import Episode, Participant
+from server.study.models.study import Episode, Participant, Step
 from server.study.models.training import ModelVersion
 from server.study.repository import Repository
 from server.study.service import TrialSpec, trial_plan
@@ -162,7 +163,16 @@ class EngineCache:
             seed = int.from_bytes(hashlib.sha256(episode.id.encode()).digest()[:8], "big")
             spec = Exploration(training.explore_budget, training.explore_rate)
             explorer = spec.for_episode(world, seed)
-        return LiveEpisode(world, episode.goal, assistant, model, explorer=explorer)
+        return LiveEpisode(
+            world,
+            episode.goal,
+            assistant,
+            model,
+            # the policy the episode began with (NULL: before the option, every key applied)
+            typed_ahead=episode.typed_ahead or "apply",
+            reaction_ms=episode.reaction_ms if episode.reaction_ms is not None else 250.0,
+            explorer=explorer,
+        )
 
 
 def model_version_of(
@@ -233,6 +243,8 @@ def new_episode(
         map_digest=cache.grids[spec.map_name].digest(),
         goal=spec.goal,
         model_version=version,
+        typed_ahead=study.typed_ahead,
+        reaction_ms=study.reaction_ms,
         started_at=utcnow(),
         outcome="running",
     )
@@ -277,11 +289,22 @@ def rebuild(
     live = cache.live(episode, model_version_of(repo, episode, cache))
     records: dict[int, StepRecord] = {}
     for step in repo.list_steps(episode.id):
-        rec = live.step(step.key)
+        rec = live.step(step.key, timing=stored_timing(step))
         if rec.state_after != step.state_after or rec.action != step.action:
             raise Unreplayable(f"episode {episode.id} step {step.seq} does not replay")
         records[step.seq] = rec
     return live, records
+
+
+def stored_timing(step: Step) -> KeyTiming:
+    """What the page said of a stored key, as its first application read it (a replay
+    must make the same decisions)."""
+    return KeyTiming(
+        press_ms=step.client_time_ms,
+        shown_prev_ms=step.prev_shown_ms,
+        queued=step.queued,
+        rtt_prev_ms=step.prev_rtt_ms,
+    )
 
 
 def step_row(
@@ -293,10 +316,16 @@ def step_row(
     decision_us: float,
     client_ms: float | None = None,
     press: int | None = None,
+    seen: int | None = None,
+    queued: int | None = None,
+    prev_shown_ms: float | None = None,
+    prev_rtt_ms: float | None = None,
     received_at: datetime | None = None,
 ) -> dict[str, Any]:
     """The ``step`` row of one applied key, every column but ``id``: the one place a
-    step row is shaped, for the game and the synthetic filler alike. Without
+    step row is shaped, for the game and the synthetic filler alike. ``seen``,
+    ``queued``, ``prev_shown_ms`` and ``prev_rtt_ms`` are the key frame's display facts
+    (docs/protocol.md), stored with the row itself (None: the client did not say). Without
     ``received_at`` the row leaves it out: the keypress writer stamps it with its batch's
     time (a row stored otherwise gets the column's default, now)."""
     # NULL, not the engine's zeros, where nothing was compared: under ``direct``, and on
@@ -320,6 +349,10 @@ def step_row(
         "episode_id": episode_id,
         "client_time_ms": client_ms,
         "press": press,
+        "seen": seen,
+        "queued": queued,
+        "prev_shown_ms": prev_shown_ms,
+        "prev_rtt_ms": prev_rtt_ms,
     } | ({} if received_at is None else {"received_at": received_at})
 
 
@@ -385,5 +418,7 @@ def restart_episode(session: Session, episode: Episode) -> Episode:
         map_digest=episode.map_digest,
         goal=episode.goal,
         model_version=episode.model_version,
+        typed_ahead=episode.typed_ahead,
+        reaction_ms=episode.reaction_ms,
     )
     return Repository(session).insert_episode(again)

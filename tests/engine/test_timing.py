@@ -54,6 +54,9 @@ def test_page_constants_are_the_pages_own() -> None:
     assert const(anim, "ROTATE_MS") == PAGE.rotate_ms
     assert const(anim, "SWITCH_MS") == PAGE.switch_ms
     assert const(keys, "MAX_QUEUED_KEYS") == PAGE.queue
+    m = re.search(r"^export const SWITCH_WITH_MOVE = (true|false);", anim, re.M)
+    assert m
+    assert (m.group(1) == "true") == PAGE.switch_with_move
 
 
 def test_timed_episode_is_deterministic_and_consistent(world: World) -> None:
@@ -173,35 +176,40 @@ def test_perceived_steps_put_an_unseen_switch_out_of_the_users_view(world: World
 
 def test_the_learner_does_not_read_typed_ahead_rotations_as_fights(world: World) -> None:
     """A population that accepts every switch it sees, on a slow link: read as responses,
-    its typed-ahead ROTATEs look like fights and the fight weight goes up; read as what
-    the user saw, they do not."""
+    its typed-ahead ROTATEs look like fights and the fight weight goes far above what the
+    same users give when they see every switch; read as what the user saw, it stays
+    near that."""
     model = UserModel(world, soft_values(world))
-    timing = TimingModel(rtt_ms=150)
-    logs = [
-        run_timed_episode(
-            world,
-            BoltzmannUser(),
-            g % world.n_goals,
-            Assistant(world, "timeopt", model=model),
-            model,
-            np.random.default_rng(g),
-            timing,
-        )
-        for g in range(12)
-    ]
-    assert sum(int(np.sum(e.actions == SWITCH)) for e in logs) > 20
-    names = list(model.features.names)
-    fight = names.index("fight")
-    theta = {}
-    for reading, reaction in (("response", None), ("perceived", 250.0)):
+
+    def play(timing: TimingModel | None) -> list[EpisodeLog]:
+        out = []
+        for g in range(12):
+            a = Assistant(world, "timeopt", model=model)
+            rng = np.random.default_rng(g)
+            goal = g % world.n_goals
+            if timing is None:
+                out.append(run_episode(world, BoltzmannUser(), goal, a, model, rng))
+            else:
+                out.append(run_timed_episode(world, BoltzmannUser(), goal, a, model, rng, timing))
+        return out
+
+    timed, ideal = play(TimingModel(rtt_ms=150)), play(None)
+    assert sum(int(np.sum(e.actions == SWITCH)) for e in timed) > 20
+    fight = list(model.features.names).index("fight")
+
+    def weight(logs: list[EpisodeLog], reaction: float | None) -> float:
         d = Dagger(model, reaction_ms=reaction)
         d.add(logs)
-        theta[reading] = float(d.refit().theta[fight])
-    assert theta["response"] > 0.5
-    assert abs(theta["perceived"]) < theta["response"] / 3
+        return float(d.refit().theta[fight])
+
+    seen_all = weight(ideal, None)
+    as_response = weight(timed, None)
+    as_seen = weight(timed, 250.0)
+    assert as_response - seen_all > 1.0
+    assert abs(as_seen - seen_all) < (as_response - seen_all) / 4
     # the rows themselves differ only where a switch was out of view
-    a = build_tilt_data(model, logs)
-    b = build_tilt_data(model, logs, reaction_ms=250.0)
+    a = build_tilt_data(model, timed)
+    b = build_tilt_data(model, timed, reaction_ms=250.0)
     assert a.n_steps == b.n_steps
 
 
@@ -249,6 +257,19 @@ def _corner_switch(world: World, policy: str, queued: int, rate: float = 0.0):
     raise AssertionError("timeopt never switched")
 
 
+def _corner_switch_silent(world: World):
+    model = UserModel(world, soft_values(world))
+    ep = LiveEpisode(world, 0, Assistant(world, "timeopt", model=model), model, typed_ahead="price")
+    ideal = LiveEpisode(world, 0, Assistant(world, "timeopt", model=model), model)
+    pol = soft_values(world).log_policy[0]
+    for _ in range(200):
+        u = int(np.argmax(pol[ideal.state]))
+        r0, r = ideal.step(u), ep.step(u, timing=KeyTiming(press_ms=1.0))
+        if r0.action == SWITCH:
+            return r0, r
+    raise AssertionError("timeopt never switched")
+
+
 def test_hold_and_price(world: World) -> None:
     ideal, held = _corner_switch(world, "hold", queued=1)
     assert held.action == KEEP
@@ -260,6 +281,9 @@ def test_hold_and_price(world: World) -> None:
     _, unsure = _corner_switch(world, "price", queued=0, rate=0.99)
     assert unsure.action == KEEP
     assert unsure.q[1] > unsure.q[0]
+    # a key whose page said nothing is applied as it comes
+    ideal2, silent = _corner_switch_silent(world)
+    assert silent.action == ideal2.action == SWITCH
     with pytest.raises(ValueError, match="typed_ahead"):
         LiveEpisode(
             world,
@@ -277,7 +301,13 @@ def test_timing_model_checks_its_figures() -> None:
         TimingModel(ahead=5)
     fast = TimingModel(rtt_ms=150).scaled(0.5)
     assert (fast.key_ms, fast.decide_ms, fast.reaction_ms, fast.rtt_ms) == (100, 375, 250, 150)
-    assert PageTiming().draw_ms(World(load_map("maze")), 0, 2, SWITCH) == PAGE.switch_ms
+    w = World(load_map("maze"))
+    assert PageTiming().draw_ms(w, 0, 2, SWITCH) == PAGE.switch_ms  # blocked, then the turn
+    assert PageTiming().draw_ms(w, 0, 0, SWITCH) == max(PAGE.fast_ms, PAGE.switch_ms)
+    after = PageTiming(switch_with_move=False)
+    assert after.switch_starts_ms(w, 0, 0) == PAGE.fast_ms
+    assert after.draw_ms(w, 0, 0, SWITCH) == PAGE.fast_ms + PAGE.switch_ms
+    assert PageTiming().draw_ms(w, 0, 3, SWITCH) == PAGE.rotate_ms + PAGE.switch_ms
     assert MODE_H != MODE_V
 
 
@@ -297,8 +327,8 @@ def test_simulate_with_timing_reports_what_was_seen() -> None:
     assert row["press_interval_median_ms"] > 150
     assert out["meta"]["config"]["timing"]["rtt_ms"] == 150
     assert out["meta"]["config"]["typed_ahead"] == "price"
-    with pytest.raises(ValueError, match="needs a timing model"):
-        SimulationConfig(typed_ahead="hold")
+    with pytest.raises(ValueError, match="typed_ahead must be one of apply, hold, price"):
+        SimulationConfig(typed_ahead="later")
     ideal = SimulationConfig().to_dict()
     assert "timing" not in ideal
     assert "typed_ahead" not in ideal
