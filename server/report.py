@@ -124,7 +124,26 @@ def format_table(result: dict[str, Any]) -> str:
     lines = text_table(cols, rows)
     last = {c: result[c][-1] for c in conditions_in(result)}
     summary = "last round: " + ", ".join(f"{c} {v['user_cost_mean']:.2f}" for c, v in last.items())
+    gain = oracle_gain(last)
+    if gain is not None:
+        summary += (
+            f"\noracle gain: {gain} (the share of the oracle's gain over the better of direct "
+            f"and timeopt that learned takes)"
+        )
     return head + "\n" + "\n".join(lines) + "\n\n" + summary + "\n"
+
+
+def oracle_gain(last: dict[str, Any]) -> str | None:
+    """The share of the oracle's gain over the better of ``direct`` and ``timeopt`` that
+    ``learned`` takes in the rows ``last`` (by condition): ``"93%"``, ``"no gain to
+    take"`` when the oracle does no better, None without an oracle or learned row."""
+    base = [last[c]["user_cost_mean"] for c in ("direct", "timeopt") if c in last]
+    if "oracle" not in last or "learned" not in last or not base:
+        return None
+    room = min(base) - last["oracle"]["user_cost_mean"]
+    if room <= 0:
+        return "no gain to take"
+    return f"{(min(base) - last['learned']['user_cost_mean']) / room:.0%}"
 
 
 def text_table(cols: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
@@ -250,10 +269,7 @@ def markdown_report(results: Sequence[tuple[Path, dict[str, Any]]]) -> str:
                 ratio_d = f"{lc / last['direct']['user_cost_mean']:.3f}"
             if "timeopt" in last:
                 ratio_t = f"{lc / last['timeopt']['user_cost_mean']:.3f}"
-            base = [last[c]["user_cost_mean"] for c in ("direct", "timeopt") if c in last]
-            if "oracle" in last and base:
-                room = min(base) - last["oracle"]["user_cost_mean"]
-                gain = f"{(min(base) - lc) / room:.0%}" if room > 0 else "no gain to take"
+            gain = oracle_gain(last) or ""
         setup = f"H={cfg['horizon']}, k={cfg['features']['memory']}, {cfg['heuristic']}"
         if cfg.get("explore"):
             setup += f", explore {cfg['explore']:g}"

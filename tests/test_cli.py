@@ -261,3 +261,24 @@ def test_simulate_oracle_needs_a_population_with_a_rule(capsys: pytest.CaptureFi
     line = _fail(capsys, ["simulate", *SMALL, "--population", "boltzmann", "--oracle"])
     assert "--oracle: population 'boltzmann' has no switch rule" in line
     assert "switch_response" in line
+
+
+@pytest.mark.parametrize("population", ["modal", "weary", "homing", "contextual"])
+def test_simulate_oracle_prints_the_share_of_the_gain(
+    population: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "r.json"
+    args = ["simulate", "--map", "maze", "--rounds", "2", "--episodes", "6", "--no-progress"]
+    assert main([*args, "--population", population, "--oracle", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    line = next(x for x in printed.splitlines() if x.startswith("oracle gain: "))
+    data = json.loads(out.read_text())
+    last = {c: data[c][-1]["user_cost_mean"] for c in ("direct", "timeopt", "learned", "oracle")}
+    room = min(last["direct"], last["timeopt"]) - last["oracle"]
+    if room > 0:
+        want = f"{(min(last['direct'], last['timeopt']) - last['learned']) / room:.0%}"
+    else:
+        want = "no gain to take"
+    assert line.startswith(f"oracle gain: {want} (")
+    assert main([*args, "--population", population]) == 0
+    assert "oracle gain" not in capsys.readouterr().out  # no oracle, no line
