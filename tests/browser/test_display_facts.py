@@ -54,6 +54,12 @@ conditions = ["timeopt"]
 trials_per_participant = 1
 practice_trials = 0
 completion_code = "SEEN-OK"
+# every key applied as it comes, so that the switch this test types ahead of is made
+# (price would hold it for a worker with no decision history yet)
+typed_ahead = "apply"
+
+[training]
+unseen = "response"
 """
 # Every call of the robot's rotate on the game's canvas: the page's clock, the robot's
 # centre (the transform's translation) and its angle. The page draws the robot once per
