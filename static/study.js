@@ -6,6 +6,7 @@
 // participant was.
 
 import { Game } from "./game.js";
+import { duration, plural } from "./game/words.js";
 
 const page = JSON.parse(document.getElementById("page-data").textContent);
 const launch = page.launch;
@@ -373,10 +374,6 @@ function showCheck(check) {
   show("check");
 }
 
-function plural(n, one, many) {
-  return `${n} ${n === 1 ? one : many}`;
-}
-
 function screenedOut() {
   return message(
     "Thank you for your interest",
@@ -465,10 +462,11 @@ async function idleTimeout() {
   }
   message(
     "Your part in this study has ended",
-    `The game saw no key for ${minutes} minute${minutes === 1 ? "" : "s"}, so the study ` +
-      `ended your session. ${RETURN_IT}: it cannot be submitted.`,
+    `The game saw no key for ${duration(minutes * 60)}, so the study ended your session. ` +
+      `${RETURN_IT}: it cannot be submitted.`,
   );
 }
+
 
 function likertItem(item) {
   const set = document.createElement("fieldset");

@@ -43,8 +43,9 @@ function fmt(x) {
   return Number.isInteger(x) ? String(x) : x.toFixed(1);
 }
 
+/** `1 key`, `12 keys`, `1.5 time units`: a count with its noun (the figure as fmt gives it). */
 function plural(n, word) {
-  return `${n} ${word}${n === 1 ? "" : "s"}`;
+  return `${fmt(n)} ${word}${n === 1 ? "" : "s"}`;
 }
 
 /** The bonus of `[payment]` for a total user cost (server/study/config.py Payment.bonus_usd). */
@@ -400,6 +401,7 @@ export class Game {
 
   /** What the end screen says: the trial's figures (from the next state), the pay rule. */
   showBreak() {
+    this.setAttrs(); // data-end-screen
     const b = this.pause;
     if (!b || !this.opt.onBreak) return;
     const next = this.display.find((item) => item.kind === "state")?.view;
@@ -413,9 +415,11 @@ export class Game {
     const lines = [b.reached ? "Goal reached!" : "This trial is over: it reached its step limit."];
     const ended = next?.ended?.trial === b.trial ? next.ended : null;
     if (ended) {
+      // a cost, not points: fewer keys and less time make it lower, and lower is better
       lines.push(
         `This ${b.practice ? "round" : "trial"}: ${plural(ended.keys, "key")} and ` +
-          `${fmt(ended.time)} time units of moves: ${fmt(ended.cost)} points.`,
+          `${plural(ended.time, "time unit")} of moves, a cost of ${fmt(ended.cost)} ` +
+          "(lower is better).",
       );
     }
     lines.push(...this.payLines(b, next, n));
@@ -438,29 +442,37 @@ export class Game {
     });
   }
 
-  /** The bonus lines of an end screen (none when the study pays no bonus). */
+  /** The bonus lines of an end screen (none when the study pays no bonus): the scored
+   * trials' cost (lower is better) and the rule that turns it into the bonus. */
   payLines(b, next, n) {
     const pay = this.opt.payment;
     if (!pay || !(pay.bonus_cap_usd > 0 && pay.bonus_per_point_usd > 0)) return [];
     if (b.practice) return ["Practice rounds do not count towards your bonus."];
+    const over = n === 1 ? "in the scored trial" : `over all ${n} trials`;
     const rule =
-      `The bonus pays $${pay.bonus_per_point_usd.toFixed(2)} for every point under ` +
-      `${fmt(pay.reference_cost)} over all ${n} trials, up to $${pay.bonus_cap_usd.toFixed(2)}.`;
+      `The bonus pays $${pay.bonus_per_point_usd.toFixed(2)} for every unit by which your ` +
+      `cost ${over} stays below ${fmt(pay.reference_cost)}, up to ` +
+      `$${pay.bonus_cap_usd.toFixed(2)}.`;
     const total = next?.scored_cost;
     if (typeof total !== "number") return [rule];
     if (next.finished) {
       return [
-        `All ${n} trials: ${fmt(total)} points. Your bonus: ` +
+        `Your cost ${over}: ${fmt(total)}. Your bonus: ` +
           `$${bonusUsd(pay, total).toFixed(2)}, paid once your work is approved.`,
       ];
     }
-    return [`Scored trials so far: ${fmt(total)} points. ${rule}`];
+    const done = b.trial - (this.opt.practiceTrials ?? 0) + 1;
+    return [`Your cost so far, after ${done} of ${n} trials: ${fmt(total)}. ${rule}`];
+  }
+
+  /** The end screen takes Enter: its second is over and the next trial (or the end) is here. */
+  canProceed() {
+    return Boolean(this.pause?.ready) && this.display.some((item) => item.kind === "state");
   }
 
   /** Enter or the end screen's button: the next trial (or the end) shows. */
   proceed() {
-    if (!this.pause || !this.pause.ready) return;
-    if (!this.display.some((item) => item.kind === "state")) return;
+    if (!this.canProceed()) return;
     this.pause = null;
     clearTimeout(this.timers.hold);
     this.lastInputAt = now();
@@ -486,6 +498,7 @@ export class Game {
         this.idlePrompt = true;
         this.logEvent("idle", { phase: "prompt", idle_s: Math.round(quiet / 1000) });
         if (this.opt.onIdle) this.opt.onIdle(true);
+        this.setAttrs();
       }
       if (this.idlePrompt && idle.timeoutMinutes > 0 && quiet >= idle.timeoutMinutes * 60000) {
         this.logEvent("idle", { phase: "timeout", idle_s: Math.round(quiet / 1000) });
@@ -510,6 +523,7 @@ export class Game {
     this.idlePrompt = false;
     this.logEvent("idle", { phase: "back", idle_s: Math.round(quiet / 1000) });
     if (this.opt.onIdle) this.opt.onIdle(false);
+    this.setAttrs();
     return true;
   }
 
@@ -552,6 +566,10 @@ export class Game {
     d.phase = this.phase;
     d.ready = this.ready() ? "1" : "0";
     d.steps = String(this.stepsShown);
+    // what lies over the grid: a trial's end screen (`waiting`: Enter does not go on
+    // yet; `ready`: it does) and "are you still there?" (docs/game.md)
+    d.endScreen = this.pause ? (this.canProceed() ? "ready" : "waiting") : "none";
+    d.idle = this.idlePrompt ? "1" : "0";
     const s = this.view;
     if (s) {
       d.episode = String(s.episode);

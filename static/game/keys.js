@@ -26,6 +26,8 @@ export class KeyQueue {
    * @param {() => number} o.now              monotonic ms
    * @param {() => number} [o.wallMs]         wall-clock ms for client_ms
    * @param {() => boolean} o.linked          a socket has its state: keys may go out
+   * @param {() => boolean} [o.held]          "Connection problem" shows (the link is
+   *   `suspect`): a fresh key waits (queued, `offline`) until the server answers again
    * @param {string|null} [o.episode]         the episode this page played before a reload
    * @param {number} [o.lastAck]              its last acknowledged seq
    * @param {number} [o.minKeyIntervalMs]     the server's min_key_interval_ms, if known
@@ -35,6 +37,7 @@ export class KeyQueue {
     this.now = o.now;
     this.wallMs = o.wallMs ?? o.now;
     this.linked = o.linked;
+    this.held = o.held ?? (() => false);
     const interval = Number.isFinite(o.minKeyIntervalMs) ? o.minKeyIntervalMs : 0;
     this.keyGapMs = Math.max(KEY_GAP_MS, interval + 10);
     this.tooFastResendMs = Math.max(TOO_FAST_RESEND_MS, 2 * interval);
@@ -183,15 +186,17 @@ export class KeyQueue {
 
   /**
    * [outcome, reason] of a fresh keydown now (docs/data.md, `keydown`): `sent`, `queued`
-   * (`moving`, or `offline` when the link is down or `suspect`) or `ignored`.
+   * (`moving`, or `offline` when the link is down or "Connection problem" shows) or
+   * `ignored`. While the problem shows every fresh key waits, the first one too, even if
+   * the socket is still open: the page does not put a key into a link it believes dead.
    */
-  decide(repeat, suspect = false) {
+  decide(repeat) {
     if (this.view === null) return ["ignored", "not_started"];
     if (this.view.done) return ["ignored", "trial_over"];
     if (!this.busy() && this.queue.length === 0) return ["sent", null];
     if (repeat) return ["ignored", "repeat"]; // holding a key never piles up moves
     if (this.queue.length >= MAX_QUEUED_KEYS) return ["ignored", "queue_full"];
-    const offline = !this.linked() || suspect || this.resync;
+    const offline = !this.linked() || this.held() || this.resync;
     return ["queued", offline ? "offline" : "moving"];
   }
 
@@ -201,10 +206,11 @@ export class KeyQueue {
     else if (outcome === "sent") this.pressNow(key, press);
   }
 
-  /** A fresh key cannot go out now: not linked, a key in flight, or the page is busy. */
+  /** A fresh key cannot go out now: not linked (or held), a key in flight, or the page is busy. */
   busy() {
     return (
       !this.linked() ||
+      this.held() ||
       this.resync ||
       this.view === null ||
       this.view.done ||

@@ -60,6 +60,7 @@ export class GameProtocol {
       now: o.now,
       wallMs: this.wallMs,
       linked: () => this.connection.phase === "synced",
+      held: () => this.connection.suspect,
       episode: o.episode,
       lastAck: o.lastAck,
       minKeyIntervalMs: o.minKeyIntervalMs,
@@ -136,7 +137,9 @@ export class GameProtocol {
 
   /** A text frame from the server. */
   received(text) {
+    const held = this.connection.suspect;
     if (!this.connection.heard()) return;
+    if (held && !this.connection.suspect) this.keys.pump(); // the server answers again
     let msg;
     try {
       msg = JSON.parse(text);
@@ -341,7 +344,7 @@ export class GameProtocol {
   decide(repeat, block) {
     if (block) return ["ignored", block];
     if (this.connection.phase === "stopped" || this.connection.finished) return ["ignored", "stopped"];
-    return this.keys.decide(repeat, this.connection.suspect);
+    return this.keys.decide(repeat);
   }
 
   /** `ready`: a key pressed now would be sent at once. */

@@ -136,6 +136,17 @@ def controls_check_lets_a_second_try_pass(page: Any, server: dict[str, Any], wor
     )
     assert wrong == ["space"]
     assert "(not right: try again)" in page.inner_text("fieldset[data-question='space'] legend")
+    # "Read the instructions again" costs no try: the instructions, then the check afresh
+    page.click("#check-form button[type='button']")
+    page.wait_for_selector("#screen-instructions:not([hidden])")
+    page.click("#start-button")
+    page.wait_for_selector("#screen-check:not([hidden])")
+    assert page.inner_text("#check-error") == "You have 1 try."
+    fresh = page.evaluate(
+        "() => [document.querySelectorAll('#check-form input:checked').length,"
+        " document.querySelectorAll('#check-form fieldset.wrong').length]"
+    )
+    assert fresh == [0, 0]
     _answer(page, RIGHT)
     page.wait_for_selector("#screen-game:not([hidden])")
     page.wait_for_function(READY_OR_SURVEY)
@@ -185,14 +196,18 @@ def idle_prompt_and_timeout_behave_as_configured(
     _answer(page, RIGHT)
     page.wait_for_function(READY_OR_SURVEY)
     assert not page.evaluate(_shown("#idle-prompt"))
+    assert _game(page)["idle"] == "0"
     _within(page, _shown("#idle-prompt"), 5)  # after 3 s
+    assert _game(page)["idle"] == "1"  # the documented signal (docs/game.md)
     page.keyboard.press("ArrowRight")  # answers the prompt: not a move
     _within(page, f"() => !({_shown('#idle-prompt')})()", 2)
+    assert _game(page)["idle"] == "0"
     assert _game(page)["steps"] == "0"
     # no key again: the prompt, then the end of the part 6 s after the last key
     _within(page, _shown("#screen-message"), 12)
     assert page.inner_text("#message-title") == "Your part in this study has ended"
-    assert "saw no key for 0.1 minute" in page.inner_text("#message-text")
+    # idle_timeout_minutes = 0.1: said in seconds, not as a fraction of a minute
+    assert "saw no key for 6 seconds, so" in page.inner_text("#message-text")
     db = server["db"]
     status = _rows(db, "SELECT status FROM participant WHERE upper(worker_id) = upper(?)", worker)
     assert status == [("abandoned",)]

@@ -312,21 +312,56 @@ test("a trial's end screen: its figures from the next state, the bonus rule, Ent
   let shown = g.out.breaks.at(-1);
   assert.equal(shown.title, "Trial 1 of 2 done");
   assert.equal(shown.ready, false, "no next state yet, and the pause is not over");
+  assert.equal(g.root.dataset.endScreen, "waiting");
   const ended = { trial: 1, practice: false, reached: true, keys: 12, time: 16, cost: 28 };
   ws.recv({ type: "ack", episode: "E1", seq: 0 });
   ws.recv(state("E2", 0, { trial: 2, practice: false, trials: 3, ended, scored_cost: 28 }));
   shown = g.out.breaks.at(-1);
-  assert.ok(shown.lines.includes("This trial: 12 keys and 16 time units of moves: 28 points."));
-  assert.ok(shown.lines.some((l) => l.startsWith("Scored trials so far: 28 points.")));
-  assert.ok(shown.lines.some((l) => l.includes("$0.01 for every point under 180 over all 2 trials")));
+  assert.ok(
+    shown.lines.includes("This trial: 12 keys and 16 time units of moves, a cost of 28 (lower is better)."),
+    shown.lines,
+  );
+  assert.ok(shown.lines.some((l) => l.startsWith("Your cost so far, after 1 of 2 trials: 28. ")));
+  assert.ok(
+    shown.lines.some((l) =>
+      l.endsWith("$0.01 for every unit by which your cost over all 2 trials stays below 180, up to $1.00."),
+    ),
+  );
+  assert.ok(!shown.lines.some((l) => /point/.test(l)), "a cost is not called points");
   assert.ok(shown.lines.includes("Next: trial 2 of 2."));
+  assert.equal(g.root.dataset.endScreen, "waiting", "its second is not over");
   advance(1000);
   assert.equal(g.out.breaks.at(-1).ready, true);
   assert.equal(g.out.breaks.at(-1).hint, "Press Enter or click the button to go on.");
+  assert.equal(g.root.dataset.endScreen, "ready");
   g.game.proceed(); // the button
   assert.equal(g.out.breaks.at(-1), null);
+  assert.equal(g.root.dataset.endScreen, "none");
   assert.equal(g.root.dataset.episode, "E2");
   assert.equal(g.root.dataset.phase, "playing");
+});
+
+test("a one-trial study's last end screen counts one trial, in the singular, as a cost", () => {
+  const g = makeGame(store); // one practice round, then the one scored trial
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1", 0, { trial: 1, practice: false, trials: 2 }));
+  g.press("ArrowRight");
+  ws.recv(step("E1", 0, { done: true, reached: true }));
+  ws.recv({ type: "ack", episode: "E1", seq: 0 });
+  const ended = { trial: 1, practice: false, reached: true, keys: 1, time: 1, cost: 2 };
+  ws.recv({ type: "state", finished: true, trials: 2, acked: -1, ended, scored_cost: 2 });
+  advance(1300);
+  const shown = g.out.breaks.at(-1);
+  assert.equal(shown.title, "Trial 1 of 1 done");
+  assert.deepEqual(shown.lines, [
+    "Goal reached!",
+    "This trial: 1 key and 1 time unit of moves, a cost of 2 (lower is better).",
+    "Your cost in the scored trial: 2. Your bonus: $1.00, paid once your work is approved.",
+    "All trials done. A few questions follow.",
+  ]);
+  assert.equal(shown.button, "Continue to the questions");
 });
 
 test("four taps 70 ms apart: four keydowns logged, four moves", () => {
@@ -401,10 +436,13 @@ test("are you still there: a prompt after the study's seconds, a key answers it,
   };
   wait(29_000);
   assert.deepEqual(g.out.idle, []);
+  assert.equal(g.root.dataset.idle, "0");
   wait(1500);
   assert.deepEqual(g.out.idle, [true]);
+  assert.equal(g.root.dataset.idle, "1", "the documented signal that the prompt shows");
   g.press("ArrowRight"); // answers the prompt: logged as paused, not sent
   assert.deepEqual(g.out.idle, [true, false]);
+  assert.equal(g.root.dataset.idle, "0");
   assert.equal(ws.of("key").length, 0);
   const events = ws.of("event").map((e) => [e.kind, e.data.phase]);
   assert.deepEqual(events, [["idle", "prompt"], ["idle", "back"]]);

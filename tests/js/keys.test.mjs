@@ -16,12 +16,13 @@ function state(episode, t = 0, extra = {}) {
 function harness(options = {}) {
   const clock = { t: 100 };
   const sent = [];
-  const line = { up: options.linked ?? true };
+  const line = { up: options.linked ?? true, problem: false };
   const keys = new KeyQueue({
     send: (frame) => sent.push(frame),
     now: () => clock.t,
     wallMs: () => 9000 + clock.t,
     linked: () => line.up,
+    held: () => line.problem,
     episode: options.episode,
     lastAck: options.lastAck,
     minKeyIntervalMs: options.minKeyIntervalMs,
@@ -146,9 +147,34 @@ test("the key policy: one in flight, MAX_QUEUED_KEYS waiting, repeats never wait
   assert.deepEqual(h.keys.decide(false), ["ignored", "queue_full"]);
   assert.deepEqual(h.keys.decide(true), ["ignored", "repeat"]);
   h.keys.queue = [];
-  assert.deepEqual(h.keys.decide(false, true), ["queued", "offline"], "the link is suspect");
+  h.line.problem = true;
+  assert.deepEqual(h.keys.decide(false), ["queued", "offline"], "the link is suspect");
+  h.line.problem = false;
   h.line.up = false;
   assert.deepEqual(h.keys.decide(false), ["queued", "offline"]);
+});
+
+test("while Connection problem shows, the first key waits like the next ones, until it clears", () => {
+  const h = harness();
+  h.keys.onState(state("E1", 0));
+  h.line.problem = true; // the socket is open, nothing is in flight: only the banner shows
+  assert.equal(h.keys.ready(), false);
+  const outcomes = [];
+  for (const key of ["left", "right", "left"]) {
+    const [outcome, reason] = h.keys.decide(false);
+    outcomes.push([outcome, reason]);
+    h.keys.take(outcome, key);
+  }
+  assert.deepEqual(outcomes, [
+    ["queued", "offline"],
+    ["queued", "offline"],
+    ["queued", "offline"],
+  ]);
+  h.keys.pump();
+  assert.deepEqual(h.sent, [], "nothing goes into a link the page believes dead");
+  h.line.problem = false; // a frame came: the banner clears
+  h.keys.pump();
+  assert.deepEqual(h.sent.map((f) => f.key), ["left"], "then one at a time, in order");
 });
 
 test("pump() sends the waiting key once nothing is in flight and the page is not busy", () => {

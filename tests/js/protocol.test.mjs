@@ -621,13 +621,37 @@ test("frames after `suspect` bring `connected` back, and the keys kept go on", (
   assert.equal(h.of("key").length, 1);
 });
 
+test("while Connection problem shows, every key waits (queued, offline), the first one too", () => {
+  const h = harness();
+  h.connect();
+  h.advance(SUSPECT_MS); // the first ping is not answered: the banner, the socket still open
+  assert.equal(h.hooked("link").at(-1)[1].phase, "suspect");
+  assert.equal(h.p.ready(), false);
+  assert.deepEqual(["right", "left", "right"].map((k) => h.p.press(k)), ["queued", "queued", "queued"]);
+  assert.equal(h.of("key").length, 0, "no key goes into a link believed dead");
+  // the answer comes after all: the banner clears and the keys go, one at a time
+  h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+  assert.equal(h.hooked("link").at(-1)[1].phase, "connected");
+  assert.deepEqual(h.of("key").map((k) => [k.seq, k.key, k.press]), [[0, "right", 0]]);
+  h.recv(step("E1", 0));
+  assert.deepEqual(h.of("key").map((k) => k.press), [0, 1]);
+  h.advance(1000); // the input log's batch
+  const logged = h.of("inputs").flatMap((f) => f.keys.map((k) => [k.outcome, k.reason]));
+  assert.deepEqual(logged, [
+    ["queued", "offline"],
+    ["queued", "offline"],
+    ["queued", "offline"],
+  ]);
+});
+
 test("`offline` shows the problem at once; `online` replaces a silent socket and skips the wait", () => {
   const h = harness();
   h.connect();
   h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
   h.p.offline();
   assert.equal(h.hooked("link").at(-1)[1].phase, "suspect");
-  h.p.press("right"); // kept: it goes out now and again after the next state
+  assert.equal(h.p.press("right"), "queued", "kept: it waits for the next state");
+  assert.equal(h.of("key").length, 0);
   h.p.online(); // nothing came since going offline: this socket is not trusted
   assert.equal(h.hooked("close").length, 1);
   assert.equal(h.hooked("open").length, 2, "the reconnect went at once, not after its backoff");
@@ -752,6 +776,7 @@ test("a reconnect whose state is ahead of the page (steps lost) jumps to it", ()
   assert.deepEqual(h.p.pending, []);
   h.advance(1000);
   assert.deepEqual(h.of("key", from), []);
+  h.recv({ type: "pong", nonce: h.of("ping", from)[0].nonce }); // (else: Connection problem)
   assert.equal(h.p.press("right"), "sent");
   assert.equal(h.of("key", from)[0].seq, 1);
 });
