@@ -78,6 +78,12 @@ def equalities(src: dict[str, str] | None = None) -> list[tuple[str, float, floa
             n("inputlog.js", "LOG_MAX_N"),
             protocol.MAX_KEYDOWNS,
         ),
+        # a page stays below what the server's next page starts from (the input log)
+        (
+            "inputlog.js PRESS_RESERVE = PRESS_RESERVE",
+            n("inputlog.js", "PRESS_RESERVE"),
+            protocol.PRESS_RESERVE,
+        ),
         # at the default interval (the page is told another one: keys.js follows it)
         (
             "keys.js KEY_GAP_MS = min_key_interval_ms + 10",

@@ -84,7 +84,13 @@ NEVER_EXPORTED_COLUMNS = {
         "no analytic use",
         "resume_hash": "a hash of the key that lets the participant's browser join again: "
         "a credential with no analytic use",
-    }
+    },
+    "episode": {
+        "press_base": "the keydown number handed to the page playing the episode: server "
+        "state (the keydown rows hold the numbers themselves)",
+        "press_page": "the random id of the page playing the episode: server state with "
+        "no analytic use",
+    },
 }
 # Ids that name the worker on the platform (MTurk, Prolific): pseudonymised by default.
 PSEUDONYMISED_COLUMNS = {

@@ -1,4 +1,5 @@
-"""The participant's HTTP API: join, consent, answer the survey, submit.
+"""The participant's HTTP API: join, consent, answer the survey, submit (and the input
+log of a page whose game socket is gone).
 
 The pages call it from the browser and the headless bots call it over HTTP; the game
 itself runs over the websocket (ws.py). Routes parse, call one service function in one
@@ -19,7 +20,9 @@ from server.study import attention, identity
 from server.study.claims import notify_claim
 from server.study.comprehension import QUESTIONS, Question
 from server.study.config import StudyConfig, SurveyItem
-from server.study.models.study import Participant
+from server.study.models.study import Episode, Participant
+from server.study.play import keydown_rows
+from server.study.protocol import Inputs, Logged
 from server.study.repository import Repository
 from server.study.service import (
     AllocationError,
@@ -293,6 +296,28 @@ def abandon(
             raise HTTPException(409, str(exc)) from exc
         notify_claim(session, participant.id)  # its game socket stores nothing more
         return Status(participant=participant.id, status=participant.status)
+
+
+class InputsRequest(Inputs):
+    """The game socket's ``inputs`` frame, its ``type`` optional: keydowns of a page whose
+    game stopped (docs/protocol.md, "The input log")."""
+
+    type: Literal["inputs"] = "inputs"
+
+
+@router.post("/inputs", responses={**_401, 404: {"description": "not this participant's episode"}})
+def inputs(body: InputsRequest, request: Request, authorization: AuthHeader = "") -> Logged:
+    """Store keydowns of the input log sent over HTTP: a page whose game stopped (another
+    tab took over, the part ended) has no socket, and still logs the keys pressed on it.
+    Answered like the socket's ``inputs``, by its ``logged``; a keydown stored already
+    is kept as it was."""
+    with transaction(request) as session:
+        participant = authorized(session, request, authorization)
+        episode = session.get(Episode, body.episode)
+        if episode is None or episode.participant_id != participant.id:
+            raise HTTPException(404, f"episode {body.episode!r} is not one of this participant's")
+        Repository(session).insert_keydowns(keydown_rows(body))
+    return Logged(episode=body.episode, first=body.first, last=body.first + len(body.keys) - 1)
 
 
 def _check_answers(

@@ -63,6 +63,7 @@ class Conn:
     opening: Opening | None = None  # the next trial, stored with the key that ends this one
     last_key_at: float = -1e9
     presses: int = 0  # the next keydown number of the episode known here (input log)
+    page: str | None = None  # the hello's page id (its episodes' press_page)
     known: set[str] = field(default_factory=set)  # episodes of the participant seen here
     ended: TrialEnd | None = None  # the trial whose last key was applied last
     scored_cost: float = 0.0  # the user cost of the participant's ended scored trials

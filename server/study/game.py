@@ -53,6 +53,7 @@ from server.study.models.study import Episode, Event, Participant
 from server.study.play import (
     EngineCache,
     episode_totals,
+    keydown_rows,
     new_episode,
     rebuild,
     served_version,
@@ -78,7 +79,7 @@ from server.study.protocol import (
     step_text,
 )
 from server.study.repository import Repository
-from server.study.resume import Records, resume, upcoming_trials
+from server.study.resume import Records, hand_presses, resume, upcoming_trials
 from server.study.service import BadTransition, TrialSpec, advance
 from server.study.writer import (
     Failed,
@@ -231,7 +232,8 @@ class Game:
             )
             upcoming = upcoming_trials(s, self.cache, participant, episode)
             conn.ended, conn.scored_cost = None, repo.scored_cost(participant.id)
-            presses = repo.next_press(episode.id) if episode is not None else 0
+            conn.page = frame.page
+            presses = hand_presses(s, episode, frame.page) if episode is not None else 0
             if participant.status == "abandoned":  # excluded by the refresh policy
                 conn.closed = True
             frames += notes
@@ -435,6 +437,7 @@ class Game:
         if mv is None:
             return None  # a version this process has not read yet: read it once
         episode = new_episode(self.study, conn.participant_id, spec, self.cache, version)
+        episode.press_page = conn.page or conn.socket_id  # this page plays it, from 0
         return Opening(episode, self.cache.live(episode, mv))
 
     def old_key(self, conn: Conn, frame: KeyFrame) -> list[Outgoing]:
@@ -505,7 +508,9 @@ class Game:
                 s, self.study, self.cache, participant, reload=False
             )
             upcoming = upcoming_trials(s, self.cache, participant, episode)
+            presses = hand_presses(s, episode, conn.page) if episode is not None else 0
         self._begin(conn, episode, live, records, upcoming)
+        conn.presses = max(conn.presses, presses)
         return [*notes, self.state(conn)]
 
     def resync(self, conn: Conn) -> list[Outgoing]:
@@ -577,18 +582,7 @@ class Game:
         last = frame.first + len(frame.keys) - 1
         if frame.episode == conn.episode_id and last >= conn.presses:
             conn.presses = last + 1
-        rows: list[dict[str, object]] = [
-            {
-                "episode_id": frame.episode,
-                "n": frame.first + i,
-                "key": KEYS_INDEX[k.key],
-                "repeat": k.repeat,
-                "outcome": k.outcome,
-                "reason": k.reason,
-                "client_time_ms": k.client_ms,
-            }
-            for i, k in enumerate(frame.keys)
-        ]
+        rows = keydown_rows(frame)
         self.writer.submit(PendingKeydowns(conn, frame.episode, frame.first, last, rows))
 
     def log(

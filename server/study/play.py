@@ -19,6 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.engine import (
+    INPUT_NAMES,
     Assistant,
     FeatureSet,
     LiveEpisode,
@@ -34,6 +35,7 @@ from server.study.config import StudyConfig
 from server.study.models.base import new_id, utcnow
 from server.study.models.study import Episode, Participant
 from server.study.models.training import ModelVersion
+from server.study.protocol import Inputs
 from server.study.repository import Repository
 from server.study.service import TrialSpec, trial_plan
 
@@ -311,6 +313,23 @@ def step_row(
         "client_time_ms": client_ms,
         "press": press,
     } | ({} if received_at is None else {"received_at": received_at})
+
+
+def keydown_rows(frame: Inputs) -> list[dict[str, Any]]:
+    """The ``keydown`` rows of an ``inputs`` frame (or ``POST /api/inputs`` body), every
+    column but ``id`` and ``received_at``: the one place a keydown row is shaped."""
+    return [
+        {
+            "episode_id": frame.episode,
+            "n": frame.first + i,
+            "key": INPUT_NAMES.index(k.key),
+            "repeat": k.repeat,
+            "outcome": k.outcome,
+            "reason": k.reason,
+            "client_time_ms": k.client_ms,
+        }
+        for i, k in enumerate(frame.keys)
+    ]
 
 
 def close_episode(session: Session, episode: Episode, outcome: str) -> Episode:

@@ -36,6 +36,7 @@ __all__ = [
     "KEYS",
     "MAX_DEPTH",
     "MAX_INT",
+    "PRESS_RESERVE",
     "Ack",
     "ClientFrame",
     "Close",
@@ -84,6 +85,12 @@ MAX_TOKEN = 512  # characters of a session token
 MAX_CLIENT_MS = 1e15  # |client_ms|: Date.now() is about 1.8e12
 MAX_INPUTS = 32  # keydowns in one ``inputs`` frame (32 of the longest: 3.3 kB)
 MAX_KEYDOWNS = 100_000  # keydowns of one episode's input log (n from 0 to this - 1)
+# A page numbers no keydown this far past what the server has confirmed to it (its
+# state's ``presses``, a ``logged``); a page that takes an episode over from another
+# starts this far past every number handed out or stored, so that what the other page
+# still logs (a keydown it had not sent, a key pressed once it stopped) never collides
+# (docs/protocol.md, "The input log"; static/game/inputlog.js PRESS_RESERVE)
+PRESS_RESERVE = 1000
 # What the page did with a keydown, and why (docs/game.md, "Every keydown")
 KEYDOWN_OUTCOMES = ("sent", "queued", "ignored")
 KeydownOutcome = Literal["sent", "queued", "ignored"]
@@ -188,6 +195,9 @@ class Hello(_Frame):
     last_ack: int = Field(default=-1, ge=-1, le=MAX_SEQ)
     episode: EpisodeId | None = None
     reload: bool = False
+    # an id the page made when it loaded (random): tells the same page's reconnect from
+    # another page (a second tab, a reload) taking the game over (``presses``)
+    page: Annotated[str, Field(min_length=1, max_length=MAX_ID)] | None = None
 
 
 class KeyFrame(_Frame):

@@ -292,6 +292,24 @@ class Repository:
         values = [self.session.scalar(logged), self.session.scalar(pressed)]
         return max([-1] + [int(v) for v in values if v is not None]) + 1
 
+    def hand_presses(self, episode_id: str, base: int, page: str) -> None:
+        """Record that the page ``page`` plays the episode from keydown number ``base``."""
+        query = sa.update(Episode).where(Episode.id == episode_id)
+        self.session.execute(query.values(press_base=base, press_page=page))
+
+    def insert_keydowns(self, rows: Sequence[Mapping[str, Any]]) -> None:
+        """Store keydowns of the input log; one stored already (same episode and ``n``) is
+        kept as it was."""
+        if not rows:
+            return
+        now = utcnow()
+        query = (
+            self._insert(Keydown)
+            .values([{**row, "received_at": now} for row in rows])
+            .on_conflict_do_nothing(index_elements=["episode_id", "n"])
+        )
+        self.session.execute(query)
+
     def scored_cost(self, participant_id: str) -> float:
         """The user cost of the participant's ended scored trials (the bonus counts it;
         a restarted or abandoned attempt is not counted)."""

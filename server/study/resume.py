@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from server.engine import LiveEpisode, StepRecord
 from server.study.config import StudyConfig
+from server.study.models.base import new_id
 from server.study.models.study import Episode, Event, Participant
 from server.study.play import (
     EngineCache,
@@ -24,11 +25,11 @@ from server.study.play import (
     rebuild,
     restart_episode,
 )
-from server.study.protocol import ErrorCode, ErrorFrame, Outgoing
+from server.study.protocol import MAX_KEYDOWNS, PRESS_RESERVE, ErrorCode, ErrorFrame, Outgoing
 from server.study.repository import Repository
 from server.study.service import TrialSpec, advance
 
-__all__ = ["Records", "apply_refresh_policy", "resume", "upcoming_trials"]
+__all__ = ["Records", "apply_refresh_policy", "hand_presses", "resume", "upcoming_trials"]
 
 Records = dict[int, StepRecord]  # seq -> the engine's record of an applied key
 
@@ -81,6 +82,31 @@ def resume(
             continue
         s.expunge(episode)  # readable after the unit of work, never reloaded
         return episode, live, records, notes
+
+
+def hand_presses(s: Session, episode: Episode, page: str | None) -> int:
+    """The ``presses`` of the state that gives ``episode`` to the page ``page`` (its
+    keydown numbers start there), recorded on the episode (inside the caller's unit of
+    work, which holds the participant's lock).
+
+    The server is the authority on keydown numbers. Every page numbers its keydowns from
+    its state's ``presses`` and never more than :data:`PRESS_RESERVE` past what the
+    server confirmed to it (that ``presses``, a ``logged``): so every number another page
+    may still log is below the larger of the stored numbers and the ``presses`` last
+    handed out, plus the reserve. The same page again (a reconnect) goes on from there;
+    any other page (a second tab taking over, a reload: a new page id) starts that far
+    past it, above whatever the page before it may still log. A page without an id is
+    never the same page again.
+    """
+    repo = Repository(s)
+    base = max(repo.next_press(episode.id), episode.press_base)
+    if episode.press_page is not None and (page is None or page != episode.press_page):
+        base += PRESS_RESERVE
+    base = min(base, MAX_KEYDOWNS)  # the log is full: the page logs no more
+    owner = page if page is not None else new_id()
+    repo.hand_presses(episode.id, base, owner)
+    episode.press_base, episode.press_page = base, owner
+    return base
 
 
 def upcoming_trials(

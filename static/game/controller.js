@@ -38,6 +38,12 @@ function now() {
   return performance.now();
 }
 
+/** This page's own id (random, made once per page load): every hello carries it. */
+function newPageId() {
+  const bytes = crypto.getRandomValues(new Uint8Array(12));
+  return Array.from(bytes, (b) => b.toString(16).padStart(2, "0")).join("");
+}
+
 /** A figure as the end screens show it: whole, or with one decimal. */
 function fmt(x) {
   return Number.isInteger(x) ? String(x) : x.toFixed(1);
@@ -83,7 +89,8 @@ export class Game {
     this.canvas = options.canvas;
     this.ctx = this.canvas.getContext("2d");
     this.ws = null;
-    this.stopped = false;
+    this.stopped = false; // the game stopped: no socket, no drawing
+    this.logging = true; // game keys are still logged (until stop(): finished, or the part ended)
     this.phase = "connecting";
     this.link = "connecting"; // the protocol's last reported phase
 
@@ -115,6 +122,8 @@ export class Game {
       minKeyIntervalMs: options.minKeyIntervalMs,
       log: this.loadLog(),
       reload: true, // a new Game is a (re)loaded page
+      page: newPageId(),
+      post: (frame) => this.postLog(frame),
       hooks: {
         open: () => this.openSocket(),
         close: (code) => this.closeSocket(code),
@@ -156,16 +165,30 @@ export class Game {
     requestAnimationFrame(this.draw);
   }
 
+  /** The game is over on this page (finished, or the part ended): nothing more, not
+   * even the input log. */
   stop() {
-    if (this.stopped) return;
-    this.stopped = true;
+    this.halt();
+    if (!this.logging) return;
+    this.logging = false;
     window.removeEventListener("keydown", this.onKeyDown);
-    window.removeEventListener("online", this.onOnline);
-    window.removeEventListener("offline", this.onOffline);
     window.removeEventListener("pagehide", this.onPageHide);
     clearTimeout(this.timers.wake);
+  }
+
+  /** The game stops (and its socket), but the game keys pressed on this page are still
+   * logged, `stopped`, and sent over HTTP (another tab took over: fatal()). */
+  halt() {
+    if (this.stopped) return;
+    this.stopped = true;
+    window.removeEventListener("online", this.onOnline);
+    window.removeEventListener("offline", this.onOffline);
     clearTimeout(this.timers.countdown);
     clearTimeout(this.timers.idle);
+    if (this.idlePrompt) {
+      this.idlePrompt = false;
+      if (this.opt.onIdle) this.opt.onIdle(false);
+    }
     this.proto.stop();
     this.closeSocket(1000);
   }
@@ -178,8 +201,22 @@ export class Game {
   fatal(message) {
     this.setPhase("stopped");
     this.status(message);
-    this.stop();
+    this.halt();
+    this.proto.flushLog(true); // what the page still holds goes over HTTP at once
     if (this.opt.onFatal) this.opt.onFatal(message);
+  }
+
+  /** `POST /api/inputs`: an `inputs` frame once the socket is gone; resolves to its
+   * `logged`, rejects with the HTTP status (protocol.js decides what to do). */
+  async postLog(frame) {
+    const response = await fetch("/api/inputs", {
+      method: "POST",
+      headers: { "Content-Type": "application/json", Authorization: `Bearer ${this.opt.token}` },
+      body: JSON.stringify(frame),
+      keepalive: true, // also while the tab closes
+    });
+    if (!response.ok) throw Object.assign(new Error(`HTTP ${response.status}`), { status: response.status });
+    return response.json();
   }
 
   // --- the socket --------------------------------------------------------------------
@@ -228,7 +265,7 @@ export class Game {
   wake(at) {
     clearTimeout(this.timers.wake);
     this.timers.wake = null;
-    if (at !== null && !this.stopped) {
+    if (at !== null && this.logging) {
       this.timers.wake = setTimeout(() => this.proto.tick(), Math.max(0, at - now()));
     }
     this.setAttrs();
@@ -532,7 +569,7 @@ export class Game {
   onKeyDown(ev) {
     if (ev.altKey || ev.ctrlKey || ev.metaKey) return; // the browser's
     const wasAway = this.back();
-    if (ev.key === "Enter" && this.pause) {
+    if (ev.key === "Enter" && this.pause && !this.stopped) {
       ev.preventDefault();
       if (!wasAway) this.proceed();
       return;
@@ -542,9 +579,9 @@ export class Game {
     ev.preventDefault(); // the arrows and space must not scroll the page
     // every game key is logged: what the page did with it, and why (docs/data.md)
     let block = null;
-    if (wasAway) block = "paused"; // it answered "are you still there?"
+    if (this.stopped) block = "stopped"; // the page shows why the game stopped
+    else if (wasAway) block = "paused"; // it answered "are you still there?"
     else if (this.pause || this.view?.done || this.phase === "between") block = "trial_over";
-    else if (this.phase === "stopped" || this.phase === "finished") block = "stopped";
     else if (!this.view) block = "not_started";
     this.proto.keydown(name, { repeat: ev.repeat, block, episode: this.view?.episode ?? null });
   }

@@ -10,6 +10,11 @@ export const LOG_KEPT = 2000; // unacknowledged keydowns kept (the oldest go bey
 export const LOG_EPISODES = 8; // episodes whose keydown count is remembered
 export const LOG_MAX_N = 100000; // an episode's log holds keydowns 0 to this - 1 (the server's)
 export const MAX_EARLY = 50; // keydowns kept from before the first episode is known
+// No keydown is numbered this far past what the server confirmed (a state's `presses`
+// after a hello, a `logged`): a page that takes the episode over starts this far past
+// it, so what this page still logs can never share a number with the other's
+// (docs/protocol.md, "The input log"; the server's PRESS_RESERVE)
+export const PRESS_RESERVE = 1000;
 
 export class InputLog {
   /**
@@ -34,13 +39,29 @@ export class InputLog {
       ? saved.entries.filter((e) => e && typeof e.episode === "string").map((e) => ({ ...e, sentAt: null }))
       : [];
     this.counts = new Map(Object.entries(saved.counts ?? {}).filter(([, v]) => Number.isInteger(v)));
+    this.known = new Map(); // episode -> the next number the server has confirmed
+    this.full = new Set(); // episodes whose reserve ran out (said once)
     this.early = [];
     this.dueAt = this.entries.length ? 0 : null; // when flush() has something to send
   }
 
-  /** Start `episode`'s keydown numbers at `from` at least (the state's `presses`). */
-  countFrom(episode, from) {
+  /**
+   * Start `episode`'s keydown numbers at `from` at least (the state's `presses`).
+   * `confirmed`: the server stored that `from` (the state after a hello, or a new
+   * trial's), so numbers up to PRESS_RESERVE past it are this page's; a state after a
+   * failed write counts what the server received, not stored, and confirms nothing.
+   */
+  countFrom(episode, from, confirmed = true) {
     if ((this.counts.get(episode) ?? 0) < from) this.counts.set(episode, from);
+    if (confirmed) this.confirm(episode, from);
+  }
+
+  /** The server confirmed keydown numbers of `episode` below `next`. */
+  confirm(episode, next) {
+    if ((this.known.get(episode) ?? 0) < next) {
+      this.known.set(episode, next);
+      this.full.delete(episode);
+    }
   }
 
   /** The keydowns pressed before any episode was known belong to `episode`. */
@@ -61,6 +82,15 @@ export class InputLog {
       return null;
     }
     const n = this.counts.get(episode) ?? 0;
+    if (n >= (this.known.get(episode) ?? 0) + PRESS_RESERVE) {
+      // a thousand keydowns the server has not confirmed: the next page's numbers may
+      // start here, so this one is not logged (a long outage, or a stopped page)
+      if (!this.full.has(episode)) {
+        this.full.add(episode);
+        this.warn(`input log: ${PRESS_RESERVE} keydowns of ${episode} not confirmed; not logging more`);
+      }
+      return null;
+    }
     this.counts.delete(episode); // re-inserted: the most recent episodes are kept
     this.counts.set(episode, n + 1);
     while (this.counts.size > LOG_EPISODES) this.counts.delete(this.counts.keys().next().value);
@@ -127,10 +157,14 @@ export class InputLog {
   /** `logged`: the server stored keydowns `first` to `last` of `episode`. */
   onLogged(msg, open) {
     if (!Number.isInteger(msg.first) || !Number.isInteger(msg.last)) return;
+    if (typeof msg.episode === "string") this.confirm(msg.episode, msg.last + 1);
+    this.forget(msg.episode, msg.first, msg.last, open);
+  }
+
+  /** Keydowns `first` to `last` of `episode` are done with (stored, or refused for good). */
+  forget(episode, first, last, open) {
     const before = this.entries.length;
-    this.entries = this.entries.filter(
-      (e) => !(e.episode === msg.episode && e.n >= msg.first && e.n <= msg.last),
-    );
+    this.entries = this.entries.filter((e) => !(e.episode === episode && e.n >= first && e.n <= last));
     if (this.entries.length !== before) {
       this.keep();
       this.flush(open); // the next re-send time

@@ -55,6 +55,8 @@ export class Link {
    *   resumes (the key queue's episode and last acknowledged seq)
    * @param {() => void} [o.dropped]         the socket is gone (keys forget their re-sends)
    * @param {boolean} [o.reload]             the page was (re)loaded: true until a `state`
+   * @param {string|null} [o.page]           the page's own id (random, made when it loaded):
+   *   sent in every hello, so the server tells this page's reconnect from another page
    * @param {object} [o.hooks]  `open()`, `close(code)`, `link(info)`, `fatal(text, code)`,
    *   `warn(text)`, `rtt(ms)`
    */
@@ -70,6 +72,7 @@ export class Link {
 
     this.phase = "idle";
     this.freshPage = o.reload ?? true;
+    this.page = o.page ?? null;
     this.finished = false; // the study is over here: a close is the end, not a fault
     this.attempt = 0; // closes since the last acknowledged key: the backoff's exponent
     this.reconnectAt = null;
@@ -131,13 +134,15 @@ export class Link {
   /** The hello that resumes the session where the key queue stands. */
   sendHello() {
     const { episode, last_ack } = this.resume();
-    this.sendFrame({
+    const hello = {
       type: "hello",
       token: this.token,
       episode,
       last_ack: episode === null ? -1 : last_ack,
       reload: this.freshPage,
-    });
+    };
+    if (this.page !== null) hello.page = this.page;
+    this.sendFrame(hello);
     this.probe();
   }
 

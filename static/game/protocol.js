@@ -35,12 +35,18 @@ export class GameProtocol {
    * @param {number} [o.minKeyIntervalMs]    the server's min_key_interval_ms (keys.js)
    * @param {boolean} [o.reload]             the page was (re)loaded: true until a `state`
    * @param {{entries?: object[], counts?: object}} [o.log] the input log kept over a reload
+   * @param {string|null} [o.page]           the page's own id, for the hello (link.js)
+   * @param {(frame: object) => Promise<object>} [o.post] send an `inputs` frame without
+   *   the socket (`POST /api/inputs`), resolving to its `logged`; rejecting with an error
+   *   whose `status` is the HTTP status: the input log's channel once the game stopped
    * @param {object} [o.hooks]
    */
   constructor(o) {
     this.now = o.now;
     this.wallMs = o.wallMs ?? o.now;
     this.hooks = o.hooks ?? {};
+    this.post = o.post ?? null;
+    this.postRefused = false; // the server refused this page's token: keep the log
     this.connection = new Link({
       token: o.token,
       send: o.send,
@@ -48,6 +54,7 @@ export class GameProtocol {
       wallMs: this.wallMs,
       random: o.random,
       reload: o.reload,
+      page: o.page,
       resume: () => ({ episode: this.keys.episode, last_ack: this.keys.acked }),
       dropped: () => this.keys.unschedule(), // re-sent after the next state
       hooks: this.hooks,
@@ -66,7 +73,7 @@ export class GameProtocol {
       minKeyIntervalMs: o.minKeyIntervalMs,
     });
     this.inputs = new InputLog({
-      send: o.send,
+      send: (frame) => (this.viaPost() ? this.postLog(frame) : o.send(frame)),
       now: o.now,
       save: (kept) => this.call("log", kept),
       warn: (text) => this.call("warn", text),
@@ -110,6 +117,47 @@ export class GameProtocol {
 
   isSynced() {
     return this.connection.phase === "synced";
+  }
+
+  /** The game stopped (another tab took over, the part ended) but the page still logs
+   * its keys: the input log goes over HTTP. Not once the study is over here. */
+  viaPost() {
+    return (
+      this.post !== null &&
+      !this.postRefused &&
+      this.connection.phase === "stopped" &&
+      !this.connection.finished
+    );
+  }
+
+  /** The input log may be sent now: on the synced socket, or over HTTP once stopped. */
+  logOpen() {
+    return this.isSynced() || this.viaPost();
+  }
+
+  /** One `inputs` frame over HTTP; its answer is read like the socket's `logged`. */
+  postLog(frame) {
+    this.post(frame).then(
+      (answer) => {
+        if (answer?.type === "logged") this.inputs.onLogged(answer, this.logOpen());
+        this.settle();
+      },
+      (err) => {
+        const status = err?.status ?? 0;
+        if (status === 401 || status === 403) {
+          // the token was retired (the task resumed in another browser): the keydowns
+          // stay in this tab's storage and go if it is reloaded
+          this.postRefused = true;
+          this.call("warn", `input log not stored (HTTP ${status}): kept in this tab`);
+        } else if (status >= 400 && status < 500) {
+          // refused for good (not this participant's episode, a bad frame): never again
+          const last = frame.first + frame.keys.length - 1;
+          this.call("warn", `input log refused (HTTP ${status}): dropped`);
+          this.inputs.forget(frame.episode, frame.first, last, this.logOpen());
+        } // else: unreachable or a server fault; re-sent after LOG_RESEND_MS
+        this.settle();
+      },
+    );
   }
 
   // --- the socket's life ----------------------------------------------------------------
@@ -161,9 +209,12 @@ export class GameProtocol {
   /** Run what is due: key re-sends, the heartbeat, stall detection, a reconnect. */
   tick() {
     const t = this.now();
+    const due = this.inputs.dueAt !== null && t >= this.inputs.dueAt;
     if (this.connection.tick(t)) {
       this.keys.flush();
-      if (this.inputs.dueAt !== null && t >= this.inputs.dueAt) this.flushLog();
+      if (due) this.flushLog();
+    } else if (due && this.viaPost()) {
+      this.flushLog();
     }
     this.settle();
   }
@@ -172,7 +223,7 @@ export class GameProtocol {
   wakeAt() {
     const times = this.connection.dueTimes();
     if (this.connection.isOpen()) times.push(...this.keys.dueTimes());
-    if (this.isSynced()) times.push(this.inputs.dueAt);
+    if (this.logOpen()) times.push(this.inputs.dueAt);
     const due = times.filter((x) => x !== null && x !== undefined);
     return due.length ? Math.min(...due) : null;
   }
@@ -199,7 +250,7 @@ export class GameProtocol {
         return this.onStep(msg);
       case "ack":
         return this.onAck(msg);
-      case "logged":
+        case "logged":
         return this.inputs.onLogged(msg, this.isSynced());
       case "error":
         return this.onError(msg);
@@ -221,8 +272,11 @@ export class GameProtocol {
       this.connection.report("connected");
       return;
     }
+    // the first state on a socket, or a new trial's, gives numbers the server stored;
+    // the state after a failed write counts what it received (docs/protocol.md)
+    const confirmed = this.connection.phase === "open" || msg.episode !== this.keys.episode;
     const how = this.keys.onState(msg);
-    if (Number.isInteger(msg.presses)) this.inputs.countFrom(msg.episode, msg.presses);
+    if (Number.isInteger(msg.presses)) this.inputs.countFrom(msg.episode, msg.presses, confirmed);
     this.inputs.adopt(msg.episode); // keys pressed before any trial showed: the first one's
     this.connection.synced();
     this.keys.resend();
@@ -370,7 +424,8 @@ export class GameProtocol {
 
   /** Send the input log's keydowns that are due (`now`: all that wait). */
   flushLog(now = false) {
-    this.inputs.flush(this.isSynced(), now);
+    this.inputs.flush(this.logOpen(), now);
+    this.settle();
   }
 
   // --- events ----------------------------------------------------------------------------

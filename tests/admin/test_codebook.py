@@ -131,6 +131,8 @@ def test_the_export_codebook_lists_every_exported_column_and_what_is_left_out() 
         "participant.token_hash",
         "participant.live_socket",
         "participant.resume_hash",
+        "episode.press_base",
+        "episode.press_page",
     }
     assert all(why for why in book["never_exported"]["tables"].values())
     raw = export_codebook(pseudonymised=False)

@@ -87,6 +87,8 @@ class FakeSocket {
 }
 
 const saved = {};
+// fetch (POST /api/inputs once the game stopped): recorded, answered by `http.answer`
+const http = { calls: [], answer: null };
 const ctxStub = new Proxy(
   { canvas: { width: 0, height: 0 }, measureText: () => ({ width: 40 }) },
   { get: (obj, name) => (name in obj ? obj[name] : () => undefined), set: () => true },
@@ -96,6 +98,11 @@ function install() {
   clock.t = 1000;
   clock.timers = [];
   FakeSocket.all = [];
+  http.calls = [];
+  http.answer = (body) => ({
+    status: 200,
+    json: { type: "logged", episode: body.episode, first: body.first, last: body.first + body.keys.length - 1 },
+  });
   for (const k of Object.keys(saved)) delete saved[k];
   const store = new Map();
   const globals = {
@@ -103,6 +110,11 @@ function install() {
     clearTimeout: fakeClearTimeout,
     performance: { now: () => clock.t },
     WebSocket: FakeSocket,
+    fetch: async (url, init) => {
+      http.calls.push({ url, init, body: JSON.parse(init.body) });
+      const { status, json } = http.answer(JSON.parse(init.body));
+      return { ok: status < 300, status, json: async () => json };
+    },
     location: { protocol: "http:", host: "127.0.0.1:8000" },
     window: { addEventListener: () => {}, removeEventListener: () => {}, innerHeight: 900 },
     requestAnimationFrame: () => 0,
@@ -224,13 +236,16 @@ test("the URL has no token; the hello has it; keys go after the state with the e
   const ws = g.socket();
   assert.equal(ws.url, "ws://127.0.0.1:8000/ws");
   ws.open();
-  assert.deepEqual(ws.sent[0], {
+  const { page, ...hello } = ws.sent[0];
+  assert.deepEqual(hello, {
     type: "hello",
     token: "tok-abcdefghijklmnopqrstuvwxyz",
     episode: null,
     last_ack: -1,
     reload: true,
   });
+  assert.match(page, /^[0-9a-f]{24}$/, "the page's own id, random per page load");
+  assert.notEqual(makeGame(store).game.proto.connection.page, page);
   assert.equal(g.root.dataset.ready, "0");
   g.press("ArrowRight"); // nothing shown yet
   assert.equal(ws.of("key").length, 0);
@@ -478,6 +493,7 @@ test("a dropped socket reconnects with backoff and says so; the hello says reloa
     episode: "E1",
     last_ack: -1,
     reload: false,
+    page: ws.sent[0].page, // the same page: it goes on numbering its keydowns
   });
   ws2.recv(state("E1", 0));
   assert.deepEqual(ws2.of("key").map((k) => [k.episode, k.seq]), [["E1", 0]], "re-sent");
@@ -530,6 +546,70 @@ test("4409 stops the game with its message and never reconnects", () => {
   assert.equal(g.root.dataset.phase, "stopped");
 });
 
+/** Let the page's promises (fetch and its answer) settle. */
+async function settled() {
+  for (let i = 0; i < 5; i++) await new Promise((resolve) => setImmediate(resolve));
+}
+
+test("a page whose game stopped (4409) logs the keys pressed on it, `stopped`, over HTTP", async () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1", 0, { presses: 7 }));
+  g.press("ArrowRight"); // sent: keydown 7, not logged yet (the batch waits a second)
+  ws.drop(4409); // another tab took over
+  assert.equal(g.root.dataset.phase, "stopped");
+  await settled();
+  // what the page held goes at once, with the token, not over a socket
+  assert.equal(http.calls.length, 1);
+  assert.equal(http.calls[0].url, "/api/inputs");
+  assert.equal(http.calls[0].init.headers.Authorization, "Bearer tok-abcdefghijklmnopqrstuvwxyz");
+  assert.deepEqual(
+    [http.calls[0].body.episode, http.calls[0].body.first, http.calls[0].body.keys.map((k) => k.outcome)],
+    ["E1", 7, ["sent"]],
+  );
+  g.press("ArrowLeft"); // on "The game stopped"
+  g.press(" ");
+  assert.equal(ws.of("key").length, 1, "never sent as keys");
+  advance(1100); // the input log's batch
+  await settled();
+  assert.equal(http.calls.length, 2);
+  const late = http.calls[1].body;
+  assert.deepEqual(
+    [late.episode, late.first, late.keys.map((k) => [k.key, k.outcome, k.reason])],
+    ["E1", 8, [["left", "ignored", "stopped"], ["rotate", "ignored", "stopped"]]],
+  );
+  assert.deepEqual(g.game.proto.log, [], "logged: nothing left to keep");
+  advance(60_000);
+  await settled();
+  assert.equal(http.calls.length, 2, "nothing is sent again once logged");
+  assert.equal(FakeSocket.all.length, 1, "and the page never reconnects");
+});
+
+test("a stopped page whose token was retired keeps its log for a reload and stops asking", async () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  http.answer = () => ({ status: 401, json: { detail: "retired" } });
+  ws.drop(4401);
+  g.press("ArrowLeft");
+  advance(1100); // the batch goes: refused
+  await settled();
+  advance(10_000);
+  await settled();
+  assert.equal(http.calls.length, 1, "refused once: not asked again");
+  assert.deepEqual(
+    g.game.proto.log.map((e) => [e.n, e.reason]),
+    [[0, "stopped"]],
+    "kept (in sessionStorage too), sent if the tab is reloaded",
+  );
+  const kept = [...store.entries()].find(([k]) => k.endsWith(":log"));
+  assert.equal(JSON.parse(kept[1]).entries.length, 1);
+});
+
 test("finished: the survey opens after the last animation, the socket is closed", () => {
   const g = makeGame(store);
   g.game.start();
@@ -548,8 +628,10 @@ test("finished: the survey opens after the last animation, the socket is closed"
   assert.equal(ws.closedWith, 1000);
   assert.equal(g.out.finished, 1);
   assert.equal(g.root.dataset.phase, "finished");
+  g.press("ArrowRight"); // on the survey: not the game's any more
   advance(60_000);
   assert.equal(FakeSocket.all.length, 1);
+  assert.equal(http.calls.length, 0, "nothing is logged after the end");
 });
 
 test("no answer for a second says so, keys kept; an answer clears it", () => {

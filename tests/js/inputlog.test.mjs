@@ -16,6 +16,7 @@ import {
   LOG_MAX_N,
   LOG_RESEND_MS,
   MAX_EARLY,
+  PRESS_RESERVE,
 } from "../../static/game/inputlog.js";
 
 function harness(saved) {
@@ -123,6 +124,24 @@ test("countFrom() raises an episode's numbers to the server's count, never lower
   assert.equal(h.press("E1"), 6);
 });
 
+test("no keydown is numbered PRESS_RESERVE past what the server confirmed", () => {
+  const h = harness();
+  h.log.countFrom("E1", 40); // the state after a hello: confirmed
+  for (let i = 0; i < PRESS_RESERVE; i++) assert.equal(h.press("E1"), 40 + i);
+  assert.equal(h.press("E1"), null, "the next page may start at 40 + PRESS_RESERVE");
+  assert.equal(h.press("E1"), null);
+  assert.equal(h.warnings.length, 1, "said once");
+  assert.equal(h.log.entries.at(-1).n, 40 + PRESS_RESERVE - 1);
+  // a `logged` confirms more: the numbers go on where they stopped, without a gap
+  h.log.onLogged({ type: "logged", episode: "E1", first: 40, last: 539 }, true);
+  assert.equal(h.press("E1"), 40 + PRESS_RESERVE);
+  // a state after a failed write counts what the server received, and confirms nothing
+  h.log.countFrom("E2", 10, false);
+  assert.equal(h.press("E2"), 10);
+  for (let i = 1; i < PRESS_RESERVE - 10; i++) h.press("E2");
+  assert.equal(h.press("E2"), null, "the reserve counts from the last number confirmed (0)");
+});
+
 test("keydowns before any episode wait (at most MAX_EARLY) and join the first one", () => {
   const h = harness();
   for (let i = 0; i < MAX_EARLY + 5; i++) assert.equal(h.log.record(null, "up", false, "ignored", "not_started", i), null);
@@ -139,7 +158,10 @@ test("keydowns before any episode wait (at most MAX_EARLY) and join the first on
 
 test("the bounds: LOG_KEPT entries, LOG_EPISODES counts, numbers below LOG_MAX_N", () => {
   const h = harness();
-  for (let i = 0; i < LOG_KEPT + 2; i++) h.press("E1");
+  for (let i = 0; i < LOG_KEPT + 2; i++) {
+    h.log.confirm("E1", i); // (the server confirmed them: PRESS_RESERVE never bites)
+    h.press("E1");
+  }
   assert.equal(h.log.entries.length, LOG_KEPT);
   assert.equal(h.log.entries[0].n, 2, "the oldest dropped");
   assert.equal(h.warnings.length, 2);

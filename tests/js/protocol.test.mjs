@@ -853,3 +853,32 @@ test("a server with a longer min_key_interval_ms: too_fast re-sends after twice 
   h.advance(1);
   assert.equal(h.of("key").length, 2);
 });
+
+test("presses: numbers the server stored are this page's to PRESS_RESERVE past; a resync's are not", () => {
+  const h = harness();
+  h.connect(state("E1", 0, { presses: 40 })); // after a hello: stored (the episode's press_base)
+  assert.equal(h.p.inputs.known.get("E1"), 40);
+  h.p.press("right");
+  assert.equal(h.of("key").at(-1).press, 40);
+  // a failed write: the state that follows counts what the server received, not stored
+  h.recv({ type: "error", code: "write_failed", message: "x", episode: "E1" });
+  h.recv(state("E1", 0, { presses: 90 }));
+  assert.equal(h.p.inputs.known.get("E1"), 40, "not confirmed");
+  assert.equal(h.p.inputs.counts.get("E1"), 90, "but numbered on from it");
+  // the next trial's state, and a reconnect's, are
+  h.recv(state("E2", 0, { presses: 0 }));
+  assert.equal(h.p.inputs.known.get("E2") ?? 0, 0);
+  h.p.closed(1006);
+  h.advance(10_000);
+  h.p.opened();
+  h.recv(state("E2", 0, { presses: 1000 }));
+  assert.equal(h.p.inputs.known.get("E2"), 1000);
+});
+
+test("the hello carries the page's id when it has one", () => {
+  const p = new GameProtocol({ token: "t", send: (f) => sent.push(f), now: () => 0, page: "page-1" });
+  const sent = [];
+  p.start();
+  p.opened();
+  assert.equal(sent[0].page, "page-1");
+});

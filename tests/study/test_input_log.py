@@ -15,6 +15,7 @@ from server.app import create_app
 from server.config import Settings
 from server.db import upgrade
 from server.study.models.study import Episode, Keydown, Step
+from server.study.protocol import PRESS_RESERVE
 from tests.study.test_ws import _make_app, _participant, _until
 
 TINY = """
@@ -96,10 +97,11 @@ def test_keydowns_are_stored_once_acknowledged_and_linked_to_their_steps(
     with app.state.runtime.db.sessions() as s:
         presses = s.execute(sa.select(Step.seq, Step.press).order_by(Step.seq)).all()
     assert [tuple(p) for p in presses] == [(0, 0), (1, 1), (2, 2)]
-    # a new socket learns where the count stands (the page kept none: another browser)
+    # a new socket learns where the count stands: past it, for another page (this hello
+    # names none), which must not meet what the page before may still log
     with TestClient(app) as client, client.websocket_connect("/ws") as ws:
         ws.send_text(json.dumps({"type": "hello", "token": token, "episode": ep}))
-        assert _until(ws, "state")["presses"] == 4
+        assert _until(ws, "state")["presses"] == 4 + PRESS_RESERVE
 
 
 def test_bad_or_foreign_input_logs_are_refused_with_a_reason(tmp_path: Path, db_url: str) -> None:

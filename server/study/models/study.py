@@ -288,6 +288,19 @@ class Episode(Base):
         "(left unfinished); `unreplayable` (its stored keys no longer replayed after a "
         "change to the engine or a map, so it was ended)",
     )
+    press_base: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        server_default="0",
+        doc="server state: the `presses` the page now playing the episode was given, the "
+        "keydown number it starts from (a page that takes the episode over starts 1000 "
+        "past this and every stored `keydown.n`); never exported",
+    )
+    press_page: Mapped[str | None] = mapped_column(
+        String(64),
+        doc="server state: the id of the page now playing the episode (random, made by the "
+        "page when it loads; NULL until a page is given the episode); never exported",
+    )
     n_steps: Mapped[int] = mapped_column(
         Integer, default=0, doc="stored steps (keys) of the episode", info={"unit": "keys"}
     )
