@@ -485,7 +485,7 @@ export class Game {
     const pay = this.opt.payment;
     if (!pay || !(pay.bonus_cap_usd > 0 && pay.bonus_per_point_usd > 0)) return [];
     if (b.practice) return ["Practice rounds do not count towards your bonus."];
-    const over = n === 1 ? "in the scored trial" : `over all ${n} trials`;
+    const over = n === 1 ? "in the scored trial" : n === 2 ? "over both trials" : `over all ${n} trials`;
     const rule =
       `The bonus pays $${pay.bonus_per_point_usd.toFixed(2)} for every unit by which your ` +
       `cost ${over} stays below ${fmt(pay.reference_cost)}, up to ` +

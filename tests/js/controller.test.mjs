@@ -339,7 +339,7 @@ test("a trial's end screen: its figures from the next state, the bonus rule, Ent
   assert.ok(shown.lines.some((l) => l.startsWith("Your cost so far, after 1 of 2 trials: 28. ")));
   assert.ok(
     shown.lines.some((l) =>
-      l.endsWith("$0.01 for every unit by which your cost over all 2 trials stays below 180, up to $1.00."),
+      l.endsWith("$0.01 for every unit by which your cost over both trials stays below 180, up to $1.00."),
     ),
   );
   assert.ok(!shown.lines.some((l) => /point/.test(l)), "a cost is not called points");
