@@ -38,6 +38,7 @@ __all__ = [
     "MAX_INT",
     "MAX_QUEUED",
     "MAX_RTT_MS",
+    "PRESS_RESERVE",
     "Ack",
     "ClientFrame",
     "Close",
@@ -91,6 +92,12 @@ MAX_KEYDOWNS = 100_000  # keydowns of one episode's input log (n from 0 to this 
 # in ms (a page sends none beyond it) and the keys waiting behind a key on the page.
 MAX_RTT_MS = 3_600_000.0
 MAX_QUEUED = 32
+# A page numbers no keydown this far past what the server has confirmed to it (its
+# state's ``presses``, a ``logged``); a page that takes an episode over from another
+# starts this far past every number handed out or stored, so that what the other page
+# still logs (a keydown it had not sent, a key pressed once it stopped) never collides
+# (docs/protocol.md, "The input log"; static/game/inputlog.js PRESS_RESERVE)
+PRESS_RESERVE = 1000
 # What the page did with a keydown, and why (docs/game.md, "Every keydown")
 KEYDOWN_OUTCOMES = ("sent", "queued", "ignored")
 KeydownOutcome = Literal["sent", "queued", "ignored"]
@@ -197,6 +204,9 @@ class Hello(_Frame):
     last_ack: int = Field(default=-1, ge=-1, le=MAX_SEQ)
     episode: EpisodeId | None = None
     reload: bool = False
+    # an id the page made when it loaded (random): tells the same page's reconnect from
+    # another page (a second tab, a reload) taking the game over (``presses``)
+    page: Annotated[str, Field(min_length=1, max_length=MAX_ID)] | None = None
 
 
 class KeyFrame(_Frame):

@@ -42,13 +42,20 @@ function now() {
   return performance.now();
 }
 
+/** This page's own id (random, made once per page load): every hello carries it. */
+function newPageId() {
+  const bytes = crypto.getRandomValues(new Uint8Array(12));
+  return Array.from(bytes, (b) => b.toString(16).padStart(2, "0")).join("");
+}
+
 /** A figure as the end screens show it: whole, or with one decimal. */
 function fmt(x) {
   return Number.isInteger(x) ? String(x) : x.toFixed(1);
 }
 
+/** `1 key`, `12 keys`, `1.5 time units`: a count with its noun (the figure as fmt gives it). */
 function plural(n, word) {
-  return `${n} ${word}${n === 1 ? "" : "s"}`;
+  return `${fmt(n)} ${word}${n === 1 ? "" : "s"}`;
 }
 
 /** The bonus of `[payment]` for a total user cost (server/study/config.py Payment.bonus_usd). */
@@ -86,7 +93,8 @@ export class Game {
     this.canvas = options.canvas;
     this.ctx = this.canvas.getContext("2d");
     this.ws = null;
-    this.stopped = false;
+    this.stopped = false; // the game stopped: no socket, no drawing
+    this.logging = true; // game keys are still logged (until stop(): finished, or the part ended)
     this.phase = "connecting";
     this.link = "connecting"; // the protocol's last reported phase
 
@@ -120,6 +128,8 @@ export class Game {
       minKeyIntervalMs: options.minKeyIntervalMs,
       log: this.loadLog(),
       reload: true, // a new Game is a (re)loaded page
+      page: newPageId(),
+      post: (frame) => this.postLog(frame),
       hooks: {
         open: () => this.openSocket(),
         close: (code) => this.closeSocket(code),
@@ -161,16 +171,30 @@ export class Game {
     requestAnimationFrame(this.draw);
   }
 
+  /** The game is over on this page (finished, or the part ended): nothing more, not
+   * even the input log. */
   stop() {
-    if (this.stopped) return;
-    this.stopped = true;
+    this.halt();
+    if (!this.logging) return;
+    this.logging = false;
     window.removeEventListener("keydown", this.onKeyDown);
-    window.removeEventListener("online", this.onOnline);
-    window.removeEventListener("offline", this.onOffline);
     window.removeEventListener("pagehide", this.onPageHide);
     clearTimeout(this.timers.wake);
+  }
+
+  /** The game stops (and its socket), but the game keys pressed on this page are still
+   * logged, `stopped`, and sent over HTTP (another tab took over: fatal()). */
+  halt() {
+    if (this.stopped) return;
+    this.stopped = true;
+    window.removeEventListener("online", this.onOnline);
+    window.removeEventListener("offline", this.onOffline);
     clearTimeout(this.timers.countdown);
     clearTimeout(this.timers.idle);
+    if (this.idlePrompt) {
+      this.idlePrompt = false;
+      if (this.opt.onIdle) this.opt.onIdle(false);
+    }
     this.proto.stop();
     this.closeSocket(1000);
   }
@@ -183,8 +207,22 @@ export class Game {
   fatal(message) {
     this.setPhase("stopped");
     this.status(message);
-    this.stop();
+    this.halt();
+    this.proto.flushLog(true); // what the page still holds goes over HTTP at once
     if (this.opt.onFatal) this.opt.onFatal(message);
+  }
+
+  /** `POST /api/inputs`: an `inputs` frame once the socket is gone; resolves to its
+   * `logged`, rejects with the HTTP status (protocol.js decides what to do). */
+  async postLog(frame) {
+    const response = await fetch("/api/inputs", {
+      method: "POST",
+      headers: { "Content-Type": "application/json", Authorization: `Bearer ${this.opt.token}` },
+      body: JSON.stringify(frame),
+      keepalive: true, // also while the tab closes
+    });
+    if (!response.ok) throw Object.assign(new Error(`HTTP ${response.status}`), { status: response.status });
+    return response.json();
   }
 
   // --- the socket --------------------------------------------------------------------
@@ -233,7 +271,7 @@ export class Game {
   wake(at) {
     clearTimeout(this.timers.wake);
     this.timers.wake = null;
-    if (at !== null && !this.stopped) {
+    if (at !== null && this.logging) {
       this.timers.wake = setTimeout(() => this.proto.tick(), Math.max(0, at - now()));
     }
     this.setAttrs();
@@ -419,6 +457,7 @@ export class Game {
 
   /** What the end screen says: the trial's figures (from the next state), the pay rule. */
   showBreak() {
+    this.setAttrs(); // data-end-screen
     const b = this.pause;
     if (!b || !this.opt.onBreak) return;
     const next = this.display.find((item) => item.kind === "state")?.view;
@@ -432,9 +471,11 @@ export class Game {
     const lines = [b.reached ? "Goal reached!" : "This trial is over: it reached its step limit."];
     const ended = next?.ended?.trial === b.trial ? next.ended : null;
     if (ended) {
+      // a cost, not points: fewer keys and less time make it lower, and lower is better
       lines.push(
         `This ${b.practice ? "round" : "trial"}: ${plural(ended.keys, "key")} and ` +
-          `${fmt(ended.time)} time units of moves: ${fmt(ended.cost)} points.`,
+          `${plural(ended.time, "time unit")} of moves, a cost of ${fmt(ended.cost)} ` +
+          "(lower is better).",
       );
     }
     lines.push(...this.payLines(b, next, n));
@@ -457,29 +498,37 @@ export class Game {
     });
   }
 
-  /** The bonus lines of an end screen (none when the study pays no bonus). */
+  /** The bonus lines of an end screen (none when the study pays no bonus): the scored
+   * trials' cost (lower is better) and the rule that turns it into the bonus. */
   payLines(b, next, n) {
     const pay = this.opt.payment;
     if (!pay || !(pay.bonus_cap_usd > 0 && pay.bonus_per_point_usd > 0)) return [];
     if (b.practice) return ["Practice rounds do not count towards your bonus."];
+    const over = n === 1 ? "in the scored trial" : n === 2 ? "over both trials" : `over all ${n} trials`;
     const rule =
-      `The bonus pays $${pay.bonus_per_point_usd.toFixed(2)} for every point under ` +
-      `${fmt(pay.reference_cost)} over all ${n} trials, up to $${pay.bonus_cap_usd.toFixed(2)}.`;
+      `The bonus pays $${pay.bonus_per_point_usd.toFixed(2)} for every unit by which your ` +
+      `cost ${over} stays below ${fmt(pay.reference_cost)}, up to ` +
+      `$${pay.bonus_cap_usd.toFixed(2)}.`;
     const total = next?.scored_cost;
     if (typeof total !== "number") return [rule];
     if (next.finished) {
       return [
-        `All ${n} trials: ${fmt(total)} points. Your bonus: ` +
+        `Your cost ${over}: ${fmt(total)}. Your bonus: ` +
           `$${bonusUsd(pay, total).toFixed(2)}, paid once your work is approved.`,
       ];
     }
-    return [`Scored trials so far: ${fmt(total)} points. ${rule}`];
+    const done = b.trial - (this.opt.practiceTrials ?? 0) + 1;
+    return [`Your cost so far, after ${done} of ${n} trials: ${fmt(total)}. ${rule}`];
+  }
+
+  /** The end screen takes Enter: its second is over and the next trial (or the end) is here. */
+  canProceed() {
+    return Boolean(this.pause?.ready) && this.display.some((item) => item.kind === "state");
   }
 
   /** Enter or the end screen's button: the next trial (or the end) shows. */
   proceed() {
-    if (!this.pause || !this.pause.ready) return;
-    if (!this.display.some((item) => item.kind === "state")) return;
+    if (!this.canProceed()) return;
     this.pause = null;
     clearTimeout(this.timers.hold);
     this.lastInputAt = now();
@@ -505,6 +554,7 @@ export class Game {
         this.idlePrompt = true;
         this.logEvent("idle", { phase: "prompt", idle_s: Math.round(quiet / 1000) });
         if (this.opt.onIdle) this.opt.onIdle(true);
+        this.setAttrs();
       }
       if (this.idlePrompt && idle.timeoutMinutes > 0 && quiet >= idle.timeoutMinutes * 60000) {
         this.logEvent("idle", { phase: "timeout", idle_s: Math.round(quiet / 1000) });
@@ -529,6 +579,7 @@ export class Game {
     this.idlePrompt = false;
     this.logEvent("idle", { phase: "back", idle_s: Math.round(quiet / 1000) });
     if (this.opt.onIdle) this.opt.onIdle(false);
+    this.setAttrs();
     return true;
   }
 
@@ -537,7 +588,7 @@ export class Game {
   onKeyDown(ev) {
     if (ev.altKey || ev.ctrlKey || ev.metaKey) return; // the browser's
     const wasAway = this.back();
-    if (ev.key === "Enter" && this.pause) {
+    if (ev.key === "Enter" && this.pause && !this.stopped) {
       ev.preventDefault();
       if (!wasAway) this.proceed();
       return;
@@ -547,9 +598,9 @@ export class Game {
     ev.preventDefault(); // the arrows and space must not scroll the page
     // every game key is logged: what the page did with it, and why (docs/data.md)
     let block = null;
-    if (wasAway) block = "paused"; // it answered "are you still there?"
+    if (this.stopped) block = "stopped"; // the page shows why the game stopped
+    else if (wasAway) block = "paused"; // it answered "are you still there?"
     else if (this.pause || this.view?.done || this.phase === "between") block = "trial_over";
-    else if (this.phase === "stopped" || this.phase === "finished") block = "stopped";
     else if (!this.view) block = "not_started";
     this.proto.keydown(name, { repeat: ev.repeat, block, episode: this.view?.episode ?? null });
   }
@@ -571,6 +622,10 @@ export class Game {
     d.phase = this.phase;
     d.ready = this.ready() ? "1" : "0";
     d.steps = String(this.stepsShown);
+    // what lies over the grid: a trial's end screen (`waiting`: Enter does not go on
+    // yet; `ready`: it does) and "are you still there?" (docs/game.md)
+    d.endScreen = this.pause ? (this.canProceed() ? "ready" : "waiting") : "none";
+    d.idle = this.idlePrompt ? "1" : "0";
     const s = this.view;
     if (s) {
       d.episode = String(s.episode);

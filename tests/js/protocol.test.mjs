@@ -622,13 +622,37 @@ test("frames after `suspect` bring `connected` back, and the keys kept go on", (
   assert.equal(h.of("key").length, 1);
 });
 
+test("while Connection problem shows, every key waits (queued, offline), the first one too", () => {
+  const h = harness();
+  h.connect();
+  h.advance(SUSPECT_MS); // the first ping is not answered: the banner, the socket still open
+  assert.equal(h.hooked("link").at(-1)[1].phase, "suspect");
+  assert.equal(h.p.ready(), false);
+  assert.deepEqual(["right", "left", "right"].map((k) => h.p.press(k)), ["queued", "queued", "queued"]);
+  assert.equal(h.of("key").length, 0, "no key goes into a link believed dead");
+  // the answer comes after all: the banner clears and the keys go, one at a time
+  h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
+  assert.equal(h.hooked("link").at(-1)[1].phase, "connected");
+  assert.deepEqual(h.of("key").map((k) => [k.seq, k.key, k.press]), [[0, "right", 0]]);
+  h.recv(step("E1", 0));
+  assert.deepEqual(h.of("key").map((k) => k.press), [0, 1]);
+  h.advance(1000); // the input log's batch
+  const logged = h.of("inputs").flatMap((f) => f.keys.map((k) => [k.outcome, k.reason]));
+  assert.deepEqual(logged, [
+    ["queued", "offline"],
+    ["queued", "offline"],
+    ["queued", "offline"],
+  ]);
+});
+
 test("`offline` shows the problem at once; `online` replaces a silent socket and skips the wait", () => {
   const h = harness();
   h.connect();
   h.recv({ type: "pong", nonce: h.of("ping")[0].nonce });
   h.p.offline();
   assert.equal(h.hooked("link").at(-1)[1].phase, "suspect");
-  h.p.press("right"); // kept: it goes out now and again after the next state
+  assert.equal(h.p.press("right"), "queued", "kept: it waits for the next state");
+  assert.equal(h.of("key").length, 0);
   h.p.online(); // nothing came since going offline: this socket is not trusted
   assert.equal(h.hooked("close").length, 1);
   assert.equal(h.hooked("open").length, 2, "the reconnect went at once, not after its backoff");
@@ -753,6 +777,7 @@ test("a reconnect whose state is ahead of the page (steps lost) jumps to it", ()
   assert.deepEqual(h.p.pending, []);
   h.advance(1000);
   assert.deepEqual(h.of("key", from), []);
+  h.recv({ type: "pong", nonce: h.of("ping", from)[0].nonce }); // (else: Connection problem)
   assert.equal(h.p.press("right"), "sent");
   assert.equal(h.of("key", from)[0].seq, 1);
 });
@@ -892,4 +917,32 @@ test("what was on the screen: seen at the press, shown_ms, rtt_ms and queued as 
       ["down", "queued", -1],
     ],
   );
+
+test("presses: numbers the server stored are this page's to PRESS_RESERVE past; a resync's are not", () => {
+  const h = harness();
+  h.connect(state("E1", 0, { presses: 40 })); // after a hello: stored (the episode's press_base)
+  assert.equal(h.p.inputs.known.get("E1"), 40);
+  h.p.press("right");
+  assert.equal(h.of("key").at(-1).press, 40);
+  // a failed write: the state that follows counts what the server received, not stored
+  h.recv({ type: "error", code: "write_failed", message: "x", episode: "E1" });
+  h.recv(state("E1", 0, { presses: 90 }));
+  assert.equal(h.p.inputs.known.get("E1"), 40, "not confirmed");
+  assert.equal(h.p.inputs.counts.get("E1"), 90, "but numbered on from it");
+  // the next trial's state, and a reconnect's, are
+  h.recv(state("E2", 0, { presses: 0 }));
+  assert.equal(h.p.inputs.known.get("E2") ?? 0, 0);
+  h.p.closed(1006);
+  h.advance(10_000);
+  h.p.opened();
+  h.recv(state("E2", 0, { presses: 1000 }));
+  assert.equal(h.p.inputs.known.get("E2"), 1000);
+});
+
+test("the hello carries the page's id when it has one", () => {
+  const p = new GameProtocol({ token: "t", send: (f) => sent.push(f), now: () => 0, page: "page-1" });
+  const sent = [];
+  p.start();
+  p.opened();
+  assert.equal(sent[0].page, "page-1");
 });

@@ -44,7 +44,7 @@ from server.study.models.study import (
 )
 from server.study.models.training import ModelVersion, TrainerRun
 
-HEAD = "0010"
+HEAD = "0011"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -669,7 +669,8 @@ def test_0008_refuses_a_downgrade_that_would_lose_the_payment_ledger(
         RuntimeError, match="cannot downgrade below 0008: 1 payment rows and 1 postings"
     ):
         downgrade(db_url, "0007")
-    assert current_revision(db_url) == "0008"
+    # (SQLite commits each revision's downgrade: the ones above 0008 are undone already)
+    assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0008")
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM payment"))
         conn.execute(sa.text("DELETE FROM posting"))
@@ -783,7 +784,8 @@ def test_0010_records_the_typed_ahead_policy_and_refuses_to_lose_it(
         assert [tuple(r) for r in rows] == [("price", 250.0), ("apply", 250.0), (None, None)]
     with pytest.raises(RuntimeError, match="cannot downgrade below 0010: 1 episodes"):
         downgrade(db_url, "0009")
-    assert current_revision(db_url) == HEAD
+    # PostgreSQL rolls the whole downgrade back; on SQLite 0011's step came down first.
+    assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0010")
     with engine.begin() as conn:
         conn.execute(sa.text("UPDATE episode SET typed_ahead = 'apply' WHERE id = 'e0'"))
     downgrade(db_url, "0009")
