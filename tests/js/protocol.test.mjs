@@ -917,6 +917,7 @@ test("what was on the screen: seen at the press, shown_ms, rtt_ms and queued as 
       ["down", "queued", -1],
     ],
   );
+});
 
 test("presses: numbers the server stored are this page's to PRESS_RESERVE past; a resync's are not", () => {
   const h = harness();
