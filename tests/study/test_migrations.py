@@ -669,8 +669,7 @@ def test_0008_refuses_a_downgrade_that_would_lose_the_payment_ledger(
         RuntimeError, match="cannot downgrade below 0008: 1 payment rows and 1 postings"
     ):
         downgrade(db_url, "0007")
-    # (SQLite commits each revision's downgrade: the ones above 0008 are undone already)
-    assert current_revision(db_url) == (HEAD if db_url.startswith("postgresql") else "0008")
+    assert current_revision(db_url) == "0008"
     with engine.begin() as conn:
         conn.execute(sa.text("DELETE FROM payment"))
         conn.execute(sa.text("DELETE FROM posting"))
