@@ -34,8 +34,7 @@ def downgrade() -> None:
     bind = op.get_bind()
     n = bind.execute(
         sa.text(
-            "SELECT count(*) FROM episode WHERE typed_ahead IS NOT NULL "
-            "AND typed_ahead <> 'apply'"
+            "SELECT count(*) FROM episode WHERE typed_ahead IS NOT NULL AND typed_ahead <> 'apply'"
         )
     ).scalar()
     if n:

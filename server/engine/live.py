@@ -14,7 +14,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .assist import Assistant, RuleAwareOracle
-from .history import encode_step, push_context
+from .explore import Explorer
+from .history import advance_context, encode_step
+from .oracle import ResponseOracle
 from .predictor import UserModel, uniform_belief, update_belief
 from .screen import PAGE, TYPED_AHEAD, KeyTiming, PageTiming, UnseenRate
 from .users import Observation
@@ -58,7 +60,7 @@ class LiveEpisode:
         self,
         world: World,
         goal: int,
-        assistant: Assistant | RuleAwareOracle,
+        assistant: Assistant | RuleAwareOracle | ResponseOracle,
         predictor: UserModel,
         *,
         max_steps: int | None = None,
@@ -66,11 +68,14 @@ class LiveEpisode:
         reaction_ms: float = 250.0,
         unseen_rate: UnseenRate | None = None,
         page: PageTiming = PAGE,
+        explorer: Explorer | None = None,
     ) -> None:
         """``typed_ahead`` (one of :data:`TYPED_AHEAD`), ``reaction_ms`` and
         ``unseen_rate`` (the participant's, across its trials; a fresh one if None):
         what :meth:`step` does with a key chosen before a switch could be seen; ``page``
-        how the page draws a step (when a switch comes into view)."""
+        how the page draws a step (when a switch comes into view); ``explorer``: this
+        episode's exploration with a price (``explore.py``; the learned condition's),
+        which may turn a KEEP into a SWITCH."""
         if typed_ahead not in TYPED_AHEAD:
             raise ValueError(
                 f"typed_ahead must be one of {', '.join(TYPED_AHEAD)}, got {typed_ahead!r}"
@@ -81,6 +86,12 @@ class LiveEpisode:
             raise ValueError(
                 f"the assistant's model remembers {assistant.memory} steps and the "
                 f"predictor {predictor.memory}: they must agree (one history context)"
+            )
+        model = assistant.model
+        if model is not None and model.features.trial_counters != predictor.features.trial_counters:
+            raise ValueError(
+                "the assistant's model and the predictor read different trial counters: "
+                "they must agree (one history context)"
             )
         self.world = world
         self.goal = goal
@@ -102,6 +113,7 @@ class LiveEpisode:
         self.page = page
         self._last_press: float | None = None
         self._rtt = 0.0  # the latest round trip the page reported
+        self.explorer = explorer
 
     @property
     def done(self) -> bool:
@@ -148,6 +160,8 @@ class LiveEpisode:
             a, q = d.action, d.q
             if self.typed_ahead != "apply":
                 a, q = self._typed_ahead(a, q, s1, e, timing)
+            if self.explorer is not None:
+                a = self.explorer.choose(s1, self.t, a, self.belief)
         cost, time = float(w.cost[s, u]), float(w.time[s, u])
         s2 = s1
         if a == SWITCH:
@@ -179,7 +193,13 @@ class LiveEpisode:
             self._last_press = timing.press_ms
             if timing.rtt_prev_ms is not None:
                 self._rtt = timing.rtt_prev_ms
-        self.ctx = push_context(self.ctx, encode_step(u, e, a), self.predictor.memory)
+        self.ctx = advance_context(
+            self.ctx,
+            encode_step(u, e, a),
+            self.predictor.memory,
+            time,
+            self.predictor.features.trial_counters,
+        )
         self.state, self.auto_switched, self.last_input = s2, a == SWITCH, u
         self.t += 1
         self.reached = reached

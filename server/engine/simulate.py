@@ -19,8 +19,11 @@ from scipy import stats as sps
 from .assist import CONDITIONS, Assistant, RuleAwareOracle
 from .dagger import Dagger
 from .episode import EpisodeLog, run_episode
+from .explore import Exploration
 from .featureset import FeatureSet
 from .maps import GridMap, load_map
+from .oracle import ResponseOracle
+from .populations import has_rule
 from .predictor import MaxEntPrior, UserModel
 from .screen import TYPED_AHEAD, UnseenRate
 from .timing import TimingModel, run_timed_episode, unseen_keys
@@ -54,9 +57,10 @@ class SimulationConfig:
     features: FeatureSet = field(default_factory=FeatureSet)
     world: WorldConfig = field(default_factory=WorldConfig)
     oracle: bool = False
-    """Also play ``oracle`` each round: :class:`RuleAwareOracle` with the population's own
-    fight rule (its ``fight_rate(recent)``), to calibrate what knowing the rule is
-    worth. Not a study condition."""
+    """Also play ``oracle`` each round: the policy that knows the population's rule, to
+    calibrate what knowing it is worth (not a study condition): :class:`RuleAwareOracle`
+    with its ``fight_rate(recent)`` where it has one (``owner``), else
+    :class:`ResponseOracle` bound to each participant (its ``switch_response``)."""
     timing: TimingModel | None = None
     """Users in time (:mod:`server.engine.timing`): keys pressed on a clock, chosen from
     what was on the screen a reaction time before, over a link. None: idealised users
@@ -69,6 +73,12 @@ class SimulationConfig:
     """How the learner reads a key chosen before an automatic switch was in view
     (``timing`` only): ``perceived`` (as chosen in the state the user saw) or
     ``response`` (as the user's answer to the switch, the idealised learner's reading)."""
+    explore: float = 0.0
+    """Exploration with a price in the ``learned`` condition (``explore.py``): the most
+    an episode may be charged for exploratory switches, in cost units (each is charged
+    ``c_sw + c(ROTATE)``, 3 by default); 0 is off."""
+    explore_rate: float = 0.5
+    """The probability of exploring at each opportunity while the budget lasts."""
 
     def __post_init__(self) -> None:
         for n in ("rounds", "episodes", "trials_per_participant"):
@@ -87,11 +97,14 @@ class SimulationConfig:
             )
         if self.unseen not in UNSEEN:
             raise ValueError(f"unseen must be one of {', '.join(UNSEEN)}, got {self.unseen!r}")
+        Exploration(self.explore, self.explore_rate)  # validates both
+        if self.explore and self.timing is not None:
+            raise ValueError("exploration is not available with a timing model yet")
         cls = resolve_population(self.population)
-        if self.oracle and not callable(getattr(cls, "fight_rate", None)):
+        if self.oracle and not has_rule(cls):
             raise ValueError(
-                f"population {self.population!r} has no fight_rate(recent) rule, so there is "
-                f"no rule-aware oracle for it (owner has one)"
+                f"population {self.population!r} has no switch rule (a switch_response(s) "
+                f"method, docs/users.md), so there is no rule-aware oracle for it"
             )
 
     def to_dict(self) -> dict[str, Any]:
@@ -105,6 +118,9 @@ class SimulationConfig:
         if self.timing is None:
             # the idealised users' config stays what it always was
             for key in ("timing", "typed_ahead", "unseen"):
+                d.pop(key)
+        if not self.explore:
+            for key in ("explore", "explore_rate"):  # off: the config it always was
                 d.pop(key)
         return d
 
@@ -137,7 +153,15 @@ def summarise(episodes: list[EpisodeLog]) -> dict[str, Any]:
         "rotation_time_share": rot_time / total_time if total_time else 0.0,
         "success_rate": float(np.mean([s.reached for s in st])),
         **_timing_summary(episodes),
+        **_explore_summary(episodes),
     }
+
+
+def _explore_summary(episodes: list[EpisodeLog]) -> dict[str, Any]:
+    """Exploratory switches per episode, for a condition that explored."""
+    if not any("explored" in e.extra for e in episodes):
+        return {}
+    return {"explored_mean": float(np.mean([e.extra.get("explored", 0.0) for e in episodes]))}
 
 
 def _timing_summary(episodes: list[EpisodeLog]) -> dict[str, Any]:
@@ -162,6 +186,11 @@ def _timing_summary(episodes: list[EpisodeLog]) -> dict[str, Any]:
     }
 
 
+def _seed(seed: int, *path: int) -> int:
+    """One 64-bit integer from (seed, path): an episode's exploration seed."""
+    return int(np.random.SeedSequence([seed, *path]).generate_state(1, np.uint64)[0])
+
+
 def _rng(seed: int, *path: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, *path]))
 
@@ -169,7 +198,7 @@ def _rng(seed: int, *path: int) -> np.random.Generator:
 def _play(
     world: World,
     cfg: SimulationConfig,
-    assistant: Assistant | RuleAwareOracle,
+    assistant: Assistant | RuleAwareOracle | ResponseOracle,
     predictor: UserModel,
     stream: int,
     round_: int,
@@ -183,13 +212,27 @@ def _play(
     logs: list[EpisodeLog] = []
     for p in range(math.ceil(n_episodes / tpp)):
         user = cls(**cfg.user_params)
+        if isinstance(assistant, ResponseOracle):
+            assistant.bind_user(user)
         rate = UnseenRate()
         goals_rng = _rng(cfg.seed, stream, round_, p, 0)
         act_rng = _rng(cfg.seed, stream, round_, p, 1)
         for trial in range(min(tpp, n_episodes - p * tpp)):
             goal = int(goals_rng.integers(world.n_goals))
             if cfg.timing is None:
-                log = run_episode(world, user, goal, assistant, predictor, act_rng)
+                explore = None
+                if cfg.explore and assistant.condition == "learned":
+                    explore = Exploration(cfg.explore, cfg.explore_rate)
+                log = run_episode(
+                    world,
+                    user,
+                    goal,
+                    assistant,
+                    predictor,
+                    act_rng,
+                    explore=explore,
+                    explore_seed=_seed(cfg.seed, stream, round_, p, trial),
+                )
             else:
                 log = run_timed_episode(
                     world,
@@ -252,10 +295,12 @@ def run_simulation(cfg: SimulationConfig, progress: Progress | None = None) -> d
         played: dict[str, list[EpisodeLog]] = {}
         for cond in conditions:
             model = dagger.model if cond == "learned" else prior_model
-            assistant: Assistant | RuleAwareOracle
-            if cond == "oracle":
+            assistant: Assistant | RuleAwareOracle | ResponseOracle
+            if cond == "oracle" and callable(getattr(cls, "fight_rate", None)):
                 rule = cls(**cfg.user_params).fight_rate  # type: ignore[attr-defined]
                 assistant = RuleAwareOracle(world, rule, memory=cfg.features.memory)
+            elif cond == "oracle":
+                assistant = ResponseOracle(world)
             else:
                 assistant = Assistant(
                     world, cond, model=model, horizon=cfg.horizon, heuristic=cfg.heuristic

@@ -42,6 +42,7 @@ import numpy as np
 from .assist import Assistant, RuleAwareOracle
 from .episode import EpisodeLog
 from .live import LiveEpisode
+from .oracle import ResponseOracle
 from .predictor import UserModel
 from .screen import PAGE, KeyTiming, PageTiming, UnseenRate
 from .users import Observation
@@ -233,7 +234,7 @@ def run_timed_episode(
     world: World,
     user: object,
     goal: int,
-    assistant: Assistant | RuleAwareOracle,
+    assistant: Assistant | RuleAwareOracle | ResponseOracle,
     predictor: UserModel,
     rng: np.random.Generator,
     timing: TimingModel,
