@@ -16,7 +16,7 @@ from itertools import product
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import context_families  # noqa: F401  (registers the mode, map and trial families)
+from .context_families import MODE_VALUES as _MODE_VALUES  # noqa: F401  (registers the mode, map and trial families)
 from .families import resolve_feature
 from .features import DEFAULT_MEMORY, FeatureTables, FeatureView, default_features
 from .geometry import dist_bin, path_distance, robot_mode
