@@ -250,7 +250,7 @@ export class GameProtocol {
         return this.onStep(msg);
       case "ack":
         return this.onAck(msg);
-        case "logged":
+      case "logged":
         return this.inputs.onLogged(msg, this.isSynced());
       case "error":
         return this.onError(msg);

@@ -13,6 +13,7 @@ import sqlalchemy as sa
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
+from server.admin.export import NEVER_EXPORTED_COLUMNS
 from server.admin.pseudonym import pseudonymise
 from server.engine.features import DEFAULT_FEATURES
 from server.study.models.base import Base, utcnow
@@ -95,7 +96,10 @@ def played(app: FastAPI, client: TestClient) -> Played:
 
 
 def _columns(table: str) -> set[str]:
-    return {c.name for c in Base.metadata.tables[table].columns}
+    """The table's columns the admin API shows: every one but those never exported
+    either (``episode.press_base`` and ``press_page``: server state)."""
+    hidden = set(NEVER_EXPORTED_COLUMNS.get(table, {}))
+    return {c.name for c in Base.metadata.tables[table].columns} - hidden
 
 
 def _get(client: TestClient, url: str, headers: dict[str, str], status: int = 200) -> Any:
