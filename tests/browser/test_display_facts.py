@@ -2,7 +2,8 @@
 (issue 25, Must show).
 
 A real ``assistlab serve`` with the map ``tiny`` (``S..1 / .#.. / ...2``) under
-``timeopt``, reached through tests/helpers/delay.py (75 ms each way). From the start,
+``timeopt`` (``typed_ahead = "apply"``: every key applied as it comes), reached through
+tests/helpers/delay.py (75 ms each way). From the start,
 Space, Down, Down: on the second Down the assistant switches the robot back to
 horizontal (its turn takes 550 ms on screen). While it turns, the test taps Right twice:
 both keys are typed ahead of the switch. The stored steps must say so (``seen``,
@@ -54,6 +55,13 @@ conditions = ["timeopt"]
 trials_per_participant = 1
 practice_trials = 0
 completion_code = "SEEN-OK"
+# every key applied as it comes, as before issue 25, so that the switch is where the
+# test expects it (under "price" a fast typist's key may hold it): the test is about what
+# the page records, not about the policy
+typed_ahead = "apply"
+
+[training]
+unseen = "response"
 """
 # Every call of the robot's rotate on the game's canvas: the page's clock, the robot's
 # centre (the transform's translation) and its angle. The page draws the robot once per
