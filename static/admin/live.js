@@ -38,7 +38,10 @@ function renderPlaying(playing, now) {
         "td",
         {},
         trialText(p),
-        p.practice ? el("span", { class: "tag" }, " practice") : null,
+        // the space stands between the two, not inside the tag: a tag's leading space is
+        // not rendered (innerText read "1 / 3practice", and a test failed on it)
+        p.practice ? " " : null,
+        p.practice ? el("span", { class: "tag" }, "practice") : null,
       ),
       el("td", {}, dash(p.map)),
       el(
