@@ -8,7 +8,9 @@ the simulator and the study's database produce; the learner reads nothing else.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,6 +69,37 @@ class EpisodeLog:
     shown_prev_ms: NDArray[np.float64] | None = None
     queued: NDArray[np.intp] | None = None
     rtt_prev_ms: NDArray[np.float64] | None = None
+
+    @classmethod
+    def from_records(
+        cls,
+        goal: int,
+        condition: str,
+        model_version: int,
+        records: Sequence[Any],
+        beliefs: Sequence[NDArray[np.float64]],
+        *,
+        reached: bool,
+        **timing: Any,
+    ) -> EpisodeLog:
+        """The record of a played episode from its live steps (``StepRecord``s, in
+        order) and the beliefs before each and after the last; ``timing`` are the
+        optional per-input arrays (``press_ms``, ``seen``, ...)."""
+        return cls(
+            goal=goal,
+            condition=condition,
+            model_version=model_version,
+            states=np.asarray([r.state for r in records], dtype=np.intp),
+            inputs=np.asarray([r.input for r in records], dtype=np.intp),
+            effects=np.asarray([r.effect for r in records], dtype=np.intp),
+            actions=np.asarray([r.action for r in records], dtype=np.intp),
+            beliefs=np.asarray(beliefs, dtype=np.float64),
+            q=np.asarray([r.q for r in records], dtype=np.float64).reshape(-1, 2),
+            cost=np.asarray([r.cost for r in records], dtype=np.float64),
+            time=np.asarray([r.time for r in records], dtype=np.float64),
+            reached=reached,
+            **timing,
+        )
 
     @property
     def timed(self) -> bool:
@@ -157,19 +190,8 @@ def run_episode(
         recs.append(rec)
         beliefs.append(rec.belief)
     user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
-    log = EpisodeLog(
-        goal=goal,
-        condition=assistant.condition,
-        model_version=predictor.version,
-        states=np.asarray([r.state for r in recs], dtype=np.intp),
-        inputs=np.asarray([r.input for r in recs], dtype=np.intp),
-        effects=np.asarray([r.effect for r in recs], dtype=np.intp),
-        actions=np.asarray([r.action for r in recs], dtype=np.intp),
-        beliefs=np.asarray(beliefs, dtype=np.float64),
-        q=np.asarray([r.q for r in recs], dtype=np.float64).reshape(-1, 2),
-        cost=np.asarray([r.cost for r in recs], dtype=np.float64),
-        time=np.asarray([r.time for r in recs], dtype=np.float64),
-        reached=live.reached,
+    log = EpisodeLog.from_records(
+        goal, assistant.condition, predictor.version, recs, beliefs, reached=live.reached
     )
     if explorer is not None:
         log.extra["explored"] = float(explorer.explored)

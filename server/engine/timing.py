@@ -300,18 +300,12 @@ def run_timed_episode(
     user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
     n = len(recs)
     shown_prev = np.array([tu.start_drawn, *tu.drawn[: n - 1]], dtype=np.float64)
-    return EpisodeLog(
-        goal=goal,
-        condition=assistant.condition,
-        model_version=predictor.version,
-        states=np.asarray([r.state for r in recs], dtype=np.intp),
-        inputs=np.asarray([r.input for r in recs], dtype=np.intp),
-        effects=np.asarray([r.effect for r in recs], dtype=np.intp),
-        actions=np.asarray([r.action for r in recs], dtype=np.intp),
-        beliefs=np.asarray(beliefs, dtype=np.float64),
-        q=np.asarray([r.q for r in recs], dtype=np.float64).reshape(-1, 2),
-        cost=np.asarray([r.cost for r in recs], dtype=np.float64),
-        time=np.asarray([r.time for r in recs], dtype=np.float64),
+    return EpisodeLog.from_records(
+        goal,
+        assistant.condition,
+        predictor.version,
+        recs,
+        beliefs,
         reached=live.reached,
         press_ms=np.asarray(tu.presses[:n], dtype=np.float64),
         seen=np.asarray(tu.seen_at_press[:n], dtype=np.intp),
