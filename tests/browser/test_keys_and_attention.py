@@ -8,45 +8,19 @@ still there?" after 3 s without a key and the end of the part after 6 s.
 
 from __future__ import annotations
 
-import sqlite3
 import time
-from pathlib import Path
 from typing import Any
 
 import pytest
 
 from tests.browser.test_flow import READY_OR_SURVEY, _game, _mturk_url
+from tests.helpers.records import keydowns as _logged
+from tests.helpers.records import rows as _rows
+from tests.helpers.records import steps as _pressed
 
 pytestmark = pytest.mark.browser
 
 RIGHT = {"lying": 0, "space": 1, "slow": 1}  # server/study/comprehension.py
-
-
-def _rows(db: Path, sql: str, *args: object) -> list[tuple[Any, ...]]:
-    with sqlite3.connect(db) as conn:
-        return [tuple(r) for r in conn.execute(sql, args).fetchall()]
-
-
-def _logged(db: Path, worker: str, trial: int) -> list[tuple[int, int, str, str | None]]:
-    return _rows(
-        db,
-        "SELECT k.n, k.key, k.outcome, k.reason FROM keydown k JOIN episode e ON"
-        " k.episode_id = e.id JOIN participant p ON e.participant_id = p.id"
-        " WHERE upper(p.worker_id) = upper(?) AND e.trial_index = ? ORDER BY k.n",
-        worker,
-        trial,
-    )
-
-
-def _pressed(db: Path, worker: str, trial: int) -> list[tuple[int, int, int | None]]:
-    return _rows(
-        db,
-        "SELECT s.seq, s.key, s.press FROM step s JOIN episode e ON s.episode_id = e.id"
-        " JOIN participant p ON e.participant_id = p.id"
-        " WHERE upper(p.worker_id) = upper(?) AND e.trial_index = ? ORDER BY s.seq",
-        worker,
-        trial,
-    )
 
 
 def four_taps_are_four_logged_keydowns(page: Any, server: dict[str, Any], worker: str) -> None:

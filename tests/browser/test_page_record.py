@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import os
-import sqlite3
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -35,37 +34,12 @@ from tests.browser.test_flow import (
     _press,
 )
 from tests.helpers.blackhole import Blackhole
+from tests.helpers.records import keydowns as _keydowns
+from tests.helpers.records import steps as _steps
 
 pytestmark = pytest.mark.browser
 
 SHOTS = os.environ.get("ASSISTLAB_END_SCREENSHOTS")  # a directory: keep the screenshots
-
-
-def _rows(db: Path, sql: str, *args: object) -> list[tuple[Any, ...]]:
-    with sqlite3.connect(db) as conn:
-        return [tuple(r) for r in conn.execute(sql, args).fetchall()]
-
-
-def _keydowns(db: Path, worker: str, trial: int) -> list[tuple[int, int, str, str | None]]:
-    return _rows(
-        db,
-        "SELECT k.n, k.key, k.outcome, k.reason FROM keydown k JOIN episode e ON"
-        " k.episode_id = e.id JOIN participant p ON e.participant_id = p.id"
-        " WHERE upper(p.worker_id) = upper(?) AND e.trial_index = ? ORDER BY k.n",
-        worker,
-        trial,
-    )
-
-
-def _steps(db: Path, worker: str, trial: int) -> list[tuple[int, int, int | None]]:
-    return _rows(
-        db,
-        "SELECT s.seq, s.key, s.press FROM step s JOIN episode e ON s.episode_id = e.id"
-        " JOIN participant p ON e.participant_id = p.id"
-        " WHERE upper(p.worker_id) = upper(?) AND e.trial_index = ? ORDER BY s.seq",
-        worker,
-        trial,
-    )
 
 
 def _until(what: Any, seconds: float = 10.0) -> Any:
