@@ -75,6 +75,22 @@ def main(folder: Path) -> None:
             continue
         print(row(f"decide {dm}, today", load(folder, f"today-decide{dm}")))
         print(row(f"decide {dm}, new", load(folder, f"new-decide{dm}")))
+    if not (folder / "predict-today-rtt150-speed1.json").exists():
+        return  # docs/results/predict.sh not run
+    print("\n## A page that draws before the server answers (simulated; predict.sh)\n")
+    print(head)
+    for speed, who in ((1, "human speed"), (2, "twice as fast")):
+        for rtt in (150, 300):
+            d = load(folder, f"new-rtt{rtt}-speed{speed}")
+            print(row(f"{who}, {rtt} ms, page of today, new", d))
+            for reading in ("today", "new"):
+                d = load(folder, f"predict-{reading}-rtt{rtt}-speed{speed}")
+                print(row(f"{who}, {rtt} ms, predicting page, {reading}", d))
+        d = load(folder, f"predict-nocatchup-speed{speed}")
+        print(row(f"{who}, 150 ms, predicting page without catch-up, today", d))
+    for rtt in (150, 0):
+        d = load(folder, f"instant-rtt{rtt}-speed2")
+        print(row(f"twice as fast, {rtt} ms, page of today drawing in 1 ms, new", d))
 
 
 if __name__ == "__main__":

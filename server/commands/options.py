@@ -138,6 +138,17 @@ def add_timing_options(p: argparse.ArgumentParser) -> None:
         "step's own move, not with it (in view a move later)",
     )
     g.add_argument(
+        "--predict",
+        action="store_true",
+        help="the page draws a key's step at once from the plan the server sent ahead, "
+        "and sends keys as they are pressed (simulated only; docs/users.md, 'Timing')",
+    )
+    g.add_argument(
+        "--catch-up",
+        action="store_true",
+        help="the page draws faster while keys wait to be drawn",
+    )
+    g.add_argument(
         "--speed",
         type=positive_float("--speed"),
         metavar="X",
@@ -159,10 +170,13 @@ def timing_from(args: argparse.Namespace, parser: argparse.ArgumentParser) -> An
     }
     speed = getattr(args, "speed", None)
     after_move = bool(getattr(args, "switch_after_move", False))
-    if not given and speed is None and not after_move:
+    predict = bool(getattr(args, "predict", False))
+    catch_up = bool(getattr(args, "catch_up", False))
+    if not given and speed is None and not (after_move or predict or catch_up):
         return None
     try:
-        model = TimingModel(**given, page=PageTiming(switch_with_move=not after_move))
+        page = PageTiming(switch_with_move=not after_move, predict=predict, catch_up=catch_up)
+        model = TimingModel(**given, page=page)
         return model if speed is None else model.scaled(1.0 / speed)
     except ValueError as exc:
         parser.error(str(exc))

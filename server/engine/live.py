@@ -20,9 +20,14 @@ from .oracle import ResponseOracle
 from .predictor import UserModel, uniform_belief, update_belief
 from .screen import PAGE, TYPED_AHEAD, KeyTiming, PageTiming, UnseenRate
 from .users import Observation
-from .world import KEEP, N_INPUTS, ROTATE, SWITCH, World
+from .world import BLOCKED, KEEP, N_INPUTS, ROTATE, SWITCH, WRONG_AXIS, World
 
-__all__ = ["EpisodeOver", "LiveEpisode", "StepRecord"]
+__all__ = ["EpisodeOver", "LiveEpisode", "Plan", "StepRecord"]
+
+#: The assistant's choice after each next input the page may draw by itself: input ->
+#: (action, (q_keep, q_switch)). Keys that do nothing (along the wrong axis, into a wall)
+#: have no entry: the page waits for the server's step for them.
+Plan = dict[int, tuple[int, tuple[float, float]]]
 
 
 class EpisodeOver(RuntimeError):
@@ -69,13 +74,24 @@ class LiveEpisode:
         unseen_rate: UnseenRate | None = None,
         page: PageTiming = PAGE,
         explorer: Explorer | None = None,
+        predict: bool = False,
     ) -> None:
         """``typed_ahead`` (one of :data:`TYPED_AHEAD`), ``reaction_ms`` and
         ``unseen_rate`` (the participant's, across its trials; a fresh one if None):
         what :meth:`step` does with a key chosen before a switch could be seen; ``page``
         how the page draws a step (when a switch comes into view); ``explorer``: this
         episode's exploration with a price (``explore.py``; the learned condition's),
-        which may turn a KEEP into a SWITCH."""
+        which may turn a KEEP into a SWITCH.
+
+        ``predict``: the page draws a step the moment its key is pressed, from a plan
+        the server sent ahead (docs/users.md, "Timing"). After every step (and
+        at the start) :attr:`plan` holds the assistant's choice after each next input
+        that moves or rotates the robot, and :meth:`step` takes that choice for such a
+        key, whatever the key frame says: the page has already drawn it. The
+        ``typed_ahead`` policy is then applied when the plan is made: ``price`` with the
+        chance that the key after it comes within a reaction time of its press (the
+        switch is drawn with the key's own move); ``hold``, which reads the page's queue
+        at the key, is refused, as is exploration (its draws are the step's own)."""
         if typed_ahead not in TYPED_AHEAD:
             raise ValueError(
                 f"typed_ahead must be one of {', '.join(TYPED_AHEAD)}, got {typed_ahead!r}"
@@ -87,6 +103,13 @@ class LiveEpisode:
                 f"the assistant's model remembers {assistant.memory} steps and the "
                 f"predictor {predictor.memory}: they must agree (one history context)"
             )
+        if predict and typed_ahead == "hold":
+            raise ValueError(
+                "typed_ahead 'hold' reads the keys waiting on the page when a key is sent, "
+                "which a planned step does not wait for: use 'price' or 'apply' with predict"
+            )
+        if predict and explorer is not None:
+            raise ValueError("exploration is not available with planned steps (predict)")
         model = assistant.model
         if model is not None and model.features.trial_counters != predictor.features.trial_counters:
             raise ValueError(
@@ -114,6 +137,8 @@ class LiveEpisode:
         self._last_press: float | None = None
         self._rtt = 0.0  # the latest round trip the page reported
         self.explorer = explorer
+        self.predict = bool(predict)
+        self.plan: Plan = self._make_plan() if self.predict else {}
 
     @property
     def done(self) -> bool:
@@ -141,20 +166,16 @@ class LiveEpisode:
         w = self.world
         s = self.state
         s1, e = int(w.next_state[s, u]), int(w.effect[s, u])
-        belief_max: float = max(self.belief.tolist())  # exactly belief.max(), for a few goals
-        confident = belief_max >= self.predictor.features.confidence
-        loglik = self.predictor.log_probs(s, self.ctx, confident)[:, u]
-        g_here = int(w.goal_at[s1])
-        reached = g_here == self.goal
-        if g_here >= 0 and not reached:
-            self._ruled_out[g_here] = True
+        belief_max, belief, reached, ruled_out = self._belief_after(u)
+        if ruled_out >= 0:
+            self._ruled_out[ruled_out] = True
             self._any_ruled_out = True
-        # Every later update too: once one goal is left, the clip would otherwise spread
-        # 1 - MAX_BELIEF back onto the goals ruled out (they are the only "others").
-        excluded = self._ruled_out if self._any_ruled_out else None
-        self.belief = update_belief(self.belief, loglik, excluded=excluded)
+        self.belief = belief
+        planned = self.plan.get(u)
         if reached:
             a, q = KEEP, (0.0, 0.0)
+        elif planned is not None:
+            a, q = planned
         else:
             d = self.assistant.decide(s1, self.ctx, u, e, self.belief)
             a, q = d.action, d.q
@@ -203,7 +224,52 @@ class LiveEpisode:
         self.state, self.auto_switched, self.last_input = s2, a == SWITCH, u
         self.t += 1
         self.reached = reached
+        self.plan = self._make_plan() if self.predict and not self.done else {}
         return rec
+
+    def _belief_after(self, u: int) -> tuple[float, NDArray[np.float64], bool, int]:
+        """(the belief's max before ``u``, the belief after it, whether ``u`` reaches the
+        goal, the goal it rules out or -1), without changing the episode."""
+        w = self.world
+        s = self.state
+        s1 = int(w.next_state[s, u])
+        belief_max: float = max(self.belief.tolist())  # exactly belief.max(), for a few goals
+        confident = belief_max >= self.predictor.features.confidence
+        loglik = self.predictor.log_probs(s, self.ctx, confident)[:, u]
+        g_here = int(w.goal_at[s1])
+        reached = g_here == self.goal
+        ruled_out = g_here if g_here >= 0 and not reached else -1
+        excluded = self._ruled_out
+        if ruled_out >= 0:
+            excluded = excluded.copy()
+            excluded[ruled_out] = True
+        # Every later update too: once one goal is left, the clip would otherwise spread
+        # 1 - MAX_BELIEF back onto the goals ruled out (they are the only "others").
+        any_out = self._any_ruled_out or ruled_out >= 0
+        belief = update_belief(self.belief, loglik, excluded=excluded if any_out else None)
+        return belief_max, belief, reached, ruled_out
+
+    def _make_plan(self) -> Plan:
+        """The assistant's choice after each next input that moves or rotates the robot
+        (see ``predict`` in the constructor)."""
+        w = self.world
+        s = self.state
+        plan: Plan = {}
+        for u in range(N_INPUTS):
+            e = int(w.effect[s, u])
+            if e in (WRONG_AXIS, BLOCKED):
+                continue
+            _, belief, reached, _ = self._belief_after(u)
+            if reached:
+                plan[u] = (KEEP, (0.0, 0.0))
+                continue
+            s1 = int(w.next_state[s, u])
+            d = self.assistant.decide(s1, self.ctx, u, e, belief)
+            a, q = d.action, d.q
+            if self.typed_ahead == "price" and a == SWITCH:
+                a, q = self._priced(q, s1, self.unseen_rate.p_before(self.reaction_ms))
+            plan[u] = (a, q)
+        return plan
 
     def _typed_ahead(
         self, a: int, q: tuple[float, float], s1: int, effect: int, timing: KeyTiming | None
@@ -228,6 +294,14 @@ class LiveEpisode:
             wait = max(0.0, timing.shown_prev_ms - timing.press_ms)
             turn = self.page.switch_starts_ms(w, s1, effect)
             pi = self.unseen_rate.p_before(wait + self._rtt + turn + self.reaction_ms)
+        return self._priced(q, s1, pi)
+
+    def _priced(
+        self, q: tuple[float, float], s1: int, pi: float
+    ) -> tuple[int, tuple[float, float]]:
+        """A switch weighed by the chance ``pi`` that the next key is already chosen (it
+        then undoes the switch or is wasted along the old axis)."""
+        w = self.world
         q_keep, q_switch = q
         undo = w.config.switch_cost + float(w.cost[int(w.switched[s1]), ROTATE])
         q_sw = (1.0 - pi) * q_switch + pi * (q_keep + undo)

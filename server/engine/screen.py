@@ -49,6 +49,26 @@ class PageTiming:
     moves into the cell), so that it is in view a move sooner; after the user's own
     rotation it still follows the rotation (which it undoes). ``SWITCH_WITH_MOVE`` in
     animation.js; False is the page before issue 25 (the turn after the move)."""
+    predict: bool = False
+    """The page draws a key's step the moment the key is pressed, from the plan the
+    server sent with the step before (:attr:`LiveEpisode.plan`; docs/users.md,
+    "Timing"), and sends every key as it is pressed, up to ``in_flight`` of them
+    unanswered; a key the plan has no entry for (it does nothing) is drawn when its step
+    arrives. False: the page of issue 25, which sends a key once the step before is
+    drawn and draws a step when it arrives. Simulated only: static/game does not do
+    this yet."""
+    in_flight: int = 4
+    catch_up: bool = False
+    """While keys wait to be drawn, the page draws each step faster: in its time divided
+    by one plus the number of keys waiting behind it (at most ``queue``), so that the
+    robot keeps up with a fast typist. A slow cell stays three times a fast one.
+    Simulated only, as ``predict``."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.in_flight, bool) or not (
+            isinstance(self.in_flight, int) and self.in_flight >= 1
+        ):
+            raise ValueError(f"in_flight must be an integer >= 1, got {self.in_flight!r}")
 
     def own_ms(self, world: World, state_input: int, effect: int) -> float:
         """How long the page draws the user's own move or rotation of a step."""
@@ -68,6 +88,27 @@ class PageTiming:
         if action != SWITCH:
             return own
         return max(own, self.switch_starts_ms(world, state_input, effect) + self.switch_ms)
+
+    def drawing(
+        self, world: World, state_input: int, effect: int, action: int, waiting: int
+    ) -> tuple[float, float]:
+        """(how long the step holds the page before it can draw the next, when its
+        drawing ends), from when it begins, with ``waiting`` keys pressed behind it.
+
+        Without ``catch_up`` both are :meth:`draw_ms`. With it, the user's own move or
+        rotation is drawn in its time divided by one plus the number of keys waiting
+        (at most ``queue``), and an automatic switch's turn, still drawn in full
+        (``switch_ms``: it is there to be seen), no longer holds the page: the next
+        step's move begins under it."""
+        full = self.draw_ms(world, state_input, effect, action)
+        if not self.catch_up:
+            return full, full
+        pace = 1.0 / (1 + min(max(waiting, 0), self.queue))
+        own = self.own_ms(world, state_input, effect) * pace
+        if action != SWITCH:
+            return own, own
+        turn = self.switch_starts_ms(world, state_input, effect) * pace
+        return max(own, turn), turn + self.switch_ms
 
 
 PAGE = PageTiming()

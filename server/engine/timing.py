@@ -258,6 +258,7 @@ def run_timed_episode(
         reaction_ms=timing.reaction_ms,
         unseen_rate=unseen_rate,
         page=timing.page,
+        predict=timing.page.predict,
     )
     user.begin_trial(world, goal)  # type: ignore[attr-defined]
     tu = TimedUser(user, world, goal, timing, int(rng.integers(2**63)))
@@ -267,6 +268,9 @@ def run_timed_episode(
     recs = []
     beliefs = [live.belief]
 
+    page = timing.page
+    answered: list[float] = []  # when step k's answer was back on the page
+    free = tu.start_drawn  # when the page can begin drawing the next step
     k = 0
     while not live.done:
         ready = tu.drawn[k - 1] if k else tu.start_drawn  # key k goes once step k-1 is drawn
@@ -274,12 +278,19 @@ def run_timed_episode(
             t = tu.next_press()
             assert t is not None
             tu.press(t)
-        send = max(tu.presses[k], ready)
+        if page.predict:
+            # sent as pressed, in order, with at most `in_flight` keys unanswered
+            send = max(tu.presses[k], sent_at[-1] if sent_at else 0.0)
+            if k >= page.in_flight:
+                send = max(send, answered[k - page.in_flight])
+        else:
+            send = max(tu.presses[k], ready)
         # keys pressed before key k goes out wait behind it
         while (t := tu.next_press(send)) is not None:
             tu.press(t)
         behind = sum(1 for p in tu.presses[k + 1 :] if p <= send)
         rtt = timing.rtt_ms * tu._clock.lognormal(2, k, timing.rtt_spread)
+        planned = tu.keys[k] in live.plan
         rec = live.step(
             tu.keys[k],
             timing=KeyTiming(
@@ -294,8 +305,20 @@ def run_timed_episode(
         sent_at.append(send)
         rtts.append(rtt)
         queued.append(behind)
-        draw = timing.page.draw_ms(world, rec.state_input, rec.effect, rec.action)
-        tu.drawn_step(send + rtt + draw, rec.state_after, rec.action == SWITCH)
+        answered.append(send + rtt)
+        if page.predict:
+            # drawn once pressed, the step before drawn, and the plan in hand (it came
+            # with the step before); a key without a plan entry when its own step is back
+            plan_at = (answered[k - 1] if k else tu.start_drawn) if planned else send + rtt
+            start = max(tu.presses[k], free, plan_at)
+        else:
+            start = send + rtt
+        while (t := tu.next_press(start)) is not None:
+            tu.press(t)
+        waiting = sum(1 for p in tu.presses[k + 1 :] if p <= start)
+        busy, drawn = page.drawing(world, rec.state_input, rec.effect, rec.action, waiting)
+        free = start + busy
+        tu.drawn_step(start + drawn, rec.state_after, rec.action == SWITCH)
         k += 1
     user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
     n = len(recs)
