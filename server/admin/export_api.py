@@ -8,9 +8,10 @@ write lock for seconds would stall every player's keys.
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import StreamingResponse
 
 from server.admin.auth import ADMIN_ERRORS, ReadDep
@@ -62,10 +63,35 @@ def codebook(principal: ReadDep) -> dict[str, Any]:
     return export_codebook(pseudonymised=True)
 
 
-@router.get("/results")
+@router.get("/results", responses={422: {"description": "max_rtt_ms is not a number > 0"}})
 def results(
-    principal: ReadDep, study: StudyDep, settings: SettingsDep, include_bots: bool = False
+    principal: ReadDep,
+    study: StudyDep,
+    settings: SettingsDep,
+    include_bots: bool = False,
+    max_rtt_ms: Annotated[
+        str | None,
+        Query(
+            description="leave out the participants whose median round trip is above "
+            "this many ms (a number > 0); `left_out` says how many",
+        ),
+    ] = None,
 ) -> dict[str, Any]:
-    """The live study's results per DAgger round and condition (docs/results-live.md)."""
+    """The live study's results per DAgger round and condition (docs/results-live.md);
+    ``max_rtt_ms`` as ``assistlab results --max-rtt-ms``."""
+    limit = _positive_ms("max_rtt_ms", max_rtt_ms)
     with readonly_session(settings.database_url) as session:
-        return study_results(session, study, include_bots=include_bots)
+        return study_results(session, study, include_bots=include_bots, max_rtt_ms=limit)
+
+
+def _positive_ms(name: str, value: str | None) -> float | None:
+    """``value`` as a finite number > 0 (None: absent or empty), else a 422 saying so."""
+    if value is None or not value.strip():
+        return None
+    try:
+        x = float(value)
+    except ValueError:
+        x = math.nan
+    if not 0 < x < math.inf:
+        raise HTTPException(422, f"{name} must be a number > 0 (milliseconds), got {value!r:.80}")
+    return x

@@ -12,15 +12,20 @@ from typing import Any
 import numpy as np
 import pytest
 import sqlalchemy as sa
+from fastapi.testclient import TestClient
 from scipy import stats
 from sqlalchemy.orm import Session
 
 from server.admin.results import format_results, study_results
 from server.admin.timing import participant_timing
+from server.admin.tokens import create_token
+from server.app import create_app
 from server.cli import main
+from server.config import Settings
 from server.study.config import StudyConfig, demo_study
 from server.study.models.study import Episode, Participant, Step
 from server.study.models.training import ModelVersion
+from server.training.hotswap import ActiveModels
 
 T0 = datetime(2025, 3, 1, 12, 0, tzinfo=UTC)
 T1 = T0 + timedelta(hours=1)  # v1 (learned, round 1) activated
@@ -359,13 +364,8 @@ def _timed_steps(
         )
 
 
-def test_a_round_trip_limit_leaves_far_participants_out_and_says_how_many(
-    built: Session,
-    study: StudyConfig,
-    db_url: str,
-    tmp_path: Path,
-    capsys: pytest.CaptureFixture[str],
-) -> None:
+def _near_and_far(built: Session) -> None:
+    """Round trips of a (near), d (far); c has none measured."""
     episodes = {
         (e.participant_id, e.trial_index, e.attempt): e for e in built.scalars(sa.select(Episode))
     }
@@ -376,6 +376,24 @@ def test_a_round_trip_limit_leaves_far_participants_out_and_says_how_many(
     # d: far (median 400); c: nothing measured (an old page), kept
     _timed_steps(built, episodes[("p-d", 1, 0)].id, [(None, None), (None, 390.0), (None, 410.0)])
     built.commit()
+
+
+LEFT_OUT_300 = {
+    "max_rtt_ms": 300,
+    "participants": 1,
+    "reason": "median round trip above 300 ms",
+    "unmeasured_kept": 1,
+}
+
+
+def test_a_round_trip_limit_leaves_far_participants_out_and_says_how_many(
+    built: Session,
+    study: StudyConfig,
+    db_url: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    _near_and_far(built)
     timing = participant_timing(built, study.id)
     assert timing["p-a"].rtt_n == 4
     assert timing["p-a"].rtt_median_ms == pytest.approx(110.0)
@@ -387,12 +405,7 @@ def test_a_round_trip_limit_leaves_far_participants_out_and_says_how_many(
     assert "p-c" not in timing or timing["p-c"].rtt_median_ms is None
 
     res = study_results(built, study, max_rtt_ms=300)
-    assert res["left_out"] == {
-        "max_rtt_ms": 300,
-        "participants": 1,
-        "reason": "median round trip above 300 ms",
-        "unmeasured_kept": 1,
-    }
+    assert res["left_out"] == LEFT_OUT_300
     rows = _rows(res)
     assert rows[(0, "direct")]["episodes"] == 2  # a and c; d left out
     assert (2, "learned") not in rows  # d's only round-2 trial
@@ -413,3 +426,54 @@ def test_a_round_trip_limit_leaves_far_participants_out_and_says_how_many(
     with pytest.raises(SystemExit):
         main([*argv, "--max-rtt-ms", "-1"])
     assert "--max-rtt-ms must be a number > 0" in capsys.readouterr().err
+
+
+def test_the_console_api_takes_the_round_trip_limit_and_refuses_a_bad_one(
+    built: Session,
+    study: StudyConfig,
+    db_url: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``GET /admin/api/results?max_rtt_ms=R``: the rows and ``left_out`` of
+    ``study_results(..., max_rtt_ms=R)``, as ``assistlab results --max-rtt-ms R --json``."""
+    # the hand-built versions are rows for the table, not models the game could serve
+    monkeypatch.setattr(ActiveModels, "_warm", lambda self, kind, mv: None)
+    _near_and_far(built)
+    study_file = tmp_path / "study.toml"
+    study_file.write_text(study.to_toml())
+    expected = study_results(built, study, max_rtt_ms=300)
+    built.rollback()
+    settings = Settings(
+        env="test",
+        database_url=db_url,
+        study_file=study_file,
+        secret_key="results-test-secret-" + "x" * 30,
+        trainer="off",
+    )
+    app = create_app(settings)
+    with TestClient(app) as client:
+        with app.state.runtime.db.sessions.begin() as s:
+            headers = {"Authorization": f"Bearer {create_token(s, 'reader', 'read')[1]}"}
+        assert client.get("/admin/api/results?max_rtt_ms=300").status_code == 401
+        got = client.get("/admin/api/results", params={"max_rtt_ms": "300"}, headers=headers)
+        assert got.status_code == 200, got.text
+        body = got.json()
+        assert body["left_out"] == LEFT_OUT_300
+        assert _rows(body) == _rows(expected)
+        assert _rows(body)[(0, "direct")]["episodes"] == 2  # d left out
+        whole = client.get("/admin/api/results", headers=headers).json()
+        assert whole["left_out"] is None
+        assert _rows(whole)[(0, "direct")]["episodes"] == 3
+        assert (
+            client.get("/admin/api/results", params={"max_rtt_ms": ""}, headers=headers).json()[
+                "left_out"
+            ]
+            is None
+        )  # empty: no limit, as an unset filter
+        for bad in ("0", "-5", "abc", "inf", "nan", "1e999"):
+            r = client.get("/admin/api/results", params={"max_rtt_ms": bad}, headers=headers)
+            assert r.status_code == 422, (bad, r.text)
+            assert r.json()["detail"] == (
+                f"max_rtt_ms must be a number > 0 (milliseconds), got {bad!r}"
+            )
