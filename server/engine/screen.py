@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from .maps import SLOW
 from .world import MOVED, ROTATED, SWITCH, World
 
-__all__ = ["PAGE", "TYPED_AHEAD", "KeyTiming", "PageTiming", "UnseenRate"]
+__all__ = ["PAGE", "TYPED_AHEAD", "KeyTiming", "PageTiming", "UnseenRate", "observe_key"]
 
 #: How assistance treats a worker who types ahead (the study option ``typed_ahead``):
 #: ``apply`` every key as it comes (the paper's idealised reading); ``hold`` no automatic
@@ -141,3 +141,31 @@ class UnseenRate:
         a, b = self.prior
         k = sum(1 for x in self._intervals if x < ms)
         return (a + k) / (a + b + len(self._intervals))
+
+
+def observe_key(
+    rate: UnseenRate,
+    key: int,
+    timing: KeyTiming,
+    before: tuple[int, bool, float | None] | None,
+    reaction_ms: float,
+    page: PageTiming = PAGE,
+) -> bool:
+    """Tell ``rate`` what :meth:`LiveEpisode.step <server.engine.live.LiveEpisode.step>`
+    tells it of a key the page said ``timing`` of, and return whether it counted.
+
+    ``before``: the episode's key before it (its input, whether that step switched
+    automatically, its press time), None for the episode's first key. A decision key is
+    one different from the key before (every first key is one): it counts as unseen
+    by :meth:`KeyTiming.unseen` (``reaction_ms``, the step before's switch), with the
+    time since the key before's press (None if either press is unknown). So an episode
+    played or replayed anywhere, and a participant's earlier trials read back from their
+    stored keys (server/study/play.py), feed a rate the same numbers."""
+    last, switched, last_press = before if before is not None else (-1, False, None)
+    if key == last:
+        return False
+    gap = None
+    if timing.press_ms is not None and last_press is not None:
+        gap = timing.press_ms - last_press
+    rate.observe(timing.unseen(reaction_ms, switched, page), gap)
+    return True

@@ -31,6 +31,7 @@ read together than spread over files.
 
 from __future__ import annotations
 
+import copy
 import hmac
 import json
 import time
@@ -451,7 +452,11 @@ class Game:
             return None  # a version this process has not read yet: read it once
         episode = new_episode(self.study, conn.participant_id, spec, self.cache, version)
         episode.press_page = conn.page or conn.socket_id  # this page plays it, from 0
-        return Opening(episode, self.cache.live(episode, mv))
+        # the participant's rate goes on from the trial that just ended: the rate
+        # participant_rate reads back from the stored keys when the episode is rebuilt
+        assert conn.live is not None
+        rate = copy.deepcopy(conn.live.unseen_rate)
+        return Opening(episode, self.cache.live(episode, mv, unseen_rate=rate))
 
     def old_key(self, conn: Conn, frame: KeyFrame) -> list[Outgoing]:
         """A key naming another episode (re-sent after its trial ended): its stored step

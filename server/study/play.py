@@ -3,7 +3,11 @@
 An episode in progress is a :class:`~server.engine.LiveEpisode`. It is never the source
 of truth: the stored steps are. Any process rebuilds it by replaying the stored keys
 (the engine is deterministic given the keys and the model version), which is how a
-reconnect that lands on another app process resumes at the same state.
+reconnect that lands on another app process resumes at the same state. What it knows
+of the participant from before the episode, its :class:`UnseenRate` (how often the
+participant's keys are chosen before a switch is in view), is read back from the
+stored keys of the participant's earlier trials in the same way
+(:func:`participant_rate`).
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from datetime import datetime
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from sqlalchemy.exc import IntegrityError
@@ -33,10 +37,11 @@ from server.engine import (
 )
 from server.engine.explore import Exploration
 from server.engine.maps import GridMap
-from server.engine.screen import KeyTiming
+from server.engine.screen import KeyTiming, UnseenRate, observe_key
+from server.engine.world import SWITCH
 from server.study.config import StudyConfig
 from server.study.models.base import new_id, utcnow
-from server.study.models.study import Episode, Participant, Step
+from server.study.models.study import Episode, Participant
 from server.study.models.training import ModelVersion
 from server.study.protocol import Inputs
 from server.study.repository import Repository
@@ -51,6 +56,7 @@ __all__ = [
     "model_version_of",
     "new_episode",
     "next_episode",
+    "participant_rate",
     "rebuild",
     "restart_episode",
     "served_version",
@@ -153,8 +159,12 @@ class EngineCache:
             self._models = {k: m for k, m in self._models.items() if k[1] in keep}
             self._assistants = {k: a for k, a in self._assistants.items() if k[2] in keep}
 
-    def live(self, episode: Episode, mv: ModelVersion) -> LiveEpisode:
-        """A fresh LiveEpisode for ``episode`` (no keys applied)."""
+    def live(
+        self, episode: Episode, mv: ModelVersion, *, unseen_rate: UnseenRate | None = None
+    ) -> LiveEpisode:
+        """A fresh LiveEpisode for ``episode`` (no keys applied). ``unseen_rate``: the
+        participant's so far (:func:`participant_rate`, or the rate of the episode the
+        participant just ended); None: a fresh one, as for a first trial."""
         model = self.model(episode.map_name, mv)
         assistant = self.assistant(episode.map_name, episode.condition, mv)
         world = self.world(episode.map_name)
@@ -172,9 +182,16 @@ class EngineCache:
             model,
             # the policy the episode began with (NULL: before the option, every key applied)
             typed_ahead=episode.typed_ahead or "apply",
-            reaction_ms=episode.reaction_ms if episode.reaction_ms is not None else 250.0,
+            reaction_ms=reaction_of(episode.reaction_ms),
+            unseen_rate=unseen_rate,
             explorer=explorer,
         )
+
+
+def reaction_of(stored: float | None) -> float:
+    """The reaction time an episode's LiveEpisode assumes: its ``reaction_ms`` (NULL:
+    before the option, 250 ms)."""
+    return float(stored) if stored is not None else 250.0
 
 
 def model_version_of(
@@ -288,7 +305,8 @@ def rebuild(
     of each stored key by seq (empty: none stored). :class:`Unreplayable` if a stored
     step does not replay to the same state."""
     repo = Repository(session)
-    live = cache.live(episode, model_version_of(repo, episode, cache))
+    rate = participant_rate(session, episode)
+    live = cache.live(episode, model_version_of(repo, episode, cache), unseen_rate=rate)
     records: dict[int, StepRecord] = {}
     for step in repo.list_steps(episode.id):
         rec = live.step(step.key, timing=stored_timing(step))
@@ -298,7 +316,39 @@ def rebuild(
     return live, records
 
 
-def stored_timing(step: Step) -> KeyTiming:
+def participant_rate(session: Session, episode: Episode) -> UnseenRate:
+    """The participant's :class:`UnseenRate` as ``episode`` begins: every key of its
+    earlier episodes of the study (every trial and attempt before this one, practice
+    included, in trial order) told to a fresh rate as each LiveEpisode told its own
+    (:func:`~server.engine.screen.observe_key`, from the stored display facts, as
+    :func:`rebuild` replays them, and the episode's reaction time).
+
+    So a participant's rate carries across its trials, as in ``assistlab simulate``,
+    and is the same in every process and on every rebuild: it is a function of stored
+    keys only, and the game hands the next trial the rate of the one that just ended,
+    which is the same (docs/users.md, "Timing"). One query of at most twice the rate's
+    window of rows (:meth:`Repository.decision_keys_before`): what the window still
+    holds after every earlier key."""
+    rate = UnseenRate()
+    for row in Repository(session).decision_keys_before(episode, rate.window):
+        before = None
+        if row.prev_key is not None:
+            before = (int(row.prev_key), row.prev_action == SWITCH, row.prev_press)
+        observe_key(rate, int(row.key), stored_timing(row), before, reaction_of(row.reaction_ms))
+    return rate
+
+
+class StoredFacts(Protocol):
+    """The display facts a stored key carries: a ``step`` row, or a query's row of
+    its columns."""
+
+    client_time_ms: float | None
+    prev_shown_ms: float | None
+    queued: int | None
+    prev_rtt_ms: float | None
+
+
+def stored_timing(step: StoredFacts) -> KeyTiming:
     """What the page said of a stored key, as its first application read it (a replay
     must make the same decisions)."""
     return KeyTiming(
