@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
         ("bench_trainer.py", "hot-swap delay"),
         ("bench_export.py", "rows/s"),
         ("bench_metrics.py", "per-key metric cost"),
+        ("bench_planned.py", "planned / plain, median per key"),
     ],
 )
 def test_benchmark_quick_run_prints_figures(script: str, needle: str, tmp_path: Path) -> None:

@@ -630,6 +630,30 @@ def test_a_finished_state_sends_the_fields_its_row_says() -> None:
             done=True,
             reached=True,
         ),
+        protocol.StepFrame(
+            episode="planned",
+            seq=4,
+            effect="moved",
+            action="switch",
+            x=3,
+            y=2,
+            mode="V",
+            done=False,
+            reached=False,
+            plan={"left": "keep", "right": "switch", "rotate": "keep"},
+        ),
+        protocol.StepFrame(
+            episode="planned",
+            seq=5,
+            effect="blocked",
+            action="keep",
+            x=3,
+            y=2,
+            mode="V",
+            done=False,
+            reached=False,
+            plan={},
+        ),
         protocol.Ack(episode="0f" * 16, seq=17),
         protocol.Ack(episode='a"b\\c', seq=0),
     ],
@@ -674,6 +698,7 @@ def test_step_text_and_ack_text_are_the_models_text_for_any_fields(
         effect=effect, action=action, x=x, y=y, mode=mode, done=done, reached=reached
     )
     step = protocol.StepFrame(episode=episode, seq=seq, **fields)
-    assert protocol.encode(protocol.step_text(episode, seq, **fields)) == step.model_dump_json()
+    # what a client receives of the model: encode() (no plan without planned steps)
+    assert protocol.encode(protocol.step_text(episode, seq, **fields)) == protocol.encode(step)
     ack = protocol.Ack(episode=episode, seq=seq)
     assert protocol.encode(protocol.ack_text(episode, seq)) == ack.model_dump_json()

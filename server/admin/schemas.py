@@ -135,6 +135,7 @@ class EpisodeOut(_Columns):
     final_rtt_ms: float | None
     typed_ahead: str | None
     reaction_ms: float | None
+    planned_steps: bool | None
 
 
 class StepOut(_Columns):

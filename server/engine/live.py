@@ -18,7 +18,7 @@ from .explore import Explorer
 from .history import advance_context, encode_step
 from .oracle import ResponseOracle
 from .predictor import UserModel, uniform_belief, update_belief
-from .screen import PAGE, TYPED_AHEAD, KeyTiming, PageTiming, UnseenRate
+from .screen import PAGE, TYPED_AHEAD, KeyTiming, PageTiming, UnseenRate, observe_key
 from .users import Observation
 from .world import BLOCKED, KEEP, N_INPUTS, ROTATE, SWITCH, WRONG_AXIS, World
 
@@ -89,8 +89,11 @@ class LiveEpisode:
         that moves or rotates the robot, and :meth:`step` takes that choice for such a
         key, whatever the key frame says: the page has already drawn it. The
         ``typed_ahead`` policy is then applied when the plan is made: ``price`` with the
-        chance that the key after it comes within a reaction time of its press (the
-        switch is drawn with the key's own move); ``hold``, which reads the page's queue
+        chance that the key after it comes within a reaction time of the step's drawing
+        (the switch is drawn with the key's own move, at its press or, when the plan
+        comes later, a round trip after the key before less the last interval between
+        keys), unless the last key came without display facts (as :meth:`step` applies
+        such a key as it comes); ``hold``, which reads the page's queue
         at the key, is refused, as is exploration (its draws are the step's own)."""
         if typed_ahead not in TYPED_AHEAD:
             raise ValueError(
@@ -136,6 +139,8 @@ class LiveEpisode:
         self.page = page
         self._last_press: float | None = None
         self._rtt = 0.0  # the latest round trip the page reported
+        self._last_gap: float | None = None  # the time between the last two presses
+        self._facts = False  # the last key came with display facts (KeyTiming)
         self.explorer = explorer
         self.predict = bool(predict)
         self.plan: Plan = self._make_plan() if self.predict else {}
@@ -205,12 +210,14 @@ class LiveEpisode:
             reached=reached,
             done=reached or self.t + 1 >= self.max_steps,
         )
-        if timing is not None and u != self.last_input:
-            gap = None
-            if timing.press_ms is not None and self._last_press is not None:
-                gap = timing.press_ms - self._last_press
-            self.unseen_rate.observe(timing.unseen(self.reaction_ms, self.auto_switched), gap)
+        self._facts = timing is not None and (
+            timing.queued is not None or timing.shown_prev_ms is not None
+        )
         if timing is not None:
+            before = (self.last_input, self.auto_switched, self._last_press) if self.t else None
+            observe_key(self.unseen_rate, u, timing, before, self.reaction_ms)
+            if timing.press_ms is not None and self._last_press is not None:
+                self._last_gap = timing.press_ms - self._last_press
             self._last_press = timing.press_ms
             if timing.rtt_prev_ms is not None:
                 self._rtt = timing.rtt_prev_ms
@@ -255,6 +262,10 @@ class LiveEpisode:
         w = self.world
         s = self.state
         plan: Plan = {}
+        # A planned step is drawn when its key is pressed, or once the step before is
+        # back with the plan for it, if that is later: a round trip after the key before
+        # was sent, less the interval between the two (taken as the last one).
+        lag = max(0.0, self._rtt - (self._last_gap or 0.0))
         for u in range(N_INPUTS):
             e = int(w.effect[s, u])
             if e in (WRONG_AXIS, BLOCKED):
@@ -266,8 +277,8 @@ class LiveEpisode:
             s1 = int(w.next_state[s, u])
             d = self.assistant.decide(s1, self.ctx, u, e, belief)
             a, q = d.action, d.q
-            if self.typed_ahead == "price" and a == SWITCH:
-                a, q = self._priced(q, s1, self.unseen_rate.p_before(self.reaction_ms))
+            if self.typed_ahead == "price" and a == SWITCH and self._facts:
+                a, q = self._priced(q, s1, self.unseen_rate.p_before(self.reaction_ms + lag))
             plan[u] = (a, q)
         return plan
 

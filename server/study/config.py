@@ -521,6 +521,15 @@ class StudyConfig(_Strict):
     """The reaction time (ms) the learner and ``typed_ahead`` assume: a key pressed less
     than this after the step before came into view was chosen without it."""
 
+    planned_steps: bool = False
+    """The server makes the assistant's choice after each next key ahead and sends it with
+    every step and state (``plan``; docs/protocol.md, "Planned steps"), so that a client
+    may draw a key's step, switch included, the moment the key is pressed; the key is
+    then applied with that choice. The bundled game page does not draw from plans yet
+    (docs/results.md, "A page that draws before the server answers", for what it would
+    change). Not with ``typed_ahead = 'hold'`` nor with exploration. Stored with every
+    episode."""
+
     feature_memory: int = Field(default=DEFAULT_MEMORY, ge=1, le=3)
     """Memory k of the learned user model's features (1..3)."""
 
@@ -618,6 +627,22 @@ class StudyConfig(_Strict):
                 "ms, that cost 2.3 times the whole benefit of assistance: docs/results.md, "
                 "'What the worker saw'); set typed_ahead = 'hold' or 'price', or [training] "
                 "unseen = 'response' (the paper's reading)"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _planned_steps_plan_what_they_can(self) -> Self:
+        if self.planned_steps and self.typed_ahead == "hold":
+            raise ValueError(
+                "planned_steps = true with typed_ahead = 'hold' is refused: 'hold' reads "
+                "the keys waiting on the page when a key is sent, which a planned step "
+                "does not wait for; set typed_ahead = 'apply' or 'price'"
+            )
+        if self.planned_steps and self.training.explore_budget > 0:
+            raise ValueError(
+                "planned_steps = true with [training] explore_budget > 0 is refused: an "
+                "exploratory switch is drawn when the key is applied, not planned; set "
+                "explore_budget = 0 or planned_steps = false"
             )
         return self
 

@@ -99,6 +99,15 @@ __all__ = ["Game"]
 KEYS_INDEX = {name: i for i, name in enumerate(INPUT_NAMES)}
 
 
+def plan_of(live: LiveEpisode) -> dict[str, str] | None:
+    """The ``plan`` of a frame (docs/protocol.md, "Planned steps"): the assistant's
+    action after each next key that moves or rotates the robot, by key name; None
+    without planned steps or once the episode is over."""
+    if not live.predict or live.done:
+        return None
+    return {INPUT_NAMES[u]: ACTION_NAMES[a] for u, (a, _) in sorted(live.plan.items())}
+
+
 class Game:
     """The game of one app process over its database, engine cache and writer."""
 
@@ -163,6 +172,7 @@ class Game:
             presses=conn.presses,
             ended=conn.ended,
             scored_cost=conn.scored_cost,
+            plan=plan_of(live),  # type: ignore[arg-type]
         )
 
     @staticmethod
@@ -179,6 +189,8 @@ class Game:
             "HV"[mode],
             rec.done,
             rec.reached,
+            # the plan is for the key after the latest: a re-sent older key's step has none
+            plan_of(live) if seq == live.t - 1 else None,
         )
 
     # --- hello ------------------------------------------------------------------------

@@ -185,6 +185,7 @@ class EngineCache:
             reaction_ms=reaction_of(episode.reaction_ms),
             unseen_rate=unseen_rate,
             explorer=explorer,
+            predict=bool(episode.planned_steps),
         )
 
 
@@ -264,6 +265,7 @@ def new_episode(
         model_version=version,
         typed_ahead=study.typed_ahead,
         reaction_ms=study.reaction_ms,
+        planned_steps=study.planned_steps,
         started_at=utcnow(),
         outcome="running",
     )
@@ -490,5 +492,6 @@ def restart_episode(session: Session, episode: Episode) -> Episode:
         model_version=episode.model_version,
         typed_ahead=episode.typed_ahead,
         reaction_ms=episode.reaction_ms,
+        planned_steps=episode.planned_steps,
     )
     return Repository(session).insert_episode(again)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 from typing import Annotated, Literal
@@ -361,6 +362,12 @@ class State(_Frame):
     presses: int | None = None  # the next keydown number of ``episode`` the server knows
     ended: TrialEnd | None = None  # the trial that just ended (not after a hello)
     scored_cost: float | None = None  # the user cost of the scored trials played so far
+    plan: Plan | None = None  # planned steps only: for key ``t``, the next one
+
+
+#: A plan (docs/protocol.md, "Planned steps"): the assistant's action after each next key
+#: that moves or rotates the robot, by key name, in the order of ``KEYS``.
+Plan = dict[Literal["left", "right", "up", "down", "rotate"], Literal["keep", "switch"]]
 
 
 class StepFrame(_Frame):
@@ -376,6 +383,7 @@ class StepFrame(_Frame):
     mode: Literal["H", "V"]
     done: bool
     reached: bool
+    plan: Plan | None = None  # planned steps only: for the key after this one
 
 
 class Ack(_Frame):
@@ -450,13 +458,19 @@ def step_text(
     mode: str,
     done: bool,
     reached: bool,
+    plan: Mapping[str, str] | None = None,
 ) -> Encoded:
-    """The text of ``StepFrame(...)`` with these fields. ``effect``, ``action`` and ``mode``
-    are one of their literals (the engine's names): plain ASCII, never escaped."""
+    """The text of ``StepFrame(...)`` with these fields. ``effect``, ``action``, ``mode``
+    and the plan's keys and actions are one of their literals (the engine's names): plain
+    ASCII, never escaped."""
+    tail = ""
+    if plan is not None:
+        tail = ',"plan":{' + ",".join(f'"{k}":"{a}"' for k, a in plan.items()) + "}"
     return Encoded(
         f'{{"type":"step","episode":{_quoted(episode)},"seq":{seq:d},'
         f'"effect":"{effect}","action":"{action}","x":{x:d},"y":{y:d},"mode":"{mode}",'
-        f'"done":{"true" if done else "false"},"reached":{"true" if reached else "false"}}}'
+        f'"done":{"true" if done else "false"},"reached":{"true" if reached else "false"}'
+        f"{tail}}}"
     )
 
 

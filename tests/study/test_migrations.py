@@ -44,7 +44,7 @@ from server.study.models.study import (
 )
 from server.study.models.training import ModelVersion, TrainerRun
 
-HEAD = "0011"
+HEAD = "0012"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -791,3 +791,39 @@ def test_0010_records_the_typed_ahead_policy_and_refuses_to_lose_it(
     assert current_revision(db_url) == "0009"
     cols = {c["name"] for c in sa.inspect(engine).get_columns("episode")}
     assert {"typed_ahead", "reaction_ms"}.isdisjoint(cols)
+
+
+def test_0012_records_planned_steps_and_refuses_to_lose_them(
+    engine: sa.Engine, db_url: str
+) -> None:
+    _study_with_participant(engine, status="started")
+    with session_factory(engine)() as session:
+        for i, planned in enumerate((True, False, None)):
+            session.add(
+                Episode(
+                    id=f"e{i}",
+                    participant_id="p",
+                    study_id="s",
+                    trial_index=i,
+                    map_name="tiny",
+                    goal=0,
+                    condition="timeopt",
+                    practice=False,
+                    map_digest="d",
+                    planned_steps=planned,
+                )
+            )
+        session.commit()
+    with engine.connect() as conn:
+        rows = conn.execute(sa.text("SELECT planned_steps FROM episode ORDER BY id")).all()
+        assert [r[0] for r in rows] in ([True, False, None], [1, 0, None])
+    with pytest.raises(RuntimeError, match="cannot downgrade below 0012: 1 episodes"):
+        downgrade(db_url, "0011")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("UPDATE episode SET planned_steps = NULL WHERE id = 'e0'"))
+    downgrade(db_url, "0011")
+    assert current_revision(db_url) == "0011"
+    assert "planned_steps" not in {c["name"] for c in sa.inspect(engine).get_columns("episode")}
+    upgrade(db_url)
+    assert current_revision(db_url) == HEAD

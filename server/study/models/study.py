@@ -354,6 +354,12 @@ class Episode(Base):
         "with `typed_ahead`",
         info={"unit": "milliseconds"},
     )
+    planned_steps: Mapped[bool | None] = mapped_column(
+        Boolean,
+        doc="the server sent the assistant's choice after each next key ahead and applied "
+        "the keys with it (the study option `planned_steps` when the episode began; "
+        "NULL: before it existed, which is false)",
+    )
 
 
 class Step(Base):
