@@ -80,7 +80,7 @@ from server.bots.config import (
     close_name,
     retry_after_s,
 )
-from server.bots.timed import TimedTrial, new_timed_user, play_timed
+from server.bots.timed import InputLog, TimedTrial, new_timed_user, play_timed, send_log
 from server.engine import INPUT_NAMES, World, make_user, parse_map
 from server.engine.users import Observation, SimulatedUser
 from server.study.protocol import (
@@ -90,6 +90,7 @@ from server.study.protocol import (
     Hello,
     KeyFrame,
     KeyName,
+    Logged,
     MapInfo,
     Pong,
     State,
@@ -110,8 +111,9 @@ PLAYING_FIELDS = ("episode", "trial", "practice", "map", "goal", "t", "x", "y", 
 _INPUT = {name: i for i, name in enumerate(INPUT_NAMES)}
 _MS = re.compile(r"(\d+)\s*ms")
 
-ServerFrame = Annotated[State | StepFrame | Ack | ErrorFrame | Pong, Field(discriminator="type")]
-_SERVER_FRAME: TypeAdapter[State | StepFrame | Ack | ErrorFrame | Pong] = TypeAdapter(ServerFrame)
+_Frames = State | StepFrame | Ack | Logged | ErrorFrame | Pong
+ServerFrame = Annotated[_Frames, Field(discriminator="type")]
+_SERVER_FRAME: TypeAdapter[_Frames] = TypeAdapter(ServerFrame)
 
 
 @dataclass
@@ -124,6 +126,9 @@ class _Episode:
     done: bool = False  # a step (or the state) said the trial is over
     user_ended: bool = False  # the simulated user was told the trial ended
     closed: bool = False  # the server moved on: counted, never re-sent
+    # a timed bot's input log, and each key frame's display facts (sent again as first)
+    log: InputLog = field(default_factory=InputLog)
+    screens: dict[int, dict[str, Any]] = field(default_factory=dict)
 
     def pending(self) -> list[int]:
         """The keys to keep (and re-send after a ``state``): sent, not acknowledged."""
@@ -169,6 +174,9 @@ class Bot:
         self.last_input = -1
         self.switched = False
         self.timed: TimedTrial | None = None  # a timed bot's trial on its clock
+        # a timed bot keeps an input log, so it names its page in every hello, as the
+        # page does (docs/protocol.md, "The input log")
+        self.page = secrets.token_urlsafe(12) if config.timing is not None else None
         self.pace_s = config.think_ms / 1000.0
         self.last_send = -1e9
         self.acks_seen = 0  # acks received; a reconnect backoff is reset only by an ack
@@ -216,6 +224,11 @@ class Bot:
             # an ack of seq covers every key of the episode up to seq
             self.result.acked_seqs[book.id] = [q for q in sorted(book.sent) if q <= book.acked]
         self.result.acked_keys = sum(len(v) for v in self.result.acked_seqs.values())
+        self.result.keydowns = sum(len(b.log.downs) for b in self.books.values())
+        self.result.keydowns_logged = sum(
+            len(b.log.logged & b.log.downs.keys()) for b in self.books.values()
+        )
+        self.result.shown_logged = sum(b.log.shown_logged for b in self.books.values())
         return self.result
 
     # -- riding out a server that cannot answer ------------------------------------------
@@ -522,19 +535,27 @@ class Bot:
             episode=ep.id if ep else None,
             last_ack=ep.acked if ep else -1,
             reload=self.result.connections == 1,  # the first is a page load; drops are not
+            page=self.page,
         )
         await ws.send(hello.model_dump_json())
         self.write_failed_pending = False  # the state to come says what is stored
         state = await self._until_state(ws)
+        again = True  # the log not logged goes again after a new socket's state
         while True:
             try:
                 self._on_state(state)
                 if self.finished:
+                    await self._last_logged(ws)
                     return
+                if again and self.cfg.timing is not None:
+                    for book in self.books.values():
+                        await send_log(ws, book, again=True)
+                again = False
                 await self._play_episode(ws)
                 state = await self._until_state(ws)  # the next trial's, after the last ack
             except _Resync as resync:
                 state = resync.state
+                again = True  # and after a failed write's
             if self.write_failed_pending:  # a failed write: wait before re-sending
                 self.write_failed_pending = False
                 await self._failed("write_failed, re-sending after the state")
@@ -547,7 +568,7 @@ class Bot:
             if ep.done:
                 break
             self.result.resent += 1
-            await self._key(ws, ep, seq, fresh=False)
+            await self._key(ws, ep, seq, fresh=False, screen=ep.screens.get(seq))
         if self.cfg.timing is not None:
             await play_timed(self, ws, ep)
             return
@@ -647,9 +668,19 @@ class Bot:
                     )
                 self._stray(frame)
 
-    async def _recv(self, ws: ClientConnection) -> State | StepFrame | Ack | ErrorFrame | Pong:
-        """The next frame, parsed by the protocol's models; ``step``, ``ack`` and
-        ``error`` frames update the bot's books first."""
+    async def _last_logged(self, ws: ClientConnection) -> None:
+        """The study is over: send what the input log still holds, and wait for its
+        ``logged`` before the socket closes (the page keeps its socket open for it)."""
+        if self.cfg.timing is None:
+            return
+        for book in self.books.values():
+            await send_log(ws, book, again=True)
+        while any(book.log.waiting() for book in self.books.values()):
+            await self._recv(ws)  # raises BotError after answer_timeout_s
+
+    async def _recv(self, ws: ClientConnection) -> _Frames:
+        """The next frame, parsed by the protocol's models; ``step``, ``ack``, ``logged``
+        and ``error`` frames update the bot's books first."""
         try:
             raw = await asyncio.wait_for(ws.recv(), self.cfg.answer_timeout_s)
         except TimeoutError:
@@ -672,6 +703,8 @@ class Bot:
             self._on_step(frame)
         elif isinstance(frame, Ack):
             self._on_ack(frame)
+        elif isinstance(frame, Logged):
+            self._on_logged(frame)
         elif isinstance(frame, ErrorFrame):
             self._on_error(frame)
         return frame
@@ -702,6 +735,15 @@ class Bot:
         self.acks_seen += 1
         book.acked = max(book.acked, ack.seq)
         self._progress()  # a key is stored: the server works
+
+    def _on_logged(self, logged: Logged) -> None:
+        book = self.books.get(logged.episode)
+        if book is None or not any(logged.first <= n <= logged.last for n in book.log.downs):
+            self.result.errors.append(
+                f"logged {logged.first} to {logged.last}, never sent ({logged.episode})"
+            )
+            return
+        book.log.on_logged(logged.first, logged.last)
 
     def _on_error(self, error: ErrorFrame) -> None:
         if error.code is ErrorCode.TOO_FAST:
@@ -765,6 +807,7 @@ class Bot:
             self.result.errors.append(f"state acks key {state.acked}, never sent ({book.id})")
         book.acked = max(book.acked, state.acked)
         book.done = bool(state.done)
+        book.log.count_from(state.presses)
         self.episode = book
         self.x, self.y = cast(int, state.x), cast(int, state.y)
         self.mode = "HV".index(cast(str, state.mode))

@@ -192,3 +192,8 @@ class BotResult:
     longest_outage_s: float = 0.0
     sent_seqs: dict[str, list[int]] = field(default_factory=dict)
     acked_seqs: dict[str, list[int]] = field(default_factory=dict)
+    # a timed bot's input log (server/bots/timed.py): the keydowns it logged, those a
+    # ``logged`` covered, and the episodes whose last step's display (``shown``) was
+    keydowns: int = 0
+    keydowns_logged: int = 0
+    shown_logged: int = 0

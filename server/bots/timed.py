@@ -12,6 +12,18 @@ then (``seen``), when the step before finished drawing (``shown_ms``), the last 
 trip (``rtt_ms``) and the keys waiting behind it (``queued``), on the page's clock
 (milliseconds since 1970).
 
+It also keeps the page's input log (docs/protocol.md, "The input log"; :class:`InputLog`):
+every key it presses is a keydown, numbered per episode from the ``state``'s
+``presses`` and named by its key frame's ``press``, ``sent`` if it went at once or
+``queued`` (``moving``) if it waited for the step before to be drawn, with the same
+``client_ms`` and ``seen`` as its key frame. The log goes in ``inputs`` frames (32
+keydowns at most, as soon as that many wait, and the rest at the trial's end) and after
+the trial's last step is drawn its ``shown`` goes with them (when that step finished
+drawing, and its key's round trip), which the server stores as the episode's
+``final_shown_ms`` and ``final_rtt_ms``. Keydowns not ``logged`` are sent again after
+every ``state`` of a new connection or a failed write, and the bot waits for the last
+``logged`` before it closes its socket at the end.
+
 A bot in time does not drop its connection on purpose (``drop_every`` is refused with
 timing): its clock would have to survive a reconnect, which the untimed bots test.
 """
@@ -20,9 +32,9 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
-from typing import Any, Protocol
+from collections.abc import Awaitable, Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, cast
 
 import numpy as np
 from websockets.asyncio.client import ClientConnection
@@ -31,14 +43,110 @@ from server.bots.config import BotConfig, BotError, BotResult
 from server.engine.timing import TimedUser
 from server.engine.users import SimulatedUser
 from server.engine.world import EFFECT_NAMES, KEEP, SWITCH, World
-from server.study.protocol import KEYS, StepFrame
+from server.study.protocol import (
+    KEYS,
+    MAX_INPUTS,
+    MAX_KEYDOWNS,
+    PRESS_RESERVE,
+    Inputs,
+    Keydown,
+    KeyName,
+    Shown,
+    StepFrame,
+)
+
+
+@dataclass
+class InputLog:
+    """A timed bot's input log of one episode, as the page keeps it (static/game/
+    inputlog.js): its keydowns by number, the next number, the highest number the server
+    confirmed (a ``state``'s ``presses``, a ``logged``'s ``last + 1``), what was sent and
+    what ``logged`` covered, and the display of the episode's last step (``shown``) with
+    the numbers of the frames that carried it."""
+
+    downs: dict[int, Keydown] = field(default_factory=dict)
+    next_n: int = 0
+    confirmed: int = 0
+    sent: set[int] = field(default_factory=set)
+    logged: set[int] = field(default_factory=set)
+    shown: Shown | None = None
+    carried: set[int] = field(default_factory=set)
+    shown_logged: bool = False
+
+    def count_from(self, presses: int | None) -> None:
+        """A ``state`` of the episode: its numbers go on from ``presses`` at least."""
+        if presses is not None:
+            self.next_n = max(self.next_n, presses)
+            self.confirmed = max(self.confirmed, presses)
+
+    def record(self, down: Keydown) -> int | None:
+        """Log a keydown; its number, or None where the page logs none (a thousand past
+        what the server confirmed, or past the log's end)."""
+        n = self.next_n
+        if n >= self.confirmed + PRESS_RESERVE or n >= MAX_KEYDOWNS:
+            return None
+        self.next_n += 1
+        self.downs[n] = down
+        return n
+
+    def waiting(self) -> bool:
+        """Something the server has not confirmed storing: a keydown, or ``shown``."""
+        unlogged = any(n not in self.logged for n in self.downs)
+        return unlogged or (self.shown is not None and not self.shown_logged)
+
+    def frames(self, episode: str, *, again: bool = False) -> list[Inputs]:
+        """The ``inputs`` frames to send now: the keydowns not sent yet (``again``:
+        every one not logged, after a ``state``), in runs of consecutive numbers of at
+        most :data:`MAX_INPUTS`, each with ``shown`` once known; if none is left to
+        carry ``shown``, the last keydown again (the server stores each once)."""
+        todo = sorted(
+            n for n in self.downs if n not in self.logged and (again or n not in self.sent)
+        )
+        if not todo and self.shown is not None and not self.shown_logged and self.downs:
+            todo = [max(self.downs)]
+        out: list[Inputs] = []
+        for run in _runs(todo):
+            out.append(
+                Inputs(
+                    type="inputs",
+                    episode=episode,
+                    first=run[0],
+                    keys=[self.downs[n] for n in run],
+                    shown=self.shown,
+                )
+            )
+        self.sent.update(todo)
+        if self.shown is not None:
+            self.carried.update(todo)
+        return out
+
+    def on_logged(self, first: int, last: int) -> None:
+        """``logged``: keydowns ``first`` to ``last`` are stored."""
+        self.logged.update(range(first, last + 1))
+        self.confirmed = max(self.confirmed, last + 1)
+        if any(first <= n <= last for n in self.carried):
+            self.shown_logged = True
+
+
+def _runs(numbers: Iterable[int]) -> list[list[int]]:
+    """Sorted ``numbers`` in runs of consecutive ones, at most :data:`MAX_INPUTS` long."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and n == runs[-1][-1] + 1 and len(runs[-1]) < MAX_INPUTS:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    return runs
 
 
 class _Book(Protocol):
     """What a bot keeps of an episode (server/bots/client.py ``_Episode``)."""
 
+    id: str
     sent: dict[int, str]
     done: bool
+    log: InputLog
+    screens: dict[int, dict[str, Any]]
 
 
 class _Player(Protocol):
@@ -56,7 +164,7 @@ class _Player(Protocol):
     def _key(self) -> Callable[..., Awaitable[StepFrame]]: ...
 
 
-__all__ = ["TimedTrial", "new_timed_user", "play_timed"]
+__all__ = ["InputLog", "TimedTrial", "new_timed_user", "play_timed", "send_log"]
 
 
 @dataclass
@@ -102,6 +210,7 @@ async def play_timed(bot: _Player, ws: ClientConnection, ep: _Book) -> None:
     tu, timing, world = trial.user, bot.cfg.timing, bot.world
     half = timing.rtt_ms / 2000.0
     last_rtt: float | None = None
+    last_drawn: float | None = None
     while not ep.done:
         if bot.result.keys_sent >= bot.cfg.max_keys:
             raise BotError(
@@ -129,6 +238,21 @@ async def play_timed(bot: _Player, ws: ClientConnection, ep: _Book) -> None:
         }
         if last_rtt is not None:
             screen["rtt_ms"] = round(last_rtt, 3)
+        # its keydown: pressed while the step before was still on its way or drawing, it
+        # waited in the page's queue
+        waited = tu.presses[seq] < ready
+        n = ep.log.record(
+            Keydown(
+                key=cast(KeyName, key),
+                client_ms=screen["client_ms"],
+                outcome="queued" if waited else "sent",
+                reason="moving" if waited else None,
+                seen=screen["seen"],
+            )
+        )
+        if n is not None:
+            screen["press"] = n
+        ep.screens[seq] = screen  # a re-sent key carries what its first sending did
         sent_at = trial.now_ms()
         if half:
             await asyncio.sleep(half)  # the link out
@@ -145,4 +269,20 @@ async def play_timed(bot: _Player, ws: ClientConnection, ep: _Book) -> None:
         effect = EFFECT_NAMES.index(step.effect)
         draw = timing.page.draw_ms(world, s_input, effect, SWITCH if switched else KEEP)
         tu.drawn_step(arrived + draw, s_after, switched)
-        await _until(trial, arrived + draw)  # the page draws it before the next key goes
+        last_drawn = arrived + draw
+        await _until(trial, last_drawn)  # the page draws it before the next key goes
+        if not ep.done and sum(1 for n in ep.log.downs if n not in ep.log.sent) >= MAX_INPUTS:
+            await send_log(ws, ep)
+    if last_drawn is not None and ep.sent:
+        # the trial's last step is drawn: no key carries its display, the log does
+        rtt = None if last_rtt is None else round(last_rtt, 3)
+        ep.log.shown = Shown(seq=max(ep.sent), client_ms=trial.wall(last_drawn), rtt_ms=rtt)
+    await send_log(ws, ep)
+
+
+async def send_log(ws: ClientConnection, ep: _Book, *, again: bool = False) -> int:
+    """Send ``ep``'s input log that is due (:meth:`InputLog.frames`); the frames sent."""
+    frames = ep.log.frames(ep.id, again=again)
+    for frame in frames:
+        await ws.send(frame.model_dump_json(exclude_none=True))
+    return len(frames)

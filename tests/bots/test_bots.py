@@ -17,7 +17,9 @@ import sqlalchemy as sa
 from server.bots import check_loopback, run_bots
 from server.bots.local import free_port, local_server
 from server.db import readonly_session
-from server.study.models.study import Episode, Participant, Step
+from server.engine.screen import PageTiming
+from server.engine.timing import TimingModel
+from server.study.models.study import Episode, Keydown, Participant, Step
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 STUDY = """
@@ -106,6 +108,48 @@ def test_twenty_bots_play_the_whole_flow_and_lose_nothing(served: Served) -> Non
         assert len(bot["episodes"]) == 3
         for seqs in bot["episodes"].values():
             assert seqs["sent"] == seqs["acked"] == list(range(len(seqs["sent"])))
+
+
+def test_bots_in_time_log_their_keydowns_and_the_last_steps_display(served: Served) -> None:
+    """A bot in time keeps the page's input log (docs/bots.md, "In time"): one keydown
+    per key, numbered as its key frame's ``press``, with the same press time and
+    ``seen``; and each trial's last step's display, stored on the episode."""
+    page = PageTiming(fast_ms=8.0, slow_ms=16.0, rotate_ms=8.0, switch_ms=12.0)
+    quick = TimingModel(key_ms=15.0, decide_ms=20.0, reaction_ms=30.0, rtt_ms=20.0, page=page)
+    s = run_bots(
+        served.url, n=2, population="boltzmann", concurrency=2, timing=quick, timeout_s=120, seed=4
+    )
+    assert s["ok"], s["error_samples"]
+    assert s["keydowns"] == s["keydowns_logged"] == s["keys_sent"] == s["steps"] > 0
+    assert s["shown_logged"] == s["episodes"] == 6
+    with readonly_session(served.database_url) as session:
+        episodes = session.scalars(
+            sa.select(Episode)
+            .join(Participant, Participant.id == Episode.participant_id)
+            .where(Participant.worker_id.like(f"bot-{s['run_id']}-%"))
+        ).all()
+        assert len(episodes) == 6
+        outcomes: set[str] = set()
+        for ep in episodes:
+            steps = session.scalars(
+                sa.select(Step).where(Step.episode_id == ep.id).order_by(Step.seq)
+            ).all()
+            downs = session.scalars(
+                sa.select(Keydown).where(Keydown.episode_id == ep.id).order_by(Keydown.n)
+            ).all()
+            assert [d.n for d in downs] == [st.press for st in steps] == list(range(len(steps)))
+            assert [(d.key, d.client_time_ms, d.seen) for d in downs] == [
+                (st.key, st.client_time_ms, st.seen) for st in steps
+            ]
+            outcomes |= {f"{d.outcome}/{d.reason}" for d in downs}
+            # the last step finished drawing after its key was pressed, and its key's
+            # round trip is at least the link's
+            assert ep.final_shown_ms is not None
+            assert ep.final_shown_ms > steps[-1].client_time_ms
+            assert ep.final_rtt_ms is not None
+            assert ep.final_rtt_ms >= quick.rtt_ms
+    assert outcomes <= {"sent/None", "queued/moving"}
+    assert "queued/moving" in outcomes  # keys pressed while a step was on its way wait
 
 
 def test_dropped_connections_lose_nothing(served: Served) -> None:

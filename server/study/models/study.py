@@ -429,10 +429,10 @@ class Step(Base):
     press: Mapped[int | None] = mapped_column(
         Integer,
         doc="the `n` of the keydown (table `keydown`, same episode) that this key is: "
-        "NULL from a client that keeps no input log (the bundled bots)",
+        "NULL from a client that keeps no input log (the bundled bots, but for bots in time)",
     )
     # What the worker saw (docs/data.md, "What the worker saw"): NULL is unknown, from a
-    # client that does not say (the bundled bots, a page from before these columns).
+    # client that does not say (the untimed bots, a page from before these columns).
     seen: Mapped[int | None] = mapped_column(
         Integer,
         doc="the `seq` of the episode's last step whose result had finished drawing on "
