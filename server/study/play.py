@@ -326,16 +326,39 @@ def participant_rate(session: Session, episode: Episode) -> UnseenRate:
     So a participant's rate carries across its trials, as in ``assistlab simulate``,
     and is the same in every process and on every rebuild: it is a function of stored
     keys only, and the game hands the next trial the rate of the one that just ended,
-    which is the same (docs/users.md, "Timing"). One query of at most twice the rate's
-    window of rows (:meth:`Repository.decision_keys_before`): what the window still
-    holds after every earlier key."""
+    which is the same (docs/users.md, "Timing").
+
+    Bounded: the rule starts afresh with every episode, so the latest earlier episodes
+    that hold the rate's whole window (of decision keys, and of decision keys with an
+    interval) give what all of them give. It reads the latest :data:`FIRST_LOOK`
+    episodes (:meth:`Repository.decision_keys_before`, at most twice the window of rows)
+    and looks four times as far back only while the window is not full and there are
+    more."""
     rate = UnseenRate()
-    for row in Repository(session).decision_keys_before(episode, rate.window):
+    repo = Repository(session)
+    latest, total = FIRST_LOOK, None
+    while True:
+        rows = repo.decision_keys_before(episode, rate.window, latest=latest)
+        decisions = sum(1 for r in rows if r.back <= rate.window)
+        timed = sum(1 for r in rows if r.timed and r.back_timed <= rate.window)
+        if decisions >= rate.window and timed >= rate.window:
+            break
+        total = repo.count_episodes_before(episode) if total is None else total
+        if latest >= total:
+            break
+        latest *= 4
+    for row in rows:
         before = None
         if row.prev_key is not None:
             before = (int(row.prev_key), row.prev_action == SWITCH, row.prev_press)
         observe_key(rate, int(row.key), stored_timing(row), before, reaction_of(row.reaction_ms))
     return rate
+
+
+#: the earlier episodes :func:`participant_rate` reads first: a trial holds some 10 to
+#: 50 decision keys, so two hold the window of 30 but for short trials (whose steps
+#: cost little to read four times as far back)
+FIRST_LOOK = 2
 
 
 class StoredFacts(Protocol):

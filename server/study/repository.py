@@ -278,27 +278,32 @@ class Repository:
         query = sa.select(Step).where(Step.episode_id == episode_id).order_by(Step.seq)
         return self.session.scalars(query).all()
 
-    def decision_keys_before(self, episode: Episode, window: int) -> Sequence[sa.Row[Any]]:
-        """The participant's decision keys of this study before ``episode`` (every
-        earlier trial and attempt), in trial order: the keys an
+    def decision_keys_before(
+        self, episode: Episode, window: int, *, latest: int
+    ) -> Sequence[sa.Row[Any]]:
+        """The participant's decision keys of the ``latest`` of its episodes of this
+        study before ``episode`` (earlier trials and attempts), in trial order: those an
         :class:`~server.engine.screen.UnseenRate` of ``window`` keys still holds after
-        them all (server/study/play.py, :func:`~server.study.play.participant_rate`).
+        them all (:func:`server.study.play.participant_rate`).
 
         A decision key is one whose key differs from the step before in its episode
-        (every episode's first one is); its interval is known when both presses are
-        and are in order. The latest ``window`` decision keys and the latest ``window``
-        with a known interval are what such a rate keeps, so the answer holds at most
-        ``2 * window`` rows, however long the participant has played (one query; the
-        database reads the participant's steps once). Each row: ``trial_index``,
-        ``attempt``, ``seq``, ``key``, the key frame's stored display facts
-        (``client_time_ms``, ``prev_shown_ms``, ``queued``, ``prev_rtt_ms``), the
-        episode's ``reaction_ms``, and the step before's ``prev_key``, ``prev_action``
-        and ``prev_press`` (NULL for an episode's first key)."""
-        by_seq: dict[str, Any] = {"partition_by": Step.episode_id, "order_by": Step.seq}
-        earlier = sa.or_(
-            Episode.trial_index < episode.trial_index,
-            sa.and_(Episode.trial_index == episode.trial_index, Episode.attempt < episode.attempt),
+        (every episode's first one is); its interval is known (``timed`` 1) when both
+        presses are and are in order. The latest ``window`` decision keys (``back``
+        counts them from the latest, 1 up) and the latest ``window`` with a known
+        interval (``back_timed``) are what such a rate keeps: at most ``2 * window``
+        rows, in one query that reads the steps of those episodes only. Each row also
+        has ``trial_index``, ``attempt``, ``seq``, ``key``, the key frame's stored
+        display facts (``client_time_ms``, ``prev_shown_ms``, ``queued``,
+        ``prev_rtt_ms``), the episode's ``reaction_ms``, and the step before's
+        ``prev_key``, ``prev_action`` and ``prev_press`` (NULL for an episode's first
+        key)."""
+        ids = (
+            sa.select(Episode.id)
+            .where(self._before(episode))
+            .order_by(Episode.trial_index.desc(), Episode.attempt.desc())
+            .limit(latest)
         )
+        by_seq: dict[str, Any] = {"partition_by": Step.episode_id, "order_by": Step.seq}
         keyed = (
             sa.select(
                 Episode.trial_index,
@@ -315,11 +320,7 @@ class Repository:
                 sa.func.lag(Step.client_time_ms).over(**by_seq).label("prev_press"),
             )
             .join(Episode, Episode.id == Step.episode_id)
-            .where(
-                Episode.participant_id == episode.participant_id,
-                Episode.study_id == episode.study_id,
-                earlier,
-            )
+            .where(Step.episode_id.in_(ids))
             .subquery()
         )
         k = keyed.c
@@ -334,25 +335,41 @@ class Repository:
             ),
             else_=0,
         )
-        latest = (k.trial_index.desc(), k.attempt.desc(), k.seq.desc())
+        order = (k.trial_index.desc(), k.attempt.desc(), k.seq.desc())
         decisions = (
             sa.select(
                 keyed,
                 timed.label("timed"),
-                sa.func.row_number().over(order_by=latest).label("back"),
-                sa.func.row_number().over(partition_by=timed, order_by=latest).label("back_timed"),
+                sa.func.row_number().over(order_by=order).label("back"),
+                sa.func.row_number().over(partition_by=timed, order_by=order).label("back_timed"),
             )
             .where(sa.or_(k.prev_key.is_(None), k.key != k.prev_key))
             .subquery()
         )
         d = decisions.c
         kept = sa.or_(d.back <= window, sa.and_(d.timed == 1, d.back_timed <= window))
-        query = (
-            sa.select(*(d[c.name] for c in keyed.c))
-            .where(kept)
-            .order_by(d.trial_index, d.attempt, d.seq)
-        )
+        query = sa.select(decisions).where(kept).order_by(d.trial_index, d.attempt, d.seq)
         return self.session.execute(query).all()
+
+    def count_episodes_before(self, episode: Episode) -> int:
+        """How many episodes of the participant in this study come before ``episode``."""
+        query = sa.select(sa.func.count()).select_from(Episode).where(self._before(episode))
+        return int(self.session.scalar(query) or 0)
+
+    @staticmethod
+    def _before(episode: Episode) -> sa.ColumnElement[bool]:
+        """The participant's episodes of the study before ``episode`` (trial, attempt)."""
+        return sa.and_(
+            Episode.participant_id == episode.participant_id,
+            Episode.study_id == episode.study_id,
+            sa.or_(
+                Episode.trial_index < episode.trial_index,
+                sa.and_(
+                    Episode.trial_index == episode.trial_index,
+                    Episode.attempt < episode.attempt,
+                ),
+            ),
+        )
 
     def last_seq(self, episode_id: str) -> int:
         """The highest stored ``seq`` of the episode (-1: none)."""

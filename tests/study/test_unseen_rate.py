@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from server.engine.screen import PAGE, UnseenRate, observe_key
 from server.engine.world import KEEP, SWITCH
+from server.study import play
 from server.study.config import StudyConfig, demo_study
 from server.study.models.study import Episode, Participant, Step
 from server.study.play import participant_rate, rebuild, stored_timing
@@ -257,15 +258,25 @@ def _fill(session: Session, rng: np.random.Generator) -> list[Episode]:
     return episodes
 
 
+@pytest.mark.parametrize("first_look", [1, 4])
 @pytest.mark.parametrize("seed", range(4))
 def test_the_rate_read_back_is_an_unbounded_replays_from_a_bounded_read(
-    session: Session, seed: int
+    session: Session, seed: int, first_look: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setattr(play, "FIRST_LOOK", first_look)
     episodes = _fill(session, np.random.default_rng(seed))
+    reads: list[int] = []
+    rows_of = Repository.decision_keys_before
+
+    def counted(self: Repository, episode: Episode, window: int, *, latest: int) -> Any:
+        rows = rows_of(self, episode, window, latest=latest)
+        reads.append(len(rows))
+        return rows
+
+    monkeypatch.setattr(Repository, "decision_keys_before", counted)
     for episode in episodes:
-        rows = Repository(session).decision_keys_before(episode, 30)
-        assert len(rows) <= 60
         got = participant_rate(session, episode)
         assert _rate_state(got) == _rate_state(_replay_all(session, episode))
+    assert max(reads) <= 60  # twice the window, however far back it read
     # the latest episode sees the window full: the bound was needed
     assert len(_rate_state(participant_rate(session, episodes[-1]))[0]) == 30
