@@ -141,7 +141,8 @@ def add_timing_options(p: argparse.ArgumentParser) -> None:
         "--predict",
         action="store_true",
         help="the page draws a key's step at once from the plan the server sent ahead, "
-        "and sends keys as they are pressed (simulated only; docs/users.md, 'Timing')",
+        "and sends keys as they are pressed (the game page with planned_steps; "
+        "docs/users.md, 'Timing')",
     )
     g.add_argument(
         "--catch-up",

@@ -55,14 +55,14 @@ class PageTiming:
     "Timing"), and sends every key as it is pressed, up to ``in_flight`` of them
     unanswered; a key the plan has no entry for (it does nothing) is drawn when its step
     arrives. False: the page of issue 25, which sends a key once the step before is
-    drawn and draws a step when it arrives. Simulated only: static/game does not do
-    this yet."""
+    drawn and draws a step when it arrives. static/game does this in a study with
+    ``planned_steps`` (docs/game.md, "Planned steps")."""
     in_flight: int = 4
     catch_up: bool = False
     """While keys wait to be drawn, the page draws each step faster: in its time divided
     by one plus the number of keys waiting behind it (at most ``queue``), so that the
     robot keeps up with a fast typist. A slow cell stays three times a fast one.
-    Simulated only, as ``predict``."""
+    Simulated only: static/game does not do this yet."""
 
     def __post_init__(self) -> None:
         if isinstance(self.in_flight, bool) or not (

@@ -525,10 +525,10 @@ class StudyConfig(_Strict):
     """The server makes the assistant's choice after each next key ahead and sends it with
     every step and state (``plan``; docs/protocol.md, "Planned steps"), so that a client
     may draw a key's step, switch included, the moment the key is pressed; the key is
-    then applied with that choice. The bundled game page does not draw from plans yet
-    (docs/results.md, "A page that draws before the server answers", for what it would
-    change). Not with ``typed_ahead = 'hold'`` nor with exploration. Stored with every
-    episode."""
+    then applied with that choice. The bundled game page then sends keys as they are
+    pressed and draws a planned key's step at once (docs/game.md, "Planned steps";
+    docs/results.md, "A page that draws before the server answers"). Not with
+    ``typed_ahead = 'hold'`` nor with exploration. Stored with every episode."""
 
     feature_memory: int = Field(default=DEFAULT_MEMORY, ge=1, le=3)
     """Memory k of the learned user model's features (1..3)."""

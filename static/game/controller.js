@@ -614,7 +614,8 @@ export class Game {
 
   /** `data-ready` is 1 when a key pressed now would be sent at once. */
   ready() {
-    return this.phase === "playing" && !this.viewBusy && this.proto.ready() && !this.view?.done;
+    const drawing = this.viewBusy && !this.proto.planned(); // planned keys go while it draws
+    return this.phase === "playing" && !drawing && this.proto.ready() && !this.view?.done;
   }
 
   setAttrs() {

@@ -1,6 +1,8 @@
 // The key queue (docs/protocol.md, "Keys"; docs/game.md, "Keys"): the keys of the
 // episode on screen, numbered, sent in order, kept until acknowledged and re-sent after a
-// reconnect or a refusal; one key in flight and at most MAX_QUEUED_KEYS waiting. It also
+// reconnect or a refusal; one key in flight and at most MAX_QUEUED_KEYS waiting (with
+// planned steps, docs/protocol.md: keys go as pressed, MAX_IN_FLIGHT unanswered, and a
+// planned key's step is drawn at once, predictNext). It also
 // holds the episode's view (the last `state` with the steps shown since), since a state
 // is read against the keys still pending. No DOM and no timers (tests/js/keys.test.mjs):
 // the frames go to an injected `send`, and `linked()` says whether keys may flow.
@@ -18,6 +20,54 @@ export const KEY_GAP_MS = 40;
 export const RATE_LIMITED_RESEND_MS = 1000; // the socket's frame budget refills per second
 // The key policy (docs/game.md, "Keys"): one key in flight, at most this many waiting
 export const MAX_QUEUED_KEYS = 3;
+// With planned steps (docs/protocol.md, "Planned steps"): keys go as they are pressed, at
+// most this many unanswered, and a key the plan covers is drawn at once
+export const MAX_IN_FLIGHT = 4;
+
+const STEP_X = { left: -1, right: 1, up: 0, down: 0 };
+const STEP_Y = { left: 0, right: 0, up: -1, down: 1 };
+const flip = (mode) => (mode === "H" ? "V" : "H");
+
+/**
+ * The step key `key` makes from `view` (a state's fields: x, y, mode, map, goal) with the
+ * assistant's `action` after it, as the server will send it; null for a key that does
+ * nothing (along the wrong axis, into a wall or off the grid), which plans never cover.
+ * The trial's step limit is the server's: a predicted step is `done` only at the goal.
+ */
+export function predictStep(view, key, action, episode, seq) {
+  let { x, y, mode } = view;
+  let effect;
+  if (key === "rotate") {
+    effect = "rotated";
+    mode = flip(mode);
+  } else {
+    if ((key === "left" || key === "right") !== (mode === "H")) return null;
+    const rows = view.map.rows.filter((line) => line.length > 0 && !line.startsWith(";"));
+    const nx = x + STEP_X[key];
+    const ny = y + STEP_Y[key];
+    const cell = rows[ny]?.[nx];
+    if (cell === undefined || cell === "#") return null;
+    effect = "moved";
+    x = nx;
+    y = ny;
+  }
+  if (action === "switch") mode = flip(mode);
+  const [gx, gy] = view.map.goals[view.goal];
+  const reached = x === gx && y === gy;
+  return { type: "step", episode, seq, effect, action, x, y, mode, done: reached, reached };
+}
+
+/** A predicted step and the server's say the same. */
+function sameStep(a, b) {
+  return (
+    a.effect === b.effect &&
+    a.action === b.action &&
+    a.x === b.x &&
+    a.y === b.y &&
+    a.mode === b.mode &&
+    a.done === b.done
+  );
+}
 
 export class KeyQueue {
   /**
@@ -56,6 +106,11 @@ export class KeyQueue {
     this.queue = [];
     this.resync = false; // a write failed: keys wait for the state that follows
     this.viewBusy = false; // the page is animating or holding: no fresh key goes out
+    // planned steps (docs/protocol.md): the plan for key seq, from the frame before it;
+    // the steps drawn from them, until the server's step of the same seq comes
+    this.planned = false; // this episode's frames carry plans
+    this.plans = new Map();
+    this.predicted = new Map();
   }
 
   // --- frames from the server ------------------------------------------------------------
@@ -74,6 +129,13 @@ export class KeyQueue {
       this.queue = [];
       this.episode = msg.episode;
       this.shown = -1;
+      this.planned = false;
+    }
+    this.plans.clear();
+    this.predicted.clear();
+    if (msg.plan) {
+      this.planned = true;
+      this.plans.set(msg.t, msg.plan);
     }
     const acked = Number.isInteger(msg.acked) ? msg.acked : -1;
     this.acked = acked;
@@ -128,6 +190,18 @@ export class KeyQueue {
       this.screen.answered(k.episode, k.seq, this.now() - k.sentAt); // its first round trip
     }
     if (k) k.stepped = true;
+    if (msg.plan) {
+      this.planned = true;
+      this.plans.set(msg.seq + 1, msg.plan);
+    }
+    const guess = this.predicted.get(msg.seq);
+    this.predicted.delete(msg.seq);
+    if (guess && !sameStep(guess, msg)) {
+      // drawn otherwise than the server applied it (it should never happen): the
+      // server's step is shown, and every prediction after it dropped
+      this.predicted.clear();
+      this.shown = msg.seq - 1;
+    }
     if (msg.seq <= this.shown) return "again";
     this.shown = msg.seq;
     const { x, y, mode, done } = msg;
@@ -218,17 +292,46 @@ export class KeyQueue {
     else if (outcome === "sent") this.pressNow(key, press, at);
   }
 
-  /** A fresh key cannot go out now: not linked (or held), a key in flight, or the page is busy. */
+  /**
+   * A fresh key cannot go out now: not linked (or held), a key in flight, or the page is
+   * busy. With planned steps neither the drawing nor one key in flight holds it back:
+   * only `MAX_IN_FLIGHT` keys unanswered.
+   */
   busy() {
-    return (
-      !this.linked() ||
-      this.held() ||
-      this.resync ||
-      this.view === null ||
-      this.view.done ||
-      this.viewBusy ||
-      this.inFlight()
-    );
+    const blocked =
+      !this.linked() || this.held() || this.resync || this.view === null || this.view.done;
+    if (this.planned) return blocked || this.unanswered() >= MAX_IN_FLIGHT;
+    return blocked || this.viewBusy || this.inFlight();
+  }
+
+  /** The keys of this episode sent whose step has not come back. */
+  unanswered() {
+    return this.pending.filter((k) => k.episode === this.episode && !k.stepped).length;
+  }
+
+  /**
+   * The steps the plans let the page draw now, in order (docs/protocol.md, "Planned
+   * steps"): each pending key right after the last step shown whose plan has come and
+   * covers it. The view moves on with each; the server's step of the same seq is then
+   * `again` (or, if it differs, shown instead).
+   */
+  predictNext() {
+    const out = [];
+    while (this.planned && this.view && !this.view.done) {
+      const seq = this.shown + 1;
+      const k = this.pending.find((p) => p.episode === this.episode && p.seq === seq);
+      const plan = this.plans.get(seq);
+      if (!k || !plan || !(k.key in plan)) break;
+      const step = predictStep(this.view, k.key, plan[k.key], this.episode, seq);
+      if (step === null) break;
+      this.predicted.set(seq, step);
+      this.shown = seq;
+      const { x, y, mode, done } = step;
+      this.view = { ...this.view, x, y, mode, done, t: seq + 1 };
+      if (done) this.queue = [];
+      out.push(step);
+    }
+    return out;
   }
 
   /** A key of this episode was sent and its step has not come back. */

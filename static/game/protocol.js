@@ -290,6 +290,7 @@ export class GameProtocol {
     this.call("ack", this.keys.episode, this.keys.acked);
     this.connection.report("connected");
     this.keys.pump();
+    this.showPredicted();
   }
 
   onStep(msg) {
@@ -297,6 +298,13 @@ export class GameProtocol {
     if (seen === "other") return;
     if (seen === "new") this.call("step", { ...msg });
     this.keys.pump();
+    this.showPredicted();
+  }
+
+  /** The steps planned steps let the page draw now (docs/protocol.md, "Planned steps"),
+   * handed on as the server's steps are: the server's own step of each is then `again`. */
+  showPredicted() {
+    for (const step of this.keys.predictNext()) this.call("step", { ...step });
   }
 
   onAck(msg) {
@@ -306,6 +314,7 @@ export class GameProtocol {
     if (stored) this.connection.stored();
     if (advanced) this.call("ack", this.keys.episode, this.keys.acked);
     this.keys.pump();
+    this.showPredicted();
   }
 
   onError(msg) {
@@ -399,6 +408,7 @@ export class GameProtocol {
       pressed.seen,
     );
     this.keys.take(outcome, key, press, pressed);
+    this.showPredicted();
     this.settle();
     return outcome;
   }
@@ -438,7 +448,13 @@ export class GameProtocol {
   setViewBusy(busy) {
     this.keys.viewBusy = Boolean(busy);
     if (!this.keys.viewBusy) this.keys.pump();
+    this.showPredicted();
     this.settle();
+  }
+
+  /** The episode's frames carry plans: keys go while the page draws. */
+  planned() {
+    return this.keys.planned;
   }
 
   /**

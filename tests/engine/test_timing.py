@@ -54,6 +54,7 @@ def test_page_constants_are_the_pages_own() -> None:
     assert const(anim, "ROTATE_MS") == PAGE.rotate_ms
     assert const(anim, "SWITCH_MS") == PAGE.switch_ms
     assert const(keys, "MAX_QUEUED_KEYS") == PAGE.queue
+    assert const(keys, "MAX_IN_FLIGHT") == PAGE.in_flight  # planned steps
     m = re.search(r"^export const SWITCH_WITH_MOVE = (true|false);", anim, re.M)
     assert m
     assert (m.group(1) == "true") == PAGE.switch_with_move
