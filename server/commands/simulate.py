@@ -273,6 +273,12 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         parser.error("--typed-ahead needs the timing model: add --rtt-ms (docs/users.md)")
     if args.explore and timing is not None:
         parser.error("--explore does not run with the timing model (--rtt-ms) yet")
+    if timing is not None and timing.page.predict and args.typed_ahead == "hold":
+        parser.error(
+            "--typed-ahead hold does not run with --predict: hold reads the keys waiting "
+            "on the page, and a predicting page sends them as they are pressed; use "
+            "price or apply"
+        )
     cfg = SimulationConfig(
         population=args.population,
         user_params=params,

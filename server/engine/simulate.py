@@ -100,6 +100,8 @@ class SimulationConfig:
         Exploration(self.explore, self.explore_rate)  # validates both
         if self.explore and self.timing is not None:
             raise ValueError("exploration is not available with a timing model yet")
+        if self.timing is not None and self.timing.page.predict and self.typed_ahead == "hold":
+            raise ValueError("typed_ahead 'hold' does not run with a predicting page")
         cls = resolve_population(self.population)
         if self.oracle and not has_rule(cls):
             raise ValueError(

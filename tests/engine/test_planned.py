@@ -171,3 +171,25 @@ def test_simulate_plays_the_predicting_page(tmp_path) -> None:  # type: ignore[n
     assert page["predict"] is True
     assert page["catch_up"] is True
     assert page["in_flight"] == 4
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["simulate", "--predict", "--typed-ahead", "hold"], "does not run with --predict"),
+        (
+            ["bots", "--url", "http://127.0.0.1:9", "--rtt-ms", "150", "--predict"],
+            "simulate's only",
+        ),
+        (["bots", "--url", "http://127.0.0.1:9", "--catch-up"], "simulate's only"),
+    ],
+)
+def test_what_cannot_predict_is_refused_with_a_message(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
