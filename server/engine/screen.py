@@ -20,7 +20,15 @@ from dataclasses import dataclass
 from .maps import SLOW
 from .world import MOVED, ROTATED, SWITCH, World
 
-__all__ = ["PAGE", "TYPED_AHEAD", "KeyTiming", "PageTiming", "UnseenRate", "observe_key"]
+__all__ = [
+    "PAGE",
+    "TYPED_AHEAD",
+    "KeyTiming",
+    "PageClock",
+    "PageTiming",
+    "UnseenRate",
+    "observe_key",
+]
 
 #: How assistance treats a worker who types ahead (the study option ``typed_ahead``):
 #: ``apply`` every key as it comes (the paper's idealised reading); ``hold`` no automatic
@@ -61,8 +69,10 @@ class PageTiming:
     catch_up: bool = False
     """While keys wait to be drawn, the page draws each step faster: in its time divided
     by one plus the number of keys waiting behind it (at most ``queue``), so that the
-    robot keeps up with a fast typist. A slow cell stays three times a fast one.
-    Simulated only: static/game does not do this yet."""
+    robot keeps up with a fast typist. A slow cell stays three times a fast one. An
+    automatic switch's turn is drawn in full, and the next step's move begins under it;
+    a rotation or another switch waits for it (:class:`PageClock`). static/game does
+    this with ``planned_steps`` (docs/game.md, "Planned steps")."""
 
     def __post_init__(self) -> None:
         if isinstance(self.in_flight, bool) or not (
@@ -112,6 +122,45 @@ class PageTiming:
 
 
 PAGE = PageTiming()
+
+
+class PageClock:
+    """When the page draws each step of one trial (ms on the page's clock), for the
+    simulator and the bots in time; static/game/controller.js draws the same way.
+
+    A step's drawing begins once it is on the page (:meth:`begins`) and the step before
+    no longer holds the page; a step that turns the robot (its own rotation, an automatic
+    switch) also waits for an automatic switch's turn still being drawn (with
+    ``catch_up`` a move goes on under it), so only one turn is ever on screen. A step's
+    result has finished drawing (:meth:`draws`) when its drawing has ended and every
+    step before it has finished drawing: a move drawn under a switch's turn is on screen
+    with the mode the switch set only once that turn ends."""
+
+    def __init__(self, page: PageTiming, start: float) -> None:
+        self.page = page
+        self.free = start  # when the next step's drawing may begin
+        self.turn_end = -math.inf  # when the last automatic switch's turn ends
+        self.last = start  # when the last step's result finished drawing
+
+    def begins(self, effect: int, action: int, at: float) -> float:
+        """When a step on the page from ``at`` begins to be drawn."""
+        start = max(at, self.free)
+        if effect == ROTATED or action == SWITCH:
+            start = max(start, self.turn_end)
+        return start
+
+    def draws(
+        self, world: World, state_input: int, effect: int, action: int, waiting: int, start: float
+    ) -> float:
+        """Draw the step from ``start`` (:meth:`begins`) with ``waiting`` keys pressed
+        behind it; when its result has finished drawing."""
+        busy, drawn = self.page.drawing(world, state_input, effect, action, waiting)
+        self.free = start + busy
+        end = max(start + drawn, self.last, self.turn_end)
+        if action == SWITCH:
+            self.turn_end = start + drawn
+        self.last = end
+        return end
 
 
 @dataclass(frozen=True, slots=True)

@@ -44,7 +44,7 @@ from .episode import EpisodeLog
 from .live import LiveEpisode
 from .oracle import ResponseOracle
 from .predictor import UserModel
-from .screen import PAGE, KeyTiming, PageTiming, UnseenRate
+from .screen import PAGE, KeyTiming, PageClock, PageTiming, UnseenRate
 from .users import Observation
 from .values import soft_values
 from .world import SWITCH, World
@@ -270,7 +270,7 @@ def run_timed_episode(
 
     page = timing.page
     answered: list[float] = []  # when step k's answer was back on the page
-    free = tu.start_drawn  # when the page can begin drawing the next step
+    clock = PageClock(page, tu.start_drawn)
     k = 0
     while not live.done:
         ready = tu.drawn[k - 1] if k else tu.start_drawn  # key k goes once step k-1 is drawn
@@ -310,15 +310,15 @@ def run_timed_episode(
             # drawn once pressed, the step before drawn, and the plan in hand (it came
             # with the step before); a key without a plan entry when its own step is back
             plan_at = (answered[k - 1] if k else tu.start_drawn) if planned else send + rtt
-            start = max(tu.presses[k], free, plan_at)
+            on_page = max(tu.presses[k], plan_at)
         else:
-            start = send + rtt
+            on_page = send + rtt
+        start = clock.begins(rec.effect, rec.action, on_page)
         while (t := tu.next_press(start)) is not None:
             tu.press(t)
         waiting = sum(1 for p in tu.presses[k + 1 :] if p <= start)
-        busy, drawn = page.drawing(world, rec.state_input, rec.effect, rec.action, waiting)
-        free = start + busy
-        tu.drawn_step(start + drawn, rec.state_after, rec.action == SWITCH)
+        drawn = clock.draws(world, rec.state_input, rec.effect, rec.action, waiting, start)
+        tu.drawn_step(drawn, rec.state_after, rec.action == SWITCH)
         k += 1
     user.end_trial(reached=live.reached)  # type: ignore[attr-defined]
     n = len(recs)
