@@ -15,6 +15,10 @@ export const BREAK_MIN_MS = 1000; // a trial's end screen takes no "go on" for t
 // simulator's server/engine/screen.py PageTiming.switch_with_move). After the worker's
 // own rotation, which it undoes, it still follows the rotation.
 export const SWITCH_WITH_MOVE = true;
+// Catch-up (planned steps, docs/game.md): with keys pressed behind a step, its own move or
+// rotation is drawn in its time divided by one plus their number, at most this many
+// (the simulator's PageTiming.queue; keys.js MAX_QUEUED_KEYS)
+export const CATCH_UP_MAX = 3;
 
 export function easeInOut(u) {
   return u < 0.5 ? 2 * u * u : 1 - (-2 * u + 2) ** 2 / 2;
@@ -38,17 +42,25 @@ export function restPose(x, y, mode) {
  * @param {object} step   the `step` frame (effect, action, x, y, mode)
  * @param {string[]} rows the map's rows (to know a slow cell)
  * @param {number} start  ms, the clock the renderer uses
+ * @param {number|null} [waiting]  catch-up (planned steps): the keys pressed behind this
+ *   step; its own move or rotation is drawn in its time / (1 + waiting, at most
+ *   CATCH_UP_MAX), and an automatic switch's turn, drawn in full, no longer holds the
+ *   page: `hold` (when the next step may begin) comes before `end`. null: no catch-up,
+ *   `hold` is `end` (server/engine/screen.py PageTiming.drawing).
  */
-export function planStep(from, modeBefore, step, rows, start) {
+export function planStep(from, modeBefore, step, rows, start, waiting = null) {
+  const catchUp = Number.isFinite(waiting);
+  const pace = catchUp ? 1 / (1 + Math.min(Math.max(waiting, 0), CATCH_UP_MAX)) : 1;
   const cell = rows[step.y]?.[step.x] ?? ".";
-  const moveMs = step.effect === "moved" ? (cell === "~" ? SLOW_MS : FAST_MS) : 0;
+  const moveMs = step.effect === "moved" ? (cell === "~" ? SLOW_MS : FAST_MS) * pace : 0;
   const rotated = step.effect === "rotated";
   const userMode = rotated ? (modeBefore === "H" ? "V" : "H") : modeBefore;
-  const rotateMs = rotated ? ROTATE_MS : 0;
+  const rotateMs = rotated ? ROTATE_MS * pace : 0;
   const switchMs = step.action === "switch" ? SWITCH_MS : 0;
   const switchAt = SWITCH_WITH_MOVE && !rotated ? 0 : moveMs + rotateMs;
   const turnEnd = switchMs ? switchAt + switchMs : 0;
   const shaken = step.effect === "blocked" || step.effect === "wrong_axis";
+  const end = start + Math.max(moveMs + rotateMs, turnEnd);
   return {
     start,
     from: { ...from },
@@ -60,10 +72,17 @@ export function planStep(from, modeBefore, step, rows, start) {
     angleFrom: from.angle,
     angleUser: angleOf(userMode),
     angleEnd: angleOf(step.mode),
-    end: start + Math.max(moveMs + rotateMs, turnEnd),
+    end,
+    hold: catchUp && switchMs ? start + Math.max(moveMs + rotateMs, switchAt) : end,
     shakeUntil: shaken ? start + SHAKE_MS : 0,
     flashUntil: switchMs ? start + turnEnd + FLASH_AFTER_MS : 0,
   };
+}
+
+/** The step turns the robot (its own rotation, or an automatic switch): with catch-up it
+ * waits for a switch's turn still drawn (one turn on screen at a time). */
+export function turns(step) {
+  return step.effect === "rotated" || step.action === "switch";
 }
 
 /** Where the robot is drawn at time `t` during `anim` (its end pose once it is over). */

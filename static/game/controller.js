@@ -8,8 +8,12 @@
 // and at most three more wait (docs/game.md, "Keys"). Every game key pressed is logged
 // (the protocol's input log), kept in sessionStorage until the server has stored it.
 // After a trial's last step its end screen (`onBreak`) waits for Enter or a click.
+// With planned steps the page catches up (docs/game.md, "Planned steps"): with keys
+// pressed behind a step its move is drawn faster, and an automatic switch's turn goes on
+// (`turn`) while the next moves are drawn; a rotation, another switch or a state waits
+// for it, and the steps drawn under it count as drawn when it ends.
 
-import { BREAK_MIN_MS, cueFor, planStep, poseAt, restPose } from "./animation.js";
+import { BREAK_MIN_MS, cueFor, planStep, poseAt, restPose, turns } from "./animation.js";
 import { GameProtocol } from "./protocol.js";
 import { cellSize, drawScene, fitCanvas, parseRows } from "./render.js";
 
@@ -104,6 +108,7 @@ export class Game {
     this.robot = restPose(0, 0, "H"); // drawn position (cells) and angle (rad) at rest
     this.anim = null; // the step being animated
     this.animStep = null; // its step frame
+    this.turn = null; // catch-up: a switch's turn still drawn, {anim, steps drawn under it}
     this.display = []; // steps and states waiting for the animation: {kind, ...}
     this.pause = null; // a trial's end screen: {episode, trial, practice, reached, ready}
     this.idlePrompt = false; // "are you still there?" shows
@@ -114,7 +119,15 @@ export class Game {
     this.shakeUntil = 0;
     this.flashUntil = 0;
     this.cell = 0;
-    this.timers = { wake: null, anim: null, hold: null, cue: null, countdown: null, idle: null };
+    this.timers = {
+      wake: null,
+      anim: null,
+      turn: null,
+      hold: null,
+      cue: null,
+      countdown: null,
+      idle: null,
+    };
     this.flags = new Set(); // flag(): also kept here, for a page without sessionStorage
 
     const saved = this.loadResume();
@@ -341,6 +354,9 @@ export class Game {
   /** Show what waits, one item at a time: a step animates before the next item shows. */
   drain() {
     while (!this.anim && !this.pause && this.display.length && !this.stopped) {
+      const next = this.display[0];
+      // one turn on screen at a time: only a move goes on under a switch's turn
+      if (this.turn && (next.kind !== "step" || turns(next.step))) break;
       const item = this.display.shift();
       if (item.kind === "state") this.applyState(item.view, item.how);
       else this.animateStep(item.step);
@@ -350,7 +366,8 @@ export class Game {
 
   /** Fresh keys wait while a step animates, an end screen shows, or something waits. */
   syncBusy() {
-    const busy = this.anim !== null || this.pause !== null || this.display.length > 0;
+    const busy =
+      this.anim !== null || this.turn !== null || this.pause !== null || this.display.length > 0;
     if (busy !== this.viewBusy) {
       this.viewBusy = busy;
       this.proto.setViewBusy(busy);
@@ -401,7 +418,9 @@ export class Game {
   animateStep(step) {
     const modeBefore = this.mode;
     const start = now();
-    const anim = planStep(this.robot, modeBefore, step, this.rows, start);
+    // catch-up with planned steps: the keys pressed behind it and not drawn yet
+    const waiting = this.proto.planned() ? this.proto.pressedAfter(step.episode, step.seq) : null;
+    const anim = planStep(this.robot, modeBefore, step, this.rows, start, waiting);
     this.anim = anim;
     if (anim.shakeUntil) this.shakeUntil = anim.shakeUntil;
     if (anim.flashUntil) this.flashUntil = anim.flashUntil;
@@ -411,19 +430,46 @@ export class Game {
     this.mode = step.mode;
     this.updateMode();
     this.animStep = step;
-    this.timers.anim = setTimeout(() => this.endAnimation(step), anim.end - start + END_FALLBACK_MS);
+    this.timers.anim = setTimeout(
+      () => this.endAnimation(step),
+      anim.hold - start + END_FALLBACK_MS,
+    );
   }
 
+  /** The step no longer holds the page (`hold`: its end, or with catch-up the end of its
+   * own move while its switch's turn goes on). */
   endAnimation(step) {
     if (this.anim === null || this.animStep !== step) return; // ended by a frame already
     clearTimeout(this.timers.anim);
+    const anim = this.anim;
     this.anim = null;
     this.animStep = null;
     this.robot = restPose(step.x, step.y, step.mode);
+    if (anim.end > anim.hold) {
+      // its turn goes on under the next moves; it is drawn once the turn ends
+      this.turn = { anim, steps: [] };
+      this.timers.turn = setTimeout(() => this.endTurn(anim), anim.end - now() + END_FALLBACK_MS);
+    }
+    if (this.turn) this.turn.steps.push(step);
+    else this.stepDrawn(step);
+    this.drain();
+  }
+
+  /** A switch's turn drawn under later moves has ended: it and they are now drawn. */
+  endTurn(anim) {
+    if (this.turn === null || this.turn.anim !== anim) return; // ended by a frame already
+    clearTimeout(this.timers.turn);
+    const { steps } = this.turn;
+    this.turn = null;
+    for (const step of steps) this.stepDrawn(step);
+    this.drain();
+  }
+
+  /** Step `step`'s result has finished drawing. */
+  stepDrawn(step) {
     this.stepsShown += 1;
     this.drawnNow(step.episode, step.seq, step.done); // before a waiting key may go
     if (step.done) this.openBreak(step);
-    this.drain();
   }
 
   /** A step's result (or a state) has finished drawing: what the next keys say was on
@@ -764,11 +810,13 @@ export class Game {
     requestAnimationFrame(this.draw);
     if (!this.view || !this.cell) return;
     const t = now();
+    let pose = this.anim ? poseAt(this.anim, t) : this.robot;
+    if (this.turn) pose = { ...pose, angle: poseAt(this.turn.anim, t).angle }; // moved under it
     drawScene(this.ctx, {
       map: this.view.map,
       rows: this.rows,
       goal: this.view.goal,
-      pose: this.anim ? poseAt(this.anim, t) : this.robot,
+      pose,
       cell: this.cell,
       t,
       shakeUntil: this.shakeUntil,
@@ -782,6 +830,7 @@ export class Game {
       this.stateToDraw = null;
       this.drawnNow(episode, seq, false);
     }
-    if (this.anim && t >= this.anim.end) this.endAnimation(this.animStep); // its end pose drawn
+    if (this.turn && t >= this.turn.anim.end) this.endTurn(this.turn.anim); // its end pose drawn
+    if (this.anim && t >= this.anim.hold) this.endAnimation(this.animStep);
   }
 }

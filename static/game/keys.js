@@ -334,6 +334,16 @@ export class KeyQueue {
     return out;
   }
 
+  /**
+   * The keys pressed after key `seq` of `episode`: numbered after it, or waiting to be
+   * numbered. Steps are drawn in order, so while step `seq` is drawing none of them is
+   * drawn yet (catch-up, animation.js planStep). 0 for another episode.
+   */
+  pressedAfter(episode, seq) {
+    if (episode !== this.episode || !Number.isInteger(seq)) return 0;
+    return Math.max(0, this.nextSeq - 1 - seq) + this.queue.length;
+  }
+
   /** A key of this episode was sent and its step has not come back. */
   inFlight() {
     return this.pending.some((k) => k.episode === this.episode && !k.stepped);

@@ -457,6 +457,11 @@ export class GameProtocol {
     return this.keys.planned;
   }
 
+  /** The keys pressed after key `seq` of `episode` (the one on screen), none drawn yet. */
+  pressedAfter(episode, seq) {
+    return this.keys.pressedAfter(episode, seq);
+  }
+
   /**
    * Forget the keys waiting to go out. The page calls it when it shows a new trial: a key
    * pressed while the last one was ending belongs to neither (its keydown stays logged).

@@ -13,14 +13,24 @@ from server.engine.assist import Assistant
 from server.engine.dagger import Dagger, build_tilt_data, perceived_steps, step_contexts
 from server.engine.episode import EpisodeLog, run_episode
 from server.engine.live import LiveEpisode
-from server.engine.maps import load_map
+from server.engine.maps import load_map, parse_map
 from server.engine.predictor import UserModel
 from server.engine.screen import PAGE, KeyTiming, PageTiming, UnseenRate
 from server.engine.simulate import SimulationConfig, run_simulation
 from server.engine.timing import TimingModel, in_view_ms, run_timed_episode, unseen_keys
 from server.engine.users import BoltzmannUser, StubbornUser
 from server.engine.values import soft_values
-from server.engine.world import KEEP, MODE_H, MODE_V, ROTATE, SWITCH, World
+from server.engine.world import (
+    BLOCKED,
+    KEEP,
+    MODE_H,
+    MODE_V,
+    MOVED,
+    ROTATE,
+    ROTATED,
+    SWITCH,
+    World,
+)
 
 STATIC = Path(__file__).resolve().parents[2] / "static" / "game"
 
@@ -55,9 +65,61 @@ def test_page_constants_are_the_pages_own() -> None:
     assert const(anim, "SWITCH_MS") == PAGE.switch_ms
     assert const(keys, "MAX_QUEUED_KEYS") == PAGE.queue
     assert const(keys, "MAX_IN_FLIGHT") == PAGE.in_flight  # planned steps
+    assert const(anim, "CATCH_UP_MAX") == PAGE.queue  # catch-up
     m = re.search(r"^export const SWITCH_WITH_MOVE = (true|false);", anim, re.M)
     assert m
     assert (m.group(1) == "true") == PAGE.switch_with_move
+
+
+_PLAN_STEPS = """
+import { planStep, restPose } from "./static/game/animation.js";
+const rows = ["..~", "..."];
+const out = [];
+for (const [effect, x, action, waiting] of JSON.parse(process.argv[1])) {
+  const mode = effect === "rotated" ? "V" : "H";
+  const flipped = mode === "H" ? "V" : "H";
+  const s = { effect, action, x, y: 0, mode: action === "switch" ? flipped : mode };
+  const a = planStep(restPose(0, 0, "H"), "H", s, rows, 1000, waiting);
+  out.push([a.hold - 1000, a.end - 1000]);
+}
+console.log(JSON.stringify(out));
+"""
+
+
+def test_the_page_draws_a_step_as_the_simulated_page_does() -> None:
+    """animation.js planStep's (hold, end) are PageTiming.drawing's (busy, drawn), with
+    and without catch-up, for every kind of step and number of keys behind it."""
+    import json
+    import shutil
+    import subprocess
+
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed (.ci/run installs it)")
+    world = World(parse_map("S.~\n..1\n", name="tiny"))
+    cases = [
+        (effect, x, action, waiting)
+        for effect, x in (("moved", 1), ("moved", 2), ("rotated", 0), ("blocked", 0))
+        for action in ("keep", "switch")
+        for waiting in (None, 0, 1, 2, 5)
+    ]
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run(
+        [node, "--input-type=module", "-e", _PLAN_STEPS, json.dumps(cases)],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    drawn = json.loads(done.stdout)
+    names = {"moved": MOVED, "rotated": ROTATED, "blocked": BLOCKED}
+    for (effect, x, action, waiting), (hold, end) in zip(cases, drawn, strict=True):
+        page = PageTiming(catch_up=waiting is not None)
+        s_in = world.state(x, 0, MODE_V if effect == "rotated" else MODE_H)
+        act = SWITCH if action == "switch" else KEEP
+        busy, full = page.drawing(world, s_in, names[effect], act, waiting or 0)
+        assert (hold, end) == pytest.approx((busy, full)), (effect, x, action, waiting)
 
 
 def test_timed_episode_is_deterministic_and_consistent(world: World) -> None:
@@ -333,3 +395,27 @@ def test_simulate_with_timing_reports_what_was_seen() -> None:
     ideal = SimulationConfig().to_dict()
     assert "timing" not in ideal
     assert "typed_ahead" not in ideal
+
+
+def test_page_clock_draws_one_turn_at_a_time() -> None:
+    """With catch-up a move goes on under a switch's turn and counts as drawn when the
+    turn ends; a rotation waits for it. Without catch-up the turn holds the page."""
+    from server.engine.screen import PageClock
+
+    world = World(parse_map("S...\n...1\n", name="tiny"))
+    s1 = world.state(1, 0, MODE_H)
+    s2 = world.state(2, 0, MODE_V)
+    clock = PageClock(PageTiming(catch_up=True), 0.0)
+    start = clock.begins(MOVED, SWITCH, 100.0)
+    assert start == 100.0
+    assert clock.draws(world, s1, MOVED, SWITCH, 0, start) == 650.0  # the turn's end
+    move = clock.begins(MOVED, KEEP, 110.0)
+    assert move == 240.0  # after the move, under the turn
+    assert clock.draws(world, s2, MOVED, KEEP, 1, move) == 650.0  # on screen with the turn
+    rotate = clock.begins(ROTATED, KEEP, 320.0)
+    assert rotate == 650.0  # one turn at a time
+    assert clock.draws(world, s2, ROTATED, KEEP, 0, rotate) == 810.0
+    plain = PageClock(PageTiming(), 0.0)
+    start = plain.begins(MOVED, SWITCH, 100.0)
+    assert plain.draws(world, s1, MOVED, SWITCH, 3, start) == 650.0
+    assert plain.begins(MOVED, KEEP, 110.0) == 650.0

@@ -790,3 +790,82 @@ test("without frames (a hidden tab) a step's animation still ends, END_FALLBACK_
     Date.now = realNow;
   }
 });
+
+test("planned steps catch up: moves drawn faster with keys behind, under a switch's turn", () => {
+  const realNow = Date.now;
+  Date.now = () => 1_700_000_000_000 + clock.t;
+  try {
+    const open = { ...MAP, rows: ["....", "....", "...1"], goals: [[3, 2]] };
+    const g = makeGame(store);
+    g.game.start();
+    const ws = g.socket();
+    ws.open();
+    const moves = { left: "keep", right: "keep", up: "keep", down: "keep", rotate: "keep" };
+    ws.recv(state("E1", 0, { map: open, plan: { ...moves, right: "switch" } }));
+    advance(16);
+    g.game.draw();
+    advance(84);
+    g.press("ArrowRight"); // at 1100: drawn at once, with the planned switch
+    const first = g.game.anim;
+    assert.deepEqual([first.moveMs, first.hold - first.start, first.end - first.start], [140, 140, 550]);
+    advance(50);
+    g.press("ArrowDown"); // at 1150 and 1160: sent at once, no plan for them yet
+    advance(10);
+    g.press("ArrowDown");
+    assert.equal(ws.of("key").length, 3, "planned keys go while the page draws");
+    advance(40);
+    ws.recv(step("E1", 0, { action: "switch", mode: "V", plan: moves })); // at 1200: again
+    advance(40);
+    g.game.draw(); // at 1240: step 0's move is over, its turn goes on
+    assert.ok(g.game.turn, "the turn is still drawn");
+    const second = g.game.anim;
+    assert.equal(second.start, 1240, "the next move begins under the turn");
+    assert.equal(second.moveMs, 70, "one key behind it: drawn in half its time");
+    assert.equal(g.game.stepsShown, 0, "nothing has finished drawing while the robot turns");
+    ws.recv(step("E1", 1, { x: 1, y: 1, mode: "V", plan: moves }));
+    advance(70);
+    g.game.draw(); // at 1310: step 1's move is over; step 2 (no key behind) in full
+    assert.equal(g.game.anim.moveMs, 140);
+    g.press(" "); // at 1310: a rotation waits for the turn
+    advance(200);
+    ws.recv(step("E1", 2, { x: 1, y: 2, mode: "V", plan: moves }));
+    g.game.draw(); // at 1510: step 2 is over, still under the turn; the rotation waits
+    assert.equal(g.game.anim, null);
+    assert.equal(g.game.stepsShown, 0);
+    advance(140);
+    g.game.draw(); // at 1650: the turn is over: steps 0, 1 and 2 have finished drawing
+    assert.equal(g.game.turn, null);
+    assert.equal(g.game.stepsShown, 3);
+    assert.equal(g.game.anim.start, 1650, "the rotation begins once the turn has ended");
+    assert.equal(g.game.anim.rotateMs, 160);
+    const screen = g.game.proto.screen;
+    const wall = (t) => 1_700_000_000_000 + t;
+    assert.deepEqual(
+      [0, 1, 2].map((s) => screen.shownMs("E1", s)),
+      [wall(1650), wall(1650), wall(1650)],
+    );
+    const keys = ws.of("key");
+    assert.deepEqual(
+      keys.map((k) => k.seen),
+      [-1, -1, -1, -1],
+      "every key pressed before the switch's turn had ended",
+    );
+  } finally {
+    Date.now = realNow;
+  }
+});
+
+test("without planned steps nothing catches up: a switch holds the page to its end", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  ws.recv(state("E1"));
+  g.press("ArrowRight");
+  g.press("ArrowRight");
+  ws.recv(step("E1", 0, { action: "switch", mode: "V" }));
+  const a = g.game.anim;
+  assert.equal(a.hold, a.end);
+  assert.equal(a.moveMs, 140, "a key waits behind it, drawn in full all the same");
+  assert.equal(g.game.turn, null);
+});
