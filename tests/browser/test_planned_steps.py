@@ -12,7 +12,9 @@ database stores for that step.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -21,6 +23,7 @@ import pytest
 import sqlalchemy as sa
 
 from server.bots.local import local_server
+from server.engine.screen import PAGE
 from server.study.models.base import Base
 from tests.browser.conftest import watched_page
 from tests.helpers.delay import DelayProxy
@@ -44,10 +47,21 @@ unseen = "response"
 """
 
 
-@pytest.fixture(scope="module")
-def delayed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    tmp = tmp_path_factory.mktemp("planned")
-    (tmp / "study.toml").write_text(STUDY)
+# catch-up: a straight run down the first column of `corridors` (mode V at the start),
+# under `direct`, so that every key moves the robot and none is switched
+RUN_STUDY = (
+    STUDY.replace('id = "planned-test"', 'id = "catch-up-test"')
+    .replace('maps = ["tiny"]', 'maps = ["corridors"]')
+    .replace('conditions = ["timeopt"]', 'conditions = ["direct"]')
+)
+FRAME_MS = 1000 / 60
+TOLERANCE_MS = FRAME_MS + 8.0  # as tests/browser/test_display_facts.py
+
+
+@contextmanager
+def _serve(tmp: Path, study: str) -> Iterator[dict[str, Any]]:
+    """``study`` served on SQLite in ``tmp``, behind a link of RTT_MS."""
+    (tmp / "study.toml").write_text(study)
     db = tmp / "p.db"
     settings = {"ASSISTLAB_MIN_KEY_INTERVAL_MS": "0", "ASSISTLAB_ENV": "test"}
     with local_server(
@@ -57,6 +71,18 @@ def delayed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
         assert port is not None
         with DelayProxy(port, rtt_ms=RTT_MS) as proxy:
             yield {"url": proxy.url, "db": db, "proxy": proxy}
+
+
+@pytest.fixture(scope="module")
+def delayed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    with _serve(tmp_path_factory.mktemp("planned"), STUDY) as served:
+        yield served
+
+
+@pytest.fixture(scope="module")
+def run_study(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    with _serve(tmp_path_factory.mktemp("catch-up"), RUN_STUDY) as served:
+        yield served
 
 
 def _game(page: Any) -> dict[str, str]:
@@ -77,15 +103,19 @@ def _stored_poses(db: Path) -> list[tuple[int, int, str]]:
     return [((s // 2) % width, (s // 2) // width, "HV"[s % 2]) for (s,) in rows]
 
 
+def _start(page: Any, url: str, worker: str) -> None:
+    page.goto(f"{url}/?workerId={worker}&assignmentId=A1")
+    page.wait_for_selector("#screen-consent:not([hidden])")
+    page.check("#consent-check")
+    page.click("#consent-button")
+    page.click("#start-button")
+    page.wait_for_selector("#screen-game:not([hidden])")
+    page.wait_for_function("() => document.querySelector('#game').dataset.ready === '1'")
+
+
 def test_a_planned_key_is_drawn_when_it_is_pressed(browser: Any, delayed: dict[str, Any]) -> None:
     with watched_page(browser, {"width": 1000, "height": 900}) as page:
-        page.goto(f"{delayed['url']}/?workerId=PLAN1&assignmentId=A1")
-        page.wait_for_selector("#screen-consent:not([hidden])")
-        page.check("#consent-check")
-        page.click("#consent-button")
-        page.click("#start-button")
-        page.wait_for_selector("#screen-game:not([hidden])")
-        page.wait_for_function("() => document.querySelector('#game').dataset.ready === '1'")
+        _start(page, delayed["url"], "PLAN1")
         assert (_game(page)["x"], _game(page)["mode"]) == ("0", "H")
         shown = []
         for key in ("ArrowRight", "ArrowRight", "Space"):
@@ -108,3 +138,74 @@ def test_a_planned_key_is_drawn_when_it_is_pressed(browser: Any, delayed: dict[s
             page.wait_for_timeout(100)
     assert delayed["proxy"].connections > 0
     assert stored[:3] == shown
+
+
+# every animation frame, after the page's own drawing: when (Date.now(), the page's clock
+# of the display facts) the count of steps drawn (`data-steps`) changed
+RECORDER = """
+window.__drawn = [];
+let last = null;
+const look = () => {
+  const g = document.querySelector("#game");
+  const n = g ? g.dataset.steps : undefined;
+  if (n !== undefined && n !== last) {
+    last = n;
+    window.__drawn.push([Date.now(), Number(n)]);
+  }
+  requestAnimationFrame(look);
+};
+requestAnimationFrame(look);
+"""
+
+
+def test_a_fast_run_is_drawn_caught_up_and_stamped_when_seen(
+    browser: Any, run_study: dict[str, Any]
+) -> None:
+    """Eight Down keys 50 ms apart through the 150 ms link: each step can be drawn only
+    once the plan for it is back (a round trip after the key before went), so without
+    catch-up the page draws 140 ms a move and trails the keys; with it the moves that
+    have keys behind them are drawn faster, and the run is on screen well before eight
+    full moves. Each stored display time is when the test saw that step drawn."""
+    n, gap_ms = 8, 50
+    with watched_page(browser, {"width": 1000, "height": 900}) as page:
+        page.add_init_script(RECORDER)
+        _start(page, run_study["url"], "RUN1")
+        assert (_game(page)["x"], _game(page)["y"], _game(page)["mode"]) == ("0", "0", "V")
+        first = page.evaluate("Date.now()")
+        for _ in range(n):
+            page.keyboard.press("ArrowDown")
+            page.wait_for_timeout(gap_ms)
+        page.wait_for_function(f"() => window.__drawn.some(([, k]) => k === {n})")
+        drawn: list[list[float]] = page.evaluate("window.__drawn")
+    at = {int(k): t for t, k in drawn}
+    assert sorted(at) == list(range(n + 1)), drawn
+    run_ms = at[n] - first
+    full_ms = n * PAGE.fast_ms  # the page that draws every move in full, keys or not
+    assert run_ms < 0.8 * full_ms, f"the run took {run_ms:.0f} ms to draw, {full_ms:.0f} in full"
+    gaps = [at[k + 1] - at[k] for k in range(1, n)]
+    assert min(gaps) < 0.75 * PAGE.fast_ms, f"no move drawn faster than in full: {gaps}"
+    for _ in range(50):
+        stored = _stored_keys(run_study["db"])
+        if len(stored) >= n:
+            break
+        time.sleep(0.1)
+    assert [y for y, _, _ in stored] == list(range(1, n + 1)), "every key a move down, stored"
+    # (seq 0's is the trial's start, drawn before this recorder's first count)
+    stamped = [(seq, shown) for _, seq, shown in stored if shown is not None and seq > 0]
+    for seq, shown in stamped:  # key seq's shown_ms: when step seq - 1 finished drawing
+        assert abs(shown - at[seq]) <= TOLERANCE_MS, (seq, shown, at[seq])
+
+
+def _stored_keys(db: Path) -> list[tuple[int, int, float | None]]:
+    """(y after the step, seq, the key's shown_ms) of the one episode, in seq order."""
+    engine = sa.create_engine(f"sqlite:///{db}")
+    step = Base.metadata.tables["step"]
+    try:
+        with engine.connect() as conn:
+            rows = conn.execute(
+                sa.select(step.c.state_after, step.c.seq, step.c.prev_shown_ms).order_by(step.c.seq)
+            ).all()
+    finally:
+        engine.dispose()
+    width = 13  # corridors
+    return [((s // 2) // width, seq, shown) for s, seq, shown in rows]
