@@ -15,7 +15,7 @@ cd "$(dirname "$0")/../.."
 for speed in 1 2; do
   for rtt in 150 300; do
     run "predict-today-rtt$rtt-speed$speed" --rtt-ms "$rtt" --speed "$speed" --predict --catch-up --typed-ahead apply --unseen response
-    run "predict-new-rtt$rtt-speed$speed" --rtt-ms "$rtt" --speed "$speed" --predict --catch-up --typed-ahead price
+    run "predict-new-rtt$rtt-speed$speed" --rtt-ms "$rtt" --speed "$speed" --predict --catch-up --typed-ahead price --unseen perceived
   done
   run "predict-nocatchup-speed$speed" --rtt-ms 150 --speed "$speed" --predict --typed-ahead apply --unseen response
 done

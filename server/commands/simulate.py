@@ -160,15 +160,17 @@ def add_parser(sub: Any) -> Parser:
         help="how assistance treats a user who types ahead: apply every key as it comes; "
         "hold (no automatic switch after a key with keys waiting behind it); price (hold, "
         "and weigh every switch by the chance that the next key is already chosen); "
-        "needs the timing model (default: price, the study's default)",
+        "needs the timing model (default: price, the study's default; apply with "
+        "--predict, as a study with planned_steps)",
     )
     p.add_argument(
         "--unseen",
         choices=("perceived", "response"),
-        default="perceived",
+        default=None,
         help="the learner reads a key chosen before a switch was in view as chosen in the "
         "state the user saw (perceived) or as its answer to the switch (response, the "
-        "idealised reading); timing model only (default: %(default)s)",
+        "idealised reading); timing model only (default: perceived; response with "
+        "--predict, as a study with planned_steps)",
     )
     p.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
     p.add_argument(
@@ -273,6 +275,7 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         parser.error("--typed-ahead needs the timing model: add --rtt-ms (docs/users.md)")
     if args.explore and timing is not None:
         parser.error("--explore does not run with the timing model (--rtt-ms) yet")
+    predicting = timing is not None and timing.page.predict
     if timing is not None and timing.page.predict and args.typed_ahead == "hold":
         parser.error(
             "--typed-ahead hold does not run with --predict: hold reads the keys waiting "
@@ -295,8 +298,8 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
         features=features,
         world=WorldConfig(),
         timing=timing,
-        typed_ahead=args.typed_ahead or "price",
-        unseen=args.unseen,
+        typed_ahead=args.typed_ahead or ("apply" if predicting else "price"),
+        unseen=args.unseen or ("response" if predicting else "perceived"),
         explore=args.explore,
         explore_rate=args.explore_rate,
     )

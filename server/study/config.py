@@ -409,7 +409,8 @@ class Training(_Strict):
     in view for ``reaction_ms`` (the page's display facts, docs/data.md): ``perceived``
     fits it in the state and history the worker saw (the switch out of view);
     ``response`` as the worker's answer to the switch, the paper's idealised reading
-    (docs/users.md, "Timing")."""
+    (docs/users.md, "Timing"). The default is ``response`` in a study with
+    ``planned_steps = true``."""
 
     explore_budget: float = Field(default=0.0, ge=0, le=1000)
     """Exploration with a price in the learned condition (docs/engine.md): the most an
@@ -514,8 +515,8 @@ class StudyConfig(_Strict):
     after a key with keys waiting behind it on the page (they were chosen before any
     switch could be seen); ``price`` as ``hold``, and every other switch weighed by the
     chance that the worker's next key is already chosen (from its own decision intervals
-    and round trip). Chosen on the evidence of docs/results.md, "What the worker saw";
-    stored with every episode."""
+    and round trip). Chosen on the evidence of docs/results.md, "What the worker saw"
+    (``apply`` by default with ``planned_steps = true``); stored with every episode."""
 
     reaction_ms: float = Field(default=250.0, ge=0, le=2000)
     """The reaction time (ms) the learner and ``typed_ahead`` assume: a key pressed less
@@ -615,6 +616,27 @@ class StudyConfig(_Strict):
                 f"of the {n} conditions under design = 'within'"
             )
         return self
+
+    @model_validator(mode="before")
+    @classmethod
+    def _planned_steps_read_keys_as_they_come(cls, data: Any) -> Any:
+        """With ``planned_steps = true`` the defaults are ``typed_ahead = 'apply'`` and
+        ``[training] unseen = 'response'``, the reading that keeps the benefit on such a
+        page (docs/results.md, "A page that draws before the server answers": price and
+        perceived there keep 36% for a fast typist at 150 ms and do worse than direct at
+        300 ms); a study file that sets either keeps its own."""
+        if not isinstance(data, dict) or data.get("planned_steps") is not True:
+            return data
+        data = {**data}
+        data.setdefault("typed_ahead", "apply")
+        training = data.get("training")
+        if training is None:
+            data["training"] = {"unseen": "response"}
+        elif isinstance(training, dict):
+            data["training"] = {"unseen": "response", **training}
+        elif isinstance(training, Training) and "unseen" not in training.model_fields_set:
+            data["training"] = training.model_copy(update={"unseen": "response"})
+        return data
 
     @model_validator(mode="after")
     def _perceived_needs_a_typed_ahead_policy(self) -> Self:

@@ -129,3 +129,30 @@ def test_planned_steps_refuse_what_they_cannot_plan(extra: str, message: str) ->
 
     with pytest.raises(ValidationError, match=message):
         StudyConfig.model_validate(tomllib.loads(STUDY + extra))
+
+
+@pytest.mark.parametrize(
+    ("extra", "typed_ahead", "unseen"),
+    [
+        ("", "price", "perceived"),  # no planned steps: the defaults of today's page
+        ("planned_steps = true\n", "apply", "response"),
+        ("planned_steps = true\n[training]\nevery_episodes = 5\n", "apply", "response"),
+        ('planned_steps = true\ntyped_ahead = "price"\n', "price", "response"),
+        ('planned_steps = true\n[training]\nunseen = "perceived"\n', "apply", "perceived"),
+    ],
+)
+def test_planned_steps_default_to_keys_read_as_they_come(
+    extra: str, typed_ahead: str, unseen: str
+) -> None:
+    """``planned_steps = true`` alone reads keys as they come (apply, response), the reading
+    that keeps the benefit on that page; each default apart, and what the file sets stays
+    (apply with perceived is refused as ever)."""
+    import tomllib
+
+    data = tomllib.loads(STUDY + extra)
+    if (typed_ahead, unseen) == ("apply", "perceived"):
+        with pytest.raises(ValidationError, match="unseen = 'perceived' is refused"):
+            StudyConfig.model_validate(data)
+        return
+    cfg = StudyConfig.model_validate(data)
+    assert (cfg.typed_ahead, cfg.training.unseen) == (typed_ahead, unseen)
