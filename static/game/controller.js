@@ -109,6 +109,7 @@ export class Game {
     this.anim = null; // the step being animated
     this.animStep = null; // its step frame
     this.turn = null; // catch-up: a switch's turn still drawn, {anim, steps drawn under it}
+    this.switchCueUntil = 0; // the last switch's explanation shows until then
     this.display = []; // steps and states waiting for the animation: {kind, ...}
     this.pause = null; // a trial's end screen: {episode, trial, practice, reached, ready}
     this.idlePrompt = false; // "are you still there?" shows
@@ -425,7 +426,11 @@ export class Game {
     if (anim.shakeUntil) this.shakeUntil = anim.shakeUntil;
     if (anim.flashUntil) this.flashUntil = anim.flashUntil;
     const cue = cueFor(step, modeBefore);
-    if (cue) this.cue(cue.text, cue.ms);
+    // a plain move does not blank a switch's explanation before its time is up: with
+    // catch-up the next move is drawn a moment after the switch, under its turn
+    const keep = cue && cue.text === "" && start < this.switchCueUntil;
+    if (cue && !keep) this.cue(cue.text, cue.ms);
+    if (cue && !keep && step.action === "switch") this.switchCueUntil = start + cue.ms;
     this.view = { ...this.view, x: step.x, y: step.y, mode: step.mode, done: step.done };
     this.mode = step.mode;
     this.updateMode();
@@ -719,6 +724,7 @@ export class Game {
 
   cue(text, ms = 0) {
     clearTimeout(this.timers.cue);
+    this.switchCueUntil = 0; // (animateStep sets it again for a switch's explanation)
     if (this.opt.onCue) this.opt.onCue(text);
     if (ms > 0) this.timers.cue = setTimeout(() => this.opt.onCue && this.opt.onCue(""), ms);
   }

@@ -869,3 +869,31 @@ test("without planned steps nothing catches up: a switch holds the page to its e
   assert.equal(a.moveMs, 140, "a key waits behind it, drawn in full all the same");
   assert.equal(g.game.turn, null);
 });
+
+test("with catch-up the move drawn under a switch's turn leaves its explanation in view", () => {
+  const g = makeGame(store);
+  g.game.start();
+  const ws = g.socket();
+  ws.open();
+  const open = { ...MAP, rows: ["....", "....", "...1"], goals: [[3, 2]] };
+  const moves = { left: "keep", right: "keep", up: "keep", down: "keep", rotate: "keep" };
+  ws.recv(state("E1", 0, { map: open, practice: false, plan: { ...moves, right: "switch" } }));
+  g.press("ArrowRight"); // drawn at once, switched to V
+  assert.match(g.out.cue.at(-1), /switched the robot to vertical/);
+  ws.recv(step("E1", 0, { action: "switch", mode: "V", plan: moves }));
+  g.press("ArrowDown"); // drawn once step 0's move is over, under its turn
+  advance(140);
+  g.game.draw();
+  assert.ok(g.game.turn && g.game.anim, "a move under the turn");
+  assert.match(g.out.cue.at(-1), /switched the robot to vertical/, "not blanked by the move");
+  advance(2500);
+  assert.equal(g.out.cue.at(-1), "", "gone after its time");
+  g.press("ArrowUp");
+  g.press("ArrowRight"); // along the wrong axis: its own message, then a move clears it
+  ws.recv(step("E1", 1, { x: 1, y: 1, mode: "V", plan: moves }));
+  ws.recv(step("E1", 2, { x: 1, y: 0, mode: "V", plan: moves }));
+  ws.recv(step("E1", 3, { effect: "wrong_axis", x: 1, y: 0, mode: "V", plan: moves }));
+  advance(400);
+  g.game.draw();
+  assert.match(g.out.cue.at(-1), /vertical: use/);
+});
