@@ -291,13 +291,15 @@ def run_timed_episode(
         behind = sum(1 for p in tu.presses[k + 1 :] if p <= send)
         rtt = timing.rtt_ms * tu._clock.lognormal(2, k, timing.rtt_spread)
         planned = tu.keys[k] in live.plan
+        # what the key frame says: a predicting page sends a key before the step before
+        # it is drawn, or back, and then says neither (static/game/keys.js facts())
         rec = live.step(
             tu.keys[k],
             timing=KeyTiming(
                 press_ms=tu.presses[k],
-                shown_prev_ms=ready,
+                shown_prev_ms=ready if ready <= send else None,
                 queued=behind,
-                rtt_prev_ms=rtts[-1] if rtts else None,
+                rtt_prev_ms=rtts[-1] if rtts and answered[-1] <= send else None,
             ),
         )
         recs.append(rec)
