@@ -163,6 +163,8 @@ class StepOut(_Columns):
     queued: int | None
     prev_shown_ms: float | None
     prev_rtt_ms: float | None
+    prev_shown_late_ms: float | None
+    prev_rtt_late_ms: float | None
     received_at: datetime
 
 
@@ -265,6 +267,8 @@ class ReplayStep(BaseModel):
     queued: int | None
     prev_shown_ms: float | None
     prev_rtt_ms: float | None
+    prev_shown_late_ms: float | None
+    prev_rtt_late_ms: float | None
     # ... and derived (server/admin/timing.py)
     typed_ahead: bool | None
     since_shown_ms: float | None

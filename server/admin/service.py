@@ -239,6 +239,8 @@ def episode_detail(
             queued=s.queued,
             prev_shown_ms=s.prev_shown_ms,
             prev_rtt_ms=s.prev_rtt_ms,
+            prev_shown_late_ms=s.prev_shown_late_ms,
+            prev_rtt_late_ms=s.prev_rtt_late_ms,
             **derived,
         )
         for s, derived in repo.steps_with_display(episode.id)

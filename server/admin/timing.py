@@ -12,8 +12,12 @@ timing:
 - ``since_shown_ms``: ``client_time_ms - prev_shown_ms``, from that display to the
   press (negative when typed ahead);
 - ``shown_ms`` and ``rtt_ms``: the step's own display and round trip, which the next
-  key carries (its ``prev_shown_ms``, ``prev_rtt_ms``), or for the episode's last step
-  the episode's ``final_shown_ms`` and ``final_rtt_ms``.
+  key carries (its ``prev_shown_ms``, ``prev_rtt_ms``, or where that key went before
+  them, with planned steps, its ``prev_shown_late_ms``, ``prev_rtt_late_ms``), or for
+  the episode's last step the episode's ``final_shown_ms`` and ``final_rtt_ms``.
+
+``since_shown_ms`` reads the late display too: what the page told afterwards is what it
+drew, though the key frame could not say it (the live assistant never read it).
 
 They are SQL expressions over the ``step`` table (window functions over its episode's
 rows, ``LEAD ... OVER (PARTITION BY episode_id ORDER BY seq)``, on SQLite and
@@ -70,21 +74,24 @@ DERIVED_STEP_COLUMNS: tuple[Derived, ...] = (
         "float",
         "milliseconds",
         "derived: from the display of step `seq - 1`'s result to the key's press "
-        "(`client_time_ms - prev_shown_ms`); negative when the key was typed ahead",
+        "(`client_time_ms - prev_shown_ms`, or `prev_shown_late_ms` where the key went "
+        "before that display); negative when the key was typed ahead",
     ),
     Derived(
         "shown_ms",
         "float",
         WALL,
         "derived: when this step's own result had finished drawing on the page (the next "
-        "key's `prev_shown_ms`; for the episode's last step the episode's `final_shown_ms`)",
+        "key's `prev_shown_ms` or `prev_shown_late_ms`; for the episode's last step the "
+        "episode's `final_shown_ms`)",
     ),
     Derived(
         "rtt_ms",
         "float",
         "milliseconds",
         "derived: this key's round trip on the page, sent to its step received (the next "
-        "key's `prev_rtt_ms`; for the last step the episode's `final_rtt_ms`)",
+        "key's `prev_rtt_ms` or `prev_rtt_late_ms`; for the last step the episode's "
+        "`final_rtt_ms`)",
     ),
 )
 
@@ -105,14 +112,16 @@ def derived_step_columns() -> list[sa.ColumnElement[Any]]:
             .scalar_subquery()
         )
 
-    def own(prev: sa.Column[Any], last: sa.Column[Any]) -> sa.ColumnElement[Any]:
+    def own(prev: sa.ColumnElement[Any], last: sa.Column[Any]) -> sa.ColumnElement[Any]:
         return sa.case((is_last, final(last)), else_=sa.func.lead(prev).over(**window))
 
+    shown = sa.func.coalesce(step.prev_shown_ms, step.prev_shown_late_ms)
+    rtt = sa.func.coalesce(step.prev_rtt_ms, step.prev_rtt_late_ms)
     exprs: dict[str, sa.ColumnElement[Any]] = {
         "typed_ahead": step.seen < step.seq - 1,
-        "since_shown_ms": step.client_time_ms - step.prev_shown_ms,
-        "shown_ms": own(step.prev_shown_ms, episode.final_shown_ms),
-        "rtt_ms": own(step.prev_rtt_ms, episode.final_rtt_ms),
+        "since_shown_ms": step.client_time_ms - shown,
+        "shown_ms": own(shown, episode.final_shown_ms),
+        "rtt_ms": own(rtt, episode.final_rtt_ms),
     }
     types: dict[str, Any] = {"boolean": sa.Boolean(), "float": sa.Float()}
     return [
@@ -180,7 +189,12 @@ def participant_timing(
     seen: dict[str, int] = defaultdict(int)
     ahead: dict[str, int] = defaultdict(int)
     rows = conn.execute(
-        sa.select(episode.participant_id, step.seq, step.seen, step.prev_rtt_ms)
+        sa.select(
+            episode.participant_id,
+            step.seq,
+            step.seen,
+            sa.func.coalesce(step.prev_rtt_ms, step.prev_rtt_late_ms),
+        )
         .join_from(_STEP, _EPISODE, step.episode_id == episode.id)
         .where(*scope)
     )

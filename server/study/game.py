@@ -615,7 +615,10 @@ class Game:
         rows = keydown_rows(frame)
         shown = frame.shown
         final = None if shown is None else (shown.seq, shown.client_ms, shown.rtt_ms)
-        self.writer.submit(PendingKeydowns(conn, frame.episode, frame.first, last, rows, final))
+        late = tuple((d.seq, d.client_ms, d.rtt_ms) for d in frame.drawn or ())
+        self.writer.submit(
+            PendingKeydowns(conn, frame.episode, frame.first, last, rows, final, late)
+        )
 
     def log(
         self, conn: Conn, kind: str, data: Mapping[str, object], client_ms: float | None = None

@@ -268,13 +268,16 @@ class Shown(_Frame):
 class Inputs(_Frame):
     """Keydowns ``first``, ``first + 1``, ... of ``episode``'s input log, in order;
     answered by ``logged`` once stored (a repeated one is stored once); ``shown``: the
-    display of the episode's last step, once the page has drawn it."""
+    display of the episode's last step, once the page has drawn it; ``drawn``: the
+    display of other steps whose next key went before they were drawn (planned steps),
+    so that no key frame carried it."""
 
     type: Literal["inputs"]
     episode: EpisodeId
     first: int = Field(ge=0, lt=MAX_KEYDOWNS)
     keys: list[Keydown] = Field(min_length=1, max_length=MAX_INPUTS)
     shown: Shown | None = None
+    drawn: list[Shown] | None = Field(default=None, max_length=MAX_INPUTS)
 
     @model_validator(mode="after")
     def _within_the_log(self) -> Inputs:

@@ -14,6 +14,11 @@ marked ``broken`` (its next keys are refused until it is rebuilt) and told
 (:class:`Failed`); it rebuilds its state from the database and the client re-sends.
 ``(episode_id, seq)`` is unique, so a row that is somehow stored already is reported as a
 failure of its socket too, never stored twice.
+
+Why one module: the batch's transaction is one unit (the fence, the step rows, the
+episodes ended and opened, the events, the input log and the displays it tells, in that
+order, so that an update finds the row it updates), and splitting its statements from
+the thread that runs them would spread one commit over files.
 """
 
 from __future__ import annotations
@@ -90,6 +95,12 @@ class PendingKeydowns:
     rows: list[Row]  # episode_id, n, key, repeat, outcome, reason, client_time_ms, seen
     # the frame's ``shown``: (seq, client_ms, rtt_ms) of the episode's last step
     shown: tuple[int, float, float | None] | None = None
+    # its ``drawn``: the same of steps whose next key went before they were drawn
+    drawn: tuple[tuple[int, float, float | None], ...] = ()
+
+
+#: step columns no key's row is inserted with: an input log's ``drawn`` fills them
+_LATE_COLUMNS = ("prev_shown_late_ms", "prev_rtt_late_ms")
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,7 +173,8 @@ class StepWriter:
             .returning(step.c.episode_id, step.c.seq)
         )
         dialect = db.engine.dialect
-        names = [c.name for c in step.columns if c.name != "id"]
+        # (the display a key could not carry comes later, by an UPDATE: _store_shown)
+        names = [c.name for c in step.columns if c.name not in ("id", *_LATE_COLUMNS)]
         # A row's values in the insert's column order, at C speed; the columns whose
         # values the driver cannot take as they are (JSON; datetimes) through their own
         # bind processors, by position. ``received_at`` is the batch's: processed once.
@@ -170,7 +182,8 @@ class StepWriter:
         processors = {
             c.name: proc
             for c in step.columns
-            if (proc := c.type.dialect_impl(dialect).bind_processor(dialect)) is not None
+            if c.name in names
+            and (proc := c.type.dialect_impl(dialect).bind_processor(dialect)) is not None
         }
         self._stamp = (names.index("received_at"), processors.pop("received_at", None))
         self._processors = [(names.index(name), proc) for name, proc in processors.items()]
@@ -239,6 +252,15 @@ class StepWriter:
             f"UPDATE {episode.name} SET {episode.c.final_shown_ms.name} = {mark}, "
             f"{episode.c.final_rtt_ms.name} = {mark} WHERE id = {mark} "
             f"AND {episode.c.n_steps.name} = {mark} AND outcome <> 'running'"
+        )
+        # the display of a step that its next key could not carry (an input log's
+        # ``drawn``): on that key's row, where it said nothing; the first one told stays
+        sc = step.c
+        self._late_sql = (
+            f"UPDATE {step.name} SET {sc.prev_shown_late_ms.name} = {mark}, "
+            f"{sc.prev_rtt_late_ms.name} = {mark} WHERE {sc.episode_id.name} = {mark} "
+            f"AND {sc.seq.name} = {mark} AND {sc.prev_shown_ms.name} IS NULL "
+            f"AND {sc.prev_shown_late_ms.name} IS NULL"
         )
 
     def _init_batching(self, batch_ms: float, batch_rows: int) -> None:
@@ -392,15 +414,21 @@ class StepWriter:
             cursor.executemany(self._kd_sql, params)
 
     def _store_shown(self, conn: sa.Connection, logs: list[PendingKeydowns]) -> None:
-        """The last steps' display facts that came with input logs (once per trial)."""
+        """The display facts that came with input logs: the last steps' (once per trial),
+        and those of steps whose next key went before they were drawn (on that key's
+        row; a key not stored yet misses it)."""
         params = []
+        late: list[tuple[float, float | None, str, int]] = []
         for b in logs:
             if b.shown is not None:
                 seq, ms, rtt = b.shown
                 params.append((ms, rtt, b.episode_id, seq + 1))
-        if params:
-            with _cursor(conn) as cursor:
+            late.extend((ms, rtt, b.episode_id, seq + 1) for seq, ms, rtt in b.drawn)
+        with _cursor(conn) as cursor:
+            if params:
                 cursor.executemany(self._shown_sql, params)
+            if late:
+                cursor.executemany(self._late_sql, late)
 
     def _end_trials(self, conn: sa.Connection, ends: list[tuple[str, dict[str, object]]]) -> None:
         """Each ended episode's outcome and totals (``ended_at`` now), if still running."""

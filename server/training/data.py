@@ -197,9 +197,11 @@ def read_training_data(session: Session, study: StudyConfig, *, include_bots: bo
             Step.time,
             Step.client_time_ms,
             Step.seen,
-            Step.prev_shown_ms,
+            # what the page drew, where the key frame could not say it yet: the late
+            # display its input log told (planned steps; the live assistant never read it)
+            sa.func.coalesce(Step.prev_shown_ms, Step.prev_shown_late_ms),
             Step.queued,
-            Step.prev_rtt_ms,
+            sa.func.coalesce(Step.prev_rtt_ms, Step.prev_rtt_late_ms),
         )
         .where(Step.episode_id.in_(list(keep)))
         .order_by(Step.episode_id, Step.seq)
@@ -242,7 +244,8 @@ def read_training_data(session: Session, study: StudyConfig, *, include_bots: bo
 def _timing(st: list[tuple[Any, ...]]) -> dict[str, Any]:
     """The EpisodeLog's timing arrays (server/engine/episode.py) from the steps' display
     facts (docs/data.md, "What the worker saw"): press_ms (``client_time_ms``), seen,
-    shown_prev_ms (``prev_shown_ms``), queued and rtt_prev_ms (``prev_rtt_ms``), NaN or
+    shown_prev_ms (``prev_shown_ms``, else ``prev_shown_late_ms``), queued and
+    rtt_prev_ms (``prev_rtt_ms``, else ``prev_rtt_late_ms``), NaN or
     the engine's -2 (seen) and -1 (queued) where a key did not say. An episode whose page
     said nothing of its display (the bots, a page before migration 0009) has none: the
     learner reads it as untimed."""

@@ -48,6 +48,9 @@ export class InputLog {
     // last keydown, to carry it when every keydown of the episode was logged already
     this.finals = new Map();
     this.lastOf = new Map();
+    // the display of other steps that no key frame carried (`drawn`, carryDrawn()):
+    // episode -> [{shown, carriedBy}], carried like `shown`
+    this.lates = new Map();
   }
 
   /**
@@ -178,6 +181,13 @@ export class InputLog {
     } else if (final) {
       this.carrier(episode); // a frame sent before it was known: another must go
     }
+    const lates = this.lates.get(episode);
+    if (lates) {
+      const left = lates.filter((l) => ![...l.carriedBy].some((n) => n >= first && n <= last));
+      if (left.length) this.lates.set(episode, left);
+      else this.lates.delete(episode);
+      if (left.length) this.carrier(episode);
+    }
     if (this.entries.length !== before) {
       this.keep();
       this.flush(open); // the next re-send time
@@ -209,11 +219,33 @@ export class InputLog {
     this.keep();
   }
 
+  /**
+   * Carry `shown` of a step that is not the trial's last, whose next key went before it
+   * was drawn (planned steps), in `drawn` on `episode`'s next `inputs` frames until one is
+   * logged, as carryShown() does.
+   */
+  carryDrawn(episode, shown) {
+    const lates = this.lates.get(episode) ?? [];
+    if (lates.some((l) => l.shown.seq === shown.seq)) return;
+    lates.push({ shown, carriedBy: new Set() });
+    while (lates.length > LOG_FRAME_KEYS) lates.shift(); // the most a frame takes
+    this.lates.delete(episode);
+    this.lates.set(episode, lates);
+    while (this.lates.size > LOG_EPISODES) this.lates.delete(this.lates.keys().next().value);
+    this.carrier(episode);
+  }
+
   attachShown(frame, run) {
     const final = this.finals.get(frame.episode);
-    if (!final) return;
-    frame.shown = final.shown;
-    for (const e of run) final.carriedBy.add(e.n);
+    if (final) {
+      frame.shown = final.shown;
+      for (const e of run) final.carriedBy.add(e.n);
+    }
+    const lates = this.lates.get(frame.episode);
+    if (lates?.length) {
+      frame.drawn = lates.map((l) => l.shown);
+      for (const l of lates) for (const e of run) l.carriedBy.add(e.n);
+    }
   }
 
   remember(episode, entry) {

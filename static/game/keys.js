@@ -111,6 +111,9 @@ export class KeyQueue {
     this.planned = false; // this episode's frames carry plans
     this.plans = new Map();
     this.predicted = new Map();
+    // keys of this episode that went before the step before them was drawn (no
+    // `shown_ms`): the input log tells that display once it is drawn (takenEarly())
+    this.early = new Set();
   }
 
   // --- frames from the server ------------------------------------------------------------
@@ -130,6 +133,7 @@ export class KeyQueue {
       this.episode = msg.episode;
       this.shown = -1;
       this.planned = false;
+      this.early.clear();
     }
     this.plans.clear();
     this.predicted.clear();
@@ -367,8 +371,19 @@ export class KeyQueue {
       dueAt: null,
     };
     this.nextSeq += 1;
+    if (this.screen && k.seq > 0 && !("shown_ms" in k.facts)) this.early.add(k.seq);
     this.pending.push(k);
     this.schedule(k.seq, this.now());
+  }
+
+  /**
+   * Key `seq` of `episode` went before the step before it was drawn, and no one has
+   * been told of that display yet: true once (the caller tells the input log).
+   */
+  takenEarly(episode, seq) {
+    if (episode !== this.episode || !this.early.has(seq)) return false;
+    this.early.delete(seq);
+    return true;
   }
 
   /** After an answer or the page's animation: the queued key, if it may go now. */

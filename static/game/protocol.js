@@ -423,6 +423,10 @@ export class GameProtocol {
     if (done) {
       const shown = this.screen.shownOf(episode, seq);
       if (shown) this.inputs.carryShown(episode, shown);
+    } else if (this.keys.takenEarly(episode, seq + 1)) {
+      // the next key went first (planned steps): its frame could not say this display
+      const shown = this.screen.shownOf(episode, seq);
+      if (shown) this.inputs.carryDrawn(episode, shown);
     }
     this.settle();
   }

@@ -184,28 +184,37 @@ def test_a_fast_run_is_drawn_caught_up_and_stamped_when_seen(
     assert run_ms < 0.8 * full_ms, f"the run took {run_ms:.0f} ms to draw, {full_ms:.0f} in full"
     gaps = [at[k + 1] - at[k] for k in range(1, n)]
     assert min(gaps) < 0.75 * PAGE.fast_ms, f"no move drawn faster than in full: {gaps}"
-    for _ in range(50):
+    # every key's display of the step before: in its frame, or (sent before that step was
+    # drawn) told by the input log a batch later (docs/protocol.md, `drawn`)
+    for _ in range(100):
         stored = _stored_keys(run_study["db"])
-        if len(stored) >= n:
+        if len(stored) >= n and all(shown is not None for _, _, shown, _ in stored[1:]):
             break
         time.sleep(0.1)
-    assert [y for y, _, _ in stored] == list(range(1, n + 1)), "every key a move down, stored"
+    assert [y for y, _, _, _ in stored] == list(range(1, n + 1)), "every key a move down"
+    assert any(late for _, _, _, late in stored), "no key went before the step before it"
     # (seq 0's is the trial's start, drawn before this recorder's first count)
-    stamped = [(seq, shown) for _, seq, shown in stored if shown is not None and seq > 0]
-    for seq, shown in stamped:  # key seq's shown_ms: when step seq - 1 finished drawing
+    for _, seq, shown, _ in stored[1:]:  # key seq's: when step seq - 1 finished drawing
+        assert shown is not None, (seq, stored)
         assert abs(shown - at[seq]) <= TOLERANCE_MS, (seq, shown, at[seq])
 
 
-def _stored_keys(db: Path) -> list[tuple[int, int, float | None]]:
-    """(y after the step, seq, the key's shown_ms) of the one episode, in seq order."""
+def _stored_keys(db: Path) -> list[tuple[int, int, float | None, bool]]:
+    """(y after the step, seq, when step seq - 1 was drawn, whether the input log told
+    it late) of the one episode, in seq order."""
     engine = sa.create_engine(f"sqlite:///{db}")
-    step = Base.metadata.tables["step"]
+    c = Base.metadata.tables["step"].c
     try:
         with engine.connect() as conn:
             rows = conn.execute(
-                sa.select(step.c.state_after, step.c.seq, step.c.prev_shown_ms).order_by(step.c.seq)
+                sa.select(c.state_after, c.seq, c.prev_shown_ms, c.prev_shown_late_ms).order_by(
+                    c.seq
+                )
             ).all()
     finally:
         engine.dispose()
     width = 13  # corridors
-    return [((s // 2) // width, seq, shown) for s, seq, shown in rows]
+    return [
+        ((s // 2) // width, seq, shown if shown is not None else late, late is not None)
+        for s, seq, shown, late in rows
+    ]

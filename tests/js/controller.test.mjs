@@ -850,6 +850,15 @@ test("planned steps catch up: moves drawn faster with keys behind, under a switc
       [-1, -1, -1, -1],
       "every key pressed before the switch's turn had ended",
     );
+    assert.ok(keys.slice(1).every((k) => !("shown_ms" in k)), "sent before the step before");
+    // so the input log says those displays (docs/protocol.md, "What was on the screen")
+    advance(1100);
+    const told = ws.of("inputs").flatMap((f) => f.drawn ?? []);
+    assert.deepEqual(
+      told.map((d) => [d.seq, d.client_ms]),
+      [0, 1, 2].map((q) => [q, wall(1650)]),
+    );
+    assert.equal(told[0].rtt_ms, 100, "key 0 went at 1100, its step came at 1200");
   } finally {
     Date.now = realNow;
   }

@@ -243,3 +243,27 @@ test("keydowns already on their way when `shown` is known: once logged, the last
   assert.equal(h.log.finals.size, 0);
   assert.equal(h.log.entries.length, 0);
 });
+
+test("displays no key frame carried go in `drawn` until logged, each once, beside `shown`", () => {
+  const h = harness();
+  h.press("E1");
+  h.press("E1", "down");
+  h.log.flush(true, true); // on their way before the steps were drawn
+  const a = { seq: 0, client_ms: 10, rtt_ms: 150 };
+  const b = { seq: 1, client_ms: 60, rtt_ms: null };
+  h.log.carryDrawn("E1", a);
+  h.log.carryDrawn("E1", a); // told twice: carried once
+  assert.equal(h.sent.length, 1, "the frame on its way may still carry them");
+  h.log.onLogged({ type: "logged", episode: "E1", first: 0, last: 1 }, true);
+  h.log.carryDrawn("E1", b);
+  h.clock.t += LOG_BATCH_MS;
+  h.log.flush(true);
+  assert.deepEqual(h.sent.at(-1).drawn, [a, b], "the last keydown again, carrying both");
+  h.log.carryShown("E1", { seq: 2, client_ms: 90, rtt_ms: 151 });
+  h.log.onLogged({ type: "logged", episode: "E1", first: 1, last: 1 }, true);
+  assert.equal(h.log.lates.size, 0, "stored: carried no more");
+  h.clock.t += LOG_BATCH_MS;
+  h.log.flush(true);
+  const last = h.sent.at(-1);
+  assert.deepEqual([last.shown?.seq, last.drawn], [2, undefined]);
+});

@@ -106,6 +106,68 @@ def test_display_facts_are_stored_with_their_key_and_the_last_step_with_its_epis
         assert (other.final_shown_ms, other.final_rtt_ms) == (None, None)
 
 
+def test_a_display_no_key_carried_is_stored_late_on_the_next_key_only_where_it_said_none(
+    tmp_path: Path, db_url: str
+) -> None:
+    """``inputs``' ``drawn`` (planned steps: the next key went before the step was drawn)
+    fills ``prev_shown_late_ms`` and ``prev_rtt_late_ms`` of key ``seq + 1`` where that
+    key said no ``shown_ms``, the first told kept; never its own ``prev_*`` columns, and
+    nothing for a key not stored. The export's derived columns read it."""
+    from server.admin.timing import derived_step_columns
+
+    app = _tiny_app(tmp_path, db_url)
+    with TestClient(app) as client, client.websocket_connect("/ws") as ws:
+        ws.send_text(json.dumps({"type": "hello", "token": _participant(app)}))
+        ep = _until(ws, "state")["episode"]
+        for seq in range(3):  # key 1 said its shown_ms, key 2 went before step 1 was drawn
+            frame = {"type": "key", "episode": ep, "seq": seq, "key": "right", "press": seq}
+            frame |= {"client_ms": T0 + 100.0 * seq, "seen": seq - 1 if seq < 2 else 0}
+            if seq == 1:
+                frame |= {"shown_ms": T0 + 80.0, "rtt_ms": 140.0}
+            ws.send_text(json.dumps(frame))
+            assert _until(ws, "step")["seq"] == seq
+        log = [_keydown("right", "sent") for _ in range(3)]
+        drawn = [
+            {"seq": 0, "client_ms": T0 + 999.0, "rtt_ms": 1.0},  # key 1 said it: ignored
+            {"seq": 1, "client_ms": T0 + 260.5, "rtt_ms": 151.0},
+            {"seq": 5, "client_ms": T0 + 999.0},  # no key 6: nothing
+        ]
+        ws.send_text(
+            json.dumps({"type": "inputs", "episode": ep, "first": 0, "keys": log, "drawn": drawn})
+        )
+        assert _until(ws, "logged")["last"] == 2
+        later = [{"seq": 1, "client_ms": T0 + 777.0, "rtt_ms": 2.0}]  # told again: first kept
+        ws.send_text(
+            json.dumps(
+                {"type": "inputs", "episode": ep, "first": 2, "keys": log[2:], "drawn": later}
+            )
+        )
+        assert _until(ws, "logged")["last"] == 2
+    with app.state.runtime.db.sessions() as s:
+        rows = s.execute(
+            sa.select(
+                Step.seq,
+                Step.prev_shown_ms,
+                Step.prev_rtt_ms,
+                Step.prev_shown_late_ms,
+                Step.prev_rtt_late_ms,
+                *derived_step_columns(),
+            )
+            .where(Step.episode_id == ep)
+            .order_by(Step.seq)
+        ).all()
+    stored = [tuple(r[:5]) for r in rows]
+    assert stored == [
+        (0, None, None, None, None),
+        (1, T0 + 80.0, 140.0, None, None),
+        (2, None, None, T0 + 260.5, 151.0),
+    ]
+    by_name = [r._mapping for r in rows]
+    assert [m["shown_ms"] for m in by_name[:2]] == [T0 + 80.0, T0 + 260.5]
+    assert [m["rtt_ms"] for m in by_name[:2]] == [140.0, 151.0]
+    assert by_name[2]["since_shown_ms"] == pytest.approx(200.0 - 260.5)
+
+
 def test_a_key_without_display_facts_stores_nulls(tmp_path: Path, db_url: str) -> None:
     app = _tiny_app(tmp_path, db_url)
     with TestClient(app) as client, client.websocket_connect("/ws") as ws:
@@ -151,6 +213,13 @@ INPUTS = {"type": "inputs", "episode": "E", "first": 0, "keys": [_keydown("up", 
             "a number from 0 to 3600000",
         ),
         (INPUTS | {"shown": [1, 2]}, "'shown'", "valid dictionary"),
+        (INPUTS | {"drawn": [{"seq": 2}]}, "'drawn.0.client_ms'", "Field required"),
+        (INPUTS | {"drawn": {"seq": 2, "client_ms": 1.0}}, "'drawn'", "valid list"),
+        (
+            INPUTS | {"drawn": [{"seq": i, "client_ms": 1.0} for i in range(33)]},
+            "'drawn'",
+            "at most 32 items",
+        ),
     ],
 )
 def test_bad_display_facts_are_refused_naming_the_field_and_the_range(
@@ -175,6 +244,8 @@ def test_bad_display_facts_are_refused_naming_the_field_and_the_range(
         INPUTS | {"shown": {"seq": 7, "client_ms": 1.7e12}},
         INPUTS | {"shown": {"seq": 7, "client_ms": 1.7e12, "rtt_ms": 150.5}},
         INPUTS | {"shown": None},
+        INPUTS | {"drawn": [{"seq": 3, "client_ms": 1.7e12, "rtt_ms": 150.5}]},
+        INPUTS | {"drawn": None},
     ],
 )
 def test_good_display_facts_parse(frame: dict[str, Any]) -> None:
@@ -184,5 +255,7 @@ def test_good_display_facts_parse(frame: dict[str, Any]) -> None:
             assert parsed["keys"][0]["seen"] == value[0].get("seen")
         elif name == "shown" and value is not None:
             assert parsed["shown"] == {"rtt_ms": None} | value
+        elif name == "drawn" and value is not None:
+            assert parsed["drawn"] == [{"rtt_ms": None} | d for d in value]
         elif name != "type":
             assert parsed[name] == value

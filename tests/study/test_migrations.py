@@ -44,7 +44,7 @@ from server.study.models.study import (
 )
 from server.study.models.training import ModelVersion, TrainerRun
 
-HEAD = "0012"
+HEAD = "0013"
 TABLES_0001 = {"study", "participant", "model_version", "episode", "step", "event", "survey_answer"}
 TABLES = TABLES_0001 | {
     "trainer_run",
@@ -819,11 +819,40 @@ def test_0012_records_planned_steps_and_refuses_to_lose_them(
         assert [r[0] for r in rows] in ([True, False, None], [1, 0, None])
     with pytest.raises(RuntimeError, match="cannot downgrade below 0012: 1 episodes"):
         downgrade(db_url, "0011")
-    assert current_revision(db_url) == HEAD
+    # 0013 (nothing to keep here) may have gone down before 0012 refused (SQLite)
+    assert current_revision(db_url) in ("0012", HEAD)
     with engine.begin() as conn:
         conn.execute(sa.text("UPDATE episode SET planned_steps = NULL WHERE id = 'e0'"))
     downgrade(db_url, "0011")
     assert current_revision(db_url) == "0011"
     assert "planned_steps" not in {c["name"] for c in sa.inspect(engine).get_columns("episode")}
+    upgrade(db_url)
+    assert current_revision(db_url) == HEAD
+
+
+def test_0013_keeps_a_display_told_late_and_refuses_to_lose_it(
+    engine: sa.Engine, db_url: str
+) -> None:
+    with session_factory(engine)() as session:
+        episode = _add_episode(session)
+        late = _step(episode, 1)
+        late.prev_shown_late_ms = 1_734_000_000_321.5
+        late.prev_rtt_late_ms = 152.0
+        session.add(late)
+        session.commit()
+    with engine.connect() as conn:
+        row = conn.execute(sa.text("SELECT prev_shown_late_ms, prev_rtt_late_ms FROM step")).one()
+        assert tuple(row) == (1_734_000_000_321.5, 152.0)
+    with pytest.raises(RuntimeError, match="cannot downgrade below 0013: 1 steps"):
+        downgrade(db_url, "0012")
+    assert current_revision(db_url) == HEAD
+    with engine.begin() as conn:
+        conn.execute(sa.text("UPDATE step SET prev_shown_late_ms = NULL"))
+    downgrade(db_url, "0012")
+    assert current_revision(db_url) == "0012"
+    columns = {c["name"] for c in sa.inspect(engine).get_columns("step")}
+    assert columns.isdisjoint({"prev_shown_late_ms", "prev_rtt_late_ms"})
+    with engine.connect() as conn:
+        assert conn.execute(sa.text("SELECT count(*) FROM step")).scalar() == 1
     upgrade(db_url)
     assert current_revision(db_url) == HEAD

@@ -153,7 +153,9 @@ def test_step_row_is_the_whole_step_row() -> None:
     rec = live.step(0)
     now = utcnow()
     row = step_row(rec, episode_id="e", seq=0, condition="direct", decision_us=1.0, press=3)
-    columns = {c.name for c in cast(sa.Table, Step.__table__).columns} - {"id"}
+    # but the display a key could not carry: an input log tells it later, by an UPDATE
+    late = {"prev_shown_late_ms", "prev_rtt_late_ms"}
+    columns = {c.name for c in cast(sa.Table, Step.__table__).columns} - {"id"} - late
     assert set(row) == columns - {"received_at"}  # the writer stamps its batch's time
     stamped = step_row(
         rec, episode_id="e", seq=0, condition="direct", decision_us=1.0, received_at=now

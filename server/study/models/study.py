@@ -463,6 +463,18 @@ class Step(Base):
         "`step` frame received (NULL for `seq` 0)",
         info={"unit": "milliseconds"},
     )
+    prev_shown_late_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="when the result of step `seq - 1` had finished drawing, where this key went "
+        "before it had (planned steps) so that its `prev_shown_ms` is NULL: said "
+        "afterwards by the page's input log; never read by the live assistant",
+        info={"unit": "milliseconds since 1970, worker's clock"},
+    )
+    prev_rtt_late_ms: Mapped[float | None] = mapped_column(
+        Float,
+        doc="the round trip of key `seq - 1`, said with `prev_shown_late_ms` (NULL with it)",
+        info={"unit": "milliseconds"},
+    )
     received_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, doc="when the server stored the key"
     )
