@@ -424,6 +424,8 @@ class StepWriter:
                 seq, ms, rtt = b.shown
                 params.append((ms, rtt, b.episode_id, seq + 1))
             late.extend((ms, rtt, b.episode_id, seq + 1) for seq, ms, rtt in b.drawn)
+        if not (params or late):
+            return
         with _cursor(conn) as cursor:
             if params:
                 cursor.executemany(self._shown_sql, params)
