@@ -80,7 +80,14 @@ from server.bots.config import (
     close_name,
     retry_after_s,
 )
-from server.bots.timed import InputLog, TimedTrial, new_timed_user, play_timed, send_log
+from server.bots.timed import (
+    InputLog,
+    TimedTrial,
+    new_timed_user,
+    on_state,
+    play_timed,
+    send_log,
+)
 from server.engine import INPUT_NAMES, World, make_user, parse_map
 from server.engine.users import Observation, SimulatedUser
 from server.study.protocol import (
@@ -174,6 +181,8 @@ class Bot:
         self.last_input = -1
         self.switched = False
         self.timed: TimedTrial | None = None  # a timed bot's trial on its clock
+        # the next trial's state, read while a timed bot waited for its last answers
+        self.stashed_state: State | None = None
         # a timed bot keeps an input log, so it names its page in every hello, as the
         # page does (docs/protocol.md, "The input log")
         self.page = secrets.token_urlsafe(12) if config.timing is not None else None
@@ -564,14 +573,14 @@ class Bot:
         """Re-send what the last ``state`` did not acknowledge, then play to the end."""
         ep = self.episode
         assert ep is not None
+        if self.cfg.timing is not None:  # its page sends the unacknowledged keys again
+            await play_timed(self, ws, ep)
+            return
         for seq in ep.pending():  # the client keeps every unacknowledged key
             if ep.done:
                 break
             self.result.resent += 1
             await self._key(ws, ep, seq, fresh=False, screen=ep.screens.get(seq))
-        if self.cfg.timing is not None:
-            await play_timed(self, ws, ep)
-            return
         while not ep.done:
             if self.result.keys_sent >= self.cfg.max_keys:
                 raise BotError(
@@ -656,6 +665,9 @@ class Bot:
         self.pace_s = max(self.pace_s, floor_s)
 
     async def _until_state(self, ws: ClientConnection) -> State:
+        if self.stashed_state is not None:
+            state, self.stashed_state = self.stashed_state, None
+            return state
         while True:
             frame = await self._recv(ws)
             if isinstance(frame, State):
@@ -814,6 +826,8 @@ class Bot:
         self.t = cast(int, state.t)
         if self.t == 0:
             self.switched = False
+        if self.timed is not None:
+            on_state(self, state)  # the robot and the plan, for the timed trial's page
 
     def _close_episode(self, ep: _Episode) -> None:
         """The server moved on from ``ep``: count its keys, stored and lost."""

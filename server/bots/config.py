@@ -197,3 +197,6 @@ class BotResult:
     keydowns: int = 0
     keydowns_logged: int = 0
     shown_logged: int = 0
+    # a predicting bot's steps drawn from a plan before their step came (each checked
+    # against it), per episode id: seq -> [action, state_after] (the engine's numbers)
+    predicted: dict[str, dict[int, list[int]]] = field(default_factory=dict)

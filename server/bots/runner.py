@@ -196,6 +196,7 @@ def summarise(results: Sequence[BotResult], seconds: float) -> dict[str, Any]:
         "keydowns": sum(b.keydowns for b in results),
         "keydowns_logged": sum(b.keydowns_logged for b in results),
         "shown_logged": sum(b.shown_logged for b in results),
+        "predicted": sum(len(v) for b in results for v in b.predicted.values()),
         "reconnects": sum(b.reconnects for b in results),
         "http_retries": sum(b.http_retries for b in results),
         "throttled": sum(b.throttled for b in results),
@@ -231,4 +232,5 @@ def _per_bot(b: BotResult) -> dict[str, Any]:
         "episodes": {
             ep: {"sent": b.sent_seqs[ep], "acked": b.acked_seqs.get(ep, [])} for ep in b.sent_seqs
         },
+        "predicted": {ep: dict(sorted(steps.items())) for ep, steps in b.predicted.items()},
     }

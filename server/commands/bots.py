@@ -84,11 +84,6 @@ def run(args: argparse.Namespace, parser: Parser) -> int:
     from server.bots import run_bots
 
     timing = timing_from(args, parser)
-    if timing is not None and (timing.page.predict or timing.page.catch_up):
-        parser.error(
-            "--predict and --catch-up are simulate's only: bots play the page that waits "
-            "for each step (docs/bots.md, 'In time')"
-        )
     if timing is not None and args.drop_every:
         parser.error("--drop-every needs untimed bots (no --rtt-ms and no timing option)")
     timeout = args.timeout_seconds or (900.0 if timing is not None else 120.0)
