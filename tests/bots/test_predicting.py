@@ -141,9 +141,7 @@ def test_predicting_bots_slow_down_and_send_again_in_order(tmp_path: Path) -> No
     after a refused one in flight as out of order: the bot slows down and sends them
     again in order; every key is stored once, none lost."""
     for served in _serve(tmp_path, PLANNED, fast=False):
-        s = run_bots(
-            served.url, n=2, population="boltzmann", concurrency=2, timing=QUICK, seed=7
-        )
+        s = run_bots(served.url, n=2, population="boltzmann", concurrency=2, timing=QUICK, seed=7)
         rows = _rows(served.database_url, s["run_id"])
     assert s["ok"], s["error_samples"]
     assert s["too_fast"] > 0
