@@ -226,6 +226,7 @@ class TimedTrial:
     plans: dict[int, tuple[Plan, float]] = field(default_factory=dict)
     before: dict[int, int] = field(default_factory=dict)
     predicted: dict[int, _Drawn] = field(default_factory=dict)
+    predicted_end: int | None = None  # the first key predicted to reach the goal
     final: int | None = None
     first_write: dict[int, float] = field(default_factory=dict)  # perf_counter s
     resent: set[int] = field(default_factory=set)  # keys sent again after a state
@@ -324,6 +325,7 @@ class _Page:
         self.changed = asyncio.Event()  # a frame was read
         self.writes: deque[tuple[float, int | None, str]] = deque()  # (due ms, seq, text)
         self.wake_writer = asyncio.Event()
+        self.writing = False  # the writer is in a send
         self.state: State | None = None  # a state read mid-trial: resync
         self.past_end: set[int] = set()  # keys written after the trial ended, unanswered
         self.held = False  # the next key waits: a key before it may have ended the trial
@@ -340,6 +342,7 @@ class _Page:
                 trial.resent.add(q)
                 self._write_key(q, trial.now_ms())
             while not self._over():
+                self.changed.clear()  # a frame read from now on wakes the loop
                 for task in (reader, writer):
                     if task.done():
                         task.result()  # raises what ended it
@@ -350,7 +353,6 @@ class _Page:
                 if self._over():
                     break
                 wake = self._send(now)
-                self.changed.clear()
                 timeout = 1.0 if wake is None else max(0.0, (wake - trial.now_ms()) / 1000.0)
                 try:
                     await asyncio.wait_for(self.changed.wait(), timeout)
@@ -402,6 +404,8 @@ class _Page:
                 world, step.state_input, step.effect, step.action, waiting, start
             )
             tu.drawn_step(drawn, step.state_after, step.action == SWITCH)
+        if trial.final is not None:
+            return  # the trial is over: the user presses nothing more in it
         while (t := tu.next_press(now)) is not None:
             tu.press(t)
 
@@ -419,6 +423,8 @@ class _Page:
             s2 = int(world.switched[s1]) if action == SWITCH else s1
             step = _Drawn(int(world.effect[s, key]), action, s1, s2, reached)
             trial.predicted[d] = step
+            if reached and trial.predicted_end is None:
+                trial.predicted_end = d
             self.bot.result.predicted.setdefault(self.ep.id, {})[d] = [action, s2]
             self._check(d)
             return max(tu.presses[d], plan[1]), step
@@ -442,9 +448,8 @@ class _Page:
     def _ended_before(self, k: int) -> bool:
         """A key before ``k`` ended the trial, as far as the page can tell."""
         trial = self.trial
-        if trial.final is not None and trial.final < k:
-            return True
-        return any(q < k and p.reached for q, p in trial.predicted.items())
+        ends = [q for q in (trial.final, trial.predicted_end) if q is not None]
+        return any(q < k for q in ends)
 
     def _may_end_before(self, k: int) -> bool:
         """A key before ``k`` whose result the page cannot tell yet could reach the goal
@@ -571,6 +576,12 @@ class _Page:
                 self._write_key(q, now)
 
     async def _writer(self) -> None:
+        try:
+            await self._write_all()
+        finally:
+            self.changed.set()  # the loop sees why it ended
+
+    async def _write_all(self) -> None:
         trial, bot = self.trial, self.bot
         while True:
             if not self.writes:
@@ -593,10 +604,14 @@ class _Page:
                 bot.last_send = time.perf_counter()
                 trial.first_write.setdefault(seq, bot.last_send)
                 bot.result.key_frames += 1
-            await self.ws.send(text)
+            self.writing = True
+            try:
+                await self.ws.send(text)
+            finally:
+                self.writing = False
 
     async def _drain(self, writer: asyncio.Task[None]) -> None:
-        while self.writes and not writer.done():
+        while (self.writes or self.writing) and not writer.done():
             await asyncio.sleep(0.005)
         if writer.done():
             writer.result()
@@ -604,6 +619,12 @@ class _Page:
     async def _reader(self) -> None:
         """Read frames until the trial's last key is answered (and every key sent past
         its end), or a ``state`` says to start over."""
+        try:
+            await self._read_all()
+        finally:
+            self.changed.set()  # the loop sees why it ended
+
+    async def _read_all(self) -> None:
         trial, bot = self.trial, self.bot
         while True:
             frame = await bot._recv(self.ws)

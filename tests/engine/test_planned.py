@@ -177,11 +177,11 @@ def test_simulate_plays_the_predicting_page(tmp_path) -> None:  # type: ignore[n
     ("argv", "message"),
     [
         (["simulate", "--predict", "--typed-ahead", "hold"], "does not run with --predict"),
+        # bots play the predicting page (tests/bots/test_predicting.py), but not with drops
         (
-            ["bots", "--url", "http://127.0.0.1:9", "--rtt-ms", "150", "--predict"],
-            "simulate's only",
+            ["bots", "--url", "http://127.0.0.1:9", "--predict", "--drop-every", "3"],
+            "--drop-every needs untimed bots",
         ),
-        (["bots", "--url", "http://127.0.0.1:9", "--catch-up"], "simulate's only"),
     ],
 )
 def test_what_cannot_predict_is_refused_with_a_message(
