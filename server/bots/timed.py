@@ -406,7 +406,7 @@ class _Page:
             tu.drawn_step(drawn, step.state_after, step.action == SWITCH)
         if trial.final is not None:
             return  # the trial is over: the user presses nothing more in it
-        while (t := tu.next_press(now)) is not None:
+        while (t := tu.next_press()) is not None and t <= now:
             tu.press(t)
 
     def _drawing(self, d: int) -> tuple[float, _Drawn] | None:
@@ -636,7 +636,7 @@ class _Page:
                     self.changed.set()
                     return
             elif isinstance(frame, StepFrame) and frame.episode == self.ep.id:
-                self._on_step(frame)
+                self._on_step(frame, time.perf_counter())
             elif isinstance(frame, ErrorFrame):
                 self._on_error(frame)
             self.changed.set()
@@ -645,7 +645,8 @@ class _Page:
                 if all(q in trial.steps for q in self.ep.sent if q <= final):
                     return
 
-    def _on_step(self, step: StepFrame) -> None:
+    def _on_step(self, step: StepFrame, read: float) -> None:
+        """The ``step`` of a key, read at ``read`` (``time.perf_counter()``)."""
         trial, bot = self.trial, self.bot
         seq = step.seq
         if seq in trial.steps:  # a key sent again: the engine is deterministic
@@ -655,7 +656,6 @@ class _Page:
                     reason="play: a key sent again gave another step",
                 )
             return
-        read = time.perf_counter()
         trial.steps[seq] = step
         trial.arrived_ms[seq] = (read - trial.origin) * 1000.0 + self.half_ms
         mode = "HV".index(step.mode)
