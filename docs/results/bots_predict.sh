@@ -7,9 +7,10 @@
 # (`assistlab trainer --once`: the study's trainer, the fit a researcher asks for), so that
 # each wave is one DAgger round, as in `simulate --rounds 5`; then `assistlab results`.
 # The matching simulation is docs/results/timing/predict-today-rtt150-speed2.json
-# (docs/results/predict.sh: the same flags). Writes docs/results/bots-predict.txt (the
-# bots' summaries, the results table and the rounds 1-4 pooled) and bots-predict.json
-# (`assistlab results --json`). About 12 minutes on 2 cores.
+# (docs/results/predict.sh: the same flags). Writes docs/results/bots-predict-N.txt (the
+# bots' summaries, the results table and the rounds 1-4 pooled) and bots-predict-N.json
+# (`assistlab results --json`). About 13 minutes on 2 cores (40 or 80 bots: each wave
+# plays at once).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 n=${1:-40}
@@ -18,7 +19,7 @@ study=docs/results/bots_predict.toml
 tmp=$(mktemp -d)
 port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 db="sqlite:///$tmp/bots-predict.db"
-out=docs/results/bots-predict.txt
+out=docs/results/bots-predict-$n.txt
 export ASSISTLAB_SECRET_KEY=${ASSISTLAB_SECRET_KEY:-bots-predict-rehearsal-only-not-a-real-secret}
 # bots join from one address (no join limit); the model watcher looks every second; the
 # trainer runs between the waves
@@ -52,7 +53,7 @@ PY
   fi
 done
 assistlab results --study "$study" --database-url "$db" --include-bots \
-  --json docs/results/bots-predict.json >> "$out"
+  --json "docs/results/bots-predict-$n.json" >> "$out"
 # learned - direct over rounds 1 to 4 pooled, paired per participant (the results table
 # pairs within a round: 8 pairs a round)
 python3 - "$tmp/bots-predict.db" "$tmp"/bots-[1234].json >> "$out" << 'PY'
