@@ -416,6 +416,8 @@ class _Page:
         plan = trial.plans.get(d) if self.page.predict else None
         name = KEYS[key]
         if plan is not None and name in plan[0]:
+            if d not in trial.sent_ms:
+                return None  # the game page draws only keys it has sent (keys.js predictNext)
             s = trial.before[d]
             s1 = int(world.next_state[s, key])
             reached = bool(world.goal_mask[tu.goal, s1])
@@ -427,7 +429,7 @@ class _Page:
                 trial.predicted_end = d
             self.bot.result.predicted.setdefault(self.ep.id, {})[d] = [action, s2]
             self._check(d)
-            return max(tu.presses[d], plan[1]), step
+            return max(trial.sent_ms[d], plan[1]), step
         if self.page.predict and plan is None and d not in trial.steps:
             return None  # the plan for it comes with step d - 1
         if d not in trial.steps:

@@ -309,10 +309,10 @@ def run_timed_episode(
         queued.append(behind)
         answered.append(send + rtt)
         if page.predict:
-            # drawn once pressed, the step before drawn, and the plan in hand (it came
+            # drawn once sent, the step before drawn, and the plan in hand (it came
             # with the step before); a key without a plan entry when its own step is back
             plan_at = (answered[k - 1] if k else tu.start_drawn) if planned else send + rtt
-            on_page = max(tu.presses[k], plan_at)
+            on_page = max(send, plan_at)  # the game page draws only keys it has sent
         else:
             on_page = send + rtt
         start = clock.begins(rec.effect, rec.action, on_page)
