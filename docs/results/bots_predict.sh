@@ -1,25 +1,40 @@
 #!/usr/bin/env bash
 # Bots in time through a live server with the trainer (issue 25's Must-show; docs/results.md,
-# "Bots in time through a live server"): `assistlab serve` of docs/results/bots_predict.toml
-# (maze, direct/timeopt/learned within subject, planned steps, apply/response) on a fresh
-# SQLite file; N bots (default 40) at twice human speed 150 ms away on the predicting page
-# (`--predict --catch-up`), in 5 waves of N/5, the trainer fitting once after each wave
-# (`assistlab trainer --once`: the study's trainer, the fit a researcher asks for), so that
-# each wave is one DAgger round, as in `simulate --rounds 5`; then `assistlab results`.
-# The matching simulation is docs/results/timing/predict-today-rtt150-speed2.json
-# (docs/results/predict.sh: the same flags). Writes docs/results/bots-predict-N.txt (the
-# bots' summaries, the results table and the rounds 1-4 pooled) and bots-predict-N.json
-# (`assistlab results --json`). About 13 minutes on 2 cores (40 or 80 bots: each wave
-# plays at once).
+# "Bots in time through a live server"). `bots_predict.sh [N] [predict|today]`:
+# `assistlab serve` of a study on a fresh SQLite file, N bots (default 40) 150 ms away in
+# 5 waves of N/5, the trainer fitting once after each wave (`assistlab trainer --once`:
+# the study's trainer, the fit a researcher asks for), so that each wave is one DAgger
+# round, as in `simulate --rounds 5`; then `assistlab results`.
+# - predict (the default): docs/results/bots_predict.toml (maze, direct/timeopt/learned
+#   within subject, planned steps, apply/response), bots twice as fast on the predicting
+#   page (`--speed 2 --predict --catch-up`); the matching simulation is
+#   docs/results/timing/predict-today-rtt150-speed2.json (predict.sh, the same flags).
+# - today: docs/results/bots_today.toml (the same study on the page that waits for each
+#   step, the study's defaults price/perceived), bots at human speed (`--rtt-ms 150`
+#   alone); the matching simulation is docs/results/timing/new-rtt150-speed1.json
+#   (timing.sh, `simulate --rtt-ms 150`).
+# Writes docs/results/bots-<page>-N.txt (the bots' summaries, the results table and the
+# rounds 1-4 pooled) and bots-<page>-N.json (`assistlab results --json`). About 13
+# minutes on 2 cores for predict (40 or 80 bots: each wave plays at once), about twice
+# that for today (human speed).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 n=${1:-40}
+page=${2:-predict}
+case "$page" in
+  predict) page_flags=(--speed 2 --predict --catch-up) ;;
+  today) page_flags=() ;;
+  *)
+    echo "usage: $0 [N] [predict|today]" >&2
+    exit 2
+    ;;
+esac
 per_wave=$((n / 5))
-study=docs/results/bots_predict.toml
+study=docs/results/bots_$page.toml
 tmp=$(mktemp -d)
 port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-db="sqlite:///$tmp/bots-predict.db"
-out=docs/results/bots-predict-$n.txt
+db="sqlite:///$tmp/bots.db"
+out=docs/results/bots-$page-$n.txt
 export ASSISTLAB_SECRET_KEY=${ASSISTLAB_SECRET_KEY:-bots-predict-rehearsal-only-not-a-real-secret}
 # bots join from one address (no join limit); the model watcher looks every second; the
 # trainer runs between the waves
@@ -35,7 +50,7 @@ done
 for wave in 0 1 2 3 4; do
   assistlab bots --url "http://127.0.0.1:$port" --n "$per_wave" --concurrency "$per_wave" \
     --seed $((11 + wave)) --platform bot --population boltzmann \
-    --rtt-ms 150 --speed 2 --predict --catch-up > "$tmp/bots-$wave.json" || true
+    --rtt-ms 150 "${page_flags[@]}" > "$tmp/bots-$wave.json" || true
   python3 - "$tmp/bots-$wave.json" "$wave" >> "$out" << 'PY'
 import json, sys
 s = json.load(open(sys.argv[1]))
@@ -53,10 +68,10 @@ PY
   fi
 done
 assistlab results --study "$study" --database-url "$db" --include-bots \
-  --json "docs/results/bots-predict-$n.json" >> "$out"
+  --json "docs/results/bots-$page-$n.json" >> "$out"
 # learned - direct over rounds 1 to 4 pooled, paired per participant (the results table
 # pairs within a round: 8 pairs a round)
-python3 - "$tmp/bots-predict.db" "$tmp"/bots-[1234].json >> "$out" << 'PY'
+python3 - "$tmp/bots.db" "$tmp"/bots-[1234].json >> "$out" << 'PY'
 import json, sqlite3, sys
 import numpy as np
 from server.engine.simulate import ci95

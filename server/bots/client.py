@@ -76,6 +76,7 @@ from server.bots.config import (
     BotConfig,
     BotError,
     BotResult,
+    Resync,
     check_loopback,
     close_name,
     retry_after_s,
@@ -144,15 +145,6 @@ class _Episode:
 
 class _Dropped(Exception):
     """Raised inside a session to close the socket on purpose (fault injection)."""
-
-
-class _Resync(Exception):
-    """A ``state`` arrived while the bot waited for a key's answer (a failed write, an
-    unreplayable episode): start over from it."""
-
-    def __init__(self, state: State) -> None:
-        super().__init__("state")
-        self.state = state
 
 
 class Bot:
@@ -562,7 +554,7 @@ class Bot:
                 again = False
                 await self._play_episode(ws)
                 state = await self._until_state(ws)  # the next trial's, after the last ack
-            except _Resync as resync:
+            except Resync as resync:
                 state = resync.state
                 again = True  # and after a failed write's
             if self.write_failed_pending:  # a failed write: wait before re-sending
@@ -612,7 +604,7 @@ class Bot:
     ) -> StepFrame:
         """Send key ``seq`` and read frames up to its ``step`` (its ``ack`` comes later and
         is handled by :meth:`_recv`); after ``too_fast`` or ``rate_limited``, slow down
-        and send the same key again. A ``state`` meanwhile raises :class:`_Resync`.
+        and send the same key again. A ``state`` meanwhile raises :class:`Resync`.
         ``screen``: the key frame's display facts and press time (a timed bot's)."""
         while True:
             wait = self.last_send + self.pace_s - time.perf_counter()
@@ -641,7 +633,7 @@ class Bot:
                         self.result.rtts.append((time.perf_counter() - sent_at) * 1000.0)
                     return answer
                 if isinstance(answer, State):
-                    raise _Resync(answer)
+                    raise Resync(answer)
                 if isinstance(answer, ErrorFrame) and _about(answer, ep.id, seq):
                     if answer.code in RETRY_LATER:
                         self._slow_down(answer)

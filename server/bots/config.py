@@ -14,7 +14,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from server.engine.timing import TimingModel
-from server.study.protocol import Close
+from server.study.protocol import Close, State
 
 __all__ = [
     "BACKOFF_FIRST_S",
@@ -25,6 +25,7 @@ __all__ = [
     "BotConfig",
     "BotError",
     "BotResult",
+    "Resync",
     "check_loopback",
     "close_name",
     "retry_after_s",
@@ -61,6 +62,16 @@ class BotError(RuntimeError):
     def __init__(self, message: str, *, reason: str) -> None:
         super().__init__(message)
         self.reason = reason
+
+
+class Resync(Exception):
+    """A ``state`` arrived while the bot waited for a key's answer (a failed write, an
+    unreplayable episode): start over from it (the untimed client and the timed page
+    both raise it; server/bots/client.py catches it)."""
+
+    def __init__(self, state: State) -> None:
+        super().__init__("state")
+        self.state = state
 
 
 def retry_after_s(value: str | None, now: float) -> float | None:

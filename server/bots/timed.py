@@ -32,6 +32,11 @@ every ``state`` of a new connection or a failed write, and the bot waits for the
 
 A bot in time does not drop its connection on purpose (``drop_every`` is refused with
 timing): its clock would have to survive a reconnect, which the untimed bots test.
+
+Why one module: the page (:class:`_Page`) is one loop over one clock shared by its
+reader, its link and its input log, and it must stay step for step the offline loop
+(tests/bots/test_page_loop.py holds them equal); split up, the pieces would share
+every field of the trial.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from typing import Any, Protocol, cast
 import numpy as np
 from websockets.asyncio.client import ClientConnection
 
-from server.bots.config import BotConfig, BotError, BotResult
+from server.bots.config import BotConfig, BotError, BotResult, Resync
 from server.engine.screen import PageClock
 from server.engine.timing import TimedUser
 from server.engine.users import SimulatedUser
@@ -347,7 +352,7 @@ class _Page:
                     if task.done():
                         task.result()  # raises what ended it
                 if self.state is not None:
-                    raise _resync(self.state)
+                    raise Resync(self.state)
                 now = trial.now_ms()
                 self._advance(now)
                 if self._over():
@@ -713,12 +718,6 @@ class _Page:
             f"key {seq} of episode {ep.id} refused: {error.code.value}: {error.message}",
             reason=f"play: key refused {error.code.value}",
         )
-
-
-def _resync(state: State) -> Exception:
-    from server.bots.client import _Resync  # the client's: it starts over from the state
-
-    return _Resync(state)
 
 
 async def _until(trial: TimedTrial, t_ms: float) -> None:

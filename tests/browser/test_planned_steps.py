@@ -26,6 +26,7 @@ from server.bots.local import local_server
 from server.engine.screen import PAGE
 from server.study.models.base import Base
 from tests.browser.conftest import watched_page
+from tests.browser.test_display_facts import HOOK, TOLERANCE_MS
 from tests.helpers.delay import DelayProxy
 
 pytestmark = pytest.mark.browser
@@ -54,8 +55,6 @@ RUN_STUDY = (
     .replace('maps = ["tiny"]', 'maps = ["corridors"]')
     .replace('conditions = ["timeopt"]', 'conditions = ["direct"]')
 )
-FRAME_MS = 1000 / 60
-TOLERANCE_MS = FRAME_MS + 8.0  # as tests/browser/test_display_facts.py
 
 
 @contextmanager
@@ -140,22 +139,20 @@ def test_a_planned_key_is_drawn_when_it_is_pressed(browser: Any, delayed: dict[s
     assert stored[:3] == shown
 
 
-# every animation frame, after the page's own drawing: when (Date.now(), the page's clock
-# of the display facts) the count of steps drawn (`data-steps`) changed
-RECORDER = """
-window.__drawn = [];
-let last = null;
-const look = () => {
-  const g = document.querySelector("#game");
-  const n = g ? g.dataset.steps : undefined;
-  if (n !== undefined && n !== last) {
-    last = n;
-    window.__drawn.push([Date.now(), Number(n)]);
-  }
-  requestAnimationFrame(look);
-};
-requestAnimationFrame(look);
-"""
+def _arrivals(frames: list[list[float]], n: int) -> dict[int, float]:
+    """From the canvas hook's frames (tests/browser/test_display_facts.py HOOK: the page's
+    clock and the robot's centre at every frame that drew it), when the robot, moving
+    down a column, first stood on row ``k`` (k = 0 .. n): the frame that drew step
+    ``k - 1``'s end pose. The rows' spacing is the start's and the end's apart / n."""
+    ys = [f[2] for f in frames]
+    top, bottom = ys[0], ys[-1]
+    cell = (bottom - top) / n
+    at: dict[int, float] = {}
+    for ms, _x, y, _angle in frames:
+        for k in range(n + 1):
+            if k not in at and y >= top + k * cell - 0.01:
+                at[k] = ms
+    return at
 
 
 def test_a_fast_run_is_drawn_caught_up_and_stamped_when_seen(
@@ -165,20 +162,23 @@ def test_a_fast_run_is_drawn_caught_up_and_stamped_when_seen(
     once the plan for it is back (a round trip after the key before went), so without
     catch-up the page draws 140 ms a move and trails the keys; with it the moves that
     have keys behind them are drawn faster, and the run is on screen well before eight
-    full moves. Each stored display time is when the test saw that step drawn."""
+    full moves. Each stored display time is the frame the test saw that step's end pose
+    drawn in (a hook on the canvas, as tests/browser/test_display_facts.py), within its
+    tolerance."""
     n, gap_ms = 8, 50
     with watched_page(browser, {"width": 1000, "height": 900}) as page:
-        page.add_init_script(RECORDER)
+        page.add_init_script(HOOK)
         _start(page, run_study["url"], "RUN1")
         assert (_game(page)["x"], _game(page)["y"], _game(page)["mode"]) == ("0", "0", "V")
         first = page.evaluate("Date.now()")
         for _ in range(n):
             page.keyboard.press("ArrowDown")
             page.wait_for_timeout(gap_ms)
-        page.wait_for_function(f"() => window.__drawn.some(([, k]) => k === {n})")
-        drawn: list[list[float]] = page.evaluate("window.__drawn")
-    at = {int(k): t for t, k in drawn}
-    assert sorted(at) == list(range(n + 1)), drawn
+        page.wait_for_function(f"() => document.querySelector('#game').dataset.steps === '{n}'")
+        page.wait_for_timeout(100)  # a few frames at rest at the end
+        frames: list[list[float]] = page.evaluate("window.__frames")
+    at = _arrivals(frames, n)
+    assert sorted(at) == list(range(n + 1)), at
     run_ms = at[n] - first
     full_ms = n * PAGE.fast_ms  # the page that draws every move in full, keys or not
     assert run_ms < 0.8 * full_ms, f"the run took {run_ms:.0f} ms to draw, {full_ms:.0f} in full"
